@@ -1,0 +1,1 @@
+"""Data layer: readers that convert datasets to the scene index, label decoding, poses, windows."""

@@ -1,0 +1,1 @@
+"""occtens.eval"""

@@ -1,0 +1,18 @@
+"""Shared test fixtures: paths to the real nuScenes-derived fixtures, tiny temp folders."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+FIXTURES = REPO.parent / "shared" / "fixtures" / "nuscenes"
+
+
+@pytest.fixture(scope="session")
+def nuscenes_fixtures() -> Path:
+    """Folder of the real fixtures; tests that need it skip with a reason when it is absent."""
+    if not (FIXTURES / "nuscenes_mini_infos_val.pkl").is_file():
+        pytest.skip(f"real fixtures not found at {FIXTURES} (expected ../shared/fixtures/nuscenes)")
+    return FIXTURES
