@@ -12,7 +12,8 @@ import sys
 
 # areas in the order their commands appear in --help
 _AREAS = (
-    "occtens.data.cli",  # index, check-data, synth
+    "occtens.data.cli",  # index, check-data
+    "occtens.data.synthetic.cli",  # synth
     "occtens.viz.cli",  # render
     "occtens.tokenizer.cli",  # tokenize
     "occtens.train.cli",  # train ...

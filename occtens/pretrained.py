@@ -1,0 +1,111 @@
+"""Weights saved beside their config: ``RUN/config.json`` + ``RUN/model.safetensors``.
+
+``config.json`` records the config's kind and fields, plus the SHA-256 and size of the weights
+file, so that loading refuses a config that does not match the model and a truncated or swapped
+weights file, instead of loading something that runs but is wrong.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, TypeVar
+
+import torch
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+
+from occtens.config import ConfigError, from_dict, to_dict
+from occtens.io import atomic_write_bytes, atomic_write_json
+
+__all__ = ["save_pretrained", "load_pretrained_config", "load_pretrained_state", "CheckpointError"]
+
+C = TypeVar("C")
+
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint folder that is missing, truncated, or does not match what is asked of it."""
+
+
+def save_pretrained(out_dir: str | Path, model: torch.nn.Module, config: Any, kind: str | None = None,
+                    extra: dict[str, Any] | None = None) -> Path:
+    """Write the weights, then the config that vouches for them (so a crash between leaves no valid pair)."""
+    out_dir = Path(out_dir)
+    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    blob = st_save(state)
+    atomic_write_bytes(out_dir / WEIGHTS_FILE, blob)
+    meta = {
+        "kind": kind or type(config).__name__,
+        "config": to_dict(config),
+        "weights": {"file": WEIGHTS_FILE, "sha256": hashlib.sha256(blob).hexdigest(), "bytes": len(blob)},
+        "extra": extra or {},
+    }
+    atomic_write_json(out_dir / CONFIG_FILE, meta)
+    return out_dir
+
+
+def _read_meta(run_dir: Path) -> dict[str, Any]:
+    path = run_dir / CONFIG_FILE
+    try:
+        meta = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: not found (is {run_dir} a saved model folder?)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{path}: unreadable ({e})") from None
+    if not isinstance(meta, dict) or not {"kind", "config", "weights"} <= set(meta):
+        raise CheckpointError(f"{path}: not an occtens model config (needs kind, config, weights)")
+    return meta
+
+
+def load_pretrained_config(run_dir: str | Path, cls: type[C], kind: str | None = None) -> C:
+    """The validated config saved in ``run_dir``; refuses another kind."""
+    run_dir = Path(run_dir)
+    meta = _read_meta(run_dir)
+    want = kind or cls.__name__
+    if meta["kind"] != want:
+        raise CheckpointError(f"{run_dir / CONFIG_FILE}: holds a {meta['kind']!r} model, expected {want!r}")
+    try:
+        return from_dict(cls, meta["config"])
+    except ConfigError as e:
+        raise CheckpointError(f"{run_dir / CONFIG_FILE}: {e}") from None
+
+
+def load_pretrained_state(run_dir: str | Path, model: torch.nn.Module, config: Any | None = None,
+                          kind: str | None = None) -> torch.nn.Module:
+    """Load verified weights into ``model`` (strict). If ``config`` is given it must equal the saved one."""
+    run_dir = Path(run_dir)
+    meta = _read_meta(run_dir)
+    if config is not None:
+        want = kind or type(config).__name__
+        if meta["kind"] != want:
+            raise CheckpointError(f"{run_dir / CONFIG_FILE}: holds a {meta['kind']!r} model, expected {want!r}")
+        saved = meta["config"]
+        now = to_dict(config)
+        if saved != now:
+            diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+            raise CheckpointError(
+                f"{run_dir / CONFIG_FILE}: saved config differs from the requested one in {diff}"
+            )
+    wpath = run_dir / meta["weights"]["file"]
+    try:
+        blob = wpath.read_bytes()
+    except FileNotFoundError:
+        raise CheckpointError(f"{wpath}: weights file not found") from None
+    if len(blob) != meta["weights"]["bytes"] or hashlib.sha256(blob).hexdigest() != meta["weights"]["sha256"]:
+        raise CheckpointError(
+            f"{wpath}: weights do not match config.json (size {len(blob)} vs {meta['weights']['bytes']} bytes, "
+            "or checksum differs): truncated or replaced file"
+        )
+    try:
+        state = st_load(blob)
+    except Exception as e:  # safetensors raises its own error types
+        raise CheckpointError(f"{wpath}: not a readable safetensors file ({e})") from None
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"{wpath}: weights do not fit the model: {e}") from None
+    return model

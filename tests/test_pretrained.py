@@ -1,0 +1,40 @@
+from dataclasses import dataclass
+
+import pytest
+import torch
+
+from occtens.pretrained import CheckpointError, load_pretrained_config, load_pretrained_state, save_pretrained
+
+
+@dataclass
+class NetConfig:
+    width: int = 4
+
+
+def _net(cfg):
+    torch.manual_seed(0)
+    return torch.nn.Linear(cfg.width, 2)
+
+
+def test_round_trip(tmp_path):
+    cfg = NetConfig()
+    net = _net(cfg)
+    save_pretrained(tmp_path, net, cfg)
+    back = load_pretrained_config(tmp_path, NetConfig)
+    assert back == cfg
+    other = torch.nn.Linear(4, 2)
+    load_pretrained_state(tmp_path, other, back)
+    assert torch.equal(other.weight, net.weight)
+
+
+def test_refuses_mismatch_and_truncation(tmp_path):
+    cfg = NetConfig()
+    save_pretrained(tmp_path, _net(cfg), cfg)
+    with pytest.raises(CheckpointError, match="differs"):
+        load_pretrained_state(tmp_path, torch.nn.Linear(8, 2), NetConfig(width=8))
+    w = tmp_path / "model.safetensors"
+    w.write_bytes(w.read_bytes()[:-7])
+    with pytest.raises(CheckpointError, match="truncated"):
+        load_pretrained_state(tmp_path, torch.nn.Linear(4, 2), cfg)
+    with pytest.raises(CheckpointError, match="not found"):
+        load_pretrained_config(tmp_path / "nope", NetConfig)
