@@ -1,0 +1,190 @@
+"""Typed configs of the two tokenizers (DESIGN 3.1, 3.2), saved beside their weights.
+
+One dataclass per component, validated on construction through :func:`occtens.config.from_dict`
+(and by calling :meth:`validate` directly). Every number that changes the network's shapes or the
+meaning of a token lives here, so ``config.json`` identifies exactly one model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from occtens.grid import GridSpec, get_grid
+
+__all__ = ["TokenizerLossConfig", "TokenizerConfig", "MotionTokenizerConfig"]
+
+
+@dataclass
+class TokenizerLossConfig:
+    """Weights of the reconstruction loss (DESIGN 3.1: 10 CE + 1 Lovasz + 0.3 geo + 0.5 sem + VQ)."""
+
+    ce: float = 10.0
+    lovasz: float = 1.0
+    geo_scal: float = 0.3
+    sem_scal: float = 0.5
+    vq: float = 1.0
+
+    def validate(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not v >= 0.0:
+                raise ValueError(f"loss.{f.name} must be >= 0, got {v}")
+
+
+@dataclass
+class TokenizerConfig:
+    """The scene tokenizer: encoder, multi-scale residual quantizer, decoder, loss weights.
+
+    ``grid`` names a built-in :class:`GridSpec`; ``grid_shape`` optionally replaces its (X, Y, Z)
+    with a smaller one (same classes, free index, voxel size), which is how the test preset gets a
+    grid that trains in milliseconds. ``channels`` lists the encoder width at each BEV resolution
+    from full size down to the latent (so ``len(channels) == log2(downsample) + 1``); the decoder
+    mirrors it. The latent is ``scales[-1] x scales[-1]`` and must equal ``X / downsample``.
+    """
+
+    grid: str = "occ3d-nuscenes"
+    grid_shape: tuple[int, int, int] | None = None
+    embed_dim: int = 8  # class embedding size per voxel; the encoder input has Z * embed_dim channels
+    channels: tuple[int, ...] = (64, 128, 256, 256)
+    num_res_blocks: int = 1  # residual blocks per resolution level (encoder and decoder)
+    downsample: int = 8
+    head_dim: int = 16  # per-voxel feature size the decoder hands to the shared class head
+    code_dim: int = 128  # C
+    codebook_size: int = 4096  # V
+    scales: tuple[int, ...] = (1, 5, 10, 15, 20, 25)
+    phi_count: int = 4  # shared Phi convs, picked by k / (K - 1)
+    phi_ratio: float = 0.5  # a in Phi(h) = (1 - a) h + a conv3x3(h)
+    beta: float = 0.25  # commitment weight (the encoder's term of the VQ loss)
+    restart_bank_size: int = 4096  # recent residual vectors kept for dead-code restarts
+    loss: TokenizerLossConfig = field(default_factory=TokenizerLossConfig)
+
+    # ------------------------------------------------------------------ derived
+    def grid_spec(self) -> GridSpec:
+        """The GridSpec the tokenizer reads and writes (the named one, resized if asked)."""
+        base = get_grid(self.grid)
+        if self.grid_shape is None or tuple(self.grid_shape) == base.shape:
+            return base
+        shape = tuple(int(s) for s in self.grid_shape)
+        return dataclasses.replace(base, name=f"{base.name}@{shape[0]}x{shape[1]}x{shape[2]}", shape=shape)
+
+    @property
+    def num_classes(self) -> int:
+        return get_grid(self.grid).num_classes
+
+    @property
+    def free_index(self) -> int:
+        return get_grid(self.grid).free_index
+
+    @property
+    def num_downsamples(self) -> int:
+        return self.downsample.bit_length() - 1
+
+    @property
+    def latent_size(self) -> int:
+        return self.scales[-1]
+
+    @property
+    def tokens_per_frame(self) -> int:
+        """sum_k s_k^2: scene tokens per frame (the world model adds 1 pose token)."""
+        return sum(s * s for s in self.scales)
+
+    # ------------------------------------------------------------------ checks
+    def validate(self) -> None:
+        try:
+            grid = get_grid(self.grid)
+        except KeyError as e:
+            raise ValueError(f"grid: {e.args[0]}") from None
+        if self.grid_shape is not None and (len(self.grid_shape) != 3 or min(self.grid_shape) <= 0):
+            raise ValueError(f"grid_shape must be 3 positive ints, got {self.grid_shape}")
+        X, Y, Z = self.grid_shape if self.grid_shape is not None else grid.shape
+        if self.downsample < 1 or self.downsample & (self.downsample - 1):
+            raise ValueError(f"downsample must be a power of two, got {self.downsample}")
+        if X % self.downsample or Y % self.downsample:
+            raise ValueError(
+                f"downsample: grid {X}x{Y} is not divisible by {self.downsample} "
+                "(choose a grid_shape or downsample that divides the BEV plane)"
+            )
+        if X != Y:
+            raise ValueError(f"grid_shape: the multi-scale quantizer needs a square BEV plane, got {X}x{Y}")
+        if len(self.channels) != self.num_downsamples + 1:
+            raise ValueError(
+                f"channels: need log2(downsample) + 1 = {self.num_downsamples + 1} widths "
+                f"(full resolution down to the latent), got {len(self.channels)}"
+            )
+        for name in ("embed_dim", "head_dim", "code_dim", "codebook_size", "phi_count", "restart_bank_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if min(self.channels) < 1:
+            raise ValueError(f"channels must be positive, got {self.channels}")
+        if self.num_res_blocks < 0:
+            raise ValueError(f"num_res_blocks must be >= 0, got {self.num_res_blocks}")
+        if not self.scales or any(b <= a for a, b in zip(self.scales, self.scales[1:])) or self.scales[0] < 1:
+            raise ValueError(f"scales must be strictly increasing positive ints, got {self.scales}")
+        if self.scales[-1] != X // self.downsample:
+            raise ValueError(
+                f"scales: the last scale ({self.scales[-1]}) must equal the latent size "
+                f"X / downsample = {X // self.downsample}"
+            )
+        if not 0.0 <= self.phi_ratio <= 1.0:
+            raise ValueError(f"phi_ratio must be in [0, 1], got {self.phi_ratio}")
+        if not self.beta >= 0.0:
+            raise ValueError(f"beta must be >= 0, got {self.beta}")
+        self.loss.validate()
+
+    def __post_init__(self) -> None:
+        # tuples from JSON lists, then fail fast on a bad config built in code
+        self.channels = tuple(int(c) for c in self.channels)
+        self.scales = tuple(int(s) for s in self.scales)
+        if self.grid_shape is not None:
+            self.grid_shape = tuple(int(s) for s in self.grid_shape)  # type: ignore[assignment]
+        self.validate()
+
+
+@dataclass
+class MotionTokenizerConfig:
+    """Uniform bins over (dx, dy, dtheta) of the relative ego motion (DESIGN 3.2).
+
+    ``range_min`` / ``range_max`` fix the ranges; left ``None`` they are fitted from training
+    motions by :meth:`MotionTokenizer.fit` as the ``fit_percentile`` / ``100 - fit_percentile``
+    percentiles (robust to a few bad poses), widened by ``fit_margin`` of the span on each side.
+    ``dt`` is the time between frames (2 Hz keyframes), used for the planning-floor horizons.
+    """
+
+    num_bins: tuple[int, int, int] = (32, 16, 16)
+    range_min: tuple[float, float, float] | None = None
+    range_max: tuple[float, float, float] | None = None
+    fit_percentile: float = 0.5
+    fit_margin: float = 0.02
+    dt: float = 0.5
+
+    @property
+    def vocab_size(self) -> int:
+        vx, vy, vt = self.num_bins
+        return vx * vy * vt
+
+    def validate(self) -> None:
+        if len(self.num_bins) != 3 or min(self.num_bins) < 1:
+            raise ValueError(f"num_bins must be 3 positive ints (V_x, V_y, V_theta), got {self.num_bins}")
+        if (self.range_min is None) != (self.range_max is None):
+            raise ValueError("range_min and range_max must both be given or both be None (fitted)")
+        if self.range_min is not None and self.range_max is not None:
+            if len(self.range_min) != 3 or len(self.range_max) != 3:
+                raise ValueError("range_min / range_max must have 3 entries (dx, dy, dtheta)")
+            for i, (lo, hi) in enumerate(zip(self.range_min, self.range_max)):
+                if not hi > lo:
+                    raise ValueError(f"range_max[{i}] ({hi}) must exceed range_min[{i}] ({lo})")
+        if not 0.0 <= self.fit_percentile < 50.0:
+            raise ValueError(f"fit_percentile must be in [0, 50), got {self.fit_percentile}")
+        if not self.fit_margin >= 0.0:
+            raise ValueError(f"fit_margin must be >= 0, got {self.fit_margin}")
+        if not self.dt > 0.0:
+            raise ValueError(f"dt must be > 0, got {self.dt}")
+
+    def __post_init__(self) -> None:
+        self.num_bins = tuple(int(v) for v in self.num_bins)  # type: ignore[assignment]
+        if self.range_min is not None:
+            self.range_min = tuple(float(v) for v in self.range_min)  # type: ignore[assignment]
+        if self.range_max is not None:
+            self.range_max = tuple(float(v) for v in self.range_max)  # type: ignore[assignment]
+        self.validate()

@@ -1,0 +1,203 @@
+"""Scene tokenizer: use-site methods agree with the training pass, gradients, restarts, checkpoints."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from occtens.pretrained import CheckpointError
+from occtens.tokenizer import (
+    LabelRangeError,
+    SceneTokenizer,
+    TokenizerConfig,
+    TokenizerLoss,
+    load_tokenizer,
+    save_tokenizer,
+)
+
+
+def small_cfg(**kw) -> TokenizerConfig:
+    base = dict(grid_shape=(16, 16, 4), embed_dim=4, channels=(8, 16, 16, 16), head_dim=4, code_dim=8,
+                codebook_size=32, scales=(1, 2), phi_count=2)
+    base.update(kw)
+    return TokenizerConfig(**base)
+
+
+def labels(B=2, seed=0, shape=(16, 16, 4)):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 18, (B, *shape), generator=g)
+
+
+@pytest.fixture()
+def model():
+    torch.manual_seed(0)
+    return SceneTokenizer(small_cfg())
+
+
+def test_indices_to_fhat_equals_forward_fhat(model):
+    model.eval()
+    x = labels()
+    idx = model.encode(x)
+    assert [tuple(i.shape) for i in idx] == [(2, 1, 1), (2, 2, 2)]
+    with torch.no_grad():
+        out = model(x)
+        fhat = model.indices_to_fhat(idx)
+    assert all(torch.equal(a, b) for a, b in zip(idx, out.indices))
+    assert torch.equal(fhat, out.f_hat)
+    # decode(f_hat) is what the training pass decodes (the straight-through tensor has f_hat's values)
+    torch.testing.assert_close(model.decode(fhat), out.logits)
+    lab = model.decode_labels(fhat)
+    assert lab.dtype == torch.uint8 and lab.shape == x.shape
+    assert torch.equal(lab, out.logits.argmax(1).to(torch.uint8))
+
+
+def test_teacher_forcing_equals_incremental_steps():
+    torch.manual_seed(1)
+    m = SceneTokenizer(small_cfg(grid_shape=(32, 32, 4), channels=(8, 8, 8, 8), scales=(1, 2, 3, 4), phi_count=3))
+    m.eval()
+    x = labels(shape=(32, 32, 4))
+    idx = m.encode(x)
+    with torch.no_grad():
+        tf = m.teacher_forcing_inputs(idx)
+        assert tf.shape == (2, 4 + 9 + 16, 8)
+        f_hat, blocks = None, []
+        for k in range(4):
+            f_hat, nxt = m.next_scale_input(k, f_hat, idx[k])
+            if k < 3:
+                assert nxt.shape == (2, m.scales[k + 1] ** 2, 8)
+                blocks.append(nxt)
+            else:
+                assert nxt is None
+        torch.testing.assert_close(torch.cat(blocks, 1), tf, rtol=0, atol=0)
+        torch.testing.assert_close(f_hat, m.indices_to_fhat(idx), rtol=0, atol=0)
+        # independent definition of block k: area-downsample of sum_{j<k} h_j, row-major flatten
+        q = m.quantizer
+        acc = sum(q.scale_contribution(j, idx[j]) for j in range(2))
+        want = torch.nn.functional.interpolate(acc, size=(3, 3), mode="area").permute(0, 2, 3, 1).reshape(2, 9, 8)
+        torch.testing.assert_close(tf[:, 4:13], want)
+
+
+def test_phi_shared_by_scale_position():
+    m = SceneTokenizer(small_cfg(grid_shape=(40, 40, 4), channels=(8, 8, 8, 8), scales=(1, 2, 3, 4, 5), phi_count=4))
+    # k/(K-1) = 0, .25, .5, .75, 1 against ticks 1/12, 1/12+(10/12)/3, ... -> nearest tick per scale
+    ticks = [1 / 12 + i * (10 / 12) / 3 for i in range(4)]
+    want = [min(range(4), key=lambda i: abs(ticks[i] - k / 4)) for k in range(5)]
+    assert [m.quantizer.phi_index(k) for k in range(5)] == want
+    assert want[0] == 0 and want[-1] == 3
+
+
+def test_straight_through_gradient_reaches_encoder(model):
+    x = labels()
+    out = model(x)
+    # reconstruction loss alone (no VQ term): the encoder gets gradient only through straight-through
+    torch.nn.functional.cross_entropy(out.logits, x).backward()
+    g_enc = model.encoder.conv_in.weight.grad
+    g_emb = model.class_embed.weight.grad
+    assert g_enc is not None and g_enc.abs().sum() > 0
+    assert g_emb is not None and g_emb.abs().sum() > 0
+    # the codebook is learnt only by the VQ loss, not by the reconstruction loss
+    g_code = model.quantizer.codebook.weight.grad
+    assert g_code is None or g_code.abs().sum() == 0
+
+
+def test_vq_loss_terms_go_to_the_right_side():
+    """d vq / d F = 2 beta (F - f_hat) / n for one scale: the encoder gets the beta-weighted term."""
+    torch.manual_seed(2)
+    cfg = small_cfg(grid_shape=(8, 8, 4), channels=(8, 8, 8, 8), scales=(1,), beta=0.25)
+    m = SceneTokenizer(cfg)
+    q = m.quantizer
+    f = torch.randn(2, 8, 1, 1, requires_grad=True)
+    out = q.quantize(f)
+    out.vq_loss.backward()
+    torch.testing.assert_close(f.grad, 2 * 0.25 * (f.detach() - out.f_hat) / f.numel())
+    # codebook rows chosen get 2 (f_hat - F)/n through the 1-weighted term (Phi on a 1x1 map: centre tap)
+    assert q.codebook.weight.grad[out.indices[0].flatten()].abs().sum() > 0
+
+
+def test_dead_code_restart_revives_unused_codes():
+    torch.manual_seed(3)
+    m = SceneTokenizer(small_cfg(codebook_size=64))
+    m.train()
+    m(labels(B=4))  # tiny uniform init: nearly every residual picks the same few codes
+    used = (m.quantizer.usage_since_restart() > 0).sum().item()
+    assert used < 64
+    before = m.quantizer.codebook.weight.detach().clone()
+    n = m.quantizer.restart_dead_codes(generator=torch.Generator().manual_seed(0))
+    assert n == 64 - used
+    after = m.quantizer.codebook.weight.detach()
+    moved = (after != before).any(1)
+    assert moved.sum().item() == n
+    assert m.quantizer.usage_since_restart() is None
+    m(labels(B=4, seed=1))
+    used_after = (m.quantizer.usage_since_restart() > 0).sum().item()
+    assert used_after > used
+
+
+def test_labels_out_of_range_give_a_clear_error(model):
+    x = labels()
+    x[0, 0, 0, 0] = 23
+    with pytest.raises(LabelRangeError, match="class id 23 outside"):
+        model.encode(x)
+    with pytest.raises(LabelRangeError, match="class id -1"):
+        model(x.clamp(max=17) - (x == 23).long() * 18)
+    with pytest.raises(LabelRangeError, match=r"labels must be \(B, 16, 16, 4\)"):
+        model.encode(torch.zeros(1, 8, 8, 4, dtype=torch.long))
+    with pytest.raises(LabelRangeError, match="integer"):
+        model.encode(torch.zeros(1, 16, 16, 4))
+
+
+def test_config_validation_names_the_field():
+    with pytest.raises(ValueError, match="scales"):
+        small_cfg(scales=(1, 3))
+    with pytest.raises(ValueError, match="divisible"):
+        small_cfg(grid_shape=(20, 20, 4))
+    with pytest.raises(ValueError, match="channels"):
+        small_cfg(channels=(8, 8))
+
+
+def test_save_load_round_trip_and_refusals(tmp_path, model):
+    x = labels()
+    run = tmp_path / "run"
+    save_tokenizer(run, model)
+    loaded = load_tokenizer(run)
+    assert not loaded.training
+    model.eval()
+    assert all(torch.equal(a, b) for a, b in zip(model.encode(x), loaded.encode(x)))
+    # an expected config that differs is refused, naming the field
+    with pytest.raises(CheckpointError, match="codebook_size"):
+        load_tokenizer(run, expected_config=small_cfg(codebook_size=16))
+    # a config.json edited to another model: the weights no longer fit
+    meta = json.loads((run / "config.json").read_text())
+    meta["config"]["code_dim"] = 16
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "config.json").write_text(json.dumps(meta))
+    (bad / "model.safetensors").write_bytes((run / "model.safetensors").read_bytes())
+    with pytest.raises(CheckpointError, match="do not fit"):
+        load_tokenizer(bad)
+    # another kind of model folder
+    meta2 = dict(json.loads((run / "config.json").read_text()), kind="TrainConfig")
+    (bad / "config.json").write_text(json.dumps(meta2))
+    with pytest.raises(CheckpointError, match="expected 'TokenizerConfig'"):
+        load_tokenizer(bad)
+    # a truncated weights file
+    blob = (run / "model.safetensors").read_bytes()
+    (run / "model.safetensors").write_bytes(blob[: len(blob) // 2])
+    with pytest.raises(CheckpointError, match="truncated"):
+        load_tokenizer(run)
+
+
+def test_loss_backward_and_parts(model):
+    x = labels()
+    out = model(x)
+    total, parts = TokenizerLoss(model.cfg)(out, x)
+    assert set(parts) >= {"ce", "lovasz", "geo_scal", "sem_scal", "vq"}
+    w = model.cfg.loss
+    want = w.ce * parts["ce"] + w.lovasz * parts["lovasz"] + w.geo_scal * parts["geo_scal"] \
+        + w.sem_scal * parts["sem_scal"] + w.vq * parts["vq"]
+    torch.testing.assert_close(total.detach(), want)
+    total.backward()
+    assert model.quantizer.codebook.weight.grad.abs().sum() > 0
+    assert model.decoder.conv_out.weight.grad.abs().sum() > 0
