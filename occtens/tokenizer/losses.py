@@ -33,9 +33,11 @@ def _bce_to_one(x: Tensor) -> Tensor:
 
 
 def _flatten(logits_BKXYZ: Tensor, labels_BXYZ: Tensor) -> tuple[Tensor, Tensor]:
-    """(B, K, ...) logits and (B, ...) labels -> probs (K, P) float32, labels (P,) long."""
+    """(B, K, ...) logits and (B, ...) labels -> probs (K, P) (at least float32), labels (P,) long."""
     K = logits_BKXYZ.shape[1]
-    probs = F.softmax(logits_BKXYZ.float(), dim=1)
+    if logits_BKXYZ.dtype in (torch.float16, torch.bfloat16):
+        logits_BKXYZ = logits_BKXYZ.float()
+    probs = F.softmax(logits_BKXYZ, dim=1)
     probs_KP = probs.transpose(0, 1).reshape(K, -1)
     return probs_KP, labels_BXYZ.reshape(-1).long()
 

@@ -1,0 +1,112 @@
+"""Loss terms against independent small-case computations (Lovasz by integration, MonoScene by hand)."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+
+from occtens.tokenizer.losses import geo_scal_loss, lovasz_softmax, sem_scal_loss
+
+
+def logits_from_probs(p_PK):
+    """(P, K) probabilities -> logits (1, K, P, 1, 1) whose softmax is exactly p."""
+    p = torch.tensor(p_PK, dtype=torch.float64)
+    return p.log().t().reshape(1, p.shape[1], p.shape[0], 1, 1)
+
+
+def labels_of(y):
+    return torch.tensor(y).reshape(1, len(y), 1, 1)
+
+
+def jaccard_loss_of_mistakes(mistakes: set[int], gt: set[int]) -> float:
+    """Delta_J(M) = |M| / |gt U M| (Berman et al., eq. 3), 0 for an empty union."""
+    union = gt | mistakes
+    return len(mistakes) / len(union) if union else 0.0
+
+
+def lovasz_extension_by_integration(m: list[float], gt: set[int]) -> float:
+    """f(m) = integral_0^1 Delta({i : m_i > t}) dt, exactly, over the breakpoints of m."""
+    pts = sorted(set([0.0, 1.0] + list(m)))
+    total = 0.0
+    for a, b in zip(pts, pts[1:]):
+        level = {i for i, v in enumerate(m) if v >= b}
+        total += (b - a) * jaccard_loss_of_mistakes(level, gt)
+    return total
+
+
+def test_lovasz_softmax_matches_brute_force_extension():
+    g = torch.Generator().manual_seed(0)
+    for trial in range(20):
+        K, P = 3, 4
+        p = torch.softmax(torch.randn(P, K, generator=g, dtype=torch.float64) * 2, dim=1)
+        y = torch.randint(0, K, (P,), generator=g).tolist()
+        want_per_class = []
+        for c in range(K):
+            gt = {i for i in range(P) if y[i] == c}
+            if not gt:
+                continue  # classes="present"
+            m = [abs((1.0 if y[i] == c else 0.0) - float(p[i, c])) for i in range(P)]
+            want_per_class.append(lovasz_extension_by_integration(m, gt))
+        got = lovasz_softmax(logits_from_probs(p.tolist()), labels_of(y))
+        assert math.isclose(float(got), sum(want_per_class) / len(want_per_class), rel_tol=1e-9, abs_tol=1e-12), trial
+
+
+def test_lovasz_is_zero_for_a_perfect_prediction_and_permutation_invariant():
+    y = [0, 1, 1, 2]
+    p = [[1.0 if c == yi else 1e-30 for c in range(3)] for yi in y]
+    assert float(lovasz_softmax(logits_from_probs(p), labels_of(y))) < 1e-12
+    g = torch.Generator().manual_seed(1)
+    p = torch.softmax(torch.randn(4, 3, generator=g, dtype=torch.float64), 1)
+    base = float(lovasz_softmax(logits_from_probs(p.tolist()), labels_of(y)))
+    for perm in itertools.permutations(range(4)):
+        pp = p[list(perm)].tolist()
+        yy = [y[i] for i in perm]
+        assert math.isclose(float(lovasz_softmax(logits_from_probs(pp), labels_of(yy))), base, rel_tol=1e-12)
+
+
+# three voxels, classes {0, 1, 2}, class 2 is free
+P3 = [[0.6, 0.1, 0.3], [0.2, 0.2, 0.6], [0.1, 0.5, 0.4]]
+Y3 = [0, 2, 1]
+
+
+def test_geo_scal_by_hand():
+    # p_occ = 1 - p_free = [.7, .4, .6]; occupied target = [1, 0, 1]
+    precision = (0.7 + 0.6) / (0.7 + 0.4 + 0.6)
+    recall = (0.7 + 0.6) / 2
+    specificity = (1 - 0.4) / 1
+    want = -math.log(precision) - math.log(recall) - math.log(specificity)
+    got = geo_scal_loss(logits_from_probs(P3), labels_of(Y3), free_index=2)
+    assert math.isclose(float(got), want, rel_tol=1e-9)
+
+
+def test_sem_scal_by_hand():
+    terms = {
+        # class: (precision, recall, specificity)
+        0: (0.6 / 0.9, 0.6 / 1, ((1 - 0.2) + (1 - 0.1)) / 2),
+        1: (0.5 / 0.8, 0.5 / 1, ((1 - 0.1) + (1 - 0.2)) / 2),
+        2: (0.6 / 1.3, 0.6 / 1, ((1 - 0.3) + (1 - 0.4)) / 2),
+    }
+    want = sum(-sum(math.log(v) for v in t) for t in terms.values()) / 3
+    got = sem_scal_loss(logits_from_probs(P3), labels_of(Y3))
+    assert math.isclose(float(got), want, rel_tol=1e-9)
+
+
+def test_sem_scal_averages_only_present_classes():
+    y = [0, 2, 0]  # class 1 absent
+    terms = {
+        0: ((0.6 + 0.1) / 0.9, (0.6 + 0.1) / 2, (1 - 0.2) / 1),
+        2: (0.6 / 1.3, 0.6 / 1, ((1 - 0.3) + (1 - 0.4)) / 2),
+    }
+    want = sum(-sum(math.log(v) for v in t) for t in terms.values()) / 2
+    assert math.isclose(float(sem_scal_loss(logits_from_probs(P3), labels_of(y))), want, rel_tol=1e-9)
+
+
+def test_geo_scal_all_free_skips_undefined_terms():
+    y = [2, 2, 2]
+    # no occupied target: recall undefined (skipped); precision = 0 -> clamped; specificity defined
+    got = geo_scal_loss(logits_from_probs(P3), labels_of(y), free_index=2)
+    spec = ((1 - 0.7) + (1 - 0.4) + (1 - 0.6)) / 3
+    assert torch.isfinite(got)
+    assert float(got) >= -math.log(spec) - 1e-9
