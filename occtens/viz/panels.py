@@ -1,0 +1,309 @@
+"""Composite pictures: titled tiles in a grid, a class legend, frame views and forecast panels.
+
+The renderers in :mod:`occtens.viz.render` make one image per frame; this module lays them out
+(GT vs prediction, history then future) with Pillow text, so a single PNG or one GIF frame tells
+the whole story without a plotting library.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Sequence
+
+import numpy as np
+
+from occtens.grid import GridSpec
+from occtens.viz.render import IsoCamera, check_labels, render_bev, render_iso
+
+__all__ = [
+    "VIEWS",
+    "TRAJ_GT_COLOR",
+    "TRAJ_PRED_COLOR",
+    "classes_present",
+    "legend_image",
+    "compose_grid",
+    "render_view",
+    "forecast_panel",
+    "forecast_frames",
+]
+
+VIEWS = ("iso", "bev", "both")
+TRAJ_GT_COLOR = (40, 220, 60)
+TRAJ_PRED_COLOR = (30, 120, 255)
+_BG = (255, 255, 255)
+_TEXT = (20, 20, 20)
+
+
+@lru_cache(maxsize=8)
+def _font(size: int):
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)
+    except TypeError:  # pragma: no cover - Pillow < 10.1 has no sized default font
+        return ImageFont.load_default()
+
+
+def _text_size(text: str, size: int) -> tuple[int, int]:
+    box = _font(size).getbbox(text or " ")
+    return int(box[2] - min(box[0], 0)), int(size * 1.3)
+
+
+def classes_present(label_arrays: Sequence[np.ndarray], grid: GridSpec) -> list[int]:
+    """Sorted non-free class ids that occur in any of ``label_arrays`` (for the legend)."""
+    seen = np.zeros(grid.num_classes, dtype=bool)
+    for a in label_arrays:
+        if a is None:
+            continue
+        seen |= np.bincount(np.asarray(a, dtype=np.uint8).ravel(), minlength=grid.num_classes)[: grid.num_classes] > 0
+    seen[grid.free_index] = False
+    return [int(c) for c in np.nonzero(seen)[0]]
+
+
+def legend_image(grid: GridSpec, classes: Sequence[int] | None = None, width: int = 800, font_size: int = 13) -> np.ndarray:
+    """A colour swatch and name per class, wrapped into rows ``width`` pixels wide."""
+    from PIL import Image, ImageDraw
+
+    classes = list(grid.occupied_classes if classes is None else classes)
+    sw = font_size
+    items = []
+    for c in classes:
+        tw, _ = _text_size(grid.class_names[c], font_size)
+        items.append((c, sw + 4 + tw + 14))
+    line_h = int(font_size * 1.6)
+    rows: list[list[tuple[int, int]]] = [[]]
+    x = 0
+    for c, w in items:
+        if rows[-1] and x + w > width:
+            rows.append([])
+            x = 0
+        rows[-1].append((c, w))
+        x += w
+    h = max(1, len(rows)) * line_h + 4
+    im = Image.new("RGB", (width, h), _BG)
+    d = ImageDraw.Draw(im)
+    pal = grid.palette
+    for r, row in enumerate(rows):
+        x = 4
+        y = 2 + r * line_h
+        for c, w in row:
+            d.rectangle([x, y + 2, x + sw, y + 2 + sw], fill=tuple(pal[c]), outline=(0, 0, 0))
+            d.text((x + sw + 4, y), grid.class_names[c], fill=_TEXT, font=_font(font_size))
+            x += w
+    return np.asarray(im)
+
+
+def compose_grid(
+    cells: Sequence[Sequence[np.ndarray | None]],
+    titles: Sequence[Sequence[str | None]] | None = None,
+    row_labels: Sequence[str] | None = None,
+    header: str | None = None,
+    legend: GridSpec | None = None,
+    legend_classes: Sequence[int] | None = None,
+    pad: int = 6,
+    font_size: int = 14,
+) -> np.ndarray:
+    """Lay images out in rows and columns with per-cell titles, row labels, a header and a legend.
+
+    ``None`` cells stay blank (e.g. no prediction under a history frame). Columns take the widest
+    image in them and rows the tallest, so tiles of different views still line up.
+    """
+    from PIL import Image, ImageDraw
+
+    n_rows = len(cells)
+    n_cols = max((len(r) for r in cells), default=0)
+    if n_rows == 0 or n_cols == 0:
+        raise ValueError("compose_grid: no cells to lay out")
+    col_w = [0] * n_cols
+    row_h = [0] * n_rows
+    for i, row in enumerate(cells):
+        for j, im in enumerate(row):
+            if im is not None:
+                col_w[j] = max(col_w[j], im.shape[1])
+                row_h[i] = max(row_h[i], im.shape[0])
+    col_w = [w or 32 for w in col_w]
+    row_h = [h or 32 for h in row_h]
+    title_h = _text_size("Hg", font_size)[1] if titles is not None else 0
+    label_w = max((_text_size(s, font_size)[0] for s in row_labels), default=0) + pad if row_labels else 0
+    head_h = _text_size("Hg", font_size + 4)[1] + pad if header else 0
+    W = label_w + pad + sum(w + pad for w in col_w)
+    H_body = head_h + pad + sum(h + title_h + pad for h in row_h)
+    leg = None
+    if legend is not None:
+        leg = legend_image(legend, legend_classes, width=max(W - 2 * pad, 200), font_size=max(font_size - 1, 8))
+        W = max(W, leg.shape[1] + 2 * pad)
+    H = H_body + (leg.shape[0] + pad if leg is not None else 0)
+    im = Image.new("RGB", (W, H), _BG)
+    d = ImageDraw.Draw(im)
+    if header:
+        d.text((pad, pad // 2), header, fill=_TEXT, font=_font(font_size + 4))
+    y = head_h + pad
+    for i, row in enumerate(cells):
+        x = label_w + pad
+        if row_labels:
+            d.text((pad, y + title_h + row_h[i] // 2 - font_size // 2), row_labels[i], fill=_TEXT, font=_font(font_size))
+        for j in range(n_cols):
+            tile = row[j] if j < len(row) else None
+            if titles is not None and i < len(titles) and j < len(titles[i]) and titles[i][j]:
+                d.text((x, y), titles[i][j], fill=_TEXT, font=_font(font_size))
+            if tile is not None:
+                tile = np.asarray(tile, dtype=np.uint8)
+                im.paste(Image.fromarray(tile), (x, y + title_h))
+            x += col_w[j] + pad
+        y += row_h[i] + title_h + pad
+    if leg is not None:
+        im.paste(Image.fromarray(leg), (pad, H_body))
+    return np.asarray(im)
+
+
+def render_view(
+    labels_XYZ: np.ndarray,
+    grid: GridSpec,
+    view: str = "both",
+    camera: IsoCamera | None = None,
+    bev_scale: int | None = None,
+    mask_XYZ: np.ndarray | None = None,
+    trajectories: Sequence[tuple[np.ndarray, tuple[int, int, int]]] = (),
+    ego: bool = True,
+) -> np.ndarray:
+    """One frame as ``iso``, ``bev`` or ``both`` (side by side, same height)."""
+    if view not in VIEWS:
+        raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
+    cam = camera or IsoCamera()
+    if bev_scale is None:
+        bev_scale = max(1, cam.height // grid.shape[0]) if view == "both" else 3
+    parts = []
+    if view in ("iso", "both"):
+        parts.append(render_iso(labels_XYZ, grid, cam, ego=ego, mask_XYZ=mask_XYZ))
+    if view in ("bev", "both"):
+        parts.append(render_bev(labels_XYZ, grid, scale=bev_scale, ego=ego, trajectories=trajectories, mask_XYZ=mask_XYZ))
+    if len(parts) == 1:
+        return parts[0]
+    h = max(p.shape[0] for p in parts)
+    padded = []
+    for p in parts:
+        if p.shape[0] < h:
+            extra = np.full((h - p.shape[0], p.shape[1], 3), 255, np.uint8)
+            p = np.concatenate([p, extra], axis=0)
+        padded.append(p)
+    gap = np.full((h, 6, 3), 255, np.uint8)
+    return np.concatenate([padded[0], gap, padded[1]], axis=1)
+
+
+# ---------------------------------------------------------------------- forecasts
+def _time_titles(n_hist: int, n_fut: int, dt: float) -> tuple[list[str], list[str]]:
+    hist = [("t0" if j == n_hist - 1 else f"t{(j - n_hist + 1) * dt:+.1f}s") + " (input)" for j in range(n_hist)]
+    fut = [f"t+{(i + 1) * dt:.1f}s" for i in range(n_fut)]
+    return hist, fut
+
+
+def _tile_size(view: str, tile: int) -> tuple[IsoCamera, int]:
+    """Camera and BEV scale so a tile is about ``tile`` pixels tall."""
+    return IsoCamera(width=int(tile * 4 / 3), height=tile), max(1, tile // 200)
+
+
+def _traj_overlays(fc) -> list[tuple[np.ndarray, tuple[int, int, int]]]:
+    out = []
+    if fc.traj_gt is not None:
+        out.append((fc.traj_gt, TRAJ_GT_COLOR))
+    if fc.traj_pred is not None:
+        out.append((fc.traj_pred, TRAJ_PRED_COLOR))
+    return out
+
+
+def forecast_panel(fc, view: str = "bev", tile: int = 200, camera: IsoCamera | None = None, title: str | None = None) -> np.ndarray:
+    """One PNG-able image of a :class:`~occtens.viz.forecast_file.Forecast`.
+
+    Columns are time (history frames, then the future steps); rows are GT (history + GT future)
+    and prediction. Trajectories are in the last history frame's ego frame, so they are drawn on
+    that frame's BEV (or on a blank BEV tile when the file has no history): drawing them on a
+    future frame would put them in the wrong frame.
+    """
+    grid = fc.grid
+    cam, scale = _tile_size(view, tile)
+    cam = camera or cam
+    dt = float(fc.meta.get("dt", 0.5)) if fc.meta else 0.5
+    H = 0 if fc.history is None else fc.history.shape[0]
+    F = fc.pred.shape[0]
+    hist_t, fut_t = _time_titles(H, F, dt)
+    traj = _traj_overlays(fc)
+    draw = lambda lab, tr=(): render_view(lab, grid, view, camera=cam, bev_scale=scale, trajectories=tr)  # noqa: E731
+
+    hist_cells: list[np.ndarray | None] = []
+    hist_titles: list[str | None] = []
+    if H:
+        for j in range(H):
+            tr = traj if (j == H - 1 and view != "iso") else ()
+            hist_cells.append(draw(fc.history[j], tr))
+            hist_titles.append(hist_t[j])
+    elif traj:
+        blank = np.full(grid.shape, grid.free_index, np.uint8)
+        hist_cells.append(render_bev(blank, grid, scale=scale, trajectories=traj))
+        hist_titles.append("trajectory (t0 frame)")
+    rows, titles, labels = [], [], []
+    if fc.gt is not None:
+        rows.append(hist_cells + [draw(fc.gt[i]) for i in range(F)])
+        titles.append(hist_titles + fut_t)
+        labels.append("GT")
+        rows.append([None] * len(hist_cells) + [draw(fc.pred[i]) for i in range(F)])
+        titles.append([None] * len(hist_cells) + fut_t)
+        labels.append("Pred")
+    else:
+        rows.append(hist_cells + [draw(fc.pred[i]) for i in range(F)])
+        titles.append(hist_titles + fut_t)
+        labels.append("Pred")
+    present = classes_present([fc.pred, fc.gt, fc.history], grid)
+    header = title or _forecast_header(fc)
+    return compose_grid(rows, titles, labels, header=header, legend=grid, legend_classes=present)
+
+
+def _forecast_header(fc) -> str:
+    bits = ["forecast"]
+    if fc.meta:
+        for k in ("model", "scene", "start"):
+            if k in fc.meta:
+                bits.append(f"{k}={fc.meta[k]}")
+    if fc.traj_gt is not None or fc.traj_pred is not None:
+        bits.append("traj: GT green, pred blue")
+    return "  ".join(bits)
+
+
+def forecast_frames(fc, view: str = "bev", tile: int = 300, camera: IsoCamera | None = None) -> list[np.ndarray]:
+    """Animation frames of a forecast: one per time step, GT beside prediction.
+
+    History steps show the input frame in both columns; the last one carries the trajectories.
+    """
+    grid = fc.grid
+    cam, scale = _tile_size(view, tile)
+    cam = camera or cam
+    dt = float(fc.meta.get("dt", 0.5)) if fc.meta else 0.5
+    H = 0 if fc.history is None else fc.history.shape[0]
+    F = fc.pred.shape[0]
+    hist_t, fut_t = _time_titles(H, F, dt)
+    traj = _traj_overlays(fc)
+    present = classes_present([fc.pred, fc.gt, fc.history], grid)
+    header = _forecast_header(fc)
+    frames = []
+    for j in range(H):
+        tr = traj if (j == H - 1 and view != "iso") else ()
+        im = render_view(fc.history[j], grid, view, camera=cam, bev_scale=scale, trajectories=tr)
+        cells = [im, im] if fc.gt is not None else [im]
+        names = ["GT " + hist_t[j], "Pred " + hist_t[j]] if fc.gt is not None else ["Pred " + hist_t[j]]
+        frames.append(compose_grid([cells], [names], header=header, legend=grid, legend_classes=present))
+    for i in range(F):
+        p = render_view(fc.pred[i], grid, view, camera=cam, bev_scale=scale)
+        if fc.gt is not None:
+            g = render_view(fc.gt[i], grid, view, camera=cam, bev_scale=scale)
+            cells, names = [g, p], ["GT " + fut_t[i], "Pred " + fut_t[i]]
+        else:
+            cells, names = [p], ["Pred " + fut_t[i]]
+        frames.append(compose_grid([cells], [names], header=header, legend=grid, legend_classes=present))
+    return frames
+
+
+def check_sequence(labels_TXYZ: np.ndarray, grid: GridSpec, what: str) -> np.ndarray:
+    """Validate a (T, X, Y, Z) label sequence frame by frame (errors name ``what``)."""
+    a = np.asarray(labels_TXYZ)
+    if a.ndim != 4:
+        raise ValueError(f"{what}: expected (T, X, Y, Z), got shape {a.shape}")
+    return np.stack([check_labels(a[t], grid, f"{what}[{t}]") for t in range(a.shape[0])]) if len(a) else a.astype(np.uint8)

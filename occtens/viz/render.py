@@ -1,0 +1,461 @@
+"""Numpy software renderer for occupancy grids: an isometric voxel view and a bird's-eye view.
+
+No display, OpenGL or matplotlib: pictures are made on headless training machines and in CI, so
+the renderer is plain vectorised numpy (plus Pillow for the few lines and labels drawn on top).
+
+Conventions (DESIGN 2.1): label grids are ``(X, Y, Z)`` uint8 indexed ``[x, y, z]`` in the ego
+frame, x forward, y left, z up, ego at the centre of the x-y plane; the ``GridSpec`` gives the
+metric extent, the free class and the palette.
+
+* **BEV** (:func:`render_bev`): one pixel block per column, coloured by the top-most non-free
+  class; x forward points **up** in the image and y left points **left** (as seen from above with
+  the ego facing up), so ``image[r, c]`` shows column ``x = X - 1 - r``, ``y = Y - 1 - c``.
+* **Isometric** (:func:`render_iso`): an orthographic view from a camera swung ``azimuth`` degrees
+  around the vertical axis from straight behind the ego and raised ``elevation`` degrees. Every
+  visible voxel face (a face whose neighbour is free and that looks at the camera) is rasterised
+  as a parallelogram; a z-buffer with exact per-pixel plane depth resolves occlusion. All faces of
+  one orientation are translated copies of one parallelogram, so rasterisation is a broadcast over
+  (faces x pixels-of-the-bounding-box) with one shared inverse 2x2 map: no Python loop per voxel.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from occtens.grid import GridSpec
+
+__all__ = [
+    "EGO_SIZE",
+    "EGO_COLOR",
+    "FACE_SHADE",
+    "IsoCamera",
+    "render_iso",
+    "render_bev",
+    "top_class_bev",
+    "bev_pixel",
+    "check_labels",
+]
+
+# nuScenes ego box (length along x, width along y), the size the collision metric uses (DESIGN 4)
+EGO_SIZE = (4.084, 1.85, 1.6)
+EGO_COLOR = (225, 30, 45)
+EGO_NOSE_COLOR = (255, 235, 235)
+BACKGROUND = (255, 255, 255)
+BEV_BACKGROUND = (40, 40, 40)
+
+# face orientations: name -> (normal, shade). Top brighter, sides darker, two side families
+# distinct so that edges between neighbouring walls read.
+FACE_SHADE = {"+z": 1.0, "-z": 0.45, "+x": 0.78, "-x": 0.78, "+y": 0.62, "-y": 0.62}
+_ORIENTS = ("+z", "-z", "+x", "-x", "+y", "-y")
+_NORMALS = {
+    "+z": (0, 0, 1),
+    "-z": (0, 0, -1),
+    "+x": (1, 0, 0),
+    "-x": (-1, 0, 0),
+    "+y": (0, 1, 0),
+    "-y": (0, -1, 0),
+}
+
+
+def check_labels(labels_XYZ: np.ndarray, grid: GridSpec, what: str = "labels") -> np.ndarray:
+    """Validate a label grid against ``grid`` and return it as a uint8 array.
+
+    A clear error here beats a broadcasting error deep inside the renderer.
+    """
+    a = np.asarray(labels_XYZ)
+    if a.ndim != 3:
+        raise ValueError(f"{what}: expected an (X, Y, Z) label grid, got shape {a.shape}")
+    if tuple(a.shape) != tuple(grid.shape):
+        raise ValueError(f"{what}: shape {a.shape} does not match grid {grid.name} {grid.shape}")
+    if a.dtype != np.uint8:
+        if not np.issubdtype(a.dtype, np.integer):
+            raise ValueError(f"{what}: labels must be integers, got dtype {a.dtype}")
+        if a.size and (a.min() < 0 or a.max() > 255):
+            raise ValueError(f"{what}: class ids outside 0..255")
+        a = a.astype(np.uint8)
+    if a.size and int(a.max()) >= grid.num_classes:
+        raise ValueError(
+            f"{what}: class id {int(a.max())} out of range for grid {grid.name} "
+            f"({grid.num_classes} classes)"
+        )
+    return a
+
+
+def _occupancy(labels_XYZ: np.ndarray, grid: GridSpec, mask_XYZ: np.ndarray | None) -> np.ndarray:
+    occ = labels_XYZ != grid.free_index
+    if mask_XYZ is not None:
+        m = np.asarray(mask_XYZ)
+        if m.shape != labels_XYZ.shape:
+            raise ValueError(f"mask shape {m.shape} does not match labels {labels_XYZ.shape}")
+        occ &= m.astype(bool)
+    return occ
+
+
+# ====================================================================== BEV
+def top_class_bev(
+    labels_XYZ: np.ndarray, grid: GridSpec, mask_XYZ: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Top-most non-free class of every column.
+
+    Returns ``(cls_XY uint8, ztop_XY int64)``; empty columns get ``cls = free_index`` and
+    ``ztop = -1``.
+    """
+    occ = _occupancy(labels_XYZ, grid, mask_XYZ)
+    Z = occ.shape[2]
+    # argmax over the z-reversed axis finds the highest occupied voxel
+    rev = occ[:, :, ::-1]
+    any_ = rev.any(axis=2)
+    ztop = Z - 1 - rev.argmax(axis=2)
+    ztop = np.where(any_, ztop, -1)
+    cls = np.take_along_axis(labels_XYZ, np.clip(ztop, 0, Z - 1)[..., None], axis=2)[..., 0]
+    cls = np.where(any_, cls, grid.free_index).astype(np.uint8)
+    return cls, ztop
+
+
+def bev_pixel(xy_N2: np.ndarray, grid: GridSpec, scale: int) -> np.ndarray:
+    """Metric ego-frame points (x forward, y left) -> (N, 2) float (col, row) pixel coordinates.
+
+    Row 0 is the far-forward edge (x = x_max); column 0 is the far-left edge (y = y_max).
+    """
+    xy = np.asarray(xy_N2, dtype=np.float64).reshape(-1, 2)
+    xmax, ymax = grid.range_max[0], grid.range_max[1]
+    row = (xmax - xy[:, 0]) / grid.voxel_size[0] * scale
+    col = (ymax - xy[:, 1]) / grid.voxel_size[1] * scale
+    return np.stack([col, row], axis=1)
+
+
+def render_bev(
+    labels_XYZ: np.ndarray,
+    grid: GridSpec,
+    scale: int = 3,
+    height_shade: bool = True,
+    ego: bool = True,
+    trajectories: Sequence[tuple[np.ndarray, tuple[int, int, int]]] = (),
+    mask_XYZ: np.ndarray | None = None,
+    background: tuple[int, int, int] = BEV_BACKGROUND,
+) -> np.ndarray:
+    """Bird's-eye view: ``(X * scale, Y * scale, 3)`` uint8, x forward up, y left left.
+
+    ``height_shade`` darkens low columns (so kerbs, cars and walls separate from the road);
+    without it every pixel is exactly the palette colour of its column's top-most class.
+    ``trajectories``: ``(points_N2 metres in the ego frame, rgb)`` pairs drawn as polylines from
+    the ego origin with a dot per point.
+    """
+    labels_XYZ = check_labels(labels_XYZ, grid)
+    if scale < 1:
+        raise ValueError(f"render_bev: scale must be >= 1, got {scale}")
+    cls_XY, ztop_XY = top_class_bev(labels_XYZ, grid, mask_XYZ)
+    lut = grid.palette_array().astype(np.float32)
+    img = lut[cls_XY]  # (X, Y, 3)
+    if height_shade:
+        Z = grid.shape[2]
+        f = 0.65 + 0.35 * np.clip(ztop_XY, 0, Z - 1) / max(Z - 1, 1)
+        img = img * f[..., None]
+    empty = ztop_XY < 0
+    img[empty] = background
+    # x forward up, y left left: flip both axes
+    img = np.ascontiguousarray(img[::-1, ::-1])
+    img = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    if scale > 1:
+        img = np.repeat(np.repeat(img, scale, axis=0), scale, axis=1)
+    if ego or trajectories:
+        img = _draw_bev_overlays(img, grid, scale, ego, trajectories)
+    return img
+
+
+def _draw_bev_overlays(img, grid, scale, ego, trajectories) -> np.ndarray:
+    from PIL import Image, ImageDraw
+
+    im = Image.fromarray(img)
+    d = ImageDraw.Draw(im)
+    if ego:
+        L, W, _ = EGO_SIZE
+        corners = np.array([[L / 2, W / 2], [L / 2, -W / 2], [-L / 2, -W / 2], [-L / 2, W / 2]])
+        pc = bev_pixel(corners, grid, scale)
+        d.polygon([tuple(p) for p in pc], fill=EGO_COLOR, outline=(0, 0, 0))
+        # a pale nose shows the heading
+        nose = np.array([[L / 2, W / 2], [L / 2, -W / 2], [L / 2 - 0.3 * L, -W / 2], [L / 2 - 0.3 * L, W / 2]])
+        d.polygon([tuple(p) for p in bev_pixel(nose, grid, scale)], fill=EGO_NOSE_COLOR)
+    r = max(2, scale)
+    for pts, color in trajectories:
+        pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+        if not len(pts):
+            continue
+        pp = bev_pixel(np.concatenate([np.zeros((1, 2)), pts]), grid, scale)
+        d.line([tuple(p) for p in pp], fill=tuple(color), width=max(2, scale // 2 + 1))
+        for p in pp[1:]:
+            d.ellipse([p[0] - r, p[1] - r, p[0] + r, p[1] + r], fill=tuple(color), outline=(0, 0, 0))
+    return np.asarray(im)
+
+
+# ====================================================================== isometric
+@dataclass(frozen=True)
+class IsoCamera:
+    """Orthographic camera for :func:`render_iso`, fitted to a grid's bounding box.
+
+    ``azimuth`` (degrees): how far the camera is swung around the vertical axis from straight
+    behind the ego (0 = behind, looking forward, so forward is up in the image like the BEV);
+    positive swings it towards the ego's right. ``elevation`` (degrees above the horizon, 90 =
+    top-down). The scale and offset are chosen so the whole grid box fits ``width x height`` with
+    ``margin`` pixels to spare, so every frame of an animation uses the same framing.
+    """
+
+    width: int = 800
+    height: int = 600
+    azimuth: float = 35.0
+    elevation: float = 45.0
+    margin: int = 8
+
+    def __post_init__(self) -> None:
+        if self.width < 8 or self.height < 8:
+            raise ValueError(f"IsoCamera: width/height must be >= 8, got {self.width}x{self.height}")
+        if not 0.0 < self.elevation <= 90.0:
+            raise ValueError(f"IsoCamera: elevation must be in (0, 90] degrees, got {self.elevation}")
+
+    def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(right, up, view direction) unit vectors in the ego frame."""
+        az = math.radians(self.azimuth)
+        el = math.radians(self.elevation)
+        # camera position direction: behind (-x) rotated towards -y (right) by az, raised by el
+        c = np.array([-math.cos(el) * math.cos(az), -math.cos(el) * math.sin(az), math.sin(el)])
+        d = -c  # looking into the scene
+        if abs(d[2]) > 1 - 1e-9:  # straight down: keep forward up in the image
+            right = np.array([math.sin(az), -math.cos(az), 0.0])
+        else:
+            right = np.cross(d, [0.0, 0.0, 1.0])
+            right /= np.linalg.norm(right)
+        up = np.cross(right, d)
+        return right, up, d
+
+    def fit(self, grid: GridSpec) -> "IsoProjection":
+        right, up, d = self.basis()
+        lo = np.asarray(grid.range_min, dtype=np.float64)
+        hi = np.asarray(grid.range_max, dtype=np.float64)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        u = corners @ right
+        v = corners @ up
+        avail_w = self.width - 2 * self.margin
+        avail_h = self.height - 2 * self.margin
+        s = min(avail_w / max(u.max() - u.min(), 1e-9), avail_h / max(v.max() - v.min(), 1e-9))
+        # centre the box in the image
+        ox = self.width / 2 - s * (u.max() + u.min()) / 2
+        oy = self.height / 2 + s * (v.max() + v.min()) / 2
+        return IsoProjection(right=right, up=up, view=d, scale=s, ox=ox, oy=oy, width=self.width, height=self.height)
+
+
+@dataclass(frozen=True)
+class IsoProjection:
+    """A fitted camera: metric ego-frame point -> (col, row) pixel, plus depth along the view."""
+
+    right: np.ndarray
+    up: np.ndarray
+    view: np.ndarray
+    scale: float
+    ox: float
+    oy: float
+    width: int
+    height: int
+
+    def project(self, p_N3: np.ndarray) -> np.ndarray:
+        """(N, 3) metres -> (N, 2) float (col, row); pixel (c, r) covers [c, c+1) x [r, r+1)."""
+        p = np.asarray(p_N3, dtype=np.float64).reshape(-1, 3)
+        return np.stack([self.scale * (p @ self.right) + self.ox, -self.scale * (p @ self.up) + self.oy], axis=1)
+
+    def project_vec(self, v3: np.ndarray) -> np.ndarray:
+        v = np.asarray(v3, dtype=np.float64)
+        return np.array([self.scale * (v @ self.right), -self.scale * (v @ self.up)])
+
+    def depth(self, p_N3: np.ndarray) -> np.ndarray:
+        return np.asarray(p_N3, dtype=np.float64).reshape(-1, 3) @ self.view
+
+
+def _raster_group(
+    proj: IsoProjection, origins_N3: np.ndarray, e1: np.ndarray, e2: np.ndarray, cid_N: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rasterise N translated copies of the parallelogram (origin, origin+e1, origin+e2, ...).
+
+    Returns (flat pixel index, depth, colour id) of every covered pixel centre. A pixel is
+    covered when its centre maps to (a, b) in [0, 1)^2 of the face's own coordinates, so faces
+    that tile a plane neither overlap nor leave gaps.
+    """
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.float64), np.zeros(0, np.int32))
+    if len(origins_N3) == 0:
+        return empty
+    E = np.stack([proj.project_vec(e1), proj.project_vec(e2)], axis=1)  # (2, 2) columns = edges
+    det = np.linalg.det(E)
+    if abs(det) < 1e-6:  # face seen edge-on: covers no pixel centres
+        return empty
+    Einv = np.linalg.inv(E)
+    o_N2 = proj.project(origins_N3)
+    ext = np.stack([np.zeros(2), E[:, 0], E[:, 1], E[:, 0] + E[:, 1]])  # (4, 2) corner offsets
+    dmin, dmax = ext.min(0), ext.max(0)
+    kw = int(math.ceil(dmax[0] - dmin[0])) + 1
+    kh = int(math.ceil(dmax[1] - dmin[1])) + 1
+    base_N2 = np.floor(o_N2 + dmin).astype(np.int64)
+    gx, gy = np.meshgrid(np.arange(kw), np.arange(kh), indexing="xy")
+    off_K2 = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    # relative position of every candidate pixel centre to its face origin, (N, K, 2)
+    frac_N2 = base_N2 + 0.5 - o_N2
+    rel = frac_N2[:, None, :] + off_K2[None, :, :]
+    ab = rel @ Einv.T  # (N, K, 2) face coordinates
+    a, b = ab[..., 0], ab[..., 1]
+    px = base_N2[:, None, 0] + off_K2[None, :, 0]
+    py = base_N2[:, None, 1] + off_K2[None, :, 1]
+    inside = (a >= 0) & (a < 1) & (b >= 0) & (b < 1) & (px >= 0) & (px < proj.width) & (py >= 0) & (py < proj.height)
+    n_idx, k_idx = np.nonzero(inside)
+    a, b = a[n_idx, k_idx], b[n_idx, k_idx]
+    depth0 = proj.depth(origins_N3)[n_idx]
+    depth = depth0 + a * float(e1 @ proj.view) + b * float(e2 @ proj.view)
+    pix = py[n_idx, k_idx] * proj.width + px[n_idx, k_idx]
+    return pix, depth, cid_N[n_idx].astype(np.int32)
+
+
+def _face_specs(vs: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per orientation: (origin offset from the voxel's min corner, e1, e2), in metres."""
+    vx, vy, vz = vs
+    X, Y, Zv = np.array([vx, 0, 0]), np.array([0, vy, 0]), np.array([0, 0, vz])
+    z0 = np.zeros(3)
+    return {
+        "+z": (Zv, X, Y),
+        "-z": (z0, X, Y),
+        "+x": (X, Y, Zv),
+        "-x": (z0, Y, Zv),
+        "+y": (Y, X, Zv),
+        "-y": (z0, X, Zv),
+    }
+
+
+def _exposed(occ: np.ndarray, orient: str) -> np.ndarray:
+    """Occupied voxels whose neighbour across face ``orient`` is free (or outside the grid)."""
+    axis = "xyz".index(orient[1])
+    nb = np.zeros_like(occ)
+    src = [slice(None)] * 3
+    dst = [slice(None)] * 3
+    if orient[0] == "+":
+        dst[axis], src[axis] = slice(0, -1), slice(1, None)
+    else:
+        dst[axis], src[axis] = slice(1, None), slice(0, -1)
+    nb[tuple(dst)] = occ[tuple(src)]
+    return occ & ~nb
+
+
+def _ego_ground(occ: np.ndarray, grid: GridSpec) -> float:
+    """Height (m) to stand the ego box on: the median top of the lowest occupied voxel near it.
+
+    Datasets differ in where the ground sits in the grid (fixture b has its road higher than
+    fixture a), so the ground is measured, not assumed.
+    """
+    cx = (np.arange(grid.shape[0]) + 0.5) * grid.voxel_size[0] + grid.range_min[0]
+    cy = (np.arange(grid.shape[1]) + 0.5) * grid.voxel_size[1] + grid.range_min[1]
+    sx = np.abs(cx) < 6.0
+    sy = np.abs(cy) < 6.0
+    win = occ[sx][:, sy]
+    has = win.any(axis=2)
+    if not has.any():
+        return float(grid.range_min[2])
+    lowest = win.argmax(axis=2)[has]
+    return float(grid.range_min[2] + (np.median(lowest) + 1) * grid.voxel_size[2])
+
+
+def render_iso(
+    labels_XYZ: np.ndarray,
+    grid: GridSpec,
+    camera: IsoCamera | None = None,
+    ego: bool = True,
+    mask_XYZ: np.ndarray | None = None,
+    background: tuple[int, int, int] = BACKGROUND,
+    return_projection: bool = False,
+):
+    """Isometric (orthographic 3/4) voxel view: ``(camera.height, camera.width, 3)`` uint8.
+
+    Only voxels that are non-free (and inside ``mask_XYZ`` when given, e.g. ``mask_camera``)
+    are drawn. ``ego`` adds the ego box (red, pale nose forward) at the grid centre standing on
+    the measured ground. With ``return_projection`` also returns the fitted
+    :class:`IsoProjection`, so callers (and tests) can find where a 3D point lands.
+    """
+    labels_XYZ = check_labels(labels_XYZ, grid)
+    cam = camera or IsoCamera()
+    proj = cam.fit(grid)
+    occ = _occupancy(labels_XYZ, grid, mask_XYZ)
+    vs = np.asarray(grid.voxel_size, dtype=np.float64)
+    rmin = np.asarray(grid.range_min, dtype=np.float64)
+    n_cls = grid.num_classes
+    # colour table: (class, orientation) -> shaded rgb; two extra "classes" for the ego box
+    base = np.concatenate(
+        [grid.palette_array().astype(np.float64), np.array([EGO_COLOR, EGO_NOSE_COLOR], dtype=np.float64)]
+    )
+    shades = np.array([FACE_SHADE[o] for o in _ORIENTS])
+    lut = np.clip(np.rint(base[:, None, :] * shades[None, :, None]), 0, 255).astype(np.uint8).reshape(-1, 3)
+    specs = _face_specs(vs)
+
+    pix_l, dep_l, cid_l = [], [], []
+    for oi, orient in enumerate(_ORIENTS):
+        n = np.asarray(_NORMALS[orient], dtype=np.float64)
+        if n @ proj.view >= -1e-9:  # back face or edge-on
+            continue
+        ex = _exposed(occ, orient)
+        ijk = np.argwhere(ex)  # (N, 3)
+        if not len(ijk):
+            continue
+        off, e1, e2 = specs[orient]
+        origins = rmin + ijk * vs + off
+        cls = labels_XYZ[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+        cid = cls.astype(np.int64) * len(_ORIENTS) + oi
+        p, dpt, c = _raster_group(proj, origins, e1, e2, cid)
+        pix_l.append(p)
+        dep_l.append(dpt)
+        cid_l.append(c)
+
+    if ego:
+        for p, dpt, c in _ego_faces(proj, occ, grid, n_cls):
+            pix_l.append(p)
+            dep_l.append(dpt)
+            cid_l.append(c)
+
+    img = np.empty((cam.height * cam.width, 3), dtype=np.uint8)
+    img[:] = background
+    if pix_l:
+        pix = np.concatenate(pix_l)
+        dep = np.concatenate(dep_l)
+        cid = np.concatenate(cid_l)
+        if len(pix):
+            # z-buffer: the nearest candidate per pixel wins
+            order = np.lexsort((dep, pix))
+            ps = pix[order]
+            first = np.ones(len(ps), dtype=bool)
+            first[1:] = ps[1:] != ps[:-1]
+            win = order[first]
+            img[pix[win]] = lut[cid[win]]
+    img = img.reshape(cam.height, cam.width, 3)
+    if return_projection:
+        return img, proj
+    return img
+
+
+def _ego_faces(proj: IsoProjection, occ: np.ndarray, grid: GridSpec, n_cls: int):
+    """Rasterised faces of the ego box (colour ids n_cls = body, n_cls + 1 = nose)."""
+    L, W, H = EGO_SIZE
+    z0 = _ego_ground(occ, grid)
+    lo = np.array([-L / 2, -W / 2, z0])
+    X, Y, Zv = np.array([L, 0, 0]), np.array([0, W, 0]), np.array([0, 0, H])
+    nose = 0.3 * L
+    faces = [
+        ("+z", lo + Zv, np.array([L - nose, 0, 0]), Y, n_cls),
+        ("+z", lo + Zv + np.array([L - nose, 0, 0]), np.array([nose, 0, 0]), Y, n_cls + 1),
+        ("+x", lo + X, Y, Zv, n_cls),
+        ("-x", lo, Y, Zv, n_cls),
+        ("+y", lo + Y, X, Zv, n_cls),
+        ("-y", lo, X, Zv, n_cls),
+    ]
+    out = []
+    for orient, origin, e1, e2, c in faces:
+        n = np.asarray(_NORMALS[orient], dtype=np.float64)
+        if n @ proj.view >= -1e-9:
+            continue
+        oi = _ORIENTS.index(orient)
+        out.append(_raster_group(proj, origin[None], e1, e2, np.array([c * len(_ORIENTS) + oi])))
+    return out
