@@ -43,6 +43,7 @@ class TrainConfig:
     val_batches: int | None = None  # cap on validation batches per validation (None = whole split)
     seed: int = 0
     num_workers: int = 2  # DataLoader workers per rank
+    device: str = "auto"  # "auto" (cuda:LOCAL_RANK if CUDA is available, else cpu), "cpu", "cuda"
     detect_anomaly: bool = False  # torch.autograd anomaly mode (slow; debugging only)
 
     def validate(self) -> None:
@@ -81,6 +82,8 @@ class TrainConfig:
             raise ValueError(f"val_every must be >= 0, got {self.val_every}")
         if self.val_batches is not None and self.val_batches < 1:
             raise ValueError(f"val_batches must be >= 1 or null, got {self.val_batches}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"device must be 'auto', 'cpu' or 'cuda', got {self.device!r}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
 

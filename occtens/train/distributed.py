@@ -1,0 +1,181 @@
+"""The process group, the device, and the samplers that make the world size a deployment detail.
+
+One code path for ``python -m occtens.cli train ...`` (a single process, no process group) and
+``torchrun --nproc_per_node W -m occtens.cli train ...`` (``torch.distributed`` with gloo on CPU,
+NCCL on CUDA): the helpers here are no-ops when no process group is initialised.
+
+Why a W-process run follows the 1-process run on the same global batch B: with
+``DistributedSampler`` rank r takes positions r, r + W, r + 2W, ... of the epoch's seeded
+permutation, so its i-th batch of b = B / W items covers positions [i*B, (i+1)*B) together with
+the other ranks' i-th batches: the *same set* of samples as the single process's i-th batch. Each
+rank's loss is a mean over its b items and DDP averages gradients over ranks, so the update is the
+mean gradient over the same B samples (equal only up to float summation order).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from typing import Any, Iterator
+
+import torch
+import torch.distributed as dist
+from torch.utils.data import DistributedSampler, Sampler
+
+__all__ = [
+    "DistEnv",
+    "init_distributed",
+    "shutdown_distributed",
+    "all_reduce_sum",
+    "all_gather_objects",
+    "broadcast_object",
+    "barrier",
+    "ResumableDistributedSampler",
+    "ShardSampler",
+]
+
+
+@dataclass(frozen=True)
+class DistEnv:
+    """Where this process sits: rank / world size and the device it computes on."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1 and dist.is_available() and dist.is_initialized()
+
+
+def _env_int(name: str, default: int) -> int:
+    v = os.environ.get(name)
+    if v is None or v == "":
+        return default
+    try:
+        return int(v)
+    except ValueError:
+        raise ValueError(f"environment variable {name}={v!r} is not an integer") from None
+
+
+def init_distributed(device: str = "auto") -> DistEnv:
+    """Read torchrun's environment (RANK, WORLD_SIZE, LOCAL_RANK) and set up the process group.
+
+    Without that environment (or with WORLD_SIZE=1) no process group is created and the run is a
+    plain single process. ``device``: "auto" = cuda:LOCAL_RANK when CUDA is available, else cpu.
+    """
+    world = _env_int("WORLD_SIZE", 1)
+    rank = _env_int("RANK", 0)
+    local_rank = _env_int("LOCAL_RANK", 0)
+    if device not in ("auto", "cpu", "cuda"):
+        raise ValueError(f"device must be 'auto', 'cpu' or 'cuda', got {device!r}")
+    use_cuda = torch.cuda.is_available() if device == "auto" else device == "cuda"
+    if use_cuda and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' was asked for but CUDA is not available")
+    if use_cuda:
+        if local_rank >= torch.cuda.device_count():
+            raise ValueError(
+                f"LOCAL_RANK {local_rank} but only {torch.cuda.device_count()} CUDA device(s) are visible"
+            )
+        torch.cuda.set_device(local_rank)
+        dev = torch.device("cuda", local_rank)
+    else:
+        dev = torch.device("cpu")
+    if world > 1 and not dist.is_initialized():
+        backend = "nccl" if use_cuda else "gloo"
+        kwargs: dict[str, Any] = {"backend": backend}
+        if use_cuda:
+            kwargs["device_id"] = dev
+        dist.init_process_group(**kwargs)
+    if world > 1:
+        rank, world = dist.get_rank(), dist.get_world_size()
+    return DistEnv(rank=rank, world_size=world, local_rank=local_rank, device=dev)
+
+
+def shutdown_distributed() -> None:
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def _initialised() -> bool:
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
+def all_reduce_sum(t: torch.Tensor) -> torch.Tensor:
+    """Sum ``t`` over ranks in place (no-op in a single process); returns ``t``."""
+    if _initialised():
+        dist.all_reduce(t, op=dist.ReduceOp.SUM)
+    return t
+
+
+def all_gather_objects(obj: Any) -> list[Any]:
+    """Every rank's ``obj``, in rank order (``[obj]`` in a single process)."""
+    if not _initialised():
+        return [obj]
+    out: list[Any] = [None] * dist.get_world_size()
+    dist.all_gather_object(out, obj)
+    return out
+
+
+def broadcast_object(obj: Any, src: int = 0) -> Any:
+    """Rank ``src``'s ``obj`` on every rank."""
+    if not _initialised():
+        return obj
+    box = [obj]
+    dist.broadcast_object_list(box, src=src)
+    return box[0]
+
+
+def barrier() -> None:
+    if _initialised():
+        dist.barrier()
+
+
+class ResumableDistributedSampler(DistributedSampler):
+    """``DistributedSampler`` (seeded, epoch-aware shuffle, drop_last) that can start mid-epoch.
+
+    ``set_position(epoch, start_batch, batch_size)`` skips the first ``start_batch`` per-rank
+    batches of that epoch's order *without loading them*, which is how ``--resume`` continues on
+    exactly the batch after the last checkpointed step.
+    """
+
+    def __init__(self, dataset: Any, num_replicas: int, rank: int, seed: int, shuffle: bool = True) -> None:
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=shuffle, seed=seed, drop_last=True)
+        self._skip = 0
+
+    def set_position(self, epoch: int, start_batch: int, batch_size: int) -> None:
+        self.set_epoch(epoch)
+        self._skip = start_batch * batch_size
+
+    def __iter__(self) -> Iterator[int]:
+        it = super().__iter__()
+        for i, idx in enumerate(it):
+            if i >= self._skip:
+                yield idx
+
+    def __len__(self) -> int:
+        return max(0, self.num_samples - self._skip)
+
+
+class ShardSampler(Sampler[int]):
+    """Validation order: rank r takes items r, r + W, ... with no padding and no repeats.
+
+    ``DistributedSampler`` pads the last round by repeating items, which would count them twice
+    in summed metrics; here ranks may get one item fewer, which is harmless because validation
+    runs the bare model (no DDP collectives during the forward pass).
+    """
+
+    def __init__(self, n: int, num_replicas: int, rank: int) -> None:
+        self.n, self.num_replicas, self.rank = int(n), int(num_replicas), int(rank)
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(range(self.rank, self.n, self.num_replicas))
+
+    def __len__(self) -> int:
+        return max(0, math.ceil((self.n - self.rank) / self.num_replicas))

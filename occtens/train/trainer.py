@@ -1,0 +1,638 @@
+"""The one trainer both stages use: a task says *what* to learn, the Trainer says *how*.
+
+A task (:class:`TrainTask`) builds the model and its datasets and turns a batch into
+``(loss, metrics)``; it knows nothing of devices, processes, precision or checkpoints. The
+:class:`Trainer` applies everything else from outside the model, in the habits of torchtitan /
+lerobot:
+
+- ``torchrun`` DDP (gloo on CPU, NCCL on CUDA) or a plain single process, same code path; the
+  global batch is fixed and the world size divides it (see :mod:`occtens.train.distributed` for
+  why W processes then follow the single-process trajectory);
+- autocast (bf16 on CPU/CUDA, fp16 on CUDA with a GradScaler), AdamW, linear warmup + cosine,
+  global-norm gradient clipping;
+- stop by ``max_steps`` (the schedule's length), ``max_minutes`` (this invocation's wall clock),
+  SIGTERM / SIGINT, or ``fit(stop_at_step=N)``: every such stop is a normal end that writes a
+  final checkpoint and exports the model;
+- periodic verified checkpoints (:mod:`occtens.train.checkpoint`) holding weights, optimizer,
+  scheduler, scaler, every rank's RNG states, the data position (epoch + batches consumed in it),
+  the partial metric window and the configs, so ``resume=True`` continues bit for bit;
+- a non-finite loss or gradient norm on any rank stops every rank before the optimizer step, with
+  the step in the message, and writes no checkpoint;
+- rank 0 logs to ``metrics.csv`` and TensorBoard (metrics reduced as sums / counts over ranks)
+  and shows a tqdm bar.
+
+Adding a training stage is a new task module (see :mod:`occtens.train.tokenizer_stage`) plus a
+CLI subcommand; the trainer does not change.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import random
+import signal
+import sys
+import threading
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Mapping
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel as DDP
+from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import default_collate
+
+from occtens.config import save_config, to_dict
+from occtens.pretrained import CheckpointError, save_pretrained
+from occtens.train.checkpoint import (
+    capture_rng_state,
+    latest_checkpoint,
+    load_checkpoint,
+    restore_rng_state,
+    save_checkpoint,
+)
+from occtens.train.config import TrainConfig
+from occtens.train.distributed import (
+    DistEnv,
+    ResumableDistributedSampler,
+    ShardSampler,
+    all_gather_objects,
+    all_reduce_sum,
+    barrier,
+    broadcast_object,
+    init_distributed,
+)
+from occtens.train.logging import CsvLog, MetricWindow, TensorBoardLog
+from occtens.train.schedule import build_scheduler
+
+__all__ = ["TrainTask", "Trainer", "TrainResult", "NonFiniteError", "RESUME_MUTABLE_FIELDS", "seed_everything"]
+
+CKPT_DIR = "checkpoints"
+METRICS_CSV = "metrics.csv"
+TB_DIR = "tb"
+TRAIN_CONFIG_FILE = "train_config.json"
+
+# TrainConfig fields a resumed run may change: run control, not the optimisation it continues.
+RESUME_MUTABLE_FIELDS = frozenset(
+    {"max_steps", "max_minutes", "ckpt_every", "keep_checkpoints", "log_every", "val_every", "val_batches",
+     "num_workers", "device", "detect_anomaly"}
+)
+
+
+class NonFiniteError(FloatingPointError):
+    """Training hit a NaN / inf loss or gradient; raised on every rank, before the poisoned update."""
+
+
+class TrainTask:
+    """What a training stage provides. Subclass it; override what the stage needs.
+
+    Required: :meth:`build_model`, :meth:`train_dataset`, :meth:`training_step`.
+    ``training_step`` receives the model *as wrapped by the trainer* (DDP in a multi-process run:
+    call it, so gradients synchronise) and returns ``(loss, metrics)``: ``loss`` a scalar mean
+    over the rank's batch (all ranks get equal batches, so DDP's gradient average is the global
+    mean), ``metrics`` a dict of scalars (means over the rank's batch) or ``(sum, count)`` pairs.
+    The hooks below receive the bare module.
+    """
+
+    name: str = "task"
+    find_unused_parameters: bool = False  # DDP option, for models whose forward skips parameters
+
+    def build_model(self) -> nn.Module:
+        raise NotImplementedError
+
+    def model_config(self) -> Any | None:
+        """The model's config dataclass: saved in checkpoints (a resume must match) and with the export."""
+        return None
+
+    def train_dataset(self) -> Dataset:
+        raise NotImplementedError
+
+    def val_dataset(self) -> Dataset | None:
+        return None
+
+    def data_description(self) -> str:
+        """Names the data in error messages (e.g. "split 'train' of INDEX.json")."""
+        return "the training dataset"
+
+    def collate(self, items: list[Any]) -> Any:
+        return default_collate(items)
+
+    def training_step(self, model: nn.Module, batch: Any) -> tuple[torch.Tensor, Mapping[str, Any]]:
+        raise NotImplementedError
+
+    def validation_step(self, model: nn.Module, batch: Any) -> Mapping[str, Any]:
+        """Metrics of one validation batch (scalars or (sum, count)); used by the default :meth:`validate`."""
+        return {}
+
+    def validate(self, model: nn.Module, batches: Iterable[Any], env: DistEnv) -> dict[str, float]:
+        """Validation over this rank's shard; must return metrics reduced over all ranks.
+
+        The default sums :meth:`validation_step`'s metrics as sums / counts across ranks. Runs
+        under ``torch.no_grad()``, autocast and ``model.eval()`` (set by the trainer).
+        """
+        window = MetricWindow()
+        for batch in batches:
+            window.add(self.validation_step(model, batch), default_count=_batch_len(batch))
+        return window.reduce(env.device)
+
+    def param_groups(self, model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
+        """AdamW groups: weight decay on matrices / kernels (ndim >= 2) only, not on biases, norms, scalars."""
+        decay, no_decay = [], []
+        for _, p in model.named_parameters():
+            if p.requires_grad:
+                (decay if p.ndim >= 2 else no_decay).append(p)
+        groups = [{"params": decay, "weight_decay": weight_decay}]
+        if no_decay:
+            groups.append({"params": no_decay, "weight_decay": 0.0})
+        return groups
+
+    def on_fit_start(self, model: nn.Module, run_dir: Path, env: DistEnv, resumed: bool) -> None:
+        """Once, after the model is built (and restored on resume), before the first step."""
+
+    def on_step_end(self, model: nn.Module, step: int, env: DistEnv) -> Mapping[str, Any] | None:
+        """After each optimizer update (``step`` = updates done). May return extra metrics to log."""
+        return None
+
+    def export(self, model: nn.Module, run_dir: Path) -> None:
+        """Rank 0, at the end: the model for inference. Default: ``save_pretrained(run_dir, ...)``."""
+        cfg = self.model_config()
+        if cfg is not None:
+            save_pretrained(run_dir, model, cfg)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Task state that is not in the model (saved in checkpoints)."""
+        return {}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        pass
+
+
+@dataclass
+class TrainResult:
+    step: int
+    stopped_by: str  # "max_steps" | "max_minutes" | "stop_at" | "signal"
+    run_dir: Path
+    checkpoint: Path | None
+    last_train_metrics: dict[str, float] = field(default_factory=dict)
+    last_val_metrics: dict[str, float] = field(default_factory=dict)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+
+
+def _worker_init(worker_id: int) -> None:
+    """Forked workers inherit the parent's numpy / python RNG: reseed them from torch's per-worker seed."""
+    s = torch.initial_seed() % (2**32)
+    np.random.seed(s)
+    random.seed(s)
+
+
+def _batch_len(batch: Any) -> int:
+    if isinstance(batch, torch.Tensor):
+        return int(batch.shape[0])
+    if isinstance(batch, Mapping):
+        for v in batch.values():
+            if isinstance(v, torch.Tensor) and v.ndim > 0:
+                return int(v.shape[0])
+    if isinstance(batch, (list, tuple)) and batch:
+        return _batch_len(batch[0])
+    return 1
+
+
+def _to_device(x: Any, device: torch.device) -> Any:
+    if isinstance(x, torch.Tensor):
+        return x.to(device, non_blocking=True)
+    if isinstance(x, dict):
+        return {k: _to_device(v, device) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_to_device(v, device) for v in x]
+    if isinstance(x, tuple):
+        return tuple(_to_device(v, device) for v in x)
+    return x
+
+
+class Trainer:
+    """Train ``task`` under ``cfg`` into ``run_dir``. See the module docstring.
+
+    ``resume=True`` continues from ``run_dir/checkpoints/latest`` (or ``resume_from``), and starts
+    fresh if the run has no checkpoint yet (so a preemptible job can always pass it). Without it,
+    a run folder that already holds checkpoints is refused.
+    """
+
+    def __init__(
+        self,
+        task: TrainTask,
+        cfg: TrainConfig,
+        run_dir: str | Path,
+        *,
+        resume: bool = False,
+        resume_from: str | Path | None = None,
+        progress: bool = True,
+        tensorboard: bool = True,
+        env: DistEnv | None = None,
+    ) -> None:
+        cfg.validate()
+        self.task, self.cfg = task, cfg
+        self.run_dir = Path(run_dir)
+        self.ckpt_root = self.run_dir / CKPT_DIR
+        self.env = env or init_distributed(cfg.device)
+        self.device = self.env.device
+        self.progress = progress and self.env.is_main
+        self.per_rank_batch = cfg.per_rank_batch(self.env.world_size)
+        if cfg.precision == "fp16" and self.device.type != "cuda":
+            raise ValueError("precision 'fp16' needs CUDA (GradScaler); use 'bf16' or 'fp32' on CPU")
+
+        # ---- which checkpoint (decided on rank 0, so that every rank agrees)
+        ckpt_path: Path | None = None
+        if self.env.is_main:
+            if resume_from is not None:
+                ckpt_path = Path(resume_from)
+            elif resume:
+                ckpt_path = latest_checkpoint(self.ckpt_root)
+            elif latest_checkpoint(self.ckpt_root) is not None or (self.run_dir / METRICS_CSV).exists():
+                raise ValueError(
+                    f"{self.run_dir}: already holds a training run; pass --resume to continue it or choose a new --out"
+                )
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        ckpt_path = broadcast_object(ckpt_path)
+        barrier()
+        ckpt = load_checkpoint(ckpt_path) if ckpt_path is not None else None
+        if ckpt is not None:
+            self._check_resumable(ckpt, ckpt_path)
+
+        # ---- model, optimizer, schedule (seeded identically on every rank)
+        seed_everything(cfg.seed)
+        raw = task.build_model()
+        if not isinstance(raw, nn.Module):
+            raise TypeError(f"{type(task).__name__}.build_model() must return an nn.Module, got {type(raw).__name__}")
+        self.raw_model = raw.to(self.device)
+        self.optimizer = torch.optim.AdamW(
+            task.param_groups(self.raw_model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps
+        )
+        self.scheduler = build_scheduler(self.optimizer, cfg)
+        self.scaler = torch.amp.GradScaler("cuda", enabled=(cfg.precision == "fp16"))
+        self.window = MetricWindow()
+        self.step = 0
+        self.epoch = 0
+        self.batch_in_epoch = 0
+        self.resumed_from: Path | None = None
+        # per-rank training randomness (dropout, ...) differs between ranks but is reproducible
+        seed_everything(cfg.seed + 1 + self.env.rank)
+        if ckpt is not None:
+            self._restore(ckpt)
+            self.resumed_from = ckpt_path
+
+        # ---- data
+        self.train_data = task.train_dataset()
+        n = len(self.train_data)  # type: ignore[arg-type]
+        if n == 0:
+            raise ValueError(f"{task.data_description()} is empty: nothing to train on")
+        if n < cfg.batch_size:
+            raise ValueError(
+                f"{task.data_description()} has {n} sample(s), fewer than one global batch of {cfg.batch_size}; "
+                "lower batch_size or add data"
+            )
+        self.sampler = ResumableDistributedSampler(
+            self.train_data, num_replicas=self.env.world_size, rank=self.env.rank, seed=cfg.seed, shuffle=True
+        )
+        self.batches_per_epoch = (n // self.env.world_size) // self.per_rank_batch
+        self.val_data = task.val_dataset()
+
+        # ---- parallelism, applied from outside the model
+        if self.env.distributed:
+            self.model: nn.Module = DDP(
+                self.raw_model,
+                device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                find_unused_parameters=task.find_unused_parameters,
+            )
+        else:
+            self.model = self.raw_model
+
+        # ---- logs (rank 0)
+        self.csv: CsvLog | None = None
+        self.tb: TensorBoardLog | None = None
+        if self.env.is_main:
+            resume_step = self.step if ckpt_path is not None or resume else None
+            self.csv = CsvLog(self.run_dir / METRICS_CSV, resume_step=resume_step)
+            if tensorboard:
+                self.tb = TensorBoardLog(self.run_dir / TB_DIR, resume_step=resume_step)
+            save_config(cfg, self.run_dir / TRAIN_CONFIG_FILE)
+        task.on_fit_start(self.raw_model, self.run_dir, self.env, resumed=ckpt is not None)
+        self._stop_signal = False
+
+    # ------------------------------------------------------------------ checkpoint state
+
+    def _check_resumable(self, ckpt: Mapping[str, Any], path: Path) -> None:
+        saved = ckpt.get("train_config", {})
+        now = to_dict(self.cfg)
+        diff = sorted(k for k in set(saved) | set(now) if k not in RESUME_MUTABLE_FIELDS and saved.get(k) != now.get(k))
+        if diff:
+            detail = ", ".join(f"{k}: {saved.get(k)!r} -> {now.get(k)!r}" for k in diff)
+            raise CheckpointError(f"{path}: cannot resume under a different training config ({detail})")
+        mc = self.task.model_config()
+        if mc is not None and ckpt.get("model_config") is not None and ckpt["model_config"] != to_dict(mc):
+            s, m = ckpt["model_config"], to_dict(mc)
+            keys = sorted(k for k in set(s) | set(m) if s.get(k) != m.get(k))
+            raise CheckpointError(f"{path}: the checkpoint's model config differs from this run's in {keys}")
+        if ckpt.get("task") != self.task.name:
+            raise CheckpointError(f"{path}: is a {ckpt.get('task')!r} checkpoint, not {self.task.name!r}")
+
+    def _state(self) -> dict[str, Any] | None:
+        """The checkpoint dict on rank 0 (None elsewhere); every rank must call it (it gathers)."""
+        per_rank = all_gather_objects({"rng": capture_rng_state(self.device), "window": self.window.state_dict()})
+        if not self.env.is_main:
+            return None
+        mc = self.task.model_config()
+        return {
+            "task": self.task.name,
+            "world_size": self.env.world_size,
+            "epoch": self.epoch,
+            "batch_in_epoch": self.batch_in_epoch,
+            "train_config": to_dict(self.cfg),
+            "model_config": to_dict(mc) if mc is not None else None,
+            "model": {k: v.detach().cpu() for k, v in self.raw_model.state_dict().items()},
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else None,
+            "ranks": per_rank,
+            "task_state": self.task.state_dict(),
+        }
+
+    def _restore(self, ckpt: Mapping[str, Any]) -> None:
+        try:
+            self.raw_model.load_state_dict(ckpt["model"], strict=True)
+        except RuntimeError as e:
+            raise CheckpointError(f"checkpoint weights do not fit the model: {e}") from None
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        # a resumed run may extend max_steps: the schedule follows the (possibly new) config
+        self.scheduler.lr_lambdas[0].max_steps = self.cfg.max_steps
+        self._set_lr_for_step(int(ckpt["step"]))
+        if ckpt.get("scaler") is not None and self.scaler.is_enabled():
+            self.scaler.load_state_dict(ckpt["scaler"])
+        self.step = int(ckpt["step"])
+        self.epoch = int(ckpt["epoch"])
+        self.batch_in_epoch = int(ckpt["batch_in_epoch"])
+        ranks = ckpt["ranks"]
+        if int(ckpt["world_size"]) == self.env.world_size:
+            restore_rng_state(ranks[self.env.rank]["rng"], self.device)
+            self.window.load_state_dict(ranks[self.env.rank]["window"], self.device)
+        else:
+            warnings.warn(
+                f"resuming a {ckpt['world_size']}-process checkpoint with {self.env.world_size} processes: "
+                "data order and weights continue exactly, per-rank RNG streams are re-seeded",
+                stacklevel=2,
+            )
+            seed_everything(self.cfg.seed + 1 + self.env.rank + 7919 * self.step)
+        self.task.load_state_dict(ckpt.get("task_state", {}))
+
+    def _set_lr_for_step(self, step: int) -> None:
+        fn = self.scheduler.lr_lambdas[0]
+        for g, base in zip(self.optimizer.param_groups, self.scheduler.base_lrs):
+            g["lr"] = base * fn(step)
+        self.scheduler._last_lr = [g["lr"] for g in self.optimizer.param_groups]  # noqa: SLF001
+
+    def save(self) -> Path | None:
+        """Write a checkpoint of the current state (all ranks call; rank 0 writes)."""
+        state = self._state()
+        path = None
+        if self.env.is_main:
+            assert state is not None
+            path = save_checkpoint(self.ckpt_root, self.step, state, keep=self.cfg.keep_checkpoints)
+        barrier()
+        return broadcast_object(path)
+
+    # ------------------------------------------------------------------ data
+
+    def _loader(self, dataset: Dataset, sampler: Any, generator_seed: int) -> DataLoader:
+        g = torch.Generator()
+        g.manual_seed(generator_seed)
+        nw = self.cfg.num_workers
+        return DataLoader(
+            dataset,
+            batch_size=self.per_rank_batch,
+            sampler=sampler,
+            drop_last=isinstance(sampler, ResumableDistributedSampler),
+            num_workers=nw,
+            collate_fn=self.task.collate,
+            pin_memory=self.device.type == "cuda",
+            worker_init_fn=_worker_init if nw > 0 else None,
+            generator=g,  # worker seeds come from here, not from the global RNG (which resume restores)
+            persistent_workers=False,
+        )
+
+    def _train_batches(self) -> Iterator[Any]:
+        """Endless batches; ``epoch`` / ``batch_in_epoch`` always count the batches handed out."""
+        while True:
+            self.sampler.set_position(self.epoch, self.batch_in_epoch, self.per_rank_batch)
+            seed = (self.cfg.seed * 1_000_003 + self.epoch * 7_919 + self.env.rank) % (2**63)
+            loader = self._loader(self.train_data, self.sampler, seed)
+            got = False
+            for batch in loader:
+                got = True
+                self.batch_in_epoch += 1
+                yield batch
+            if not got and self.batch_in_epoch == 0:  # pragma: no cover - ruled out by the size check
+                raise ValueError(f"{self.task.data_description()} yields no full batch")
+            self.epoch += 1
+            self.batch_in_epoch = 0
+
+    # ------------------------------------------------------------------ loop
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        if self.cfg.precision == "fp32":
+            return contextlib.nullcontext()
+        dtype = torch.bfloat16 if self.cfg.precision == "bf16" else torch.float16
+        return torch.autocast(device_type=self.device.type, dtype=dtype)
+
+    def _install_signal_handlers(self) -> list[tuple[int, Any]]:
+        if threading.current_thread() is not threading.main_thread():
+            return []
+        old = []
+
+        def handler(signum: int, frame: Any) -> None:  # noqa: ARG001
+            if self._stop_signal:  # a second signal: stop at once (no final checkpoint)
+                raise KeyboardInterrupt
+            self._stop_signal = True  # the first: finish this step, checkpoint, export
+
+        for s in (signal.SIGTERM, signal.SIGINT):
+            old.append((s, signal.signal(s, handler)))
+        return old
+
+    def fit(self, stop_at_step: int | None = None) -> TrainResult:
+        """Train until ``max_steps`` (or an earlier stop); write the final checkpoint and the export."""
+        cfg, env = self.cfg, self.env
+        target = cfg.max_steps if stop_at_step is None else min(cfg.max_steps, stop_at_step)
+        t_start = time.monotonic()
+        deadline = t_start + cfg.max_minutes * 60.0 if cfg.max_minutes else None
+        params = [p for p in self.raw_model.parameters() if p.requires_grad]
+        clip = cfg.grad_clip if cfg.grad_clip else math.inf
+        last_val: dict[str, float] = {}
+        last_train: dict[str, float] = {}
+        last_saved_step = self.step if self.resumed_from is not None else None
+        stopped_by = "stop_at" if target < cfg.max_steps else "max_steps"
+        pbar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            pbar = tqdm(total=cfg.max_steps, initial=self.step, desc=f"train {self.task.name}", dynamic_ncols=True,
+                        file=sys.stderr)
+        old_handlers = self._install_signal_handlers()
+        anomaly = torch.autograd.set_detect_anomaly(True) if cfg.detect_anomaly else contextlib.nullcontext()
+        window_t0, window_steps = time.monotonic(), 0
+        batches = self._train_batches()
+        self.model.train()
+        try:
+            with anomaly:
+                while self.step < target:
+                    batch = _to_device(next(batches), self.device)
+                    with self._autocast():
+                        loss, metrics = self.task.training_step(self.model, batch)
+                    if not isinstance(loss, torch.Tensor) or loss.numel() != 1:
+                        raise TypeError(f"{type(self.task).__name__}.training_step must return a scalar loss tensor")
+                    loss32 = loss.float().reshape(())
+                    if self.scaler.is_enabled():
+                        self.scaler.scale(loss32).backward()
+                        self.scaler.unscale_(self.optimizer)
+                    else:
+                        loss32.backward()
+                    gnorm = torch.nn.utils.clip_grad_norm_(params, clip)
+                    time_up = deadline is not None and time.monotonic() >= deadline
+                    # one collective per step: mean loss, non-finite flags and stop requests, so every
+                    # rank takes the same decision (a rank that stopped alone would hang the others)
+                    flags = torch.stack([
+                        loss32.detach(),
+                        (~torch.isfinite(loss32.detach())).float(),
+                        (~torch.isfinite(gnorm.detach().float())).float(),
+                        torch.tensor(float(time_up), device=self.device),
+                        torch.tensor(float(self._stop_signal), device=self.device),
+                    ])
+                    loss_sum, bad_loss, bad_grad, any_time_up, any_signal = all_reduce_sum(flags).tolist()
+                    if bad_loss:
+                        raise NonFiniteError(
+                            f"step {self.step + 1}: the loss is not finite (NaN/inf) on {int(bad_loss)} rank(s); "
+                            f"stopped before the update, no checkpoint written from this state"
+                            + self._last_ckpt_note()
+                        )
+                    if bad_grad and not self.scaler.is_enabled():
+                        raise NonFiniteError(
+                            f"step {self.step + 1}: the gradient norm is not finite (NaN/inf); stopped before the "
+                            f"update, no checkpoint written from this state" + self._last_ckpt_note()
+                        )
+                    lr_used = self.optimizer.param_groups[0]["lr"]
+                    if self.scaler.is_enabled():  # fp16: overflowing grads make the scaler skip the step
+                        self.scaler.step(self.optimizer)
+                        self.scaler.update()
+                    else:
+                        self.optimizer.step()
+                    self.scheduler.step()
+                    self.optimizer.zero_grad(set_to_none=True)
+                    self.step += 1
+                    window_steps += 1
+                    step_metrics = dict(metrics)
+                    step_metrics["loss"] = loss32.detach()
+                    step_metrics["grad_norm"] = gnorm.detach().float()
+                    extra = self.task.on_step_end(self.raw_model, self.step, env)
+                    if extra:
+                        step_metrics.update(extra)
+                    self.window.add(step_metrics, default_count=self.per_rank_batch)
+                    if pbar is not None:
+                        pbar.update(1)
+                        pbar.set_postfix(loss=f"{loss_sum / env.world_size:.4g}", lr=f"{lr_used:.3g}", refresh=False)
+
+                    stop_now = any_time_up > 0 or any_signal > 0
+                    if self.step % cfg.log_every == 0 or self.step == target or stop_now:
+                        elapsed = max(time.monotonic() - window_t0, 1e-9)
+                        # a stop short of max_steps leaves the window open: it travels in the checkpoint,
+                        # so the resumed run logs the same values as an uninterrupted one
+                        keep_open = self.step % cfg.log_every != 0 and self.step < cfg.max_steps
+                        last_train = self.window.reduce(self.device, clear=not keep_open)
+                        last_train["lr"] = lr_used  # the rate of the update just made
+                        last_train["epoch"] = self.epoch + self.batch_in_epoch / max(1, self.batches_per_epoch)
+                        last_train["samples_per_s"] = window_steps * cfg.batch_size / elapsed
+                        self._log("train", last_train)
+                        if not keep_open:
+                            window_t0, window_steps = time.monotonic(), 0
+                    if cfg.val_every and self.step % cfg.val_every == 0 and self.step != target and not stop_now:
+                        last_val = self.validate()
+                    if self.step % cfg.ckpt_every == 0 and not stop_now and self.step != target:
+                        self.save()
+                        last_saved_step = self.step
+                    if stop_now:
+                        stopped_by = "max_minutes" if any_time_up > 0 else "signal"
+                        break
+        except BaseException:
+            self.close()
+            raise
+        finally:
+            for s, h in old_handlers:
+                signal.signal(s, h)
+            if pbar is not None:
+                pbar.close()
+
+        # normal end (any stop above): final validation, checkpoint and export
+        last_val = self.validate() or last_val
+        ckpt = self.save() if last_saved_step != self.step else (latest_checkpoint(self.ckpt_root) if env.is_main else None)
+        if env.is_main:
+            self.task.export(self.raw_model, self.run_dir)
+        barrier()
+        self.close()
+        return TrainResult(step=self.step, stopped_by=stopped_by, run_dir=self.run_dir, checkpoint=ckpt,
+                           last_train_metrics=last_train, last_val_metrics=last_val)
+
+    def _last_ckpt_note(self) -> str:
+        try:
+            p = latest_checkpoint(self.ckpt_root) if self.env.is_main else None
+        except CheckpointError:
+            p = None
+        return f" (last good checkpoint: {p})" if p is not None else ""
+
+    def _log(self, split: str, metrics: Mapping[str, float]) -> None:
+        if self.csv is not None:
+            self.csv.log(self.step, split, metrics)
+        if self.tb is not None:
+            self.tb.log(self.step, split, metrics)
+
+    def validate(self) -> dict[str, float]:
+        """Run the task's validation on the val split (each rank its shard); log on rank 0."""
+        if self.val_data is None:
+            return {}
+        n = len(self.val_data)  # type: ignore[arg-type]
+        if n == 0:
+            if self.env.is_main:
+                warnings.warn("the validation dataset is empty; skipping validation", stacklevel=2)
+            return {}
+        sampler = ShardSampler(n, self.env.world_size, self.env.rank)
+        loader = self._loader(self.val_data, sampler, generator_seed=self.cfg.seed)
+        cap = self.cfg.val_batches
+
+        def batches() -> Iterator[Any]:
+            for i, b in enumerate(loader):
+                if cap is not None and i >= cap:
+                    break
+                yield _to_device(b, self.device)
+
+        self.raw_model.eval()
+        # validation must not move the training RNG streams (resume equality holds either way)
+        rng = capture_rng_state(self.device)
+        try:
+            with torch.no_grad(), self._autocast():
+                metrics = dict(self.task.validate(self.raw_model, batches(), self.env))
+        finally:
+            restore_rng_state(rng, self.device)
+            self.raw_model.train()
+        if metrics:
+            self._log("val", metrics)
+        return metrics
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+            self.tb = None

@@ -1,0 +1,81 @@
+"""2-process gloo DDP (torchrun) follows the single-process run on the same global batch.
+
+Why equality is to a tight tolerance and not bit-exact: both runs update on the mean gradient of
+the *same* 4 samples per step (the sampler gives rank r positions r, r+2, ... of the same seeded
+permutation, so the two ranks' batches of 2 together are the single process's batch of 4), but
+the single process sums 4 per-sample gradients in one reduction while DDP sums 2 on each rank and
+then all-reduces and divides by 2: float addition is not associative, so the last bits differ
+(~1e-8 here), and AdamW carries that round-off forward. Everything else (initial weights, data
+order, learning rates, clipping) is identical by construction, which a tolerance of 1e-6 on the
+weights after 5 steps checks (a wrong sampler, loss averaging or lr would differ at ~1e-2).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from train_toy_task import ToyTask  # noqa: E402
+
+from occtens.train.config import TrainConfig  # noqa: E402
+from occtens.train.trainer import Trainer, seed_everything  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+WORKER = Path(__file__).resolve().parent / "train_ddp_worker.py"
+
+
+def _rows(run_dir):
+    with open(Path(run_dir) / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_two_process_ddp_equals_single_process(tmp_path):
+    steps, batch = 5, 4
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
+    proc = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(WORKER),
+         str(tmp_path / "ddp"), str(steps), str(batch)],
+        env=env, capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+    # the single-process reference, with the worker's exact settings
+    cfg = TrainConfig(batch_size=batch, lr=1e-2, warmup_steps=1, max_steps=steps, log_every=1, val_every=0,
+                      ckpt_every=1000, num_workers=0, grad_clip=1.0, device="cpu")
+    Trainer(ToyTask(n_train=20, n_val=7), cfg, tmp_path / "single", progress=False, tensorboard=False).fit()
+
+    a, b = load_file(tmp_path / "single" / "model.safetensors"), load_file(tmp_path / "ddp" / "model.safetensors")
+    seed_everything(cfg.seed)  # the trainer seeds this way before build_model: the initial weights
+    init = ToyTask().build_model().state_dict()
+    assert set(a) == set(b) == set(init)
+    moved = 0.0
+    for k in a:
+        torch.testing.assert_close(b[k], a[k], rtol=0, atol=1e-6)
+        moved = max(moved, (a[k] - init[k]).abs().max().item())
+    assert moved > 1e-3  # training moved the weights far more than the tolerance
+    # logged train losses per step agree (means over the same 4 samples, reduced as sums / counts)
+    ra = {r["step"]: float(r["loss"]) for r in _rows(tmp_path / "single") if r["split"] == "train"}
+    rb = {r["step"]: float(r["loss"]) for r in _rows(tmp_path / "ddp") if r["split"] == "train"}
+    assert set(ra) == set(rb) == {str(s) for s in range(1, steps + 1)}
+    for s in ra:
+        assert rb[s] == pytest.approx(ra[s], rel=1e-5)
+    # validation: 7 samples shard 4 + 3 over the ranks; the sum / count reduction gives the same mse
+    # as the single process (a mean of the two rank means would not)
+    va = [float(r["mse"]) for r in _rows(tmp_path / "single") if r["split"] == "val"]
+    vb = [float(r["mse"]) for r in _rows(tmp_path / "ddp") if r["split"] == "val"]
+    assert len(va) == len(vb) == 1 and vb[0] == pytest.approx(va[0], rel=1e-5)
+    # the DDP checkpoint holds both ranks' RNG states
+    from occtens.train.checkpoint import latest_checkpoint, load_checkpoint
+
+    st = load_checkpoint(latest_checkpoint(tmp_path / "ddp" / "checkpoints"))
+    assert st["world_size"] == 2 and len(st["ranks"]) == 2
+    assert not torch.equal(st["ranks"][0]["rng"]["torch"], st["ranks"][1]["rng"]["torch"])

@@ -1,0 +1,49 @@
+"""Warmup + cosine against a hand computation, and as applied to a real optimizer by LambdaLR."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from occtens.train.config import TrainConfig
+from occtens.train.schedule import WarmupCosine, build_scheduler, lr_at
+
+
+def test_warmup_cosine_hand_values():
+    # lr 1, warmup 3, 10 steps, floor 0.1: warmup 1/3, 2/3, 1; cosine over steps 3..9 (7 steps)
+    cfg = TrainConfig(lr=1.0, warmup_steps=3, max_steps=10, min_lr_ratio=0.1)
+    want = [1 / 3, 2 / 3, 1.0]
+    for s in range(3, 10):
+        p = (s - 3) / 7
+        want.append(0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * p)))
+    got = [lr_at(cfg, s) for s in range(10)]
+    assert got == pytest.approx(want, abs=1e-12)
+    assert got[3] == pytest.approx(1.0)  # peak right after warmup
+    assert got[9] == pytest.approx(0.1 + 0.45 * (1 + math.cos(math.pi * 6 / 7)))
+    assert lr_at(cfg, 10) == pytest.approx(0.1) and lr_at(cfg, 50) == pytest.approx(0.1)
+
+
+def test_no_warmup_and_all_warmup():
+    f = WarmupCosine(0, 4)
+    assert [f(s) for s in range(5)] == pytest.approx([1.0, 0.5 * (1 + math.cos(math.pi / 4)), 0.5,
+                                                       0.5 * (1 + math.cos(3 * math.pi / 4)), 0.0])
+    g = WarmupCosine(4, 4, min_ratio=0.2)
+    assert [g(s) for s in range(5)] == pytest.approx([0.25, 0.5, 0.75, 1.0, 0.2])
+
+
+def test_scheduler_drives_optimizer_lr():
+    cfg = TrainConfig(lr=0.5, warmup_steps=2, max_steps=6, min_lr_ratio=0.0)
+    p = torch.nn.Parameter(torch.zeros(2))
+    opt = torch.optim.AdamW([p], lr=cfg.lr)
+    sched = build_scheduler(opt, cfg)
+    seen = []
+    for _ in range(6):
+        seen.append(opt.param_groups[0]["lr"])  # the rate the next update uses
+        p.grad = torch.ones(2)
+        opt.step()
+        sched.step()
+    assert seen == pytest.approx([0.5 * lr_at(cfg, s) / cfg.lr for s in range(6)])
+    assert seen == pytest.approx([0.25, 0.5, 0.5, 0.25 * (1 + math.cos(math.pi / 4)), 0.25,
+                                  0.25 * (1 + math.cos(3 * math.pi / 4))])

@@ -1,0 +1,176 @@
+"""The trainer on a toy task: bit-exact resume, NaN/inf guard, data errors, limits, export, validation."""
+
+from __future__ import annotations
+
+import csv
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from train_toy_task import ToyConfig, ToyData, ToyNet, ToyTask  # noqa: E402
+
+from occtens.pretrained import CheckpointError, load_pretrained_state  # noqa: E402
+from occtens.train.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint  # noqa: E402
+from occtens.train.config import TrainConfig  # noqa: E402
+from occtens.train.trainer import NonFiniteError, Trainer  # noqa: E402
+
+
+def _cfg(**kw) -> TrainConfig:
+    base = dict(batch_size=4, lr=1e-2, warmup_steps=2, max_steps=6, log_every=2, val_every=0, ckpt_every=1000,
+                keep_checkpoints=5, num_workers=0, device="cpu", seed=7)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _trainer(run_dir, cfg, task=None, **kw) -> Trainer:
+    return Trainer(task or ToyTask(cfg=ToyConfig(dropout=0.3)), cfg, run_dir, progress=False, tensorboard=False, **kw)
+
+
+def _rows(run_dir):
+    with open(Path(run_dir) / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def _assert_same_training_state(dir_a, dir_b):
+    a, b = load_checkpoint(latest_checkpoint(Path(dir_a) / "checkpoints")), load_checkpoint(
+        latest_checkpoint(Path(dir_b) / "checkpoints"))
+    assert a["step"] == b["step"] and (a["epoch"], a["batch_in_epoch"]) == (b["epoch"], b["batch_in_epoch"])
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), f"weights differ in {k}"
+    for pid, st in a["optimizer"]["state"].items():
+        for k, v in st.items():
+            assert torch.equal(v, b["optimizer"]["state"][pid][k]), f"optimizer state differs in {pid}.{k}"
+    assert a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"]
+    assert torch.equal(a["ranks"][0]["rng"]["torch"], b["ranks"][0]["rng"]["torch"])
+
+
+@pytest.mark.parametrize("num_workers, stop_at", [(0, 3), (0, 5), (2, 3)])
+def test_stop_and_resume_is_bit_exact(tmp_path, num_workers, stop_at):
+    """6 steps at once == stop at `stop_at` + resume to 6 (dropout on: RNG state must be restored).
+
+    20 samples / batch 4 = 5 batches per epoch: stop_at=5 stops exactly on the epoch boundary and
+    the resumed run must start epoch 1's (reshuffled) order; log_every=2 with stop_at=3 splits a
+    metric window across the checkpoint.
+    """
+    cfg = _cfg(num_workers=num_workers, val_every=4)
+    full = _trainer(tmp_path / "full", cfg).fit()
+    first = _trainer(tmp_path / "split", cfg).fit(stop_at_step=stop_at)
+    assert first.step == stop_at and first.stopped_by == "stop_at" and first.checkpoint is not None
+    second = _trainer(tmp_path / "split", cfg, resume=True).fit()
+    assert full.step == second.step == 6
+    _assert_same_training_state(tmp_path / "full", tmp_path / "split")
+    ra, rb = _rows(tmp_path / "full"), _rows(tmp_path / "split")
+    keys = lambda rows: [(r["step"], r["split"]) for r in rows]  # noqa: E731
+    # no duplicated (step, split) after resume: the stop at `stop_at` adds one extra train row only
+    assert len(set(keys(rb))) == len(keys(rb))
+    la = {r["step"]: r["loss"] for r in ra if r["split"] == "train"}
+    lb = {r["step"]: r["loss"] for r in rb if r["split"] == "train"}
+    for s in ("2", "4", "6"):  # same logged losses, including the window split by the checkpoint
+        assert la[s] == lb[s]
+    va = {r["step"]: r["mse"] for r in ra if r["split"] == "val"}
+    vb = {r["step"]: r["mse"] for r in rb if r["split"] == "val"}
+    assert set(va) == {"4", "6"}  # validation at val_every=4 and at the end
+    assert all(vb[s] == va[s] for s in va)  # (the stopped run also validated at its stop)
+
+
+def test_crash_and_resume_from_last_periodic_checkpoint(tmp_path):
+    """A process that dies in step 5 (after the step-4 checkpoint) resumes to the uninterrupted result."""
+    cfg = _cfg(ckpt_every=2)
+    _trainer(tmp_path / "full", cfg).fit()
+    crashing = ToyTask(cfg=ToyConfig(dropout=0.3), crash_at_call=5)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        _trainer(tmp_path / "crash", cfg, task=crashing).fit()
+    assert latest_checkpoint(tmp_path / "crash" / "checkpoints").name == "step_00000004"
+    assert not (tmp_path / "crash" / "model.safetensors").exists()  # no export from a crashed run
+    res = _trainer(tmp_path / "crash", cfg, resume=True).fit()
+    assert res.step == 6
+    _assert_same_training_state(tmp_path / "full", tmp_path / "crash")
+    steps = [(r["step"], r["split"]) for r in _rows(tmp_path / "crash")]
+    assert len(steps) == len(set(steps))
+
+
+def test_nan_loss_stops_naming_the_step_without_checkpoint(tmp_path):
+    cfg = _cfg(ckpt_every=1)
+    with pytest.raises(NonFiniteError, match=r"step 3: the loss is not finite.*last good checkpoint: .*step_00000002"):
+        _trainer(tmp_path, cfg, task=ToyTask(nan_at_call=3)).fit()
+    assert [s for s, _ in list_checkpoints(tmp_path / "checkpoints")] == [1, 2]
+    assert latest_checkpoint(tmp_path / "checkpoints").name == "step_00000002"
+    assert not (tmp_path / "model.safetensors").exists()
+    # the last checkpoint is clean and the run resumes from it
+    state = load_checkpoint(latest_checkpoint(tmp_path / "checkpoints"))
+    assert all(torch.isfinite(v).all() for v in state["model"].values())
+
+
+def test_inf_gradient_stops_naming_the_step(tmp_path):
+    cfg = _cfg(ckpt_every=1)
+    tr = _trainer(tmp_path, cfg, task=ToyTask(inf_grad_at_call=2))
+    before = {k: v.clone() for k, v in tr.raw_model.state_dict().items()}
+    with pytest.raises(NonFiniteError, match=r"step 2: the gradient norm is not finite"):
+        tr.fit()
+    assert [s for s, _ in list_checkpoints(tmp_path / "checkpoints")] == [1]
+    # the in-memory weights are step 1's, not poisoned: the update of step 2 never happened
+    assert all(torch.isfinite(v).all() for v in tr.raw_model.state_dict().values())
+    assert any(not torch.equal(before[k], v) for k, v in tr.raw_model.state_dict().items())
+
+
+def test_empty_and_too_small_datasets_are_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match="the toy training set is empty"):
+        _trainer(tmp_path / "a", _cfg(), task=ToyTask(n_train=0))
+    with pytest.raises(ValueError, match="has 3 sample.*fewer than one global batch of 4"):
+        _trainer(tmp_path / "b", _cfg(), task=ToyTask(n_train=3))
+
+
+def test_existing_run_needs_resume_and_same_config(tmp_path):
+    _trainer(tmp_path, _cfg(max_steps=2, warmup_steps=1)).fit()
+    with pytest.raises(ValueError, match="already holds a training run; pass --resume"):
+        _trainer(tmp_path, _cfg(max_steps=2, warmup_steps=1))
+    with pytest.raises(CheckpointError, match=r"different training config \(lr: 0.01 -> 0.02\)"):
+        _trainer(tmp_path, _cfg(max_steps=2, warmup_steps=1, lr=2e-2), resume=True)
+    with pytest.raises(CheckpointError, match="model config differs.*hidden"):
+        _trainer(tmp_path, _cfg(max_steps=2, warmup_steps=1), task=ToyTask(cfg=ToyConfig(hidden=8)), resume=True)
+    # extending max_steps is allowed: the run continues from step 2 to 4
+    res = _trainer(tmp_path, _cfg(max_steps=4, warmup_steps=1), resume=True).fit()
+    assert res.step == 4
+
+
+def test_max_minutes_is_a_normal_resumable_end(tmp_path):
+    cfg = _cfg(max_minutes=1e-9)  # expires during the first step
+    res = _trainer(tmp_path, cfg).fit()
+    assert res.stopped_by == "max_minutes" and res.step == 1
+    assert latest_checkpoint(tmp_path / "checkpoints").name == "step_00000001"
+    assert (tmp_path / "model.safetensors").is_file()
+    res2 = _trainer(tmp_path, _cfg(), resume=True).fit()  # max_minutes may change on resume
+    assert res2.step == 6 and res2.stopped_by == "max_steps"
+
+
+def test_export_and_validation_sums(tmp_path):
+    """The export loads with load_pretrained_state; val mse is the mean over all 10 val samples
+
+    (batches of 4, 4, 2: a mean of batch means would weigh the last two samples double).
+    """
+    cfg = _cfg(max_steps=3, warmup_steps=1)
+    task = ToyTask(n_val=10)
+    res = _trainer(tmp_path, cfg, task=task).fit()
+    model = load_pretrained_state(tmp_path, ToyNet(task.cfg), task.cfg).eval()
+    val = ToyData(10, task.cfg.dim_in, seed=456)
+    with torch.no_grad():
+        want = ((model(val.x) - val.y) ** 2).mean().item()
+    assert res.last_val_metrics["mse"] == pytest.approx(want, rel=1e-6)
+    rows = _rows(tmp_path)
+    assert rows[-1]["split"] == "val" and float(rows[-1]["mse"]) == pytest.approx(want, rel=1e-6)
+
+
+def test_bf16_autocast_trains_on_cpu(tmp_path):
+    res = _trainer(tmp_path, _cfg(precision="bf16", max_steps=2, warmup_steps=1)).fit()
+    assert res.step == 2 and all(torch.isfinite(torch.tensor(v)) for v in res.last_train_metrics.values())
+
+
+def test_fp16_needs_cuda(tmp_path):
+    if torch.cuda.is_available():
+        pytest.skip("CUDA present: fp16 is allowed")
+    with pytest.raises(ValueError, match="fp16' needs CUDA"):
+        _trainer(tmp_path, _cfg(precision="fp16"))
