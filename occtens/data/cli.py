@@ -1,9 +1,103 @@
-"""Command-line subcommands of this area (registered by occtens.cli)."""
+"""Command-line subcommands of the data area: ``occtens index`` and ``occtens check-data``.
+
+    occtens index --source occ3d --root ROOT [--annotations annotations.json] [--agents FILE] --out INDEX.json
+    occtens index --source occworld-pkl --pkl INFOS.pkl --data-root DIR [--split val] [--no-agents] --out INDEX.json
+    occtens index --source waymo --root LABELS [--infos WAYMO_INFOS.pkl] [--split val] --out INDEX.json
+    occtens check-data PATH   (an index JSON, or an Occ3D root with annotations.json)
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
+
+__all__ = ["register", "cmd_index", "cmd_check_data"]
+
+
+def _summary(idx) -> str:
+    splits = ", ".join(f"{k} {len(v)}" for k, v in idx.splits.items()) or "none"
+    return f"{len(idx.scenes)} scenes, {idx.num_frames} frames (splits: {splits})"
+
+
+def cmd_index(args: argparse.Namespace) -> int:
+    from occtens.cli import CLIError
+
+    src = args.source
+    if src == "occ3d":
+        if not args.root:
+            raise CLIError("--source occ3d needs --root ROOT (the folder with annotations.json and gts/)")
+        from occtens.data.readers import read_occ3d
+
+        idx = read_occ3d(args.root, annotations=args.annotations, agents=args.agents)
+    elif src == "occworld-pkl":
+        if not args.pkl or not args.data_root:
+            raise CLIError("--source occworld-pkl needs --pkl INFOS.pkl and --data-root DIR (what occ_path is relative to)")
+        from occtens.data.readers import read_occworld_pkl
+
+        idx = read_occworld_pkl(args.pkl, args.data_root, split=args.split, with_agents=not args.no_agents)
+    elif src == "waymo":
+        if not args.root:
+            raise CLIError("--source waymo needs --root LABELS (the folder of <scene>/<frame>_04.npz)")
+        from occtens.data.readers import read_waymo
+
+        idx = read_waymo(args.root, infos=args.infos, split=args.split, suffix=args.suffix)
+    else:  # pragma: no cover - argparse choices
+        raise CLIError(f"unknown source {src!r}")
+    out = idx.save(args.out)
+    print(f"wrote {out}: {_summary(idx)}")
+    return 0
+
+
+def cmd_check_data(args: argparse.Namespace) -> int:
+    from occtens.data.check import check_path
+
+    idx, problems = check_path(
+        args.path,
+        annotations=args.annotations,
+        min_frames=args.min_frames,
+        gap_factor=args.gap_factor,
+        masks=not args.no_masks,
+        workers=args.workers,
+        progress=not args.quiet,
+    )
+    if args.json:
+        from occtens.io import atomic_write_json
+
+        atomic_write_json(args.json, {"path": str(args.path), "problems": problems})
+    what = _summary(idx) if idx is not None else str(args.path)
+    if problems:
+        for p in problems:
+            print(p)
+        print(f"check-data: {len(problems)} problem(s) in {args.path} ({what})", file=sys.stderr)
+        return 1
+    print(f"check-data: OK: {what}; every label file decodes")
+    return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this area's subcommands to the ``occtens`` parser."""
+    p = sub.add_parser("index", help="convert a dataset layout to the project's JSON scene index")
+    p.add_argument("--source", required=True, choices=("occ3d", "occworld-pkl", "waymo"))
+    p.add_argument("--root", help="occ3d: folder with annotations.json + gts/; waymo: folder of <scene>/ label folders")
+    p.add_argument("--annotations", default="annotations.json", help="occ3d: annotations file (relative to --root)")
+    p.add_argument("--agents", help="occ3d: agent boxes file (default ROOT/agents.json when present)")
+    p.add_argument("--pkl", help="occworld-pkl: the info pickle (read through the restricted unpickler)")
+    p.add_argument("--data-root", help="occworld-pkl: folder that the pickle's occ_path entries are relative to")
+    p.add_argument("--split", help="split name for the scenes (default: from the file / folder name)")
+    p.add_argument("--no-agents", action="store_true", help="occworld-pkl: skip gt_boxes")
+    p.add_argument("--infos", help="waymo: pose source, an mmdet3d/Occ3D-Waymo info pickle (else ROOT/<scene>/poses.json)")
+    p.add_argument("--suffix", default="_04.npz", help="waymo: label file suffix")
+    p.add_argument("--out", required=True, help="index JSON to write (atomically)")
+    p.set_defaults(func=cmd_index)
+
+    c = sub.add_parser("check-data", help="list every problem of a dataset (exit 1 if any)")
+    c.add_argument("path", help="an index JSON, or an Occ3D root folder with annotations.json")
+    c.add_argument("--annotations", default="annotations.json")
+    c.add_argument("--min-frames", type=int, default=10, help="shorter scenes are reported (default 10 = 4 + 6)")
+    c.add_argument("--gap-factor", type=float, default=1.5, help="a step longer than this x the median is a gap")
+    c.add_argument("--no-masks", action="store_true", help="do not decode the visibility masks")
+    c.add_argument("--workers", type=int, default=2, help="decoding threads")
+    c.add_argument("--json", help="also write the problem list to this JSON file")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=cmd_check_data)
+

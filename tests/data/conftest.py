@@ -29,6 +29,15 @@ def yaw_quat(yaw: float) -> list[float]:
     return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
 
 
+def _rand(rng, n: int, shape) -> np.ndarray:
+    """Random uint8 labels; blocky (8 x 8 columns) on big grids so compressing them stays fast."""
+    if int(np.prod(shape)) <= 10_000:
+        return rng.integers(0, n, size=shape, dtype=np.uint8)
+    X, Y, Z = shape
+    coarse = rng.integers(0, n, size=(-(-X // 8), -(-Y // 8), Z), dtype=np.uint8)
+    return np.ascontiguousarray(coarse.repeat(8, 0).repeat(8, 1)[:X, :Y])
+
+
 def write_occ3d_layout(
     root: Path,
     scenes: dict[str, int],
@@ -56,9 +65,9 @@ def write_occ3d_layout(
             x, y, yaw = x + v * math.cos(yaw), y + v * math.sin(yaw), yaw + w
             q = yaw_quat(yaw)
             P = pose_matrix([x, y, 0.0], q)
-            lab = rng.integers(0, grid.num_classes, size=grid.shape, dtype=np.uint8)
-            ml = rng.integers(0, 2, size=grid.shape, dtype=np.uint8)
-            mc = rng.integers(0, 2, size=grid.shape, dtype=np.uint8)
+            lab = _rand(rng, grid.num_classes, grid.shape)
+            ml = _rand(rng, 2, grid.shape)
+            mc = _rand(rng, 2, grid.shape)
             gt = f"gts/{name}/{tok}/labels.npz"
             atomic_save_npz(root / gt, semantics=lab, mask_lidar=ml, mask_camera=mc)
             infos[name][tok] = {
