@@ -1,9 +1,169 @@
-"""Command-line subcommands of this area (registered by occtens.cli)."""
+"""``occtens eval forecast|planning|recon``: thin layers over occtens.eval.
+
+Under ``torchrun`` each rank evaluates its share of the windows (gloo on CPU, NCCL when the
+predictor runs on GPU) and rank 0 writes FILE.json and FILE.md atomically.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
+from pathlib import Path
+from typing import Any
+
+__all__ = ["register", "cmd_forecast", "cmd_planning"]
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="scene index JSON (the output of `occtens index`)")
+    p.add_argument("--split", default="val", help="split of the index to evaluate (default: val)")
+    p.add_argument("--predictor", required=True,
+                   help="a baseline name (copy-last, ego-warp-gt, ego-warp-cv, cv-planner, gt-traj) or a run folder")
+    p.add_argument("--protocol", default="occworld", choices=("occworld", "dome"),
+                   help="occworld: every stride-1 window (default); dome: one window per scene from its first frame")
+    p.add_argument("--history", type=int, default=4)
+    p.add_argument("--future", type=int, default=6)
+    p.add_argument("--batch-size", type=int, default=1)
+    p.add_argument("--num-workers", type=int, default=0)
+    p.add_argument("--step-seconds", type=float, default=None,
+                   help="keyframe interval (default: the median interval of the index's timestamps)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--out", required=True, help="FILE.json (a Markdown table is written beside it as FILE.md)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add this area's subcommands to the ``occtens`` parser."""
+    """Add the ``eval`` group: forecast, planning, and the tokenizer's recon."""
+    ev = sub.add_parser("eval", help="evaluate forecasting / planning / reconstruction")
+    evalsub = ev.add_subparsers(dest="eval_command", metavar="EVAL")
+    ev.set_defaults(func=lambda args: (ev.print_help(), 2)[1])
+
+    pf = evalsub.add_parser("forecast", help="4D occupancy forecasting mIoU / IoU (OccWorld protocol)")
+    _common(pf)
+    pf.add_argument("--camera-mask", action="store_true", help="count only voxels with mask_camera = 1")
+    pf.set_defaults(func=cmd_forecast)
+
+    pp = evalsub.add_parser("planning", help="planning L2 and collision rate")
+    _common(pp)
+    pp.set_defaults(func=cmd_planning, camera_mask=False)
+
+    from occtens.eval import recon
+
+    recon.register(evalsub)
+
+
+def _init_distributed() -> bool:
+    """Join the torchrun process group when launched by torchrun (WORLD_SIZE > 1)."""
+    import torch.distributed as dist
+
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        dist.init_process_group(backend=os.environ.get("OCCTENS_DIST_BACKEND", "gloo"))
+        return True
+    return False
+
+
+def _step_seconds(index: Any, override: float | None) -> float:
+    if override is not None:
+        return float(override)
+    import numpy as np
+
+    dts = [b.timestamp - a.timestamp for s in index.scenes for a, b in zip(s.frames, s.frames[1:])]
+    if not dts:
+        return 0.5
+    return round(float(np.median(dts)) / 1e6, 3)
+
+
+def _setup(args: argparse.Namespace):
+    from occtens.data.index import SceneIndex
+    from occtens.eval.loop import EvalConfig
+    from occtens.eval.predictors import load_predictor
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".json":
+        raise ValueError(f"--out {out}: expected a .json file name (the table goes beside it as .md)")
+    index = SceneIndex.load(args.data)
+    cfg = EvalConfig(
+        protocol=args.protocol,
+        history=args.history,
+        future=args.future,
+        camera_mask=bool(getattr(args, "camera_mask", False)),
+        batch_size=args.batch_size,
+        num_workers=args.num_workers,
+        step_seconds=_step_seconds(index, args.step_seconds),
+    ).validate()
+    predictor = load_predictor(args.predictor, index.grid)
+    return index, cfg, predictor, out
+
+
+def _write(out: Path, report: dict[str, Any], markdown: str) -> None:
+    from occtens.eval.loop import rank_world
+    from occtens.io import atomic_write_json, atomic_write_text
+
+    if rank_world()[0] != 0:
+        return
+    atomic_write_json(out, report)
+    atomic_write_text(out.with_suffix(".md"), markdown)
+    print(f"wrote {out} and {out.with_suffix('.md')}")
+
+
+def _finish(started: bool) -> None:
+    import torch.distributed as dist
+
+    if started and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def cmd_forecast(args: argparse.Namespace) -> int:
+    from occtens.eval.forecast import evaluate_forecast
+    from occtens.eval.loop import make_windows
+    from occtens.eval.tables import forecast_markdown
+
+    index, cfg, predictor, out = _setup(args)
+    ds = make_windows(index, args.split, cfg)
+    if len(ds) == 0:
+        raise ValueError(f"{args.data}: split {args.split!r} has no window of {cfg.history}+{cfg.future} frames")
+    started = _init_distributed()
+    try:
+        rep = evaluate_forecast(predictor, ds, index.grid, cfg, progress=not args.no_progress)
+        rep.update({"data": str(args.data), "split": args.split})
+        _write(out, rep, forecast_markdown(rep))
+        _print_summary(rep, ("miou", "iou"))
+    finally:
+        _finish(started)
+    return 0
+
+
+def cmd_planning(args: argparse.Namespace) -> int:
+    from occtens.eval.loop import PoseWindows, collate_pose_windows, make_windows
+    from occtens.eval.planning import evaluate_planning
+    from occtens.eval.tables import planning_markdown
+
+    index, cfg, predictor, out = _setup(args)
+    collate = None
+    if getattr(predictor, "needs_occupancy", True):
+        ds = make_windows(index, args.split, cfg, load_masks=False)
+    else:  # pose-only planners: no label file is read
+        ds, collate = PoseWindows(index, args.split, cfg), collate_pose_windows
+    if len(ds) == 0:
+        raise ValueError(f"{args.data}: split {args.split!r} has no window of {cfg.history}+{cfg.future} frames")
+    started = _init_distributed()
+    try:
+        rep = evaluate_planning(predictor, ds, cfg, collate_fn=collate, progress=not args.no_progress)
+        rep.update({"data": str(args.data), "split": args.split})
+        _write(out, rep, planning_markdown(rep))
+        _print_summary(rep, ("l2_at", "collision_box"))
+    finally:
+        _finish(started)
+    return 0
+
+
+def _print_summary(rep: dict[str, Any], keys: tuple[str, ...]) -> None:
+    from occtens.eval.loop import rank_world
+    from occtens.eval.tables import fmt
+
+    if rank_world()[0] != 0:
+        return
+    heads = list(rep.get("headline_steps", {}))
+    parts = []
+    for k in keys:
+        parts.append(f"{k}: " + " ".join(f"{h}={fmt(rep.get(f'{k}_{h}'))}" for h in heads) + f" avg={fmt(rep.get(f'{k}_avg'))}")
+    print(f"{rep.get('predictor')} [{rep['protocol']}, {rep['num_windows']} windows] " + "; ".join(parts))

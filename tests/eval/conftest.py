@@ -41,7 +41,7 @@ def world_map(seed: int, size: int = 120) -> np.ndarray:
     """(size, size, 2) global class map, cell (i, j) covers [i*0.4 - 24, ...) in x, same in y."""
     rng = np.random.default_rng(seed)
     w = np.full((size, size, 2), TINY.free_index, dtype=np.uint8)
-    w[:, :, 0] = rng.choice([1, 1, 1, 2, 3], size=(size, size)).astype(np.uint8)
+    w[:, :, 0] = rng.choice([1, 1, 1, 2, 3, 4, 4], size=(size, size)).astype(np.uint8)
     blocks = rng.random((size, size)) < 0.2
     w[:, :, 1][blocks] = rng.choice([0, 2, 3], size=int(blocks.sum())).astype(np.uint8)
     return w

@@ -1,0 +1,103 @@
+"""4D occupancy forecasting evaluation (DESIGN 4): the OccWorld protocol and its variants.
+
+``evaluate_forecast`` runs a predictor over a window set, accumulates one confusion matrix per
+future step over the whole split (this rank's share, then all-reduced) and returns the report
+dict that ``occtens eval forecast`` writes as JSON.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import torch
+from torch.utils.data import Dataset
+
+from occtens.eval.loop import EvalConfig, count_all, headline_indices, iterate_batches
+from occtens.eval.metrics import SemanticIoU
+from occtens.eval.predictors import Predictor, hide_future
+from occtens.grid import GridSpec
+
+__all__ = ["EMPTY_CLASS_RULE", "evaluate_forecast", "forecast_report", "check_occ"]
+
+EMPTY_CLASS_RULE = (
+    "occworld: a class with no ground-truth voxels at a step scores IoU 100 in 'miou' (as OccWorld's "
+    "multi_step_MeanIou), even if it was predicted; 'miou_present' averages only the classes with GT "
+    "voxels; 'absent_class_fp' counts the predicted voxels of absent classes"
+)
+
+
+def check_occ(occ: Any, B: int, F: int, grid: GridSpec, who: str) -> torch.Tensor:
+    occ = torch.as_tensor(occ)
+    want = (B, F, *grid.shape)
+    if tuple(occ.shape) != want:
+        raise ValueError(f"predictor {who!r} returned occ of shape {tuple(occ.shape)}, expected {want}")
+    return occ
+
+
+def _mean(vals: list[float]) -> float | None:
+    vals = [v for v in vals if v is not None and not math.isnan(v)]
+    return float(sum(vals) / len(vals)) if vals else None
+
+
+def forecast_report(acc: SemanticIoU, cfg: EvalConfig, num_windows: int, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The JSON report: per-step lists, the 1/2/3 s headline values and their averages."""
+    res = acc.compute()
+    heads = headline_indices(cfg.future, cfg.step_seconds)
+    out: dict[str, Any] = {
+        "protocol": cfg.protocol_name,
+        "history": cfg.history,
+        "future": cfg.future,
+        "camera_mask": cfg.camera_mask,
+        "num_windows": int(num_windows),
+        "step_seconds": [round((k + 1) * cfg.step_seconds, 6) for k in range(cfg.future)],
+        "headline_steps": heads,
+        "miou": res["miou"],
+        "iou": res["iou"],
+        "miou_present": res["miou_present"],
+    }
+    for key in ("miou", "iou", "miou_present"):
+        for name, k in heads.items():
+            out[f"{key}_{name}"] = res[key][k]
+        out[f"{key}_avg"] = _mean([res[key][k] for k in heads.values()])
+    out["per_class_iou"] = res["per_class_iou"]
+    out["class_present"] = res["class_present"]
+    out["gt_voxels"] = res["gt_voxels"]
+    out["absent_class_fp"] = res["absent_class_fp"]
+    out["voxels_counted"] = res["voxels"]
+    out["empty_class_rule"] = EMPTY_CLASS_RULE
+    if extra:
+        out.update(extra)
+    return out
+
+
+@torch.no_grad()
+def evaluate_forecast(
+    predictor: Predictor,
+    dataset: Dataset,
+    grid: GridSpec,
+    cfg: EvalConfig,
+    collate_fn: Callable[[list], dict] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Forecast every window of ``dataset`` (this rank's share) and score it; see module docstring."""
+    cfg.validate()
+    H, F = cfg.history, cfg.future
+    acc = SemanticIoU(grid.num_classes, grid.free_index, steps=F, class_names=grid.class_names)
+    n = 0
+    for batch in iterate_batches(dataset, cfg.batch_size, cfg.num_workers, collate_fn, progress, "forecast"):
+        labels = batch["labels"]
+        B, T = labels.shape[:2]
+        if T != H + F:
+            raise ValueError(f"dataset windows have {T} frames, the evaluation expects history {H} + future {F}")
+        out = predictor.predict(hide_future(batch, grid.free_index))
+        occ = check_occ(out["occ"], B, F, grid, getattr(predictor, "name", type(predictor).__name__))
+        mask = None
+        if cfg.camera_mask:
+            if "mask_camera" not in batch:
+                raise ValueError("camera-mask evaluation needs windows loaded with load_masks=True")
+            mask = batch["mask_camera"][:, H:]
+        acc.update_steps(occ, labels[:, H:], mask)
+        n += B
+    acc.all_reduce()
+    return forecast_report(acc, cfg, count_all(n), {"predictor": getattr(predictor, "name", type(predictor).__name__)})

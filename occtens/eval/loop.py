@@ -1,0 +1,198 @@
+"""Shared evaluation plumbing: window datasets per protocol, rank sharding, the batch loop.
+
+Sharding: under torch.distributed each rank takes windows ``rank, rank + W, ...`` (no padding:
+torch's DistributedSampler repeats windows to even the ranks out, which would count them twice).
+Accumulators are all-reduced afterwards, so the result is the single-process result exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Iterator
+
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset, Subset
+
+__all__ = [
+    "PROTOCOLS",
+    "EvalConfig",
+    "make_windows",
+    "PoseWindows",
+    "collate_pose_windows",
+    "rank_world",
+    "iterate_batches",
+    "count_all",
+    "headline_indices",
+]
+
+PROTOCOLS = ("occworld", "dome")
+
+
+@dataclass
+class EvalConfig:
+    """What window set is evaluated and how it is loaded."""
+
+    protocol: str = "occworld"
+    history: int = 4
+    future: int = 6
+    camera_mask: bool = False
+    batch_size: int = 1
+    num_workers: int = 0
+    step_seconds: float = 0.5  # keyframe interval (nuScenes / Occ3D: 2 Hz)
+
+    def validate(self) -> "EvalConfig":
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"EvalConfig.protocol must be one of {PROTOCOLS}, got {self.protocol!r}")
+        if self.history < 1:
+            raise ValueError(f"EvalConfig.history must be >= 1, got {self.history}")
+        if self.future < 1:
+            raise ValueError(f"EvalConfig.future must be >= 1, got {self.future}")
+        if self.batch_size < 1:
+            raise ValueError(f"EvalConfig.batch_size must be >= 1, got {self.batch_size}")
+        if self.num_workers < 0:
+            raise ValueError(f"EvalConfig.num_workers must be >= 0, got {self.num_workers}")
+        if self.step_seconds <= 0:
+            raise ValueError(f"EvalConfig.step_seconds must be > 0, got {self.step_seconds}")
+        return self
+
+    @property
+    def protocol_name(self) -> str:
+        """The protocol as named in outputs, e.g. ``occworld`` or ``dome+camera-mask``."""
+        return self.protocol + ("+camera-mask" if self.camera_mask else "")
+
+
+def make_windows(index: Any, split: str | None, cfg: EvalConfig, load_masks: bool | None = None) -> Dataset:
+    """The protocol's window set: every stride-1 window (occworld) or each scene's first (dome)."""
+    from occtens.data.windows import OccWindows
+
+    cfg.validate()
+    return OccWindows(
+        index,
+        split,
+        history=cfg.history,
+        future=cfg.future,
+        stride=1,
+        starts="all" if cfg.protocol == "occworld" else "first",
+        load_masks=cfg.camera_mask if load_masks is None else load_masks,
+    )
+
+
+def rank_world() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def iterate_batches(
+    dataset: Dataset,
+    batch_size: int = 1,
+    num_workers: int = 0,
+    collate_fn: Callable[[list], dict] | None = None,
+    progress: bool = True,
+    desc: str = "eval",
+) -> Iterator[dict[str, Any]]:
+    """This rank's share of ``dataset`` in batches, with a tqdm bar on rank 0."""
+    if collate_fn is None:
+        from occtens.data.windows import collate_windows as collate_fn
+    rank, world = rank_world()
+    shard = Subset(dataset, list(range(rank, len(dataset), world)))
+    loader = DataLoader(shard, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate_fn)
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(shard), desc=desc, unit="win", disable=not progress or rank != 0, dynamic_ncols=True)
+    try:
+        for batch in loader:
+            yield batch
+            bar.update(int(batch["traj"].shape[0]))
+    finally:
+        bar.close()
+
+
+def count_all(n: int) -> int:
+    """Sum an int over ranks."""
+    from occtens.eval.metrics import all_reduce_sum_
+
+    return int(all_reduce_sum_(torch.tensor([n], dtype=torch.int64))[0])
+
+
+def headline_indices(future: int, step_seconds: float, seconds: tuple[float, ...] = (1.0, 2.0, 3.0)) -> dict[str, int]:
+    """{"1s": future index, ...} for the horizons that fall exactly on a future step (1, 3, 5 at 2 Hz)."""
+    out: dict[str, int] = {}
+    for s in seconds:
+        k = round(s / step_seconds) - 1
+        if 0 <= k < future and abs((k + 1) * step_seconds - s) < 1e-6:
+            out[f"{s:g}s"] = k
+    return out
+
+
+class PoseWindows(Dataset):
+    """The windows of :class:`occtens.data.windows.OccWindows` without any label file read.
+
+    Planning baselines need only poses, trajectories and agent boxes; this lets them (and the
+    planning metric itself) run on an index whose label files are absent, e.g. the one converted
+    from the nuScenes fixture pickle. Items follow contract 4 minus ``labels`` / masks, built with
+    the same data-layer functions, and the window list is OccWindows' own.
+    """
+
+    def __init__(self, index: Any, split: str | None, cfg: EvalConfig):
+        from occtens.data.windows import OccWindows
+
+        cfg.validate()
+        self._w = OccWindows(index, split, history=cfg.history, future=cfg.future, stride=1,
+                             starts="all" if cfg.protocol == "occworld" else "first")
+        self.index = index
+
+    def __len__(self) -> int:
+        return len(self._w)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        import numpy as np
+
+        from occtens.data.poses import future_trajectory, invert_pose
+        from occtens.data.windows import agents_in_frame
+
+        w = self._w
+        si, start = w.windows[i]
+        scene = w.scenes[si]
+        H, F = w.history, w.future
+        T = H + F
+        frames = scene.frames[start : start + T]
+        P = w._poses[si][start : start + T]
+        rel = w._rel[si][start : start + T].copy()
+        rel_valid = np.ones(T, dtype=bool)
+        if start == 0:
+            rel[0] = 0.0
+            rel_valid[0] = False
+        agents = None
+        if all(f.agents is not None for f in frames):
+            ref = invert_pose(P[H - 1])
+            agents = [agents_in_frame(f.agents, ref) for f in frames]
+        return {
+            "rel_motion": rel,
+            "rel_motion_valid": rel_valid,
+            "traj": future_trajectory(P, H - 1, F).astype(np.float32),
+            "traj_valid": np.ones(F, dtype=bool),
+            "ego2global": P.copy(),
+            "agents": agents,
+            "scene": scene.name,
+            "start": int(start),
+            "tokens": [f.token for f in frames],
+            "history": H,
+            "future": F,
+        }
+
+
+def collate_pose_windows(items: list[dict[str, Any]]) -> dict[str, Any]:
+    """collate_windows for PoseWindows items (no labels)."""
+    import numpy as np
+
+    out: dict[str, Any] = {}
+    for k in ("rel_motion", "rel_motion_valid", "traj", "traj_valid", "ego2global"):
+        out[k] = torch.from_numpy(np.stack([it[k] for it in items]))
+    for k in ("agents", "scene", "tokens"):
+        out[k] = [it[k] for it in items]
+    out["start"] = torch.tensor([it["start"] for it in items], dtype=torch.long)
+    out["history"] = items[0]["history"]
+    out["future"] = items[0]["future"]
+    return out

@@ -1,0 +1,110 @@
+"""Markdown tables laid out like the papers' (OccWorld / OccTENS Table 1 and the planning table).
+
+One row per method; a list of reports renders a comparison table.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+__all__ = ["forecast_markdown", "planning_markdown", "fmt"]
+
+
+def fmt(v: Any, digits: int = 2) -> str:
+    if v is None:
+        return "-"
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return str(v)
+    if f != f:  # nan
+        return "-"
+    return f"{f:.{digits}f}"
+
+
+def _heads(rep: dict[str, Any]) -> list[str]:
+    return list(rep.get("headline_steps", {}).keys())
+
+
+def _row(cells: Sequence[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
+
+def forecast_markdown(reports: Sequence[dict[str, Any]] | dict[str, Any]) -> str:
+    reports = [reports] if isinstance(reports, dict) else list(reports)
+    r0 = reports[0]
+    heads = _heads(r0)
+    lines = [
+        f"## 4D occupancy forecasting ({r0['protocol']} protocol, history {r0['history']}, "
+        f"future {r0['future']}, {r0['num_windows']} windows)",
+        "",
+        _row(["Method"] + [f"mIoU (%) {h}" for h in heads] + ["mIoU Avg."]
+             + [f"IoU (%) {h}" for h in heads] + ["IoU Avg."]),
+        _row(["---"] * (3 + 2 * len(heads))),
+    ]
+    for r in reports:
+        lines.append(_row([str(r.get("predictor", "?"))] + [fmt(r.get(f"miou_{h}")) for h in heads]
+                          + [fmt(r.get("miou_avg"))] + [fmt(r.get(f"iou_{h}")) for h in heads] + [fmt(r.get("iou_avg"))]))
+    lines += [
+        "",
+        "mIoU over the classes present only (classes with no GT voxels at a step left out):",
+        "",
+        _row(["Method"] + [f"mIoU-present {h}" for h in heads] + ["Avg."]),
+        _row(["---"] * (2 + len(heads))),
+    ]
+    for r in reports:
+        lines.append(_row([str(r.get("predictor", "?"))] + [fmt(r.get(f"miou_present_{h}")) for h in heads]
+                          + [fmt(r.get("miou_present_avg"))]))
+    for r in reports:
+        steps = r["step_seconds"]
+        lines += [
+            "",
+            f"### Per-class IoU (%), {r.get('predictor', '?')}, every future step"
+            " (`*` = no GT voxels at that step: scored 100 under the occworld rule)",
+            "",
+            _row(["Class"] + [f"{s:g} s" for s in steps]),
+            _row(["---"] * (1 + len(steps))),
+        ]
+        for name, vals in r["per_class_iou"].items():
+            pres = r.get("class_present", {}).get(name, [True] * len(vals))
+            lines.append(_row([name] + [fmt(v) + ("" if p else "*") for v, p in zip(vals, pres)]))
+        lines.append(_row(["**mIoU**"] + [fmt(v) for v in r["miou"]]))
+        lines.append(_row(["**mIoU-present**"] + [fmt(v) for v in r["miou_present"]]))
+        lines.append(_row(["**IoU**"] + [fmt(v) for v in r["iou"]]))
+    return "\n".join(lines) + "\n"
+
+
+def planning_markdown(reports: Sequence[dict[str, Any]] | dict[str, Any]) -> str:
+    reports = [reports] if isinstance(reports, dict) else list(reports)
+    r0 = reports[0]
+    heads = _heads(r0)
+    lines = [
+        f"## Motion planning ({r0['protocol']} windows, history {r0['history']}, future {r0['future']}, "
+        f"{r0['num_windows']} windows)",
+        "",
+    ]
+    for conv, l2key, cbox, cpt in (
+        ("at t (UniAD / OccWorld)", "l2_at", "collision_box", "collision_point"),
+        ("mean up to t (ST-P3)", "l2_mean_upto", "collision_box_mean_upto", "collision_point_mean_upto"),
+    ):
+        lines += [
+            f"### Convention: {conv}",
+            "",
+            _row(["Method"] + [f"L2 (m) {h}" for h in heads] + ["L2 Avg."]
+                 + [f"Collision (%) {h}" for h in heads] + ["Coll. Avg."]
+                 + [f"Coll. point (%) {h}" for h in heads] + ["Point Avg."]),
+            _row(["---"] * (4 + 3 * len(heads))),
+        ]
+        for r in reports:
+            lines.append(_row(
+                [str(r.get("predictor", "?"))]
+                + [fmt(r.get(f"{l2key}_{h}")) for h in heads] + [fmt(r.get(f"{l2key}_avg"))]
+                + [fmt(r.get(f"{cbox}_{h}")) for h in heads] + [fmt(r.get(f"{cbox}_avg"))]
+                + [fmt(r.get(f"{cpt}_{h}")) for h in heads] + [fmt(r.get(f"{cpt}_avg"))]
+            ))
+        lines.append("")
+    for r in reports:
+        if r.get("windows_without_agents"):
+            lines.append(f"{r.get('predictor')}: {r['windows_without_agents']} windows had no agent boxes "
+                         f"(no collision check on them).")
+    return "\n".join(lines).rstrip() + "\n"
