@@ -49,6 +49,7 @@ BEV_BACKGROUND = (40, 40, 40)
 
 # face orientations: name -> (normal, shade). Top brighter, sides darker, two side families
 # distinct so that edges between neighbouring walls read.
+EDGE_SHADE = 0.72  # multiplier for pixels on a face border (when edges are drawn)
 FACE_SHADE = {"+z": 1.0, "-z": 0.45, "+x": 0.78, "-x": 0.78, "+y": 0.62, "-y": 0.62}
 _ORIENTS = ("+z", "-z", "+x", "-x", "+y", "-y")
 _NORMALS = {
@@ -209,8 +210,13 @@ class IsoCamera:
     azimuth: float = 35.0
     elevation: float = 45.0
     margin: int = 8
+    # darken voxel face borders: None = automatically when a voxel is >= 6 pixels across
+    edges: bool | None = None
+    zoom: float = 1.0  # > 1 magnifies around the grid centre (the ego); parts may leave the frame
 
     def __post_init__(self) -> None:
+        if not self.zoom > 0:
+            raise ValueError(f"IsoCamera: zoom must be > 0, got {self.zoom}")
         if self.width < 8 or self.height < 8:
             raise ValueError(f"IsoCamera: width/height must be >= 8, got {self.width}x{self.height}")
         if not 0.0 < self.elevation <= 90.0:
@@ -240,7 +246,7 @@ class IsoCamera:
         v = corners @ up
         avail_w = self.width - 2 * self.margin
         avail_h = self.height - 2 * self.margin
-        s = min(avail_w / max(u.max() - u.min(), 1e-9), avail_h / max(v.max() - v.min(), 1e-9))
+        s = min(avail_w / max(u.max() - u.min(), 1e-9), avail_h / max(v.max() - v.min(), 1e-9)) * self.zoom
         # centre the box in the image
         ox = self.width / 2 - s * (u.max() + u.min()) / 2
         oy = self.height / 2 + s * (v.max() + v.min()) / 2
@@ -274,13 +280,19 @@ class IsoProjection:
 
 
 def _raster_group(
-    proj: IsoProjection, origins_N3: np.ndarray, e1: np.ndarray, e2: np.ndarray, cid_N: np.ndarray
+    proj: IsoProjection,
+    origins_N3: np.ndarray,
+    e1: np.ndarray,
+    e2: np.ndarray,
+    cid_N: np.ndarray,
+    edge_px: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rasterise N translated copies of the parallelogram (origin, origin+e1, origin+e2, ...).
 
-    Returns (flat pixel index, depth, colour id) of every covered pixel centre. A pixel is
-    covered when its centre maps to (a, b) in [0, 1)^2 of the face's own coordinates, so faces
-    that tile a plane neither overlap nor leave gaps.
+    Returns (flat pixel index, depth, 2 * colour id + edge flag) of every covered pixel centre.
+    A pixel is covered when its centre maps to (a, b) in [0, 1)^2 of the face's own coordinates,
+    so faces that tile a plane neither overlap nor leave gaps. The edge flag marks pixels within
+    ``edge_px`` pixels of the face's border (drawn darker, so single voxels read when large).
     """
     empty = (np.zeros(0, np.int64), np.zeros(0, np.float64), np.zeros(0, np.int32))
     if len(origins_N3) == 0:
@@ -311,7 +323,14 @@ def _raster_group(
     depth0 = proj.depth(origins_N3)[n_idx]
     depth = depth0 + a * float(e1 @ proj.view) + b * float(e2 @ proj.view)
     pix = py[n_idx, k_idx] * proj.width + px[n_idx, k_idx]
-    return pix, depth, cid_N[n_idx].astype(np.int32)
+    cid = cid_N[n_idx].astype(np.int32) * 2
+    if edge_px > 0:
+        # perpendicular pixel distance to the edges along e2 (a = 0, 1) and along e1 (b = 0, 1)
+        h_a = abs(det) / max(np.linalg.norm(E[:, 1]), 1e-9)
+        h_b = abs(det) / max(np.linalg.norm(E[:, 0]), 1e-9)
+        dist = np.minimum(np.minimum(a, 1 - a) * h_a, np.minimum(b, 1 - b) * h_b)
+        cid += (dist < edge_px).astype(np.int32)
+    return pix, depth, cid
 
 
 def _face_specs(vs: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -389,7 +408,12 @@ def render_iso(
         [grid.palette_array().astype(np.float64), np.array([EGO_COLOR, EGO_NOSE_COLOR], dtype=np.float64)]
     )
     shades = np.array([FACE_SHADE[o] for o in _ORIENTS])
-    lut = np.clip(np.rint(base[:, None, :] * shades[None, :, None]), 0, 255).astype(np.uint8).reshape(-1, 3)
+    shaded = base[:, None, :] * shades[None, :, None]  # (C, 6, 3)
+    # interleave plain / edge-darkened entries: colour id 2 * (class * 6 + orient) + edge
+    lut = np.stack([shaded, shaded * EDGE_SHADE], axis=2)
+    lut = np.clip(np.rint(lut), 0, 255).astype(np.uint8).reshape(-1, 3)
+    edges = cam.edges if cam.edges is not None else proj.scale * float(min(vs)) >= 6.0
+    edge_px = 0.6 if edges else 0.0
     specs = _face_specs(vs)
 
     pix_l, dep_l, cid_l = [], [], []
@@ -405,13 +429,13 @@ def render_iso(
         origins = rmin + ijk * vs + off
         cls = labels_XYZ[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
         cid = cls.astype(np.int64) * len(_ORIENTS) + oi
-        p, dpt, c = _raster_group(proj, origins, e1, e2, cid)
+        p, dpt, c = _raster_group(proj, origins, e1, e2, cid, edge_px)
         pix_l.append(p)
         dep_l.append(dpt)
         cid_l.append(c)
 
     if ego:
-        for p, dpt, c in _ego_faces(proj, occ, grid, n_cls):
+        for p, dpt, c in _ego_faces(proj, occ, grid, n_cls, edge_px):
             pix_l.append(p)
             dep_l.append(dpt)
             cid_l.append(c)
@@ -436,7 +460,7 @@ def render_iso(
     return img
 
 
-def _ego_faces(proj: IsoProjection, occ: np.ndarray, grid: GridSpec, n_cls: int):
+def _ego_faces(proj: IsoProjection, occ: np.ndarray, grid: GridSpec, n_cls: int, edge_px: float = 0.0):
     """Rasterised faces of the ego box (colour ids n_cls = body, n_cls + 1 = nose)."""
     L, W, H = EGO_SIZE
     z0 = _ego_ground(occ, grid)
@@ -457,5 +481,5 @@ def _ego_faces(proj: IsoProjection, occ: np.ndarray, grid: GridSpec, n_cls: int)
         if n @ proj.view >= -1e-9:
             continue
         oi = _ORIENTS.index(orient)
-        out.append(_raster_group(proj, origin[None], e1, e2, np.array([c * len(_ORIENTS) + oi])))
+        out.append(_raster_group(proj, origin[None], e1, e2, np.array([c * len(_ORIENTS) + oi]), edge_px))
     return out

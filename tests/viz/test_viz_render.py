@@ -12,6 +12,7 @@ from occtens.grid import OCC3D_NUSCENES, GridSpec
 from occtens.viz.panels import compose_grid, legend_image, render_view
 from occtens.viz.render import (
     BEV_BACKGROUND,
+    EDGE_SHADE,
     EGO_COLOR,
     FACE_SHADE,
     IsoCamera,
@@ -64,7 +65,8 @@ def test_fixture_frames_render_iso_and_bev(nuscenes_fixtures, which):
     assert iso.shape == (480, 640, 3) and iso.dtype == np.uint8
     # a street scene fills a good part of the picture with several colours
     assert (iso != 255).any(axis=2).mean() > 0.2
-    assert len(np.unique(iso.reshape(-1, 3), axis=0)) > 10
+    packed = iso.reshape(-1, 3).astype(np.int64) @ np.array([65536, 256, 1])
+    assert len(np.unique(packed)) > 10
     bev = render_bev(sem, G, scale=2)
     assert bev.shape == (400, 400, 3) and bev.dtype == np.uint8
     both = render_view(sem, G, "both", camera=IsoCamera(width=400, height=300))
@@ -129,7 +131,7 @@ def test_iso_single_voxel_faces_at_projected_places():
     sem = _empty()
     i, j, k = 4, 6, 1
     sem[i, j, k] = 2
-    cam = IsoCamera(width=300, height=240, azimuth=35.0, elevation=45.0)
+    cam = IsoCamera(width=300, height=240, azimuth=35.0, elevation=45.0, edges=False)
     img, proj = render_iso(sem, TINY, cam, ego=False, return_projection=True)
     vs = np.asarray(TINY.voxel_size)
     lo = np.asarray(TINY.range_min) + np.array([i, j, k]) * vs
@@ -152,12 +154,37 @@ def test_iso_single_voxel_faces_at_projected_places():
     assert not (drawn == _shaded(blue, "-z")).all(axis=1).any()
 
 
+def test_iso_edges_darken_only_face_borders():
+    sem = _empty()
+    sem[4, 6, 1] = 2
+    cam = IsoCamera(width=300, height=240, azimuth=35.0, elevation=45.0, edges=True)
+    img, proj = render_iso(sem, TINY, cam, ego=False, return_projection=True)
+    vs = np.asarray(TINY.voxel_size)
+    lo = np.asarray(TINY.range_min) + np.array([4, 6, 1]) * vs
+    top = _shaded(TINY.palette[2], "+z")
+    edge = np.clip(np.rint(np.asarray(TINY.palette[2], float) * FACE_SHADE["+z"] * EDGE_SHADE), 0, 255).astype(np.uint8)
+    c, r = proj.project((lo + vs * [0.5, 0.5, 1.0])[None])[0]
+    np.testing.assert_array_equal(img[int(r), int(c)], top)  # the face centre keeps its colour
+    # walking from the centre of the top face towards its far corner ends on the darker border
+    c2, r2 = proj.project((lo + vs * [0.98, 0.98, 1.0])[None])[0]
+    np.testing.assert_array_equal(img[int(r2), int(c2)], edge)
+    # auto mode: edges on for big voxels, off for a full 200 x 200 grid at 800 x 600
+    img_auto = render_iso(sem, TINY, IsoCamera(width=300, height=240), ego=False)
+    np.testing.assert_array_equal(img_auto, img)
+    full = np.full(G.shape, FREE, np.uint8)
+    full[100, 100, 3] = 4
+    drawn = render_iso(full, G, IsoCamera(), ego=False)
+    shades = np.stack([_shaded(G.palette[4], o) for o in FACE_SHADE])
+    px = drawn[(drawn != 255).any(axis=2)]
+    assert len(px) and (px[:, None, :] == shades[None]).all(axis=2).any(axis=1).all()
+
+
 def test_iso_orientation_forward_up_left_left():
     sem = _empty()
     sem[8, 5, 0] = 0  # forward
     sem[1, 5, 0] = 1  # behind
     sem[5, 8, 0] = 2  # left
-    img = render_iso(sem, TINY, IsoCamera(width=300, height=300, azimuth=0.0, elevation=45.0), ego=False)
+    img = render_iso(sem, TINY, IsoCamera(width=300, height=300, azimuth=0.0, elevation=45.0, edges=False), ego=False)
 
     def centroid(cls):
         m = (img == _shaded(TINY.palette[cls], "+z")).all(axis=2)
@@ -173,7 +200,7 @@ def test_iso_orientation_forward_up_left_left():
 def test_iso_occluded_voxel_is_hidden():
     # true isometric: the view direction is the voxel diagonal (1, 1, -1), so a voxel one step
     # along it sits exactly behind the first one and must vanish completely
-    cam = IsoCamera(width=300, height=240, azimuth=45.0, elevation=math.degrees(math.atan(1 / math.sqrt(2))))
+    cam = IsoCamera(width=300, height=240, azimuth=45.0, elevation=math.degrees(math.atan(1 / math.sqrt(2))), edges=False)
     _, _, d = cam.basis()
     np.testing.assert_allclose(d, np.array([1, 1, -1]) / math.sqrt(3), atol=1e-12)
     front = (4, 4, 3)
@@ -197,7 +224,7 @@ def test_iso_occluded_voxel_is_hidden():
 
 def test_iso_taller_front_column_hides_lower_voxel_behind():
     # camera straight behind: a 3-voxel column at x=3 hides a single voxel just behind it at x=4
-    cam = IsoCamera(width=300, height=240, azimuth=0.0, elevation=30.0)
+    cam = IsoCamera(width=300, height=240, azimuth=0.0, elevation=30.0, edges=False)
     sem = _empty()
     sem[3, 5, 0:3] = 0
     sem[4, 5, 0] = 2
