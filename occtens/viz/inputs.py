@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from occtens.data.labels import load_labels
 from occtens.grid import OCC3D_NUSCENES, OCC3D_WAYMO, GridSpec
 from occtens.viz.animate import save_animation, save_png
 from occtens.viz.forecast_file import is_forecast_file, load_forecast
@@ -53,45 +54,8 @@ def _npz_keys(path: Path) -> list[str]:
         raise ValueError(f"{path}: not a readable npz file ({type(e).__name__}: {e})") from None
 
 
-@dataclass
-class _Labels:
-    semantics: np.ndarray
-    mask_lidar: np.ndarray | None
-    mask_camera: np.ndarray | None
-
-
-def _read_npz_fallback(path: Path, label_format: str, grid: GridSpec) -> _Labels:
-    """Minimal reader used only until ``occtens.data.labels.load_labels`` is on main."""
-    keys = {"occ3d": ("semantics", "mask_lidar", "mask_camera"), "waymo": ("voxel_label", "origin_voxel_state", "final_voxel_state")}
-    if label_format not in keys:
-        raise ValueError(f"{path}: unknown label format {label_format!r}")
-    sk, lk, ck = keys[label_format]
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"{path}: label file not found")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if sk not in z.files:
-                raise ValueError(f"{path}: missing key {sk!r} (keys: {sorted(z.files)})")
-            sem = np.asarray(z[sk])
-            ml = np.asarray(z[lk]).astype(np.uint8) if lk in z.files else None
-            mc = np.asarray(z[ck]).astype(np.uint8) if ck in z.files else None
-    except (zipfile.BadZipFile, OSError, EOFError) as e:
-        raise ValueError(f"{path}: not a readable npz file ({type(e).__name__}: {e})") from None
-    if sem.shape != tuple(grid.shape):
-        raise ValueError(f"{path}: {sk!r} has shape {sem.shape}, expected {grid.shape}")
-    if label_format == "waymo" and grid.raw_free_index is not None:
-        sem = np.where(sem == grid.raw_free_index, grid.free_index, sem)
-    if sem.dtype != np.uint8 or int(sem.max(initial=0)) >= grid.num_classes:
-        raise ValueError(f"{path}: {sk!r} must be uint8 class ids below {grid.num_classes}")
-    return _Labels(sem, ml, mc)
-
-
 def _load_labels(path: Path, label_format: str, grid: GridSpec):
     """Decode through the data layer's reader (contract 2): one decoder, one set of errors."""
-    try:
-        from occtens.data.labels import load_labels
-    except ImportError:  # the data layer's reader has not landed yet
-        return _read_npz_fallback(path, label_format, grid)
     return load_labels(path, label_format, grid)
 
 
