@@ -24,11 +24,15 @@ class TokenizerLossConfig:
     geo_scal: float = 0.3
     sem_scal: float = 0.5
     vq: float = 1.0
+    # Lovasz needs one sort of all voxels per class (640k per frame): on a CPU that is most of a
+    # training step. > 0 computes it on this many voxels drawn uniformly per batch (a stochastic
+    # estimate of the same per-class Jaccard surrogate); 0 = every voxel (exact, the default).
+    lovasz_voxels: int = 0
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if not v >= 0.0:
+            if not v >= 0:
                 raise ValueError(f"loss.{f.name} must be >= 0, got {v}")
 
 
@@ -57,6 +61,9 @@ class TokenizerConfig:
     phi_ratio: float = 0.5  # a in Phi(h) = (1 - a) h + a conv3x3(h)
     beta: float = 0.25  # commitment weight (the encoder's term of the VQ loss)
     restart_bank_size: int = 4096  # recent residual vectors kept for dead-code restarts
+    # training cadence of quantizer.restart_dead_codes (read by the tokenizer training task)
+    restart_every: int = 100  # optimiser steps between restarts; 0 = never
+    restart_min_count: int = 1  # a code picked fewer times than this since the last restart is dead
     loss: TokenizerLossConfig = field(default_factory=TokenizerLossConfig)
 
     # ------------------------------------------------------------------ derived
@@ -112,11 +119,14 @@ class TokenizerConfig:
                 f"channels: need log2(downsample) + 1 = {self.num_downsamples + 1} widths "
                 f"(full resolution down to the latent), got {len(self.channels)}"
             )
-        for name in ("embed_dim", "head_dim", "code_dim", "codebook_size", "phi_count", "restart_bank_size"):
+        for name in ("embed_dim", "head_dim", "code_dim", "codebook_size", "phi_count", "restart_bank_size",
+                     "restart_min_count"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if min(self.channels) < 1:
             raise ValueError(f"channels must be positive, got {self.channels}")
+        if self.restart_every < 0:
+            raise ValueError(f"restart_every must be >= 0, got {self.restart_every}")
         if self.num_res_blocks < 0:
             raise ValueError(f"num_res_blocks must be >= 0, got {self.num_res_blocks}")
         if not self.scales or any(b <= a for a, b in zip(self.scales, self.scales[1:])) or self.scales[0] < 1:
@@ -133,12 +143,11 @@ class TokenizerConfig:
         self.loss.validate()
 
     def __post_init__(self) -> None:
-        # tuples from JSON lists, then fail fast on a bad config built in code
+        # tuples from JSON lists; validate() runs in from_dict and when a model is built from it
         self.channels = tuple(int(c) for c in self.channels)
         self.scales = tuple(int(s) for s in self.scales)
         if self.grid_shape is not None:
             self.grid_shape = tuple(int(s) for s in self.grid_shape)  # type: ignore[assignment]
-        self.validate()
 
 
 @dataclass
@@ -187,4 +196,3 @@ class MotionTokenizerConfig:
             self.range_min = tuple(float(v) for v in self.range_min)  # type: ignore[assignment]
         if self.range_max is not None:
             self.range_max = tuple(float(v) for v in self.range_max)  # type: ignore[assignment]
-        self.validate()

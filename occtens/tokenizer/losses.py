@@ -73,9 +73,17 @@ def lovasz_softmax_flat(probs_KP: Tensor, labels_P: Tensor, classes: str = "pres
     return (errors_sorted * lovasz_grad(fg_sorted)).sum(dim=1).mean()
 
 
-def lovasz_softmax(logits_BKXYZ: Tensor, labels_BXYZ: Tensor, classes: str = "present") -> Tensor:
-    """Lovasz-softmax over the whole batch (one Jaccard per class over all voxels)."""
+def lovasz_softmax(logits_BKXYZ: Tensor, labels_BXYZ: Tensor, classes: str = "present",
+                   max_voxels: int = 0, generator: torch.Generator | None = None) -> Tensor:
+    """Lovasz-softmax over the whole batch (one Jaccard per class over all voxels).
+
+    ``max_voxels > 0`` evaluates it on that many voxels drawn uniformly without replacement.
+    """
     probs_KP, labels_P = _flatten(logits_BKXYZ, labels_BXYZ)
+    P = labels_P.shape[0]
+    if 0 < max_voxels < P:
+        sel = torch.randperm(P, generator=generator, device=labels_P.device)[:max_voxels]
+        probs_KP, labels_P = probs_KP[:, sel], labels_P[sel]
     return lovasz_softmax_flat(probs_KP, labels_P, classes)
 
 
@@ -134,7 +142,7 @@ class TokenizerLoss(nn.Module):
         labels = labels_BXYZ.long()
         ce = F.cross_entropy(logits, labels)
         zero = logits.new_zeros(())
-        lov = lovasz_softmax(logits, labels) if self.w.lovasz > 0 else zero
+        lov = lovasz_softmax(logits, labels, max_voxels=self.w.lovasz_voxels) if self.w.lovasz > 0 else zero
         geo = geo_scal_loss(logits, labels, self.free_index) if self.w.geo_scal > 0 else zero
         sem = sem_scal_loss(logits, labels) if self.w.sem_scal > 0 else zero
         vq = out.vq_loss.float()

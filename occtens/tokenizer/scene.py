@@ -173,11 +173,13 @@ class SceneTokenizer(nn.Module):
 
     def decode(self, f_hat_BCSS: Tensor) -> Tensor:
         """f_hat -> per-voxel class logits (B, num_classes, X, Y, Z)."""
-        h = self.decoder(f_hat_BCSS)  # (B, Z * head_dim, X, Y)
+        h = self.decoder(f_hat_BCSS)  # (B, Z * head_dim, X, Y), channel = z * head_dim + d
         B, _, X, Y = h.shape
-        h = h.view(B, self.Z, self.cfg.head_dim, X, Y).permute(0, 3, 4, 1, 2)  # (B, X, Y, Z, head_dim)
-        logits_BXYZK = self.head(F.silu(h))
-        return logits_BXYZK.permute(0, 4, 1, 2, 3)
+        # move height innermost on the small tensor (head_dim < classes), then the class head shared
+        # by every voxel is one GEMM whose output is already contiguous (B, K, X, Y, Z)
+        h_BDQ = F.silu(h).view(B, self.Z, self.cfg.head_dim, X * Y).permute(0, 2, 3, 1).reshape(B, self.cfg.head_dim, -1)
+        logits_BKQ = torch.matmul(self.head.weight, h_BDQ) + self.head.bias.view(1, -1, 1)
+        return logits_BKQ.view(B, -1, X, Y, self.Z)
 
     @torch.no_grad()
     def decode_labels(self, f_hat_BCSS: Tensor) -> Tensor:

@@ -19,10 +19,13 @@ from occtens.tokenizer import (
 
 
 def small_cfg(**kw) -> TokenizerConfig:
+    """A small config, validated (as building a model would)."""
     base = dict(grid_shape=(16, 16, 4), embed_dim=4, channels=(8, 16, 16, 16), head_dim=4, code_dim=8,
                 codebook_size=32, scales=(1, 2), phi_count=2)
     base.update(kw)
-    return TokenizerConfig(**base)
+    cfg = TokenizerConfig(**base)
+    cfg.validate()
+    return cfg
 
 
 def labels(B=2, seed=0, shape=(16, 16, 4)):

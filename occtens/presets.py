@@ -1,0 +1,171 @@
+"""Presets (DESIGN 5): plain functions returning typed configs, with an override layer on top.
+
+- :func:`paper`: the paper's sizes (grid 200 x 200 x 16, down x8, V 4096, C 128, scales
+  1, 5, 10, 15, 20, 25; TENSFormer width 128, 4 heads, 4 + 4 + 4 layers, H 4, F 6).
+- :func:`cpu`: the demo preset, small enough to train the tokenizer from scratch in minutes on two
+  CPU cores on the synthetic world (narrow convs, a 512-code codebook of 32-dim codes).
+- :func:`tiny`: for tests: a 32 x 32 x 4 grid whose forward/backward runs in milliseconds.
+
+Each returns a :class:`Preset` bundling the scene tokenizer, the motion tokenizer, the
+tokenizer-stage :class:`TrainConfig` and the world model's sizes. Overrides go through
+:func:`occtens.config.apply_overrides` on the whole bundle, e.g.
+``get_preset("cpu", ["tokenizer.codebook_size=1024", "tokenizer_train.max_steps=50"])``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from occtens.config import apply_overrides, load_yaml_overrides
+from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig, TokenizerLossConfig
+from occtens.train.config import TrainConfig
+
+__all__ = ["Preset", "WorldSizes", "paper", "cpu", "tiny", "PRESET_NAMES", "get_preset"]
+
+
+@dataclass
+class WorldSizes:
+    """The TENSFormer's sizes (DESIGN 3.3 / 5), recorded here until the world model owns a config."""
+
+    width: int = 128
+    heads: int = 4
+    temporal_layers: int = 4  # stack 1: scale-wise temporal causal
+    spatial_layers: int = 4  # stack 2: frame-wise spatial
+    generation_layers: int = 4  # stack 3: scale-by-scale generation
+    history: int = 4  # H frames (2 s)
+    future: int = 6  # F frames (3 s)
+
+    def validate(self) -> None:
+        for name in ("width", "heads", "temporal_layers", "spatial_layers", "generation_layers", "history", "future"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"world.{name} must be >= 1, got {getattr(self, name)}")
+        if self.width % self.heads:
+            raise ValueError(f"world.width ({self.width}) must be divisible by world.heads ({self.heads})")
+
+
+@dataclass
+class Preset:
+    """Everything one named setting fixes. ``name`` records where it came from."""
+
+    name: str
+    tokenizer: TokenizerConfig
+    motion: MotionTokenizerConfig
+    tokenizer_train: TrainConfig
+    world: WorldSizes = field(default_factory=WorldSizes)
+
+    def validate(self) -> None:
+        self.tokenizer.validate()
+        self.motion.validate()
+        self.tokenizer_train.validate()
+        self.world.validate()
+
+
+def paper() -> Preset:
+    """The paper's sizes. The tokenizer-stage schedule is a GPU one (OccWorld-like: lr 1e-3, long run)."""
+    return Preset(
+        name="paper",
+        tokenizer=TokenizerConfig(
+            grid="occ3d-nuscenes",
+            embed_dim=8,
+            channels=(64, 128, 256, 256),
+            num_res_blocks=1,
+            downsample=8,
+            head_dim=16,
+            code_dim=128,
+            codebook_size=4096,
+            scales=(1, 5, 10, 15, 20, 25),
+            phi_count=4,
+            phi_ratio=0.5,
+            beta=0.25,
+            loss=TokenizerLossConfig(ce=10.0, lovasz=1.0, geo_scal=0.3, sem_scal=0.5, vq=1.0),
+        ),
+        motion=MotionTokenizerConfig(num_bins=(32, 16, 16)),
+        tokenizer_train=TrainConfig(
+            batch_size=8, lr=1e-3, min_lr_ratio=0.01, weight_decay=0.01, warmup_steps=1000, max_steps=100_000,
+            precision="bf16", ckpt_every=2000, log_every=50, val_every=5000, val_batches=200, num_workers=4,
+        ),
+        world=WorldSizes(width=128, heads=4, temporal_layers=4, spatial_layers=4, generation_layers=4, history=4, future=6),
+    )
+
+
+def cpu() -> Preset:
+    """The CPU demo: full 200 x 200 x 16 grid, narrow network, 512 codes, five scales up to 25.
+
+    Cost is dominated by the full-resolution layers, so they are 16 channels wide and fed by a
+    4-dim class embedding (64 input channels); the latent keeps all 625 positions (it is what
+    carries the small classes) but the coarse scales are few and small, which keeps the world
+    model's sequence short (1 + 1 + 9 + 49 + 169 + 625 tokens per frame).
+    """
+    return Preset(
+        name="cpu",
+        tokenizer=TokenizerConfig(
+            grid="occ3d-nuscenes",
+            embed_dim=4,
+            channels=(16, 32, 64, 64),
+            num_res_blocks=1,
+            downsample=8,
+            head_dim=4,
+            code_dim=32,
+            codebook_size=512,
+            scales=(1, 3, 7, 13, 25),
+            phi_count=2,
+            phi_ratio=0.5,
+            beta=0.25,
+            restart_bank_size=4096,
+            loss=TokenizerLossConfig(lovasz_voxels=65536),
+        ),
+        motion=MotionTokenizerConfig(num_bins=(32, 16, 16)),
+        tokenizer_train=TrainConfig(
+            batch_size=4, lr=2e-3, min_lr_ratio=0.05, weight_decay=0.0, warmup_steps=50, max_steps=1500,
+            max_minutes=15.0, precision="fp32", ckpt_every=250, log_every=10, val_every=500, val_batches=16,
+            num_workers=1,
+        ),
+        world=WorldSizes(width=64, heads=4, temporal_layers=2, spatial_layers=2, generation_layers=2, history=4, future=6),
+    )
+
+
+def tiny() -> Preset:
+    """For tests: a 32 x 32 x 4 grid (Occ3D-nuScenes classes), latent 4 x 4, scales 1, 2, 4."""
+    return Preset(
+        name="tiny",
+        tokenizer=TokenizerConfig(
+            grid="occ3d-nuscenes",
+            grid_shape=(32, 32, 4),
+            embed_dim=2,
+            channels=(8, 8, 16, 16),
+            num_res_blocks=1,
+            downsample=8,
+            head_dim=4,
+            code_dim=16,
+            codebook_size=64,
+            scales=(1, 2, 4),
+            phi_count=2,
+            restart_bank_size=256,
+        ),
+        motion=MotionTokenizerConfig(num_bins=(8, 4, 4)),
+        tokenizer_train=TrainConfig(
+            batch_size=2, lr=1e-3, warmup_steps=1, max_steps=4, ckpt_every=2, log_every=1, val_every=2,
+            val_batches=1, num_workers=0, device="cpu",
+        ),
+        world=WorldSizes(width=32, heads=2, temporal_layers=1, spatial_layers=1, generation_layers=1, history=2, future=2),
+    )
+
+
+_PRESETS: dict[str, Callable[[], Preset]] = {"paper": paper, "cpu": cpu, "tiny": tiny}
+PRESET_NAMES = tuple(_PRESETS)
+
+
+def get_preset(name: str, overrides: list[str] | dict[str, Any] | None = None,
+               config_file: str | Path | None = None) -> Preset:
+    """Preset ``name`` with a YAML file of overrides (if any) and then ``key=value`` overrides applied."""
+    try:
+        preset = _PRESETS[name]()
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; known: {list(PRESET_NAMES)}") from None
+    if config_file is not None:
+        preset = apply_overrides(preset, load_yaml_overrides(config_file))
+    preset = apply_overrides(preset, overrides)
+    preset.validate()
+    return preset
