@@ -1,0 +1,153 @@
+"""Loader throughput: npz decode + window assembly, in frames per second (prints figures, no asserts).
+
+    python benchmarks/bench_loader.py                      # generated set in a temp dir
+    python benchmarks/bench_loader.py --path INDEX.json    # or an Occ3D root / a synthetic set
+    python benchmarks/bench_loader.py --workers 2 --masks
+
+Without ``--path`` it writes an Occ3D layout of plausible frames: the real fixture frames
+(``../shared/fixtures/nuscenes/occ3d_frame_{a,b}_labels.npz``) shifted by a different offset per
+frame (same compressibility as real labels, distinct files), or, without the fixtures, a
+procedural street (road, sidewalks, blocks of buildings, trees, free space above).
+
+With workers, timing starts at the first batch (worker start-up excluded). A "frame" is one decoded label frame delivered inside a window (a window of H + F frames counts
+H + F), the unit the >= 150 frames/s target on two cores is stated in.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from occtens.data.check import load_index_unvalidated  # noqa: E402
+from occtens.data.poses import pose_matrix  # noqa: E402
+from occtens.data.readers import read_occ3d  # noqa: E402
+from occtens.data.windows import OccWindows, collate_windows  # noqa: E402
+from occtens.io import atomic_save_npz  # noqa: E402
+
+FIXTURES = REPO.parent / "shared" / "fixtures" / "nuscenes"
+
+
+def _procedural(rng: np.random.Generator) -> dict[str, np.ndarray]:
+    X, Y, Z = 200, 200, 16
+    sem = np.full((X, Y, Z), 17, np.uint8)
+    sem[:, :, 0] = 14
+    sem[:, 85:115, 0] = 11
+    sem[:, 75:85, 0:2] = 13
+    sem[:, 115:125, 0:2] = 13
+    for _ in range(12):
+        x0, y0 = rng.integers(0, 190), rng.choice([rng.integers(0, 70), rng.integers(130, 190)])
+        h = rng.integers(3, 15)
+        sem[x0 : x0 + rng.integers(5, 20), y0 : y0 + rng.integers(5, 12), 1:h] = 15
+    for _ in range(20):
+        x0, y0 = rng.integers(0, 196), rng.integers(125, 196)
+        sem[x0 : x0 + 3, y0 : y0 + 3, 2 : rng.integers(5, 10)] = 16
+    for _ in range(8):
+        x0, y0 = rng.integers(0, 188), rng.integers(87, 110)
+        sem[x0 : x0 + 11, y0 : y0 + 5, 1:4] = 4
+    vis = (rng.random((X, Y, Z)) < 0.6).astype(np.uint8)
+    return {"semantics": sem, "mask_lidar": vis, "mask_camera": np.maximum(vis, sem[..., :] != 17).astype(np.uint8)}
+
+
+def generate(root: Path, scenes: int, frames: int, seed: int = 0) -> None:
+    rng = np.random.default_rng(seed)
+    bases = []
+    for n in "ab":
+        p = FIXTURES / f"occ3d_frame_{n}_labels.npz"
+        if p.is_file():
+            with np.load(p) as d:
+                bases.append({k: d[k].copy() for k in ("semantics", "mask_lidar", "mask_camera")})
+    source = "real fixture frames, shifted" if bases else "procedural street"
+    infos: dict = {}
+    for s in range(scenes):
+        name = f"scene-{s:04d}"
+        infos[name] = {}
+        base = bases[s % len(bases)] if bases else _procedural(rng)
+        x = y = yaw = 0.0
+        for t in range(frames):
+            tok = f"{name}-{t:03d}"
+            shift = int(rng.integers(-3, 4)) + t  # ego moving forward: the world slides back in x
+            arrs = {k: np.roll(v, -shift, axis=0) for k, v in base.items()}
+            gt = f"gts/{name}/{tok}/labels.npz"
+            atomic_save_npz(root / gt, **arrs)
+            x, y, yaw = x + 4 * math.cos(yaw), y + 4 * math.sin(yaw), yaw + 0.02
+            infos[name][tok] = {
+                "timestamp": 1_500_000_000_000_000 + s * 10**8 + t * 500_000,
+                "ego_pose": {"translation": [x, y, 0.0], "rotation": [math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]},
+                "gt_path": gt,
+                "prev": "",
+                "next": "",
+                "camera_sensor": {},
+            }
+    ann = {"train_split": list(infos), "val_split": [], "scene_infos": infos}
+    (root / "annotations.json").write_text(json.dumps(ann))
+    print(f"generated {scenes} scenes x {frames} frames in {root} ({source})")
+
+
+def bench(ds: OccWindows, workers: int, batch: int, max_windows: int) -> tuple[float, int]:
+    import torch
+    from torch.utils.data import DataLoader, Subset
+
+    n = min(len(ds), max_windows)
+    sub = Subset(ds, list(range(n)))
+    T = ds.history + ds.future
+    if workers == 0:
+        t0 = time.perf_counter()
+        for i in range(n):
+            sub[i]
+        dt = time.perf_counter() - t0
+    else:
+        dl = DataLoader(sub, batch_size=batch, num_workers=workers, collate_fn=collate_windows, persistent_workers=False)
+        it = iter(dl)
+        first = next(it)  # worker start-up (fork, imports) is not loader throughput: time from here
+        t0 = time.perf_counter()
+        done = 0
+        for b in it:
+            assert b["labels"].dtype == torch.uint8
+            done += len(b["scene"])
+        dt = time.perf_counter() - t0
+        return done * T / dt, done + len(first["scene"])
+    return n * T / dt, n
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--path", help="an index JSON or an Occ3D root (default: generate a set in a temp dir)")
+    ap.add_argument("--scenes", type=int, default=4)
+    ap.add_argument("--frames", type=int, default=25)
+    ap.add_argument("--history", type=int, default=4)
+    ap.add_argument("--future", type=int, default=6)
+    ap.add_argument("--workers", type=int, nargs="*", default=[0, 2], help="DataLoader worker counts to time")
+    ap.add_argument("--batch", type=int, default=2)
+    ap.add_argument("--max-windows", type=int, default=60)
+    ap.add_argument("--masks", action="store_true", help="also decode mask_camera / mask_lidar")
+    args = ap.parse_args()
+
+    with tempfile.TemporaryDirectory(prefix="occtens-bench-") as tmp:
+        if args.path:
+            p = Path(args.path)
+            idx = read_occ3d(p) if p.is_dir() else load_index_unvalidated(p)
+        else:
+            root = Path(tmp) / "occ3d"
+            generate(root, args.scenes, args.frames)
+            idx = read_occ3d(root)
+        ds = OccWindows(idx, None, history=args.history, future=args.future, load_masks=args.masks)
+        print(f"{len(ds)} windows of {args.history}+{args.future} frames; masks={'on' if args.masks else 'off'}")
+        for w in args.workers:
+            ds._src._cache = None  # never cached: every frame is decoded
+            fps, n = bench(ds, w, args.batch, args.max_windows)
+            print(f"loader: {fps:8.1f} frames/s  ({n} windows, num_workers={w})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
