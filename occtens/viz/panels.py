@@ -13,7 +13,7 @@ from typing import Sequence
 import numpy as np
 
 from occtens.grid import GridSpec
-from occtens.viz.render import IsoCamera, check_labels, render_bev, render_iso
+from occtens.viz.render import IsoCamera, render_bev, render_iso
 
 __all__ = [
     "VIEWS",
@@ -197,7 +197,7 @@ def _time_titles(n_hist: int, n_fut: int, dt: float) -> tuple[list[str], list[st
     return hist, fut
 
 
-def _tile_size(view: str, tile: int) -> tuple[IsoCamera, int]:
+def _tile_size(tile: int) -> tuple[IsoCamera, int]:
     """Camera and BEV scale so a tile is about ``tile`` pixels tall."""
     return IsoCamera(width=int(tile * 4 / 3), height=tile), max(1, tile // 200)
 
@@ -220,7 +220,7 @@ def forecast_panel(fc, view: str = "bev", tile: int = 200, camera: IsoCamera | N
     future frame would put them in the wrong frame.
     """
     grid = fc.grid
-    cam, scale = _tile_size(view, tile)
+    cam, scale = _tile_size(tile)
     cam = camera or cam
     dt = float(fc.meta.get("dt", 0.5)) if fc.meta else 0.5
     H = 0 if fc.history is None else fc.history.shape[0]
@@ -253,17 +253,17 @@ def forecast_panel(fc, view: str = "bev", tile: int = 200, camera: IsoCamera | N
         titles.append(hist_titles + fut_t)
         labels.append("Pred")
     present = classes_present([fc.pred, fc.gt, fc.history], grid)
-    header = title or _forecast_header(fc)
+    header = title or _forecast_header(fc, view)
     return compose_grid(rows, titles, labels, header=header, legend=grid, legend_classes=present)
 
 
-def _forecast_header(fc) -> str:
+def _forecast_header(fc, view: str = "bev") -> str:
     bits = ["forecast"]
     if fc.meta:
         for k in ("model", "scene", "start"):
             if k in fc.meta:
                 bits.append(f"{k}={fc.meta[k]}")
-    if fc.traj_gt is not None or fc.traj_pred is not None:
+    if (fc.traj_gt is not None or fc.traj_pred is not None) and view != "iso":
         bits.append("traj: GT green, pred blue")
     return "  ".join(bits)
 
@@ -274,7 +274,7 @@ def forecast_frames(fc, view: str = "bev", tile: int = 300, camera: IsoCamera | 
     History steps show the input frame in both columns; the last one carries the trajectories.
     """
     grid = fc.grid
-    cam, scale = _tile_size(view, tile)
+    cam, scale = _tile_size(tile)
     cam = camera or cam
     dt = float(fc.meta.get("dt", 0.5)) if fc.meta else 0.5
     H = 0 if fc.history is None else fc.history.shape[0]
@@ -282,7 +282,7 @@ def forecast_frames(fc, view: str = "bev", tile: int = 300, camera: IsoCamera | 
     hist_t, fut_t = _time_titles(H, F, dt)
     traj = _traj_overlays(fc)
     present = classes_present([fc.pred, fc.gt, fc.history], grid)
-    header = _forecast_header(fc)
+    header = _forecast_header(fc, view)
     frames = []
     for j in range(H):
         tr = traj if (j == H - 1 and view != "iso") else ()
@@ -299,11 +299,3 @@ def forecast_frames(fc, view: str = "bev", tile: int = 300, camera: IsoCamera | 
             cells, names = [p], ["Pred " + fut_t[i]]
         frames.append(compose_grid([cells], [names], header=header, legend=grid, legend_classes=present))
     return frames
-
-
-def check_sequence(labels_TXYZ: np.ndarray, grid: GridSpec, what: str) -> np.ndarray:
-    """Validate a (T, X, Y, Z) label sequence frame by frame (errors name ``what``)."""
-    a = np.asarray(labels_TXYZ)
-    if a.ndim != 4:
-        raise ValueError(f"{what}: expected (T, X, Y, Z), got shape {a.shape}")
-    return np.stack([check_labels(a[t], grid, f"{what}[{t}]") for t in range(a.shape[0])]) if len(a) else a.astype(np.uint8)

@@ -308,29 +308,45 @@ def _raster_group(
     kw = int(math.ceil(dmax[0] - dmin[0])) + 1
     kh = int(math.ceil(dmax[1] - dmin[1])) + 1
     base_N2 = np.floor(o_N2 + dmin).astype(np.int64)
+    # faces whose bounding box misses the image (zoomed views) cost nothing further
+    keep = (
+        (base_N2[:, 0] + kw > 0) & (base_N2[:, 0] < proj.width) & (base_N2[:, 1] + kh > 0) & (base_N2[:, 1] < proj.height)
+    )
+    if not keep.all():
+        origins_N3, o_N2, base_N2, cid_N = origins_N3[keep], o_N2[keep], base_N2[keep], cid_N[keep]
     gx, gy = np.meshgrid(np.arange(kw), np.arange(kh), indexing="xy")
     off_K2 = np.stack([gx.ravel(), gy.ravel()], axis=1)
-    # relative position of every candidate pixel centre to its face origin, (N, K, 2)
-    frac_N2 = base_N2 + 0.5 - o_N2
-    rel = frac_N2[:, None, :] + off_K2[None, :, :]
-    ab = rel @ Einv.T  # (N, K, 2) face coordinates
-    a, b = ab[..., 0], ab[..., 1]
-    px = base_N2[:, None, 0] + off_K2[None, :, 0]
-    py = base_N2[:, None, 1] + off_K2[None, :, 1]
-    inside = (a >= 0) & (a < 1) & (b >= 0) & (b < 1) & (px >= 0) & (px < proj.width) & (py >= 0) & (py < proj.height)
-    n_idx, k_idx = np.nonzero(inside)
-    a, b = a[n_idx, k_idx], b[n_idx, k_idx]
-    depth0 = proj.depth(origins_N3)[n_idx]
-    depth = depth0 + a * float(e1 @ proj.view) + b * float(e2 @ proj.view)
-    pix = py[n_idx, k_idx] * proj.width + px[n_idx, k_idx]
-    cid = cid_N[n_idx].astype(np.int32) * 2
-    if edge_px > 0:
-        # perpendicular pixel distance to the edges along e2 (a = 0, 1) and along e1 (b = 0, 1)
-        h_a = abs(det) / max(np.linalg.norm(E[:, 1]), 1e-9)
-        h_b = abs(det) / max(np.linalg.norm(E[:, 0]), 1e-9)
-        dist = np.minimum(np.minimum(a, 1 - a) * h_a, np.minimum(b, 1 - b) * h_b)
-        cid += (dist < edge_px).astype(np.int32)
-    return pix, depth, cid
+    depth0_N = proj.depth(origins_N3)
+    de1, de2 = float(e1 @ proj.view), float(e2 @ proj.view)
+    h_a = abs(det) / max(np.linalg.norm(E[:, 1]), 1e-9)  # pixel distance between the e2-edges
+    h_b = abs(det) / max(np.linalg.norm(E[:, 0]), 1e-9)  # ... and between the e1-edges
+    # bound the (faces x candidate pixels) temporaries to a few million entries
+    chunk = max(1, 2_000_000 // len(off_K2))
+    outs = []
+    for s0 in range(0, len(o_N2), chunk):
+        o, base = o_N2[s0 : s0 + chunk], base_N2[s0 : s0 + chunk]
+        # position of every candidate pixel centre relative to its face origin, (n, K, 2)
+        rel = (base + 0.5 - o)[:, None, :] + off_K2[None, :, :]
+        ab = rel @ Einv.T  # face coordinates (a along e1, b along e2)
+        a, b = ab[..., 0], ab[..., 1]
+        px = base[:, None, 0] + off_K2[None, :, 0]
+        py = base[:, None, 1] + off_K2[None, :, 1]
+        inside = (a >= 0) & (a < 1) & (b >= 0) & (b < 1)
+        inside &= (px >= 0) & (px < proj.width) & (py >= 0) & (py < proj.height)
+        n_idx, k_idx = np.nonzero(inside)
+        a, b = a[n_idx, k_idx], b[n_idx, k_idx]
+        depth = depth0_N[s0 + n_idx] + a * de1 + b * de2
+        pix = py[n_idx, k_idx] * proj.width + px[n_idx, k_idx]
+        cid = cid_N[s0 + n_idx].astype(np.int32) * 2
+        if edge_px > 0:
+            dist = np.minimum(np.minimum(a, 1 - a) * h_a, np.minimum(b, 1 - b) * h_b)
+            cid += (dist < edge_px).astype(np.int32)
+        outs.append((pix, depth, cid))
+    if not outs:
+        return empty
+    if len(outs) == 1:
+        return outs[0]
+    return tuple(np.concatenate(parts) for parts in zip(*outs))  # type: ignore[return-value]
 
 
 def _face_specs(vs: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
