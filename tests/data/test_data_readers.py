@@ -300,3 +300,16 @@ def test_waymo_with_infos_pickle(tmp_path):
     assert [len(s) for s in idx.scenes] == [5, 4]
     np.testing.assert_allclose(idx.scenes[1].frames[3].ego2global, truth[("001", 3)][1])
     assert idx.scenes[0].frames[2].timestamp == infos[2]["timestamp"]
+
+
+def test_occ3d_prefixed_gt_path(tmp_path):
+    truth = write_occ3d_layout(tmp_path, {"s": 3}, grid=TINY)
+
+    def prefix(ann):
+        for info in ann["scene_infos"]["s"].values():
+            info["gt_path"] = "./data/occ3d-nus/" + info["gt_path"]
+
+    _rewrite_ann(tmp_path, prefix)
+    idx = read_occ3d(tmp_path, grid=TINY)
+    assert idx.scenes[0].frames[0].label_path == f"gts/s/{truth['tokens']['s'][0]}/labels.npz"
+    assert idx.label_file(idx.scenes[0].frames[2]).is_file()

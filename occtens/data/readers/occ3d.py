@@ -13,7 +13,9 @@ Frame order comes from the **timestamps** (the listing order of ``scene_infos``,
 release keeps in time order); ``prev``/``next`` are ignored because the release README documents
 them swapped. A listing whose timestamps go backwards or repeat is reported, never silently
 reordered, because it means the file is not what it claims to be. ``gt_path`` (when present) is
-the label path relative to ROOT; otherwise ``gts/<scene>/<token>/labels.npz``.
+the label path relative to ROOT (a leading ``./`` dropped; when it carries a prefix such as
+``./data/occ3d/gts/...`` that does not exist under ROOT, it is cut at ``gts/``); otherwise
+``gts/<scene>/<token>/labels.npz``.
 
 ``read_occ3d(..., problems=list)`` collects problems instead of raising (used by ``check-data``).
 """
@@ -75,6 +77,22 @@ def read_agents_file(path: str | Path, grid: GridSpec = OCC3D_NUSCENES) -> dict[
     return out
 
 
+def _norm_path(p: str) -> str:
+    s = str(p).replace("\\", "/")
+    while s.startswith("./"):
+        s = s[2:]
+    return s
+
+
+def _gt_path(root: Path, gt_path: str | None, scene: str, token: str, strip: bool) -> str:
+    if not gt_path:
+        return f"gts/{scene}/{token}/labels.npz"
+    s = _norm_path(gt_path)
+    if strip and "gts/" in s:
+        s = s[s.index("gts/") :]
+    return s
+
+
 def read_occ3d(
     root: str | Path,
     annotations: str | Path = "annotations.json",
@@ -103,6 +121,15 @@ def read_occ3d(
         agents_path = root / "agents.json"
     agent_map = read_agents_file(agents_path, grid) if agents_path is not None else None
 
+    # some copies of the release store gt_path with a prefix ("./data/occ3d/gts/..."); decide once
+    # whether to keep it as given or cut it at "gts/" (see _gt_path)
+    strip = False
+    first = next((i.get("gt_path") for fs in ann["scene_infos"].values() if isinstance(fs, dict)
+                  for i in fs.values() if isinstance(i, dict) and i.get("gt_path")), None)
+    if first:
+        norm = _norm_path(first)
+        strip = not (root / norm).exists() and "gts/" in norm and not norm.startswith("gts/")
+
     scenes: list[Scene] = []
     for scene_name, infos in ann["scene_infos"].items():
         if not isinstance(infos, dict):
@@ -117,7 +144,7 @@ def read_occ3d(
             except (KeyError, TypeError, ValueError) as e:
                 collected.append(f"{ann_path}: scene {scene_name} token {token}: bad frame entry ({type(e).__name__}: {e})")
                 continue
-            gt_path = info.get("gt_path") or f"gts/{scene_name}/{token}/labels.npz"
+            gt_path = _gt_path(root, info.get("gt_path"), scene_name, token, strip)
             boxes = None
             if agent_map is not None:
                 boxes = agent_map.get(scene_name, {}).get(token)
