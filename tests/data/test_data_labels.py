@@ -154,3 +154,22 @@ def test_bad_label_files_each_named(tmp_path):
 def test_unknown_format(tmp_path):
     with pytest.raises(LabelError, match="unknown label format"):
         load_labels(tmp_path / "x.npz", "kitti", OCC3D_NUSCENES)
+
+
+def test_uncompressed_and_fortran_order_npz(tmp_path):
+    g = OCC3D_NUSCENES
+    rng = np.random.default_rng(0)
+    sem = rng.integers(0, 18, size=g.shape, dtype=np.uint8)
+    mask = np.asfortranarray(rng.integers(0, 2, size=g.shape, dtype=np.uint8))
+    p = tmp_path / "plain.npz"
+    np.savez(p, semantics=sem, mask_lidar=mask, mask_camera=mask.astype(bool))  # stored, not deflated
+    lf = load_labels(p, "occ3d", g)
+    np.testing.assert_array_equal(lf.semantics, sem)
+    np.testing.assert_array_equal(lf.mask_lidar, mask)
+    assert lf.mask_camera.dtype == np.uint8
+    np.testing.assert_array_equal(lf.mask_camera, mask)
+    # an object array is refused without unpickling anything
+    p2 = tmp_path / "objects.npz"
+    np.savez(p2, semantics=np.array([{"a": 1}], dtype=object))
+    with pytest.raises(LabelError, match="objects.npz.*Python objects"):
+        load_labels(p2, "occ3d", g, masks=False)
