@@ -164,7 +164,12 @@ class OccWindows(Dataset):
     def __len__(self) -> int:
         return len(self.windows)
 
-    def __getitem__(self, i: int) -> dict[str, Any]:
+    def window_meta(self, i: int) -> dict[str, Any]:
+        """Window ``i`` without reading any label file: every item key except labels / masks.
+
+        For users that need only poses, trajectories and agents (planning baselines, pose-only
+        indexes whose label files are absent); ``__getitem__`` is this plus the decoded labels.
+        """
         if not -len(self) <= i < len(self):
             raise IndexError(f"OccWindows: window {i} out of range ({len(self)} windows)")
         si, start = self.windows[i]
@@ -172,26 +177,19 @@ class OccWindows(Dataset):
         H, F = self.history, self.future
         T = H + F
         frames = scene.frames[start : start + T]
-        decoded = [self._src.load(f) for f in frames]
-        X, Y, Z = self.index.grid.shape
-        labels = np.empty((T, X, Y, Z), dtype=np.uint8)
-        for t, lf in enumerate(decoded):
-            labels[t] = lf.semantics
-        item: dict[str, Any] = {"labels": labels}
-        if self.load_masks:
-            item["mask_camera"] = np.stack([lf.mask_camera for lf in decoded])
-            item["mask_lidar"] = np.stack([lf.mask_lidar for lf in decoded])
         P = self._poses[si][start : start + T]
         rel = self._rel[si][start : start + T].copy()
         rel_valid = np.ones(T, dtype=bool)
         if start == 0:
             rel[0] = 0.0
             rel_valid[0] = False
-        item["rel_motion"] = rel
-        item["rel_motion_valid"] = rel_valid
-        item["traj"] = future_trajectory(P, H - 1, F).astype(np.float32)
-        item["traj_valid"] = np.ones(F, dtype=bool)
-        item["ego2global"] = P.copy()
+        item: dict[str, Any] = {
+            "rel_motion": rel,
+            "rel_motion_valid": rel_valid,
+            "traj": future_trajectory(P, H - 1, F).astype(np.float32),
+            "traj_valid": np.ones(F, dtype=bool),
+            "ego2global": P.copy(),
+        }
         if any(f.agents is None for f in frames):
             item["agents"] = None
         else:
@@ -203,6 +201,21 @@ class OccWindows(Dataset):
         item["history"] = H
         item["future"] = F
         return item
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        item = self.window_meta(i)
+        si, start = self.windows[i]
+        frames = self.scenes[si].frames[start : start + self.history + self.future]
+        decoded = [self._src.load(f) for f in frames]
+        labels = np.empty((len(frames), *self.index.grid.shape), dtype=np.uint8)
+        for t, lf in enumerate(decoded):
+            labels[t] = lf.semantics
+        out: dict[str, Any] = {"labels": labels}
+        if self.load_masks:
+            out["mask_camera"] = np.stack([lf.mask_camera for lf in decoded])
+            out["mask_lidar"] = np.stack([lf.mask_lidar for lf in decoded])
+        out.update(item)
+        return out
 
 
 class OccFrames(Dataset):

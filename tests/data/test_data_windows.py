@@ -154,3 +154,20 @@ def test_window_error_names_file(tiny_layout):
     victim.write_bytes(b"broken")
     with pytest.raises(ValueError, match=str(victim)):
         w[0]
+
+
+def test_window_meta_reads_no_labels(tiny_layout):
+    root, _ = tiny_layout
+    idx = _index(root)
+    w = OccWindows(idx, None, history=2, future=3)
+    full = w[4]
+    for f in root.glob("gts/*/*/labels.npz"):
+        f.unlink()
+    meta = w.window_meta(4)
+    assert "labels" not in meta
+    for k, v in meta.items():
+        if isinstance(v, np.ndarray):
+            np.testing.assert_array_equal(v, full[k])
+        elif k != "agents":
+            assert v == full[k]
+    assert all(np.array_equal(a, b) for a, b in zip(meta["agents"], full["agents"]))
