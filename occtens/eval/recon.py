@@ -1,9 +1,155 @@
-"""Tokenizer reconstruction evaluation (``occtens eval recon``); filled in by the tokenizer work."""
+"""Tokenizer reconstruction evaluation (DESIGN 4): mIoU / IoU of decode(encode(x)) and codebook usage.
+
+:func:`evaluate_recon` streams a split's frames through encode -> indices_to_fhat -> decode_labels
+and accumulates integer confusion counts (:class:`occtens.eval.metrics.SemanticIoU`, one step)
+and per-scale code counts (:class:`CodebookUsage`); under torchrun each rank takes every
+world-th frame and the sums are all-reduced, so the numbers do not depend on the world size.
+``occtens eval recon`` is the thin CLI over it.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+__all__ = ["register", "evaluate_recon", "cmd_recon"]
+
+
+def _rank_world() -> tuple[int, int]:
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def check_grid_matches(model, grid, where: str) -> None:
+    """Refuse data whose grid does not fit the tokenizer (shape, class count, free index)."""
+    mg = model.cfg.grid_spec()
+    if tuple(grid.shape) != tuple(mg.shape) or grid.num_classes != mg.num_classes or grid.free_index != mg.free_index:
+        raise ValueError(
+            f"{where}: data grid {grid.name} {tuple(grid.shape)} ({grid.num_classes} classes, free {grid.free_index}) "
+            f"does not fit the tokenizer's {mg.name} {tuple(mg.shape)} ({mg.num_classes} classes, free {mg.free_index})"
+        )
+
+
+@torch.no_grad()
+def evaluate_recon(model, frames, batch_size: int = 1, num_workers: int = 0, device: str | torch.device = "cpu",
+                   camera_mask: bool = False, max_frames: int | None = None, progress: bool = False) -> dict[str, Any]:
+    """Reconstruction metrics of ``model`` (a SceneTokenizer) over ``frames`` (an OccFrames dataset).
+
+    Returns ``miou``, ``miou_present``, ``iou`` (percent, floats), ``per_class_iou`` {name: percent},
+    ``codebook_usage`` (per-scale usage fraction, perplexity, codes used), ``num_frames``,
+    ``seconds``. ``camera_mask`` counts only voxels with ``mask_camera`` = 1 (the dataset must load
+    masks). ``max_frames`` evaluates the first N frames (a quick look; the full split is the number).
+    """
+    from torch.utils.data import DataLoader, Subset
+
+    from occtens.data.windows import collate_frames
+    from occtens.eval.metrics import CodebookUsage, SemanticIoU
+
+    n = len(frames)
+    if max_frames is not None:
+        n = min(n, int(max_frames))
+    if n == 0:
+        raise ValueError("evaluate_recon: no frames to evaluate (empty split?)")
+    rank, world = _rank_world()
+    mine = list(range(rank, n, world))
+    grid = model.cfg.grid_spec()
+    iou = SemanticIoU(grid.num_classes, grid.free_index, steps=1, class_names=grid.class_names)
+    usage = CodebookUsage(model.cfg.codebook_size, len(model.cfg.scales))
+    loader = DataLoader(Subset(frames, mine), batch_size=batch_size, shuffle=False, num_workers=num_workers,
+                        collate_fn=collate_frames)
+    model = model.to(device).eval()
+    t0 = time.perf_counter()
+    it = loader
+    if progress and rank == 0:
+        from tqdm import tqdm
+
+        it = tqdm(loader, desc="recon", unit="batch")
+    for batch in it:
+        labels = batch["labels"].to(device)
+        idx = model.encode(labels)
+        pred = model.decode_labels(model.indices_to_fhat(idx))
+        mask = None
+        if camera_mask:
+            if "mask_camera" not in batch:
+                raise ValueError("evaluate_recon: camera_mask needs frames loaded with load_masks=True")
+            mask = batch["mask_camera"]
+        iou.update(pred.cpu(), labels.cpu(), step=0, mask=mask)
+        usage.update([i.cpu() for i in idx])
+    iou.all_reduce()
+    usage.all_reduce()
+    res = iou.compute()
+    return {
+        "miou": res["miou"][0],
+        "miou_present": res["miou_present"][0],
+        "iou": res["iou"][0],
+        "per_class_iou": {k: v[0] for k, v in res["per_class_iou"].items()},
+        "class_present": {k: v[0] for k, v in res["class_present"].items()},
+        "codebook_usage": usage.compute(),
+        "num_frames": n,
+        "voxels": res["voxels"][0],
+        "camera_mask": bool(camera_mask),
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 def register(evalsub: argparse._SubParsersAction) -> None:
     """Add ``eval recon`` to the ``eval`` subcommand group."""
+    p = evalsub.add_parser("recon", help="tokenizer reconstruction mIoU / IoU and codebook usage")
+    p.add_argument("--checkpoint", required=True, help="tokenizer folder (config.json + model.safetensors) or its run folder")
+    p.add_argument("--data", required=True, help="scene index JSON (the output of `occtens index`)")
+    p.add_argument("--split", default="val", help="split of the index (default: val)")
+    p.add_argument("--out", required=True, help="FILE.json for the metrics")
+    p.add_argument("--batch-size", type=int, default=1)
+    p.add_argument("--num-workers", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N (default: cpu)")
+    p.add_argument("--camera-mask", action="store_true", help="count only voxels with mask_camera = 1")
+    p.add_argument("--max-frames", type=int, default=None, help="evaluate only the first N frames")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_recon)
+
+
+def cmd_recon(args: argparse.Namespace) -> int:
+    import torch.distributed as dist
+
+    from occtens.data.index import SceneIndex
+    from occtens.data.windows import OccFrames
+    from occtens.io import atomic_write_json
+    from occtens.tokenizer.scene import load_tokenizer
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".json":
+        raise ValueError(f"--out {out}: expected a .json file name")
+    if args.batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
+    model = load_tokenizer(args.checkpoint)
+    index = SceneIndex.load(args.data)
+    check_grid_matches(model, index.grid, str(args.data))
+    frames = OccFrames(index, args.split, load_masks=args.camera_mask)
+    if len(frames) == 0:
+        raise ValueError(f"{args.data}: split {args.split!r} has no frames")
+    started = False
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        dist.init_process_group(backend=os.environ.get("OCCTENS_DIST_BACKEND", "gloo"))
+        started = True
+    try:
+        rep = evaluate_recon(model, frames, batch_size=args.batch_size, num_workers=args.num_workers,
+                             device=args.device, camera_mask=args.camera_mask, max_frames=args.max_frames,
+                             progress=not args.no_progress)
+        rep.update({"checkpoint": str(args.checkpoint), "data": str(args.data), "split": args.split})
+        if _rank_world()[0] == 0:
+            atomic_write_json(out, rep)
+            cu = rep["codebook_usage"]
+            print(f"recon [{args.split}, {rep['num_frames']} frames]: miou={rep['miou']:.2f} iou={rep['iou']:.2f} "
+                  f"codebook usage={cu['usage_all']:.3f} ({cu['codes_used_all']}/{cu['codebook_size']}); wrote {out}")
+    finally:
+        if started and dist.is_initialized():
+            dist.destroy_process_group()
+    return 0

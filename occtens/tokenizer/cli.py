@@ -1,9 +1,82 @@
-"""Command-line subcommands of this area (registered by occtens.cli)."""
+"""``occtens tokenize``: cache a split's multi-scale token maps (and motion tokens) for the world model."""
 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this area's subcommands to the ``occtens`` parser."""
+    p = sub.add_parser("tokenize", help="tokenize a split with a trained scene tokenizer (token cache for the world model)")
+    p.add_argument("--checkpoint", required=True, help="tokenizer folder (config.json + model.safetensors) or its run folder")
+    p.add_argument("--data", required=True, help="scene index JSON (the output of `occtens index`)")
+    p.add_argument("--split", default="train", help="split of the index (default: train)")
+    p.add_argument("--out", required=True, help="output folder (manifest.json, scenes/*.npz, motion_tokenizer.json)")
+    p.add_argument("--motion", default=None,
+                   help="motion tokenizer JSON to use (default: RUN/motion_tokenizer.json if present, else fit "
+                        "one on this split's motions; tokenize val with the train cache's file)")
+    p.add_argument("--motion-bins", default="32,16,16", help="V_x,V_y,V_theta when a motion tokenizer is fitted here")
+    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--num-workers", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N (default: cpu)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_tokenize)
+
+
+def _motion_tokenizer(args: argparse.Namespace, index):
+    from occtens.data.poses import relative_motions
+    from occtens.tokenizer.config import MotionTokenizerConfig
+    from occtens.tokenizer.motion import MotionTokenizer
+
+    if args.motion is not None:
+        return MotionTokenizer.load(args.motion), str(args.motion)
+    ckpt = Path(args.checkpoint)
+    for cand in (ckpt / "motion_tokenizer.json", ckpt.parent / "motion_tokenizer.json"):
+        if cand.is_file():
+            return MotionTokenizer.load(cand), str(cand)
+    try:
+        bins = tuple(int(v) for v in args.motion_bins.split(","))
+    except ValueError:
+        raise ValueError(f"--motion-bins {args.motion_bins!r}: expected three integers like 32,16,16") from None
+    if len(bins) != 3:
+        raise ValueError(f"--motion-bins {args.motion_bins!r}: expected three integers like 32,16,16")
+    cfg = MotionTokenizerConfig(num_bins=bins)  # type: ignore[arg-type]
+    cfg.validate()
+    motions = [relative_motions(s.ego2global_array())[1:] for s in index.split_scenes(args.split)]
+    motions = [m for m in motions if len(m)]
+    if not motions:
+        raise ValueError(f"{args.data}: split {args.split!r} has no consecutive frames to fit a motion tokenizer to")
+    if args.split != "train":
+        print(f"occtens tokenize: warning: fitting motion ranges on split {args.split!r}, not train", file=sys.stderr)
+    import numpy as np
+
+    return MotionTokenizer(cfg).fit(np.concatenate(motions, 0)), f"fitted on {args.split}"
+
+
+def cmd_tokenize(args: argparse.Namespace) -> int:
+    from occtens.data.index import SceneIndex
+    from occtens.data.poses import relative_motions
+    from occtens.eval.recon import check_grid_matches
+    from occtens.tokenizer.cache import tokenize_split
+    from occtens.tokenizer.scene import load_tokenizer
+
+    if args.batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
+    model = load_tokenizer(args.checkpoint)
+    index = SceneIndex.load(args.data)
+    check_grid_matches(model, index.grid, str(args.data))
+    if index.split_scenes(args.split) == []:
+        raise ValueError(f"{args.data}: split {args.split!r} has no scenes")
+    motion_tok, motion_src = _motion_tokenizer(args, index)
+    man = tokenize_split(model, index, args.split, args.out, motion_tok, batch_size=args.batch_size,
+                         num_workers=args.num_workers, device=args.device, progress=not args.no_progress,
+                         source={"checkpoint": str(args.checkpoint), "data": str(args.data), "motion": motion_src})
+    seqs = [relative_motions(s.ego2global_array())[1:] for s in index.split_scenes(args.split)]
+    rt = motion_tok.round_trip_error([m for m in seqs if len(m)])
+    floor = " ".join(f"{k}={v:.3f}" for k, v in rt["planning_l2_floor"].items())
+    print(f"tokenized {man['num_frames']} frames of {len(man['scenes'])} scenes ({args.split}) into {args.out}; "
+          f"motion tokens ({motion_src}): xy L2 mean {rt['xy_l2_mean']:.4f} m, clamped {rt['clamped']}, "
+          f"planning L2 floor {floor}")
+    return 0

@@ -163,19 +163,22 @@ class MotionTokenizer:
     def round_trip_error(self, motions, horizons_s: tuple[float, ...] = (1.0, 2.0, 3.0)) -> dict[str, Any]:
         """What decode(encode(m)) loses: per-step errors and the planning L2 floor.
 
-        ``motions`` is (S, T, 3) (S sequences of T consecutive steps) or (T, 3). The floor at h s
+        ``motions`` is (S, T, 3) (S sequences of T consecutive steps), (T, 3), or a list of
+        (T_i, 3) sequences (scenes of different lengths). The floor at h s
         is the mean, over every window start, of the L2 between the trajectory chained from the
         true motions and from the decoded ones, ``h / dt`` steps ahead (accumulated error).
         """
-        m = _as_numpy(motions).astype(np.float64)
-        if m.ndim == 2:
-            m = m[None]
-        if m.ndim != 3 or m.shape[-1] != 3 or m.shape[1] == 0:
-            raise ValueError(f"motions must be (S, T, 3) or (T, 3), got {m.shape}")
+        if isinstance(motions, (list, tuple)):
+            seqs = [_as_numpy(s).astype(np.float64) for s in motions]
+        else:
+            m = _as_numpy(motions).astype(np.float64)
+            seqs = [m] if m.ndim == 2 else list(m)
+        if not seqs or any(s.ndim != 2 or s.shape[-1] != 3 or s.shape[0] == 0 for s in seqs):
+            raise ValueError("motions must be (S, T, 3), (T, 3) or a list of (T_i, 3) sequences, none empty")
         before = self.num_clamped.copy()
-        rec = self.decode(self.encode(m))
+        recs = [self.decode(self.encode(s)) for s in seqs]
         clamped = (self.num_clamped - before).tolist()
-        err = rec - m
+        err = np.concatenate([r - s for r, s in zip(recs, seqs)], 0)
         xy = np.linalg.norm(err[..., :2], axis=-1)
         th = np.abs(err[..., 2])
         out: dict[str, Any] = {
@@ -188,15 +191,14 @@ class MotionTokenizer:
             "bin_width": self.bin_width.tolist(),
             "planning_l2_floor": {},
         }
-        T = m.shape[1]
         for h in horizons_s:
             n = int(round(h / self.cfg.dt))
-            if n < 1 or n > T:
+            # every window of n steps in every sequence long enough
+            starts = [(i, t0) for i, s in enumerate(seqs) if n >= 1 for t0 in range(s.shape[0] - n + 1)]
+            if not starts:
                 continue
-            # every window of n steps in every sequence
-            starts = [(s, t0) for s in range(m.shape[0]) for t0 in range(T - n + 1)]
-            true_w = np.stack([m[s, t0:t0 + n] for s, t0 in starts])
-            rec_w = np.stack([rec[s, t0:t0 + n] for s, t0 in starts])
+            true_w = np.stack([seqs[i][t0:t0 + n] for i, t0 in starts])
+            rec_w = np.stack([recs[i][t0:t0 + n] for i, t0 in starts])
             d = np.linalg.norm(compose_trajectory(true_w)[:, -1] - compose_trajectory(rec_w)[:, -1], axis=-1)
             out["planning_l2_floor"][f"{h:g}s"] = float(d.mean())
         return out

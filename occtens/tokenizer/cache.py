@@ -1,0 +1,174 @@
+"""Token cache: every frame of a split tokenized once, for world-model training (``occtens tokenize``).
+
+Layout of ``OUT``::
+
+    OUT/manifest.json            format, version, tokenizer config + weights checksum, scales,
+                                 the motion tokenizer file, and per scene {name, file, frames}
+    OUT/motion_tokenizer.json    the motion tokenizer used (fitted here or copied from --motion)
+    OUT/scenes/<scene>.npz       per scene, frames in time order:
+        idx_<k>          (T, s_k, s_k) int16 (int32 when V > 32767): scene tokens of scale k (0-based)
+        motion           (T, 3) float32 (dx, dy, dtheta) of frame t in frame t-1 (row 0: vs nothing)
+        motion_valid     (T,) bool (False at the scene's first frame)
+        motion_tokens    (T,) int32 (the first frame's is the token of zero motion)
+        frame_tokens     (T,) str sample tokens; timestamps (T,) int64 microseconds
+
+Every file is written atomically and the manifest last, so a crash leaves either no manifest or
+one that lists only complete scene files. :func:`load_token_cache` checks the manifest against
+the tokenizer that will consume it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from occtens.config import to_dict
+from occtens.io import atomic_save_npz, atomic_write_json
+
+__all__ = ["tokenize_split", "load_token_cache", "load_scene_tokens", "TokenCacheError", "FORMAT", "VERSION"]
+
+FORMAT = "occtens-token-cache"
+VERSION = 1
+
+
+class TokenCacheError(ValueError):
+    """A token cache folder that is incomplete or was made by another tokenizer."""
+
+
+def _safe_name(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]", "_", name)
+
+
+def _weights_sha(model) -> str:
+    """Checksum of the weights as they are now (identifies the tokenizer that made the tokens)."""
+    h = hashlib.sha256()
+    for k, v in sorted(model.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+@torch.no_grad()
+def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_tokenizer,
+                   batch_size: int = 4, num_workers: int = 0, device: str | torch.device = "cpu",
+                   progress: bool = False, source: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Tokenize every frame of ``split`` of ``index`` with ``model`` into ``out_dir``; returns the manifest."""
+    from torch.utils.data import DataLoader
+
+    from occtens.data.poses import relative_motions
+    from occtens.data.windows import OccFrames, collate_frames
+
+    out_dir = Path(out_dir)
+    frames = OccFrames(index, split)
+    if len(frames) == 0:
+        raise ValueError(f"split {split!r} of the index has no frames to tokenize")
+    scenes = {s.name: s for s in index.split_scenes(split)}
+    V = model.cfg.codebook_size
+    idx_dtype = np.int16 if V <= np.iinfo(np.int16).max + 1 else np.int32
+    model = model.to(device).eval()
+    loader = DataLoader(frames, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate_frames)
+    it = loader
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(loader, desc="tokenize", unit="batch")
+    entries: list[dict[str, Any]] = []
+    pending: dict[str, list] = {}  # scene -> per-scale lists of (n, s, s) arrays
+    order: list[str] = []
+
+    def flush(name: str) -> None:
+        scene = scenes[name]
+        per_scale = pending.pop(name)
+        idx = [np.concatenate(chunks, 0).astype(idx_dtype) for chunks in per_scale]
+        T = idx[0].shape[0]
+        if T != len(scene.frames):
+            raise RuntimeError(f"scene {name}: tokenized {T} frames, the index lists {len(scene.frames)}")
+        motion = relative_motions(scene.ego2global_array()).astype(np.float32)
+        valid = np.ones(T, dtype=bool)
+        valid[0] = False
+        mtok = np.asarray(motion_tokenizer.encode(motion.astype(np.float64)), dtype=np.int32)
+        arrays = {f"idx_{k}": a for k, a in enumerate(idx)}
+        arrays.update(
+            motion=motion, motion_valid=valid, motion_tokens=mtok,
+            frame_tokens=np.array([f.token for f in scene.frames]),
+            timestamps=np.array([f.timestamp for f in scene.frames], dtype=np.int64),
+        )
+        rel = f"scenes/{_safe_name(name)}.npz"
+        atomic_save_npz(out_dir / rel, **arrays)
+        entries.append({"name": name, "file": rel, "frames": T})
+
+    for batch in it:
+        idx = model.encode(batch["labels"].to(device))
+        for b, name in enumerate(batch["scene"]):
+            if name not in pending:
+                if order and order[-1] in pending:
+                    flush(order[-1])
+                pending[name] = [[] for _ in idx]
+                order.append(name)
+            for k, i in enumerate(idx):
+                pending[name][k].append(i[b:b + 1].cpu().numpy())
+    for name in list(pending):
+        flush(name)
+
+    motion_tokenizer.save(out_dir / "motion_tokenizer.json")
+    manifest = {
+        "format": FORMAT,
+        "version": VERSION,
+        "split": split,
+        "tokenizer": {"config": to_dict(model.cfg), "weights_sha256": _weights_sha(model)},
+        "scales": list(model.cfg.scales),
+        "codebook_size": V,
+        "index_dtype": np.dtype(idx_dtype).name,
+        "motion_tokenizer": "motion_tokenizer.json",
+        "motion_vocab_size": motion_tokenizer.vocab_size,
+        "num_frames": sum(e["frames"] for e in entries),
+        "scenes": entries,
+        "source": source or {},
+    }
+    atomic_write_json(out_dir / "manifest.json", manifest)
+    return manifest
+
+
+def load_token_cache(cache_dir: str | Path, model=None) -> dict[str, Any]:
+    """The manifest of a token cache; with ``model`` given, refuses tokens made by another tokenizer."""
+    cache_dir = Path(cache_dir)
+    path = cache_dir / "manifest.json"
+    try:
+        m = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise TokenCacheError(f"{path}: not found (run `occtens tokenize` first, or the run did not finish)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise TokenCacheError(f"{path}: unreadable ({e})") from None
+    if not isinstance(m, dict) or m.get("format") != FORMAT or m.get("version") != VERSION:
+        raise TokenCacheError(f"{path}: not an {FORMAT} v{VERSION} manifest")
+    if model is not None:
+        if m["tokenizer"]["config"] != to_dict(model.cfg):
+            raise TokenCacheError(f"{path}: tokens were made by a tokenizer with another config")
+        if m["tokenizer"]["weights_sha256"] != _weights_sha(model):
+            raise TokenCacheError(f"{path}: tokens were made by a tokenizer with other weights")
+    for e in m["scenes"]:
+        if not (cache_dir / e["file"]).is_file():
+            raise TokenCacheError(f"{path}: scene file {e['file']} is missing")
+    return m
+
+
+def load_scene_tokens(cache_dir: str | Path, entry: dict[str, Any], num_scales: int) -> dict[str, Any]:
+    """One scene's arrays: ``idx`` (list of (T, s_k, s_k) int64), motion, motion_tokens, ..."""
+    path = Path(cache_dir) / entry["file"]
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as e:
+        raise TokenCacheError(f"{path}: unreadable token file ({e})") from None
+    try:
+        idx = [d.pop(f"idx_{k}").astype(np.int64) for k in range(num_scales)]
+    except KeyError as e:
+        raise TokenCacheError(f"{path}: missing {e.args[0]}") from None
+    d["idx"] = idx
+    return d
