@@ -4,7 +4,7 @@ A dataset that fails half-way through a multi-hour training run is the expensive
 corrupt file, so :func:`check_path` looks at everything up front and keeps going after each
 problem: the index structure (time order, duplicated timestamps, poses, splits), gaps in time
 (a step longer than ``gap_factor`` x the dataset's median step), scenes too short for a window,
-label files used twice, and every label file (missing, unreadable or corrupt npz, missing keys,
+duplicated frame tokens, ego jumps faster than 70 m/s, label files used twice, and every label file (missing, unreadable or corrupt npz, missing keys,
 wrong shapes or dtypes, out-of-range class ids). Each message names the file it is about.
 """
 
@@ -50,12 +50,26 @@ def load_index_unvalidated(path: str | Path) -> SceneIndex:
         raise IndexError_(f"{path}: malformed index entry ({type(e).__name__}: {e})") from None
 
 
-def _time_problems(idx: SceneIndex, where: str, gap_factor: float, min_frames: int) -> list[str]:
+def _time_problems(
+    idx: SceneIndex, where: str, gap_factor: float, min_frames: int, max_speed: float = 70.0
+) -> list[str]:
     out: list[str] = []
     steps = [b.timestamp - a.timestamp for s in idx.scenes for a, b in zip(s.frames, s.frames[1:])]
     pos = [d for d in steps if d > 0]
     median = float(np.median(pos)) if pos else 0.0
     for s in idx.scenes:
+        toks = [f.token for f in s.frames]
+        dup = sorted({t for t in toks if toks.count(t) > 1}) if len(set(toks)) < len(toks) else []
+        if dup:
+            out.append(f"{where}: scene {s.name}: duplicated frame token(s) {dup[:3]}")
+        for i, (a, b) in enumerate(zip(s.frames, s.frames[1:])):
+            dt = (b.timestamp - a.timestamp) / 1e6
+            dist = float(np.linalg.norm(np.asarray(b.ego2global)[:2, 3] - np.asarray(a.ego2global)[:2, 3]))
+            if dt > 0 and dist / dt > max_speed:
+                out.append(
+                    f"{where}: scene {s.name} frame {i + 1} ({b.token}): ego jumps {dist:.1f} m in {dt:.2f} s "
+                    f"(> {max_speed:g} m/s; a broken pose or two scenes joined)"
+                )
         if len(s) < min_frames:
             out.append(f"{where}: scene {s.name}: too short ({len(s)} frames, a window needs {min_frames})")
         if median > 0:

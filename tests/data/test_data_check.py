@@ -39,6 +39,8 @@ def _broken_tiny_dataset(tmp_path):
     s2.frames[6].timestamp = s2.frames[5].timestamp - 1000  # out of order
     for fr in s2.frames[9:]:
         fr.timestamp += 2_000_000  # a 2.5 s step: gap
+    s1.frames[10].ego2global[0, 3] += 500.0  # a broken pose: 500 m jump
+    s1.frames[11].token = s1.frames[0].token  # duplicated token
     path = tmp_path / "broken_index.json"
     atomic_write_json(path, idx.to_dict())  # bypass save()'s validation on purpose
     expected = [
@@ -52,6 +54,8 @@ def _broken_tiny_dataset(tmp_path):
         ("s2 frame 6", "broken time order"),
         ("s2 frame 9", "gap in time"),
         ("s3", "too short (4 frames"),
+        ("s1 frame 10", "ego jumps"),
+        ("s1", "duplicated frame token"),
     ]
     return path, expected, truth
 
