@@ -29,7 +29,6 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from occtens.data.check import load_index_unvalidated  # noqa: E402
-from occtens.data.poses import pose_matrix  # noqa: E402
 from occtens.data.readers import read_occ3d  # noqa: E402
 from occtens.data.windows import OccWindows, collate_windows  # noqa: E402
 from occtens.io import atomic_save_npz  # noqa: E402

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from occtens.data.index import IndexError_, Scene, SceneIndex
+from occtens.data.index import Frame, IndexError_, Scene, SceneIndex
 from occtens.data.labels import label_problems
 from occtens.data.readers.occ3d import read_occ3d
 from occtens.grid import GridSpec
@@ -35,8 +35,6 @@ def load_index_unvalidated(path: str | Path) -> SceneIndex:
         raise IndexError_(f"{path}: not a readable JSON index ({e})") from None
     if not isinstance(d, dict) or d.get("format") != "occtens-scene-index":
         raise IndexError_(f"{path}: not an occtens scene index")
-    from occtens.data.index import Frame  # local: keep the public surface small
-
     try:
         return SceneIndex(
             grid=GridSpec.from_dict(d["grid"]),

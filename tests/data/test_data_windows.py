@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from occtens.data.poses import future_trajectory, invert_pose
+from occtens.data.poses import future_trajectory
 from occtens.data.readers.occ3d import read_occ3d
 from occtens.data.windows import OccFrames, OccWindows, collate_frames, collate_windows
 

@@ -26,7 +26,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
 from occtens.data.index import AgentBox, Frame, Scene, SceneIndex
 from occtens.data.poses import pose_matrix
