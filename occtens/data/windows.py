@@ -18,11 +18,14 @@ Item (T = H + F)::
                       ego frame of frame H-1, or None when any frame of the window has no boxes
     scene str, start int, tokens list[str], history int (H), future int (F)
 
-Poses, relative motions and agent arrays are computed once per scene at construction; a
-``__getitem__`` only decodes npz files and stacks. The optional cache keeps decoded uint8 arrays
+Poses and relative motions are computed once per scene at construction; a ``__getitem__``
+decodes the window's npz files (only the keys needed), stacks them and moves the window's agent
+boxes into its reference frame (:meth:`OccWindows.window_meta` is the same without any label
+file read). The optional cache keeps decoded uint8 arrays
 per label file (``cache=True``: unbounded; ``cache=N``: at most N files, least recently used
 evicted). It is per process: each DataLoader worker fills its own, and the cache is dropped when
-the dataset is pickled to a spawned worker, so workers never share mutable state.
+the dataset is pickled to a spawned worker, so workers never share mutable state (memory is
+therefore up to ``num_workers`` x the cache size).
 """
 
 from __future__ import annotations
