@@ -153,12 +153,25 @@ class MultiScaleQuantizer(nn.Module):
         # keep a bounded bank of recent residual vectors (the vectors codes must explain)
         take = min(r_NC.shape[0], max(1, self.restart_bank_size // max(1, len(self.scales))))
         if take < r_NC.shape[0]:
-            sel = torch.randperm(r_NC.shape[0], device=r_NC.device)[:take]
+            # evenly spaced rows: deterministic, and no draw from the global RNG (which would shift
+            # every later random number of the run)
+            sel = torch.linspace(0, r_NC.shape[0] - 1, take, device=r_NC.device).round().long()
             r_NC = r_NC[sel]
         self._bank.append(r_NC.float())
         total = sum(b.shape[0] for b in self._bank)
         while self._bank and total - self._bank[0].shape[0] >= self.restart_bank_size:
             total -= self._bank.pop(0).shape[0]
+
+    def tracking_state(self) -> dict:
+        """The dead-code tracking (counts, residual bank) as CPU tensors, for exact resume from a checkpoint."""
+        c = self._counts_since_restart
+        return {"counts": None if c is None else c.detach().cpu(), "bank": [b.detach().cpu() for b in self._bank]}
+
+    def load_tracking_state(self, state: dict) -> None:
+        dev = self.codebook.weight.device
+        c = state.get("counts")
+        self._counts_since_restart = None if c is None else c.to(dev)
+        self._bank = [b.to(dev) for b in state.get("bank", [])]
 
     def usage_since_restart(self) -> Tensor | None:
         """(V,) picks per code since the last restart on this rank (None before any training pass)."""

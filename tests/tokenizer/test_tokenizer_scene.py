@@ -204,3 +204,17 @@ def test_loss_backward_and_parts(model):
     total.backward()
     assert model.quantizer.codebook.weight.grad.abs().sum() > 0
     assert model.decoder.conv_out.weight.grad.abs().sum() > 0
+
+
+def test_tracking_state_round_trip_gives_the_same_restart():
+    torch.manual_seed(4)
+    a = SceneTokenizer(small_cfg(codebook_size=64))
+    b = SceneTokenizer(small_cfg(codebook_size=64))
+    b.load_state_dict(a.state_dict())
+    a.train()
+    a(labels(B=2))
+    b.quantizer.load_tracking_state(a.quantizer.tracking_state())
+    na = a.quantizer.restart_dead_codes(generator=torch.Generator().manual_seed(5))
+    nb = b.quantizer.restart_dead_codes(generator=torch.Generator().manual_seed(5))
+    assert na == nb > 0
+    assert torch.equal(a.quantizer.codebook.weight, b.quantizer.codebook.weight)
