@@ -1,0 +1,63 @@
+"""Typed configuration of the synthetic driving world (DESIGN 2.5).
+
+One dataclass holds every knob the ``occtens synth`` command exposes, so the CLI, the Python API
+and the benchmark build the same thing from the same numbers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+__all__ = ["SynthConfig"]
+
+
+@dataclass
+class SynthConfig:
+    """What to generate. Every world (scene) is a fresh procedural map drawn from ``seed``.
+
+    ``train_scenes`` / ``val_scenes``: scene counts per split; val scenes are drawn from a
+    different branch of the seed tree, so they are different maps, never copies of train ones.
+    ``frames``: keyframes per scene at ``frame_interval_us`` (2 Hz = 500000 us, as nuScenes).
+    ``perception_noise``: also write a noised copy of the labels under ``<out>/perception/``.
+    ``compress_level``: zlib level of the npz files (1 is ~3x faster than numpy's 6, files
+    ~1.6x larger). ``workers``: processes generating scenes in parallel (output is identical
+    for any value).
+    """
+
+    train_scenes: int = 10
+    val_scenes: int = 4
+    frames: int = 40
+    seed: int = 0
+    frame_interval_us: int = 500_000
+    perception_noise: bool = False
+    compress_level: int = 1
+    workers: int = 1
+
+    def validate(self) -> "SynthConfig":
+        for name in ("train_scenes", "val_scenes"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 0:
+                raise ValueError(f"SynthConfig.{name} must be an int >= 0, got {v!r}")
+        if self.train_scenes + self.val_scenes == 0:
+            raise ValueError("SynthConfig.train_scenes + val_scenes must be > 0 (nothing to generate)")
+        if not isinstance(self.frames, int) or self.frames < 1:
+            raise ValueError(f"SynthConfig.frames must be an int >= 1, got {self.frames!r}")
+        if self.frames > 2000:
+            raise ValueError(f"SynthConfig.frames must be <= 2000 (one world per scene), got {self.frames}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"SynthConfig.seed must be an int >= 0, got {self.seed!r}")
+        if not isinstance(self.frame_interval_us, int) or not 50_000 <= self.frame_interval_us <= 5_000_000:
+            raise ValueError(
+                f"SynthConfig.frame_interval_us must be an int in [50000, 5000000], got {self.frame_interval_us!r}"
+            )
+        if not isinstance(self.compress_level, int) or not 0 <= self.compress_level <= 9:
+            raise ValueError(f"SynthConfig.compress_level must be an int in [0, 9], got {self.compress_level!r}")
+        if not isinstance(self.workers, int) or self.workers < 1:
+            raise ValueError(f"SynthConfig.workers must be an int >= 1, got {self.workers!r}")
+        if not isinstance(self.perception_noise, bool):
+            raise ValueError(f"SynthConfig.perception_noise must be a bool, got {self.perception_noise!r}")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)

@@ -1,0 +1,289 @@
+"""One ego-centric Occ3D frame from the world rasters: semantics, mask_lidar, mask_camera.
+
+Semantics: the ego grid's 200 x 200 cell centres are moved to world coordinates with the ego
+pose and gather the world rasters (nearest cell, 0.2 m); moving agents are rasterized as
+oriented boxes straight into the ego grid; columns are filled by height (ground surface voxel,
+canopy, object, agent, in that order of precedence).
+
+Visibility is a 2.5-D ray cast from the lidar, vectorized over 1440 azimuths x 0.4 m range
+steps. Per column the occupancy reduces to a *floor* (the top of the occupied run that reaches
+down to sensor height: ground, cars, buildings) and a *ceiling* (the bottom of anything hanging
+above it: tree crowns). Along each ray the running maximum of the floor's elevation slope is the
+horizon and the running minimum of the ceiling's is the overhang; a voxel is observed when part
+of it lies between them, inside the lidar's vertical field of view (-30 deg .. +10 deg) and
+range, and the ray through it goes on to hit something (rays into the sky return nothing, which
+is why real Occ3D masks leave most of the air unobserved). ``mask_camera`` is the observed set
+inside the union of six nuScenes-like camera frustums (mounting positions, yaws and fields of
+view of the real rig), so it is a subset of ``mask_lidar`` as in the release.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from occtens.grid import GridSpec
+
+from .traffic import C
+from .world import NONE, WorldRaster, vehicle_top_profile
+
+__all__ = ["CAMERAS", "LIDAR", "AgentPose", "FrameRenderer"]
+
+# (name, x, y, yaw deg, horizontal fov deg, vertical fov deg), ego frame, nuScenes-like rig
+CAMERAS = (
+    ("CAM_FRONT", 1.70, 0.00, 0.0, 64.6, 39.3),
+    ("CAM_FRONT_LEFT", 1.52, 0.49, 55.0, 64.6, 39.3),
+    ("CAM_FRONT_RIGHT", 1.55, -0.49, -55.0, 64.6, 39.3),
+    ("CAM_BACK_LEFT", 1.03, 0.48, 110.0, 64.6, 39.3),
+    ("CAM_BACK_RIGHT", 1.04, -0.48, -110.0, 64.6, 39.3),
+    ("CAM_BACK", 0.03, 0.00, 180.0, 90.0, 58.5),
+)
+CAMERA_HEIGHT = 1.51  # m above the ground under the ego
+# lidar: position in the ego frame, height above ground, vertical fov, max range
+LIDAR = dict(x=0.94, y=0.0, height=1.84, fov_down=-30.0, fov_up=10.0, max_range=60.0)
+
+
+@dataclass
+class AgentPose:
+    label: int
+    x: float  # world
+    y: float
+    yaw: float
+    size: tuple[float, float, float]
+    z0: float  # ground height under the box (world)
+
+
+class FrameRenderer:
+    """Precomputes everything that depends only on the grid geometry, then renders frames."""
+
+    def __init__(self, grid: GridSpec, n_azimuth: int = 1440):
+        self.grid = grid
+        X, Y, Z = grid.shape
+        self.vx, self.vy, self.vz = grid.voxel_size
+        self.xc = grid.voxel_centers(0)
+        self.yc = grid.voxel_centers(1)
+        self.z_lo = grid.range_min[2] + np.arange(Z) * self.vz
+        self.z_hi = self.z_lo + self.vz
+        self.zmin = grid.range_min[2]
+        self.Z = Z
+        self.cx = np.repeat(self.xc, Y).reshape(X, Y)
+        self.cy = np.tile(self.yc, X).reshape(X, Y)
+        # ---- lidar polar sampling
+        lx, ly = LIDAR["x"], LIDAR["y"]
+        self.dr = 0.4
+        self.na = n_azimuth
+        rmax = float(np.hypot(np.abs(grid.range_min[0]) + abs(lx), np.abs(grid.range_min[1]))) + 1.0
+        r_s = (np.arange(int(rmax / self.dr)) + 1.0) * self.dr  # (R,)
+        az = (np.arange(n_azimuth) + 0.5) * (2 * np.pi / n_azimuth) - np.pi
+        sx = lx + np.cos(az)[:, None] * r_s[None, :]
+        sy = ly + np.sin(az)[:, None] * r_s[None, :]
+        ix = np.floor((sx - grid.range_min[0]) / self.vx).astype(np.int64)
+        iy = np.floor((sy - grid.range_min[1]) / self.vy).astype(np.int64)
+        ok = (ix >= 0) & (ix < X) & (iy >= 0) & (iy < Y)
+        # (R, A): range-major so that the running max/min along range is a row-wise ufunc
+        self.ray_flat = np.ascontiguousarray(np.where(ok, ix * Y + iy, X * Y).T)  # X*Y: "outside"
+        self.r_s = r_s
+        self.inv_rs = (1.0 / r_s).astype(np.float32)[:, None]
+        self.tan_down = float(np.tan(np.radians(LIDAR["fov_down"])))
+        self.tan_up = float(np.tan(np.radians(LIDAR["fov_up"])))
+        # ---- per column: polar coordinates from the lidar
+        dx, dy = self.cx - lx, self.cy - ly
+        self.col_r = np.hypot(dx, dy)
+        a_idx = np.floor((np.arctan2(dy, dx) + np.pi) / (2 * np.pi / n_azimuth)).astype(np.int64) % n_azimuth
+        # horizon strictly before the column: last ray sample at least 0.45 m nearer
+        r_idx = np.floor((self.col_r - 0.45) / self.dr).astype(np.int64) - 1
+        self.col_a = a_idx
+        self.col_rprev = r_idx  # -1: nothing before
+        self.col_rhere = np.clip(np.floor(self.col_r / self.dr).astype(np.int64) - 1, 0, len(r_s) - 1)
+        # ---- cameras: per column, the largest vertical half-extent (m per m of depth) among the
+        # cameras that see it horizontally; all cameras share one height, so the union of their
+        # vertical intervals is the widest one.
+        half = np.zeros((X, Y))
+        for _, cxm, cym, yaw, hfov, vfov in CAMERAS:
+            ddx, ddy = self.cx - cxm, self.cy - cym
+            c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+            fwd = c * ddx + s * ddy
+            lat = -s * ddx + c * ddy
+            inh = (fwd > 0.3) & (np.abs(lat) <= np.tan(np.radians(hfov / 2)) * fwd)
+            half = np.maximum(half, np.where(inh, np.tan(np.radians(vfov / 2)) * fwd, 0.0))
+        self.cam_half = half  # (X, Y) metres; 0 = seen by no camera
+        self.kz = np.arange(Z)
+        self.kz8 = np.arange(Z, dtype=np.int8)
+
+    # ------------------------------------------------------------------ semantics
+    def semantics(
+        self, world: WorldRaster, ego_x: float, ego_y: float, ego_yaw: float, agents: list[AgentPose]
+    ) -> tuple[np.ndarray, float]:
+        """(X, Y, Z) uint8 labels in the ego frame, and the ground height under the ego (world z)."""
+        c, s = np.cos(ego_yaw), np.sin(ego_yaw)
+        wx = ego_x + c * self.cx - s * self.cy
+        wy = ego_y + s * self.cx + c * self.cy
+        flat = world.cell_of(wx, wy)
+        gcls = world.gcls.ravel()[flat]
+        gh = world.gh.ravel()[flat]
+        ocls = world.ocls.ravel()[flat]
+        obot = world.obot.ravel()[flat] + gh
+        otop = world.otop.ravel()[flat] + gh
+        cbot = world.cbot.ravel()[flat] + gh
+        ctop = world.ctop.ravel()[flat] + gh
+        # moving agents into a dynamic layer
+        dcls = np.full(gcls.shape, NONE, np.uint8)
+        dbot = np.zeros(gcls.shape, np.float32)
+        dtop = np.zeros(gcls.shape, np.float32)
+        for a in agents:
+            ddx, ddy = a.x - ego_x, a.y - ego_y
+            ex = c * ddx + s * ddy
+            ey = -s * ddx + c * ddy
+            r = 0.5 * float(np.hypot(a.size[0], a.size[1])) + 0.4
+            i0 = int(np.floor((ex - r - self.grid.range_min[0]) / self.vx))
+            i1 = int(np.ceil((ex + r - self.grid.range_min[0]) / self.vx))
+            j0 = int(np.floor((ey - r - self.grid.range_min[1]) / self.vy))
+            j1 = int(np.ceil((ey + r - self.grid.range_min[1]) / self.vy))
+            i0, j0 = max(i0, 0), max(j0, 0)
+            i1, j1 = min(i1, len(self.xc)), min(j1, len(self.yc))
+            if i0 >= i1 or j0 >= j1:
+                continue
+            yl = a.yaw - ego_yaw
+            px = self.xc[i0:i1][:, None] - ex
+            py = self.yc[j0:j1][None, :] - ey
+            cl, sl = np.cos(yl), np.sin(yl)
+            lx = cl * px + sl * py
+            ly = -sl * px + cl * py
+            m = (np.abs(lx) <= a.size[0] / 2) & (np.abs(ly) <= a.size[1] / 2)
+            if not m.any():
+                continue
+            top = vehicle_top_profile(a.label, lx, ly, a.size)
+            dc = dcls[i0:i1, j0:j1]
+            dc[m] = a.label
+            dbot[i0:i1, j0:j1][m] = a.z0
+            dtop[i0:i1, j0:j1][m] = a.z0 + top[m]
+        # fill columns: per column a voxel-index span per layer (int8 thresholds keep the
+        # (X, Y, Z) comparisons cheap), later layers overwrite earlier ones
+        kz = self.kz8
+        inv = 1.0 / self.vz
+        Z = self.Z
+
+        def k8(v: np.ndarray) -> np.ndarray:
+            return np.clip(v, -1, Z + 1).astype(np.int8)
+
+        sem = np.full((*gcls.shape, Z), self.grid.free_index, np.uint8)
+        # ground: the voxel holding the surface
+        kg = k8(np.floor((gh - self.zmin) * inv))
+        np.copyto(sem, gcls[..., None], where=kz == kg[..., None])
+        # canopy, object, agent: voxels k with round(bot) <= k < max(round(top), round(bot) + 1)
+        for cls_, bot, top, present in (
+            (np.uint8(C["vegetation"]), cbot, ctop, ctop > cbot),
+            (ocls, obot, otop, ocls != NONE),
+            (dcls, dbot, dtop, dcls != NONE),
+        ):
+            lo = np.floor((bot - self.zmin) * inv + 0.5)
+            hi = np.maximum(np.floor((top - self.zmin) * inv + 0.5), lo + 1)
+            hi = np.where(present, hi, -1)
+            m = (kz >= k8(lo)[..., None]) & (kz < k8(hi)[..., None])
+            np.copyto(sem, cls_[..., None] if np.ndim(cls_) else cls_, where=m)
+        g_ego = world.ground_at(ego_x, ego_y)
+        return sem, g_ego
+
+    # ------------------------------------------------------------------ visibility
+    def masks(self, sem: np.ndarray, ground_ego: float) -> tuple[np.ndarray, np.ndarray]:
+        """(mask_lidar, mask_camera), each (X, Y, Z) uint8 0/1, from the labels alone.
+
+        Work is per column: each column's occupancy is packed into a 16-bit word, every slope
+        test becomes a voxel-index threshold (voxel k is above a line of slope s at range r iff
+        z_hi(k) > zs + s r), the visible set of a column is a bit mask built from those
+        thresholds, and one ``unpackbits`` expands the masks to voxels.
+        """
+        X, Y, Z = sem.shape
+        if Z > 16:  # pragma: no cover - Occ3D grids have 16 levels
+            raise ValueError(f"visibility model packs columns into 16 bits, grid has Z={Z}")
+        zs = ground_ego + LIDAR["height"]
+        occ = sem != self.grid.free_index
+        occ_bits = np.packbits(occ, axis=-1, bitorder="little")
+        if occ_bits.shape[-1] == 1:
+            occ_bits = np.concatenate([occ_bits, np.zeros_like(occ_bits)], -1)
+        occ_w = occ_bits.view("<u2")[..., 0].astype(np.int32)  # (X, Y) bit k = voxel k occupied
+        full = (1 << Z) - 1
+        high, low = _HIGH_BIT, _LOW_BIT
+        # the occupied run that reaches down to the sensor height: its top is the floor
+        ks = int(np.clip(np.floor((zs - self.zmin) / self.vz), -1, Z - 1))
+        below = occ_w & ((1 << (ks + 1)) - 1)
+        kb = high[below]  # highest occupied voxel at or below the sensor, -1 if none
+        free_above = (~occ_w & full) & ~((1 << (kb + 1)) - 1)
+        run_top = low[free_above]  # first free voxel above the run (Z if none)
+        has_below = below > 0
+        floor_z = np.where(has_below, self.zmin + run_top * self.vz, -np.inf).astype(np.float32)
+        above = occ_w & ~((1 << run_top) - 1)
+        ceil_z = np.where(above > 0, self.zmin + low[above] * self.vz, np.inf).astype(np.float32)
+        # rays (R, A): floor / ceiling elevation slopes, running horizon / overhang along range
+        fz = np.concatenate([floor_z.ravel(), np.float32([-np.inf])])[self.ray_flat]
+        cz = np.concatenate([ceil_z.ravel(), np.float32([np.inf])])[self.ray_flat]
+        s_floor = (fz - np.float32(zs)) * self.inv_rs
+        s_ceil = (cz - np.float32(zs)) * self.inv_rs
+        horizon = np.maximum.accumulate(s_floor, axis=0)
+        overhang = np.minimum.accumulate(s_ceil, axis=0)
+        # does a ray go on to hit something at or beyond range step i? (reverse accumulations)
+        far_floor = np.maximum.accumulate(s_floor[::-1], axis=0)[::-1]
+        far_ceil = np.minimum.accumulate(s_ceil[::-1], axis=0)[::-1]
+        a, rp, rh = self.col_a, self.col_rprev, self.col_rhere
+        rp0 = np.maximum(rp, 0)
+        H = np.where(rp >= 0, horizon[rp0, a], -np.inf)
+        O = np.where(rp >= 0, overhang[rp0, a], np.inf)
+        FF = far_floor[rh, a]
+        FC = far_ceil[rh, a]
+        r = self.col_r
+        inv = 1.0 / self.vz
+
+        def kidx(z: np.ndarray) -> np.ndarray:  # metric height -> fractional voxel index, clipped
+            return np.clip(np.nan_to_num((z - self.zmin) * inv, nan=-2.0, neginf=-2.0, posinf=Z + 2.0), -2.0, Z + 2.0)
+
+        with np.errstate(invalid="ignore"):
+            # lowest visible voxel: z_hi(k) > zs + max(H, tan(down)) r  <=>  k >= floor(kidx)
+            k_lo = np.floor(kidx(zs + np.maximum(H, self.tan_down) * r)).astype(np.int32)
+            # highest visible voxel: z_lo(k) < zs + min(O, tan(up)) r  <=>  k <= ceil(kidx) - 1
+            k_hi = np.ceil(kidx(zs + np.minimum(O, self.tan_up) * r)).astype(np.int32) - 1
+            # the ray goes on to hit a floor (z_lo(k) <= zs + FF r) or a ceiling (z_hi(k) >= zs + FC r)
+            k_hf = np.floor(kidx(zs + FF * r)).astype(np.int32)
+            k_hc = np.ceil(kidx(zs + FC * r)).astype(np.int32) - 1
+        k_hi = np.where(r <= LIDAR["max_range"], k_hi, -1)
+        vis_w = _range_bits(k_lo, k_hi, Z)
+        hit_w = _range_bits(np.zeros_like(k_hf), k_hf, Z) | _range_bits(k_hc, np.full_like(k_hc, Z - 1), Z) | occ_w
+        lidar_w = vis_w & hit_w
+        # cameras: |z_mid - zc| <= half-extent of the widest camera seeing the column
+        zc = ground_ego + CAMERA_HEIGHT
+        c_lo = np.ceil(kidx(zc - self.cam_half) - 0.5).astype(np.int32)
+        c_hi = np.floor(kidx(zc + self.cam_half) - 0.5).astype(np.int32)
+        c_hi = np.where(self.cam_half > 0, c_hi, -1)
+        cam_w = lidar_w & _range_bits(c_lo, c_hi, Z)
+        return _unpack(lidar_w, Z), _unpack(cam_w, Z)
+
+
+def _bit_tables() -> tuple[np.ndarray, np.ndarray]:
+    w = np.arange(1 << 16)
+    high = np.full(1 << 16, -1, np.int32)
+    low = np.full(1 << 16, 16, np.int32)
+    for k in range(16):
+        has = (w >> k) & 1 == 1
+        high[has] = k  # increasing k: the last write is the highest bit
+    for k in range(15, -1, -1):
+        has = (w >> k) & 1 == 1
+        low[has] = k
+    return high, low
+
+
+_HIGH_BIT, _LOW_BIT = _bit_tables()
+
+
+def _range_bits(lo: np.ndarray, hi: np.ndarray, Z: int) -> np.ndarray:
+    """Per column, the bit mask of voxels lo..hi inclusive (empty when hi < lo), as int32."""
+    lo = np.clip(lo, 0, Z)
+    hi = np.clip(hi, -1, Z - 1)
+    upto_hi = (np.int32(1) << (hi + 1)) - 1
+    below_lo = (np.int32(1) << lo) - 1
+    return upto_hi & ~below_lo
+
+
+def _unpack(w: np.ndarray, Z: int) -> np.ndarray:
+    """(X, Y) int32 bit masks -> (X, Y, Z) uint8 0/1."""
+    b = np.ascontiguousarray(w.astype("<u2")).view(np.uint8).reshape(*w.shape, 2)
+    return np.unpackbits(b, axis=-1, bitorder="little")[..., :Z]

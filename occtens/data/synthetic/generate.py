@@ -1,0 +1,249 @@
+"""Generate a synthetic dataset in exactly the Occ3D-nuScenes release layout (contract 1).
+
+::
+
+    OUT/annotations.json                       splits, per-scene time-ordered frames, ego poses
+    OUT/gts/<scene>/<token>/labels.npz         semantics, mask_lidar, mask_camera (200,200,16) uint8
+    OUT/agents.json                            agent boxes per frame, global frame
+    OUT/perception/...                         the same layout with perception-noised semantics
+
+Determinism: every random draw comes from ``SeedSequence([seed, split, scene])``; tokens are
+hashes of (seed, split, scene, frame); npz files are written with fixed zip timestamps (numpy's
+``savez`` stamps the current time into the archive, which would break byte identity). So the same
+config gives byte-identical files, with any number of workers.
+
+The ego pose written to ``annotations.json`` is rounded first and the frame is rendered from the
+rounded pose, so labels and poses agree exactly.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import math
+import os
+import time
+import zipfile
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from occtens.grid import OCC3D_NUSCENES, GridSpec
+from occtens.io import atomic_write_bytes, atomic_write_json
+
+from .config import SynthConfig
+from .frames import AgentPose, FrameRenderer
+from .network import make_network
+from .noise import perceive
+from .traffic import simulate_world
+from .world import paint_world
+
+__all__ = ["SynthSummary", "SceneResult", "generate_dataset", "generate_scene", "scene_name", "frame_token", "npz_bytes"]
+
+SPLITS = {"train": 1, "val": 2}
+AGENT_RADIUS = 75.0  # m: boxes listed per frame (the collision raster spans +-50 m)
+WINDOW_MARGIN = 60.0  # m around the ego path that is rasterized (grid half-diagonal is 56.6 m)
+_ZIP_TIME = (1980, 1, 1, 0, 0, 0)
+
+
+def scene_name(seed: int, split: str, idx: int) -> str:
+    return f"synth-s{seed}-{split}-{idx:03d}"
+
+
+def frame_token(seed: int, split: str, idx: int, frame: int) -> str:
+    """32 hex characters, like a nuScenes sample token, derived from the seed."""
+    return hashlib.sha256(f"occtens-synth|{seed}|{split}|{idx}|{frame}".encode()).hexdigest()[:32]
+
+
+def npz_bytes(arrays: dict[str, np.ndarray], level: int = 1) -> bytes:
+    """An ``np.load``-able npz archive with fixed timestamps (byte-identical for equal arrays)."""
+    buf = io.BytesIO()
+    comp = zipfile.ZIP_DEFLATED if level > 0 else zipfile.ZIP_STORED
+    with zipfile.ZipFile(buf, "w", compression=comp, compresslevel=level if level > 0 else None) as zf:
+        for key, arr in arrays.items():
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=_ZIP_TIME)
+            info.compress_type = comp
+            info.external_attr = 0o644 << 16
+            if level > 0:
+                info._compresslevel = level  # type: ignore[attr-defined]  # honoured by ZipFile.open (an alias from 3.13)
+            with zf.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.ascontiguousarray(arr), allow_pickle=False)
+    return buf.getvalue()
+
+
+@dataclass
+class SceneResult:
+    name: str
+    split: str
+    infos: dict[str, dict[str, Any]]  # token -> annotations.json frame entry
+    agents: dict[str, list[dict[str, Any]]]  # token -> boxes
+    class_voxels: np.ndarray  # (num_classes,) int64 voxel counts over the scene's frames
+    ego_speed: np.ndarray  # (T,) m/s, for the summary
+
+
+@dataclass
+class SynthSummary:
+    out_dir: str
+    scenes: dict[str, list[str]]
+    frames: int
+    class_voxels: dict[str, int]
+    seconds: float
+    ego_speed_mean: float
+    ego_stopped_fraction: float
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.frames / max(self.seconds, 1e-9)
+
+    def classes_present(self, grid: GridSpec = OCC3D_NUSCENES) -> list[str]:
+        return [n for i, n in enumerate(grid.class_names) if i != grid.free_index and self.class_voxels.get(n, 0) > 0]
+
+
+def _round(x: float, nd: int) -> float:
+    v = round(float(x), nd)
+    return 0.0 if v == 0 else v  # no "-0.0" in the JSON
+
+
+def generate_scene(cfg: SynthConfig, split: str, idx: int, out_dir: str | os.PathLike, renderer: FrameRenderer | None = None) -> SceneResult:
+    """Draw one world, simulate it, and write its frames (and their noised copies)."""
+    grid = OCC3D_NUSCENES
+    out = Path(out_dir)
+    renderer = renderer or FrameRenderer(grid)
+    ss = np.random.SeedSequence([cfg.seed, SPLITS[split], idx])
+    rng_world, rng_noise = (np.random.default_rng(s) for s in ss.spawn(2))
+    name = scene_name(cfg.seed, split, idx)
+    dt = cfg.frame_interval_us / 1e6
+    net = make_network(rng_world)
+    traj, statics, facts = simulate_world(net, rng_world, cfg.frames, dt)
+    ego_xy = traj.xy[0]
+    lo = ego_xy.min(0) - WINDOW_MARGIN
+    hi = ego_xy.max(0) + WINDOW_MARGIN
+    world = paint_world(net, rng_world, lo, hi, statics, facts["zones"])
+    # static boxes: ground height once
+    st_z = [world.ground_at(a.x, a.y) for a in world.statics]
+    st_xy = np.array([[a.x, a.y] for a in world.statics]).reshape(-1, 2)
+    base_ts = 1_600_000_000_000_000 + ((cfg.seed % 10_000) * 10_000 + SPLITS[split] * 1000 + idx) * 3_600_000_000
+    tokens = [frame_token(cfg.seed, split, idx, f) for f in range(cfg.frames)]
+    infos: dict[str, dict[str, Any]] = {}
+    agents_out: dict[str, list[dict[str, Any]]] = {}
+    counts = np.zeros(grid.num_classes, np.int64)
+    n_moving = len(traj.labels)
+    for f in range(cfg.frames):
+        tok = tokens[f]
+        ex, ey = _round(ego_xy[f, 0], 4), _round(ego_xy[f, 1], 4)
+        yaw = float(traj.yaw[0, f])
+        qw, qz = _round(math.cos(yaw / 2), 9), _round(math.sin(yaw / 2), 9)
+        yaw_w = 2.0 * math.atan2(qz, qw)  # render from exactly what is written
+        # moving agents near the ego (index 0 is the ego itself: not labelled, as in Occ3D)
+        d = np.hypot(traj.xy[1:, f, 0] - ex, traj.xy[1:, f, 1] - ey)
+        near = np.nonzero(d < AGENT_RADIUS)[0] + 1
+        poses = []
+        boxes = []
+        for i in near:
+            x, y = float(traj.xy[i, f, 0]), float(traj.xy[i, f, 1])
+            if not (world.x0 < x < world.x0 + world.shape[0] * 0.2 and world.y0 < y < world.y0 + world.shape[1] * 0.2):
+                continue
+            size = tuple(float(v) for v in traj.sizes[i])
+            z0 = world.ground_at(x, y)
+            p = AgentPose(int(traj.labels[i]), x, y, float(traj.yaw[i, f]), size, z0)  # type: ignore[arg-type]
+            poses.append(p)
+            boxes.append(_box(p))
+        if len(st_xy):
+            ds = np.hypot(st_xy[:, 0] - ex, st_xy[:, 1] - ey)
+            for k in np.nonzero(ds < AGENT_RADIUS)[0]:
+                a = world.statics[k]
+                boxes.append(_box(AgentPose(a.label, a.x, a.y, a.yaw, a.size, st_z[k])))
+        sem, g_ego = renderer.semantics(world, ex, ey, yaw_w, poses)
+        ml, mc = renderer.masks(sem, g_ego)
+        counts += np.bincount(sem.ravel(), minlength=grid.num_classes)
+        rel = f"gts/{name}/{tok}/labels.npz"
+        atomic_write_bytes(out / rel, npz_bytes({"semantics": sem, "mask_lidar": ml, "mask_camera": mc}, cfg.compress_level))
+        if cfg.perception_noise:
+            noisy = perceive(sem, grid, rng_noise)
+            atomic_write_bytes(
+                out / "perception" / rel, npz_bytes({"semantics": noisy, "mask_lidar": ml, "mask_camera": mc}, cfg.compress_level)
+            )
+        infos[tok] = {
+            "timestamp": int(base_ts + f * cfg.frame_interval_us),
+            "ego_pose": {"translation": [ex, ey, 0.0], "rotation": [qw, 0.0, 0.0, qz]},
+            "gt_path": rel,
+            "prev": tokens[f - 1] if f > 0 else "",
+            "next": tokens[f + 1] if f + 1 < cfg.frames else "",
+            "camera_sensor": {},
+        }
+        agents_out[tok] = boxes
+    del n_moving
+    return SceneResult(name, split, infos, agents_out, counts, traj.speed[0].copy())
+
+
+def _box(p: AgentPose) -> dict[str, Any]:
+    return {
+        "label": int(p.label),
+        "center": [_round(p.x, 3), _round(p.y, 3), _round(p.z0 + p.size[2] / 2, 3)],
+        "size": [_round(v, 3) for v in p.size],
+        "yaw": _round(math.atan2(math.sin(p.yaw), math.cos(p.yaw)), 5),
+    }
+
+
+def _scene_job(args: tuple[dict[str, Any], str, int, str]) -> SceneResult:
+    cfg_d, split, idx, out = args
+    return generate_scene(SynthConfig(**cfg_d), split, idx, out)
+
+
+def generate_dataset(out_dir: str | os.PathLike, cfg: SynthConfig | None = None, progress: bool = False) -> SynthSummary:
+    """Write a whole synthetic dataset to ``out_dir`` and return what was written.
+
+    ``annotations.json`` and ``agents.json`` are written last (atomically), so an interrupted run
+    never leaves a layout whose index names missing label files.
+    """
+    cfg = (cfg or SynthConfig()).validate()
+    grid = OCC3D_NUSCENES
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    jobs = [("train", i) for i in range(cfg.train_scenes)] + [("val", i) for i in range(cfg.val_scenes)]
+    results: list[SceneResult] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc="synth scenes", unit="scene")
+    if cfg.workers > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(max_workers=min(cfg.workers, len(jobs))) as ex:
+            for r in ex.map(_scene_job, [(cfg.to_dict(), s, i, str(out)) for s, i in jobs]):
+                results.append(r)
+                if bar:
+                    bar.update(1)
+    else:
+        renderer = FrameRenderer(grid)
+        for s, i in jobs:
+            results.append(generate_scene(cfg, s, i, out, renderer))
+            if bar:
+                bar.update(1)
+    if bar:
+        bar.close()
+    splits = {
+        "train_split": [r.name for r in results if r.split == "train"],
+        "val_split": [r.name for r in results if r.split == "val"],
+    }
+    ann = {**splits, "scene_infos": {r.name: r.infos for r in results}}
+    agents = {"format": "occtens-agents", "version": 1, "frame": "global", "scenes": {r.name: r.agents for r in results}}
+    roots = [out] + ([out / "perception"] if cfg.perception_noise else [])
+    for root in roots:
+        atomic_write_json(root / "agents.json", agents, indent=None)
+        atomic_write_json(root / "annotations.json", ann, indent=None)
+    counts = np.sum([r.class_voxels for r in results], axis=0)
+    speed = np.concatenate([r.ego_speed for r in results])
+    return SynthSummary(
+        out_dir=str(out),
+        scenes={"train": splits["train_split"], "val": splits["val_split"]},
+        frames=sum(len(r.infos) for r in results),
+        class_voxels={n: int(counts[i]) for i, n in enumerate(grid.class_names)},
+        seconds=time.perf_counter() - t0,
+        ego_speed_mean=float(speed.mean()),
+        ego_stopped_fraction=float((speed < 0.3).mean()),
+    )

@@ -1,0 +1,353 @@
+"""The road network of one synthetic world, and lane-following routes over it.
+
+A world is a grid of streets with irregular spacing: streets "along x" (their centre line is
+``y = c(x)``) and streets "along y" (``x = c(y)``), where ``c`` is a constant plus an optional
+gentle sinusoid (curved streets). Each street has 1-2 travel lanes per direction, an optional
+median, optional parking lanes, a grass verge and sidewalks. Right-hand traffic.
+
+Everything here is analytic (a street is a handful of numbers), so the network can be large at
+no cost; only the window around the ego route is rasterized later (world.py).
+
+A :class:`Route` is a polyline resampled at a uniform arc-length step ``DS`` so that a vehicle's
+position at arc length ``s`` is a constant-time gather (traffic.py simulates many at once).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["LANE_W", "PARK_W", "DS", "Street", "Network", "Route", "make_network", "build_route", "sidewalk_route"]
+
+LANE_W = 3.5  # m, travel lane width
+PARK_W = 2.4  # m, parking lane width
+DS = 0.5  # m, arc-length step of resampled routes
+A_LAT = 2.2  # m/s^2, comfortable lateral acceleration (speed limit in curves)
+
+
+@dataclass(frozen=True)
+class Street:
+    """One street. ``u`` runs along the street, ``p`` across it (world x/y depending on ``axis``)."""
+
+    sid: int
+    axis: int  # 0: runs along x (p = y), 1: runs along y (p = x)
+    base: float
+    amp: float
+    wavelength: float
+    phase: float
+    lanes: int  # travel lanes per direction
+    median: float  # m, 0 = none
+    park_pos: bool  # parking lane on the +p side
+    park_neg: bool  # parking lane on the -p side
+    verge: float  # m of grass between road edge and sidewalk
+    sidewalk: float  # m
+    trees: bool  # street trees along the sidewalks
+
+    def centre(self, u: np.ndarray | float) -> np.ndarray:
+        return self.base + self.amp * np.sin(2 * np.pi * np.asarray(u, dtype=np.float64) / self.wavelength + self.phase)
+
+    def slope(self, u: np.ndarray | float) -> np.ndarray:
+        k = 2 * np.pi / self.wavelength
+        return self.amp * k * np.cos(k * np.asarray(u, dtype=np.float64) + self.phase)
+
+    @property
+    def travel_half(self) -> float:
+        return self.median / 2 + self.lanes * LANE_W
+
+    def edge(self, side: int) -> float:
+        """Distance from the centre line to the road edge on side ``side`` (+1 = +p, -1 = -p)."""
+        park = self.park_pos if side > 0 else self.park_neg
+        return self.travel_half + (PARK_W if park else 0.0)
+
+    @property
+    def outer(self) -> float:
+        """Distance from the centre line to the outer edge of the wider side's sidewalk."""
+        return max(self.edge(1), self.edge(-1)) + self.verge + self.sidewalk
+
+    def lane_offset(self, d: int, lane: int) -> float:
+        """Signed p offset of lane ``lane`` (0 = next to the centre) for travel direction ``d``."""
+        sgn = -d if self.axis == 0 else d  # right-hand traffic
+        return sgn * (self.median / 2 + (lane + 0.5) * LANE_W)
+
+    def side_of(self, d: int) -> int:
+        """The p side (+1/-1) on which traffic of direction ``d`` drives."""
+        return -d if self.axis == 0 else d
+
+    def to_world(self, u: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """(N,) u, p -> (N, 2) world x, y."""
+        u = np.asarray(u, dtype=np.float64)
+        p = np.asarray(p, dtype=np.float64)
+        return np.stack([u, p], -1) if self.axis == 0 else np.stack([p, u], -1)
+
+    def heading(self, d: int) -> float:
+        """Nominal heading (rad) of travel direction ``d``."""
+        if self.axis == 0:
+            return 0.0 if d > 0 else math.pi
+        return math.pi / 2 if d > 0 else -math.pi / 2
+
+
+@dataclass
+class Network:
+    streets: list[Street]
+    # intersection table: key (sid_axis0, sid_axis1) -> (x, y); traffic lights per intersection
+    crossings: dict[tuple[int, int], tuple[float, float]]
+    light_cycle: dict[tuple[int, int], float]  # s; absent = no light
+    light_offset: dict[tuple[int, int], float]
+    # per street: sorted u of its crossings and the crossing street ids
+    cross_u: dict[int, np.ndarray] = field(default_factory=dict)
+    cross_sid: dict[int, np.ndarray] = field(default_factory=dict)
+
+    def street(self, sid: int) -> Street:
+        return self.streets[sid]
+
+    def key(self, a: int, b: int) -> tuple[int, int]:
+        return (a, b) if self.streets[a].axis == 0 else (b, a)
+
+    def red(self, key: tuple[int, int], axis: int, t: float) -> bool:
+        """Whether the light of intersection ``key`` is red for traffic along ``axis`` at time ``t``."""
+        cyc = self.light_cycle.get(key)
+        if cyc is None:
+            return False
+        ph = (t + self.light_offset[key]) % cyc
+        half = cyc / 2
+        green = (ph < half - 2.5) if axis == 0 else (half <= ph < cyc - 2.5)
+        return not green
+
+
+def _crossing(a: Street, b: Street) -> tuple[float, float]:
+    """Solve y = a.c(x), x = b.c(y) by fixed-point iteration (slopes are small)."""
+    x = b.base
+    y = a.base
+    for _ in range(8):
+        y = float(a.centre(x))
+        x = float(b.centre(y))
+    return x, y
+
+
+def make_network(rng: np.random.Generator, half_extent: float = 700.0) -> Network:
+    """Draw a street grid covering [-half_extent, half_extent]^2 (the ego starts near the origin)."""
+    streets: list[Street] = []
+    for axis in (0, 1):
+        pos = [float(rng.uniform(-30.0, 30.0))]
+        while pos[-1] < half_extent:
+            pos.append(pos[-1] + float(rng.uniform(75.0, 140.0)))
+        p = pos[0]
+        while p > -half_extent:
+            p -= float(rng.uniform(75.0, 140.0))
+            pos.insert(0, p)
+        for b in pos:
+            curvy = rng.random() < 0.4
+            lanes = 2 if rng.random() < 0.45 else 1
+            median = float(rng.uniform(1.5, 4.0)) if (lanes == 2 and rng.random() < 0.5) else 0.0
+            streets.append(
+                Street(
+                    sid=len(streets),
+                    axis=axis,
+                    base=b,
+                    amp=float(rng.uniform(3.0, 8.0)) if curvy else 0.0,
+                    wavelength=float(rng.uniform(260.0, 520.0)),
+                    phase=float(rng.uniform(0, 2 * np.pi)),
+                    lanes=lanes,
+                    median=median,
+                    park_pos=bool(rng.random() < 0.55),
+                    park_neg=bool(rng.random() < 0.55),
+                    verge=float(rng.choice([0.0, 0.0, 1.0, 1.8])),
+                    sidewalk=float(rng.uniform(2.0, 4.0)),
+                    trees=bool(rng.random() < 0.6),
+                )
+            )
+    crossings: dict[tuple[int, int], tuple[float, float]] = {}
+    cycle: dict[tuple[int, int], float] = {}
+    offset: dict[tuple[int, int], float] = {}
+    along_x = [s for s in streets if s.axis == 0]
+    along_y = [s for s in streets if s.axis == 1]
+    for a in along_x:
+        for b in along_y:
+            k = (a.sid, b.sid)
+            crossings[k] = _crossing(a, b)
+            if rng.random() < 0.7:
+                cycle[k] = float(rng.uniform(22.0, 40.0))
+                offset[k] = float(rng.uniform(0.0, cycle[k]))
+    net = Network(streets, crossings, cycle, offset)
+    for s in streets:
+        us, ids = [], []
+        for other in streets:
+            if other.axis == s.axis:
+                continue
+            x, y = crossings[net.key(s.sid, other.sid)]
+            us.append(x if s.axis == 0 else y)
+            ids.append(other.sid)
+        order = np.argsort(us)
+        net.cross_u[s.sid] = np.asarray(us)[order]
+        net.cross_sid[s.sid] = np.asarray(ids)[order]
+    return net
+
+
+@dataclass
+class Route:
+    """A polyline at uniform arc-length step DS with per-point heading and curve speed limit."""
+
+    xy: np.ndarray  # (P, 2) float64
+    heading: np.ndarray  # (P,) rad
+    vlimit: np.ndarray  # (P,) m/s, min of the curve limits over the next ~25 m
+    stops: list[tuple[float, tuple[int, int], int]]  # (arc length of stop line, intersection key, axis)
+
+    @property
+    def length(self) -> float:
+        return (len(self.xy) - 1) * DS
+
+
+def _smoothstep(t: np.ndarray) -> np.ndarray:
+    t = np.clip(t, 0.0, 1.0)
+    return t * t * (3 - 2 * t)
+
+
+def _segment(st: Street, d: int, ua: float, ub: float, off_a: float, off_b: float, lc_start: float, lc_len: float) -> np.ndarray:
+    """Dense points along ``st`` from ua to ub; the lateral offset blends off_a -> off_b over
+    [lc_start, lc_start + lc_len] (a lane change), measured along the travel direction."""
+    n = max(2, int(abs(ub - ua) / 0.25) + 1)
+    u = np.linspace(ua, ub, n)
+    w = _smoothstep((u - lc_start) * d / max(lc_len, 1e-6))
+    off = off_a + (off_b - off_a) * w
+    return st.to_world(u, st.centre(u) + off)
+
+
+def _bezier(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray, n: int = 40) -> np.ndarray:
+    t = np.linspace(0.0, 1.0, n)[:, None]
+    return (1 - t) ** 2 * p0 + 2 * (1 - t) * t * p1 + t**2 * p2
+
+
+def _finish(pts: list[np.ndarray], stop_marks: list[tuple[int, tuple[int, int], int]]) -> Route:
+    dense = np.concatenate(pts, 0)
+    seg = np.hypot(*np.diff(dense, axis=0).T)
+    keep = np.concatenate([[True], seg > 1e-6])
+    idx_map = np.cumsum(keep) - 1
+    dense = dense[keep]
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(dense, axis=0).T))])
+    s = np.arange(0.0, cum[-1], DS)
+    xy = np.stack([np.interp(s, cum, dense[:, 0]), np.interp(s, cum, dense[:, 1])], -1)
+    if len(xy) < 3:
+        xy = np.concatenate([xy, xy[-1:] + [[DS, 0.0]], xy[-1:] + [[2 * DS, 0.0]]], 0)
+    g = np.gradient(xy, axis=0)
+    heading = np.arctan2(g[:, 1], g[:, 0])
+    kappa = np.abs(np.gradient(np.unwrap(heading))) / DS
+    vlim = np.sqrt(A_LAT / np.maximum(kappa, 1e-4))
+    vlim = np.minimum(vlim, 30.0)
+    # look ahead: the limit at a point is the min over the next 50 points (25 m)
+    look = 50
+    padded = np.concatenate([vlim, np.full(look, vlim[-1])])
+    windows = np.lib.stride_tricks.sliding_window_view(padded, look + 1)[: len(vlim)]
+    vlim_ahead = windows.min(axis=1)
+    stops = [(float(cum[idx_map[i]]), key, axis) for i, key, axis in stop_marks]
+    return Route(xy=xy, heading=heading, vlimit=vlim_ahead, stops=stops)
+
+
+def build_route(
+    net: Network,
+    rng: np.random.Generator,
+    sid: int,
+    d: int,
+    lane: int,
+    u0: float,
+    length: float,
+    pull_radius: float = 130.0,
+    lane_change_p: float = 0.3,
+    turn_p: float = 0.45,
+) -> Route:
+    """A vehicle route from (street sid, direction d, lane, u0) of at least ``length`` metres.
+
+    At every intersection the vehicle goes straight or turns (right turns end in the outer lane,
+    left turns in the inner one); on 2-lane streets it changes lanes now and then (and before a
+    turn when it is in the wrong lane). Beyond ``pull_radius`` from the origin, turns that head
+    back toward the origin are preferred, so routes stay inside the rasterized window.
+    """
+    st = net.street(sid)
+    pts: list[np.ndarray] = []
+    marks: list[tuple[int, tuple[int, int], int]] = []
+    npts = 0
+    total = 0.0
+    cur_u = u0
+    off = st.lane_offset(d, lane)
+    while total < length:
+        cu = net.cross_u[st.sid]
+        ahead = np.nonzero((cu - cur_u) * d > 14.0)[0]
+        if len(ahead) == 0:  # edge of the network: run straight out
+            end = cur_u + d * (length - total + 10)
+            seg = _segment(st, d, cur_u, end, off, off, 0.0, 1.0)
+            pts.append(seg)
+            break
+        j = ahead[0] if d > 0 else ahead[-1]
+        u_c = float(cu[j])
+        other = net.street(int(net.cross_sid[st.sid][j]))
+        key = net.key(st.sid, other.sid)
+        cx, cy = net.crossings[key]
+        pos = np.array([cx, cy])
+        # choose straight / left / right
+        h = st.heading(d)
+        options = [(0, 1.0 - turn_p), (1, turn_p / 2), (-1, turn_p / 2)]  # 1 = left, -1 = right
+        r = float(np.hypot(*pos))
+        weights = []
+        for act, w in options:
+            nh = h + act * np.pi / 2
+            if r > pull_radius:
+                toward = -(np.cos(nh) * pos[0] + np.sin(nh) * pos[1]) / r
+                w *= 5.0 if toward > 0.3 else (0.15 if toward < -0.3 else 1.0)
+            weights.append(w)
+        wts = np.asarray(weights) / sum(weights)
+        act = options[int(rng.choice(3, p=wts))][0]
+        half_other = max(other.edge(1), other.edge(-1))
+        u_stop = u_c - d * (half_other + other.verge + 1.5)
+        # target lane
+        if act == 0:
+            tgt = lane
+            if st.lanes > 1 and rng.random() < lane_change_p:
+                tgt = 1 - lane
+        else:
+            tgt = st.lanes - 1 if act == -1 else 0
+        u_entry = u_c - d * (half_other + 2.0) if act != 0 else u_c
+        seg_len = abs(u_entry - cur_u)
+        new_off = st.lane_offset(d, tgt)
+        if tgt != lane and seg_len > 40.0:
+            lc_len = float(rng.uniform(22.0, 32.0))
+            lc_start = cur_u + d * float(rng.uniform(5.0, max(5.5, seg_len - lc_len - 8.0)))
+            seg = _segment(st, d, cur_u, u_entry, off, new_off, lc_start, lc_len)
+            lane, off = tgt, new_off
+        else:
+            seg = _segment(st, d, cur_u, u_entry, off, off, 0.0, 1.0)
+        # stop line: the dense point closest to u_stop
+        us_seg = np.linspace(cur_u, u_entry, len(seg))
+        if (u_stop - cur_u) * d > 0:
+            marks.append((npts + int(np.argmin(np.abs(us_seg - u_stop))), key, st.axis))
+        pts.append(seg)
+        npts += len(seg)
+        total += seg_len
+        if act == 0:
+            cur_u = u_entry
+            continue
+        # turn onto `other`
+        nd = (d if act == 1 else -d) if st.axis == 0 else (-d if act == 1 else d)
+        nlane = other.lanes - 1 if act == -1 else 0
+        u_c_other = cy if other.axis == 1 else cx
+        half_this = max(st.edge(1), st.edge(-1))
+        u_exit = u_c_other + nd * (half_this + 2.0)
+        p0 = seg[-1]
+        n_off = other.lane_offset(nd, nlane)
+        p2 = other.to_world(np.array([u_exit]), other.centre(np.array([u_exit])) + n_off)[0]
+        # control point: where the incoming lane line meets the outgoing lane line
+        u_ctrl = float(other.centre(u_c_other)) + n_off  # the outgoing lane's cross coordinate
+        p1 = st.to_world(np.array([u_ctrl]), st.centre(np.array([u_ctrl])) + off)[0]
+        arc = _bezier(p0, p1, p2)
+        pts.append(arc[1:])
+        npts += len(arc) - 1
+        total += float(np.hypot(*np.diff(arc, axis=0).T).sum())
+        st, d, lane, cur_u, off = other, nd, nlane, u_exit, n_off
+    return _finish(pts, marks)
+
+
+def sidewalk_route(st: Street, side: int, frac: float, d: int, u0: float, length: float) -> Route:
+    """A straight walk along a sidewalk (crossing side streets on their crosswalks)."""
+    off = side * (st.edge(side) + st.verge + frac * st.sidewalk)
+    seg = _segment(st, d, u0, u0 + d * length, off, off, 0.0, 1.0)
+    return _finish([seg], [])

@@ -1,0 +1,424 @@
+"""Agents of one synthetic world and their motion: the ego, traffic, walkers, parked vehicles.
+
+Vehicles (the ego included, at index 0) follow their :class:`~.network.Route` with the
+Intelligent Driver Model: each keeps a desired speed, slows for curves, queues behind whatever
+is in its corridor ahead (vehicles, trailers, pedestrians on a crosswalk), and stops at red
+lights. That gives the ego a non-trivial motion distribution for free: cruising at varied
+speeds, braking, stopping and starting, turning, changing lanes. Walkers (pedestrians, some
+cyclists) move kinematically along sidewalks with pauses and cross streets on crosswalks.
+Trailers ride behind their truck on the same route.
+
+Everything is vectorized over agents; the loop is over 0.1 s substeps only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .network import DS, LANE_W, PARK_W, Network, Route, build_route, sidewalk_route
+
+__all__ = ["C", "SIZES", "Trajectories", "StaticAgent", "simulate_world", "agent_size"]
+
+# Occ3D-nuScenes class ids
+C = dict(
+    others=0, barrier=1, bicycle=2, bus=3, car=4, construction_vehicle=5, motorcycle=6, pedestrian=7,
+    traffic_cone=8, trailer=9, truck=10, driveable_surface=11, other_flat=12, sidewalk=13, terrain=14,
+    manmade=15, vegetation=16, free=17,
+)
+
+# (length, width, height) means and jitter (m)
+SIZES = {
+    C["car"]: ((4.5, 1.9, 1.6), (0.4, 0.1, 0.15)),
+    C["truck"]: ((7.5, 2.5, 3.1), (1.5, 0.1, 0.3)),
+    C["bus"]: ((11.5, 2.9, 3.3), (1.0, 0.05, 0.15)),
+    C["trailer"]: ((8.5, 2.55, 3.3), (1.5, 0.05, 0.2)),
+    C["construction_vehicle"]: ((6.5, 2.8, 3.2), (1.0, 0.2, 0.4)),
+    C["motorcycle"]: ((2.1, 0.8, 1.45), (0.15, 0.05, 0.1)),
+    C["bicycle"]: ((1.8, 0.6, 1.55), (0.1, 0.05, 0.1)),
+    C["pedestrian"]: ((0.7, 0.65, 1.72), (0.1, 0.08, 0.12)),
+}
+
+SUBSTEP = 0.25  # s (IDM is stable at this step for these accelerations)
+
+
+def agent_size(rng: np.random.Generator, label: int) -> tuple[float, float, float]:
+    (l, w, h), (jl, jw, jh) = SIZES[label]
+    return (
+        float(l + jl * rng.uniform(-1, 1)),
+        float(w + jw * rng.uniform(-1, 1)),
+        float(h + jh * rng.uniform(-1, 1)),
+    )
+
+
+@dataclass
+class StaticAgent:
+    label: int
+    x: float
+    y: float
+    yaw: float
+    size: tuple[float, float, float]
+
+
+@dataclass
+class Trajectories:
+    """Poses of every moving agent at every output frame (index 0 = the ego)."""
+
+    labels: np.ndarray  # (N,) int, the ego's entry is car
+    sizes: np.ndarray  # (N, 3) length, width, height
+    xy: np.ndarray  # (N, T, 2)
+    yaw: np.ndarray  # (N, T)
+    speed: np.ndarray  # (N, T)
+
+
+def _route_arrays(routes: list[Route]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    P = max(len(r.xy) for r in routes)
+    n = len(routes)
+    xy = np.zeros((n, P, 2))
+    hd = np.zeros((n, P))
+    vl = np.zeros((n, P))
+    ln = np.zeros(n)
+    for i, r in enumerate(routes):
+        k = len(r.xy)
+        xy[i, :k] = r.xy
+        xy[i, k:] = r.xy[-1]
+        hd[i, :k] = r.heading
+        hd[i, k:] = r.heading[-1]
+        vl[i, :k] = r.vlimit
+        vl[i, k:] = 0.0  # end of route: stop
+        ln[i] = (k - 1) * DS
+    return xy, hd, vl, ln
+
+
+def _at(xy: np.ndarray, hd: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (N, 2) and headings (N,) of every route at arc length s (N,)."""
+    P = xy.shape[1]
+    f = np.clip(s / DS, 0.0, P - 1.000001)
+    i0 = np.floor(f).astype(np.int64)
+    w = (f - i0)[:, None]
+    rows = np.arange(len(s))
+    p = xy[rows, i0] * (1 - w) + xy[rows, i0 + 1] * w
+    h0, h1 = hd[rows, i0], hd[rows, i0 + 1]
+    dh = np.arctan2(np.sin(h1 - h0), np.cos(h1 - h0))
+    return p, h0 + dh * w[:, 0]
+
+
+def _spawn_u(rng: np.random.Generator, lo: float, hi: float, gap_lo: float, gap_hi: float) -> list[float]:
+    out = []
+    u = lo + float(rng.uniform(0, gap_hi))
+    while u < hi:
+        out.append(u)
+        u += float(rng.uniform(gap_lo, gap_hi))
+    return out
+
+
+def _near_crossing(net: Network, sid: int, u: float, margin: float) -> bool:
+    cu = net.cross_u[sid]
+    for k, uc in enumerate(cu):
+        other = net.street(int(net.cross_sid[sid][k]))
+        if abs(u - uc) < other.outer + margin:
+            return True
+    return False
+
+
+def simulate_world(
+    net: Network, rng: np.random.Generator, frames: int, dt_frame: float
+) -> tuple[Trajectories, list[StaticAgent], dict]:
+    """Spawn the ego and the other agents near the ego's route and simulate ``frames`` keyframes.
+
+    Returns the trajectories of moving agents (ego first), the static (parked) agents, and a
+    dict of facts the world painter needs (the region of interest, construction zones).
+    """
+    duration = (frames - 1) * dt_frame
+    # ---------------------------------------------------------------- the ego
+    ego_v0 = float(rng.uniform(6.0, 14.0))
+    near = [s for s in net.streets if abs(s.base) < 60.0]
+    st = near[int(rng.integers(len(near)))]
+    d = int(rng.choice([-1, 1]))
+    lane = int(rng.integers(st.lanes))
+    u0 = float(rng.uniform(-40.0, 40.0))
+    while _near_crossing(net, st.sid, u0, 4.0):
+        u0 += 7.0
+    ego_route = build_route(net, rng, st.sid, d, lane, u0, ego_v0 * 1.25 * duration + 60.0, lane_change_p=0.45, turn_p=0.5)
+    ego_v_init = 0.0 if rng.random() < 0.2 else ego_v0 * float(rng.uniform(0.4, 1.0))
+    # region of interest: the part of the ego route it can reach, plus the view radius
+    reach = min(len(ego_route.xy) - 1, int((ego_v0 * 1.25 * duration + 10.0) / DS))
+    pts = ego_route.xy[: reach + 1]
+    lo = pts.min(0) - 65.0
+    hi = pts.max(0) + 65.0
+    ego_xy0 = ego_route.xy[0]
+
+    routes: list[Route] = [ego_route]
+    labels = [C["car"]]
+    sizes = [(4.08, 1.85, 1.6)]
+    v0s = [ego_v0]
+    vinit = [ego_v_init]
+    trailer_parent: list[tuple[int, float, tuple[float, float, float]]] = []  # (truck, lag, size)
+    statics: list[StaticAgent] = []
+    zones: list[tuple[int, int, float, float]] = []  # (sid, side, u_from, u_to) construction zones
+    walkers: list[tuple[Route, int, tuple[float, float, float], float]] = []
+
+    for s in net.streets:
+        # the u-range of this street inside the region (skip streets that miss it)
+        if s.axis == 0:
+            if not (lo[1] - s.amp - 20 < s.base < hi[1] + s.amp + 20):
+                continue
+            ulo, uhi = lo[0], hi[0]
+        else:
+            if not (lo[0] - s.amp - 20 < s.base < hi[0] + s.amp + 20):
+                continue
+            ulo, uhi = lo[1], hi[1]
+        # moving vehicles
+        for dd in (-1, 1):
+            for ln in range(s.lanes):
+                for u in _spawn_u(rng, ulo, uhi, 18.0, 75.0):
+                    if _near_crossing(net, s.sid, u, 3.0):
+                        continue
+                    p = s.centre(u) + s.lane_offset(dd, ln)
+                    xy = s.to_world(np.array([u]), np.array([p]))[0]
+                    if np.hypot(*(xy - ego_xy0)) < 14.0:
+                        continue
+                    r = rng.random()
+                    lab = (
+                        C["car"] if r < 0.70 else C["truck"] if r < 0.80 else C["bus"] if r < 0.86
+                        else C["motorcycle"] if r < 0.91 else C["bicycle"] if r < 0.94
+                        else C["construction_vehicle"] if r < 0.96 else -1  # -1: truck + trailer
+                    )
+                    v0 = float(rng.uniform(6.0, 15.0))
+                    if lab == C["bicycle"]:
+                        v0 = float(rng.uniform(3.5, 6.0))
+                    elif lab in (C["bus"], C["construction_vehicle"]):
+                        v0 = float(rng.uniform(5.0, 11.0))
+                    if lab == -1:
+                        tsize = agent_size(rng, C["truck"])
+                        tsize = (5.8, tsize[1], tsize[2])
+                        trsize = agent_size(rng, C["trailer"])
+                        lag = tsize[0] / 2 + trsize[0] / 2 + 0.6
+                        u_back = u - dd * lag
+                        route = build_route(net, rng, s.sid, dd, ln, u_back, v0 * duration + lag + 40.0, turn_p=0.3)
+                        routes.append(route)
+                        labels.append(C["truck"])
+                        sizes.append(tsize)
+                        v0s.append(v0)
+                        vinit.append(v0 * float(rng.uniform(0.3, 1.0)))
+                        # the trailer rides `lag` behind the truck on its route (not IDM-driven)
+                        trailer_parent.append((len(routes) - 1, lag, trsize))
+                        continue
+                    size = agent_size(rng, lab)
+                    route = build_route(net, rng, s.sid, dd, ln, u, v0 * 1.1 * duration + 40.0, turn_p=0.4)
+                    routes.append(route)
+                    labels.append(lab)
+                    sizes.append(size)
+                    v0s.append(v0)
+                    vinit.append(v0 * float(rng.uniform(0.3, 1.0)))
+        # parked vehicles and construction zones on parking lanes
+        for side in (-1, 1):
+            if not (s.park_pos if side > 0 else s.park_neg):
+                continue
+            zone = None
+            if rng.random() < 0.3:
+                zu = float(rng.uniform(ulo + 20, max(ulo + 21, uhi - 40)))
+                zone = (zu, zu + float(rng.uniform(18.0, 35.0)))
+                zones.append((s.sid, side, zone[0], zone[1]))
+            off = side * (s.travel_half + PARK_W / 2)
+            dd = side if s.axis == 1 else -side  # parked along the travel direction of that side
+            yaw0 = s.heading(dd)
+            for u in _spawn_u(rng, ulo, uhi, 5.5, 14.0):
+                if _near_crossing(net, s.sid, u, 6.0):
+                    continue
+                if zone is not None and zone[0] - 4 < u < zone[1] + 4:
+                    continue
+                if rng.random() < 0.25:
+                    continue
+                r = rng.random()
+                lab = (
+                    C["car"] if r < 0.86 else C["truck"] if r < 0.91 else C["trailer"] if r < 0.94
+                    else C["motorcycle"] if r < 0.98 else C["bus"]
+                )
+                size = agent_size(rng, lab)
+                if size[0] > 6.0 and rng.random() < 0.5:
+                    continue
+                p = s.centre(u) + off + float(rng.uniform(-0.15, 0.15))
+                xy = s.to_world(np.array([u]), np.array([p]))[0]
+                yaw = yaw0 + float(np.arctan(s.slope(u))) * (1 if s.axis == 0 else -1) + float(rng.uniform(-0.04, 0.04))
+                statics.append(StaticAgent(lab, float(xy[0]), float(xy[1]), float(yaw), size))
+            if zone is not None:
+                uc = (zone[0] + zone[1]) / 2
+                p = s.centre(uc) + off
+                xy = s.to_world(np.array([uc]), np.array([p]))[0]
+                statics.append(StaticAgent(C["construction_vehicle"], float(xy[0]), float(xy[1]), yaw0, agent_size(rng, C["construction_vehicle"])))
+        # walkers on the sidewalks (and crossing side streets on crosswalks)
+        for side in (-1, 1):
+            for u in _spawn_u(rng, ulo, uhi, 12.0, 60.0):
+                ped = rng.random() < 0.85
+                lab = C["pedestrian"] if ped else C["bicycle"]
+                spd = float(rng.uniform(0.8, 1.7)) if ped else float(rng.uniform(2.5, 5.0))
+                dd = int(rng.choice([-1, 1]))
+                route = sidewalk_route(s, side, float(rng.uniform(0.25, 0.75)), dd, u, spd * duration + 5.0)
+                walkers.append((route, lab, agent_size(rng, lab), spd))
+
+    # ---------------------------------------------------------------- simulate vehicles (IDM)
+    n = len(routes)
+    R_xy, R_hd, R_vl, R_len = _route_arrays(routes)
+    L = np.array([sz[0] for sz in sizes])
+    W = np.array([sz[1] for sz in sizes])
+    v0 = np.array(v0s)
+    s_pos = np.zeros(n)
+    for tp in trailer_parent:
+        s_pos[tp[0]] = tp[1]
+    v = np.array(vinit)
+    # stop lines: per (vehicle, stop) the arc length and the light's schedule (cycle inf = no light)
+    K = max(1, max(len(r.stops) for r in routes))
+    stop_s = np.full((n, K), np.inf)
+    stop_cyc = np.full((n, K), np.inf)
+    stop_off = np.zeros((n, K))
+    stop_axis = np.zeros((n, K), dtype=np.int64)
+    for i, r in enumerate(routes):
+        for k, (sv, key, axis) in enumerate(r.stops):
+            if key in net.light_cycle:
+                stop_s[i, k] = sv
+                stop_cyc[i, k] = net.light_cycle[key]
+                stop_off[i, k] = net.light_offset[key]
+                stop_axis[i, k] = axis
+    has_light = np.isfinite(stop_cyc)
+    cyc_safe = np.where(has_light, stop_cyc, 1.0)
+    # an extra stop event for the ego now and then (yielding, a jam ahead): (s, t_from, t_to)
+    ego_event = None
+    if rng.random() < 0.35 and duration > 6:
+        t_from = float(rng.uniform(1.0, duration * 0.6))
+        ego_event = (t_from, t_from + float(rng.uniform(2.0, 5.0)))
+    # walkers: kinematic arc length with pauses, precomputed on the substep clock
+    steps = int(round(duration / SUBSTEP))
+    nw = len(walkers)
+    tgrid = np.arange(steps + 1) * SUBSTEP
+    if nw:
+        W_xy, W_hd, _, W_len = _route_arrays([w[0] for w in walkers])
+        spd = np.array([w[3] for w in walkers])
+        moving = np.ones((nw, steps + 1))
+        for i in range(nw):
+            if rng.random() < 0.4:
+                t0 = float(rng.uniform(0, max(duration, 1.0)))
+                moving[i, (tgrid >= t0) & (tgrid < t0 + float(rng.uniform(2.0, 8.0)))] = 0.0
+        ws = np.concatenate([np.zeros((nw, 1)), np.cumsum(moving[:, :-1] * spd[:, None] * SUBSTEP, 1)], 1)
+        ws = np.minimum(ws, W_len[:, None])
+        w_sizes = np.array([w[2] for w in walkers])
+    else:
+        W_xy = W_hd = ws = None
+        w_sizes = np.zeros((0, 3))
+    trailers = trailer_parent
+    out_idx = np.round(np.arange(frames) * dt_frame / SUBSTEP).astype(int)
+    veh_xy = np.zeros((n, frames, 2))
+    veh_yaw = np.zeros((n, frames))
+    veh_v = np.zeros((n, frames))
+    tr_xy = np.zeros((len(trailers), frames, 2))
+    tr_yaw = np.zeros((len(trailers), frames))
+    tr_v = np.zeros((len(trailers), frames))
+    amax, bcomf, s0, thw = 1.6, 2.5, 2.2, 1.3
+    amax_i = np.full(n, amax)
+    amax_i[0] = float(rng.uniform(1.2, 2.4))
+    out_k = 0
+    for step in range(steps + 1):
+        t = step * SUBSTEP
+        pos, hd = _at(R_xy, R_hd, s_pos)
+        if trailers:
+            ti = np.array([tr[0] for tr in trailers])
+            tlag = np.array([tr[1] for tr in trailers])
+            tpos, thd = _at(R_xy[ti], R_hd[ti], np.maximum(s_pos[ti] - tlag, 0.0))
+        else:
+            ti = np.zeros(0, int)
+            tpos, thd = np.zeros((0, 2)), np.zeros(0)
+        if out_k < frames and step == out_idx[out_k]:
+            veh_xy[:, out_k] = pos
+            veh_yaw[:, out_k] = hd
+            veh_v[:, out_k] = v
+            if trailers:
+                tr_xy[:, out_k] = tpos
+                tr_yaw[:, out_k] = thd
+                tr_v[:, out_k] = v[ti]
+            out_k += 1
+        if step == steps:
+            break
+        # obstacles: vehicles, trailers, walkers
+        o_pos = [pos, tpos]
+        o_len = [L, np.array([tr[2][0] for tr in trailers]) if trailers else np.zeros(0)]
+        o_wid = [W, np.array([tr[2][1] for tr in trailers]) if trailers else np.zeros(0)]
+        o_hd = [hd, thd]
+        o_v = [v, v[ti]]
+        if nw:
+            wp, wh = _at(W_xy, W_hd, ws[:, step])
+            o_pos.append(wp)
+            o_len.append(w_sizes[:, 0])
+            o_wid.append(w_sizes[:, 1])
+            o_hd.append(wh)
+            o_v.append(np.zeros(nw))
+        op = np.concatenate(o_pos)
+        ol = np.concatenate(o_len)
+        ow = np.concatenate(o_wid)
+        oh = np.concatenate(o_hd)
+        ov = np.concatenate(o_v)
+        rel = op[None, :, :] - pos[:, None, :]  # (n, M, 2)
+        c, sn = np.cos(hd)[:, None], np.sin(hd)[:, None]
+        lx = rel[..., 0] * c + rel[..., 1] * sn
+        ly = -rel[..., 0] * sn + rel[..., 1] * c
+        cosdh = np.cos(oh[None, :] - hd[:, None])
+        cand = (lx > 0.1) & (np.abs(ly) < (W[:, None] + ow[None, :]) / 2 + 0.35) & (lx < 80.0)
+        cand &= cosdh > -0.5  # ignore oncoming traffic (it is in the other lanes)
+        cand[np.arange(n), np.arange(n)] = False
+        if trailers:  # a truck does not follow its own trailer (which is behind it anyway)
+            cand[ti, n + np.arange(len(trailers))] = False
+        gap = np.where(cand, lx - (L[:, None] + ol[None, :]) / 2, np.inf)
+        j = np.argmin(gap, axis=1)
+        g = gap[np.arange(n), j]
+        vl = np.where(np.isfinite(g), ov[j] * np.clip(cosdh[np.arange(n), j], 0, 1), 0.0)
+        # red lights: a stop line ahead whose light is red, unless too close to stop comfortably
+        ph = (t + stop_off) % cyc_safe
+        half = cyc_safe / 2
+        green = np.where(stop_axis == 0, ph < half - 2.5, (ph >= half) & (ph < cyc_safe - 2.5))
+        ds_ = stop_s - s_pos[:, None] - L[:, None] / 2
+        active = has_light & ~green & (ds_ > -0.5) & (ds_ < 70.0) & (ds_ > (v**2 / 8.0 - 1.0)[:, None])
+        gstop = np.where(active, np.maximum(ds_, 0.05), np.inf).min(axis=1)
+        closer = gstop < g
+        g = np.where(closer, gstop, g)
+        vl = np.where(closer, 0.0, vl)
+        if ego_event is not None and ego_event[0] <= t < ego_event[1]:
+            g[0] = min(g[0], max(4.0 + v[0] ** 2 / (2 * 3.0) - (t - ego_event[0]) * v[0], 0.05))
+            vl[0] = 0.0
+        # curve speed limit at the current position
+        f = np.clip(s_pos / DS, 0, R_vl.shape[1] - 1).astype(int)
+        v_des = np.minimum(v0, R_vl[np.arange(n), f])
+        v_des = np.maximum(v_des, 0.5)
+        sstar = s0 + v * thw + v * (v - vl) / (2 * np.sqrt(amax_i * bcomf))
+        ratio = np.where(np.isfinite(g), np.maximum(sstar, 0.0) / np.maximum(g, 0.05), 0.0)
+        a = amax_i * (1 - (v / v_des) ** 4 - ratio**2)
+        a = np.clip(a, -7.5, amax_i)
+        v = np.maximum(v + a * SUBSTEP, 0.0)
+        s_pos = np.minimum(s_pos + v * SUBSTEP, R_len)
+    # pack moving agents: vehicles, trailers, walkers
+    all_lab = list(labels) + [C["trailer"]] * len(trailers) + [w[1] for w in walkers]
+    all_size = list(sizes) + [tr[2] for tr in trailers] + [w[2] for w in walkers]
+    xy_parts = [veh_xy, tr_xy]
+    yaw_parts = [veh_yaw, tr_yaw]
+    v_parts = [veh_v, tr_v]
+    if nw:
+        wxy = np.zeros((nw, frames, 2))
+        wyaw = np.zeros((nw, frames))
+        wv = np.zeros((nw, frames))
+        wspeed = np.gradient(ws, axis=1) / SUBSTEP if steps > 0 else np.zeros_like(ws)
+        for k, st_i in enumerate(out_idx):
+            p, h = _at(W_xy, W_hd, ws[:, st_i])
+            wxy[:, k] = p
+            wyaw[:, k] = h
+            wv[:, k] = wspeed[:, st_i]
+        xy_parts.append(wxy)
+        yaw_parts.append(wyaw)
+        v_parts.append(wv)
+    traj = Trajectories(
+        labels=np.asarray(all_lab, dtype=np.int64),
+        sizes=np.asarray(all_size, dtype=np.float64).reshape(-1, 3),
+        xy=np.concatenate(xy_parts, 0),
+        yaw=np.concatenate(yaw_parts, 0),
+        speed=np.concatenate(v_parts, 0),
+    )
+    facts = {"zones": zones}
+    return traj, statics, facts
