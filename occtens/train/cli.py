@@ -1,9 +1,110 @@
-"""Command-line subcommands of this area (registered by occtens.cli)."""
+"""``occtens train STAGE ...``: one subcommand per training stage, all on the shared Trainer.
+
+Each stage is a module listed in :data:`STAGES` with an ``add_cli(stage_subparsers)`` function
+that adds its subcommand using :func:`add_common_args` and runs it through :func:`run_training`;
+adding the world-model stage is a new module plus one line here. The same command line works
+plain (one process) and under ``torchrun --nproc_per_node W -m occtens.cli train STAGE ...``.
+"""
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import sys
+from pathlib import Path
+from typing import Any
+
+from occtens.config import to_dict
+from occtens.io import atomic_write_json
+
+__all__ = ["STAGES", "register", "add_common_args", "preset_overrides", "run_training"]
+
+# stage modules in --help order; each defines add_cli(stage_subparsers)
+STAGES = ("occtens.train.tokenizer_stage",)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add this area's subcommands to the ``occtens`` parser."""
+    """Add ``train`` and its stage subcommands to the ``occtens`` parser."""
+    p = sub.add_parser("train", help="train a stage (tokenizer, ...) on the shared DDP trainer",
+                       description=__doc__.splitlines()[0])
+    stages = p.add_subparsers(dest="stage", metavar="STAGE")
+    for mod in STAGES:
+        importlib.import_module(mod).add_cli(stages)
+
+    def no_stage(args: argparse.Namespace) -> int:
+        p.print_help()
+        return 2
+
+    p.set_defaults(func=no_stage)
+
+
+def add_common_args(p: argparse.ArgumentParser) -> None:
+    """The options every stage shares (preset, data, run folder, overrides, limits, resume)."""
+    from occtens.presets import PRESET_NAMES
+
+    p.add_argument("--preset", choices=PRESET_NAMES, default="cpu", help="named settings (default: cpu)")
+    p.add_argument("--data", required=True, metavar="INDEX.json", help="scene index (occtens index ...)")
+    p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder: checkpoints, logs, final model")
+    p.add_argument("--config", metavar="FILE.yaml", help="YAML overrides of the preset (nested or dotted keys)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one preset field, e.g. tokenizer.codebook_size=1024 (repeatable)")
+    p.add_argument("--max-steps", type=int, metavar="N", help="total optimizer steps (the schedule's length)")
+    p.add_argument("--max-minutes", type=float, metavar="M",
+                   help="stop this invocation after M minutes (checkpointed, resumable)")
+    p.add_argument("--precision", choices=("fp32", "bf16", "fp16"), help="autocast precision")
+    p.add_argument("--batch-size", type=int, metavar="B", help="global batch (divided over the processes)")
+    p.add_argument("--num-workers", type=int, metavar="N", help="DataLoader workers per process")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="compute device (default: auto)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue RUN_DIR from its latest checkpoint (starts fresh if it has none)")
+    p.add_argument("--resume-from", metavar="CKPT_DIR", help="continue from this checkpoint folder instead")
+    p.add_argument("--train-split", default="train", help="index split to train on (default: train)")
+    p.add_argument("--val-split", default="val", help="index split to validate on ('' = none; default: val)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-tensorboard", action="store_true", help="no TensorBoard events (CSV only)")
+
+
+def preset_overrides(args: argparse.Namespace, train_section: str) -> list[str]:
+    """``--set`` items plus the dedicated flags, as dotted overrides of the preset."""
+    out = list(args.set)
+    flags = {"max_steps": args.max_steps, "max_minutes": args.max_minutes, "precision": args.precision,
+             "batch_size": args.batch_size, "num_workers": args.num_workers, "device": args.device}
+    for k, v in flags.items():
+        if v is not None:
+            out.append(f"{train_section}.{k}={v}")
+    return out
+
+
+def run_training(task: Any, train_cfg: Any, args: argparse.Namespace, run_record: dict[str, Any]) -> int:
+    """Build the Trainer for ``task``, fit, print a summary on rank 0; map training failures to CLI errors."""
+    from occtens.cli import CLIError
+    from occtens.train.distributed import init_distributed, shutdown_distributed
+    from occtens.train.trainer import NonFiniteError, Trainer
+
+    env = init_distributed(train_cfg.device)
+    try:
+        out = Path(args.out)
+        if env.is_main:
+            out.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(out / "run.json", {**run_record, "argv": sys.argv[1:], "world_size": env.world_size})
+        trainer = Trainer(task, train_cfg, out, resume=args.resume or args.resume_from is not None,
+                          resume_from=args.resume_from, progress=not args.no_progress,
+                          tensorboard=not args.no_tensorboard, env=env)
+        try:
+            res = trainer.fit()
+        except NonFiniteError as e:
+            raise CLIError(str(e)) from None
+        if env.is_main:
+            val = res.last_val_metrics
+            extra = ""
+            if "miou" in val:
+                extra = f"; val recon mIoU {val['miou']:.2f}, IoU {val['iou']:.2f}"
+            print(f"trained {task.name} to step {res.step} (stopped by {res.stopped_by}) in {out}{extra}")
+        return 0
+    finally:
+        shutdown_distributed()
+
+
+def preset_record(preset: Any, args: argparse.Namespace) -> dict[str, Any]:
+    return {"preset": preset.name, "config": to_dict(preset), "data": str(Path(args.data).resolve()),
+            "train_split": args.train_split, "val_split": args.val_split or None}

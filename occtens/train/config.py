@@ -31,7 +31,7 @@ class TrainConfig:
     weight_decay: float = 0.01
     betas: tuple[float, float] = (0.9, 0.95)
     eps: float = 1e-8
-    warmup_steps: int = 100  # linear warmup to lr over this many steps (schedule.py)
+    warmup_steps: int = 100  # linear warmup to lr over this many steps (schedule.py); > max_steps = a truncated ramp
     max_steps: int = 10_000  # total optimiser steps; also the length of the cosine schedule
     max_minutes: float | None = None  # wall-clock budget for this invocation (None = no limit)
     grad_clip: float | None = 1.0  # max global grad-norm; None or 0 disables clipping
@@ -64,8 +64,6 @@ class TrainConfig:
             raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
-        if self.warmup_steps > self.max_steps:
-            raise ValueError(f"warmup_steps ({self.warmup_steps}) must not exceed max_steps ({self.max_steps})")
         if self.max_minutes is not None and not (self.max_minutes > 0):
             raise ValueError(f"max_minutes must be > 0 or null, got {self.max_minutes}")
         if self.grad_clip is not None and self.grad_clip < 0:

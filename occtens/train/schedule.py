@@ -5,7 +5,8 @@ follows ``step`` completed updates (step 0 = the first update). It is a pure fun
 step, so a resumed run gets exactly the learning rates of an uninterrupted one.
 
 - warmup (``step < warmup_steps``): ``(step + 1) / warmup_steps`` - the first update already
-  moves (factor 1/W, not 0), the W-th update uses the peak;
+  moves (factor 1/W, not 0), the W-th update uses the peak (a run shorter than its warmup, e.g. a
+  smoke test with ``--max-steps 2``, simply ends on the ramp);
 - decay: with ``p = (step - warmup_steps) / (max_steps - warmup_steps)`` in [0, 1),
   ``min_ratio + (1 - min_ratio) * 0.5 * (1 + cos(pi * p))``; past ``max_steps`` it stays at
   ``min_ratio``.
@@ -29,17 +30,17 @@ class WarmupCosine:
     """
 
     def __init__(self, warmup_steps: int, max_steps: int, min_ratio: float = 0.0) -> None:
-        if warmup_steps < 0 or max_steps < 1 or warmup_steps > max_steps:
+        if warmup_steps < 0 or max_steps < 1:
             raise ValueError(f"bad schedule: warmup_steps={warmup_steps}, max_steps={max_steps}")
         self.warmup_steps = int(warmup_steps)
         self.max_steps = int(max_steps)
         self.min_ratio = float(min_ratio)
 
     def __call__(self, step: int) -> float:
-        if step < self.warmup_steps:
-            return (step + 1) / self.warmup_steps
-        if step >= self.max_steps:  # also covers warmup_steps == max_steps
+        if step >= self.max_steps:
             return self.min_ratio
+        if step < self.warmup_steps:  # (warmup_steps >= max_steps: the run ends on the ramp)
+            return (step + 1) / self.warmup_steps
         p = (step - self.warmup_steps) / (self.max_steps - self.warmup_steps)
         return self.min_ratio + (1.0 - self.min_ratio) * 0.5 * (1.0 + math.cos(math.pi * p))
 

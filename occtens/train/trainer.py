@@ -164,7 +164,11 @@ class TrainTask:
             save_pretrained(run_dir, model, cfg)
 
     def state_dict(self) -> dict[str, Any]:
-        """Task state that is not in the model (saved in checkpoints)."""
+        """This rank's task state that is not in the model's state_dict (saved per rank in checkpoints).
+
+        Plain containers, numbers and CPU tensors only (checkpoints load with weights_only).
+        ``load_state_dict`` gets ``{}`` when a run resumes with another world size.
+        """
         return {}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -346,7 +350,8 @@ class Trainer:
 
     def _state(self) -> dict[str, Any] | None:
         """The checkpoint dict on rank 0 (None elsewhere); every rank must call it (it gathers)."""
-        per_rank = all_gather_objects({"rng": capture_rng_state(self.device), "window": self.window.state_dict()})
+        per_rank = all_gather_objects({"rng": capture_rng_state(self.device), "window": self.window.state_dict(),
+                                       "task": self.task.state_dict()})
         if not self.env.is_main:
             return None
         mc = self.task.model_config()
@@ -361,8 +366,7 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else None,
-            "ranks": per_rank,
-            "task_state": self.task.state_dict(),
+            "ranks": per_rank,  # per rank: RNG states, open metric window, task state
         }
 
     def _restore(self, ckpt: Mapping[str, Any]) -> None:
@@ -384,6 +388,7 @@ class Trainer:
         if int(ckpt["world_size"]) == self.env.world_size:
             restore_rng_state(ranks[self.env.rank]["rng"], self.device)
             self.window.load_state_dict(ranks[self.env.rank]["window"], self.device)
+            self.task.load_state_dict(ranks[self.env.rank].get("task", {}))
         else:
             warnings.warn(
                 f"resuming a {ckpt['world_size']}-process checkpoint with {self.env.world_size} processes: "
@@ -391,7 +396,7 @@ class Trainer:
                 stacklevel=2,
             )
             seed_everything(self.cfg.seed + 1 + self.env.rank + 7919 * self.step)
-        self.task.load_state_dict(ckpt.get("task_state", {}))
+            self.task.load_state_dict({})  # per-rank task state does not map onto another world size
 
     def _set_lr_for_step(self, step: int) -> None:
         fn = self.scheduler.lr_lambdas[0]
@@ -544,8 +549,8 @@ class Trainer:
                         step_metrics.update(extra)
                     self.window.add(step_metrics, default_count=self.per_rank_batch)
                     if pbar is not None:
-                        pbar.update(1)
                         pbar.set_postfix(loss=f"{loss_sum / env.world_size:.4g}", lr=f"{lr_used:.3g}", refresh=False)
+                        pbar.update(1)
 
                     stop_now = any_time_up > 0 or any_signal > 0
                     if self.step % cfg.log_every == 0 or self.step == target or stop_now:

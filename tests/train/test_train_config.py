@@ -21,7 +21,7 @@ def test_round_trip_and_overrides():
     [
         ("batch_size=0", "batch_size"),
         ("lr=0", "lr"),
-        ("warmup_steps=20", "warmup_steps"),  # > max_steps below
+        ("warmup_steps=-1", "warmup_steps"),
         ("betas=[0.9, 1.0]", "betas"),
         ("precision=fp8", "precision"),
         ("max_minutes=0", "max_minutes"),

@@ -31,6 +31,8 @@ def test_no_warmup_and_all_warmup():
                                                        0.5 * (1 + math.cos(3 * math.pi / 4)), 0.0])
     g = WarmupCosine(4, 4, min_ratio=0.2)
     assert [g(s) for s in range(5)] == pytest.approx([0.25, 0.5, 0.75, 1.0, 0.2])
+    h = WarmupCosine(10, 3)  # a run shorter than its warmup ends on the ramp
+    assert [h(s) for s in range(4)] == pytest.approx([0.1, 0.2, 0.3, 0.0])
 
 
 def test_scheduler_drives_optimizer_lr():

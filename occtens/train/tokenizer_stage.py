@@ -1,0 +1,245 @@
+"""Stage 1: train the scene tokenizer (and fit the motion tokenizer) on single occupancy frames.
+
+:class:`TokenizerTask` plugs the tokenizer area's pieces into the shared :class:`Trainer`:
+``SceneTokenizer`` + ``TokenizerLoss`` on ``OccFrames`` (contracts 4, 7, 10). Per step it logs
+the loss terms, voxel accuracy (all voxels and occupied voxels only, as sums / counts) and the
+fraction of the codebook each scale uses; every ``restart_every`` steps it calls the quantizer's
+dead-code restart (identical on every rank) with a generator seeded from (seed, step), so a
+resumed run restarts the same codes as an uninterrupted one. Validation reports reconstruction
+mIoU / IoU on the val split with the evaluation area's ``SemanticIoU`` (OccWorld protocol, free
+excluded) and codebook usage / perplexity with ``CodebookUsage``, counts summed over ranks.
+
+Run folder (what ``occtens train tokenizer --out RUN_DIR`` leaves)::
+
+    RUN_DIR/config.json + model.safetensors   the trained SceneTokenizer (load_tokenizer(RUN_DIR))
+    RUN_DIR/motion_tokenizer.json             MotionTokenizer fitted on the train split's relative motions
+    RUN_DIR/motion_tokenizer_report.json      its round-trip error and planning-L2 floor on the train split
+    RUN_DIR/run.json                          the full preset + data arguments this run was started with
+    RUN_DIR/train_config.json, metrics.csv, tb/, checkpoints/   (the trainer's)
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+import torch
+from torch import nn
+
+from occtens.data.index import SceneIndex
+from occtens.data.poses import relative_motions
+from occtens.data.windows import OccFrames, collate_frames
+from occtens.eval.metrics import CodebookUsage, SemanticIoU
+from occtens.io import atomic_write_json
+from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig
+from occtens.tokenizer.losses import TokenizerLoss
+from occtens.tokenizer.motion import MotionTokenizer, MotionTokenizerError
+from occtens.tokenizer.scene import SceneTokenizer, save_tokenizer
+from occtens.train.distributed import DistEnv, all_reduce_sum
+from occtens.train.logging import MetricWindow
+from occtens.train.trainer import TrainTask
+
+__all__ = ["TokenizerTask", "train_split_motions", "MOTION_FILE", "MOTION_REPORT_FILE"]
+
+MOTION_FILE = "motion_tokenizer.json"
+MOTION_REPORT_FILE = "motion_tokenizer_report.json"
+
+
+def train_split_motions(index: SceneIndex, split: str | None) -> list[np.ndarray]:
+    """Per scene of ``split`` with >= 2 frames: (T - 1, 3) relative ego motions (dx, dy, dtheta) of its later frames."""
+    return [relative_motions(scene.ego2global_array())[1:]  # row 0 is not a motion
+            for scene in index.split_scenes(split) if len(scene.frames) >= 2]
+
+
+def _grid_mismatch(index: SceneIndex, cfg: TokenizerConfig) -> str | None:
+    g, t = index.grid, cfg.grid_spec()
+    if tuple(g.shape) != tuple(t.shape):
+        return f"shape {tuple(g.shape)} vs the tokenizer's {tuple(t.shape)}"
+    if g.num_classes != t.num_classes or g.free_index != t.free_index:
+        return (f"{g.num_classes} classes (free {g.free_index}) vs the tokenizer's "
+                f"{t.num_classes} (free {t.free_index})")
+    return None
+
+
+class TokenizerTask(TrainTask):
+    """Scene-tokenizer training on ``OccFrames`` of ``index``'s ``train_split`` (val on ``val_split``)."""
+
+    name = "tokenizer"
+
+    def __init__(
+        self,
+        cfg: TokenizerConfig,
+        index: SceneIndex,
+        *,
+        motion_cfg: MotionTokenizerConfig | None = None,
+        index_path: str | Path | None = None,
+        train_split: str | None = "train",
+        val_split: str | None = "val",
+        seed: int = 0,
+        cache: bool | int = False,
+    ) -> None:
+        where = str(index_path) if index_path is not None else "the scene index"
+        bad = _grid_mismatch(index, cfg)
+        if bad:
+            raise ValueError(
+                f"{where}: its grid {index.grid.name} does not fit the tokenizer ({bad}); pick a preset for this "
+                "dataset or set tokenizer.grid / tokenizer.grid_shape"
+            )
+        for split in (train_split, val_split):
+            if split is not None and split not in index.splits:
+                raise ValueError(f"{where}: has no split {split!r}; splits: {sorted(index.splits)}")
+        self.cfg, self.index, self.where = cfg, index, where
+        self.motion_cfg = motion_cfg
+        self.train_split, self.val_split = train_split, val_split
+        self.seed = seed
+        self.cache = cache
+        self.loss_fn = TokenizerLoss(cfg)
+        self.model: SceneTokenizer | None = None
+
+    # ------------------------------------------------------------------ what the trainer asks
+    def build_model(self) -> nn.Module:
+        self.model = SceneTokenizer(self.cfg)
+        return self.model
+
+    @property
+    def find_unused_parameters(self) -> bool:  # type: ignore[override]
+        """True when some shared Phi conv serves no scale (e.g. 2 scales, 4 Phis): DDP must know."""
+        if self.model is None:
+            return False
+        q = self.model.quantizer
+        return len({q.phi_index(k) for k in range(len(q.scales))}) < len(q.phis)
+
+    def model_config(self) -> TokenizerConfig:
+        return self.cfg
+
+    def train_dataset(self) -> OccFrames:
+        return OccFrames(self.index, self.train_split, cache=self.cache)
+
+    def val_dataset(self) -> OccFrames | None:
+        if self.val_split is None:
+            return None
+        return OccFrames(self.index, self.val_split, cache=self.cache)
+
+    def data_description(self) -> str:
+        return f"split {self.train_split!r} of {self.where}"
+
+    def collate(self, items: list[Any]) -> Any:
+        return collate_frames(items)
+
+    # ------------------------------------------------------------------ steps
+    def training_step(self, model: nn.Module, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, Any]]:
+        labels_BXYZ = batch["labels"]
+        out = model(labels_BXYZ)
+        loss, parts = self.loss_fn(out, labels_BXYZ)
+        metrics: dict[str, Any] = dict(parts)
+        with torch.no_grad():
+            pred = out.logits.argmax(1)
+            occ = labels_BXYZ.long() != self.cfg.free_index
+            metrics["acc_occupied"] = ((pred.eq(labels_BXYZ.long()) & occ).sum().float(), occ.sum().float())
+            for k, u in enumerate(out.usage):
+                metrics[f"usage_s{k}"] = (u > 0).float().mean()  # fraction of codes this rank's batch used
+        return loss, metrics
+
+    def on_step_end(self, model: nn.Module, step: int, env: DistEnv) -> Mapping[str, Any] | None:
+        every = self.cfg.restart_every
+        if not every or step % every != 0:
+            return None
+        g = torch.Generator()
+        g.manual_seed(self.seed * 1_000_003 + step)
+        n = model.quantizer.restart_dead_codes(self.cfg.restart_min_count, generator=g)
+        # the same number on every rank: log it as a plain scalar (a rank-mean of equal values)
+        return {"codes_restarted": float(n)}
+
+    def validate(self, model: nn.Module, batches: Iterable[Any], env: DistEnv) -> dict[str, float]:
+        grid = self.cfg.grid_spec()
+        iou = SemanticIoU(grid.num_classes, grid.free_index, steps=1, class_names=list(grid.class_names))
+        usage = CodebookUsage(self.cfg.codebook_size, len(self.cfg.scales))
+        window = MetricWindow()
+        for batch in batches:
+            labels = batch["labels"]
+            out = model(labels)
+            loss, parts = self.loss_fn(out, labels)
+            window.add({"loss": loss, **{k: v for k, v in parts.items()}}, default_count=labels.shape[0])
+            iou.update(out.logits.argmax(1), labels)
+            usage.update(out.indices)
+        # counts summed over ranks (on the compute device: NCCL reduces CUDA tensors only)
+        iou.confusion = all_reduce_sum(iou.confusion.to(env.device)).cpu()
+        usage.counts = all_reduce_sum(usage.counts.to(env.device)).cpu()
+        res: dict[str, float] = window.reduce(env.device)
+        r = iou.compute()
+        res["miou"], res["iou"], res["miou_present"] = r["miou"][0], r["iou"][0], r["miou_present"][0]
+        for name, v in r["per_class_iou"].items():
+            res[f"iou_{name}"] = v[0]
+        u = usage.compute()
+        res["codebook_usage"] = u["usage_all"]
+        res["codebook_perplexity"] = u["perplexity_all"]
+        for k, v in enumerate(u["usage"]):
+            res[f"codebook_usage_s{k}"] = v
+        return res
+
+    # ------------------------------------------------------------------ start / end
+    def on_fit_start(self, model: nn.Module, run_dir: Path, env: DistEnv, resumed: bool) -> None:
+        """Rank 0 fits the motion tokenizer on the train split's relative motions (cheap, deterministic)."""
+        if self.motion_cfg is None or not env.is_main:
+            return
+        per_scene = train_split_motions(self.index, self.train_split)
+        motions = np.concatenate(per_scene, 0) if per_scene else np.zeros((0, 3))
+        tok = MotionTokenizer(self.motion_cfg)
+        try:
+            tok.fit(motions)
+        except MotionTokenizerError as e:
+            if not tok.fitted:
+                warnings.warn(f"{self.where}: motion tokenizer not fitted ({e})", stacklevel=2)
+                return
+        tok.save(run_dir / MOTION_FILE)
+        if per_scene:
+            # round trip over whole scenes (windows never straddle two scenes), cropped to the shortest
+            t_min = min(m.shape[0] for m in per_scene)
+            report = tok.round_trip_error(np.stack([m[:t_min] for m in per_scene]))
+            atomic_write_json(run_dir / MOTION_REPORT_FILE, {
+                "split": self.train_split, "fit_motions": int(motions.shape[0]), "sequences": len(per_scene),
+                "steps_per_sequence": int(t_min), "range_min": tok.range_min.tolist(),
+                "range_max": tok.range_max.tolist(), **report})
+
+    def export(self, model: nn.Module, run_dir: Path) -> None:
+        save_tokenizer(run_dir, model)
+
+    # dead-code tracking lives outside the model's state_dict; it must survive a resume
+    def state_dict(self) -> dict[str, Any]:
+        return {} if self.model is None else {"quantizer": self.model.quantizer.tracking_state()}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        if self.model is not None and state.get("quantizer"):
+            self.model.quantizer.load_tracking_state(state["quantizer"])
+
+
+# ---------------------------------------------------------------------- CLI: occtens train tokenizer
+
+
+def add_cli(stages: Any) -> None:
+    """``occtens train tokenizer --preset P --data INDEX.json --out RUN_DIR [...]``."""
+    from occtens.train.cli import add_common_args
+
+    p = stages.add_parser(
+        "tokenizer",
+        help="train the scene tokenizer (and fit the motion tokenizer)",
+        description="Train the scene tokenizer on single frames of a scene index; the model lands in "
+        "RUN_DIR/config.json + model.safetensors, the motion tokenizer in RUN_DIR/motion_tokenizer.json.",
+    )
+    add_common_args(p)
+    p.set_defaults(func=_run_cli)
+
+
+def _run_cli(args: Any) -> int:
+    from occtens.presets import get_preset
+    from occtens.train.cli import preset_overrides, preset_record, run_training
+
+    preset = get_preset(args.preset, preset_overrides(args, "tokenizer_train"), config_file=args.config)
+    index = SceneIndex.load(args.data)
+    task = TokenizerTask(
+        preset.tokenizer, index, motion_cfg=preset.motion, index_path=args.data,
+        train_split=args.train_split, val_split=args.val_split or None, seed=preset.tokenizer_train.seed,
+    )
+    return run_training(task, preset.tokenizer_train, args, preset_record(preset, args))

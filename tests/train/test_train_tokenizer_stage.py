@@ -1,0 +1,141 @@
+"""The tokenizer stage on the tiny preset and a tiny generated dataset: CLI, outputs, resume, errors."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from train_tiny_data import make_tiny_index  # noqa: E402
+
+from occtens.cli import main as occtens_main  # noqa: E402
+from occtens.data.index import SceneIndex  # noqa: E402
+from occtens.data.poses import relative_motions  # noqa: E402
+from occtens.grid import get_grid  # noqa: E402
+from occtens.presets import tiny  # noqa: E402
+from occtens.tokenizer import load_tokenizer  # noqa: E402
+from occtens.tokenizer.motion import MotionTokenizer  # noqa: E402
+from occtens.train.checkpoint import latest_checkpoint, load_checkpoint  # noqa: E402
+from occtens.train.tokenizer_stage import TokenizerTask  # noqa: E402
+from occtens.train.trainer import Trainer  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def tiny_index(tmp_path_factory) -> Path:
+    return make_tiny_index(tmp_path_factory.mktemp("tinydata"), tiny().tokenizer.grid_spec())
+
+
+def _rows(run_dir):
+    with open(Path(run_dir) / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_cli_trains_two_steps_and_exports(tiny_index, tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = occtens_main(["train", "tokenizer", "--preset", "tiny", "--data", str(tiny_index), "--out", str(out),
+                       "--max-steps", "2", "--no-progress", "--no-tensorboard"])
+    assert rc == 0, capsys.readouterr().err
+    assert "trained tokenizer to step 2 (stopped by max_steps)" in capsys.readouterr().out
+    # the exported model: what load_tokenizer(RUN_DIR) reads, equal to the final checkpoint's weights
+    tok = load_tokenizer(out, expected_config=tiny().tokenizer)
+    ck = load_checkpoint(latest_checkpoint(out / "checkpoints"))
+    assert ck["step"] == 2
+    for k, v in tok.state_dict().items():
+        assert torch.equal(v, ck["model"][k]), k
+    labels = torch.from_numpy(np.load(Path(tiny_index).parent / "gts/scene-0000/scene-0000-t0/labels.npz")["semantics"])
+    assert tok.decode_labels(tok.indices_to_fhat(tok.encode(labels[None]))).shape == (1, 32, 32, 4)
+    # the motion tokenizer was fitted on the train split's motions: they all lie inside its ranges
+    mt = MotionTokenizer.load(out / "motion_tokenizer.json")
+    index = SceneIndex.load(tiny_index)
+    m = np.concatenate([relative_motions(s.ego2global_array())[1:] for s in index.split_scenes("train")])
+    assert np.all(m >= mt.range_min) and np.all(m <= mt.range_max)
+    assert (out / "motion_tokenizer_report.json").is_file() and (out / "run.json").is_file()
+    # logs: per-step train rows (loss parts, per-scale usage) and a val row with recon mIoU / IoU
+    rows = _rows(out)
+    train = [r for r in rows if r["split"] == "train"]
+    val = [r for r in rows if r["split"] == "val"]
+    assert [r["step"] for r in train] == ["1", "2"]
+    for key in ("loss", "ce", "lovasz", "geo_scal", "sem_scal", "vq", "acc", "acc_occupied", "usage_s0", "usage_s2"):
+        assert np.isfinite(float(train[-1][key])), key
+    assert len(val) == 1 and val[0]["step"] == "2"
+    assert 0.0 <= float(val[0]["miou"]) <= 100.0 and 0.0 <= float(val[0]["iou"]) <= 100.0
+    assert 0.0 < float(val[0]["codebook_usage"]) <= 1.0
+
+
+def _task(index_path, **cfg_kw):
+    p = tiny()
+    cfg = dataclasses.replace(p.tokenizer, **cfg_kw)
+    return TokenizerTask(cfg, SceneIndex.load(index_path), motion_cfg=p.motion, index_path=index_path), p
+
+
+def test_resume_is_bit_exact_with_dead_code_restarts(tiny_index, tmp_path):
+    """restart_every=3, stop at 2: the restart at step 3 needs the usage counts and residual bank of
+
+    steps 1-2, which live outside the model's state_dict (task state, saved per rank)."""
+    task, p = _task(tiny_index, restart_every=3)
+    cfg = dataclasses.replace(p.tokenizer_train, max_steps=4, ckpt_every=100, val_every=0, log_every=1)
+    Trainer(task, cfg, tmp_path / "full", progress=False, tensorboard=False).fit()
+    t1, _ = _task(tiny_index, restart_every=3)
+    Trainer(t1, cfg, tmp_path / "split", progress=False, tensorboard=False).fit(stop_at_step=2)
+    t2, _ = _task(tiny_index, restart_every=3)
+    Trainer(t2, cfg, tmp_path / "split", progress=False, tensorboard=False, resume=True).fit()
+    a, b = load_file(tmp_path / "full" / "model.safetensors"), load_file(tmp_path / "split" / "model.safetensors")
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    restarted = [float(r["codes_restarted"]) for r in _rows(tmp_path / "full") if r.get("codes_restarted")]
+    assert len(restarted) == 1  # logged at the step-3 restart only
+    assert max(restarted) > 0  # restarts did happen (a 64-code book on a tiny batch has dead codes)
+
+
+def test_grid_mismatch_is_a_clear_error(tmp_path):
+    idx = SceneIndex(grid=get_grid("occ3d-nuscenes"), label_format="occ3d", root=str(tmp_path), scenes=[],
+                     splits={"train": [], "val": []})
+    path = idx.save(tmp_path / "index.json")
+    with pytest.raises(ValueError, match=r"index.json: its grid .* does not fit the tokenizer \(shape \(200, 200, 16\)"):
+        TokenizerTask(tiny().tokenizer, SceneIndex.load(path), index_path=path)
+
+
+def test_empty_train_split_is_a_clear_cli_error(tmp_path, capsys):
+    grid = tiny().tokenizer.grid_spec()
+    path = SceneIndex(grid=grid, label_format="occ3d", root=str(tmp_path), scenes=[],
+                      splits={"train": [], "val": []}).save(tmp_path / "index.json")
+    rc = occtens_main(["train", "tokenizer", "--preset", "tiny", "--data", str(path), "--out", str(tmp_path / "r"),
+                       "--no-progress", "--no-tensorboard"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "split 'train' of" in err and "is empty" in err
+
+
+def test_missing_split_is_named(tiny_index, tmp_path, capsys):
+    rc = occtens_main(["train", "tokenizer", "--preset", "tiny", "--data", str(tiny_index), "--out", str(tmp_path),
+                       "--val-split", "test", "--no-progress"])
+    assert rc == 1 and "has no split 'test'" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_cli_under_torchrun_two_processes(tiny_index, tmp_path):
+    """``torchrun -m occtens.cli train tokenizer`` on 2 gloo processes, then a resume to more steps."""
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
+    base = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m",
+            "occtens.cli", "train", "tokenizer", "--preset", "tiny", "--data", str(tiny_index),
+            "--out", str(tmp_path / "run"), "--no-progress"]
+    p = subprocess.run(base + ["--max-steps", "2"], env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    p = subprocess.run(base + ["--max-steps", "3", "--resume"], env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    ck = load_checkpoint(latest_checkpoint(tmp_path / "run" / "checkpoints"))
+    assert ck["step"] == 3 and ck["world_size"] == 2
+    load_tokenizer(tmp_path / "run")
+    steps = [(r["step"], r["split"]) for r in _rows(tmp_path / "run")]
+    assert len(steps) == len(set(steps))
