@@ -271,3 +271,17 @@ def test_panel_and_legend_layout():
     leg = legend_image(TINY, [0, 2], width=300)
     assert (leg == TINY.palette[0]).all(axis=2).any() and (leg == TINY.palette[2]).all(axis=2).any()
     assert not (leg == TINY.palette[1]).all(axis=2).any()
+
+
+@pytest.mark.parametrize("which", ["a", "b"])
+def test_ego_box_stands_on_the_measured_road(nuscenes_fixtures, which):
+    # fixture b has its road higher in the grid than fixture a: the ego must not float or sink
+    from occtens.viz.render import _ego_ground
+
+    sem = _load(nuscenes_fixtures, which)["semantics"]
+    road = sem == G.class_id("driveable_surface")
+    c = G.voxel_centers(0)
+    near = np.abs(c) < 6.0
+    z_road = np.bincount(np.nonzero(road[near][:, near])[2]).argmax()  # most common road level near the ego
+    expected = G.range_min[2] + (z_road + 1) * G.voxel_size[2]
+    assert abs(_ego_ground(sem != FREE, G) - expected) <= G.voxel_size[2] + 1e-9
