@@ -26,7 +26,7 @@ import numpy as np
 from occtens.grid import GridSpec
 
 from .traffic import C
-from .world import NONE, WorldRaster, vehicle_top_profile
+from .world import NO_GROUND, NONE, WorldRaster, vehicle_top_profile
 
 __all__ = ["CAMERAS", "LIDAR", "AgentPose", "FrameRenderer"]
 
@@ -170,7 +170,7 @@ class FrameRenderer:
         sem = np.full((*gcls.shape, Z), self.grid.free_index, np.uint8)
         # ground: the voxel holding the surface
         kg = k8(np.floor((gh - self.zmin) * inv))
-        np.copyto(sem, gcls[..., None], where=kz == kg[..., None])
+        np.copyto(sem, gcls[..., None], where=(kz == kg[..., None]) & (gcls != NO_GROUND)[..., None])
         # canopy, object, agent: voxels k with round(bot) <= k < max(round(top), round(bot) + 1)
         for cls_, bot, top, present in (
             (np.uint8(C["vegetation"]), cbot, ctop, ctop > cbot),

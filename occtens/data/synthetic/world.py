@@ -24,14 +24,16 @@ from .traffic import C, StaticAgent, agent_size
 __all__ = ["RES", "WorldRaster", "paint_world", "vehicle_top_profile"]
 
 RES = 0.2
-NONE = 255
+NONE = 255  # no object in the cell
+NO_GROUND = 255  # no ground either (building interiors)
+SHELL_CELLS = 3  # facade thickness in raster cells (0.6 m > one voxel: never missed by the gather)
 
 
 @dataclass
 class WorldRaster:
     x0: float  # world x of the raster's lower edge
     y0: float
-    gcls: np.ndarray  # (NX, NY) uint8
+    gcls: np.ndarray  # (NX, NY) uint8, NO_GROUND = nothing (inside buildings)
     gh: np.ndarray  # (NX, NY) float32 absolute ground surface height (m)
     ocls: np.ndarray  # (NX, NY) uint8, 255 = none
     obot: np.ndarray  # (NX, NY) float32 relative to ground
@@ -119,6 +121,29 @@ class _Painter:
         if setback is not None:
             m &= self.edge[s] > setback
         self.obj(s, m, cls, bot, top)
+
+    def building(self, xa: float, xb: float, ya: float, yb: float, top: float, setback: float) -> None:
+        """A building as Occ3D sees one: a 0.6 m facade shell (lidar only ever hits the outside),
+        an interior with neither walls nor ground (never observed, so free in the labels)."""
+        s = self.sl(xa, xb, ya, yb)
+        if s is None:
+            return
+        m = self.edge[s] > setback
+        k = SHELL_CELLS
+        inner = np.zeros_like(m)
+        if m.shape[0] > 2 * k and m.shape[1] > 2 * k:
+            c = m[k:-k, k:-k].copy()
+            for di in (-k, k):
+                c &= m[k + di : m.shape[0] - k + di, k:-k]
+            for dj in (-k, k):
+                c &= m[k:-k, k + dj : m.shape[1] - k + dj]
+            inner[k:-k, k:-k] = c
+        shell = m & ~inner
+        self.obj(s, shell, C["manmade"], -0.4, top)
+        oc = self.ocls[s]
+        oc[inner] = NONE
+        g = self.gcls[s]
+        g[inner] = NO_GROUND
 
     def obb(self, cx: float, cy: float, yaw: float, length: float, width: float):
         """Slices and local coordinates (lx, ly) of the cells in an oriented box's bounding square."""
@@ -394,13 +419,13 @@ def _paint_block(P: _Painter, rng: np.random.Generator, xa: float, xb: float, ya
             t = a0 + float(rng.uniform(0, 4))
             while t < a1 - 6:
                 w = float(rng.uniform(7, 14) if small else rng.uniform(10, 30))
-                depth = float(rng.uniform(7, 12) if small else rng.uniform(10, 22))
+                depth = float(rng.uniform(7, 12) if small else rng.uniform(14, 32))
                 setback = float(rng.uniform(3.0, 7.0) if small else rng.uniform(0.0, 2.5))
                 h = float(rng.uniform(3.5, 8.0) if small else rng.choice([rng.uniform(4, 8), rng.uniform(8, 40)]))
                 t1 = min(t + w, a1)
                 if horizontal:
                     yy = (ya + setback, ya + setback + depth) if side == 0 else (yb - setback - depth, yb - setback)
-                    P.rect(t, t1, yy[0], yy[1], C["manmade"], -0.4, h, setback=setback - 0.01)
+                    P.building(t, t1, yy[0], yy[1], h, setback - 0.01)
                     if small and rng.random() < 0.6:  # hedge or fence in the front garden
                         yh = (ya + 0.6, ya + 1.4) if side == 0 else (yb - 1.4, yb - 0.6)
                         cls = C["vegetation"] if rng.random() < 0.6 else C["manmade"]
@@ -409,12 +434,24 @@ def _paint_block(P: _Painter, rng: np.random.Generator, xa: float, xb: float, ya
                         P.tree((t + t1) / 2, (yy[0] + ya) / 2 if side == 0 else (yy[1] + yb) / 2, rng, 0.8)
                 else:
                     xx = (xa + setback, xa + setback + depth) if side == 2 else (xb - setback - depth, xb - setback)
-                    P.rect(xx[0], xx[1], t, t1, C["manmade"], -0.4, h, setback=setback - 0.01)
+                    P.building(xx[0], xx[1], t, t1, h, setback - 0.01)
                     if small and rng.random() < 0.6:
                         xh = (xa + 0.6, xa + 1.4) if side == 2 else (xb - 1.4, xb - 0.6)
                         cls = C["vegetation"] if rng.random() < 0.6 else C["manmade"]
                         P.rect(xh[0], xh[1], t, t1 - 1.5, cls, 0.0, float(rng.uniform(0.9, 1.8)), setback=0.2)
-                t = t1 + float(rng.uniform(0.0, 6.0) if not small else rng.uniform(2.0, 8.0))
+                t = t1 + float(rng.choice([0.0, rng.uniform(0.0, 6.0)]) if not small else rng.uniform(2.0, 8.0))
+        if not small:
+            # urban interiors: paved courtyards (other_flat) and more buildings behind the front row
+            s = P.sl(xa + 8, xb - 8, ya + 8, yb - 8)
+            if s is not None and rng.random() < 0.6:
+                g = P.gcls[s]
+                m = (g == C["terrain"]) & (P.ocls[s] == NONE)
+                g[m] = C["other_flat"]
+                P.lift[s][m] = 0.05
+            for _ in range(int(rng.integers(1, 5))):
+                w, dpt = float(rng.uniform(10, 30)), float(rng.uniform(10, 25))
+                cx, cy = float(rng.uniform(xa + 20, max(xa + 21, xb - 20))), float(rng.uniform(ya + 20, max(ya + 21, yb - 20)))
+                P.building(cx - w / 2, cx + w / 2, cy - dpt / 2, cy + dpt / 2, float(rng.uniform(6, 40)), 2.0)
         # courtyard trees
         for _ in range(int(rng.integers(0, 6))):
             P.tree(float(rng.uniform(xa + 15, max(xa + 16, xb - 15))), float(rng.uniform(ya + 15, max(ya + 16, yb - 15))), rng)
