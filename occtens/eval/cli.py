@@ -27,6 +27,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-workers", type=int, default=0)
     p.add_argument("--step-seconds", type=float, default=None,
                    help="keyframe interval (default: the median interval of the index's timestamps)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, help="FILE.json (a Markdown table is written beside it as FILE.md)")
 
@@ -78,6 +80,12 @@ def _setup(args: argparse.Namespace):
     from occtens.eval.predictors import load_predictor
 
     out = Path(args.out)
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {args.threads}")
+        import torch
+
+        torch.set_num_threads(args.threads)
     if out.suffix.lower() != ".json":
         raise ValueError(f"--out {out}: expected a .json file name (the table goes beside it as .md)")
     index = SceneIndex.load(args.data)

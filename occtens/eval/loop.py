@@ -75,6 +75,9 @@ def make_windows(index: Any, split: str | None, cfg: EvalConfig, load_masks: boo
         stride=1,
         starts="all" if cfg.protocol == "occworld" else "first",
         load_masks=cfg.camera_mask if load_masks is None else load_masks,
+        # stride-1 windows share H + F - 1 frames with their neighbour: a small LRU of decoded
+        # frames (per loader worker) decodes each label file about once instead of H + F times
+        cache=max(32, 3 * (cfg.history + cfg.future)),
     )
 
 

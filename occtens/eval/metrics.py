@@ -46,6 +46,15 @@ def to_long_tensor(x: Any) -> torch.Tensor:
     return x.detach().to(device="cpu", dtype=torch.int64)
 
 
+def _as_cpu_tensor(x: Any) -> torch.Tensor:
+    """torch or numpy -> CPU tensor in its own dtype (no int64 widening of uint8 labels)."""
+    if isinstance(x, np.ndarray):
+        x = torch.from_numpy(np.ascontiguousarray(x))
+    elif not isinstance(x, torch.Tensor):
+        x = torch.as_tensor(x)
+    return x.detach().to("cpu")
+
+
 def all_reduce_sum_(t: torch.Tensor) -> torch.Tensor:
     """Sum ``t`` in place over all ranks when torch.distributed is initialised (gloo handles int64)."""
     if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
@@ -83,15 +92,16 @@ class SemanticIoU:
     def update(self, pred: Any, gt: Any, step: int = 0, mask: Any = None) -> None:
         if not 0 <= step < self.steps:
             raise ValueError(f"SemanticIoU.update: step {step} not in [0, {self.steps})")
-        p = to_long_tensor(pred)
-        g = to_long_tensor(gt)
+        p = _as_cpu_tensor(pred)
+        g = _as_cpu_tensor(gt)
         if p.shape != g.shape:
             raise ValueError(f"SemanticIoU.update: pred shape {tuple(p.shape)} != gt shape {tuple(g.shape)}")
+        if p.is_floating_point() or g.is_floating_point():
+            raise ValueError("SemanticIoU.update: labels must be integer arrays")
         p = p.reshape(-1)
         g = g.reshape(-1)
         if mask is not None:
-            m = mask if isinstance(mask, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(mask))
-            m = m.detach().to("cpu")
+            m = _as_cpu_tensor(mask)
             if m.numel() != g.numel():
                 raise ValueError(f"SemanticIoU.update: mask has {m.numel()} elements, labels {g.numel()}")
             m = m.reshape(-1).bool()
@@ -100,11 +110,15 @@ class SemanticIoU:
         if p.numel() == 0:
             return
         c = self.num_classes
-        lo = int(torch.minimum(p.min(), g.min()))
-        hi = int(torch.maximum(p.max(), g.max()))
+        plo, phi = torch.aminmax(p)
+        glo, ghi = torch.aminmax(g)
+        lo, hi = min(int(plo), int(glo)), max(int(phi), int(ghi))
         if lo < 0 or hi >= c:
             raise ValueError(f"SemanticIoU.update: labels must lie in [0, {c}), found values in [{lo}, {hi}]")
-        self.confusion[step] += torch.bincount(g * c + p, minlength=c * c).reshape(c, c)
+        # the pair index g * C + p in the narrowest integer type that holds C * C (int16 for the
+        # 18 Occ3D classes): bincount over millions of voxels is memory bound
+        dt = torch.int16 if c * c < 2**15 else torch.int32 if c * c < 2**31 else torch.int64
+        self.confusion[step] += torch.bincount(g.to(dt) * c + p.to(dt), minlength=c * c).reshape(c, c)
 
     def update_steps(self, pred_BF: Any, gt_BF: Any, mask_BF: Any = None) -> None:
         """Add a batch of forecasts: axis 1 is the future step (B, F, ...)."""
