@@ -186,7 +186,11 @@ def render_path(
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file or folder")
 
+    if scene is not None and not (path.is_file() and path.suffix.lower() == ".json"):
+        raise ValueError(f"{path}: --scene applies to a scene index .json only")
     if path.is_file() and path.suffix.lower() == ".npz" and is_forecast_file(path):
+        if frames is not None or mask != "none":
+            raise ValueError(f"{path}: a forecast file takes neither --frames nor --mask")
         fc = load_forecast(path)
         v = view or "bev"
         if suffix == ".png":

@@ -63,6 +63,8 @@ def test_render_forecast_png_and_gif(tmp_path, nuscenes_fixtures):
     assert main(["render", str(fc), "--out", str(tmp_path / "fc.png")]) == 0
     w, h = Image.open(tmp_path / "fc.png").size
     assert w > 5 * 200 and h > 2 * 200  # 2 history + 3 future columns, GT and Pred rows
+    assert main(["render", str(fc), "--out", str(tmp_path / "x.png"), "--scene", "s"]) == 1
+    assert main(["render", str(fc), "--out", str(tmp_path / "x.png"), "--frames", "1"]) == 1
     assert main(["render", str(fc), "--out", str(tmp_path / "fc.gif"), "--fps", "4"]) == 0
     with Image.open(tmp_path / "fc.gif") as im:
         assert im.n_frames == 2 + 3
