@@ -1,4 +1,4 @@
-"""``occtens eval forecast|planning|recon``: thin layers over occtens.eval.
+"""``occtens eval forecast|planning|control|longterm|recon``: thin layers over occtens.eval.
 
 Under ``torchrun`` each rank evaluates its share of the windows (gloo on CPU, NCCL when the
 predictor runs on GPU) and rank 0 writes FILE.json and FILE.md atomically.
@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-__all__ = ["register", "cmd_forecast", "cmd_planning"]
+__all__ = ["register", "cmd_forecast", "cmd_planning", "cmd_control", "cmd_longterm"]
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -47,6 +47,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     pp = evalsub.add_parser("planning", help="planning L2 and collision rate")
     _common(pp)
     pp.set_defaults(func=cmd_planning, camera_mask=False)
+
+    pc = evalsub.add_parser("control", help="pose controllability under GT / turn / lane-change commands")
+    _common(pc)
+    pc.set_defaults(func=cmd_control, camera_mask=False)
+
+    pl = evalsub.add_parser("longterm", help="long rollouts (--future frames, e.g. 20 = 10 s) with collapse measures")
+    _common(pl)
+    pl.add_argument("--chunk", type=int, default=6, help="frames generated per predictor call (default 6)")
+    pl.set_defaults(func=cmd_longterm, camera_mask=False)
 
     from occtens.eval import recon
 
@@ -159,6 +168,45 @@ def cmd_planning(args: argparse.Namespace) -> int:
         rep.update({"data": str(args.data), "split": args.split})
         _write(out, rep, planning_markdown(rep))
         _print_summary(rep, ("l2_at", "collision_box"))
+    finally:
+        _finish(started)
+    return 0
+
+
+def cmd_control(args: argparse.Namespace) -> int:
+    from occtens.eval.controllability import evaluate_controllability
+    from occtens.eval.loop import make_windows
+    from occtens.eval.tables import control_markdown
+
+    index, cfg, predictor, out = _setup(args)
+    ds = make_windows(index, args.split, cfg, load_masks=False)
+    if len(ds) == 0:
+        raise ValueError(f"{args.data}: split {args.split!r} has no window of {cfg.history}+{cfg.future} frames")
+    started = _init_distributed()
+    try:
+        rep = evaluate_controllability(predictor, ds, index.grid, cfg, progress=not args.no_progress)
+        rep.update({"data": str(args.data), "split": args.split})
+        _write(out, rep, control_markdown(rep))
+    finally:
+        _finish(started)
+    return 0
+
+
+def cmd_longterm(args: argparse.Namespace) -> int:
+    from occtens.eval.longterm import evaluate_longterm
+    from occtens.eval.loop import make_windows
+    from occtens.eval.tables import longterm_markdown
+
+    index, cfg, predictor, out = _setup(args)
+    ds = make_windows(index, args.split, cfg, load_masks=False)
+    if len(ds) == 0:
+        raise ValueError(f"{args.data}: split {args.split!r} has no window of {cfg.history}+{cfg.future} frames")
+    started = _init_distributed()
+    try:
+        rep = evaluate_longterm(predictor, ds, index.grid, cfg, chunk=args.chunk, progress=not args.no_progress)
+        rep.update({"data": str(args.data), "split": args.split})
+        _write(out, rep, longterm_markdown(rep))
+        _print_summary(rep, ("miou", "iou"))
     finally:
         _finish(started)
     return 0

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Any, Sequence
 
-__all__ = ["forecast_markdown", "planning_markdown", "fmt"]
+__all__ = ["forecast_markdown", "planning_markdown", "control_markdown", "longterm_markdown", "fmt"]
 
 
 def fmt(v: Any, digits: int = 2) -> str:
@@ -108,3 +108,39 @@ def planning_markdown(reports: Sequence[dict[str, Any]] | dict[str, Any]) -> str
             lines.append(f"{r.get('predictor')}: {r['windows_without_agents']} windows had no agent boxes "
                          f"(no collision check on them).")
     return "\n".join(lines).rstrip() + "\n"
+
+
+def control_markdown(rep: dict[str, Any]) -> str:
+    steps = rep["step_seconds"]
+    lines = [
+        f"## Pose controllability ({rep['predictor']}, {rep['num_windows']} windows, history {rep['history']})",
+        "",
+        "Static-class agreement between each generated frame and the previous frame warped by the commanded "
+        f"motion (static classes: {', '.join(rep['static_classes'])}).",
+        "",
+        _row(["Command", "static mIoU (%) mean", "static IoU (%) mean"] + [f"static mIoU {s:g} s" for s in steps]
+             + ["traj L2 (m) last"]),
+        _row(["---"] * (4 + len(steps))),
+    ]
+    for key, e in rep["commands"].items():
+        l2 = e.get("traj_l2")
+        lines.append(_row([key, fmt(e["static_miou_mean"]), fmt(e["static_iou_mean"])]
+                          + [fmt(v) for v in e["static_miou"]] + [fmt(l2[-1] if l2 else None)]))
+    return "\n".join(lines) + "\n"
+
+
+def longterm_markdown(rep: dict[str, Any]) -> str:
+    steps = rep["step_seconds"]
+    lines = [
+        f"## Long-term rollout ({rep['predictor']}, {rep['num_windows']} windows, history {rep['history']}, "
+        f"{rep['future']} frames in chunks of {rep['chunk']})",
+        "",
+        _row(["Step (s)", "mIoU (%)", "mIoU-present (%)", "IoU (%)", "consecutive IoU (%)", "GT consecutive IoU (%)",
+              "identical to previous", "GT identical"]),
+        _row(["---"] * 8),
+    ]
+    for k, s in enumerate(steps):
+        lines.append(_row([f"{s:g}", fmt(rep["miou"][k]), fmt(rep["miou_present"][k]), fmt(rep["iou"][k]),
+                           fmt(rep["consecutive_iou"][k]), fmt(rep["gt_consecutive_iou"][k]),
+                           fmt(rep["identical_fraction"][k], 3), fmt(rep["gt_identical_fraction"][k], 3)]))
+    return "\n".join(lines) + "\n"

@@ -82,3 +82,22 @@ def test_longterm_rollout_chunks_and_collapse(tiny_index):
     fc = evaluate_forecast(EgoWarpGT(g), ds, g, cfg, progress=False)
     assert warp["miou"] == fc["miou"] and warp["iou"] == fc["iou"]
     assert len(warp["miou"]) == 8 and warp["num_windows"] == len(ds)
+
+
+def test_cli_control_and_longterm(tiny_index, tmp_path):
+    import json
+
+    from occtens.cli import main as cli_main
+
+    out = tmp_path / "ctl.json"
+    assert cli_main(["eval", "control", "--data", str(tiny_index), "--predictor", "ego-warp-gt", "--history", "2",
+                     "--future", "3", "--no-progress", "--out", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["commands"]["gt"]["static_miou"] == [100.0] * 3
+    assert "| lane-change-left |" in out.with_suffix(".md").read_text()
+    out = tmp_path / "lt.json"
+    assert cli_main(["eval", "longterm", "--data", str(tiny_index), "--predictor", "copy-last", "--history", "2",
+                     "--future", "8", "--chunk", "3", "--no-progress", "--out", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["identical_fraction"] == [1.0] * 8 and rep["chunk"] == 3
+    assert "identical to previous" in out.with_suffix(".md").read_text()
