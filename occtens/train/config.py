@@ -40,7 +40,7 @@ class TrainConfig:
     keep_checkpoints: int = 2  # complete checkpoints kept on disk (the newest ones)
     log_every: int = 10  # steps between metric log lines (CSV / TensorBoard)
     val_every: int = 1000  # steps between validations (0 = only at the end)
-    val_batches: int | None = None  # cap on validation batches per validation (None = whole split)
+    val_batches: int | None = None  # cap, in global batches, per validation (None = the whole split)
     seed: int = 0
     num_workers: int = 2  # DataLoader workers per rank
     device: str = "auto"  # "auto" (cuda:LOCAL_RANK if CUDA is available, else cpu), "cpu", "cuda"

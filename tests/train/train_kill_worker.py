@@ -1,0 +1,36 @@
+"""Run as a subprocess by test_train_kill.py: the toy task, slowed down so that it can be killed mid-run.
+
+Usage: python train_kill_worker.py RUN_DIR MAX_STEPS [--resume]
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from train_toy_task import ToyConfig, ToyTask  # noqa: E402
+
+from occtens.train.config import TrainConfig  # noqa: E402
+from occtens.train.trainer import Trainer  # noqa: E402
+
+
+class SlowToy(ToyTask):
+    def training_step(self, model, batch):
+        time.sleep(0.01)  # wall time only: no effect on the numbers
+        return super().training_step(model, batch)
+
+
+def main() -> None:
+    run_dir, steps = sys.argv[1], int(sys.argv[2])
+    cfg = TrainConfig(batch_size=4, lr=1e-2, warmup_steps=5, max_steps=steps, log_every=3, val_every=0,
+                      ckpt_every=7, keep_checkpoints=2, num_workers=0, device="cpu", seed=3)
+    res = Trainer(SlowToy(cfg=ToyConfig(dropout=0.2)), cfg, run_dir, resume="--resume" in sys.argv,
+                  progress=False, tensorboard=False).fit()
+    print(f"STOPPED {res.stopped_by} {res.step}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
