@@ -193,6 +193,7 @@ class Route:
     heading: np.ndarray  # (P,) rad
     vlimit: np.ndarray  # (P,) m/s, min of the curve limits over the next ~25 m
     stops: list[tuple[float, tuple[int, int], int]]  # (arc length of stop line, intersection key, axis)
+    events: list[tuple[str, float]] = field(default_factory=list)  # ("left"/"right"/"lane_change", arc length)
 
     @property
     def length(self) -> float:
@@ -219,7 +220,9 @@ def _bezier(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray, n: int = 40) -> np.n
     return (1 - t) ** 2 * p0 + 2 * (1 - t) * t * p1 + t**2 * p2
 
 
-def _finish(pts: list[np.ndarray], stop_marks: list[tuple[int, tuple[int, int], int]]) -> Route:
+def _finish(
+    pts: list[np.ndarray], stop_marks: list[tuple[int, tuple[int, int], int]], event_marks: list[tuple[str, int]] | None = None
+) -> Route:
     dense = np.concatenate(pts, 0)
     seg = np.hypot(*np.diff(dense, axis=0).T)
     keep = np.concatenate([[True], seg > 1e-6])
@@ -241,7 +244,8 @@ def _finish(pts: list[np.ndarray], stop_marks: list[tuple[int, tuple[int, int], 
     windows = np.lib.stride_tricks.sliding_window_view(padded, look + 1)[: len(vlim)]
     vlim_ahead = windows.min(axis=1)
     stops = [(float(cum[idx_map[i]]), key, axis) for i, key, axis in stop_marks]
-    return Route(xy=xy, heading=heading, vlimit=vlim_ahead, stops=stops)
+    events = [(kind, float(cum[idx_map[min(i, len(idx_map) - 1)]])) for kind, i in (event_marks or [])]
+    return Route(xy=xy, heading=heading, vlimit=vlim_ahead, stops=stops, events=events)
 
 
 def build_route(
@@ -266,6 +270,7 @@ def build_route(
     st = net.street(sid)
     pts: list[np.ndarray] = []
     marks: list[tuple[int, tuple[int, int], int]] = []
+    events: list[tuple[str, int]] = []
     npts = 0
     total = 0.0
     cur_u = u0
@@ -309,11 +314,13 @@ def build_route(
         u_entry = u_c - d * (half_other + 2.0) if act != 0 else u_c
         seg_len = abs(u_entry - cur_u)
         new_off = st.lane_offset(d, tgt)
-        if tgt != lane and seg_len > 40.0:
+        if tgt != lane and seg_len > 36.0:
             lc_len = float(rng.uniform(22.0, 32.0))
             lc_start = cur_u + d * float(rng.uniform(5.0, max(5.5, seg_len - lc_len - 8.0)))
             seg = _segment(st, d, cur_u, u_entry, off, new_off, lc_start, lc_len)
             lane, off = tgt, new_off
+            us_ = np.linspace(cur_u, u_entry, len(seg))
+            events.append(("lane_change", npts + int(np.argmin(np.abs(us_ - lc_start)))))
         else:
             seg = _segment(st, d, cur_u, u_entry, off, off, 0.0, 1.0)
         # stop line: the dense point closest to u_stop
@@ -339,11 +346,12 @@ def build_route(
         u_ctrl = float(other.centre(u_c_other)) + n_off  # the outgoing lane's cross coordinate
         p1 = st.to_world(np.array([u_ctrl]), st.centre(np.array([u_ctrl])) + off)[0]
         arc = _bezier(p0, p1, p2)
+        events.append(("left" if act == 1 else "right", npts))
         pts.append(arc[1:])
         npts += len(arc) - 1
         total += float(np.hypot(*np.diff(arc, axis=0).T).sum())
         st, d, lane, cur_u, off = other, nd, nlane, u_exit, n_off
-    return _finish(pts, marks)
+    return _finish(pts, marks, events)
 
 
 def sidewalk_route(st: Street, side: int, frac: float, d: int, u0: float, length: float) -> Route:

@@ -134,13 +134,16 @@ def simulate_world(
     # ---------------------------------------------------------------- the ego
     ego_v0 = float(rng.uniform(6.0, 14.0))
     near = [s for s in net.streets if abs(s.base) < 60.0]
+    wide = [s for s in near if s.lanes > 1]
+    if wide and rng.random() < 0.6:  # multi-lane streets more often: room for lane changes
+        near = wide
     st = near[int(rng.integers(len(near)))]
     d = int(rng.choice([-1, 1]))
     lane = int(rng.integers(st.lanes))
     u0 = float(rng.uniform(-40.0, 40.0))
     while _near_crossing(net, st.sid, u0, 4.0):
         u0 += 7.0
-    ego_route = build_route(net, rng, st.sid, d, lane, u0, ego_v0 * 1.25 * duration + 60.0, lane_change_p=0.45, turn_p=0.5)
+    ego_route = build_route(net, rng, st.sid, d, lane, u0, ego_v0 * 1.25 * duration + 60.0, lane_change_p=0.7, turn_p=0.65)
     ego_v_init = 0.0 if rng.random() < 0.2 else ego_v0 * float(rng.uniform(0.4, 1.0))
     # region of interest: the part of the ego route it can reach, plus the view radius
     reach = min(len(ego_route.xy) - 1, int((ego_v0 * 1.25 * duration + 10.0) / DS))
@@ -420,5 +423,10 @@ def simulate_world(
         yaw=np.concatenate(yaw_parts, 0),
         speed=np.concatenate(v_parts, 0),
     )
-    facts = {"zones": zones}
+    ego_s_end = float(s_pos[0])
+    facts = {
+        "zones": zones,
+        # what the ego actually did within the simulated time (for tests and summaries)
+        "ego_events": [k for k, s in ego_route.events if s <= ego_s_end],
+    }
     return traj, statics, facts
