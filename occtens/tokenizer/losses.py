@@ -32,14 +32,12 @@ def _bce_to_one(x: Tensor) -> Tensor:
     return -torch.log(x.clamp_min(_EPS)).clamp_max(100.0)
 
 
-def _flatten(logits_BKXYZ: Tensor, labels_BXYZ: Tensor) -> tuple[Tensor, Tensor]:
-    """(B, K, ...) logits and (B, ...) labels -> probs (K, P) (at least float32), labels (P,) long."""
-    K = logits_BKXYZ.shape[1]
+def _probs_BKQ(logits_BKXYZ: Tensor) -> Tensor:
+    """Softmax over classes, kept in the logits' own (B, K, Q) layout (no transposed copy)."""
     if logits_BKXYZ.dtype in (torch.float16, torch.bfloat16):
         logits_BKXYZ = logits_BKXYZ.float()
-    probs = F.softmax(logits_BKXYZ, dim=1)
-    probs_KP = probs.transpose(0, 1).reshape(K, -1)
-    return probs_KP, labels_BXYZ.reshape(-1).long()
+    B, K = logits_BKXYZ.shape[:2]
+    return F.softmax(logits_BKXYZ.reshape(B, K, -1), dim=1)
 
 
 def lovasz_grad(gt_sorted_KP: Tensor) -> Tensor:
@@ -73,51 +71,71 @@ def lovasz_softmax_flat(probs_KP: Tensor, labels_P: Tensor, classes: str = "pres
     return (errors_sorted * lovasz_grad(fg_sorted)).sum(dim=1).mean()
 
 
+def _lovasz_from_probs(probs_BKQ: Tensor, labels_BQ: Tensor, classes: str, max_voxels: int,
+                       generator: torch.Generator | None) -> Tensor:
+    B, K, Q = probs_BKQ.shape
+    if 0 < max_voxels < B * Q:
+        # uniform draw (with replacement: a randperm of millions of voxels costs more than the loss)
+        flat = torch.randint(0, B * Q, (max_voxels,), generator=generator, device=probs_BKQ.device)
+        b, q = flat // Q, flat % Q
+        probs_KP = probs_BKQ[b, :, q].t()
+        labels_P = labels_BQ[b, q]
+    else:
+        probs_KP = probs_BKQ.transpose(0, 1).reshape(K, -1)
+        labels_P = labels_BQ.reshape(-1)
+    return lovasz_softmax_flat(probs_KP, labels_P, classes)
+
+
 def lovasz_softmax(logits_BKXYZ: Tensor, labels_BXYZ: Tensor, classes: str = "present",
                    max_voxels: int = 0, generator: torch.Generator | None = None) -> Tensor:
     """Lovasz-softmax over the whole batch (one Jaccard per class over all voxels).
 
-    ``max_voxels > 0`` evaluates it on that many voxels drawn uniformly without replacement.
+    ``max_voxels > 0`` evaluates it on that many voxels drawn uniformly (with replacement).
     """
-    probs_KP, labels_P = _flatten(logits_BKXYZ, labels_BXYZ)
-    P = labels_P.shape[0]
-    if 0 < max_voxels < P:
-        sel = torch.randperm(P, generator=generator, device=labels_P.device)[:max_voxels]
-        probs_KP, labels_P = probs_KP[:, sel], labels_P[sel]
-    return lovasz_softmax_flat(probs_KP, labels_P, classes)
+    probs = _probs_BKQ(logits_BKXYZ)
+    return _lovasz_from_probs(probs, labels_BXYZ.reshape(probs.shape[0], -1).long(), classes, max_voxels, generator)
+
+
+def _geo_from_probs(probs_BKQ: Tensor, labels_BQ: Tensor, free_index: int) -> Tensor:
+    p_occ = 1.0 - probs_BKQ[:, free_index]
+    t_occ = (labels_BQ != free_index).to(p_occ.dtype)
+    inter = (p_occ * t_occ).sum()
+    p_sum, t_sum = p_occ.sum(), t_occ.sum()
+    n_free = t_occ.numel() - t_sum
+    loss = p_occ.new_zeros(())
+    # a term whose denominator is empty (e.g. an all-free batch) has no meaning and is skipped
+    if p_sum > 0:
+        loss = loss + _bce_to_one(inter / p_sum)
+    if t_sum > 0:
+        loss = loss + _bce_to_one(inter / t_sum)
+    if n_free > 0:
+        # sum over free voxels of (1 - p_occ) = their free probability
+        loss = loss + _bce_to_one((probs_BKQ[:, free_index] * (1.0 - t_occ)).sum() / n_free)
+    return loss
 
 
 def geo_scal_loss(logits_BKXYZ: Tensor, labels_BXYZ: Tensor, free_index: int) -> Tensor:
     """MonoScene's geometry scene-class-affinity loss with ``free_index`` as the empty class."""
-    probs_KP, labels_P = _flatten(logits_BKXYZ, labels_BXYZ)
-    p_occ = 1.0 - probs_KP[free_index]
-    t_occ = (labels_P != free_index).to(p_occ.dtype)
-    inter = (p_occ * t_occ).sum()
-    loss = p_occ.new_zeros(())
-    # a term whose denominator is empty (e.g. an all-free batch) has no meaning and is skipped
-    if p_occ.sum() > 0:
-        loss = loss + _bce_to_one(inter / p_occ.sum())
-    if t_occ.sum() > 0:
-        loss = loss + _bce_to_one(inter / t_occ.sum())
-    if (1.0 - t_occ).sum() > 0:
-        loss = loss + _bce_to_one(((1.0 - t_occ) * (1.0 - p_occ)).sum() / (1.0 - t_occ).sum())
-    return loss
+    probs = _probs_BKQ(logits_BKXYZ)
+    return _geo_from_probs(probs, labels_BXYZ.reshape(probs.shape[0], -1).long(), free_index)
 
 
-def sem_scal_loss(logits_BKXYZ: Tensor, labels_BXYZ: Tensor) -> Tensor:
-    """MonoScene's semantic scene-class-affinity loss: per present class precision/recall/specificity."""
-    probs_KP, labels_P = _flatten(logits_BKXYZ, labels_BXYZ)
-    K = probs_KP.shape[0]
-    t_KP = F.one_hot(labels_P, K).t().to(probs_KP.dtype)
-    n_pos = t_KP.sum(1)
-    n_neg = t_KP.shape[1] - n_pos
-    p_sum = probs_KP.sum(1)
-    inter = (probs_KP * t_KP).sum(1)
-    spec_num = ((1.0 - probs_KP) * (1.0 - t_KP)).sum(1)
+def _sem_from_probs(probs_BKQ: Tensor, labels_BQ: Tensor) -> Tensor:
+    B, K, Q = probs_BKQ.shape
+    P = B * Q
+    # per class without a one-hot: the probability of the true class, summed per true class
+    p_true = probs_BKQ.gather(1, labels_BQ.unsqueeze(1)).reshape(-1)
+    lab = labels_BQ.reshape(-1)
+    inter = torch.zeros(K, dtype=probs_BKQ.dtype, device=probs_BKQ.device).index_add(0, lab, p_true)
+    n_pos = torch.bincount(lab, minlength=K).to(probs_BKQ.dtype)
+    n_neg = P - n_pos
+    p_sum = probs_BKQ.sum(dim=(0, 2))
+    # sum over negatives of (1 - p_c) = (P - sum p_c) - (n_pos - inter)
+    spec_num = (P - p_sum) - (n_pos - inter)
     present = n_pos > 0
     if not bool(present.any()):
-        return probs_KP.sum() * 0.0
-    zero = probs_KP.new_zeros(K)
+        return probs_BKQ.sum() * 0.0
+    zero = probs_BKQ.new_zeros(K)
     prec = torch.where(p_sum > 0, _bce_to_one(inter / p_sum.clamp_min(_EPS)), zero)
     rec = _bce_to_one(inter / n_pos.clamp_min(1.0))
     spec = torch.where(n_neg > 0, _bce_to_one(spec_num / n_neg.clamp_min(1.0)), zero)
@@ -125,11 +143,17 @@ def sem_scal_loss(logits_BKXYZ: Tensor, labels_BXYZ: Tensor) -> Tensor:
     return per_class[present].sum() / present.sum()
 
 
+def sem_scal_loss(logits_BKXYZ: Tensor, labels_BXYZ: Tensor) -> Tensor:
+    """MonoScene's semantic scene-class-affinity loss: per present class precision/recall/specificity."""
+    probs = _probs_BKQ(logits_BKXYZ)
+    return _sem_from_probs(probs, labels_BXYZ.reshape(probs.shape[0], -1).long())
+
+
 class TokenizerLoss(nn.Module):
     """``TokenizerLoss(cfg)(out, labels) -> (total, parts)`` (contract 10).
 
     ``parts`` holds each detached unweighted term (``ce``, ``lovasz``, ``geo_scal``, ``sem_scal``,
-    ``vq``) for the logs, plus ``acc`` (voxel accuracy).
+    ``vq``) for the logs (accuracy is left to the caller, who may already have the argmax).
     """
 
     def __init__(self, cfg: TokenizerConfig) -> None:
@@ -138,17 +162,23 @@ class TokenizerLoss(nn.Module):
         self.free_index = cfg.free_index
 
     def forward(self, out, labels_BXYZ: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-        logits = out.logits.float()
+        logits = out.logits
+        if logits.dtype in (torch.float16, torch.bfloat16):
+            logits = logits.float()
+        B, K = logits.shape[:2]
         labels = labels_BXYZ.long()
-        ce = F.cross_entropy(logits, labels)
+        logits_BKQ = logits.reshape(B, K, -1)
+        labels_BQ = labels.reshape(B, -1)
+        # one log-softmax serves CE and (through exp) the three probability-based terms
+        logp = F.log_softmax(logits_BKQ, dim=1)
+        ce = F.nll_loss(logp, labels_BQ)
+        probs = logp.exp()
         zero = logits.new_zeros(())
-        lov = lovasz_softmax(logits, labels, max_voxels=self.w.lovasz_voxels) if self.w.lovasz > 0 else zero
-        geo = geo_scal_loss(logits, labels, self.free_index) if self.w.geo_scal > 0 else zero
-        sem = sem_scal_loss(logits, labels) if self.w.sem_scal > 0 else zero
+        lov = _lovasz_from_probs(probs, labels_BQ, "present", self.w.lovasz_voxels, None) if self.w.lovasz > 0 else zero
+        geo = _geo_from_probs(probs, labels_BQ, self.free_index) if self.w.geo_scal > 0 else zero
+        sem = _sem_from_probs(probs, labels_BQ) if self.w.sem_scal > 0 else zero
         vq = out.vq_loss.float()
         total = self.w.ce * ce + self.w.lovasz * lov + self.w.geo_scal * geo + self.w.sem_scal * sem + self.w.vq * vq
-        with torch.no_grad():
-            acc = (logits.argmax(1) == labels).float().mean()
         parts = {"ce": ce.detach(), "lovasz": lov.detach(), "geo_scal": geo.detach(), "sem_scal": sem.detach(),
-                 "vq": vq.detach(), "acc": acc}
+                 "vq": vq.detach()}
         return total, parts

@@ -110,3 +110,24 @@ def test_geo_scal_all_free_skips_undefined_terms():
     spec = ((1 - 0.7) + (1 - 0.4) + (1 - 0.6)) / 3
     assert torch.isfinite(got)
     assert float(got) >= -math.log(spec) - 1e-9
+
+
+def test_tokenizer_loss_parts_equal_the_standalone_terms():
+    from types import SimpleNamespace
+
+    from occtens.presets import tiny
+    from occtens.tokenizer.losses import TokenizerLoss
+
+    cfg = tiny().tokenizer
+    g = torch.Generator().manual_seed(3)
+    logits = torch.randn(2, 18, 32, 32, 4, generator=g, dtype=torch.float64)
+    y = torch.randint(0, 18, (2, 32, 32, 4), generator=g)
+    out = SimpleNamespace(logits=logits, vq_loss=torch.tensor(0.5, dtype=torch.float64))
+    total, parts = TokenizerLoss(cfg)(out, y)
+    torch.testing.assert_close(parts["ce"], torch.nn.functional.cross_entropy(logits, y))
+    torch.testing.assert_close(parts["lovasz"], lovasz_softmax(logits, y))
+    torch.testing.assert_close(parts["geo_scal"], geo_scal_loss(logits, y, 17))
+    torch.testing.assert_close(parts["sem_scal"], sem_scal_loss(logits, y))
+    # the sampled Lovasz is the exact one on the sampled voxels (all of them when max_voxels >= P)
+    torch.testing.assert_close(lovasz_softmax(logits, y, max_voxels=10**9), parts["lovasz"])
+    assert torch.isfinite(lovasz_softmax(logits, y, max_voxels=100, generator=torch.Generator().manual_seed(0)))
