@@ -14,7 +14,7 @@ Frames are then a vectorized gather of these rasters at the ego grid's cell cent
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -41,6 +41,7 @@ class WorldRaster:
     cbot: np.ndarray  # (NX, NY) float32 relative to ground (canopy)
     ctop: np.ndarray
     statics: list[StaticAgent]
+    _packed: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -52,6 +53,15 @@ class WorldRaster:
         ix = np.clip(np.floor((x - self.x0) / RES).astype(np.int64), 0, nx - 1)
         iy = np.clip(np.floor((y - self.y0) / RES).astype(np.int64), 0, ny - 1)
         return ix * ny + iy
+
+    def packed(self) -> tuple[np.ndarray, np.ndarray]:
+        """(NX*NY, 5) float32 [gh, obot, otop, cbot, ctop] and (NX*NY, 2) uint8 [gcls, ocls],
+        built once: a frame gathers one row per cell instead of seven arrays."""
+        if self._packed is None:
+            h = np.stack([self.gh, self.obot, self.otop, self.cbot, self.ctop], -1).reshape(-1, 5)
+            c = np.stack([self.gcls, self.ocls], -1).reshape(-1, 2)
+            self._packed = (np.ascontiguousarray(h, dtype=np.float32), np.ascontiguousarray(c))
+        return self._packed
 
     def ground_at(self, x: float, y: float) -> float:
         return float(self.gh.ravel()[self.cell_of(np.array([x]), np.array([y]))[0]])

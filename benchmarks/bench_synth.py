@@ -1,0 +1,84 @@
+"""Synthetic-world throughput: frames/s of generation + write at the default scene settings.
+
+Default settings (40 frames per scene at 2 Hz, default class mix) at a reduced scene count, into
+a temporary folder. Prints frames/s single-process and with ``--workers`` processes, plus a
+per-stage breakdown of one scene (world + traffic, semantics, masks, npz encode + atomic write).
+
+    python benchmarks/bench_synth.py [--scenes 4] [--workers 2] [--perception-noise]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without `pip install -e .`
+
+from occtens.data.synthetic import SynthConfig, generate_dataset  # noqa: E402
+from occtens.data.synthetic.frames import FrameRenderer  # noqa: E402
+from occtens.data.synthetic.generate import npz_bytes  # noqa: E402
+from occtens.data.synthetic.network import make_network  # noqa: E402
+from occtens.data.synthetic.traffic import simulate_world  # noqa: E402
+from occtens.data.synthetic.world import paint_world  # noqa: E402
+from occtens.grid import OCC3D_NUSCENES  # noqa: E402
+from occtens.io import atomic_write_bytes  # noqa: E402
+
+
+def _stages(frames: int, tmp: Path) -> None:
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    net = make_network(rng)
+    traj, statics, facts = simulate_world(net, rng, frames, 0.5)
+    t1 = time.perf_counter()
+    xy = traj.xy[0]
+    world = paint_world(net, rng, xy.min(0) - 60, xy.max(0) + 60, statics, facts["zones"])
+    t2 = time.perf_counter()
+    R = FrameRenderer(OCC3D_NUSCENES)
+    ts = {"semantics": 0.0, "masks": 0.0, "write": 0.0}
+    for f in range(frames):
+        a = time.perf_counter()
+        sem, g = R.semantics(world, float(xy[f, 0]), float(xy[f, 1]), float(traj.yaw[0, f]), [])
+        b = time.perf_counter()
+        ml, mc = R.masks(sem, g)
+        c = time.perf_counter()
+        atomic_write_bytes(tmp / f"{f}.npz", npz_bytes({"semantics": sem, "mask_lidar": ml, "mask_camera": mc}, 1))
+        d = time.perf_counter()
+        ts["semantics"] += b - a
+        ts["masks"] += c - b
+        ts["write"] += d - c
+    print(f"  per scene: network + traffic {1e3 * (t1 - t0):.0f} ms, world raster {1e3 * (t2 - t1):.0f} ms")
+    print("  per frame: " + ", ".join(f"{k} {1e3 * v / frames:.1f} ms" for k, v in ts.items()) + " (static world only)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", type=int, default=4, help="scenes (train + val) per measurement")
+    ap.add_argument("--frames", type=int, default=SynthConfig().frames)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--perception-noise", action="store_true")
+    args = ap.parse_args()
+    n_val = max(1, args.scenes // 4)
+    with tempfile.TemporaryDirectory() as tmp:
+        for workers in sorted({1, args.workers}):
+            cfg = SynthConfig(
+                train_scenes=args.scenes - n_val, val_scenes=n_val, frames=args.frames, workers=workers,
+                perception_noise=args.perception_noise,
+            )
+            s = generate_dataset(Path(tmp) / f"w{workers}", cfg)
+            print(
+                f"synth: {s.frames} frames ({args.scenes} scenes x {args.frames}) in {s.seconds:.2f} s = "
+                f"{s.frames_per_s:.1f} frames/s (generation + write, workers={workers}"
+                f"{', +perception copy' if args.perception_noise else ''})"
+            )
+        print("stage breakdown (one scene, one process):")
+        (Path(tmp) / "stages").mkdir()
+        _stages(args.frames, Path(tmp) / "stages")
+
+
+if __name__ == "__main__":
+    main()
