@@ -100,10 +100,12 @@ def bench(ds: OccWindows, workers: int, batch: int, max_windows: int) -> tuple[f
     sub = Subset(ds, list(range(n)))
     T = ds.history + ds.future
     if workers == 0:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for i in range(n):
             sub[i]
         dt = time.perf_counter() - t0
+        # CPU seconds of this process: the figure that does not depend on other load on the machine
+        print(f"loader: {n * T / (time.process_time() - c0):8.1f} frames per CPU-second (one process)")
     else:
         dl = DataLoader(sub, batch_size=batch, num_workers=workers, collate_fn=collate_windows, persistent_workers=False)
         it = iter(dl)

@@ -22,6 +22,7 @@ with ``np.frombuffer`` (no copy); unrequested keys (e.g. masks) are never decomp
 from __future__ import annotations
 
 import ast
+import functools
 import os
 import zipfile
 import zlib
@@ -57,6 +58,13 @@ LABEL_KEYS: dict[str, tuple[str, str, str]] = {
 _MASK_DTYPES = (np.dtype(np.uint8), np.dtype(np.bool_))
 
 
+@functools.lru_cache(maxsize=64)
+def _parse_header(text: bytes) -> tuple[np.dtype, tuple[int, ...], bool]:
+    """``.npy`` header text -> (dtype, shape, fortran_order); cached: a dataset's headers repeat."""
+    header = ast.literal_eval(text.decode("latin1"))
+    return np.dtype(header["descr"]), tuple(int(s) for s in header["shape"]), bool(header["fortran_order"])
+
+
 def _parse_npy(data: bytes, where: str, key: str) -> np.ndarray:
     """Bytes of one ``.npy`` member -> array, validating the header."""
     if data[:6] != b"\x93NUMPY":
@@ -71,10 +79,7 @@ def _parse_npy(data: bytes, where: str, key: str) -> np.ndarray:
     else:
         raise LabelError(f"{where}: member {key!r} has unsupported .npy version {major}")
     try:
-        header = ast.literal_eval(data[start : start + hlen].decode("latin1"))
-        dtype = np.dtype(header["descr"])
-        shape = tuple(int(s) for s in header["shape"])
-        fortran = bool(header["fortran_order"])
+        dtype, shape, fortran = _parse_header(bytes(data[start : start + hlen]))
     except Exception as e:  # malformed header text of a corrupt file
         raise LabelError(f"{where}: member {key!r} has a corrupt .npy header ({type(e).__name__})") from None
     if dtype.hasobject:
