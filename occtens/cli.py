@@ -54,4 +54,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    # `python -m occtens.cli`: call the imported module's main so that CLIError raised by the
+    # areas (which import occtens.cli) is the class main() catches, not __main__.CLIError
+    from occtens.cli import main as _main
+
+    sys.exit(_main())
