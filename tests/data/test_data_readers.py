@@ -313,3 +313,17 @@ def test_occ3d_prefixed_gt_path(tmp_path):
     idx = read_occ3d(tmp_path, grid=TINY)
     assert idx.scenes[0].frames[0].label_path == f"gts/s/{truth['tokens']['s'][0]}/labels.npz"
     assert idx.label_file(idx.scenes[0].frames[2]).is_file()
+
+
+def test_waymo_index_cli(tmp_path, capsys):
+    from occtens.cli import main
+
+    root = tmp_path / "validation"
+    _, infos = _waymo_layout(root, n_scenes=1, n_frames=3, poses_json=False)
+    pk = tmp_path / "infos.pkl"
+    pk.write_bytes(pickle.dumps(infos))
+    out = tmp_path / "w.json"
+    assert main(["index", "--source", "waymo", "--root", str(root), "--infos", str(pk), "--out", str(out)]) == 0
+    idx = SceneIndex.load(out)
+    assert idx.label_format == "waymo" and idx.splits == {"val": ["000"]} and idx.num_frames == 3
+    assert "1 scenes, 3 frames" in capsys.readouterr().out
