@@ -6,7 +6,7 @@ world), then times the whole evaluation (npz decoding, windows, prediction, per-
 matrices) at history 4 / future 6. Two-core settings: the main process with 1 torch thread plus
 one DataLoader worker decoding labels, and for comparison everything in one process.
 
-    python benchmarks/bench_eval.py [--frames 40] [--repeats 2]
+    python benchmarks/bench_eval.py [--frames 40] [--repeats 2] [--data INDEX.json]
 
 Prints figures only; nothing is asserted.
 """
@@ -70,9 +70,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--data", default=None, help="time on this scene index's val split instead (e.g. a synth set)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        index = SceneIndex.load(build(Path(tmp), args.frames))
+        index = SceneIndex.load(args.data if args.data else build(Path(tmp), args.frames))
         grid = index.grid
         for threads, workers, bs in ((1, 1, 1), (1, 1, 4), (1, 0, 1), (2, 0, 1)):
             torch.set_num_threads(threads)
