@@ -43,8 +43,10 @@ class SynthConfig:
             raise ValueError("SynthConfig.train_scenes + val_scenes must be > 0 (nothing to generate)")
         if not isinstance(self.frames, int) or self.frames < 1:
             raise ValueError(f"SynthConfig.frames must be an int >= 1, got {self.frames!r}")
-        if self.frames > 2000:
-            raise ValueError(f"SynthConfig.frames must be <= 2000 (one world per scene), got {self.frames}")
+        if self.frames > 400:
+            # one world and one traffic simulation per scene; beyond ~200 s the region the ego
+            # covers (and the traffic in it) makes a scene slow to simulate
+            raise ValueError(f"SynthConfig.frames must be <= 400 (200 s at 2 Hz), got {self.frames}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"SynthConfig.seed must be an int >= 0, got {self.seed!r}")
         if not isinstance(self.frame_interval_us, int) or not 50_000 <= self.frame_interval_us <= 5_000_000:

@@ -158,19 +158,15 @@ class FrameRenderer:
             dc[m] = a.label
             dbot[i0:i1, j0:j1][m] = a.z0
             dtop[i0:i1, j0:j1][m] = a.z0 + top[m]
-        # fill columns: per column a voxel-index span per layer (int8 thresholds keep the
-        # (X, Y, Z) comparisons cheap), later layers overwrite earlier ones
-        kz = self.kz8
+        # fill columns: per column one voxel-index span per layer, as a 16-bit mask (cheap (X, Y)
+        # integer ops), expanded once per layer; later layers overwrite earlier ones
         inv = 1.0 / self.vz
         Z = self.Z
-
-        def k8(v: np.ndarray) -> np.ndarray:
-            return np.clip(v, -1, Z + 1).astype(np.int8)
-
         sem = np.full((*gcls.shape, Z), self.grid.free_index, np.uint8)
         # ground: the voxel holding the surface
-        kg = k8(np.floor((gh - self.zmin) * inv))
-        np.copyto(sem, gcls[..., None], where=(kz == kg[..., None]) & (gcls != NO_GROUND)[..., None])
+        kg = np.floor((gh - self.zmin) * inv).astype(np.int32)
+        g_bits = np.where((kg >= 0) & (kg < Z) & (gcls != NO_GROUND), np.int32(1) << np.clip(kg, 0, Z - 1), 0)
+        np.copyto(sem, gcls[..., None], where=_unpack(g_bits, Z).view(bool))
         # canopy, object, agent: voxels k with round(bot) <= k < max(round(top), round(bot) + 1)
         for cls_, bot, top, present in (
             (np.uint8(C["vegetation"]), cbot, ctop, ctop > cbot),
@@ -179,8 +175,9 @@ class FrameRenderer:
         ):
             lo = np.floor((bot - self.zmin) * inv + 0.5)
             hi = np.maximum(np.floor((top - self.zmin) * inv + 0.5), lo + 1)
-            hi = np.where(present, hi, -1)
-            m = (kz >= k8(lo)[..., None]) & (kz < k8(hi)[..., None])
+            lo = np.clip(lo, -1, Z + 1).astype(np.int32)
+            hi = np.where(present, np.clip(hi, -1, Z + 1), -1).astype(np.int32)
+            m = _unpack(_range_bits(lo, hi - 1, Z), Z).view(bool)
             np.copyto(sem, cls_[..., None] if np.ndim(cls_) else cls_, where=m)
         g_ego = world.ground_at(ego_x, ego_y)
         return sem, g_ego

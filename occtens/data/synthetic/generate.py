@@ -131,7 +131,6 @@ def generate_scene(cfg: SynthConfig, split: str, idx: int, out_dir: str | os.Pat
     infos: dict[str, dict[str, Any]] = {}
     agents_out: dict[str, list[dict[str, Any]]] = {}
     counts = np.zeros(grid.num_classes, np.int64)
-    n_moving = len(traj.labels)
     for f in range(cfg.frames):
         tok = tokens[f]
         ex, ey = _round(ego_xy[f, 0], 4), _round(ego_xy[f, 1], 4)
@@ -176,7 +175,6 @@ def generate_scene(cfg: SynthConfig, split: str, idx: int, out_dir: str | os.Pat
             "camera_sensor": {},
         }
         agents_out[tok] = boxes
-    del n_moving
     return SceneResult(name, split, infos, agents_out, counts, traj.speed[0].copy())
 
 

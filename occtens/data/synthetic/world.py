@@ -254,11 +254,12 @@ def paint_world(
     P = _Painter(x0, y0, nx, ny)
     X, Y = P.X, P.Y
     # ---------------------------------------------------------------- ground surface
-    g0 = float(rng.uniform(-0.85, -0.3))
+    # the road surface lands at voxel index 0, 1 or 2 depending on the world (real frames differ too)
+    g0 = float(rng.uniform(-0.9, 0.05))
     sx, sy = rng.uniform(-0.0015, 0.0015, 2)
     base = (g0 + sx * (X - X.mean()))[:, None].astype(np.float32) + (sy * (Y - Y.mean()))[None, :].astype(np.float32)
     base += _smooth_noise(rng, X, Y, 90.0, 0.18)
-    base = np.clip(base, -0.95, -0.02)
+    base = np.clip(base, -0.95, 0.15)
     hills = np.maximum(_smooth_noise(rng, X, Y, 25.0, 1.2), 0.0)  # used on park/garden terrain only
     P.lift[:] = 0.12
     # ---------------------------------------------------------------- streets
@@ -494,12 +495,10 @@ def _paint_block(P: _Painter, rng: np.random.Generator, xa: float, xb: float, ya
         t = t_lo + 1.3
         while t < t_hi - 1.3:
             if rng.random() < 0.65:
-                lab = C["car"] if rng.random() < 0.9 else C["truck"] if rng.random() < 0.5 else C["trailer"]
-                size = agent_size(rng, lab)
+                size = agent_size(rng, C["car"])  # 2.7 m bays, 5 m deep: cars only
                 yaw = (np.pi / 2 if along_x else 0.0) + (np.pi if rng.random() < 0.5 else 0.0) + float(rng.uniform(-0.05, 0.05))
                 x, y = (t, row) if along_x else (row, t)
-                if lab == C["car"]:
-                    statics.append(StaticAgent(lab, float(x), float(y), float(yaw), size))
+                statics.append(StaticAgent(C["car"], float(x), float(y), float(yaw), size))
             t += 2.7
         if rng.random() < 0.5:
             x, y = ((t_lo + t_hi) / 2, row + 3.3) if along_x else (row + 3.3, (t_lo + t_hi) / 2)
