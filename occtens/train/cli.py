@@ -84,12 +84,12 @@ def run_training(task: Any, train_cfg: Any, args: argparse.Namespace, run_record
     env = init_distributed(train_cfg.device)
     try:
         out = Path(args.out)
-        if env.is_main:
-            out.mkdir(parents=True, exist_ok=True)
-            atomic_write_json(out / "run.json", {**run_record, "argv": sys.argv[1:], "world_size": env.world_size})
         trainer = Trainer(task, train_cfg, out, resume=args.resume or args.resume_from is not None,
                           resume_from=args.resume_from, progress=not args.no_progress,
                           tensorboard=not args.no_tensorboard, env=env)
+        if env.is_main:  # after the Trainer accepted the folder (it refuses to overwrite another run)
+            atomic_write_json(out / "run.json", {**run_record, "argv": sys.argv[1:], "world_size": env.world_size,
+                                                 "resumed_from": str(trainer.resumed_from or "") or None})
         try:
             res = trainer.fit()
         except NonFiniteError as e:

@@ -44,6 +44,7 @@ class TrainConfig:
     seed: int = 0
     num_workers: int = 2  # DataLoader workers per rank
     device: str = "auto"  # "auto" (cuda:LOCAL_RANK if CUDA is available, else cpu), "cpu", "cuda"
+    deterministic: bool = False  # CUDA: deterministic kernels (bit-exact resume on GPU; slower). CPU always is.
     detect_anomaly: bool = False  # torch.autograd anomaly mode (slow; debugging only)
 
     def validate(self) -> None:

@@ -135,9 +135,11 @@ class TokenizerTask(TrainTask):
         loss, parts = self.loss_fn(out, labels_BXYZ)
         metrics: dict[str, Any] = dict(parts)
         with torch.no_grad():
-            pred = out.logits.argmax(1)
-            occ = labels_BXYZ.long() != self.cfg.free_index
-            metrics["acc_occupied"] = ((pred.eq(labels_BXYZ.long()) & occ).sum().float(), occ.sum().float())
+            gt = labels_BXYZ.long()
+            hit = out.logits.argmax(1).eq(gt)
+            occ = gt != self.cfg.free_index
+            metrics["acc"] = hit.float().mean()  # voxel accuracy (equal voxels per sample: a batch mean)
+            metrics["acc_occupied"] = ((hit & occ).sum().float(), occ.sum().float())  # on non-free voxels
             for k, u in enumerate(out.usage):
                 metrics[f"usage_s{k}"] = (u > 0).float().mean()  # fraction of codes this rank's batch used
         return loss, metrics

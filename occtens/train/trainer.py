@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import random
 import signal
 import sys
@@ -79,7 +80,7 @@ TRAIN_CONFIG_FILE = "train_config.json"
 # TrainConfig fields a resumed run may change: run control, not the optimisation it continues.
 RESUME_MUTABLE_FIELDS = frozenset(
     {"max_steps", "max_minutes", "ckpt_every", "keep_checkpoints", "log_every", "val_every", "val_batches",
-     "num_workers", "device", "detect_anomaly"}
+     "num_workers", "device", "deterministic", "detect_anomaly"}
 )
 
 
@@ -252,20 +253,32 @@ class Trainer:
         self.per_rank_batch = cfg.per_rank_batch(self.env.world_size)
         if cfg.precision == "fp16" and self.device.type != "cuda":
             raise ValueError("precision 'fp16' needs CUDA (GradScaler); use 'bf16' or 'fp32' on CPU")
+        if self.device.type == "cuda":
+            # fixed input shapes: let cuDNN pick the fastest kernels, unless bit-exact resume on GPU is asked
+            torch.backends.cudnn.benchmark = not cfg.deterministic
+            if cfg.deterministic:
+                os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+                torch.use_deterministic_algorithms(True, warn_only=True)
 
         # ---- which checkpoint (decided on rank 0, so that every rank agrees)
         ckpt_path: Path | None = None
+        refusal: Exception | None = None
         if self.env.is_main:
-            if resume_from is not None:
-                ckpt_path = Path(resume_from)
-            elif resume:
-                ckpt_path = latest_checkpoint(self.ckpt_root)
-            elif latest_checkpoint(self.ckpt_root) is not None or (self.run_dir / METRICS_CSV).exists():
-                raise ValueError(
-                    f"{self.run_dir}: already holds a training run; pass --resume to continue it or choose a new --out"
-                )
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-        ckpt_path = broadcast_object(ckpt_path)
+            try:
+                if resume_from is not None:
+                    ckpt_path = Path(resume_from)
+                elif resume:
+                    ckpt_path = latest_checkpoint(self.ckpt_root)
+                elif latest_checkpoint(self.ckpt_root) is not None or (self.run_dir / METRICS_CSV).exists():
+                    raise ValueError(f"{self.run_dir}: already holds a training run; pass --resume to continue it "
+                                     "or choose a new --out")
+                self.run_dir.mkdir(parents=True, exist_ok=True)
+            except (ValueError, OSError) as e:
+                refusal = e
+        # every rank raises the same error (a rank that raised alone would leave the others waiting)
+        ckpt_path, refusal = broadcast_object((ckpt_path, refusal))
+        if refusal is not None:
+            raise refusal
         barrier()
         ckpt = load_checkpoint(ckpt_path) if ckpt_path is not None else None
         if ckpt is not None:
@@ -577,6 +590,7 @@ class Trainer:
             self.close()
             raise
         finally:
+            batches.close()  # releases the DataLoader iterator (and its worker processes)
             for s, h in old_handlers:
                 signal.signal(s, h)
             if pbar is not None:
