@@ -42,6 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     pf = evalsub.add_parser("forecast", help="4D occupancy forecasting mIoU / IoU (OccWorld protocol)")
     _common(pf)
     pf.add_argument("--camera-mask", action="store_true", help="count only voxels with mask_camera = 1")
+    pf.add_argument("--save-examples", type=int, default=0, metavar="N",
+                    help="also write the first N windows as forecast files (FILE_examples/, for occtens render)")
     pf.set_defaults(func=cmd_forecast)
 
     pp = evalsub.add_parser("planning", help="planning L2 and collision rate")
@@ -140,8 +142,17 @@ def cmd_forecast(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.data}: split {args.split!r} has no window of {cfg.history}+{cfg.future} frames")
     started = _init_distributed()
     try:
-        rep = evaluate_forecast(predictor, ds, index.grid, cfg, progress=not args.no_progress)
+        from occtens.eval.forecast import ExampleSaver
+        from occtens.eval.loop import rank_world
+
+        saver = None
+        if args.save_examples > 0 and rank_world()[0] == 0:
+            saver = ExampleSaver(out.with_name(out.stem + "_examples"), args.save_examples, index.grid,
+                                 predictor.name, cfg.step_seconds)
+        rep = evaluate_forecast(predictor, ds, index.grid, cfg, progress=not args.no_progress, on_batch=saver)
         rep.update({"data": str(args.data), "split": args.split})
+        if saver is not None:
+            rep["examples"] = saver.saved
         _write(out, rep, forecast_markdown(rep))
         _print_summary(rep, ("miou", "iou"))
     finally:

@@ -18,7 +18,7 @@ from occtens.eval.metrics import SemanticIoU
 from occtens.eval.predictors import Predictor, hide_future
 from occtens.grid import GridSpec
 
-__all__ = ["EMPTY_CLASS_RULE", "evaluate_forecast", "forecast_report", "check_occ"]
+__all__ = ["EMPTY_CLASS_RULE", "evaluate_forecast", "forecast_report", "check_occ", "ExampleSaver"]
 
 EMPTY_CLASS_RULE = (
     "occworld: a class with no ground-truth voxels at a step scores IoU 100 in 'miou' (as OccWorld's "
@@ -79,8 +79,12 @@ def evaluate_forecast(
     cfg: EvalConfig,
     collate_fn: Callable[[list], dict] | None = None,
     progress: bool = True,
+    on_batch: Callable[[dict[str, Any], dict[str, torch.Tensor]], None] | None = None,
 ) -> dict[str, Any]:
-    """Forecast every window of ``dataset`` (this rank's share) and score it; see module docstring."""
+    """Forecast every window of ``dataset`` (this rank's share) and score it; see module docstring.
+
+    ``on_batch(batch, prediction)`` is called after each batch (e.g. to save example forecasts).
+    """
     cfg.validate()
     H, F = cfg.history, cfg.future
     acc = SemanticIoU(grid.num_classes, grid.free_index, steps=F, class_names=grid.class_names)
@@ -98,6 +102,42 @@ def evaluate_forecast(
                 raise ValueError("camera-mask evaluation needs windows loaded with load_masks=True")
             mask = batch["mask_camera"][:, H:]
         acc.update_steps(occ, labels[:, H:], mask)
+        if on_batch is not None:
+            on_batch(batch, out)
         n += B
     acc.all_reduce()
     return forecast_report(acc, cfg, count_all(n), {"predictor": getattr(predictor, "name", type(predictor).__name__)})
+
+
+class ExampleSaver:
+    """``on_batch`` hook writing the first ``limit`` windows (of this rank) as forecast files (contract 6).
+
+    One ``<scene>_<start>.npz`` per window under ``folder`` with ``pred``, ``gt``, ``history`` and
+    the trajectories, so ``occtens render`` can show what a number means.
+    """
+
+    def __init__(self, folder: Any, limit: int, grid: GridSpec, predictor_name: str, step_seconds: float):
+        from pathlib import Path
+
+        self.folder = Path(folder)
+        self.limit = int(limit)
+        self.grid = grid
+        self.name = predictor_name
+        self.dt = step_seconds
+        self.saved: list[str] = []
+
+    def __call__(self, batch: dict[str, Any], out: dict[str, torch.Tensor]) -> None:
+        from occtens.viz.forecast_file import save_forecast
+
+        H = int(batch["history"]) if "history" in batch else batch["labels"].shape[1] - batch["traj"].shape[1]
+        for b in range(batch["labels"].shape[0]):
+            if len(self.saved) >= self.limit:
+                return
+            scene, start = batch["scene"][b], int(batch["start"][b])
+            path = self.folder / f"{scene}_{start:04d}.npz"
+            save_forecast(
+                path, out["occ"][b], gt=batch["labels"][b, H:], history=batch["labels"][b, :H], grid=self.grid,
+                traj_pred=None if "traj" not in out else out["traj"][b], traj_gt=batch["traj"][b],
+                meta={"model": self.name, "scene": scene, "start": start, "dt": self.dt},
+            )
+            self.saved.append(str(path))

@@ -65,9 +65,15 @@ def test_ego_warp_gt_beats_copy_last_on_moving_world(tiny_index):
 def test_cli_forecast_writes_json_and_markdown(tiny_index, tmp_path, capsys):
     out = tmp_path / "res" / "fc.json"
     rc = cli_main(["eval", "forecast", "--data", str(tiny_index), "--split", "val", "--predictor", "ego-warp-cv",
-                   "--history", "2", "--future", "6", "--batch-size", "2", "--no-progress", "--out", str(out)])
+                   "--history", "2", "--future", "6", "--batch-size", "2", "--no-progress", "--save-examples", "3",
+                   "--out", str(out)])
     assert rc == 0
     rep = json.loads(out.read_text())
+    from occtens.viz.forecast_file import load_forecast
+
+    assert len(rep["examples"]) == 3
+    fc = load_forecast(rep["examples"][0])
+    assert fc.pred.shape == (6, 20, 20, 2) and fc.gt.shape == (6, 20, 20, 2) and fc.history.shape == (2, 20, 20, 2)
     for key in ("protocol", "history", "future", "num_windows", "step_seconds", "miou", "iou", "miou_avg", "iou_avg",
                 "miou_present", "per_class_iou"):
         assert key in rep, key
