@@ -105,6 +105,8 @@ def cpu() -> Preset:
             embed_dim=4,
             channels=(16, 32, 64, 64),
             num_res_blocks=1,
+            full_res_blocks=0,
+            stem_kernel=1,
             downsample=8,
             head_dim=4,
             code_dim=32,

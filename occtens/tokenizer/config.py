@@ -52,6 +52,10 @@ class TokenizerConfig:
     embed_dim: int = 8  # class embedding size per voxel; the encoder input has Z * embed_dim channels
     channels: tuple[int, ...] = (64, 128, 256, 256)
     num_res_blocks: int = 1  # residual blocks per resolution level (encoder and decoder)
+    # the full-resolution level dominates the cost on a CPU: its block count (None = num_res_blocks)
+    # and the kernel of the convs in and out of the network (3, or 1 for a per-column stem/head)
+    full_res_blocks: int | None = None
+    stem_kernel: int = 3
     downsample: int = 8
     head_dim: int = 16  # per-voxel feature size the decoder hands to the shared class head
     code_dim: int = 128  # C
@@ -127,6 +131,10 @@ class TokenizerConfig:
             raise ValueError(f"channels must be positive, got {self.channels}")
         if self.restart_every < 0:
             raise ValueError(f"restart_every must be >= 0, got {self.restart_every}")
+        if self.full_res_blocks is not None and self.full_res_blocks < 0:
+            raise ValueError(f"full_res_blocks must be >= 0 or null, got {self.full_res_blocks}")
+        if self.stem_kernel not in (1, 3):
+            raise ValueError(f"stem_kernel must be 1 or 3, got {self.stem_kernel}")
         if self.num_res_blocks < 0:
             raise ValueError(f"num_res_blocks must be >= 0, got {self.num_res_blocks}")
         if not self.scales or any(b <= a for a, b in zip(self.scales, self.scales[1:])) or self.scales[0] < 1:

@@ -81,12 +81,14 @@ class ResBlock(nn.Module):
 class Encoder(nn.Module):
     """(B, Z*e, X, Y) -> (B, C, X/d, Y/d) with residual blocks and stride-2 convs."""
 
-    def __init__(self, c_in: int, channels: tuple[int, ...], num_res_blocks: int, c_latent: int) -> None:
+    def __init__(self, c_in: int, channels: tuple[int, ...], num_res_blocks: int, c_latent: int,
+                 full_res_blocks: int | None = None, stem_kernel: int = 3) -> None:
         super().__init__()
-        self.conv_in = nn.Conv2d(c_in, channels[0], 3, padding=1)
+        self.conv_in = nn.Conv2d(c_in, channels[0], stem_kernel, padding=stem_kernel // 2)
         layers: list[nn.Module] = []
         for i in range(len(channels) - 1):
-            layers += [ResBlock(channels[i], channels[i]) for _ in range(num_res_blocks)]
+            n = num_res_blocks if i > 0 or full_res_blocks is None else full_res_blocks
+            layers += [ResBlock(channels[i], channels[i]) for _ in range(n)]
             layers.append(nn.Conv2d(channels[i], channels[i + 1], 3, stride=2, padding=1))
         layers += [ResBlock(channels[-1], channels[-1]) for _ in range(num_res_blocks)]
         self.body = nn.Sequential(*layers)
@@ -100,16 +102,18 @@ class Encoder(nn.Module):
 class Decoder(nn.Module):
     """(B, C, S, S) -> (B, c_out, S*d, S*d): the encoder mirrored (nearest x2 + conv to upsample)."""
 
-    def __init__(self, c_latent: int, channels: tuple[int, ...], num_res_blocks: int, c_out: int) -> None:
+    def __init__(self, c_latent: int, channels: tuple[int, ...], num_res_blocks: int, c_out: int,
+                 full_res_blocks: int | None = None, stem_kernel: int = 3) -> None:
         super().__init__()
         self.conv_in = nn.Conv2d(c_latent, channels[-1], 3, padding=1)
         layers: list[nn.Module] = [ResBlock(channels[-1], channels[-1]) for _ in range(num_res_blocks)]
         for i in reversed(range(len(channels) - 1)):
             layers += [nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv2d(channels[i + 1], channels[i], 3, padding=1)]
-            layers += [ResBlock(channels[i], channels[i]) for _ in range(num_res_blocks)]
+            n = num_res_blocks if i > 0 or full_res_blocks is None else full_res_blocks
+            layers += [ResBlock(channels[i], channels[i]) for _ in range(n)]
         self.body = nn.Sequential(*layers)
         self.norm_out = nn.GroupNorm(_groups(channels[0]), channels[0])
-        self.conv_out = nn.Conv2d(channels[0], c_out, 3, padding=1)
+        self.conv_out = nn.Conv2d(channels[0], c_out, stem_kernel, padding=stem_kernel // 2)
 
     def forward(self, z: Tensor) -> Tensor:
         return self.conv_out(F.silu(self.norm_out(self.body(self.conv_in(z)))))
@@ -142,11 +146,13 @@ class SceneTokenizer(nn.Module):
         X, Y, Z = grid.shape
         self.Z = Z
         self.class_embed = nn.Embedding(grid.num_classes, cfg.embed_dim)
-        self.encoder = Encoder(Z * cfg.embed_dim, cfg.channels, cfg.num_res_blocks, cfg.code_dim)
+        self.encoder = Encoder(Z * cfg.embed_dim, cfg.channels, cfg.num_res_blocks, cfg.code_dim,
+                               cfg.full_res_blocks, cfg.stem_kernel)
         self.quantizer = MultiScaleQuantizer(
             cfg.codebook_size, cfg.code_dim, cfg.scales, cfg.phi_count, cfg.phi_ratio, cfg.beta, cfg.restart_bank_size
         )
-        self.decoder = Decoder(cfg.code_dim, cfg.channels, cfg.num_res_blocks, Z * cfg.head_dim)
+        self.decoder = Decoder(cfg.code_dim, cfg.channels, cfg.num_res_blocks, Z * cfg.head_dim,
+                               cfg.full_res_blocks, cfg.stem_kernel)
         self.head = nn.Linear(cfg.head_dim, grid.num_classes)
 
     # ------------------------------------------------------------------ sizes the world model asks for

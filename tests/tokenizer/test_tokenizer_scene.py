@@ -218,3 +218,16 @@ def test_tracking_state_round_trip_gives_the_same_restart():
     nb = b.quantizer.restart_dead_codes(generator=torch.Generator().manual_seed(5))
     assert na == nb > 0
     assert torch.equal(a.quantizer.codebook.weight, b.quantizer.codebook.weight)
+
+
+def test_light_full_resolution_level():
+    from occtens.tokenizer.scene import ResBlock
+
+    full = SceneTokenizer(small_cfg())
+    light = SceneTokenizer(small_cfg(full_res_blocks=0, stem_kernel=1))
+    assert light.encoder.conv_in.kernel_size == (1, 1) and light.decoder.conv_out.kernel_size == (1, 1)
+    count = lambda m: sum(isinstance(x, ResBlock) for x in m.modules())  # noqa: E731
+    assert count(full) - count(light) == 2  # one block fewer at full resolution in encoder and decoder
+    x = labels()
+    out = light(x)
+    assert out.logits.shape == (2, 18, 16, 16, 4)
