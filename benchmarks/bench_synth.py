@@ -10,6 +10,7 @@ per-stage breakdown of one scene (world + traffic, semantics, masks, npz encode 
 from __future__ import annotations
 
 import argparse
+import resource
 import sys
 import tempfile
 import time
@@ -27,6 +28,12 @@ from occtens.data.synthetic.traffic import simulate_world  # noqa: E402
 from occtens.data.synthetic.world import paint_world  # noqa: E402
 from occtens.grid import OCC3D_NUSCENES  # noqa: E402
 from occtens.io import atomic_write_bytes  # noqa: E402
+
+
+def _cpu_seconds() -> float:
+    """User + system CPU time of this process and its finished children (the worker processes)."""
+    a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
 
 
 def _stages(frames: int, tmp: Path) -> None:
@@ -69,11 +76,15 @@ def main() -> None:
                 train_scenes=args.scenes - n_val, val_scenes=n_val, frames=args.frames, workers=workers,
                 perception_noise=args.perception_noise,
             )
+            c0 = _cpu_seconds()
             s = generate_dataset(Path(tmp) / f"w{workers}", cfg)
+            cpu = _cpu_seconds() - c0
             print(
                 f"synth: {s.frames} frames ({args.scenes} scenes x {args.frames}) in {s.seconds:.2f} s = "
                 f"{s.frames_per_s:.1f} frames/s (generation + write, workers={workers}"
-                f"{', +perception copy' if args.perception_noise else ''})"
+                f"{', +perception copy' if args.perception_noise else ''}); "
+                f"CPU {1e3 * cpu / s.frames:.1f} ms/frame -> {workers / (cpu / s.frames):.1f} frames/s "
+                f"on {workers} idle core(s)"
             )
         print("stage breakdown (one scene, one process):")
         (Path(tmp) / "stages").mkdir()

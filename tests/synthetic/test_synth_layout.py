@@ -132,3 +132,10 @@ def test_cli_synth_bad_arguments(tmp_path, capsys, args, msg):
     assert main(["synth", "--out", str(tmp_path / "d"), "--quiet", *args]) == 1
     err = capsys.readouterr().err
     assert msg in err and "error" in err
+
+
+def test_cli_synth_refuses_a_file_as_output(tmp_path, capsys):
+    f = tmp_path / "not_a_dir"
+    f.write_text("x")
+    assert main(["synth", "--out", str(f), "--quiet", "--frames", "1"]) == 1
+    assert "not a folder" in capsys.readouterr().err

@@ -201,6 +201,8 @@ def generate_dataset(out_dir: str | os.PathLike, cfg: SynthConfig | None = None,
     cfg = (cfg or SynthConfig()).validate()
     grid = OCC3D_NUSCENES
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: output path exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     jobs = [("train", i) for i in range(cfg.train_scenes)] + [("val", i) for i in range(cfg.val_scenes)]
