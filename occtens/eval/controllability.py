@@ -153,13 +153,15 @@ def evaluate_controllability(
         sem.all_reduce()
         region.all_reduce()
         rs = sem.compute(classes=grid.static_classes)
-        rr = region.compute(classes=[1])
+        tp, fp, fn = (x[:, 1] for x in region.tp_fp_fn())
+        union = tp + fp + fn
+        static_iou = [float("nan") if int(u) == 0 else 100.0 * int(t) / int(u) for t, u in zip(tp, union)]
         cnt = traj_n[key]
         entry = {
             "static_miou": rs["miou_present"],
-            "static_iou": rr["per_class_iou"]["static"],
+            "static_iou": static_iou,
             "static_miou_mean": float(np.nanmean(rs["miou_present"])),
-            "static_iou_mean": float(np.mean(rr["per_class_iou"]["static"])),
+            "static_iou_mean": float(np.nanmean(static_iou)),
             "traj_l2": None if int(cnt.sum()) == 0 else (traj_acc[key] / cnt.clamp(min=1)).tolist(),
         }
         report["commands"][key] = entry

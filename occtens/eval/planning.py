@@ -28,7 +28,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from occtens.eval.metrics import CountAccumulator
+from occtens.eval.metrics import CountAccumulator, all_reduce_sum_
 
 __all__ = [
     "EGO_LENGTH",
@@ -227,8 +227,6 @@ class PlanningAccumulator:
         self.l2.all_reduce()
         self.counts.all_reduce()
         w = torch.tensor([self.windows, self.windows_without_agents], dtype=torch.int64)
-        from occtens.eval.metrics import all_reduce_sum_
-
         all_reduce_sum_(w)
         self.windows, self.windows_without_agents = int(w[0]), int(w[1])
         return self

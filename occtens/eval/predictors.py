@@ -11,6 +11,13 @@ need them by definition. H and F are read from the batch: F = ``traj.shape[1]``,
 A predictor that can be steered (pose control, DESIGN 4) also has
 ``predict_controlled(batch, motion_BF3) -> same dict``, where ``motion_BF3`` are the commanded
 relative motions (dx, dy, dtheta) of future frames 1..F, each in the previous frame's ego frame.
+
+A predictor with ``needs_occupancy = False`` (the pose-only planners) is evaluated for planning
+on pose-only windows (:class:`occtens.eval.loop.PoseWindows`: no label file is read); every other
+predictor gets the full windows.
+
+A trained world model plugs in through ``occtens.world.load_predictor(run_dir, grid) ->
+Predictor``: ``load_predictor`` below calls it for a folder argument.
 """
 
 from __future__ import annotations
