@@ -3,7 +3,6 @@ a non-trivial ego motion."""
 
 from __future__ import annotations
 
-import math
 import sys
 from collections import Counter
 from pathlib import Path

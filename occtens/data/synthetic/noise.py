@@ -4,10 +4,11 @@ Plays the role of camera-predicted occupancy (the paper's "-F" rows: forecasting
 rather than ground-truth input). The corruptions grow with range, as a camera model's errors do:
 
 - dropouts: occupied voxels vanish, in blobs (2 x 2 x 2 voxel cells) more often far away;
-- class confusion: 4 m patches swap classes for a plausible neighbour (car <-> truck,
+- class confusion: irregular ~4 m blobs swap classes for a plausible neighbour (car <-> truck,
   sidewalk <-> drivable, terrain <-> vegetation, ...);
 - height jitter: whole columns shift one voxel up or down;
-- smearing: free voxels next to occupied ones take their class (depth bleeding), far more than near.
+- depth smearing: free voxels just behind occupied ones (seen from the ego) take their class,
+  far more often far away.
 
 Deterministic for a given ``rng``.
 """
@@ -51,6 +52,23 @@ def _lut(rng: np.random.Generator, n: int) -> np.ndarray:
     return lut
 
 
+def _smooth_field(rng: np.random.Generator, X: int, Y: int, cell: int) -> np.ndarray:
+    """(X, Y) values in [0, 1]: bilinear upsampling of a random lattice, contrast-stretched so
+    that thresholds at small p give blobs of a few lattice cells."""
+    lat = rng.random((X // cell + 2, Y // cell + 2))
+    fx = np.arange(X) / cell
+    fy = np.arange(Y) / cell
+    ix, iy = fx.astype(int), fy.astype(int)
+    wx, wy = (fx - ix)[:, None], (fy - iy)[None, :]
+    f = (
+        lat[ix][:, iy] * (1 - wx) * (1 - wy)
+        + lat[ix + 1][:, iy] * wx * (1 - wy)
+        + lat[ix][:, iy + 1] * (1 - wx) * wy
+        + lat[ix + 1][:, iy + 1] * wx * wy
+    )
+    return np.clip((f - 0.5) * 1.8 + 0.5, 0.0, 1.0)
+
+
 def perceive(sem: np.ndarray, grid: GridSpec, rng: np.random.Generator) -> np.ndarray:
     """(X, Y, Z) uint8 labels -> a noised copy of the same shape and dtype."""
     X, Y, Z = sem.shape
@@ -58,31 +76,33 @@ def perceive(sem: np.ndarray, grid: GridSpec, rng: np.random.Generator) -> np.nd
     xc, yc = grid.voxel_centers(0), grid.voxel_centers(1)
     rn = np.clip(np.hypot(xc[:, None], yc[None, :]) / 56.6, 0, 1)  # (X, Y) normalised range
     out = sem.copy()
-    # class confusion in 4 m patches (10 x 10 columns), whole patch uses one lookup table
-    px, py = -(-X // 10), -(-Y // 10)
-    p_conf = 0.04 + 0.2 * rn[::10, ::10][:px, :py]
-    swap = rng.random((px, py)) < p_conf
+    # class confusion in irregular ~4 m blobs: a smooth random field thresholded by range
+    field = _smooth_field(rng, X, Y, cell=10)
+    p_conf = 0.04 + 0.2 * rn
     lut = _lut(rng, grid.num_classes)
-    swap_cols = np.repeat(np.repeat(swap, 10, 0), 10, 1)[:X, :Y]
-    out = np.where(swap_cols[..., None], lut[out], out)
+    out = np.where((field < p_conf)[..., None], lut[out], out)
     # height jitter per column
-    shift = rng.random((X, Y)) < 0.02 + 0.12 * rn
-    up = rng.random((X, Y)) < 0.5
+    shift = rng.random((X, Y), dtype=np.float32) < 0.02 + 0.12 * rn
+    up = rng.random((X, Y), dtype=np.float32) < 0.5
     shifted_up = np.concatenate([np.full((X, Y, 1), free, np.uint8), out[..., :-1]], -1)
     shifted_dn = np.concatenate([out[..., 1:], np.full((X, Y, 1), free, np.uint8)], -1)
     out = np.where((shift & up)[..., None], shifted_up, np.where((shift & ~up)[..., None], shifted_dn, out))
     # dropouts in 2x2x2 blobs
     bx, by, bz = -(-X // 2), -(-Y // 2), -(-Z // 2)
     rnb = rn[::2, ::2][:bx, :by, None]
-    drop = rng.random((bx, by, bz)) < 0.03 + 0.3 * rnb**1.5
+    drop = rng.random((bx, by, bz), dtype=np.float32) < 0.03 + 0.3 * rnb**1.5
     drop = np.repeat(np.repeat(np.repeat(drop, 2, 0), 2, 1), 2, 2)[:X, :Y, :Z]
     out = np.where(drop, np.uint8(free), out)
-    # smearing: free voxels take a neighbour's class along x or y
-    occ = out != free
-    p_smear = (0.01 + 0.15 * rn**2)[..., None]
-    for axis, step in ((0, 1), (0, -1), (1, 1), (1, -1)):
-        nb = np.roll(out, step, axis=axis)
-        take = (~occ) & (nb != free) & (rng.random(out.shape) < p_smear)
-        out = np.where(take, nb, out)
-        occ = out != free
+    # depth smearing: a free voxel takes the class of its neighbour one step nearer the ego along
+    # the dominant axis of the viewing ray (camera depth uncertainty stretches objects away from
+    # the car), more often far away
+    xg, yg = np.meshgrid(xc, yc, indexing="ij")
+    ii, jj = np.meshgrid(np.arange(X), np.arange(Y), indexing="ij")
+    along_x = np.abs(xg) >= np.abs(yg)
+    src_i = np.clip(np.where(along_x, ii - np.sign(xg).astype(int), ii), 0, X - 1)
+    src_j = np.clip(np.where(along_x, jj, jj - np.sign(yg).astype(int)), 0, Y - 1)
+    nb = out[src_i, src_j]
+    p_smear = (0.02 + 0.35 * rn**2)[..., None]
+    take = (out == free) & (nb != free) & (rng.random(out.shape, dtype=np.float32) < p_smear)
+    out = np.where(take, nb, out)
     return out.astype(np.uint8)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .network import DS, LANE_W, PARK_W, Network, Route, build_route, sidewalk_route
+from .network import DS, PARK_W, Network, Route, build_route, sidewalk_route
 
 __all__ = ["C", "SIZES", "Trajectories", "StaticAgent", "simulate_world", "agent_size"]
 
