@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,7 @@ from typing import Any
 from occtens.config import to_dict
 from occtens.io import atomic_write_json
 
-__all__ = ["STAGES", "register", "add_common_args", "preset_overrides", "run_training"]
+__all__ = ["STAGES", "register", "add_common_args", "preset_overrides", "resolve_preset", "run_training"]
 
 # stage modules in --help order; each defines add_cli(stage_subparsers)
 STAGES = ("occtens.train.tokenizer_stage",)
@@ -42,7 +43,8 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
     """The options every stage shares (preset, data, run folder, overrides, limits, resume)."""
     from occtens.presets import PRESET_NAMES
 
-    p.add_argument("--preset", choices=PRESET_NAMES, default="cpu", help="named settings (default: cpu)")
+    p.add_argument("--preset", choices=PRESET_NAMES, default=None,
+                   help="named settings (default: cpu; with --resume and no --preset/--config/--set: the run's own)")
     p.add_argument("--data", required=True, metavar="INDEX.json", help="scene index (occtens index ...)")
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder: checkpoints, logs, final model")
     p.add_argument("--config", metavar="FILE.yaml", help="YAML overrides of the preset (nested or dotted keys)")
@@ -73,6 +75,32 @@ def preset_overrides(args: argparse.Namespace, train_section: str) -> list[str]:
         if v is not None:
             out.append(f"{train_section}.{k}={v}")
     return out
+
+
+def resolve_preset(args: argparse.Namespace, train_section: str) -> Any:
+    """The preset this invocation trains with.
+
+    A fresh run: ``--preset`` (default cpu) + ``--config`` + ``--set`` + the dedicated flags. A
+    ``--resume`` that names no preset, config file or ``--set``: the preset saved in the run's
+    ``run.json``, so that continuing a run does not mean retyping its overrides (the dedicated
+    flags such as ``--max-steps`` / ``--max-minutes`` still apply on top).
+    """
+    from occtens.config import ConfigError, apply_overrides, from_dict
+    from occtens.presets import Preset, get_preset
+
+    overrides = preset_overrides(args, train_section)
+    resuming = args.resume or args.resume_from is not None
+    record = Path(args.out) / "run.json"
+    if resuming and args.preset is None and args.config is None and not args.set and record.is_file():
+        try:
+            saved = json.loads(record.read_text())["config"]
+            preset = from_dict(Preset, saved)
+        except (OSError, KeyError, TypeError, json.JSONDecodeError, ConfigError) as e:
+            raise ValueError(f"{record}: cannot read the run's saved preset ({e}); pass --preset explicitly") from None
+        preset = apply_overrides(preset, overrides)
+        preset.validate()
+        return preset
+    return get_preset(args.preset or "cpu", overrides, config_file=args.config)
 
 
 def run_training(task: Any, train_cfg: Any, args: argparse.Namespace, run_record: dict[str, Any]) -> int:

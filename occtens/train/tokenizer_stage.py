@@ -235,10 +235,9 @@ def add_cli(stages: Any) -> None:
 
 
 def _run_cli(args: Any) -> int:
-    from occtens.presets import get_preset
-    from occtens.train.cli import preset_overrides, preset_record, run_training
+    from occtens.train.cli import preset_record, resolve_preset, run_training
 
-    preset = get_preset(args.preset, preset_overrides(args, "tokenizer_train"), config_file=args.config)
+    preset = resolve_preset(args, "tokenizer_train")
     index = SceneIndex.load(args.data)
     task = TokenizerTask(
         preset.tokenizer, index, motion_cfg=preset.motion, index_path=args.data,

@@ -139,3 +139,17 @@ def test_cli_under_torchrun_two_processes(tiny_index, tmp_path):
     load_tokenizer(tmp_path / "run")
     steps = [(r["step"], r["split"]) for r in _rows(tmp_path / "run")]
     assert len(steps) == len(set(steps))
+
+
+def test_cli_resume_reuses_the_runs_own_preset(tiny_index, tmp_path, capsys):
+    """``--resume`` with no --preset/--config/--set continues under run.json's settings (only --max-steps new)."""
+    out = str(tmp_path / "run")
+    common = ["train", "tokenizer", "--data", str(tiny_index), "--out", out, "--no-progress", "--no-tensorboard"]
+    assert occtens_main(common + ["--preset", "tiny", "--set", "tokenizer_train.lr=0.002",
+                                  "--set", "tokenizer.restart_every=1", "--max-steps", "2"]) == 0
+    assert occtens_main(common + ["--resume", "--max-steps", "3"]) == 0, capsys.readouterr().err
+    ck = load_checkpoint(latest_checkpoint(tmp_path / "run" / "checkpoints"))
+    assert ck["step"] == 3 and ck["train_config"]["lr"] == 0.002 and ck["model_config"]["restart_every"] == 1
+    # naming a different setting on resume is refused with the differing field
+    assert occtens_main(common + ["--resume", "--preset", "tiny", "--max-steps", "4"]) == 1
+    assert "lr: 0.002 -> 0.001" in capsys.readouterr().err
