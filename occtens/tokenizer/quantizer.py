@@ -198,12 +198,12 @@ class MultiScaleQuantizer(nn.Module):
         bank = torch.cat(self._bank, 0).to(W.device) if self._bank else None
         if n_dead and bank is not None and bank.shape[0] > 0:
             if not distributed or dist.get_rank() == 0:
-                pick = torch.randint(0, bank.shape[0], (n_dead,), generator=generator,
-                                     device=generator.device if generator is not None else "cpu").to(W.device)
-                new = bank[pick]
-                if noise > 0:
-                    new = new + noise * new.std() * torch.randn(new.shape, generator=generator,
-                                                              device=new.device if generator is None else generator.device).to(W.device)
+                gen_device = generator.device if generator is not None else torch.device("cpu")
+                pick = torch.randint(0, bank.shape[0], (n_dead,), generator=generator, device=gen_device)
+                new = bank[pick.to(W.device)]
+                if noise > 0:  # optional jitter so codes drawn from one vector do not stay twins
+                    eps = torch.randn(new.shape, generator=generator, device=gen_device).to(W.device)
+                    new = new + noise * new.std() * eps
                 W[dead] = new.to(W.dtype)
         elif n_dead:
             n_dead = 0  # nothing to draw from yet (no training pass on this rank)

@@ -231,3 +231,18 @@ def test_light_full_resolution_level():
     x = labels()
     out = light(x)
     assert out.logits.shape == (2, 18, 16, 16, 4)
+
+
+def test_crash_between_weights_and_config_is_refused(tmp_path, model):
+    """save writes weights, then the config vouching for them: new weights + old config must not load."""
+    from safetensors.torch import save as st_save
+
+    from occtens.io import atomic_write_bytes
+
+    run = tmp_path / "run"
+    save_tokenizer(run, model)
+    torch.manual_seed(9)
+    other = SceneTokenizer(model.cfg)
+    atomic_write_bytes(run / "model.safetensors", st_save({k: v.contiguous() for k, v in other.state_dict().items()}))
+    with pytest.raises(CheckpointError, match="checksum"):
+        load_tokenizer(run)
