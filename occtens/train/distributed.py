@@ -10,6 +10,11 @@ permutation, so its i-th batch of b = B / W items covers positions [i*B, (i+1)*B
 the other ranks' i-th batches: the *same set* of samples as the single process's i-th batch. Each
 rank's loss is a mean over its b items and DDP averages gradients over ranks, so the update is the
 mean gradient over the same B samples (equal only up to float summation order).
+
+That holds for losses that are means of per-sample (or per-voxel) terms. Batch-level ratios,
+such as Lovasz-softmax or MonoScene's scal losses computed over all voxels of the batch, are
+per-rank statistics under DDP (as in every public DDP implementation of them): a W-process run
+then optimises a slightly different objective than one process on the whole global batch.
 """
 
 from __future__ import annotations
