@@ -93,7 +93,10 @@ class Network:
     streets: list[Street]
     # intersection table: key (sid_axis0, sid_axis1) -> (x, y); traffic lights per intersection
     crossings: dict[tuple[int, int], tuple[float, float]]
-    light_cycle: dict[tuple[int, int], float]  # s; absent = no light
+    # traffic lights: cycle (s) and phase offset per intersection; absent = no light. Along-x
+    # traffic has green for the first half of the cycle, along-y for the second, each half
+    # ending with 2.5 s of amber/all-red (traffic.py applies the rule, vectorized).
+    light_cycle: dict[tuple[int, int], float]
     light_offset: dict[tuple[int, int], float]
     # per street: sorted u of its crossings and the crossing street ids
     cross_u: dict[int, np.ndarray] = field(default_factory=dict)
@@ -104,16 +107,6 @@ class Network:
 
     def key(self, a: int, b: int) -> tuple[int, int]:
         return (a, b) if self.streets[a].axis == 0 else (b, a)
-
-    def red(self, key: tuple[int, int], axis: int, t: float) -> bool:
-        """Whether the light of intersection ``key`` is red for traffic along ``axis`` at time ``t``."""
-        cyc = self.light_cycle.get(key)
-        if cyc is None:
-            return False
-        ph = (t + self.light_offset[key]) % cyc
-        half = cyc / 2
-        green = (ph < half - 2.5) if axis == 0 else (half <= ph < cyc - 2.5)
-        return not green
 
 
 def _crossing(a: Street, b: Street) -> tuple[float, float]:

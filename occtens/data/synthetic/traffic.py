@@ -13,11 +13,11 @@ Everything is vectorized over agents; the loop is over 0.1 s substeps only.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from .network import DS, PARK_W, Network, Route, build_route, sidewalk_route
+from .network import DS, PARK_W, Network, Route, Street, build_route, sidewalk_route
 
 __all__ = ["C", "SIZES", "Trajectories", "StaticAgent", "simulate_world", "agent_size"]
 
@@ -122,16 +122,23 @@ def _near_crossing(net: Network, sid: int, u: float, margin: float) -> bool:
     return False
 
 
-def simulate_world(
-    net: Network, rng: np.random.Generator, frames: int, dt_frame: float
-) -> tuple[Trajectories, list[StaticAgent], dict]:
-    """Spawn the ego and the other agents near the ego's route and simulate ``frames`` keyframes.
+@dataclass
+class _Spawned:
+    """Everything spawned in a world before simulation (index 0 of the vehicle lists = the ego)."""
 
-    Returns the trajectories of moving agents (ego first), the static (parked) agents, and a
-    dict of facts the world painter needs (the region of interest, construction zones).
-    """
-    duration = (frames - 1) * dt_frame
-    # ---------------------------------------------------------------- the ego
+    routes: list[Route]
+    labels: list[int]
+    sizes: list[tuple[float, float, float]]
+    v0s: list[float]  # desired speeds
+    vinit: list[float]
+    trailers: list[tuple[int, float, tuple[float, float, float]]] = field(default_factory=list)  # (truck, lag, size)
+    statics: list[StaticAgent] = field(default_factory=list)
+    zones: list[tuple[int, int, float, float]] = field(default_factory=list)  # (sid, side, u_from, u_to)
+    walkers: list[tuple[Route, int, tuple[float, float, float], float]] = field(default_factory=list)
+
+
+def _spawn_ego(net: Network, rng: np.random.Generator, duration: float) -> tuple[Route, float, float]:
+    """The ego's route (long enough for the scene at its desired speed), desired and initial speed."""
     ego_v0 = float(rng.uniform(6.0, 14.0))
     near = [s for s in net.streets if abs(s.base) < 60.0]
     wide = [s for s in near if s.lanes > 1]
@@ -145,6 +152,122 @@ def simulate_world(
         u0 += 7.0
     ego_route = build_route(net, rng, st.sid, d, lane, u0, ego_v0 * 1.25 * duration + 60.0, lane_change_p=0.7, turn_p=0.65)
     ego_v_init = 0.0 if rng.random() < 0.2 else ego_v0 * float(rng.uniform(0.4, 1.0))
+    return ego_route, ego_v0, ego_v_init
+
+
+def _spawn_moving(
+    net: Network, rng: np.random.Generator, s: Street, ulo: float, uhi: float, duration: float,
+    ego_xy0: np.ndarray, sp: _Spawned,
+) -> None:
+    """Vehicles in every travel lane of ``s`` (cars, trucks, buses, motorcycles, cyclists,
+    construction vehicles, trucks with trailers), each with its own route and desired speed."""
+    for dd in (-1, 1):
+        for ln in range(s.lanes):
+            for u in _spawn_u(rng, ulo, uhi, 18.0, 75.0):
+                if _near_crossing(net, s.sid, u, 3.0):
+                    continue
+                p = s.centre(u) + s.lane_offset(dd, ln)
+                xy = s.to_world(np.array([u]), np.array([p]))[0]
+                if np.hypot(*(xy - ego_xy0)) < 14.0:
+                    continue
+                r = rng.random()
+                lab = (
+                    C["car"] if r < 0.70 else C["truck"] if r < 0.80 else C["bus"] if r < 0.86
+                    else C["motorcycle"] if r < 0.91 else C["bicycle"] if r < 0.94
+                    else C["construction_vehicle"] if r < 0.96 else -1  # -1: truck + trailer
+                )
+                v0 = float(rng.uniform(6.0, 15.0))
+                if lab == C["bicycle"]:
+                    v0 = float(rng.uniform(3.5, 6.0))
+                elif lab in (C["bus"], C["construction_vehicle"]):
+                    v0 = float(rng.uniform(5.0, 11.0))
+                if lab == -1:
+                    tsize = agent_size(rng, C["truck"])
+                    tsize = (5.8, tsize[1], tsize[2])
+                    trsize = agent_size(rng, C["trailer"])
+                    lag = tsize[0] / 2 + trsize[0] / 2 + 0.6
+                    u_back = u - dd * lag
+                    route = build_route(net, rng, s.sid, dd, ln, u_back, v0 * duration + lag + 40.0, turn_p=0.3)
+                    sp.routes.append(route)
+                    sp.labels.append(C["truck"])
+                    sp.sizes.append(tsize)
+                    sp.v0s.append(v0)
+                    sp.vinit.append(v0 * float(rng.uniform(0.3, 1.0)))
+                    # the trailer rides `lag` behind the truck on its route (not IDM-driven)
+                    sp.trailers.append((len(sp.routes) - 1, lag, trsize))
+                    continue
+                size = agent_size(rng, lab)
+                route = build_route(net, rng, s.sid, dd, ln, u, v0 * 1.1 * duration + 40.0, turn_p=0.4)
+                sp.routes.append(route)
+                sp.labels.append(lab)
+                sp.sizes.append(size)
+                sp.v0s.append(v0)
+                sp.vinit.append(v0 * float(rng.uniform(0.3, 1.0)))
+
+
+def _spawn_parked(rng: np.random.Generator, net: Network, s: Street, ulo: float, uhi: float, sp: _Spawned) -> None:
+    """Parked vehicles along the parking lanes of ``s``, and construction zones on some of them."""
+    for side in (-1, 1):
+        if not (s.park_pos if side > 0 else s.park_neg):
+            continue
+        zone = None
+        if rng.random() < 0.3:
+            zu = float(rng.uniform(ulo + 20, max(ulo + 21, uhi - 40)))
+            zone = (zu, zu + float(rng.uniform(18.0, 35.0)))
+            sp.zones.append((s.sid, side, zone[0], zone[1]))
+        off = side * (s.travel_half + PARK_W / 2)
+        dd = side if s.axis == 1 else -side  # parked along the travel direction of that side
+        yaw0 = s.heading(dd)
+        for u in _spawn_u(rng, ulo, uhi, 5.5, 14.0):
+            if _near_crossing(net, s.sid, u, 6.0):
+                continue
+            if zone is not None and zone[0] - 4 < u < zone[1] + 4:
+                continue
+            if rng.random() < 0.25:
+                continue
+            r = rng.random()
+            lab = (
+                C["car"] if r < 0.86 else C["truck"] if r < 0.91 else C["trailer"] if r < 0.94
+                else C["motorcycle"] if r < 0.98 else C["bus"]
+            )
+            size = agent_size(rng, lab)
+            if size[0] > 6.0 and rng.random() < 0.5:
+                continue
+            p = s.centre(u) + off + float(rng.uniform(-0.15, 0.15))
+            xy = s.to_world(np.array([u]), np.array([p]))[0]
+            yaw = yaw0 + float(np.arctan(s.slope(u))) * (1 if s.axis == 0 else -1) + float(rng.uniform(-0.04, 0.04))
+            sp.statics.append(StaticAgent(lab, float(xy[0]), float(xy[1]), float(yaw), size))
+        if zone is not None:
+            uc = (zone[0] + zone[1]) / 2
+            p = s.centre(uc) + off
+            xy = s.to_world(np.array([uc]), np.array([p]))[0]
+            sp.statics.append(StaticAgent(C["construction_vehicle"], float(xy[0]), float(xy[1]), yaw0, agent_size(rng, C["construction_vehicle"])))
+
+
+def _spawn_walkers(rng: np.random.Generator, s: Street, ulo: float, uhi: float, duration: float, sp: _Spawned) -> None:
+    """Pedestrians and cyclists on both sidewalks of ``s`` (they cross side streets on the
+    crosswalks, where vehicles yield to them: walkers are obstacles in the IDM)."""
+    for side in (-1, 1):
+        for u in _spawn_u(rng, ulo, uhi, 12.0, 60.0):
+            ped = rng.random() < 0.85
+            lab = C["pedestrian"] if ped else C["bicycle"]
+            spd = float(rng.uniform(0.8, 1.7)) if ped else float(rng.uniform(2.5, 5.0))
+            dd = int(rng.choice([-1, 1]))
+            route = sidewalk_route(s, side, float(rng.uniform(0.25, 0.75)), dd, u, spd * duration + 5.0)
+            sp.walkers.append((route, lab, agent_size(rng, lab), spd))
+
+
+def simulate_world(
+    net: Network, rng: np.random.Generator, frames: int, dt_frame: float
+) -> tuple[Trajectories, list[StaticAgent], dict]:
+    """Spawn the ego and the other agents near the ego's route and simulate ``frames`` keyframes.
+
+    Returns the trajectories of moving agents (ego first), the static (parked) agents, and facts
+    for the painter and the summary: ``zones`` (construction zones) and ``ego_events`` (turns and
+    lane changes the ego made within the scene).
+    """
+    duration = (frames - 1) * dt_frame
+    ego_route, ego_v0, ego_v_init = _spawn_ego(net, rng, duration)
     # region of interest: the part of the ego route it can reach, plus the view radius
     reach = min(len(ego_route.xy) - 1, int((ego_v0 * 1.25 * duration + 10.0) / DS))
     pts = ego_route.xy[: reach + 1]
@@ -152,16 +275,7 @@ def simulate_world(
     hi = pts.max(0) + 65.0
     ego_xy0 = ego_route.xy[0]
 
-    routes: list[Route] = [ego_route]
-    labels = [C["car"]]
-    sizes = [(4.08, 1.85, 1.6)]
-    v0s = [ego_v0]
-    vinit = [ego_v_init]
-    trailer_parent: list[tuple[int, float, tuple[float, float, float]]] = []  # (truck, lag, size)
-    statics: list[StaticAgent] = []
-    zones: list[tuple[int, int, float, float]] = []  # (sid, side, u_from, u_to) construction zones
-    walkers: list[tuple[Route, int, tuple[float, float, float], float]] = []
-
+    sp = _Spawned(routes=[ego_route], labels=[C["car"]], sizes=[(4.08, 1.85, 1.6)], v0s=[ego_v0], vinit=[ego_v_init])
     for s in net.streets:
         # the u-range of this street inside the region (skip streets that miss it)
         if s.axis == 0:
@@ -172,94 +286,11 @@ def simulate_world(
             if not (lo[0] - s.amp - 20 < s.base < hi[0] + s.amp + 20):
                 continue
             ulo, uhi = lo[1], hi[1]
-        # moving vehicles
-        for dd in (-1, 1):
-            for ln in range(s.lanes):
-                for u in _spawn_u(rng, ulo, uhi, 18.0, 75.0):
-                    if _near_crossing(net, s.sid, u, 3.0):
-                        continue
-                    p = s.centre(u) + s.lane_offset(dd, ln)
-                    xy = s.to_world(np.array([u]), np.array([p]))[0]
-                    if np.hypot(*(xy - ego_xy0)) < 14.0:
-                        continue
-                    r = rng.random()
-                    lab = (
-                        C["car"] if r < 0.70 else C["truck"] if r < 0.80 else C["bus"] if r < 0.86
-                        else C["motorcycle"] if r < 0.91 else C["bicycle"] if r < 0.94
-                        else C["construction_vehicle"] if r < 0.96 else -1  # -1: truck + trailer
-                    )
-                    v0 = float(rng.uniform(6.0, 15.0))
-                    if lab == C["bicycle"]:
-                        v0 = float(rng.uniform(3.5, 6.0))
-                    elif lab in (C["bus"], C["construction_vehicle"]):
-                        v0 = float(rng.uniform(5.0, 11.0))
-                    if lab == -1:
-                        tsize = agent_size(rng, C["truck"])
-                        tsize = (5.8, tsize[1], tsize[2])
-                        trsize = agent_size(rng, C["trailer"])
-                        lag = tsize[0] / 2 + trsize[0] / 2 + 0.6
-                        u_back = u - dd * lag
-                        route = build_route(net, rng, s.sid, dd, ln, u_back, v0 * duration + lag + 40.0, turn_p=0.3)
-                        routes.append(route)
-                        labels.append(C["truck"])
-                        sizes.append(tsize)
-                        v0s.append(v0)
-                        vinit.append(v0 * float(rng.uniform(0.3, 1.0)))
-                        # the trailer rides `lag` behind the truck on its route (not IDM-driven)
-                        trailer_parent.append((len(routes) - 1, lag, trsize))
-                        continue
-                    size = agent_size(rng, lab)
-                    route = build_route(net, rng, s.sid, dd, ln, u, v0 * 1.1 * duration + 40.0, turn_p=0.4)
-                    routes.append(route)
-                    labels.append(lab)
-                    sizes.append(size)
-                    v0s.append(v0)
-                    vinit.append(v0 * float(rng.uniform(0.3, 1.0)))
-        # parked vehicles and construction zones on parking lanes
-        for side in (-1, 1):
-            if not (s.park_pos if side > 0 else s.park_neg):
-                continue
-            zone = None
-            if rng.random() < 0.3:
-                zu = float(rng.uniform(ulo + 20, max(ulo + 21, uhi - 40)))
-                zone = (zu, zu + float(rng.uniform(18.0, 35.0)))
-                zones.append((s.sid, side, zone[0], zone[1]))
-            off = side * (s.travel_half + PARK_W / 2)
-            dd = side if s.axis == 1 else -side  # parked along the travel direction of that side
-            yaw0 = s.heading(dd)
-            for u in _spawn_u(rng, ulo, uhi, 5.5, 14.0):
-                if _near_crossing(net, s.sid, u, 6.0):
-                    continue
-                if zone is not None and zone[0] - 4 < u < zone[1] + 4:
-                    continue
-                if rng.random() < 0.25:
-                    continue
-                r = rng.random()
-                lab = (
-                    C["car"] if r < 0.86 else C["truck"] if r < 0.91 else C["trailer"] if r < 0.94
-                    else C["motorcycle"] if r < 0.98 else C["bus"]
-                )
-                size = agent_size(rng, lab)
-                if size[0] > 6.0 and rng.random() < 0.5:
-                    continue
-                p = s.centre(u) + off + float(rng.uniform(-0.15, 0.15))
-                xy = s.to_world(np.array([u]), np.array([p]))[0]
-                yaw = yaw0 + float(np.arctan(s.slope(u))) * (1 if s.axis == 0 else -1) + float(rng.uniform(-0.04, 0.04))
-                statics.append(StaticAgent(lab, float(xy[0]), float(xy[1]), float(yaw), size))
-            if zone is not None:
-                uc = (zone[0] + zone[1]) / 2
-                p = s.centre(uc) + off
-                xy = s.to_world(np.array([uc]), np.array([p]))[0]
-                statics.append(StaticAgent(C["construction_vehicle"], float(xy[0]), float(xy[1]), yaw0, agent_size(rng, C["construction_vehicle"])))
-        # walkers on the sidewalks (and crossing side streets on crosswalks)
-        for side in (-1, 1):
-            for u in _spawn_u(rng, ulo, uhi, 12.0, 60.0):
-                ped = rng.random() < 0.85
-                lab = C["pedestrian"] if ped else C["bicycle"]
-                spd = float(rng.uniform(0.8, 1.7)) if ped else float(rng.uniform(2.5, 5.0))
-                dd = int(rng.choice([-1, 1]))
-                route = sidewalk_route(s, side, float(rng.uniform(0.25, 0.75)), dd, u, spd * duration + 5.0)
-                walkers.append((route, lab, agent_size(rng, lab), spd))
+        _spawn_moving(net, rng, s, ulo, uhi, duration, ego_xy0, sp)
+        _spawn_parked(rng, net, s, ulo, uhi, sp)
+        _spawn_walkers(rng, s, ulo, uhi, duration, sp)
+    routes, labels, sizes, v0s, vinit = sp.routes, sp.labels, sp.sizes, sp.v0s, sp.vinit
+    trailer_parent, statics, zones, walkers = sp.trailers, sp.statics, sp.zones, sp.walkers
 
     # ---------------------------------------------------------------- simulate vehicles (IDM)
     n = len(routes)
@@ -286,7 +317,7 @@ def simulate_world(
                 stop_axis[i, k] = axis
     has_light = np.isfinite(stop_cyc)
     cyc_safe = np.where(has_light, stop_cyc, 1.0)
-    # an extra stop event for the ego now and then (yielding, a jam ahead): (s, t_from, t_to)
+    # an extra stop event for the ego now and then (yielding, a jam ahead): (t_from, t_to)
     ego_event = None
     if rng.random() < 0.35 and duration > 6:
         t_from = float(rng.uniform(1.0, duration * 0.6))
