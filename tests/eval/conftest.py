@@ -122,8 +122,8 @@ def tiny_grid() -> GridSpec:
 
 @pytest.fixture()
 def tiny_index(tmp_path: Path) -> Path:
-    """Two val scenes of 12 and 11 frames (straight drive; turn + pause), masks, no agents."""
-    return build_index(tmp_path / "tiny", {"s-straight": straight_poses(12), "s-turn": turning_poses(11)})
+    """Two val scenes of 12 and 11 frames (straight drive; turn + pause), masks, one parked car."""
+    return build_index(tmp_path / "tiny", {"s-straight": straight_poses(12), "s-turn": turning_poses(11)}, agents=True)
 
 
 @pytest.fixture()

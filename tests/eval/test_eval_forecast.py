@@ -100,6 +100,11 @@ dist.init_process_group("gloo")
 index = SceneIndex.load(sys.argv[1])
 cfg = EvalConfig(history=2, future=4, batch_size=2)
 rep = evaluate_forecast(EgoWarpCV(index.grid), make_windows(index, "val", cfg), index.grid, cfg, progress=False)
+from occtens.eval.baselines import ConstantVelocityPlanner
+from occtens.eval.loop import PoseWindows, collate_pose_windows
+from occtens.eval.planning import evaluate_planning
+plan = evaluate_planning(ConstantVelocityPlanner(index.grid), PoseWindows(index, "val", cfg), cfg,
+                         collate_fn=collate_pose_windows, progress=False)
 # a raw accumulator too: rank r adds r + 1 to every count, so the sum shows both ranks took part
 acc = SemanticIoU(3, 2)
 import numpy as np
@@ -107,6 +112,7 @@ acc.update(np.zeros(dist.get_rank() + 1, dtype=np.uint8), np.zeros(dist.get_rank
 acc.all_reduce()
 if dist.get_rank() == 0:
     rep["raw_tp0"] = int(acc.confusion[0, 0, 0])
+    rep["planning"] = plan
     json.dump(rep, open(sys.argv[2], "w"))
 dist.destroy_process_group()
 """
@@ -123,6 +129,7 @@ def test_torchrun_two_processes_equal_single_process(tiny_index, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     dist_rep = json.loads(out.read_text())
     assert dist_rep.pop("raw_tp0") == 3  # 1 + 2: both ranks reduced
+    dist_plan = dist_rep.pop("planning")
     index = SceneIndex.load(tiny_index)
     cfg = EvalConfig(history=2, future=4, batch_size=2)
     from occtens.eval.baselines import EgoWarpCV
@@ -130,3 +137,15 @@ def test_torchrun_two_processes_equal_single_process(tiny_index, tmp_path):
     single = evaluate_forecast(EgoWarpCV(index.grid), make_windows(index, "val", cfg), index.grid, cfg, progress=False)
     assert dist_rep == json.loads(json.dumps(single))  # exactly, every count and every float
     assert dist_rep["num_windows"] == 13
+    from occtens.eval.baselines import ConstantVelocityPlanner
+    from occtens.eval.loop import PoseWindows, collate_pose_windows
+    from occtens.eval.planning import evaluate_planning
+
+    plan = json.loads(json.dumps(evaluate_planning(ConstantVelocityPlanner(index.grid), PoseWindows(index, "val", cfg),
+                                                   cfg, collate_fn=collate_pose_windows, progress=False)))
+    for key in ("l2_at", "l2_mean_upto"):  # float64 sums in another order: equal to rounding
+        np.testing.assert_allclose(dist_plan.pop(key), plan.pop(key), rtol=1e-12)
+        for h in ("1s", "2s", "avg"):
+            assert dist_plan.pop(f"{key}_{h}") == pytest.approx(plan.pop(f"{key}_{h}"), rel=1e-12)
+    assert dist_plan == plan  # every count and rate exactly
+    assert plan["collision_steps"] == [13] * 4 and plan["windows_without_agents"] == 0
