@@ -170,3 +170,28 @@ def test_ego_motion_is_non_trivial():
     assert yr.max() > 0.3, "some frames turn"
     assert events["left"] + events["right"] >= 1 and events["lane_change"] >= 1, events
     assert (yr < 0.02).mean() > 0.5, "and most frames drive straight, as in nuScenes"
+
+
+def test_agents_move_on_their_own(tiny_synth):
+    """Between frames, parked boxes stay put in the global frame while traffic and walkers move
+    (boxes have no track ids, so match each box to its nearest same-class box of the next frame)."""
+    root, _ = tiny_synth
+    moved = Counter()
+    still = Counter()
+    for scene, infos in load_json(root / "annotations.json")["scene_infos"].items():
+        agents = load_json(root / "agents.json")["scenes"][scene]
+        toks = list(infos)
+        for a, b in zip(toks[:-1], toks[1:]):
+            nxt = {}
+            for bx in agents[b]:
+                nxt.setdefault(bx["label"], []).append(bx["center"][:2])
+            for bx in agents[a]:
+                cands = np.asarray(nxt.get(bx["label"], [[1e9, 1e9]]))
+                d = np.hypot(*(cands - np.asarray(bx["center"][:2])).T).min()
+                kind = "vehicle" if bx["label"] in (3, 4, 5, 6, 9, 10) else "walker" if bx["label"] in (2, 7) else "other"
+                if d < 1e-6:
+                    still[kind] += 1
+                elif 0.2 < d < 10.0:
+                    moved[kind] += 1
+    assert still["vehicle"] > 20, still  # parked cars
+    assert moved["vehicle"] > 5 and moved["walker"] > 5, moved
