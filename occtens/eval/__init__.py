@@ -6,5 +6,6 @@
 - ``warp``: batched SE(2) grid resampling used by the baselines and the controllability metric;
 - ``forecast`` / ``planning`` / ``controllability`` / ``longterm``: the evaluations;
 - ``loop``: window sets per protocol (occworld, dome), rank sharding, the batch loop;
+- ``latency``: per-stage median timings with CUDA sync;
 - ``tables``: paper-style Markdown; ``cli``: ``occtens eval ...``; ``recon``: tokenizer reconstruction.
 """

@@ -113,13 +113,26 @@ def _setup(args: argparse.Namespace):
     return index, cfg, predictor, out
 
 
+def json_safe(x: Any) -> Any:
+    """NaN / inf -> None (null), recursively: strict JSON readers reject NaN."""
+    import math
+
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    return x
+
+
 def _write(out: Path, report: dict[str, Any], markdown: str) -> None:
     from occtens.eval.loop import rank_world
     from occtens.io import atomic_write_json, atomic_write_text
 
     if rank_world()[0] != 0:
         return
-    atomic_write_json(out, report)
+    atomic_write_json(out, json_safe(report))
     atomic_write_text(out.with_suffix(".md"), markdown)
     print(f"wrote {out} and {out.with_suffix('.md')}")
 

@@ -149,3 +149,9 @@ def test_torchrun_two_processes_equal_single_process(tiny_index, tmp_path):
             assert dist_plan.pop(f"{key}_{h}") == pytest.approx(plan.pop(f"{key}_{h}"), rel=1e-12)
     assert dist_plan == plan  # every count and rate exactly
     assert plan["collision_steps"] == [13] * 4 and plan["windows_without_agents"] == 0
+
+
+def test_json_safe_replaces_nan():
+    from occtens.eval.cli import json_safe
+
+    assert json_safe({"a": [1.0, float("nan")], "b": {"c": float("inf")}, "d": "x"}) == {"a": [1.0, None], "b": {"c": None}, "d": "x"}
