@@ -147,7 +147,8 @@ def cmd_recon(args: argparse.Namespace) -> int:
         if _rank_world()[0] == 0:
             atomic_write_json(out, rep)
             cu = rep["codebook_usage"]
-            print(f"recon [{args.split}, {rep['num_frames']} frames]: miou={rep['miou']:.2f} iou={rep['iou']:.2f} "
+            print(f"recon [{args.split}, {rep['num_frames']} frames]: miou={rep['miou']:.2f} "
+                  f"(present classes only: {rep['miou_present']:.2f}) iou={rep['iou']:.2f} "
                   f"codebook usage={cu['usage_all']:.3f} ({cu['codes_used_all']}/{cu['codebook_size']}); wrote {out}")
     finally:
         if started and dist.is_initialized():

@@ -1,7 +1,26 @@
-"""Scene tokenizer (multi-scale residual VQ autoencoder) and motion tokenizer (DESIGN 3.1, 3.2)."""
+"""Scene tokenizer (multi-scale residual VQ autoencoder) and motion tokenizer (DESIGN 3.1, 3.2).
+
+Public API (contracts 7 and 10)::
+
+    cfg = presets.get_preset("cpu").tokenizer            # TokenizerConfig
+    tok = SceneTokenizer(cfg)                           # or load_tokenizer(RUN_DIR) (eval mode)
+    idx = tok.encode(labels_BXYZ)                        # [ (B, s_k, s_k) long ] per scale
+    f_hat = tok.indices_to_fhat(idx)                     # (B, C, S, S)
+    x_tf = tok.teacher_forcing_inputs(idx)               # (B, sum_{k>=2} s_k^2, C): world-model inputs
+    f_hat, x_next = tok.next_scale_input(k, f_hat, idx_k)  # the same, one scale at a time (k 0-based)
+    logits = tok.decode(f_hat)                           # (B, num_classes, X, Y, Z)
+    labels = tok.decode_labels(f_hat)                    # uint8 (B, X, Y, Z)
+    out = tok(labels_BXYZ)                               # training pass -> TokenizerOutput
+    loss, parts = TokenizerLoss(cfg)(out, labels_BXYZ)
+    tok.quantizer.restart_dead_codes(cfg.restart_min_count, generator=g)   # every cfg.restart_every steps
+
+    mt = MotionTokenizer(MotionTokenizerConfig()).fit(train_motions_N3)
+    tokens = mt.encode(motions_..3); motions = mt.decode(tokens); mt.round_trip_error(seqs)
+"""
 
 from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig, TokenizerLossConfig
 from occtens.tokenizer.losses import TokenizerLoss
+from occtens.tokenizer.motion import MotionTokenizer
 from occtens.tokenizer.quantizer import MultiScaleQuantizer
 from occtens.tokenizer.scene import (
     LabelRangeError,
@@ -19,6 +38,7 @@ __all__ = [
     "TokenizerOutput",
     "TokenizerLoss",
     "MultiScaleQuantizer",
+    "MotionTokenizer",
     "LabelRangeError",
     "load_tokenizer",
     "save_tokenizer",
