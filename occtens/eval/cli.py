@@ -1,4 +1,4 @@
-"""``occtens eval forecast|planning|control|longterm|recon``: thin layers over occtens.eval.
+"""``occtens eval forecast|planning|control|longterm|table|recon``: thin layers over occtens.eval.
 
 Under ``torchrun`` each rank evaluates its share of the windows (gloo on CPU, NCCL when the
 predictor runs on GPU) and rank 0 writes FILE.json and FILE.md atomically.
@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-__all__ = ["register", "cmd_forecast", "cmd_planning", "cmd_control", "cmd_longterm"]
+__all__ = ["register", "cmd_forecast", "cmd_planning", "cmd_control", "cmd_longterm", "cmd_table", "json_safe"]
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -58,6 +58,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     _common(pl)
     pl.add_argument("--chunk", type=int, default=6, help="frames generated per predictor call (default 6)")
     pl.set_defaults(func=cmd_longterm, camera_mask=False)
+
+    pt = evalsub.add_parser("table", help="one paper-style comparison table from several forecast / planning JSONs")
+    pt.add_argument("reports", nargs="+", help="FILE.json written by eval forecast or eval planning (same kind)")
+    pt.add_argument("--out", required=True, help="Markdown file to write")
+    pt.set_defaults(func=cmd_table)
 
     from occtens.eval import recon
 
@@ -233,6 +238,31 @@ def cmd_longterm(args: argparse.Namespace) -> int:
         _print_summary(rep, ("miou", "iou"))
     finally:
         _finish(started)
+    return 0
+
+
+def cmd_table(args: argparse.Namespace) -> int:
+    import json
+
+    from occtens.eval.tables import forecast_markdown, planning_markdown
+    from occtens.io import atomic_write_text
+
+    reps = []
+    for path in args.reports:
+        try:
+            reps.append(json.loads(Path(path).read_text()))
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{path}: report not found") from None
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"{path}: not a readable JSON report ({e})") from None
+    kinds = {"planning" if "l2_at" in r else "forecast" if "miou" in r else None for r in reps}
+    if None in kinds or len(kinds) != 1:
+        raise ValueError(f"{', '.join(args.reports)}: expected reports of one kind (all forecast or all planning)")
+    if len({(r.get("protocol"), r.get("history"), r.get("future"), r.get("num_windows")) for r in reps}) != 1:
+        raise ValueError("reports differ in protocol / history / future / number of windows: not one table")
+    md = planning_markdown(reps) if kinds == {"planning"} else forecast_markdown(reps)
+    atomic_write_text(args.out, md)
+    print(f"wrote {args.out}")
     return 0
 
 

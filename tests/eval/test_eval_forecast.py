@@ -155,3 +155,21 @@ def test_json_safe_replaces_nan():
     from occtens.eval.cli import json_safe
 
     assert json_safe({"a": [1.0, float("nan")], "b": {"c": float("inf")}, "d": "x"}) == {"a": [1.0, None], "b": {"c": None}, "d": "x"}
+
+
+def test_cli_table_combines_reports(tiny_index, tmp_path, capsys):
+    outs = []
+    for name in ("copy-last", "ego-warp-gt"):
+        out = tmp_path / f"{name}.json"
+        assert cli_main(["eval", "forecast", "--data", str(tiny_index), "--predictor", name, "--history", "2",
+                         "--future", "2", "--no-progress", "--out", str(out)]) == 0
+        outs.append(str(out))
+    md = tmp_path / "cmp.md"
+    assert cli_main(["eval", "table", *outs, "--out", str(md)]) == 0
+    text = md.read_text()
+    assert "| copy-last |" in text and "| ego-warp-gt |" in text
+    other = tmp_path / "other.json"
+    assert cli_main(["eval", "forecast", "--data", str(tiny_index), "--predictor", "copy-last", "--history", "2",
+                     "--future", "3", "--no-progress", "--out", str(other)]) == 0
+    assert cli_main(["eval", "table", outs[0], str(other), "--out", str(md)]) == 1
+    assert "differ" in capsys.readouterr().err
