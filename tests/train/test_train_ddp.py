@@ -38,19 +38,26 @@ def _rows(run_dir):
         return list(csv.DictReader(f))
 
 
-def test_two_process_ddp_equals_single_process(tmp_path):
-    steps, batch = 5, 4
+def _torchrun(run_dir, steps, batch, *extra):
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
     proc = subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(WORKER),
-         str(tmp_path / "ddp"), str(steps), str(batch)],
+         str(run_dir), str(steps), str(batch), *map(str, extra)],
         env=env, capture_output=True, text=True, timeout=120,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
 
-    # the single-process reference, with the worker's exact settings
-    cfg = TrainConfig(batch_size=batch, lr=1e-2, warmup_steps=1, max_steps=steps, log_every=1, val_every=0,
-                      ckpt_every=1000, num_workers=0, grad_clip=1.0, device="cpu")
+
+def _cfg(steps, batch):
+    """The worker's exact settings."""
+    return TrainConfig(batch_size=batch, lr=1e-2, warmup_steps=1, max_steps=steps, log_every=1, val_every=0,
+                       ckpt_every=1000, num_workers=0, grad_clip=1.0, device="cpu")
+
+
+def test_two_process_ddp_equals_single_process(tmp_path):
+    steps, batch = 5, 4
+    _torchrun(tmp_path / "ddp", steps, batch)
+    cfg = _cfg(steps, batch)
     Trainer(ToyTask(n_train=20, n_val=7), cfg, tmp_path / "single", progress=False, tensorboard=False).fit()
 
     a, b = load_file(tmp_path / "single" / "model.safetensors"), load_file(tmp_path / "ddp" / "model.safetensors")
@@ -79,3 +86,20 @@ def test_two_process_ddp_equals_single_process(tmp_path):
     st = load_checkpoint(latest_checkpoint(tmp_path / "ddp" / "checkpoints"))
     assert st["world_size"] == 2 and len(st["ranks"]) == 2
     assert not torch.equal(st["ranks"][0]["rng"]["torch"], st["ranks"][1]["rng"]["torch"])
+
+
+@pytest.mark.slow
+def test_two_process_checkpoint_resumes_in_one_process(tmp_path):
+    """The data position counts global batches, so a 2-process run stopped at step 3 continues in
+    one process on exactly the batches the single-process run sees (20 samples / 4 = 5 per epoch:
+    steps 4-7 cross into epoch 1's reshuffled order)."""
+    steps, batch = 7, 4
+    _torchrun(tmp_path / "mixed", steps, batch, 3)
+    cfg = _cfg(steps, batch)
+    with pytest.warns(UserWarning, match="resuming a 2-process checkpoint with 1 processes"):
+        Trainer(ToyTask(n_train=20, n_val=7), cfg, tmp_path / "mixed", resume=True, progress=False,
+                tensorboard=False).fit()
+    Trainer(ToyTask(n_train=20, n_val=7), cfg, tmp_path / "single", progress=False, tensorboard=False).fit()
+    a, b = load_file(tmp_path / "single" / "model.safetensors"), load_file(tmp_path / "mixed" / "model.safetensors")
+    for k in a:
+        torch.testing.assert_close(b[k], a[k], rtol=0, atol=1e-6)

@@ -174,3 +174,18 @@ def test_fp16_needs_cuda(tmp_path):
         pytest.skip("CUDA present: fp16 is allowed")
     with pytest.raises(ValueError, match="fp16' needs CUDA"):
         _trainer(tmp_path, _cfg(precision="fp16"))
+
+
+def test_tensorboard_has_no_duplicate_steps_after_resume(tmp_path):
+    """Steps 5 logged before a crash in step 6 (last checkpoint: 4) are purged when the run resumes."""
+    from tensorboard.backend.event_processing import event_accumulator
+
+    cfg = _cfg(log_every=1, ckpt_every=2)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        Trainer(ToyTask(crash_at_call=6), cfg, tmp_path, progress=False).fit()
+    Trainer(ToyTask(), cfg, tmp_path, progress=False, resume=True).fit()
+    ea = event_accumulator.EventAccumulator(str(tmp_path / "tb"))
+    ea.Reload()
+    assert [e.step for e in ea.Scalars("train/loss")] == [1, 2, 3, 4, 5, 6]
+    csv_steps = [r["step"] for r in _rows(tmp_path) if r["split"] == "train"]
+    assert csv_steps == ["1", "2", "3", "4", "5", "6"]

@@ -1,6 +1,6 @@
 """Run by ``torchrun`` from test_train_ddp.py: train the toy task, write the final weights.
 
-Usage: torchrun --nproc_per_node W train_ddp_worker.py RUN_DIR STEPS GLOBAL_BATCH
+Usage: torchrun --nproc_per_node W train_ddp_worker.py RUN_DIR STEPS GLOBAL_BATCH [STOP_AT]
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ def main() -> None:
     cfg = TrainConfig(batch_size=batch, lr=1e-2, warmup_steps=1, max_steps=steps, log_every=1, val_every=0,
                       ckpt_every=1000, num_workers=0, grad_clip=1.0, device="cpu")
     trainer = Trainer(ToyTask(n_train=20, n_val=7), cfg, run_dir, progress=False, tensorboard=False)
-    trainer.fit()
+    trainer.fit(stop_at_step=int(sys.argv[4]) if len(sys.argv) > 4 else None)
     shutdown_distributed()
 
 
