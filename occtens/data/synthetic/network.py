@@ -93,11 +93,12 @@ class Network:
     streets: list[Street]
     # intersection table: key (sid_axis0, sid_axis1) -> (x, y); traffic lights per intersection
     crossings: dict[tuple[int, int], tuple[float, float]]
-    # traffic lights: cycle (s) and phase offset per intersection; absent = no light. Along-x
-    # traffic has green for the first half of the cycle, along-y for the second, each half
-    # ending with 2.5 s of amber/all-red (traffic.py applies the rule, vectorized).
+    # traffic lights: cycle (s), phase offset and green split per intersection. Along-x traffic
+    # has green for the first `split` of the cycle, along-y for the rest, each phase ending with
+    # 2.5 s of amber/all-red (traffic.py applies the rule, vectorized).
     light_cycle: dict[tuple[int, int], float]
     light_offset: dict[tuple[int, int], float]
+    light_split: dict[tuple[int, int], float]
     # per street: sorted u of its crossings and the crossing street ids
     cross_u: dict[int, np.ndarray] = field(default_factory=dict)
     cross_sid: dict[int, np.ndarray] = field(default_factory=dict)
@@ -154,16 +155,20 @@ def make_network(rng: np.random.Generator, half_extent: float = 700.0) -> Networ
     crossings: dict[tuple[int, int], tuple[float, float]] = {}
     cycle: dict[tuple[int, int], float] = {}
     offset: dict[tuple[int, int], float] = {}
+    split: dict[tuple[int, int], float] = {}
     along_x = [s for s in streets if s.axis == 0]
     along_y = [s for s in streets if s.axis == 1]
     for a in along_x:
         for b in along_y:
             k = (a.sid, b.sid)
             crossings[k] = _crossing(a, b)
-            if rng.random() < 0.7:
-                cycle[k] = float(rng.uniform(22.0, 40.0))
-                offset[k] = float(rng.uniform(0.0, cycle[k]))
-    net = Network(streets, crossings, cycle, offset)
+            # every intersection is signalised: unsignalised crossings would need right-of-way
+            # rules the IDM does not have (crossing traffic would drive through each other)
+            cycle[k] = float(rng.uniform(22.0, 40.0))
+            offset[k] = float(rng.uniform(0.0, cycle[k]))
+            # the wider street gets the longer green
+            split[k] = float(np.clip(0.5 + 0.13 * np.sign(a.lanes - b.lanes) + rng.uniform(-0.05, 0.05), 0.3, 0.7))
+    net = Network(streets, crossings, cycle, offset, split)
     for s in streets:
         us, ids = [], []
         for other in streets:

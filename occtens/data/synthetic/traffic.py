@@ -307,6 +307,7 @@ def simulate_world(
     stop_s = np.full((n, K), np.inf)
     stop_cyc = np.full((n, K), np.inf)
     stop_off = np.zeros((n, K))
+    stop_split = np.full((n, K), 0.5)
     stop_axis = np.zeros((n, K), dtype=np.int64)
     for i, r in enumerate(routes):
         for k, (sv, key, axis) in enumerate(r.stops):
@@ -314,12 +315,13 @@ def simulate_world(
                 stop_s[i, k] = sv
                 stop_cyc[i, k] = net.light_cycle[key]
                 stop_off[i, k] = net.light_offset[key]
+                stop_split[i, k] = net.light_split[key]
                 stop_axis[i, k] = axis
     has_light = np.isfinite(stop_cyc)
     cyc_safe = np.where(has_light, stop_cyc, 1.0)
     # an extra stop event for the ego now and then (yielding, a jam ahead): (t_from, t_to)
     ego_event = None
-    if rng.random() < 0.35 and duration > 6:
+    if rng.random() < 0.2 and duration > 6:
         t_from = float(rng.uniform(1.0, duration * 0.6))
         ego_event = (t_from, t_from + float(rng.uniform(2.0, 5.0)))
     # walkers: kinematic arc length with pauses, precomputed on the substep clock
@@ -397,7 +399,15 @@ def simulate_world(
         ly = -rel[..., 0] * sn + rel[..., 1] * c
         cosdh = np.cos(oh[None, :] - hd[:, None])
         cand = (lx > 0.1) & (np.abs(ly) < (W[:, None] + ow[None, :]) / 2 + 0.35) & (lx < 80.0)
-        cand &= cosdh > -0.5  # ignore oncoming traffic (it is in the other lanes)
+        # oncoming traffic in the corridor ahead is a turning conflict: the turning vehicle yields
+        # (a straight one does not, nor does the one with the lower index when both turn, so
+        # two vehicles never wait for each other)
+        f_here = np.clip(s_pos / DS, 0, R_vl.shape[1] - 1).astype(int)
+        turning = R_vl[np.arange(n), f_here] < 9.0
+        idx_o = np.concatenate([np.arange(n), np.full(len(op) - n, -1)])
+        turning_o = np.concatenate([turning, np.zeros(len(op) - n, bool)])
+        yields = turning[:, None] & (~turning_o[None, :] | (np.arange(n)[:, None] > idx_o[None, :]))
+        cand &= (cosdh > -0.5) | yields
         cand[np.arange(n), np.arange(n)] = False
         if trailers:  # a truck does not follow its own trailer (which is behind it anyway)
             cand[ti, n + np.arange(len(trailers))] = False
@@ -407,8 +417,8 @@ def simulate_world(
         vl = np.where(np.isfinite(g), ov[j] * np.clip(cosdh[np.arange(n), j], 0, 1), 0.0)
         # red lights: a stop line ahead whose light is red, unless too close to stop comfortably
         ph = (t + stop_off) % cyc_safe
-        half = cyc_safe / 2
-        green = np.where(stop_axis == 0, ph < half - 2.5, (ph >= half) & (ph < cyc_safe - 2.5))
+        switch = cyc_safe * stop_split
+        green = np.where(stop_axis == 0, ph < switch - 2.5, (ph >= switch) & (ph < cyc_safe - 2.5))
         ds_ = stop_s - s_pos[:, None] - L[:, None] / 2
         active = has_light & ~green & (ds_ > -0.5) & (ds_ < 70.0) & (ds_ > (v**2 / 8.0 - 1.0)[:, None])
         gstop = np.where(active, np.maximum(ds_, 0.05), np.inf).min(axis=1)
