@@ -131,12 +131,9 @@ def test_val_worlds_are_other_maps(tiny_synth):
         for b in tr_sem:
             assert (a != b).mean() > 0.01
     # the underlying street networks differ (the seed tree branches by split)
-    from occtens.data.synthetic.generate import SPLITS
+    from occtens.data.synthetic.generate import scene_rngs
 
-    nets = []
-    for split in ("train", "val"):
-        ss = np.random.SeedSequence([3, SPLITS[split], 0])
-        nets.append(make_network(np.random.default_rng(ss.spawn(2)[0])))
+    nets = [make_network(scene_rngs(3, split, 0)[0]) for split in ("train", "val")]
     bases = [sorted(round(s.base, 3) for s in n.streets) for n in nets]
     assert bases[0] != bases[1]
     # and train scene i of one split is not val scene i: their ego start poses differ

@@ -118,3 +118,34 @@ def test_static_cells_follow_ego_motion_over_a_longer_scene(tmp_path):
             agree, n = _warp_agreement(la, lb, ref, cls)
             if n > 100:
                 assert agree > 0.95, (t0, t1, cls, agree)
+
+
+def test_static_cells_follow_the_ego_through_a_turn(tmp_path):
+    """Rotation too: find (cheaply, without rendering) a small scene whose ego turns, render it,
+    and warp buildings across the frames with the largest heading change."""
+    from occtens.data.synthetic import SynthConfig, generate_dataset
+    from occtens.data.synthetic.generate import scene_rngs
+    from occtens.data.synthetic.network import make_network
+    from occtens.data.synthetic.traffic import simulate_world
+    from synth_helpers import load_labels
+
+    frames = 10
+    for seed in range(60):
+        rng = scene_rngs(seed, "train", 0)[0]
+        traj = simulate_world(make_network(rng), rng, frames, 0.5)[0]
+        if np.abs(np.diff(np.unwrap(traj.yaw[0]))).max() > 0.12:
+            break
+    else:  # pragma: no cover - the generator always turns somewhere in 60 worlds
+        raise AssertionError("no turning ego in 60 worlds")
+    root = tmp_path / "turn"
+    generate_dataset(root, SynthConfig(train_scenes=1, val_scenes=0, frames=frames, seed=seed))
+    infos = load_json(root / "annotations.json")["scene_infos"][f"synth-s{seed}-train-000"]
+    toks = list(infos)
+    rels = [_rel_from_annotations(infos[a], infos[b]) for a, b in zip(toks[:-1], toks[1:])]
+    t = int(np.argmax([abs(r[2]) for r in rels]))
+    assert abs(rels[t][2]) > 0.12
+    la, lb = (load_labels(root, infos[toks[i]])["semantics"] for i in (t, t + 1))
+    agree, n = _warp_agreement(la, lb, rels[t], MANMADE)
+    wrong, _ = _warp_agreement(la, lb, (rels[t][0], rels[t][1], 0.0), MANMADE)  # the turn ignored
+    assert n > 200 and agree > 0.97, (agree, n)
+    assert wrong < agree - 0.05, (wrong, agree)

@@ -41,12 +41,24 @@ from .noise import perceive
 from .traffic import simulate_world
 from .world import paint_world
 
-__all__ = ["SynthSummary", "SceneResult", "generate_dataset", "generate_scene", "scene_name", "frame_token", "npz_bytes"]
+__all__ = [
+    "SynthSummary", "SceneResult", "generate_dataset", "generate_scene", "scene_name", "scene_rngs", "frame_token", "npz_bytes",
+]
 
 SPLITS = {"train": 1, "val": 2}
 AGENT_RADIUS = 75.0  # m: boxes listed per frame (the collision raster spans +-50 m)
 WINDOW_MARGIN = 60.0  # m around the ego path that is rasterized (grid half-diagonal is 56.6 m)
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)
+
+
+def scene_rngs(seed: int, split: str, idx: int) -> tuple[np.random.Generator, np.random.Generator]:
+    """The two random streams of a scene: the world (map, traffic) and the perception noise.
+
+    Seeded by (seed, split, scene index) only, so a scene never depends on how many others are
+    generated, in which order, or by how many workers; val scenes branch off differently."""
+    ss = np.random.SeedSequence([seed, SPLITS[split], idx])
+    rng_world, rng_noise = (np.random.default_rng(s) for s in ss.spawn(2))
+    return rng_world, rng_noise
 
 
 def scene_name(seed: int, split: str, idx: int) -> str:
@@ -113,8 +125,7 @@ def generate_scene(cfg: SynthConfig, split: str, idx: int, out_dir: str | os.Pat
     grid = OCC3D_NUSCENES
     out = Path(out_dir)
     renderer = renderer or FrameRenderer(grid)
-    ss = np.random.SeedSequence([cfg.seed, SPLITS[split], idx])
-    rng_world, rng_noise = (np.random.default_rng(s) for s in ss.spawn(2))
+    rng_world, rng_noise = scene_rngs(cfg.seed, split, idx)
     name = scene_name(cfg.seed, split, idx)
     dt = cfg.frame_interval_us / 1e6
     net = make_network(rng_world)
