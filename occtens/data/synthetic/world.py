@@ -68,7 +68,8 @@ class WorldRaster:
 
 
 def vehicle_top_profile(label: int, lx: np.ndarray, ly: np.ndarray, size: tuple[float, float, float]) -> np.ndarray:
-    """Height of a vehicle's body over local point (lx along the heading, ly across).
+    """Height of a vehicle's body over local point (lx along the heading, ly across; the box is
+    the full footprint, so ly does not change the height).
 
     Cars have a lower bonnet and boot than cabin (the real frames show car voxel counts falling
     with height); trucks a lower cab over the front; everything else is a box.
@@ -79,8 +80,6 @@ def vehicle_top_profile(label: int, lx: np.ndarray, ly: np.ndarray, size: tuple[
         top = np.where(np.abs(lx + 0.05 * length) > 0.27 * length, 0.62 * h, top)
     elif label == C["truck"]:
         top = np.where(lx > 0.3 * length, 0.8 * h, top)
-    elif label in (C["pedestrian"], C["bicycle"], C["motorcycle"]):
-        pass
     return top.astype(np.float32)
 
 
