@@ -19,6 +19,9 @@ class SynthConfig:
     ``train_scenes`` / ``val_scenes``: scene counts per split; val scenes are drawn from a
     different branch of the seed tree, so they are different maps, never copies of train ones.
     ``frames``: keyframes per scene at ``frame_interval_us`` (2 Hz = 500000 us, as nuScenes).
+    A scene is a function of (seed, split, scene index, frames, frame interval): the traffic
+    around the ego is spawned along the route it can reach in the scene's duration, so a longer
+    scene is another world, not an extension of the shorter one.
     ``perception_noise``: also write a noised copy of the labels under ``<out>/perception/``.
     ``compress_level``: zlib level of the npz files (1 is ~3x faster than numpy's 6, files
     ~1.6x larger). ``workers``: processes generating scenes in parallel (output is identical
