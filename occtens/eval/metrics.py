@@ -46,13 +46,14 @@ def to_long_tensor(x: Any) -> torch.Tensor:
     return x.detach().to(device="cpu", dtype=torch.int64)
 
 
-def _as_cpu_tensor(x: Any) -> torch.Tensor:
-    """torch or numpy -> CPU tensor in its own dtype (no int64 widening of uint8 labels)."""
-    if isinstance(x, np.ndarray):
-        x = torch.from_numpy(np.ascontiguousarray(x))
-    elif not isinstance(x, torch.Tensor):
-        x = torch.as_tensor(x)
-    return x.detach().to("cpu")
+def _as_numpy(x: Any) -> np.ndarray:
+    """torch (any device) or numpy -> numpy array in its own dtype (zero-copy for CPU tensors)."""
+    if isinstance(x, torch.Tensor):
+        x = x.detach()
+        if x.dtype == torch.bool:
+            x = x.to(torch.uint8)
+        return x.cpu().numpy()
+    return np.asarray(x)
 
 
 def all_reduce_sum_(t: torch.Tensor) -> torch.Tensor:
@@ -92,33 +93,35 @@ class SemanticIoU:
     def update(self, pred: Any, gt: Any, step: int = 0, mask: Any = None) -> None:
         if not 0 <= step < self.steps:
             raise ValueError(f"SemanticIoU.update: step {step} not in [0, {self.steps})")
-        p = _as_cpu_tensor(pred)
-        g = _as_cpu_tensor(gt)
+        p = _as_numpy(pred)
+        g = _as_numpy(gt)
         if p.shape != g.shape:
             raise ValueError(f"SemanticIoU.update: pred shape {tuple(p.shape)} != gt shape {tuple(g.shape)}")
-        if p.is_floating_point() or g.is_floating_point():
-            raise ValueError("SemanticIoU.update: labels must be integer arrays")
+        if not (np.issubdtype(p.dtype, np.integer) and np.issubdtype(g.dtype, np.integer)):
+            raise ValueError(f"SemanticIoU.update: labels must be integer arrays, got {p.dtype} / {g.dtype}")
         p = p.reshape(-1)
         g = g.reshape(-1)
         if mask is not None:
-            m = _as_cpu_tensor(mask)
-            if m.numel() != g.numel():
-                raise ValueError(f"SemanticIoU.update: mask has {m.numel()} elements, labels {g.numel()}")
-            m = m.reshape(-1).bool()
+            m = _as_numpy(mask)
+            if m.size != g.size:
+                raise ValueError(f"SemanticIoU.update: mask has {m.size} elements, labels {g.size}")
+            m = m.reshape(-1).astype(bool, copy=False)
             p = p[m]
             g = g[m]
-        if p.numel() == 0:
+        if p.size == 0:
             return
         c = self.num_classes
-        plo, phi = torch.aminmax(p)
-        glo, ghi = torch.aminmax(g)
-        lo, hi = min(int(plo), int(glo)), max(int(phi), int(ghi))
+        lo = min(int(p.min()), int(g.min()))
+        hi = max(int(p.max()), int(g.max()))
         if lo < 0 or hi >= c:
             raise ValueError(f"SemanticIoU.update: labels must lie in [0, {c}), found values in [{lo}, {hi}]")
         # the pair index g * C + p in the narrowest integer type that holds C * C (int16 for the
-        # 18 Occ3D classes): bincount over millions of voxels is memory bound
-        dt = torch.int16 if c * c < 2**15 else torch.int32 if c * c < 2**31 else torch.int64
-        self.confusion[step] += torch.bincount(g.to(dt) * c + p.to(dt), minlength=c * c).reshape(c, c)
+        # 18 Occ3D classes): this is memory bound. numpy on purpose: single-threaded, so it never
+        # stalls on OpenMP thread wake-ups when the machine's other cores are busy (torch with 2
+        # threads on a loaded 2-core box was ~30x slower than with 1 here)
+        dt = np.int16 if c * c < 2**15 else np.int32 if c * c < 2**31 else np.int64
+        pair = g.astype(dt) * dt(c) + p.astype(dt)
+        self.confusion[step] += torch.from_numpy(np.bincount(pair, minlength=c * c).reshape(c, c).astype(np.int64))
 
     def update_steps(self, pred_BF: Any, gt_BF: Any, mask_BF: Any = None) -> None:
         """Add a batch of forecasts: axis 1 is the future step (B, F, ...)."""
