@@ -115,6 +115,17 @@ def turning_poses(n: int) -> list[np.ndarray]:
     return out
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Tiny tensors: one intra-op thread avoids OpenMP stalls on the busy shared 2-core machine."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture()
 def tiny_grid() -> GridSpec:
     return TINY
