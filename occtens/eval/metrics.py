@@ -57,9 +57,19 @@ def _as_numpy(x: Any) -> np.ndarray:
 
 
 def all_reduce_sum_(t: torch.Tensor) -> torch.Tensor:
-    """Sum ``t`` in place over all ranks when torch.distributed is initialised (gloo handles int64)."""
+    """Sum ``t`` in place over all ranks when torch.distributed is initialised.
+
+    The accumulators keep their sums on the CPU; gloo reduces CPU tensors directly, NCCL only
+    CUDA ones, so under NCCL the sum travels through this rank's current CUDA device and back.
+    """
     if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
-        dist.all_reduce(t, op=dist.ReduceOp.SUM)
+        if dist.get_backend() == "nccl" and t.device.type != "cuda":
+            dev = torch.device("cuda", torch.cuda.current_device())
+            tmp = t.to(dev)
+            dist.all_reduce(tmp, op=dist.ReduceOp.SUM)
+            t.copy_(tmp.cpu())
+        else:
+            dist.all_reduce(t, op=dist.ReduceOp.SUM)
     return t
 
 
