@@ -116,11 +116,12 @@ def cpu() -> Preset:
             phi_ratio=0.5,
             beta=0.25,
             restart_bank_size=4096,
+            restart_every=20,  # early and often: from-scratch codebooks collapse onto a few codes
             loss=TokenizerLossConfig(lovasz_voxels=65536),
         ),
         motion=MotionTokenizerConfig(num_bins=(32, 16, 16)),
         tokenizer_train=TrainConfig(
-            batch_size=4, lr=2e-3, min_lr_ratio=0.05, weight_decay=0.0, warmup_steps=50, max_steps=1500,
+            batch_size=2, lr=3e-3, min_lr_ratio=0.05, weight_decay=0.0, warmup_steps=30, max_steps=1500,
             max_minutes=15.0, precision="fp32", ckpt_every=250, log_every=10, val_every=500, val_batches=16,
             num_workers=1,
         ),

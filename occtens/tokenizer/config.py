@@ -65,6 +65,9 @@ class TokenizerConfig:
     phi_ratio: float = 0.5  # a in Phi(h) = (1 - a) h + a conv3x3(h)
     beta: float = 0.25  # commitment weight (the encoder's term of the VQ loss)
     restart_bank_size: int = 4096  # recent residual vectors kept for dead-code restarts
+    # initial P(free) of every voxel (the class head's bias): most voxels are free, so starting at
+    # the prior instead of uniform saves the first few hundred steps of learning just that; None = 0 bias
+    free_prior: float | None = 0.9
     # training cadence of quantizer.restart_dead_codes (read by the tokenizer training task)
     restart_every: int = 100  # optimiser steps between restarts; 0 = never
     restart_min_count: int = 1  # a code picked fewer times than this since the last restart is dead
@@ -144,6 +147,8 @@ class TokenizerConfig:
                 f"scales: the last scale ({self.scales[-1]}) must equal the latent size "
                 f"X / downsample = {X // self.downsample}"
             )
+        if self.free_prior is not None and not 0.0 < self.free_prior < 1.0:
+            raise ValueError(f"free_prior must be in (0, 1) or null, got {self.free_prior}")
         if not 0.0 <= self.phi_ratio <= 1.0:
             raise ValueError(f"phi_ratio must be in [0, 1], got {self.phi_ratio}")
         if not self.beta >= 0.0:

@@ -14,6 +14,7 @@ training: :meth:`forward` -> :class:`TokenizerOutput` (the losses live in ``loss
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -154,6 +155,12 @@ class SceneTokenizer(nn.Module):
         self.decoder = Decoder(cfg.code_dim, cfg.channels, cfg.num_res_blocks, Z * cfg.head_dim,
                                cfg.full_res_blocks, cfg.stem_kernel)
         self.head = nn.Linear(cfg.head_dim, grid.num_classes)
+        if cfg.free_prior is not None:
+            # softmax(bias) puts free_prior on free and the rest evenly on the other classes
+            K = grid.num_classes
+            with torch.no_grad():
+                self.head.bias.zero_()
+                self.head.bias[grid.free_index] = math.log(cfg.free_prior / (1.0 - cfg.free_prior) * (K - 1))
 
     # ------------------------------------------------------------------ sizes the world model asks for
     @property

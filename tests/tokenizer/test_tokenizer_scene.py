@@ -246,3 +246,11 @@ def test_crash_between_weights_and_config_is_refused(tmp_path, model):
     atomic_write_bytes(run / "model.safetensors", st_save({k: v.contiguous() for k, v in other.state_dict().items()}))
     with pytest.raises(CheckpointError, match="checksum"):
         load_tokenizer(run)
+
+
+def test_free_prior_initialises_the_class_head():
+    m = SceneTokenizer(small_cfg(free_prior=0.9))
+    p = torch.softmax(m.head.bias.detach(), 0)
+    assert p[17].item() == pytest.approx(0.9)
+    assert torch.allclose(p[:17], torch.full((17,), 0.1 / 17))
+    assert torch.all(SceneTokenizer(small_cfg(free_prior=None)).head.bias.detach() != 0)  # default Linear init
