@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-FIXTURES = REPO.parent / "shared" / "fixtures" / "nuscenes"
+# ../shared/fixtures/nuscenes beside the checkout (as in CI), or OCCTENS_FIXTURES to point elsewhere
+FIXTURES = Path(os.environ.get("OCCTENS_FIXTURES", REPO.parent / "shared" / "fixtures" / "nuscenes"))
 
 
 @pytest.fixture(scope="session")
