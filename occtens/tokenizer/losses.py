@@ -171,7 +171,8 @@ class TokenizerLoss(nn.Module):
         labels_BQ = labels.reshape(B, -1)
         # one log-softmax serves CE and (through exp) the three probability-based terms
         logp = F.log_softmax(logits_BKQ, dim=1)
-        ce = F.nll_loss(logp, labels_BQ)
+        # CE as a gather: nll_loss is slow on the decoder's channels-last logits
+        ce = -logp.gather(1, labels_BQ.unsqueeze(1)).mean()
         probs = logp.exp()
         zero = logits.new_zeros(())
         lov = _lovasz_from_probs(probs, labels_BQ, "present", self.w.lovasz_voxels, None) if self.w.lovasz > 0 else zero

@@ -184,20 +184,30 @@ class SceneTokenizer(nn.Module):
         x = e_BXYZE.reshape(B, X, Y, Z * self.cfg.embed_dim).permute(0, 3, 1, 2)  # channel = z * e + j
         return self.encoder(x.contiguous())
 
-    def decode(self, f_hat_BCSS: Tensor) -> Tensor:
-        """f_hat -> per-voxel class logits (B, num_classes, X, Y, Z)."""
+    def _voxel_features(self, f_hat_BCSS: Tensor) -> Tensor:
+        """f_hat -> per-voxel head inputs (B, X*Y*Z, head_dim), voxels in [x, y, z] order."""
         h = self.decoder(f_hat_BCSS)  # (B, Z * head_dim, X, Y), channel = z * head_dim + d
         B, _, X, Y = h.shape
-        # move height innermost on the small tensor (head_dim < classes), then the class head shared
-        # by every voxel is one GEMM whose output is already contiguous (B, K, X, Y, Z)
-        h_BDQ = F.silu(h).view(B, self.Z, self.cfg.head_dim, X * Y).permute(0, 2, 3, 1).reshape(B, self.cfg.head_dim, -1)
-        logits_BKQ = torch.matmul(self.head.weight, h_BDQ) + self.head.bias.view(1, -1, 1)
-        return logits_BKQ.view(B, -1, X, Y, self.Z)
+        # move height next to the voxel axis on the small tensor (head_dim < classes)
+        return F.silu(h).view(B, self.Z, self.cfg.head_dim, X, Y).permute(0, 3, 4, 1, 2).reshape(B, -1, self.cfg.head_dim)
+
+    def decode(self, f_hat_BCSS: Tensor) -> Tensor:
+        """f_hat -> per-voxel class logits (B, num_classes, X, Y, Z).
+
+        The tensor is a channels-last view (classes innermost in memory): the class head is one
+        GEMM shared by every voxel, and softmax / argmax over classes read contiguous memory.
+        """
+        X, Y, Z = self.grid.shape
+        logits_BQK = F.linear(self._voxel_features(f_hat_BCSS), self.head.weight, self.head.bias)
+        B = logits_BQK.shape[0]
+        return logits_BQK.view(B, X, Y, Z, -1).permute(0, 4, 1, 2, 3)
 
     @torch.no_grad()
     def decode_labels(self, f_hat_BCSS: Tensor) -> Tensor:
         """f_hat -> most likely class per voxel, uint8 (B, X, Y, Z)."""
-        return self.decode(f_hat_BCSS).argmax(dim=1).to(torch.uint8)
+        X, Y, Z = self.grid.shape
+        logits_BQK = F.linear(self._voxel_features(f_hat_BCSS), self.head.weight, self.head.bias)
+        return logits_BQK.argmax(dim=-1).to(torch.uint8).view(-1, X, Y, Z)
 
     # ------------------------------------------------------------------ token use sites
     @torch.no_grad()
