@@ -150,52 +150,11 @@ class PoseWindows(Dataset):
         return len(self._w)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        import numpy as np
-
-        from occtens.data.poses import future_trajectory, invert_pose
-        from occtens.data.windows import agents_in_frame
-
-        w = self._w
-        si, start = w.windows[i]
-        scene = w.scenes[si]
-        H, F = w.history, w.future
-        T = H + F
-        frames = scene.frames[start : start + T]
-        P = w._poses[si][start : start + T]
-        rel = w._rel[si][start : start + T].copy()
-        rel_valid = np.ones(T, dtype=bool)
-        if start == 0:
-            rel[0] = 0.0
-            rel_valid[0] = False
-        agents = None
-        if all(f.agents is not None for f in frames):
-            ref = invert_pose(P[H - 1])
-            agents = [agents_in_frame(f.agents, ref) for f in frames]
-        return {
-            "rel_motion": rel,
-            "rel_motion_valid": rel_valid,
-            "traj": future_trajectory(P, H - 1, F).astype(np.float32),
-            "traj_valid": np.ones(F, dtype=bool),
-            "ego2global": P.copy(),
-            "agents": agents,
-            "scene": scene.name,
-            "start": int(start),
-            "tokens": [f.token for f in frames],
-            "history": H,
-            "future": F,
-        }
+        return self._w.window_meta(i)
 
 
 def collate_pose_windows(items: list[dict[str, Any]]) -> dict[str, Any]:
-    """collate_windows for PoseWindows items (no labels)."""
-    import numpy as np
+    """collate_windows for PoseWindows items: it stacks only the keys present (no labels here)."""
+    from occtens.data.windows import collate_windows
 
-    out: dict[str, Any] = {}
-    for k in ("rel_motion", "rel_motion_valid", "traj", "traj_valid", "ego2global"):
-        out[k] = torch.from_numpy(np.stack([it[k] for it in items]))
-    for k in ("agents", "scene", "tokens"):
-        out[k] = [it[k] for it in items]
-    out["start"] = torch.tensor([it["start"] for it in items], dtype=torch.long)
-    out["history"] = items[0]["history"]
-    out["future"] = items[0]["future"]
-    return out
+    return collate_windows(items)
