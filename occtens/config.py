@@ -16,7 +16,6 @@ No registries, no string ``type=`` dispatch, no inheritance chains: presets are 
 from __future__ import annotations
 
 import dataclasses
-import json
 import types
 import typing
 from pathlib import Path
@@ -24,7 +23,7 @@ from typing import Any, TypeVar
 
 import yaml
 
-from occtens.io import atomic_write_json
+from occtens.io import atomic_write_json, read_json
 
 __all__ = ["to_dict", "from_dict", "apply_overrides", "load_yaml_overrides", "save_config", "load_config", "ConfigError"]
 
@@ -209,12 +208,7 @@ def save_config(cfg: Any, path: str | Path, kind: str | None = None) -> Path:
 def load_config(cls: type[T], path: str | Path, kind: str | None = None) -> T:
     """Read a config written by :func:`save_config`, refusing another kind or a bad field."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: config file not found") from None
-    except (OSError, json.JSONDecodeError) as e:
-        raise ConfigError(f"{path}: not a readable JSON config ({e})") from None
+    data = read_json(path, "JSON config", ConfigError, missing_msg="config file not found")
     want = kind or cls.__name__
     if not isinstance(data, dict) or "config" not in data:
         raise ConfigError(f"{path}: not an occtens config file (no 'config' key)")

@@ -16,10 +16,19 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_save_npz"]
+__all__ = [
+    "atomic_write",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "atomic_write_json",
+    "atomic_save_npz",
+    "read_json",
+    "fsync_dir",
+]
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: str | os.PathLike) -> None:
+    """fsync a folder so a rename inside it survives a crash (no-op where folders cannot be opened)."""
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:  # pragma: no cover - platforms without directory fds
@@ -58,7 +67,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Any], None], mode: st
         except FileNotFoundError:
             pass
         raise
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
     return path
 
 
@@ -79,3 +88,19 @@ def atomic_save_npz(path: str | os.PathLike, compressed: bool = True, **arrays: 
     buf = io.BytesIO()
     (np.savez_compressed if compressed else np.savez)(buf, **arrays)
     return atomic_write_bytes(path, buf.getvalue())
+
+
+def read_json(path: str | os.PathLike, what: str, error: type[Exception] = ValueError,
+              missing: type[Exception] | None = None, missing_msg: str | None = None) -> Any:
+    """Parse a JSON file, turning every way it can fail into one error that names the file.
+
+    A missing file raises ``missing`` (default: ``error``) with ``missing_msg`` (default
+    "<what> not found"); unreadable bytes or bad JSON raise ``error`` "not a readable <what>".
+    """
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise (missing or error)(f"{path}: {missing_msg or what + ' not found'}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise error(f"{path}: not a readable {what} ({e})") from None

@@ -8,7 +8,6 @@ weights file, instead of loading something that runs but is wrong.
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -17,7 +16,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from occtens.config import ConfigError, from_dict, to_dict
-from occtens.io import atomic_write_bytes, atomic_write_json
+from occtens.io import atomic_write_bytes, atomic_write_json, read_json
 
 __all__ = ["save_pretrained", "load_pretrained_config", "load_pretrained_state", "CheckpointError"]
 
@@ -50,12 +49,8 @@ def save_pretrained(out_dir: str | Path, model: torch.nn.Module, config: Any, ki
 
 def _read_meta(run_dir: Path) -> dict[str, Any]:
     path = run_dir / CONFIG_FILE
-    try:
-        meta = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise CheckpointError(f"{path}: not found (is {run_dir} a saved model folder?)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{path}: unreadable ({e})") from None
+    meta = read_json(path, "model config", CheckpointError,
+                     missing_msg=f"not found (is {run_dir} a saved model folder?)")
     if not isinstance(meta, dict) or not {"kind", "config", "weights"} <= set(meta):
         raise CheckpointError(f"{path}: not an occtens model config (needs kind, config, weights)")
     return meta

@@ -10,7 +10,6 @@ wrong shapes or dtypes, out-of-range class ids). Each message names the file it 
 
 from __future__ import annotations
 
-import json
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -20,6 +19,7 @@ from occtens.data.index import Frame, IndexError_, Scene, SceneIndex
 from occtens.data.labels import label_problems
 from occtens.data.readers.occ3d import read_occ3d
 from occtens.grid import GridSpec
+from occtens.io import read_json
 
 __all__ = ["check_index", "check_path", "load_index_unvalidated"]
 
@@ -27,12 +27,7 @@ __all__ = ["check_index", "check_path", "load_index_unvalidated"]
 def load_index_unvalidated(path: str | Path) -> SceneIndex:
     """Read an index JSON *without* :meth:`SceneIndex.validate`, so its problems can be listed."""
     path = Path(path)
-    try:
-        d = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: index file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise IndexError_(f"{path}: not a readable JSON index ({e})") from None
+    d = read_json(path, "JSON index", IndexError_, missing=FileNotFoundError, missing_msg="index file not found")
     if not isinstance(d, dict) or d.get("format") != "occtens-scene-index":
         raise IndexError_(f"{path}: not an occtens scene index")
     try:

@@ -30,7 +30,6 @@ Frames are in time order within a scene (validated on load and on save).
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,7 +38,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from occtens.grid import GridSpec
-from occtens.io import atomic_write_json
+from occtens.io import atomic_write_json, read_json
 
 __all__ = ["INDEX_FORMAT", "INDEX_VERSION", "AgentBox", "Frame", "Scene", "SceneIndex", "IndexError_"]
 
@@ -246,11 +245,5 @@ class SceneIndex:
 
     @classmethod
     def load(cls, path: str | Path) -> "SceneIndex":
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise IndexError_(f"{path}: index file not found") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise IndexError_(f"{path}: not a readable JSON index ({e})") from None
+        data = read_json(path, "JSON index", IndexError_, missing_msg="index file not found")
         return cls.from_dict(data, str(path))

@@ -90,7 +90,6 @@ def warp_labels(
         raise ValueError(f"warp_labels: T must be (B, F, 3, 3), got {tuple(T_BF33.shape)}")
     dev = src_BXYZ.device
     T = T_BF33.to(device=dev, dtype=torch.float64)
-    F = T.shape[1]
     vx, vy = float(grid.voxel_size[0]), float(grid.voxel_size[1])
     x0, y0 = float(grid.range_min[0]), float(grid.range_min[1])
     xs = x0 + (torch.arange(X, dtype=torch.float64, device=dev) + 0.5) * vx  # (X,)

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from occtens.io import _fsync_dir, atomic_write_text
+from occtens.io import atomic_write_text, fsync_dir, read_json
 from occtens.pretrained import CheckpointError
 
 __all__ = [
@@ -93,7 +93,7 @@ def save_checkpoint(ckpt_root: str | Path, step: int, state: dict[str, Any], kee
             "files": {STATE_FILE: {"bytes": len(blob), "sha256": _sha256(blob)}},
         }
         _write_fsync(tmp / MANIFEST_FILE, (json.dumps(manifest, indent=1) + "\n").encode())
-        _fsync_dir(tmp)
+        fsync_dir(tmp)
         if final.exists():  # re-saving a step (e.g. a resumed run that stops at once): replace it
             old = root / f".{name}.old-{os.getpid()}-{time.monotonic_ns()}"
             os.rename(final, old)
@@ -104,7 +104,7 @@ def save_checkpoint(ckpt_root: str | Path, step: int, state: dict[str, Any], kee
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    _fsync_dir(root)
+    fsync_dir(root)
     atomic_write_text(root / LATEST_FILE, name + "\n")
     _prune(root, keep, protect=name)
     return final
@@ -163,14 +163,8 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     if not path.is_dir():
         raise CheckpointError(f"{path}: checkpoint folder not found")
     mpath = path / MANIFEST_FILE
-    try:
-        manifest = json.loads(mpath.read_text())
-    except FileNotFoundError:
-        raise CheckpointError(
-            f"{mpath}: missing - {path} is an incomplete checkpoint (its save was interrupted)"
-        ) from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{mpath}: unreadable checkpoint manifest ({e})") from None
+    manifest = read_json(mpath, "checkpoint manifest", CheckpointError,
+                         missing_msg=f"missing - {path} is an incomplete checkpoint (its save was interrupted)")
     if not isinstance(manifest, dict) or manifest.get("format") != CKPT_FORMAT:
         raise CheckpointError(f"{mpath}: not an occtens training checkpoint manifest")
     if manifest.get("version") != CKPT_VERSION:

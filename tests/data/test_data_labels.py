@@ -80,7 +80,6 @@ def _good_arrays():
 
 def write_bad_files(folder):
     """Every kind of bad label file, as {name: (path, expected message regex)}."""
-    g = OCC3D_NUSCENES
     out = {}
     good = folder / "good.npz"
     atomic_save_npz(good, **_good_arrays())

@@ -10,11 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from occtens.cli import main as cli_main
 from occtens.data.index import SceneIndex
-from occtens.data.windows import OccWindows, collate_windows
+from occtens.data.windows import OccWindows
 from occtens.eval.baselines import CopyLast, EgoWarpGT
 from occtens.eval.forecast import evaluate_forecast
 from occtens.eval.loop import EvalConfig, make_windows

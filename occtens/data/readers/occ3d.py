@@ -22,7 +22,6 @@ the label path relative to ROOT (a leading ``./`` dropped; when it carries a pre
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +29,7 @@ from typing import Any
 from occtens.data.index import AgentBox, Frame, Scene, SceneIndex
 from occtens.data.poses import pose_matrix
 from occtens.grid import OCC3D_NUSCENES, GridSpec
+from occtens.io import read_json
 
 __all__ = ["read_occ3d", "read_agents_file", "Occ3DError"]
 
@@ -41,12 +41,7 @@ class Occ3DError(ValueError):
 
 
 def _read_json(path: Path, what: str) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: {what} not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise Occ3DError(f"{path}: not a readable JSON {what} ({e})") from None
+    return read_json(path, f"JSON {what}", Occ3DError, missing=FileNotFoundError, missing_msg=f"{what} not found")
 
 
 def read_agents_file(path: str | Path, grid: GridSpec = OCC3D_NUSCENES) -> dict[str, dict[str, list[AgentBox]]]:
