@@ -29,3 +29,16 @@ def test_permissions_follow_umask(tmp_path):
         os.umask(old)
     assert p.stat().st_mode & 0o777 == 0o644
     assert np.load(p)["a"].shape == (3,)
+
+
+def test_read_json_names_the_file(tmp_path):
+    from occtens.io import read_json
+
+    p = tmp_path / "x.json"
+    p.write_text('{"a": [1, 2]}')
+    assert read_json(p, "thing") == {"a": [1, 2]}
+    p.write_text("{broken")
+    with pytest.raises(ValueError, match=r"x\.json: not a readable thing"):
+        read_json(p, "thing")
+    with pytest.raises(FileNotFoundError, match=r"nope\.json: thing not found"):
+        read_json(tmp_path / "nope.json", "thing", missing=FileNotFoundError)
