@@ -205,7 +205,7 @@ def run_demo(out: str | Path, settings: DemoSettings = DemoSettings()) -> Path:
     sec.image(figs / "val_scene.gif", caption=f"{val_scene}, the whole scene")
     sec = rep.section("Scene tokenizer: reconstruction on val")
     usage = recon.get("codebook_usage")
-    sec.table([{"mIoU": recon["miou"], "IoU": recon["iou"],
+    sec.table([{"mIoU": recon["miou"], "mIoU (present classes)": recon.get("miou_present"), "IoU": recon["iou"],
                 "codebook usage": json.dumps(usage) if isinstance(usage, (dict, list)) else usage}],
               caption="decode(encode(x)) vs x, val split (%)")
     sec.image(_recon_panel(run_dir, index), caption="ground truth vs reconstruction")
