@@ -109,8 +109,9 @@ class MotionTokenizer:
         lo = np.percentile(m, p, axis=0)
         hi = np.percentile(m, 100.0 - p, axis=0)
         span = hi - lo
-        # a component that never varies (e.g. a straight-driving toy set) still needs a non-empty range
-        flat = ~(span > 0)
+        # a component that never varies (e.g. a straight-driving toy set) still needs a non-empty range;
+        # spans below a micrometre / microradian are float noise (e.g. 1e-17 from pose round trips)
+        flat = ~(span > 1e-6)
         half = np.maximum(np.abs(lo), 1e-3) / 2
         lo, hi = np.where(flat, lo - half, lo), np.where(flat, hi + half, hi)
         span = hi - lo

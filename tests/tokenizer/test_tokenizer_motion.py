@@ -110,3 +110,16 @@ def test_save_load_and_refusals(tmp_path):
     (tmp_path / "t.json").write_text(p.read_text()[:40])
     with pytest.raises(MotionTokenizerError, match="unreadable"):
         MotionTokenizer.load(tmp_path / "t.json")
+
+
+def test_fit_treats_float_noise_as_a_flat_component():
+    from occtens.tokenizer.config import MotionTokenizerConfig
+    from occtens.tokenizer.motion import MotionTokenizer
+
+    rng = np.random.default_rng(0)
+    m = np.zeros((200, 3))
+    m[:, 0] = rng.uniform(0.0, 5.0, 200)
+    m[:, 1] = rng.uniform(-3e-17, 6e-19, 200)  # dy never varies: only float noise
+    tok = MotionTokenizer(MotionTokenizerConfig(num_bins=(8, 4, 4))).fit(m)
+    assert tok.range_max[1] - tok.range_min[1] >= 1e-3
+    assert np.all(np.abs(tok.decode(tok.encode(m))[:, 1]) < 1e-3)
