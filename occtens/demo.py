@@ -116,21 +116,20 @@ def _example_forecast(index_path: Path, out_dir: Path, predictor_name: str) -> P
         gt=item["labels"][4:],
         history=item["labels"][:4],
         grid=index.grid,
-        traj_pred=out.get("traj", [None])[0] if "traj" in out else None,
+        traj_pred=out["traj"][0] if "traj" in out else None,
         traj_gt=item["traj"],
         meta={"model": predictor_name, "scene": item["scene"], "start": int(item["start"]), "dt": 0.5},
     )
 
 
 def _recon_panel(tokenizer_dir: Path, index_path: Path):
-    """GT vs tokenizer reconstruction of the first val frame, as a panel image."""
+    """GT vs tokenizer reconstruction of the middle val frame (iso + BEV each), as one image."""
     import torch
 
     from occtens.data.index import SceneIndex
     from occtens.data.windows import OccFrames
     from occtens.tokenizer import load_tokenizer
-    from occtens.viz.forecast_file import Forecast
-    from occtens.viz.panels import forecast_panel
+    from occtens.viz.panels import compose_grid, render_view
 
     index = SceneIndex.load(index_path)
     frames = OccFrames(index, "val")
@@ -139,9 +138,14 @@ def _recon_panel(tokenizer_dir: Path, index_path: Path):
     with torch.no_grad():
         idx = tok.encode(torch.as_tensor(labels)[None].long())
         recon = tok.decode_labels(tok.indices_to_fhat(idx))[0]
-    fc = Forecast(pred=np.asarray(recon, dtype=np.uint8)[None], gt=np.asarray(labels)[None], grid=index.grid,
-                  meta={"model": "tokenizer reconstruction"})
-    return forecast_panel(fc, view="iso", tile=360, title="ground truth (top) vs decode(encode(x)) (bottom)")
+    recon = np.asarray(recon, dtype=np.uint8)
+    labels = np.asarray(labels, dtype=np.uint8)
+    return compose_grid(
+        [[render_view(labels, index.grid, "both"), render_view(recon, index.grid, "both")]],
+        titles=[["ground truth x", "decode(encode(x))"]],
+        header=f"tokenizer reconstruction, val frame {len(frames) // 2}",
+        legend=index.grid,
+    )
 
 
 def run_demo(out: str | Path, settings: DemoSettings = DemoSettings()) -> Path:
