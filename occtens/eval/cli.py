@@ -149,33 +149,43 @@ def _finish(started: bool) -> None:
         dist.destroy_process_group()
 
 
-def cmd_forecast(args: argparse.Namespace) -> int:
-    from occtens.eval.forecast import evaluate_forecast
-    from occtens.eval.loop import make_windows
-    from occtens.eval.tables import forecast_markdown
-
-    index, cfg, predictor, out = _setup(args)
-    ds = make_windows(index, args.split, cfg)
+def _run_eval(args: argparse.Namespace, cfg: Any, ds: Any, evaluate: Any, markdown: Any,
+              summary: tuple[str, ...] = ()) -> int:
+    """What every eval command shares: refuse an empty split, run ``evaluate()`` (under
+    torch.distributed when torchrun launched us), write the JSON + Markdown on rank 0."""
     if len(ds) == 0:
         raise ValueError(f"{args.data}: split {args.split!r} has no window of {cfg.history}+{cfg.future} frames")
     started = _init_distributed()
     try:
-        from occtens.eval.forecast import ExampleSaver
-        from occtens.eval.loop import rank_world
-
-        saver = None
-        if args.save_examples > 0 and rank_world()[0] == 0:
-            saver = ExampleSaver(out.with_name(out.stem + "_examples"), args.save_examples, index.grid,
-                                 predictor.name, cfg.step_seconds)
-        rep = evaluate_forecast(predictor, ds, index.grid, cfg, progress=not args.no_progress, on_batch=saver)
+        rep = evaluate()
         rep.update({"data": str(args.data), "split": args.split})
-        if saver is not None:
-            rep["examples"] = saver.saved
-        _write(out, rep, forecast_markdown(rep))
-        _print_summary(rep, ("miou", "iou"))
+        _write(Path(args.out), rep, markdown(rep))
+        if summary:
+            _print_summary(rep, summary)
     finally:
         _finish(started)
     return 0
+
+
+def cmd_forecast(args: argparse.Namespace) -> int:
+    from occtens.eval.forecast import ExampleSaver, evaluate_forecast
+    from occtens.eval.loop import make_windows, rank_world
+    from occtens.eval.tables import forecast_markdown
+
+    index, cfg, predictor, out = _setup(args)
+
+    def evaluate() -> dict[str, Any]:
+        saver = None
+        if args.save_examples > 0 and rank_world()[0] == 0:  # ranks are known only once distributed is up
+            saver = ExampleSaver(out.with_name(out.stem + "_examples"), args.save_examples, index.grid,
+                                 predictor.name, cfg.step_seconds)
+        rep = evaluate_forecast(predictor, ds, index.grid, cfg, progress=not args.no_progress, on_batch=saver)
+        if saver is not None:
+            rep["examples"] = saver.saved
+        return rep
+
+    ds = make_windows(index, args.split, cfg)
+    return _run_eval(args, cfg, ds, evaluate, forecast_markdown, ("miou", "iou"))
 
 
 def cmd_planning(args: argparse.Namespace) -> int:
@@ -189,17 +199,9 @@ def cmd_planning(args: argparse.Namespace) -> int:
         ds = make_windows(index, args.split, cfg, load_masks=False)
     else:  # pose-only planners: no label file is read
         ds, collate = PoseWindows(index, args.split, cfg), collate_pose_windows
-    if len(ds) == 0:
-        raise ValueError(f"{args.data}: split {args.split!r} has no window of {cfg.history}+{cfg.future} frames")
-    started = _init_distributed()
-    try:
-        rep = evaluate_planning(predictor, ds, cfg, collate_fn=collate, progress=not args.no_progress)
-        rep.update({"data": str(args.data), "split": args.split})
-        _write(out, rep, planning_markdown(rep))
-        _print_summary(rep, ("l2_at", "collision_box"))
-    finally:
-        _finish(started)
-    return 0
+    return _run_eval(args, cfg, ds,
+                     lambda: evaluate_planning(predictor, ds, cfg, collate_fn=collate, progress=not args.no_progress),
+                     planning_markdown, ("l2_at", "collision_box"))
 
 
 def cmd_control(args: argparse.Namespace) -> int:
@@ -209,16 +211,9 @@ def cmd_control(args: argparse.Namespace) -> int:
 
     index, cfg, predictor, out = _setup(args)
     ds = make_windows(index, args.split, cfg, load_masks=False)
-    if len(ds) == 0:
-        raise ValueError(f"{args.data}: split {args.split!r} has no window of {cfg.history}+{cfg.future} frames")
-    started = _init_distributed()
-    try:
-        rep = evaluate_controllability(predictor, ds, index.grid, cfg, progress=not args.no_progress)
-        rep.update({"data": str(args.data), "split": args.split})
-        _write(out, rep, control_markdown(rep))
-    finally:
-        _finish(started)
-    return 0
+    return _run_eval(args, cfg, ds,
+                     lambda: evaluate_controllability(predictor, ds, index.grid, cfg, progress=not args.no_progress),
+                     control_markdown)
 
 
 def cmd_longterm(args: argparse.Namespace) -> int:
@@ -228,17 +223,10 @@ def cmd_longterm(args: argparse.Namespace) -> int:
 
     index, cfg, predictor, out = _setup(args)
     ds = make_windows(index, args.split, cfg, load_masks=False)
-    if len(ds) == 0:
-        raise ValueError(f"{args.data}: split {args.split!r} has no window of {cfg.history}+{cfg.future} frames")
-    started = _init_distributed()
-    try:
-        rep = evaluate_longterm(predictor, ds, index.grid, cfg, chunk=args.chunk, progress=not args.no_progress)
-        rep.update({"data": str(args.data), "split": args.split})
-        _write(out, rep, longterm_markdown(rep))
-        _print_summary(rep, ("miou", "iou"))
-    finally:
-        _finish(started)
-    return 0
+    return _run_eval(args, cfg, ds,
+                     lambda: evaluate_longterm(predictor, ds, index.grid, cfg, chunk=args.chunk,
+                                               progress=not args.no_progress),
+                     longterm_markdown, ("miou", "iou"))
 
 
 def cmd_table(args: argparse.Namespace) -> int:
