@@ -211,6 +211,17 @@ def _traj_overlays(fc) -> list[tuple[np.ndarray, tuple[int, int, int]]]:
     return out
 
 
+def _forecast_layout(fc, tile: int, camera: IsoCamera | None):
+    """What the panel and the animation of a forecast both need: camera, BEV scale, history and
+    future lengths, their time titles (from ``meta["dt"]``, default 0.5 s) and the trajectory overlays."""
+    cam, scale = _tile_size(tile)
+    dt = float(fc.meta.get("dt", 0.5)) if fc.meta else 0.5
+    H = 0 if fc.history is None else fc.history.shape[0]
+    F = fc.pred.shape[0]
+    hist_t, fut_t = _time_titles(H, F, dt)
+    return camera or cam, scale, H, F, hist_t, fut_t, _traj_overlays(fc)
+
+
 def forecast_panel(fc, view: str = "bev", tile: int = 200, camera: IsoCamera | None = None, title: str | None = None) -> np.ndarray:
     """One PNG-able image of a :class:`~occtens.viz.forecast_file.Forecast`.
 
@@ -220,13 +231,7 @@ def forecast_panel(fc, view: str = "bev", tile: int = 200, camera: IsoCamera | N
     future frame would put them in the wrong frame.
     """
     grid = fc.grid
-    cam, scale = _tile_size(tile)
-    cam = camera or cam
-    dt = float(fc.meta.get("dt", 0.5)) if fc.meta else 0.5
-    H = 0 if fc.history is None else fc.history.shape[0]
-    F = fc.pred.shape[0]
-    hist_t, fut_t = _time_titles(H, F, dt)
-    traj = _traj_overlays(fc)
+    cam, scale, H, F, hist_t, fut_t, traj = _forecast_layout(fc, tile, camera)
     draw = lambda lab, tr=(): render_view(lab, grid, view, camera=cam, bev_scale=scale, trajectories=tr)  # noqa: E731
 
     hist_cells: list[np.ndarray | None] = []
@@ -274,13 +279,7 @@ def forecast_frames(fc, view: str = "bev", tile: int = 300, camera: IsoCamera | 
     History steps show the input frame in both columns; the last one carries the trajectories.
     """
     grid = fc.grid
-    cam, scale = _tile_size(tile)
-    cam = camera or cam
-    dt = float(fc.meta.get("dt", 0.5)) if fc.meta else 0.5
-    H = 0 if fc.history is None else fc.history.shape[0]
-    F = fc.pred.shape[0]
-    hist_t, fut_t = _time_titles(H, F, dt)
-    traj = _traj_overlays(fc)
+    cam, scale, H, F, hist_t, fut_t, traj = _forecast_layout(fc, tile, camera)
     present = classes_present([fc.pred, fc.gt, fc.history], grid)
     header = _forecast_header(fc, view)
     frames = []
