@@ -13,7 +13,7 @@ from typing import Any, Callable
 import torch
 from torch.utils.data import Dataset
 
-from occtens.eval.loop import EvalConfig, count_all, headline_indices, iterate_batches
+from occtens.eval.loop import EvalConfig, count_all, iterate_batches, report_header
 from occtens.eval.metrics import SemanticIoU
 from occtens.eval.predictors import Predictor, hide_future
 from occtens.grid import GridSpec
@@ -43,19 +43,10 @@ def _mean(vals: list[float]) -> float | None:
 def forecast_report(acc: SemanticIoU, cfg: EvalConfig, num_windows: int, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """The JSON report: per-step lists, the 1/2/3 s headline values and their averages."""
     res = acc.compute()
-    heads = headline_indices(cfg.future, cfg.step_seconds)
-    out: dict[str, Any] = {
-        "protocol": cfg.protocol_name,
-        "history": cfg.history,
-        "future": cfg.future,
-        "camera_mask": cfg.camera_mask,
-        "num_windows": int(num_windows),
-        "step_seconds": [round((k + 1) * cfg.step_seconds, 6) for k in range(cfg.future)],
-        "headline_steps": heads,
-        "miou": res["miou"],
-        "iou": res["iou"],
-        "miou_present": res["miou_present"],
-    }
+    out = report_header(cfg, num_windows)
+    heads = out["headline_steps"]
+    out.update({"camera_mask": cfg.camera_mask, "miou": res["miou"], "iou": res["iou"],
+                "miou_present": res["miou_present"]})
     for key in ("miou", "iou", "miou_present"):
         for name, k in heads.items():
             out[f"{key}_{name}"] = res[key][k]

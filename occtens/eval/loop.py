@@ -129,6 +129,18 @@ def headline_indices(future: int, step_seconds: float, seconds: tuple[float, ...
     return out
 
 
+def report_header(cfg: EvalConfig, num_windows: int) -> dict[str, Any]:
+    """The keys every evaluation report starts with: protocol, window sizes, step times, headlines."""
+    return {
+        "protocol": cfg.protocol_name,
+        "history": cfg.history,
+        "future": cfg.future,
+        "num_windows": int(num_windows),
+        "step_seconds": [round((k + 1) * cfg.step_seconds, 6) for k in range(cfg.future)],
+        "headline_steps": headline_indices(cfg.future, cfg.step_seconds),
+    }
+
+
 class PoseWindows(Dataset):
     """The windows of :class:`occtens.data.windows.OccWindows` without any label file read.
 

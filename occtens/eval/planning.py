@@ -265,20 +265,13 @@ def _head(values: list, heads: dict[str, int], prefix: str, out: dict[str, Any])
 
 def planning_report(acc: PlanningAccumulator, cfg: Any, num_windows: int, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """The JSON report of ``occtens eval planning``: per-step lists, 1/2/3 s values, averages."""
-    from occtens.eval.loop import headline_indices
+    from occtens.eval.loop import report_header
 
     res = acc.compute()
-    heads = headline_indices(cfg.future, cfg.step_seconds)
-    out: dict[str, Any] = {
-        "protocol": cfg.protocol_name,
-        "history": cfg.history,
-        "future": cfg.future,
-        "num_windows": int(num_windows),
-        "step_seconds": [round((k + 1) * cfg.step_seconds, 6) for k in range(cfg.future)],
-        "headline_steps": heads,
-        "ego_box": [EGO_LENGTH, EGO_WIDTH],
-        "bev": {"resolution": acc.bev.resolution, "half_extent": acc.bev.half_extent},
-    }
+    out = report_header(cfg, num_windows)
+    heads = out["headline_steps"]
+    out["ego_box"] = [EGO_LENGTH, EGO_WIDTH]
+    out["bev"] = {"resolution": acc.bev.resolution, "half_extent": acc.bev.half_extent}
     for key in ("l2_at", "l2_mean_upto", "collision_box", "collision_box_mean_upto", "collision_point",
                 "collision_point_mean_upto"):
         out[key] = res[key]
