@@ -11,7 +11,10 @@ MonoScene's definitions, with the grid's ``free_index`` (17 on Occ3D-nuScenes) a
 - Lovasz-softmax (Berman et al.): the Lovasz extension of the per-class Jaccard loss applied to the
   per-voxel errors |1[y = c] - p_c| of the softmax probabilities, mean over present classes.
 
-All computed in float32 whatever the autocast dtype of the logits.
+All computed in float32 (or the logits' own float64) whatever the autocast dtype of the logits.
+Training goes through :func:`fused_recon_loss` (:class:`TokenizerLoss`), which gives the same value
+and gradient as composing the standalone terms with autograd, with far less memory traffic; the
+standalone functions stay as the readable reference it is tested against.
 """
 
 from __future__ import annotations
@@ -20,9 +23,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from occtens.tokenizer.config import TokenizerConfig
+from occtens.tokenizer.config import TokenizerConfig, TokenizerLossConfig
 
-__all__ = ["lovasz_softmax", "geo_scal_loss", "sem_scal_loss", "TokenizerLoss", "lovasz_grad"]
+__all__ = ["lovasz_softmax", "geo_scal_loss", "sem_scal_loss", "TokenizerLoss", "lovasz_grad", "fused_recon_loss"]
 
 _EPS = 1e-12
 
@@ -32,12 +35,19 @@ def _bce_to_one(x: Tensor) -> Tensor:
     return -torch.log(x.clamp_min(_EPS)).clamp_max(100.0)
 
 
-def _probs_BKQ(logits_BKXYZ: Tensor) -> Tensor:
-    """Softmax over classes, kept in the logits' own (B, K, Q) layout (no transposed copy)."""
-    if logits_BKXYZ.dtype in (torch.float16, torch.bfloat16):
-        logits_BKXYZ = logits_BKXYZ.float()
-    B, K = logits_BKXYZ.shape[:2]
-    return F.softmax(logits_BKXYZ.reshape(B, K, -1), dim=1)
+def _flat_NK(logits_BKXYZ: Tensor) -> Tensor:
+    """(B, K, X, Y, Z) logits -> (N, K) float32, N = B*X*Y*Z voxels in [b, x, y, z] order.
+
+    The decoder's logits are a channels-last view (classes innermost in memory), so this is a free
+    view for them; every loss then reads contiguous rows instead of striding over 640k voxels.
+    """
+    K = logits_BKXYZ.shape[1]
+    flat = logits_BKXYZ.movedim(1, -1).reshape(-1, K)
+    return flat.float() if flat.dtype in (torch.float16, torch.bfloat16) else flat
+
+
+def _probs_NK(logits_BKXYZ: Tensor) -> Tensor:
+    return F.softmax(_flat_NK(logits_BKXYZ), dim=1)
 
 
 def lovasz_grad(gt_sorted_KP: Tensor) -> Tensor:
@@ -71,19 +81,14 @@ def lovasz_softmax_flat(probs_KP: Tensor, labels_P: Tensor, classes: str = "pres
     return (errors_sorted * lovasz_grad(fg_sorted)).sum(dim=1).mean()
 
 
-def _lovasz_from_probs(probs_BKQ: Tensor, labels_BQ: Tensor, classes: str, max_voxels: int,
+def _lovasz_from_probs(probs_NK: Tensor, labels_N: Tensor, classes: str, max_voxels: int,
                        generator: torch.Generator | None) -> Tensor:
-    B, K, Q = probs_BKQ.shape
-    if 0 < max_voxels < B * Q:
+    N = probs_NK.shape[0]
+    if 0 < max_voxels < N:
         # uniform draw (with replacement: a randperm of millions of voxels costs more than the loss)
-        flat = torch.randint(0, B * Q, (max_voxels,), generator=generator, device=probs_BKQ.device)
-        b, q = flat // Q, flat % Q
-        probs_KP = probs_BKQ[b, :, q].t()
-        labels_P = labels_BQ[b, q]
-    else:
-        probs_KP = probs_BKQ.transpose(0, 1).reshape(K, -1)
-        labels_P = labels_BQ.reshape(-1)
-    return lovasz_softmax_flat(probs_KP, labels_P, classes)
+        pick = torch.randint(0, N, (max_voxels,), generator=generator, device=probs_NK.device)
+        probs_NK, labels_N = probs_NK[pick], labels_N[pick]
+    return lovasz_softmax_flat(probs_NK.t(), labels_N, classes)
 
 
 def lovasz_softmax(logits_BKXYZ: Tensor, labels_BXYZ: Tensor, classes: str = "present",
@@ -92,50 +97,48 @@ def lovasz_softmax(logits_BKXYZ: Tensor, labels_BXYZ: Tensor, classes: str = "pr
 
     ``max_voxels > 0`` evaluates it on that many voxels drawn uniformly (with replacement).
     """
-    probs = _probs_BKQ(logits_BKXYZ)
-    return _lovasz_from_probs(probs, labels_BXYZ.reshape(probs.shape[0], -1).long(), classes, max_voxels, generator)
+    return _lovasz_from_probs(_probs_NK(logits_BKXYZ), labels_BXYZ.reshape(-1).long(), classes, max_voxels, generator)
 
 
-def _geo_from_probs(probs_BKQ: Tensor, labels_BQ: Tensor, free_index: int) -> Tensor:
-    p_occ = 1.0 - probs_BKQ[:, free_index]
-    t_occ = (labels_BQ != free_index).to(p_occ.dtype)
-    inter = (p_occ * t_occ).sum()
-    p_sum, t_sum = p_occ.sum(), t_occ.sum()
-    n_free = t_occ.numel() - t_sum
-    loss = p_occ.new_zeros(())
+def _geo_from_probs(probs_NK: Tensor, labels_N: Tensor, free_index: int) -> Tensor:
+    p_free = probs_NK[:, free_index]
+    t_free = (labels_N == free_index).to(p_free.dtype)
+    n_free = t_free.sum()
+    t_sum = t_free.numel() - n_free  # occupied voxels in the target
+    p_sum = p_free.numel() - p_free.sum()  # sum of p_occ = 1 - p_free
+    free_hit = (p_free * t_free).sum()  # sum over free voxels of p_free
+    inter = t_sum - ((p_free.sum() - free_hit))  # sum over occupied voxels of p_occ
+    loss = p_free.new_zeros(())
     # a term whose denominator is empty (e.g. an all-free batch) has no meaning and is skipped
     if p_sum > 0:
         loss = loss + _bce_to_one(inter / p_sum)
     if t_sum > 0:
         loss = loss + _bce_to_one(inter / t_sum)
     if n_free > 0:
-        # sum over free voxels of (1 - p_occ) = their free probability
-        loss = loss + _bce_to_one((probs_BKQ[:, free_index] * (1.0 - t_occ)).sum() / n_free)
+        loss = loss + _bce_to_one(free_hit / n_free)
     return loss
 
 
 def geo_scal_loss(logits_BKXYZ: Tensor, labels_BXYZ: Tensor, free_index: int) -> Tensor:
     """MonoScene's geometry scene-class-affinity loss with ``free_index`` as the empty class."""
-    probs = _probs_BKQ(logits_BKXYZ)
-    return _geo_from_probs(probs, labels_BXYZ.reshape(probs.shape[0], -1).long(), free_index)
+    return _geo_from_probs(_probs_NK(logits_BKXYZ), labels_BXYZ.reshape(-1).long(), free_index)
 
 
-def _sem_from_probs(probs_BKQ: Tensor, labels_BQ: Tensor) -> Tensor:
-    B, K, Q = probs_BKQ.shape
-    P = B * Q
+def _sem_from_probs(probs_NK: Tensor, labels_N: Tensor, p_true_N: Tensor | None = None) -> Tensor:
+    N, K = probs_NK.shape
     # per class without a one-hot: the probability of the true class, summed per true class
-    p_true = probs_BKQ.gather(1, labels_BQ.unsqueeze(1)).reshape(-1)
-    lab = labels_BQ.reshape(-1)
-    inter = torch.zeros(K, dtype=probs_BKQ.dtype, device=probs_BKQ.device).index_add(0, lab, p_true)
-    n_pos = torch.bincount(lab, minlength=K).to(probs_BKQ.dtype)
-    n_neg = P - n_pos
-    p_sum = probs_BKQ.sum(dim=(0, 2))
-    # sum over negatives of (1 - p_c) = (P - sum p_c) - (n_pos - inter)
-    spec_num = (P - p_sum) - (n_pos - inter)
+    if p_true_N is None:
+        p_true_N = probs_NK.gather(1, labels_N.unsqueeze(1)).squeeze(1)
+    inter = torch.zeros(K, dtype=probs_NK.dtype, device=probs_NK.device).index_add(0, labels_N, p_true_N)
+    n_pos = torch.bincount(labels_N, minlength=K).to(probs_NK.dtype)
+    n_neg = N - n_pos
+    p_sum = probs_NK.sum(dim=0)
+    # sum over negatives of (1 - p_c) = (N - sum p_c) - (n_pos - inter)
+    spec_num = (N - p_sum) - (n_pos - inter)
     present = n_pos > 0
     if not bool(present.any()):
-        return probs_BKQ.sum() * 0.0
-    zero = probs_BKQ.new_zeros(K)
+        return probs_NK.sum() * 0.0
+    zero = probs_NK.new_zeros(K)
     prec = torch.where(p_sum > 0, _bce_to_one(inter / p_sum.clamp_min(_EPS)), zero)
     rec = _bce_to_one(inter / n_pos.clamp_min(1.0))
     spec = torch.where(n_neg > 0, _bce_to_one(spec_num / n_neg.clamp_min(1.0)), zero)
@@ -145,8 +148,156 @@ def _sem_from_probs(probs_BKQ: Tensor, labels_BQ: Tensor) -> Tensor:
 
 def sem_scal_loss(logits_BKXYZ: Tensor, labels_BXYZ: Tensor) -> Tensor:
     """MonoScene's semantic scene-class-affinity loss: per present class precision/recall/specificity."""
-    probs = _probs_BKQ(logits_BKXYZ)
-    return _sem_from_probs(probs, labels_BXYZ.reshape(probs.shape[0], -1).long())
+    return _sem_from_probs(_probs_NK(logits_BKXYZ), labels_BXYZ.reshape(-1).long())
+
+
+def _bce_grad(x: Tensor) -> Tensor:
+    """d/dx of :func:`_bce_to_one` (0 where the clamp at eps holds it constant)."""
+    return torch.where(x > _EPS, -1.0 / x.clamp_min(_EPS), torch.zeros_like(x))
+
+
+class _InjectGrad(torch.autograd.Function):
+    """Returns ``value``; backward hands ``grad_output * grad`` to ``x`` (a gradient computed in forward)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, value: Tensor, grad: Tensor) -> Tensor:  # noqa: ARG004
+        ctx.save_for_backward(grad)
+        return value.clone()
+
+    @staticmethod
+    def backward(ctx, grad_output: Tensor):
+        (grad,) = ctx.saved_tensors
+        return grad * grad_output, None, None
+
+
+def fused_recon_loss(logits_NK: Tensor, labels_N: Tensor, w: TokenizerLossConfig, free_index: int,
+                     generator: torch.Generator | None = None, chunk: int = 1 << 16) -> tuple[Tensor, dict[str, Tensor]]:
+    """``w.ce CE + w.lovasz Lovasz + w.geo_scal geo_scal + w.sem_scal sem_scal`` of (N, K) logits, in chunks.
+
+    The same value and gradient as composing :func:`lovasz_softmax`, :func:`geo_scal_loss`,
+    :func:`sem_scal_loss` and CE with autograd (pinned by the tests), at a fraction of the memory
+    traffic: autograd keeps a dozen (N, K) intermediates alive and walks each of them again
+    backwards, 640k voxels x 18 classes per frame. Here the scene-class-affinity terms depend on
+    the voxels only through per-class sums (true-class probability, probability mass, counts), so
+    one pass over chunks gathers those sums and a second writes d loss / d logits per chunk
+    (softmax Jacobian applied row by row) while each chunk is still in cache. Lovasz needs a sort
+    over its (sampled) voxels and goes through autograd on that subset only.
+    """
+    N, K = logits_NK.shape
+    dev = logits_NK.device
+    need_grad = torch.is_grad_enabled() and logits_NK.requires_grad
+    with torch.no_grad():
+        z = logits_NK.detach()
+        # ---- pass 1: per-class sums
+        inter = torch.zeros(K, dtype=torch.float64, device=dev)  # sum over y = c of p_c
+        p_sum = torch.zeros(K, dtype=torch.float64, device=dev)  # sum of p_c
+        ce_sum = torch.zeros((), dtype=torch.float64, device=dev)
+        n_pos = torch.bincount(labels_N, minlength=K).to(torch.float64)
+        for s in range(0, N, chunk):
+            zc, yc = z[s:s + chunk], labels_N[s:s + chunk]
+            logp = torch.log_softmax(zc, dim=1)
+            p = logp.exp()
+            ce_sum += logp.gather(1, yc.unsqueeze(1)).sum(dtype=torch.float64)
+            inter.index_add_(0, yc, p.gather(1, yc.unsqueeze(1)).squeeze(1).double())
+            p_sum += p.sum(dim=0, dtype=torch.float64)
+        ce = -ce_sum / N
+        # ---- sem_scal over present classes (free included)
+        n_neg = N - n_pos
+        present = n_pos > 0
+        n_present = int(present.sum())
+        prec_x = inter / p_sum.clamp_min(_EPS)
+        rec_x = inter / n_pos.clamp_min(1.0)
+        spec_num = (N - p_sum) - (n_pos - inter)
+        spec_x = spec_num / n_neg.clamp_min(1.0)
+        has_p, has_neg = p_sum > 0, n_neg > 0
+        zero = torch.zeros_like(inter)
+        per_class = (torch.where(has_p, _bce_to_one(prec_x), zero) + _bce_to_one(rec_x)
+                     + torch.where(has_neg, _bce_to_one(spec_x), zero))
+        sem = per_class[present].sum() / max(n_present, 1)
+        # ---- geo_scal on p_occ = 1 - p_free
+        t_sum = N - n_pos[free_index]  # occupied voxels in the target
+        n_free = n_pos[free_index]
+        free_hit = inter[free_index]  # sum over free voxels of p_free
+        s_free = p_sum[free_index]
+        g_inter = t_sum - (s_free - free_hit)  # sum over occupied voxels of p_occ
+        g_psum = N - s_free  # sum of p_occ
+        geo = torch.zeros((), dtype=torch.float64, device=dev)
+        x1, x2 = g_inter / g_psum.clamp_min(_EPS), g_inter / t_sum.clamp_min(1.0)
+        x3 = free_hit / n_free.clamp_min(1.0)
+        if g_psum > 0:
+            geo = geo + _bce_to_one(x1)
+        if t_sum > 0:
+            geo = geo + _bce_to_one(x2)
+        if n_free > 0:
+            geo = geo + _bce_to_one(x3)
+
+    # ---- Lovasz: autograd on the (sampled) subset
+    pick = None
+    if w.lovasz > 0:
+        if 0 < w.lovasz_voxels < N:
+            pick = torch.randint(0, N, (w.lovasz_voxels,), generator=generator, device=dev)
+            z_sub, y_sub = z[pick], labels_N[pick]
+        else:
+            z_sub, y_sub = z, labels_N
+        with torch.enable_grad():
+            z_sub = z_sub.detach().requires_grad_(need_grad)
+            lov = lovasz_softmax_flat(torch.softmax(z_sub, dim=1).t(), y_sub, "present")
+            g_lov = torch.autograd.grad(lov, z_sub)[0] if need_grad and lov.requires_grad else None
+        lov = lov.detach()
+    else:
+        lov, g_lov = logits_NK.new_zeros(()), None
+
+    dt = z.dtype
+    total = (w.ce * ce + w.lovasz * lov.double() + w.geo_scal * geo + w.sem_scal * sem).to(dt)
+    parts = {"ce": ce.to(dt), "lovasz": lov.to(dt), "geo_scal": geo.to(dt), "sem_scal": sem.to(dt)}
+    if not need_grad:
+        return total, parts
+
+    with torch.no_grad():
+        # d loss / d inter_c and d loss / d p_sum_c of the sem term (present classes only)
+        scale = w.sem_scal / max(n_present, 1)
+        gp = torch.where(has_p & present, _bce_grad(prec_x), zero)
+        gr = torch.where(present, _bce_grad(rec_x), zero)
+        gs = torch.where(has_neg & present, _bce_grad(spec_x), zero)
+        d_inter = scale * (gp / p_sum.clamp_min(_EPS) + gr / n_pos.clamp_min(1.0) + gs / n_neg.clamp_min(1.0))
+        d_psum = scale * (-gp * inter / p_sum.clamp_min(_EPS) ** 2 - gs / n_neg.clamp_min(1.0))
+        # geo term as d / d p_free of one voxel: -d/d g_inter on occupied voxels, -d/d g_psum on all,
+        # + d/d free_hit on free voxels
+        d_ginter = torch.zeros((), dtype=torch.float64, device=dev)
+        d_gpsum = torch.zeros((), dtype=torch.float64, device=dev)
+        d_fhit = torch.zeros((), dtype=torch.float64, device=dev)
+        if g_psum > 0:
+            d_ginter = d_ginter + _bce_grad(x1) / g_psum
+            d_gpsum = d_gpsum - _bce_grad(x1) * g_inter / g_psum ** 2
+        if t_sum > 0:
+            d_ginter = d_ginter + _bce_grad(x2) / t_sum
+        if n_free > 0:
+            d_fhit = _bce_grad(x3) / n_free
+        geo_occ = w.geo_scal * (-d_ginter - d_gpsum)  # added to dL/dp_free of an occupied voxel
+        geo_free = w.geo_scal * (d_fhit - d_gpsum)  # ... of a free voxel
+        d_inter_f, d_psum_f = d_inter.float(), d_psum.float()
+        geo_occ_f, geo_free_f = float(geo_occ), float(geo_free)
+        ce_w = w.ce / N
+        grad = torch.empty_like(z)
+        for s in range(0, N, chunk):
+            zc, yc = z[s:s + chunk], labels_N[s:s + chunk]
+            p = torch.softmax(zc, dim=1)
+            onehot = torch.zeros_like(p).scatter_(1, yc.unsqueeze(1), 1.0)
+            # dL/dp (n, K): d_psum everywhere, d_inter on the true class, the geo term on free
+            G = d_psum_f.expand_as(p) + onehot * d_inter_f
+            is_free = (yc == free_index).to(p.dtype)
+            G[:, free_index] += geo_free_f * is_free + geo_occ_f * (1.0 - is_free)
+            # softmax Jacobian row by row, plus CE's (p - onehot) / N
+            gc = p * (G - (p * G).sum(dim=1, keepdim=True))
+            gc += ce_w * (p - onehot)
+            grad[s:s + chunk] = gc
+        if g_lov is not None:
+            g_lov = w.lovasz * g_lov
+            if pick is None:
+                grad += g_lov
+            else:
+                grad.index_add_(0, pick, g_lov)
+    return _InjectGrad.apply(logits_NK, total, grad), parts
 
 
 class TokenizerLoss(nn.Module):
@@ -162,24 +313,8 @@ class TokenizerLoss(nn.Module):
         self.free_index = cfg.free_index
 
     def forward(self, out, labels_BXYZ: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-        logits = out.logits
-        if logits.dtype in (torch.float16, torch.bfloat16):
-            logits = logits.float()
-        B, K = logits.shape[:2]
-        labels = labels_BXYZ.long()
-        logits_BKQ = logits.reshape(B, K, -1)
-        labels_BQ = labels.reshape(B, -1)
-        # one log-softmax serves CE and (through exp) the three probability-based terms
-        logp = F.log_softmax(logits_BKQ, dim=1)
-        # CE as a gather: nll_loss is slow on the decoder's channels-last logits
-        ce = -logp.gather(1, labels_BQ.unsqueeze(1)).mean()
-        probs = logp.exp()
-        zero = logits.new_zeros(())
-        lov = _lovasz_from_probs(probs, labels_BQ, "present", self.w.lovasz_voxels, None) if self.w.lovasz > 0 else zero
-        geo = _geo_from_probs(probs, labels_BQ, self.free_index) if self.w.geo_scal > 0 else zero
-        sem = _sem_from_probs(probs, labels_BQ) if self.w.sem_scal > 0 else zero
-        vq = out.vq_loss.float()
-        total = self.w.ce * ce + self.w.lovasz * lov + self.w.geo_scal * geo + self.w.sem_scal * sem + self.w.vq * vq
-        parts = {"ce": ce.detach(), "lovasz": lov.detach(), "geo_scal": geo.detach(), "sem_scal": sem.detach(),
-                 "vq": vq.detach()}
-        return total, parts
+        recon, parts = fused_recon_loss(_flat_NK(out.logits), labels_BXYZ.reshape(-1).long(), self.w,
+                                        self.free_index)
+        vq = out.vq_loss.to(recon.dtype)
+        parts["vq"] = vq.detach()
+        return recon + self.w.vq * vq, parts

@@ -131,3 +131,52 @@ def test_tokenizer_loss_parts_equal_the_standalone_terms():
     # the sampled Lovasz is the exact one on the sampled voxels (all of them when max_voxels >= P)
     torch.testing.assert_close(lovasz_softmax(logits, y, max_voxels=10**9), parts["lovasz"])
     assert torch.isfinite(lovasz_softmax(logits, y, max_voxels=100, generator=torch.Generator().manual_seed(0)))
+
+
+def _reference_total(logits, y, w, generator):
+    """The four terms composed with plain autograd, exactly as the standalone functions define them."""
+    ce = torch.nn.functional.cross_entropy(logits, y)
+    lov = lovasz_softmax(logits, y, max_voxels=w.lovasz_voxels, generator=generator)
+    return w.ce * ce + w.lovasz * lov + w.geo_scal * geo_scal_loss(logits, y, 17) + w.sem_scal * sem_scal_loss(logits, y)
+
+
+def test_fused_loss_matches_autograd_reference_in_value_and_gradient():
+    """The fused two-pass loss (hand-derived gradient, chunked) against autograd over the reference terms."""
+    from occtens.tokenizer.config import TokenizerLossConfig
+    from occtens.tokenizer.losses import _flat_NK, fused_recon_loss
+
+    g = torch.Generator().manual_seed(11)
+    cases = []
+    for _ in range(2):  # random labels over every class
+        cases.append(torch.randint(0, 18, (2, 6, 6, 4), generator=g))
+    mostly_free = torch.where(torch.rand(2, 6, 6, 4, generator=g) < 0.85, 17, torch.randint(0, 4, (2, 6, 6, 4), generator=g))
+    cases += [mostly_free, torch.full((2, 6, 6, 4), 17)]  # realistic, and all free (geo's undefined terms skipped)
+    weights = [TokenizerLossConfig(), TokenizerLossConfig(lovasz_voxels=50),
+               TokenizerLossConfig(ce=2.0, lovasz=0.0, geo_scal=1.5, sem_scal=0.0)]
+    for y in cases:
+        for w in weights:
+            base = (3 * torch.randn(2, 6, 6, 4, 18, generator=g, dtype=torch.float64)).permute(0, 4, 1, 2, 3)
+            ref_in = base.detach().clone().requires_grad_()
+            ref = _reference_total(ref_in, y, w, torch.Generator().manual_seed(4))
+            ref.backward()
+            fused_in = base.detach().clone().requires_grad_()
+            got, parts = fused_recon_loss(_flat_NK(fused_in), y.reshape(-1), w, 17,
+                                          torch.Generator().manual_seed(4), chunk=37)  # chunks that do not divide N
+            got.backward()
+            torch.testing.assert_close(got, ref, rtol=1e-9, atol=1e-9)
+            torch.testing.assert_close(fused_in.grad, ref_in.grad, rtol=1e-7, atol=1e-10)
+            assert set(parts) == {"ce", "lovasz", "geo_scal", "sem_scal"}
+
+
+def test_fused_loss_without_grad_gives_the_value_only():
+    from occtens.tokenizer.config import TokenizerLossConfig
+    from occtens.tokenizer.losses import _flat_NK, fused_recon_loss
+
+    g = torch.Generator().manual_seed(2)
+    logits = torch.randn(1, 18, 4, 4, 4, generator=g)
+    y = torch.randint(0, 18, (1, 4, 4, 4), generator=g)
+    w = TokenizerLossConfig()
+    with torch.no_grad():
+        got, _ = fused_recon_loss(_flat_NK(logits), y.reshape(-1), w, 17)
+    torch.testing.assert_close(got, _reference_total(logits, y, w, None), rtol=1e-5, atol=1e-5)
+    assert not got.requires_grad
