@@ -56,6 +56,10 @@ class TokenizerConfig:
     # and the kernel of the convs in and out of the network (3, or 1 for a per-column stem/head)
     full_res_blocks: int | None = None
     stem_kernel: int = 3
+    # > 1 folds patch x patch columns into channels before the first conv (pixel-unshuffle) and the
+    # decoder unfolds them after its last (pixel-shuffle): no conv runs at full resolution, which on
+    # a CPU is most of the cost; the stride-2 levels then cover downsample / patch
+    patch: int = 1
     downsample: int = 8
     head_dim: int = 16  # per-voxel feature size the decoder hands to the shared class head
     code_dim: int = 128  # C
@@ -92,7 +96,8 @@ class TokenizerConfig:
 
     @property
     def num_downsamples(self) -> int:
-        return self.downsample.bit_length() - 1
+        """Stride-2 levels of the encoder (the patch fold does the rest of the downsampling)."""
+        return (self.downsample // self.patch).bit_length() - 1
 
     @property
     def latent_size(self) -> int:
@@ -121,10 +126,12 @@ class TokenizerConfig:
             )
         if X != Y:
             raise ValueError(f"grid_shape: the multi-scale quantizer needs a square BEV plane, got {X}x{Y}")
+        if self.patch < 1 or self.patch & (self.patch - 1) or self.patch > self.downsample:
+            raise ValueError(f"patch must be a power of two <= downsample ({self.downsample}), got {self.patch}")
         if len(self.channels) != self.num_downsamples + 1:
             raise ValueError(
-                f"channels: need log2(downsample) + 1 = {self.num_downsamples + 1} widths "
-                f"(full resolution down to the latent), got {len(self.channels)}"
+                f"channels: need log2(downsample / patch) + 1 = {self.num_downsamples + 1} widths "
+                f"(the first conv's resolution down to the latent), got {len(self.channels)}"
             )
         for name in ("embed_dim", "head_dim", "code_dim", "codebook_size", "phi_count", "restart_bank_size",
                      "restart_min_count"):

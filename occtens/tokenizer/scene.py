@@ -83,9 +83,10 @@ class Encoder(nn.Module):
     """(B, Z*e, X, Y) -> (B, C, X/d, Y/d) with residual blocks and stride-2 convs."""
 
     def __init__(self, c_in: int, channels: tuple[int, ...], num_res_blocks: int, c_latent: int,
-                 full_res_blocks: int | None = None, stem_kernel: int = 3) -> None:
+                 full_res_blocks: int | None = None, stem_kernel: int = 3, patch: int = 1) -> None:
         super().__init__()
-        self.conv_in = nn.Conv2d(c_in, channels[0], stem_kernel, padding=stem_kernel // 2)
+        self.patch = patch
+        self.conv_in = nn.Conv2d(c_in * patch * patch, channels[0], stem_kernel, padding=stem_kernel // 2)
         layers: list[nn.Module] = []
         for i in range(len(channels) - 1):
             n = num_res_blocks if i > 0 or full_res_blocks is None else full_res_blocks
@@ -97,6 +98,8 @@ class Encoder(nn.Module):
         self.conv_out = nn.Conv2d(channels[-1], c_latent, 1)
 
     def forward(self, x: Tensor) -> Tensor:
+        if self.patch > 1:
+            x = F.pixel_unshuffle(x, self.patch)  # (B, c*p*p, X/p, Y/p)
         return self.conv_out(F.silu(self.norm_out(self.body(self.conv_in(x)))))
 
 
@@ -104,8 +107,9 @@ class Decoder(nn.Module):
     """(B, C, S, S) -> (B, c_out, S*d, S*d): the encoder mirrored (nearest x2 + conv to upsample)."""
 
     def __init__(self, c_latent: int, channels: tuple[int, ...], num_res_blocks: int, c_out: int,
-                 full_res_blocks: int | None = None, stem_kernel: int = 3) -> None:
+                 full_res_blocks: int | None = None, stem_kernel: int = 3, patch: int = 1) -> None:
         super().__init__()
+        self.patch = patch
         self.conv_in = nn.Conv2d(c_latent, channels[-1], 3, padding=1)
         layers: list[nn.Module] = [ResBlock(channels[-1], channels[-1]) for _ in range(num_res_blocks)]
         for i in reversed(range(len(channels) - 1)):
@@ -114,10 +118,11 @@ class Decoder(nn.Module):
             layers += [ResBlock(channels[i], channels[i]) for _ in range(n)]
         self.body = nn.Sequential(*layers)
         self.norm_out = nn.GroupNorm(_groups(channels[0]), channels[0])
-        self.conv_out = nn.Conv2d(channels[0], c_out, stem_kernel, padding=stem_kernel // 2)
+        self.conv_out = nn.Conv2d(channels[0], c_out * patch * patch, stem_kernel, padding=stem_kernel // 2)
 
     def forward(self, z: Tensor) -> Tensor:
-        return self.conv_out(F.silu(self.norm_out(self.body(self.conv_in(z)))))
+        h = self.conv_out(F.silu(self.norm_out(self.body(self.conv_in(z)))))
+        return F.pixel_shuffle(h, self.patch) if self.patch > 1 else h  # (B, c_out, X, Y)
 
 
 @dataclass
@@ -148,12 +153,12 @@ class SceneTokenizer(nn.Module):
         self.Z = Z
         self.class_embed = nn.Embedding(grid.num_classes, cfg.embed_dim)
         self.encoder = Encoder(Z * cfg.embed_dim, cfg.channels, cfg.num_res_blocks, cfg.code_dim,
-                               cfg.full_res_blocks, cfg.stem_kernel)
+                               cfg.full_res_blocks, cfg.stem_kernel, cfg.patch)
         self.quantizer = MultiScaleQuantizer(
             cfg.codebook_size, cfg.code_dim, cfg.scales, cfg.phi_count, cfg.phi_ratio, cfg.beta, cfg.restart_bank_size
         )
         self.decoder = Decoder(cfg.code_dim, cfg.channels, cfg.num_res_blocks, Z * cfg.head_dim,
-                               cfg.full_res_blocks, cfg.stem_kernel)
+                               cfg.full_res_blocks, cfg.stem_kernel, cfg.patch)
         self.head = nn.Linear(cfg.head_dim, grid.num_classes)
         if cfg.free_prior is not None:
             # softmax(bias) puts free_prior on free and the rest evenly on the other classes

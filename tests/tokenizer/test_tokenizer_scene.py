@@ -233,6 +233,27 @@ def test_light_full_resolution_level():
     assert out.logits.shape == (2, 18, 16, 16, 4)
 
 
+def test_patch_fold_replaces_the_full_resolution_level():
+    """patch = 2: no conv at 16 x 16, one stride-2 level fewer, same token maps and logits shapes."""
+    cfg = small_cfg(patch=2, channels=(16, 16, 16), stem_kernel=1)
+    m = SceneTokenizer(cfg)
+    assert m.encoder.conv_in.in_channels == 4 * 4 * 4  # Z * e channels of 2 x 2 columns
+    assert m.decoder.conv_out.out_channels == 4 * 4 * 4  # Z * head_dim channels of 2 x 2 columns
+    convs = [c for c in m.encoder.modules() if isinstance(c, torch.nn.Conv2d) and c.stride == (2, 2)]
+    assert len(convs) == 2  # 8 x 8 -> 4 x 4 -> 2 x 2; the fold did 16 -> 8
+    x = labels()
+    out = m(x)
+    assert out.logits.shape == (2, 18, 16, 16, 4) and [i.shape[1] for i in out.indices] == [1, 2]
+    total, _ = TokenizerLoss(cfg)(out, x)
+    total.backward()
+    assert m.class_embed.weight.grad.abs().sum() > 0  # straight through the quantizer to the embedding
+    torch.testing.assert_close(m.indices_to_fhat(m.encode(x)), out.f_hat)
+    with pytest.raises(ValueError, match="channels"):
+        small_cfg(patch=2)  # four widths are one too many once the fold does the first halving
+    with pytest.raises(ValueError, match="patch"):
+        small_cfg(patch=3, channels=(16, 16, 16))
+
+
 def test_crash_between_weights_and_config_is_refused(tmp_path, model):
     """save writes weights, then the config vouching for them: new weights + old config must not load."""
     from safetensors.torch import save as st_save
