@@ -313,8 +313,10 @@ class TokenizerLoss(nn.Module):
         self.free_index = cfg.free_index
 
     def forward(self, out, labels_BXYZ: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-        recon, parts = fused_recon_loss(_flat_NK(out.logits), labels_BXYZ.reshape(-1).long(), self.w,
-                                        self.free_index)
+        logits_NK = out.logits_flat
+        if logits_NK.dtype in (torch.float16, torch.bfloat16):
+            logits_NK = logits_NK.float()
+        recon, parts = fused_recon_loss(logits_NK, out.flat_labels(labels_BXYZ), self.w, self.free_index)
         vq = out.vq_loss.to(recon.dtype)
         parts["vq"] = vq.detach()
         return recon + self.w.vq * vq, parts

@@ -5,7 +5,8 @@ Labels (B, X, Y, Z) get a small class embedding per voxel; height is folded into
 together). A residual conv encoder downsamples the plane by ``downsample`` to the latent
 F (B, C, S, S); the :class:`MultiScaleQuantizer` turns F into K token maps; a mirrored decoder
 brings f_hat back to (X, Y), splits channels back into Z heights of ``head_dim`` features, and a
-head shared by all voxels turns each into class logits.
+head shared by all voxels turns each into class logits. With ``patch`` > 1 the first and last
+layers work on patch x patch columns folded into channels, so nothing runs at full resolution.
 
 Methods by use site (contract 7): :meth:`SceneTokenizer.encode`, :meth:`indices_to_fhat`,
 :meth:`teacher_forcing_inputs`, :meth:`next_scale_input`, :meth:`decode`, :meth:`decode_labels`;
@@ -98,8 +99,7 @@ class Encoder(nn.Module):
         self.conv_out = nn.Conv2d(channels[-1], c_latent, 1)
 
     def forward(self, x: Tensor) -> Tensor:
-        if self.patch > 1:
-            x = F.pixel_unshuffle(x, self.patch)  # (B, c*p*p, X/p, Y/p)
+        """x: (B, c_in * patch^2, X/p, Y/p), patches already folded into channels by the caller."""
         return self.conv_out(F.silu(self.norm_out(self.body(self.conv_in(x)))))
 
 
@@ -121,23 +121,66 @@ class Decoder(nn.Module):
         self.conv_out = nn.Conv2d(channels[0], c_out * patch * patch, stem_kernel, padding=stem_kernel // 2)
 
     def forward(self, z: Tensor) -> Tensor:
-        h = self.conv_out(F.silu(self.norm_out(self.body(self.conv_in(z)))))
-        return F.pixel_shuffle(h, self.patch) if self.patch > 1 else h  # (B, c_out, X, Y)
+        """-> (B, c_out * patch^2, X/p, Y/p): the caller unfolds patches (see SceneTokenizer)."""
+        return self.conv_out(F.silu(self.norm_out(self.body(self.conv_in(z)))))
 
 
 @dataclass
 class TokenizerOutput:
-    """What one training pass gives the loss and the logs (contract 10)."""
+    """What one training pass gives the loss and the logs (contract 10).
 
-    logits: Tensor  # (B, num_classes, X, Y, Z)
+    The logits stay in the order the decoder produces voxels (``voxel_order``: patch-major when
+    the tokenizer folds patches, else [b, x, y, z]); :meth:`flat_labels` puts labels in that same
+    order, which is cheap (one byte per voxel) where reordering the logits is not (18 floats).
+    """
+
+    logits_flat: Tensor  # (N, num_classes), N = B*X*Y*Z voxels in voxel_order
     f_hat: Tensor  # (B, C, S, S) quantized latent (detached values; equals indices_to_fhat(indices))
     vq_loss: Tensor  # scalar
     indices: list[Tensor]  # per scale (B, s_k, s_k) long
     usage: list[Tensor]  # per scale (V,) long code counts in this batch
+    grid_shape: tuple[int, int, int] = (0, 0, 0)  # (X, Y, Z)
+    patch: int = 1
+
+    def flat_labels(self, labels_BXYZ: Tensor) -> Tensor:
+        """(B, X, Y, Z) labels -> (N,) long in the logits' voxel order."""
+        return _to_voxel_order(labels_BXYZ, self.patch).reshape(-1).long()
+
+    def predicted_labels(self) -> Tensor:
+        """argmax per voxel, uint8 (B, X, Y, Z) in the natural order."""
+        B = self.logits_flat.shape[0] // math.prod(self.grid_shape)
+        pred = self.logits_flat.argmax(dim=1).to(torch.uint8)
+        return _from_voxel_order(pred, B, self.grid_shape, self.patch)
+
+    @property
+    def logits(self) -> Tensor:
+        """(B, num_classes, X, Y, Z) view (a copy when patches are folded): for inspection, not the hot path."""
+        X, Y, Z = self.grid_shape
+        K = self.logits_flat.shape[1]
+        B = self.logits_flat.shape[0] // (X * Y * Z)
+        return _from_voxel_order(self.logits_flat, B, self.grid_shape, self.patch, K).permute(0, 4, 1, 2, 3)
 
     def usage_fraction(self) -> list[float]:
         """Per scale, the fraction of the codebook used in this batch (for logs)."""
         return [float((u > 0).float().mean()) for u in self.usage]
+
+
+def _to_voxel_order(v_BXYZ: Tensor, p: int) -> Tensor:
+    """(B, X, Y, Z) -> (B, X/p, Y/p, p, p, Z) contiguous (patch-major voxel order); p = 1: unchanged."""
+    if p == 1:
+        return v_BXYZ
+    B, X, Y, Z = v_BXYZ.shape
+    return v_BXYZ.reshape(B, X // p, p, Y // p, p, Z).permute(0, 1, 3, 2, 4, 5).contiguous()
+
+
+def _from_voxel_order(flat: Tensor, B: int, grid_shape: tuple[int, int, int], p: int, K: int | None = None) -> Tensor:
+    """Inverse of :func:`_to_voxel_order` on flat voxels (N,) or (N, K) -> (B, X, Y, Z[, K])."""
+    X, Y, Z = grid_shape
+    tail = () if K is None else (K,)
+    if p == 1:
+        return flat.reshape(B, X, Y, Z, *tail)
+    v = flat.reshape(B, X // p, Y // p, p, p, Z, *tail).permute(0, 1, 3, 2, 4, 5, *range(6, 6 + len(tail)))
+    return v.reshape(B, X, Y, Z, *tail)
 
 
 class SceneTokenizer(nn.Module):
@@ -185,34 +228,38 @@ class SceneTokenizer(nn.Module):
         """Labels -> the continuous latent F (B, C, S, S) before quantization."""
         check_labels(labels_BXYZ, self.cfg)
         B, X, Y, Z = labels_BXYZ.shape
-        e_BXYZE = self.class_embed(labels_BXYZ.long())
-        x = e_BXYZE.reshape(B, X, Y, Z * self.cfg.embed_dim).permute(0, 3, 1, 2)  # channel = z * e + j
-        return self.encoder(x.contiguous())
+        p, e = self.cfg.patch, self.cfg.embed_dim
+        # reorder the (cheap) labels so the embedded voxels of a patch sit together: the embedding's
+        # output is then already the folded, channels-last conv input (no copy of the wide tensor)
+        lab = _to_voxel_order(labels_BXYZ, p)
+        e_ = self.class_embed(lab.long())  # (B, X/p, Y/p[, p, p], Z, e)
+        x = e_.reshape(B, X // p, Y // p, p * p * Z * e).permute(0, 3, 1, 2)  # channel = ((i p + j) Z + z) e + k
+        if p == 1:
+            x = x.contiguous()
+        return self.encoder(x)
 
-    def _voxel_features(self, f_hat_BCSS: Tensor) -> Tensor:
-        """f_hat -> per-voxel head inputs (B, X*Y*Z, head_dim), voxels in [x, y, z] order."""
-        h = self.decoder(f_hat_BCSS)  # (B, Z * head_dim, X, Y), channel = z * head_dim + d
-        B, _, X, Y = h.shape
-        # move height next to the voxel axis on the small tensor (head_dim < classes)
-        return F.silu(h).view(B, self.Z, self.cfg.head_dim, X, Y).permute(0, 3, 4, 1, 2).reshape(B, -1, self.cfg.head_dim)
+    def _voxel_logits(self, f_hat_BCSS: Tensor) -> Tensor:
+        """f_hat -> (N, num_classes) logits in voxel order (see :class:`TokenizerOutput`)."""
+        h = self.decoder(f_hat_BCSS)  # (B, p*p*Z*head_dim, X/p, Y/p), channel = ((i p + j) Z + z) head_dim + d
+        hd = self.cfg.head_dim
+        # channels last (a free view when the conv wrote channels-last memory), then one GEMM shared
+        # by every voxel with classes innermost
+        feats = F.silu(h.permute(0, 2, 3, 1)).reshape(-1, hd)
+        return F.linear(feats, self.head.weight, self.head.bias)
 
     def decode(self, f_hat_BCSS: Tensor) -> Tensor:
-        """f_hat -> per-voxel class logits (B, num_classes, X, Y, Z).
-
-        The tensor is a channels-last view (classes innermost in memory): the class head is one
-        GEMM shared by every voxel, and softmax / argmax over classes read contiguous memory.
-        """
-        X, Y, Z = self.grid.shape
-        logits_BQK = F.linear(self._voxel_features(f_hat_BCSS), self.head.weight, self.head.bias)
-        B = logits_BQK.shape[0]
-        return logits_BQK.view(B, X, Y, Z, -1).permute(0, 4, 1, 2, 3)
+        """f_hat -> per-voxel class logits (B, num_classes, X, Y, Z)."""
+        return self._output(self._voxel_logits(f_hat_BCSS)).logits
 
     @torch.no_grad()
     def decode_labels(self, f_hat_BCSS: Tensor) -> Tensor:
         """f_hat -> most likely class per voxel, uint8 (B, X, Y, Z)."""
-        X, Y, Z = self.grid.shape
-        logits_BQK = F.linear(self._voxel_features(f_hat_BCSS), self.head.weight, self.head.bias)
-        return logits_BQK.argmax(dim=-1).to(torch.uint8).view(-1, X, Y, Z)
+        return self._output(self._voxel_logits(f_hat_BCSS)).predicted_labels()
+
+    def _output(self, logits_NK: Tensor, **kw) -> TokenizerOutput:
+        empty = logits_NK.new_zeros(())
+        kw = {"f_hat": empty, "vq_loss": empty, "indices": [], "usage": [], **kw}
+        return TokenizerOutput(logits_flat=logits_NK, grid_shape=self.grid.shape, patch=self.cfg.patch, **kw)
 
     # ------------------------------------------------------------------ token use sites
     @torch.no_grad()
@@ -238,8 +285,8 @@ class SceneTokenizer(nn.Module):
         """Training pass: encode, quantize (straight-through), decode; losses are applied outside."""
         f = self.encode_latent(labels_BXYZ)
         q = self.quantizer.quantize(f)
-        logits = self.decode(q.f_hat_st)
-        return TokenizerOutput(logits=logits, f_hat=q.f_hat, vq_loss=q.vq_loss, indices=q.indices, usage=q.usage)
+        return self._output(self._voxel_logits(q.f_hat_st), f_hat=q.f_hat, vq_loss=q.vq_loss, indices=q.indices,
+                            usage=q.usage)
 
 
 def save_tokenizer(run_dir: str | Path, model: SceneTokenizer, extra: dict | None = None) -> Path:

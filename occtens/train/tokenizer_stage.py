@@ -135,8 +135,8 @@ class TokenizerTask(TrainTask):
         loss, parts = self.loss_fn(out, labels_BXYZ)
         metrics: dict[str, Any] = dict(parts)
         with torch.no_grad():
-            gt = labels_BXYZ.long()
-            hit = out.logits.argmax(1).eq(gt)
+            gt = out.flat_labels(labels_BXYZ)
+            hit = out.logits_flat.argmax(1).eq(gt)
             occ = gt != self.cfg.free_index
             metrics["acc"] = hit.float().mean()  # voxel accuracy (equal voxels per sample: a batch mean)
             metrics["acc_occupied"] = ((hit & occ).sum().float(), occ.sum().float())  # on non-free voxels
@@ -164,7 +164,7 @@ class TokenizerTask(TrainTask):
             out = model(labels)
             loss, parts = self.loss_fn(out, labels)
             window.add({"loss": loss, **{k: v for k, v in parts.items()}}, default_count=labels.shape[0])
-            iou.update(out.logits.argmax(1), labels)
+            iou.update(out.predicted_labels(), labels)
             usage.update(out.indices)
         # counts summed over ranks (on the compute device: NCCL reduces CUDA tensors only)
         iou.confusion = all_reduce_sum(iou.confusion.to(env.device)).cpu()

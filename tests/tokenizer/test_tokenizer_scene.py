@@ -244,7 +244,18 @@ def test_patch_fold_replaces_the_full_resolution_level():
     x = labels()
     out = m(x)
     assert out.logits.shape == (2, 18, 16, 16, 4) and [i.shape[1] for i in out.indices] == [1, 2]
-    total, _ = TokenizerLoss(cfg)(out, x)
+    total, parts = TokenizerLoss(cfg)(out, x)
+    # the loss reads logits in patch-major voxel order and reorders the labels to match: the same
+    # value as the reference terms on the natural (B, K, X, Y, Z) logits
+    from occtens.tokenizer.losses import geo_scal_loss, sem_scal_loss
+
+    nat = out.logits.detach()
+    torch.testing.assert_close(parts["ce"], torch.nn.functional.cross_entropy(nat, x))
+    torch.testing.assert_close(parts["geo_scal"], geo_scal_loss(nat, x, 17))
+    torch.testing.assert_close(parts["sem_scal"], sem_scal_loss(nat, x))
+    assert torch.equal(out.predicted_labels(), nat.argmax(1).to(torch.uint8))
+    with torch.no_grad():
+        assert torch.equal(m.decode_labels(out.f_hat), m.decode(out.f_hat).argmax(1).to(torch.uint8))
     total.backward()
     assert m.class_embed.weight.grad.abs().sum() > 0  # straight through the quantizer to the embedding
     torch.testing.assert_close(m.indices_to_fhat(m.encode(x)), out.f_hat)
