@@ -3,7 +3,8 @@
 - :func:`paper`: the paper's sizes (grid 200 x 200 x 16, down x8, V 4096, C 128, scales
   1, 5, 10, 15, 20, 25; TENSFormer width 128, 4 heads, 4 + 4 + 4 layers, H 4, F 6).
 - :func:`cpu`: the demo preset, small enough to train the tokenizer from scratch in minutes on two
-  CPU cores on the synthetic world (narrow convs, a 512-code codebook of 32-dim codes).
+  CPU cores on the synthetic world (4 x 4 column patches folded into channels, convs only at
+  50 x 50 and 25 x 25, 4096 codes of 32 dims, batch 1).
 - :func:`tiny`: for tests: a 32 x 32 x 4 grid whose forward/backward runs in milliseconds.
 
 Each returns a :class:`Preset` bundling the scene tokenizer, the motion tokenizer, the
@@ -91,38 +92,43 @@ def paper() -> Preset:
 
 
 def cpu() -> Preset:
-    """The CPU demo: full 200 x 200 x 16 grid, narrow network, 512 codes, five scales up to 25.
+    """The CPU demo: full 200 x 200 x 16 grid, no conv at full resolution, 4096 codes, five scales up to 25.
 
-    Cost is dominated by the full-resolution layers, so they are 16 channels wide and fed by a
-    4-dim class embedding (64 input channels); the latent keeps all 625 positions (it is what
-    carries the small classes) but the coarse scales are few and small, which keeps the world
-    model's sequence short (1 + 1 + 9 + 49 + 169 + 625 tokens per frame).
+    Measured on two cores, most of a training step is per-voxel work (embedding, class head, loss
+    over 640k voxels x 18 classes), not the convs. So the tokenizer folds 4 x 4 columns into
+    channels on the way in and out (``patch``: its convs run at 50 x 50 and 25 x 25, 128 wide),
+    trains at batch 1 (twice the optimizer steps per minute of batch 2, which learnt faster per
+    wall-clock minute in the same 8-minute comparison), and keeps the paper's 4096 codes, which
+    cost the tokenizer almost nothing. The latent keeps all 625 positions; the coarse scales are few
+    and small, which keeps the world model's sequence short (1 + 1 + 9 + 49 + 169 + 625 tokens per
+    frame). Dead codes are restarted every 100 steps: with 4096 codes and 853 picks per step, a
+    shorter window would restart codes that are merely rare.
     """
     return Preset(
         name="cpu",
         tokenizer=TokenizerConfig(
             grid="occ3d-nuscenes",
             embed_dim=4,
-            channels=(16, 32, 64, 64),
+            patch=4,
+            channels=(128, 128),
             num_res_blocks=1,
-            full_res_blocks=0,
             stem_kernel=1,
             downsample=8,
-            head_dim=4,
+            head_dim=8,
             code_dim=32,
-            codebook_size=512,
+            codebook_size=4096,
             scales=(1, 3, 7, 13, 25),
             phi_count=2,
             phi_ratio=0.5,
             beta=0.25,
             restart_bank_size=4096,
-            restart_every=20,  # early and often: from-scratch codebooks collapse onto a few codes
+            restart_every=100,
             loss=TokenizerLossConfig(lovasz_voxels=65536),
         ),
         motion=MotionTokenizerConfig(num_bins=(32, 16, 16)),
         tokenizer_train=TrainConfig(
-            batch_size=2, lr=3e-3, min_lr_ratio=0.05, weight_decay=0.0, warmup_steps=30, max_steps=1500,
-            max_minutes=15.0, precision="fp32", ckpt_every=250, log_every=10, val_every=500, val_batches=16,
+            batch_size=1, lr=3e-3, min_lr_ratio=0.05, weight_decay=0.0, warmup_steps=100, max_steps=2400,
+            max_minutes=15.0, precision="fp32", ckpt_every=500, log_every=20, val_every=800, val_batches=16,
             num_workers=1,
         ),
         world=WorldSizes(width=64, heads=4, temporal_layers=2, spatial_layers=2, generation_layers=2, history=4, future=6),
