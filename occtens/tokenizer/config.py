@@ -75,6 +75,10 @@ class TokenizerConfig:
     # training cadence of quantizer.restart_dead_codes (read by the tokenizer training task)
     restart_every: int = 100  # optimiser steps between restarts; 0 = never
     restart_min_count: int = 1  # a code picked fewer times than this since the last restart is dead
+    # training only: each frame is seen under a random one of the 8 symmetries of the square BEV
+    # plane (flip x, flip y, swap x and y); a mirrored street is still a street, and the small
+    # synthetic / real training sets otherwise repeat the same buildings frame after frame
+    augment: bool = False
     loss: TokenizerLossConfig = field(default_factory=TokenizerLossConfig)
 
     # ------------------------------------------------------------------ derived

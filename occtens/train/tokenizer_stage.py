@@ -41,7 +41,7 @@ from occtens.train.distributed import DistEnv, all_reduce_sum
 from occtens.train.logging import MetricWindow
 from occtens.train.trainer import TrainTask
 
-__all__ = ["TokenizerTask", "train_split_motions", "MOTION_FILE", "MOTION_REPORT_FILE"]
+__all__ = ["TokenizerTask", "train_split_motions", "random_bev_symmetry", "MOTION_FILE", "MOTION_REPORT_FILE"]
 
 MOTION_FILE = "motion_tokenizer.json"
 MOTION_REPORT_FILE = "motion_tokenizer_report.json"
@@ -61,6 +61,26 @@ def _grid_mismatch(index: SceneIndex, cfg: TokenizerConfig) -> str | None:
         return (f"{g.num_classes} classes (free {g.free_index}) vs the tokenizer's "
                 f"{t.num_classes} (free {t.free_index})")
     return None
+
+
+def random_bev_symmetry(labels_BXYZ: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Each frame under one of the 8 symmetries of the square BEV plane, drawn uniformly.
+
+    Draws from ``generator`` (default: the global torch RNG, whose state the trainer checkpoints,
+    so a resumed run draws what an uninterrupted one would).
+    """
+    B, X, Y, _ = labels_BXYZ.shape
+    flips = torch.randint(0, 2, (B, 3), generator=generator).tolist()
+    out = []
+    for b, (fx, fy, swap) in enumerate(flips):
+        v = labels_BXYZ[b]
+        dims = [d for d, f in ((0, fx), (1, fy)) if f]
+        if dims:
+            v = torch.flip(v, dims)
+        if swap and X == Y:
+            v = v.transpose(0, 1)
+        out.append(v)
+    return torch.stack(out).contiguous()
 
 
 class TokenizerTask(TrainTask):
@@ -131,6 +151,8 @@ class TokenizerTask(TrainTask):
     # ------------------------------------------------------------------ steps
     def training_step(self, model: nn.Module, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, Any]]:
         labels_BXYZ = batch["labels"]
+        if self.cfg.augment:
+            labels_BXYZ = random_bev_symmetry(labels_BXYZ)
         out = model(labels_BXYZ)
         loss, parts = self.loss_fn(out, labels_BXYZ)
         metrics: dict[str, Any] = dict(parts)

@@ -99,6 +99,39 @@ def test_resume_is_bit_exact_with_dead_code_restarts(tiny_index, tmp_path):
     assert max(restarted) > 0  # restarts did happen (a 64-code book on a tiny batch has dead codes)
 
 
+def test_random_bev_symmetry_draws_all_eight_and_keeps_columns():
+    from occtens.train.tokenizer_stage import random_bev_symmetry
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randint(0, 18, (1, 5, 5, 3), generator=g, dtype=torch.uint8)
+    square = [torch.rot90(x[0], k, (0, 1)) for k in range(4)]
+    group = square + [torch.flip(v, (0,)) for v in square]  # the 8 symmetries, built independently
+    seen = set()
+    for _ in range(200):
+        y = random_bev_symmetry(x, generator=g)[0]
+        hits = [i for i, v in enumerate(group) if torch.equal(v, y)]
+        assert hits, "not a symmetry of the square"
+        seen.add(hits[0])
+        assert y[2, 2].tolist() == x[0, 2, 2].tolist()  # the centre column stays put, heights untouched
+    assert seen == set(range(8))
+
+
+def test_resume_is_bit_exact_with_augmentation(tiny_index, tmp_path):
+    task, p = _task(tiny_index, augment=True)
+    cfg = dataclasses.replace(p.tokenizer_train, max_steps=4, ckpt_every=100, val_every=0, log_every=1)
+    Trainer(task, cfg, tmp_path / "full", progress=False, tensorboard=False).fit()
+    Trainer(_task(tiny_index, augment=True)[0], cfg, tmp_path / "split", progress=False, tensorboard=False).fit(stop_at_step=2)
+    Trainer(_task(tiny_index, augment=True)[0], cfg, tmp_path / "split", progress=False, tensorboard=False,
+            resume=True).fit()
+    plain = Trainer(_task(tiny_index)[0], cfg, tmp_path / "plain", progress=False, tensorboard=False)
+    plain.fit()
+    a, b = load_file(tmp_path / "full" / "model.safetensors"), load_file(tmp_path / "split" / "model.safetensors")
+    c = load_file(tmp_path / "plain" / "model.safetensors")
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert any(not torch.equal(a[k], c[k]) for k in a)  # the augmentation did change what was trained on
+
+
 def test_grid_mismatch_is_a_clear_error(tmp_path):
     idx = SceneIndex(grid=get_grid("occ3d-nuscenes"), label_format="occ3d", root=str(tmp_path), scenes=[],
                      splits={"train": [], "val": []})
