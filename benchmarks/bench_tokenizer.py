@@ -7,7 +7,11 @@ in a fresh subprocess so its peak RSS (``VmHWM`` from /proc/self/status, i.e. th
 high-water mark of resident memory) is not mixed with the encode/decode runs; the figure printed
 beside it is the increase over the RSS just before the first step (model + optimiser + data).
 
-    python benchmarks/bench_tokenizer.py [--preset paper] [--threads 2] [--repeats 3] [--batch 1]
+``--loss`` adds, in the same run, the reconstruction loss's forward + backward on one batch of
+logits: the autograd composition of the standalone reference terms against the fused two-pass
+``fused_recon_loss`` that training uses, and their ratio.
+
+    python benchmarks/bench_tokenizer.py [--preset paper] [--threads 2] [--repeats 3] [--batch 1] [--loss]
 """
 
 from __future__ import annotations
@@ -89,6 +93,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--batch", type=int, default=1, help="frames per call for encode/decode and the train step")
     ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--loss", action="store_true", help="also time the reference vs the fused loss")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -112,6 +117,8 @@ def main() -> None:
             dec = _median_ms(lambda: _run_autocast(ctx, lambda: model.decode_labels(model.indices_to_fhat(idx))),
                              args.repeats)
         print(f"  {precision:4s} encode {enc / args.batch:8.1f} ms/frame   decode {dec / args.batch:8.1f} ms/frame")
+    if args.loss:
+        _bench_loss(cfg, x, args.repeats)
     if args.skip_train:
         return
     ctx_mp = mp.get_context("spawn")
@@ -124,6 +131,35 @@ def main() -> None:
         print(f"  {precision:4s} train step (fwd + loss + bwd + AdamW) at batch {args.batch}: {r['ms']:8.1f} ms; "
               f"peak RSS {r['peak_mib']:.0f} MiB (VmHWM; {r['peak_mib'] - r['rss_before_mib']:.0f} MiB above the "
               f"{r['rss_before_mib']:.0f} MiB before the first step)")
+
+
+def _bench_loss(cfg, labels, repeats: int) -> None:
+    import torch.nn.functional as F
+
+    from occtens.tokenizer.losses import fused_recon_loss, geo_scal_loss, lovasz_softmax, sem_scal_loss
+
+    w = cfg.loss
+    B = labels.shape[0]
+    X, Y, Z = cfg.grid_spec().shape
+    K = cfg.num_classes
+    y = labels.long()
+    base = torch.randn(B, X, Y, Z, K, generator=torch.Generator().manual_seed(1))
+
+    def reference():
+        z = base.clone().requires_grad_()
+        logits = z.permute(0, 4, 1, 2, 3)
+        total = (w.ce * F.cross_entropy(logits, y) + w.lovasz * lovasz_softmax(logits, y, max_voxels=w.lovasz_voxels)
+                 + w.geo_scal * geo_scal_loss(logits, y, cfg.free_index) + w.sem_scal * sem_scal_loss(logits, y))
+        total.backward()
+
+    def fused():
+        z = base.clone().requires_grad_()
+        total, _ = fused_recon_loss(z.view(-1, K), y.reshape(-1), w, cfg.free_index)
+        total.backward()
+
+    ref_ms, fused_ms = _median_ms(reference, repeats), _median_ms(fused, repeats)
+    print(f"  loss fwd + bwd on {B} x {X * Y * Z} voxels x {K} classes (lovasz_voxels {w.lovasz_voxels}): "
+          f"reference autograd {ref_ms:.1f} ms, fused {fused_ms:.1f} ms ({ref_ms / fused_ms:.2f}x)")
 
 
 def _run_autocast(ctx, fn):
