@@ -78,7 +78,12 @@ def load_pretrained_state(run_dir: str | Path, model: torch.nn.Module, config: A
         want = kind or type(config).__name__
         if meta["kind"] != want:
             raise CheckpointError(f"{run_dir / CONFIG_FILE}: holds a {meta['kind']!r} model, expected {want!r}")
-        saved = meta["config"]
+        # through the dataclass first: a field added after the checkpoint was written reads as its
+        # default (new fields must default to the behaviour that existed before them)
+        try:
+            saved = to_dict(from_dict(type(config), meta["config"]))
+        except ConfigError as e:
+            raise CheckpointError(f"{run_dir / CONFIG_FILE}: {e}") from None
         now = to_dict(config)
         if saved != now:
             diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))

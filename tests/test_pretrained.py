@@ -38,3 +38,24 @@ def test_refuses_mismatch_and_truncation(tmp_path):
         load_pretrained_state(tmp_path, torch.nn.Linear(4, 2), cfg)
     with pytest.raises(CheckpointError, match="not found"):
         load_pretrained_config(tmp_path / "nope", NetConfig)
+
+
+def test_config_written_before_a_new_field_loads_with_its_default(tmp_path):
+    """A checkpoint saved before a field existed loads (the field at its default) and still refuses real differences."""
+    import json
+
+    save_pretrained(tmp_path, _net(NetConfig()), NetConfig())
+
+    @dataclass
+    class NetConfigV2:
+        width: int = 4
+        augment: bool = False  # added later; the default is the old behaviour
+
+    meta = json.loads((tmp_path / "config.json").read_text())
+    assert "augment" not in meta["config"]
+    cfg = load_pretrained_config(tmp_path, NetConfigV2, kind="NetConfig")
+    net = torch.nn.Linear(4, 2)
+    load_pretrained_state(tmp_path, net, cfg, kind="NetConfig")
+    assert torch.equal(net.weight, _net(NetConfig()).weight)
+    with pytest.raises(CheckpointError, match=r"differs .*\['augment'\]"):
+        load_pretrained_state(tmp_path, net, NetConfigV2(augment=True), kind="NetConfig")
