@@ -127,7 +127,7 @@ def cpu() -> Preset:
         ),
         motion=MotionTokenizerConfig(num_bins=(32, 16, 16)),
         tokenizer_train=TrainConfig(
-            batch_size=1, lr=3e-3, min_lr_ratio=0.05, weight_decay=0.0, warmup_steps=100, max_steps=2000,
+            batch_size=1, lr=3e-3, min_lr_ratio=0.05, weight_decay=0.0, warmup_steps=100, max_steps=1600,
             max_minutes=15.0, precision="fp32", ckpt_every=500, log_every=20, val_every=800, val_batches=16,
             num_workers=1,
         ),
