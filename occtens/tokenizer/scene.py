@@ -244,7 +244,7 @@ class SceneTokenizer(nn.Module):
         hd = self.cfg.head_dim
         # channels last (a free view when the conv wrote channels-last memory), then one GEMM shared
         # by every voxel with classes innermost
-        feats = F.silu(h.permute(0, 2, 3, 1)).reshape(-1, hd)
+        feats = F.silu(h).permute(0, 2, 3, 1).reshape(-1, hd)  # silu on the contiguous conv output
         return F.linear(feats, self.head.weight, self.head.bias)
 
     def decode(self, f_hat_BCSS: Tensor) -> Tensor:
