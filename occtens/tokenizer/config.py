@@ -56,9 +56,9 @@ class TokenizerConfig:
     # and the kernel of the convs in and out of the network (3, or 1 for a per-column stem/head)
     full_res_blocks: int | None = None
     stem_kernel: int = 3
-    # > 1 folds patch x patch columns into channels before the first conv (pixel-unshuffle) and the
-    # decoder unfolds them after its last (pixel-shuffle): no conv runs at full resolution, which on
-    # a CPU is most of the cost; the stride-2 levels then cover downsample / patch
+    # > 1 folds patch x patch columns into channels before the first conv and the decoder unfolds
+    # them after its last: no conv runs at full resolution, which on a CPU is most of the cost; the
+    # stride-2 levels then cover downsample / patch
     patch: int = 1
     downsample: int = 8
     head_dim: int = 16  # per-voxel feature size the decoder hands to the shared class head

@@ -129,12 +129,12 @@ class Decoder(nn.Module):
 class TokenizerOutput:
     """What one training pass gives the loss and the logs (contract 10).
 
-    The logits stay in the order the decoder produces voxels (``voxel_order``: patch-major when
-    the tokenizer folds patches, else [b, x, y, z]); :meth:`flat_labels` puts labels in that same
+    The logits stay in the order the decoder produces voxels (patch-major [b, x/p, y/p, i, j, z]
+    when the tokenizer folds p x p patches, else [b, x, y, z]); :meth:`flat_labels` puts labels in that same
     order, which is cheap (one byte per voxel) where reordering the logits is not (18 floats).
     """
 
-    logits_flat: Tensor  # (N, num_classes), N = B*X*Y*Z voxels in voxel_order
+    logits_flat: Tensor  # (N, num_classes), N = B*X*Y*Z voxels in the decoder's order (above)
     f_hat: Tensor  # (B, C, S, S) quantized latent (detached values; equals indices_to_fhat(indices))
     vq_loss: Tensor  # scalar
     indices: list[Tensor]  # per scale (B, s_k, s_k) long
