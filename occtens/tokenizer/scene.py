@@ -86,7 +86,6 @@ class Encoder(nn.Module):
     def __init__(self, c_in: int, channels: tuple[int, ...], num_res_blocks: int, c_latent: int,
                  full_res_blocks: int | None = None, stem_kernel: int = 3, patch: int = 1) -> None:
         super().__init__()
-        self.patch = patch
         self.conv_in = nn.Conv2d(c_in * patch * patch, channels[0], stem_kernel, padding=stem_kernel // 2)
         layers: list[nn.Module] = []
         for i in range(len(channels) - 1):
@@ -109,7 +108,6 @@ class Decoder(nn.Module):
     def __init__(self, c_latent: int, channels: tuple[int, ...], num_res_blocks: int, c_out: int,
                  full_res_blocks: int | None = None, stem_kernel: int = 3, patch: int = 1) -> None:
         super().__init__()
-        self.patch = patch
         self.conv_in = nn.Conv2d(c_latent, channels[-1], 3, padding=1)
         layers: list[nn.Module] = [ResBlock(channels[-1], channels[-1]) for _ in range(num_res_blocks)]
         for i in reversed(range(len(channels) - 1)):
@@ -146,19 +144,20 @@ class TokenizerOutput:
         """(B, X, Y, Z) labels -> (N,) long in the logits' voxel order."""
         return _to_voxel_order(labels_BXYZ, self.patch).reshape(-1).long()
 
+    @property
+    def batch_size(self) -> int:
+        return self.logits_flat.shape[0] // math.prod(self.grid_shape)
+
     def predicted_labels(self) -> Tensor:
         """argmax per voxel, uint8 (B, X, Y, Z) in the natural order."""
-        B = self.logits_flat.shape[0] // math.prod(self.grid_shape)
         pred = self.logits_flat.argmax(dim=1).to(torch.uint8)
-        return _from_voxel_order(pred, B, self.grid_shape, self.patch)
+        return _from_voxel_order(pred, self.batch_size, self.grid_shape, self.patch)
 
     @property
     def logits(self) -> Tensor:
         """(B, num_classes, X, Y, Z) view (a copy when patches are folded): for inspection, not the hot path."""
-        X, Y, Z = self.grid_shape
         K = self.logits_flat.shape[1]
-        B = self.logits_flat.shape[0] // (X * Y * Z)
-        return _from_voxel_order(self.logits_flat, B, self.grid_shape, self.patch, K).permute(0, 4, 1, 2, 3)
+        return _from_voxel_order(self.logits_flat, self.batch_size, self.grid_shape, self.patch, K).permute(0, 4, 1, 2, 3)
 
     def usage_fraction(self) -> list[float]:
         """Per scale, the fraction of the codebook used in this batch (for logs)."""
@@ -242,9 +241,9 @@ class SceneTokenizer(nn.Module):
         """f_hat -> (N, num_classes) logits in voxel order (see :class:`TokenizerOutput`)."""
         h = self.decoder(f_hat_BCSS)  # (B, p*p*Z*head_dim, X/p, Y/p), channel = ((i p + j) Z + z) head_dim + d
         hd = self.cfg.head_dim
-        # channels last (a free view when the conv wrote channels-last memory), then one GEMM shared
-        # by every voxel with classes innermost
-        feats = F.silu(h).permute(0, 2, 3, 1).reshape(-1, hd)  # silu on the contiguous conv output
+        # SiLU on the contiguous conv output, then one channels-last copy to (voxels, head_dim) and
+        # one GEMM shared by every voxel, classes innermost
+        feats = F.silu(h).permute(0, 2, 3, 1).reshape(-1, hd)
         return F.linear(feats, self.head.weight, self.head.bias)
 
     def decode(self, f_hat_BCSS: Tensor) -> Tensor:
