@@ -101,21 +101,20 @@ def lovasz_softmax(logits_BKXYZ: Tensor, labels_BXYZ: Tensor, classes: str = "pr
 
 
 def _geo_from_probs(probs_NK: Tensor, labels_N: Tensor, free_index: int) -> Tensor:
-    p_free = probs_NK[:, free_index]
-    t_free = (labels_N == free_index).to(p_free.dtype)
-    n_free = t_free.sum()
-    t_sum = t_free.numel() - n_free  # occupied voxels in the target
-    p_sum = p_free.numel() - p_free.sum()  # sum of p_occ = 1 - p_free
-    free_hit = (p_free * t_free).sum()  # sum over free voxels of p_free
-    inter = t_sum - ((p_free.sum() - free_hit))  # sum over occupied voxels of p_occ
-    loss = p_free.new_zeros(())
+    p_occ = 1.0 - probs_NK[:, free_index]
+    t_occ = (labels_N != free_index).to(p_occ.dtype)
+    inter = (p_occ * t_occ).sum()
+    p_sum, t_sum = p_occ.sum(), t_occ.sum()
+    n_free = t_occ.numel() - t_sum
+    loss = p_occ.new_zeros(())
     # a term whose denominator is empty (e.g. an all-free batch) has no meaning and is skipped
     if p_sum > 0:
         loss = loss + _bce_to_one(inter / p_sum)
     if t_sum > 0:
         loss = loss + _bce_to_one(inter / t_sum)
     if n_free > 0:
-        loss = loss + _bce_to_one(free_hit / n_free)
+        # sum over free voxels of (1 - p_occ) = their free probability
+        loss = loss + _bce_to_one((probs_NK[:, free_index] * (1.0 - t_occ)).sum() / n_free)
     return loss
 
 
