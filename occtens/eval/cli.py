@@ -230,19 +230,11 @@ def cmd_longterm(args: argparse.Namespace) -> int:
 
 
 def cmd_table(args: argparse.Namespace) -> int:
-    import json
-
     from occtens.eval.tables import forecast_markdown, planning_markdown
-    from occtens.io import atomic_write_text
+    from occtens.io import atomic_write_text, read_json
 
-    reps = []
-    for path in args.reports:
-        try:
-            reps.append(json.loads(Path(path).read_text()))
-        except FileNotFoundError:
-            raise FileNotFoundError(f"{path}: report not found") from None
-        except (OSError, json.JSONDecodeError) as e:
-            raise ValueError(f"{path}: not a readable JSON report ({e})") from None
+    reps = [read_json(path, "JSON report", ValueError, missing=FileNotFoundError, missing_msg="report not found")
+            for path in args.reports]
     kinds = {"planning" if "l2_at" in r else "forecast" if "miou" in r else None for r in reps}
     if None in kinds or len(kinds) != 1:
         raise ValueError(f"{', '.join(args.reports)}: expected reports of one kind (all forecast or all planning)")
