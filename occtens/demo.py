@@ -32,7 +32,7 @@ PLANNERS = ("cv-planner",)
 class DemoSettings:
     """Sizes of one demo run. The defaults are the full demo; :meth:`quick` is the smoke run."""
 
-    train_scenes: int = 10
+    train_scenes: int = 40
     val_scenes: int = 4
     frames: int = 40
     seed: int = 0

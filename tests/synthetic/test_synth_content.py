@@ -109,7 +109,7 @@ def test_tiny_set_has_many_classes(tiny_synth):
 @pytest.mark.slow
 def test_default_set_has_at_least_12_classes(tmp_path):
     s = generate_dataset(tmp_path / "d", SynthConfig(workers=2))
-    assert len(s.scenes["train"]) == 10 and len(s.scenes["val"]) == 4 and s.frames == 14 * 40
+    assert len(s.scenes["train"]) == 40 and len(s.scenes["val"]) == 4 and s.frames == 44 * 40
     present = s.classes_present()
     assert len(present) >= 12, present
     # and every one of them really is in the files: recount a sample scene

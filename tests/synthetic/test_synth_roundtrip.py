@@ -149,3 +149,25 @@ def test_static_cells_follow_the_ego_through_a_turn(tmp_path):
     wrong, _ = _warp_agreement(la, lb, (rels[t][0], rels[t][1], 0.0), MANMADE)  # the turn ignored
     assert n > 200 and agree > 0.97, (agree, n)
     assert wrong < agree - 0.05, (wrong, agree)
+
+
+def test_val_worlds_do_not_depend_on_the_number_of_train_worlds(tmp_path):
+    """The val split is a fixed benchmark: growing the train set (the default did, 10 -> 40) must
+    not change a single val voxel, or results on the "default val split" stop being comparable."""
+    from occtens.data.synthetic import SynthConfig, generate_dataset
+    from synth_helpers import load_labels
+
+    roots = []
+    for n_train in (0, 2):
+        root = tmp_path / f"t{n_train}"
+        generate_dataset(root, SynthConfig(train_scenes=n_train, val_scenes=1, frames=3, seed=5))
+        roots.append(root)
+    anns = [load_json(r / "annotations.json") for r in roots]
+    assert anns[0]["val_split"] == anns[1]["val_split"]
+    name = anns[0]["val_split"][0]
+    infos = [a["scene_infos"][name] for a in anns]
+    assert list(infos[0]) == list(infos[1])  # same sample tokens
+    for tok in infos[0]:
+        a, b = (load_labels(r, inf[tok])["semantics"] for r, inf in zip(roots, infos))
+        assert np.array_equal(a, b)
+    assert anns[0]["train_split"] == [] and len(anns[1]["train_split"]) == 2

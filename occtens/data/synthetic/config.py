@@ -17,7 +17,10 @@ class SynthConfig:
     """What to generate. Every world (scene) is a fresh procedural map drawn from ``seed``.
 
     ``train_scenes`` / ``val_scenes``: scene counts per split; val scenes are drawn from a
-    different branch of the seed tree, so they are different maps, never copies of train ones.
+    different branch of the seed tree, so they are different maps, never copies of train ones
+    (the val worlds do not depend on ``train_scenes``). The default is 40 train worlds: a scene
+    tokenizer fit on 10 memorised them (train-split recon mIoU 60 against val 38), and 40 cost
+    under a minute to write on two cores.
     ``frames``: keyframes per scene at ``frame_interval_us`` (2 Hz = 500000 us, as nuScenes).
     A scene is a function of (seed, split, scene index, frames, frame interval): the traffic
     around the ego is spawned along the route it can reach in the scene's duration, so a longer
@@ -28,7 +31,7 @@ class SynthConfig:
     for any value).
     """
 
-    train_scenes: int = 10
+    train_scenes: int = 40
     val_scenes: int = 4
     frames: int = 40
     seed: int = 0
