@@ -102,7 +102,9 @@ def cpu() -> Preset:
     cost the tokenizer almost nothing. The latent keeps all 625 positions; the coarse scales are few
     and small, which keeps the world model's sequence short (1 + 1 + 9 + 49 + 169 + 625 tokens per
     frame). Dead codes are restarted every 100 steps: with 4096 codes and 853 picks per step, a
-    shorter window would restart codes that are merely rare.
+    shorter window would restart codes that are merely rare. Frames are augmented by the 8 BEV
+    symmetries: without them the tokenizer memorised the training worlds (train-split recon mIoU 60
+    against val 38 after 50 minutes).
     """
     return Preset(
         name="cpu",
@@ -123,6 +125,7 @@ def cpu() -> Preset:
             beta=0.25,
             restart_bank_size=4096,
             restart_every=100,
+            augment=True,
             loss=TokenizerLossConfig(lovasz_voxels=65536),
         ),
         motion=MotionTokenizerConfig(num_bins=(32, 16, 16)),
