@@ -62,6 +62,10 @@ class TokenizerConfig:
     patch: int = 1
     downsample: int = 8
     head_dim: int = 16  # per-voxel feature size the decoder hands to the shared class head
+    # > 0 puts a 1x1 hidden layer of this width (+ SiLU) before the decoder's last conv: with a
+    # patch fold, that conv alone turns one feature vector into the features of p*p*Z voxels, and a
+    # single linear map is a narrow way to place small objects inside the patch; 0 = none
+    out_hidden: int = 0
     code_dim: int = 128  # C
     codebook_size: int = 4096  # V
     scales: tuple[int, ...] = (1, 5, 10, 15, 20, 25)
@@ -147,6 +151,8 @@ class TokenizerConfig:
             raise ValueError(f"restart_every must be >= 0, got {self.restart_every}")
         if self.full_res_blocks is not None and self.full_res_blocks < 0:
             raise ValueError(f"full_res_blocks must be >= 0 or null, got {self.full_res_blocks}")
+        if not isinstance(self.out_hidden, int) or self.out_hidden < 0:
+            raise ValueError(f"out_hidden must be an int >= 0, got {self.out_hidden!r}")
         if self.stem_kernel not in (1, 3):
             raise ValueError(f"stem_kernel must be 1 or 3, got {self.stem_kernel}")
         if self.num_res_blocks < 0:

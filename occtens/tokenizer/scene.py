@@ -106,7 +106,8 @@ class Decoder(nn.Module):
     """(B, C, S, S) -> (B, c_out, S*d, S*d): the encoder mirrored (nearest x2 + conv to upsample)."""
 
     def __init__(self, c_latent: int, channels: tuple[int, ...], num_res_blocks: int, c_out: int,
-                 full_res_blocks: int | None = None, stem_kernel: int = 3, patch: int = 1) -> None:
+                 full_res_blocks: int | None = None, stem_kernel: int = 3, patch: int = 1,
+                 out_hidden: int = 0) -> None:
         super().__init__()
         self.conv_in = nn.Conv2d(c_latent, channels[-1], 3, padding=1)
         layers: list[nn.Module] = [ResBlock(channels[-1], channels[-1]) for _ in range(num_res_blocks)]
@@ -116,11 +117,21 @@ class Decoder(nn.Module):
             layers += [ResBlock(channels[i], channels[i]) for _ in range(n)]
         self.body = nn.Sequential(*layers)
         self.norm_out = nn.GroupNorm(_groups(channels[0]), channels[0])
-        self.conv_out = nn.Conv2d(channels[0], c_out * patch * patch, stem_kernel, padding=stem_kernel // 2)
+        c_last = channels[0]
+        # optional 1x1 hidden layer (TokenizerConfig.out_hidden): the last conv expands one feature
+        # vector into p*p*Z voxels' features, a hidden layer makes that map non-linear
+        self.hidden = None
+        if out_hidden > 0:
+            self.hidden = nn.Conv2d(channels[0], out_hidden, 1)
+            c_last = out_hidden
+        self.conv_out = nn.Conv2d(c_last, c_out * patch * patch, stem_kernel, padding=stem_kernel // 2)
 
     def forward(self, z: Tensor) -> Tensor:
         """-> (B, c_out * patch^2, X/p, Y/p): the caller unfolds patches (see SceneTokenizer)."""
-        return self.conv_out(F.silu(self.norm_out(self.body(self.conv_in(z)))))
+        h = F.silu(self.norm_out(self.body(self.conv_in(z))))
+        if self.hidden is not None:
+            h = F.silu(self.hidden(h))
+        return self.conv_out(h)
 
 
 @dataclass
@@ -200,7 +211,7 @@ class SceneTokenizer(nn.Module):
             cfg.codebook_size, cfg.code_dim, cfg.scales, cfg.phi_count, cfg.phi_ratio, cfg.beta, cfg.restart_bank_size
         )
         self.decoder = Decoder(cfg.code_dim, cfg.channels, cfg.num_res_blocks, Z * cfg.head_dim,
-                               cfg.full_res_blocks, cfg.stem_kernel, cfg.patch)
+                               cfg.full_res_blocks, cfg.stem_kernel, cfg.patch, cfg.out_hidden)
         self.head = nn.Linear(cfg.head_dim, grid.num_classes)
         if cfg.free_prior is not None:
             # softmax(bias) puts free_prior on free and the rest evenly on the other classes

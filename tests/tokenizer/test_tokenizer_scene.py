@@ -286,3 +286,27 @@ def test_free_prior_initialises_the_class_head():
     assert p[17].item() == pytest.approx(0.9)
     assert torch.allclose(p[:17], torch.full((17,), 0.1 / 17))
     assert torch.all(SceneTokenizer(small_cfg(free_prior=None)).head.bias.detach() != 0)  # default Linear init
+
+
+def test_decoder_out_hidden_layer_is_on_the_path():
+    """out_hidden > 0: a 1x1 hidden layer feeds the decoder's last conv (and the state dict of
+    out_hidden = 0 models, i.e. every earlier checkpoint, keeps its keys)."""
+    plain = SceneTokenizer(small_cfg(patch=2, channels=(16, 16, 16), stem_kernel=1))
+    assert plain.decoder.hidden is None and not any("hidden" in k for k in plain.state_dict())
+    torch.manual_seed(0)
+    m = SceneTokenizer(small_cfg(patch=2, channels=(16, 16, 16), stem_kernel=1, out_hidden=12))
+    assert m.decoder.hidden.in_channels == 16 and m.decoder.conv_out.in_channels == 12
+    x = labels()
+    out = m(x)
+    assert out.logits.shape == (2, 18, 16, 16, 4)
+    TokenizerLoss(m.cfg)(out, x)[0].backward()
+    assert m.decoder.hidden.weight.grad.abs().sum() > 0
+    f1, f2 = torch.randn(2, 1, 8, 2, 2).unbind(0)
+    with torch.no_grad():
+        assert not torch.equal(m.decode(f1), m.decode(f2))
+        m.decoder.hidden.weight.zero_()
+        m.decoder.hidden.bias.zero_()
+        # SiLU(0) = 0: with the hidden layer silenced the logits no longer depend on the latent
+        assert torch.equal(m.decode(f1), m.decode(f2))
+    with pytest.raises(ValueError, match="out_hidden"):
+        small_cfg(out_hidden=-1)
