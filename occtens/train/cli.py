@@ -9,6 +9,7 @@ plain (one process) and under ``torchrun --nproc_per_node W -m occtens.cli train
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import json
 import sys
@@ -106,10 +107,11 @@ def resolve_preset(args: argparse.Namespace, train_section: str) -> Any:
 def run_training(task: Any, train_cfg: Any, args: argparse.Namespace, run_record: dict[str, Any]) -> int:
     """Build the Trainer for ``task``, fit, print a summary on rank 0; map training failures to CLI errors."""
     from occtens.cli import CLIError
-    from occtens.train.distributed import init_distributed, shutdown_distributed
+    from occtens.train.distributed import barrier, init_distributed, shutdown_distributed
     from occtens.train.trainer import NonFiniteError, Trainer
 
     env = init_distributed(train_cfg.device)
+    trainer = None
     try:
         out = Path(args.out)
         trainer = Trainer(task, train_cfg, out, resume=args.resume or args.resume_from is not None,
@@ -128,8 +130,15 @@ def run_training(task: Any, train_cfg: Any, args: argparse.Namespace, run_record
             if "miou" in val:
                 extra = f"; val recon mIoU {val['miou']:.2f}, IoU {val['iou']:.2f}"
             print(f"trained {task.name} to step {res.step} (stopped by {res.stopped_by}) in {out}{extra}")
+        if env.world_size > 1:
+            barrier()  # no rank tears its process group down while another still talks to it
         return 0
     finally:
+        # free the DDP wrapper (its reducer holds the process group) before destroying the group:
+        # a gloo group released during interpreter shutdown instead can abort the process
+        # ("terminate called without an active exception", seen once in a 2-process CLI test)
+        trainer = None
+        gc.collect()
         shutdown_distributed()
 
 
