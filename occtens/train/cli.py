@@ -130,8 +130,7 @@ def run_training(task: Any, train_cfg: Any, args: argparse.Namespace, run_record
             if "miou" in val:
                 extra = f"; val recon mIoU {val['miou']:.2f}, IoU {val['iou']:.2f}"
             print(f"trained {task.name} to step {res.step} (stopped by {res.stopped_by}) in {out}{extra}")
-        if env.world_size > 1:
-            barrier()  # no rank tears its process group down while another still talks to it
+        barrier()  # (a no-op in one process) no rank tears its group down while another still talks to it
         return 0
     finally:
         # free the DDP wrapper (its reducer holds the process group) before destroying the group:
