@@ -28,11 +28,20 @@ class TokenizerLossConfig:
     # training step. > 0 computes it on this many voxels drawn uniformly per batch (a stochastic
     # estimate of the same per-class Jaccard surrogate); 0 = every voxel (exact, the default).
     lovasz_voxels: int = 0
+    # per-class CE weights (weighted mean, as torch's cross_entropy(weight=...)); None = unweighted.
+    # Rare classes (a cone is 3e-5 of the voxels) get almost no CE gradient otherwise.
+    class_weights: tuple[float, ...] | None = None
+    # > 0 and no class_weights: the trainer fits w_c = f_c ** -class_balance from the train split's
+    # class frequencies f_c and stores them in class_weights (so the saved config carries them)
+    class_balance: float = 0.0
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if not v >= 0:
+            if f.name == "class_weights":
+                if v is not None and not (len(v) > 0 and all(x >= 0 for x in v) and any(x > 0 for x in v)):
+                    raise ValueError(f"loss.class_weights must be non-negative with one > 0, got {v}")
+            elif not v >= 0:
                 raise ValueError(f"loss.{f.name} must be >= 0, got {v}")
 
 
@@ -171,9 +180,16 @@ class TokenizerConfig:
         if not self.beta >= 0.0:
             raise ValueError(f"beta must be >= 0, got {self.beta}")
         self.loss.validate()
+        if self.loss.class_weights is not None and len(self.loss.class_weights) != grid.num_classes:
+            raise ValueError(
+                f"loss.class_weights: need one weight per class of grid {grid.name} ({grid.num_classes}), "
+                f"got {len(self.loss.class_weights)}"
+            )
 
     def __post_init__(self) -> None:
         # tuples from JSON lists; validate() runs in from_dict and when a model is built from it
+        if self.loss.class_weights is not None:
+            self.loss.class_weights = tuple(float(w) for w in self.loss.class_weights)
         self.channels = tuple(int(c) for c in self.channels)
         self.scales = tuple(int(s) for s in self.scales)
         if self.grid_shape is not None:

@@ -25,7 +25,8 @@ from torch import Tensor, nn
 
 from occtens.tokenizer.config import TokenizerConfig, TokenizerLossConfig
 
-__all__ = ["lovasz_softmax", "geo_scal_loss", "sem_scal_loss", "TokenizerLoss", "lovasz_grad", "fused_recon_loss"]
+__all__ = ["lovasz_softmax", "geo_scal_loss", "sem_scal_loss", "TokenizerLoss", "lovasz_grad", "fused_recon_loss",
+           "class_balanced_weights"]
 
 _EPS = 1e-12
 
@@ -173,6 +174,8 @@ def fused_recon_loss(logits_NK: Tensor, labels_N: Tensor, w: TokenizerLossConfig
                      generator: torch.Generator | None = None, chunk: int = 1 << 16) -> tuple[Tensor, dict[str, Tensor]]:
     """``w.ce CE + w.lovasz Lovasz + w.geo_scal geo_scal + w.sem_scal sem_scal`` of (N, K) logits, in chunks.
 
+    CE is the ``w.class_weights``-weighted mean when those are set (torch's ``cross_entropy(weight=)``).
+
     The same value and gradient as composing :func:`lovasz_softmax`, :func:`geo_scal_loss`,
     :func:`sem_scal_loss` and CE with autograd (pinned by the tests), at a fraction of the memory
     traffic: autograd keeps a dozen (N, K) intermediates alive and walks each of them again
@@ -190,16 +193,24 @@ def fused_recon_loss(logits_NK: Tensor, labels_N: Tensor, w: TokenizerLossConfig
         # ---- pass 1: per-class sums
         inter = torch.zeros(K, dtype=torch.float64, device=dev)  # sum over y = c of p_c
         p_sum = torch.zeros(K, dtype=torch.float64, device=dev)  # sum of p_c
-        ce_sum = torch.zeros((), dtype=torch.float64, device=dev)
         n_pos = torch.bincount(labels_N, minlength=K).to(torch.float64)
+        ce_per_class = torch.zeros(K, dtype=torch.float64, device=dev)  # sum over y = c of -log p_c
         for s in range(0, N, chunk):
             zc, yc = z[s:s + chunk], labels_N[s:s + chunk]
             logp = torch.log_softmax(zc, dim=1)
             p = logp.exp()
-            ce_sum += logp.gather(1, yc.unsqueeze(1)).sum(dtype=torch.float64)
-            inter.index_add_(0, yc, p.gather(1, yc.unsqueeze(1)).squeeze(1).double())
+            logp_true = logp.gather(1, yc.unsqueeze(1)).squeeze(1)
+            ce_per_class.index_add_(0, yc, -logp_true.double())
+            inter.index_add_(0, yc, logp_true.exp().double())
             p_sum += p.sum(dim=0, dtype=torch.float64)
-        ce = -ce_sum / N
+        if w.class_weights is None:
+            cw = None
+            ce_norm = float(N)
+            ce = ce_per_class.sum() / ce_norm
+        else:
+            cw = torch.tensor(w.class_weights, dtype=torch.float64, device=dev)
+            ce_norm = float((cw * n_pos).sum())  # sum of the voxels' weights
+            ce = (cw * ce_per_class).sum() / max(ce_norm, _EPS)
         # ---- sem_scal over present classes (free included)
         n_neg = N - n_pos
         present = n_pos > 0
@@ -276,7 +287,8 @@ def fused_recon_loss(logits_NK: Tensor, labels_N: Tensor, w: TokenizerLossConfig
         geo_free = w.geo_scal * (d_fhit - d_gpsum)  # ... of a free voxel
         d_inter_f, d_psum_f = d_inter.float(), d_psum.float()
         geo_occ_f, geo_free_f = float(geo_occ), float(geo_free)
-        ce_w = w.ce / N
+        ce_w = w.ce / max(ce_norm, _EPS)
+        cw_f = None if cw is None else cw.to(z.dtype)
         grad = torch.empty_like(z)
         for s in range(0, N, chunk):
             zc, yc = z[s:s + chunk], labels_N[s:s + chunk]
@@ -288,7 +300,10 @@ def fused_recon_loss(logits_NK: Tensor, labels_N: Tensor, w: TokenizerLossConfig
             G[:, free_index] += geo_free_f * is_free + geo_occ_f * (1.0 - is_free)
             # softmax Jacobian row by row, plus CE's (p - onehot) / N
             gc = p * (G - (p * G).sum(dim=1, keepdim=True))
-            gc += ce_w * (p - onehot)
+            if cw_f is None:
+                gc += ce_w * (p - onehot)
+            else:
+                gc += (ce_w * cw_f[yc]).unsqueeze(1) * (p - onehot)
             grad[s:s + chunk] = gc
         if g_lov is not None:
             g_lov = w.lovasz * g_lov
@@ -297,6 +312,27 @@ def fused_recon_loss(logits_NK: Tensor, labels_N: Tensor, w: TokenizerLossConfig
             else:
                 grad.index_add_(0, pick, g_lov)
     return _InjectGrad.apply(logits_NK, total, grad), parts
+
+
+def class_balanced_weights(counts_K, power: float) -> tuple[float, ...]:
+    """Per-class CE weights ``w_c = f_c ** -power`` from voxel counts, scaled so the voxels' mean weight is 1.
+
+    ``f_c`` is class c's share of the counted voxels. A class with no voxel gets the largest weight
+    of the counted ones (it has no CE term on this data; on other data it should count as rare).
+    ``power`` 0 gives all ones, 1 gives every class the same share of the CE.
+    """
+    counts = torch.as_tensor(counts_K, dtype=torch.float64).reshape(-1)
+    if not bool((counts >= 0).all()) or float(counts.sum()) <= 0:
+        raise ValueError(f"class counts must be non-negative with a positive total, got {counts.tolist()}")
+    if power < 0:
+        raise ValueError(f"class balance power must be >= 0, got {power}")
+    f = counts / counts.sum()
+    seen = f > 0
+    w = torch.zeros_like(f)
+    w[seen] = f[seen] ** -power
+    w = w / (f * w).sum()
+    w[~seen] = w[seen].max()
+    return tuple(float(x) for x in w)
 
 
 class TokenizerLoss(nn.Module):

@@ -20,6 +20,7 @@ Run folder (what ``occtens train tokenizer --out RUN_DIR`` leaves)::
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from pathlib import Path
 from typing import Any, Iterable, Mapping
@@ -34,14 +35,15 @@ from occtens.data.windows import OccFrames, collate_frames
 from occtens.eval.metrics import CodebookUsage, SemanticIoU
 from occtens.io import atomic_write_json
 from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig
-from occtens.tokenizer.losses import TokenizerLoss
+from occtens.tokenizer.losses import TokenizerLoss, class_balanced_weights
 from occtens.tokenizer.motion import MotionTokenizer, MotionTokenizerError
 from occtens.tokenizer.scene import SceneTokenizer, save_tokenizer
 from occtens.train.distributed import DistEnv, all_reduce_sum
 from occtens.train.logging import MetricWindow
 from occtens.train.trainer import TrainTask
 
-__all__ = ["TokenizerTask", "train_split_motions", "random_bev_symmetry", "MOTION_FILE", "MOTION_REPORT_FILE"]
+__all__ = ["TokenizerTask", "train_split_motions", "random_bev_symmetry", "class_counts", "MOTION_FILE",
+           "MOTION_REPORT_FILE"]
 
 MOTION_FILE = "motion_tokenizer.json"
 MOTION_REPORT_FILE = "motion_tokenizer_report.json"
@@ -51,6 +53,21 @@ def train_split_motions(index: SceneIndex, split: str | None) -> list[np.ndarray
     """Per scene of ``split`` with >= 2 frames: (T - 1, 3) relative ego motions (dx, dy, dtheta) of its later frames."""
     return [relative_motions(scene.ego2global_array())[1:]  # row 0 is not a motion
             for scene in index.split_scenes(split) if len(scene.frames) >= 2]
+
+
+def class_counts(frames: OccFrames, num_classes: int, max_frames: int = 64) -> np.ndarray:
+    """(K,) voxel counts per class over up to ``max_frames`` frames spread evenly over ``frames``.
+
+    Deterministic (no RNG), so every DDP rank and every resume counts the same frames.
+    """
+    n = len(frames)
+    if n == 0:
+        raise ValueError("no frames to count classes on (empty split)")
+    pick = np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int))
+    counts = np.zeros(num_classes, dtype=np.int64)
+    for i in pick:
+        counts += np.bincount(np.asarray(frames[int(i)]["labels"]).reshape(-1), minlength=num_classes)[:num_classes]
+    return counts
 
 
 def _grid_mismatch(index: SceneIndex, cfg: TokenizerConfig) -> str | None:
@@ -115,6 +132,11 @@ class TokenizerTask(TrainTask):
         self.train_split, self.val_split = train_split, val_split
         self.seed = seed
         self.cache = cache
+        if cfg.loss.class_balance > 0 and cfg.loss.class_weights is None and train_split is not None:
+            # fitted before the model is built, so the exported config.json carries the weights used
+            counts = class_counts(OccFrames(index, train_split), cfg.num_classes)
+            weights = class_balanced_weights(counts, cfg.loss.class_balance)
+            self.cfg = cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, class_weights=weights))
         self.loss_fn = TokenizerLoss(cfg)
         self.model: SceneTokenizer | None = None
 

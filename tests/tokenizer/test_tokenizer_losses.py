@@ -136,7 +136,8 @@ def test_tokenizer_loss_parts_equal_the_standalone_terms():
 
 def _reference_total(logits, y, w, generator):
     """The four terms composed with plain autograd, exactly as the standalone functions define them."""
-    ce = torch.nn.functional.cross_entropy(logits, y)
+    cw = None if w.class_weights is None else torch.tensor(w.class_weights, dtype=logits.dtype)
+    ce = torch.nn.functional.cross_entropy(logits, y, weight=cw)  # torch's weighted mean: the reference
     lov = lovasz_softmax(logits, y, max_voxels=w.lovasz_voxels, generator=generator)
     return w.ce * ce + w.lovasz * lov + w.geo_scal * geo_scal_loss(logits, y, 17) + w.sem_scal * sem_scal_loss(logits, y)
 
@@ -153,7 +154,9 @@ def test_fused_loss_matches_autograd_reference_in_value_and_gradient():
     mostly_free = torch.where(torch.rand(2, 6, 6, 4, generator=g) < 0.85, 17, torch.randint(0, 4, (2, 6, 6, 4), generator=g))
     cases += [mostly_free, torch.full((2, 6, 6, 4), 17)]  # realistic, and all free (geo's undefined terms skipped)
     weights = [TokenizerLossConfig(), TokenizerLossConfig(lovasz_voxels=50),
-               TokenizerLossConfig(ce=2.0, lovasz=0.0, geo_scal=1.5, sem_scal=0.0)]
+               TokenizerLossConfig(ce=2.0, lovasz=0.0, geo_scal=1.5, sem_scal=0.0),
+               TokenizerLossConfig(class_weights=tuple(0.5 + 0.25 * c for c in range(17)) + (0.1,)),
+               TokenizerLossConfig(lovasz_voxels=50, class_weights=(0.0,) * 5 + (3.0,) * 13)]  # zero-weight classes
     for y in cases:
         for w in weights:
             base = (3 * torch.randn(2, 6, 6, 4, 18, generator=g, dtype=torch.float64)).permute(0, 4, 1, 2, 3)

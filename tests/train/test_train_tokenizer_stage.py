@@ -186,3 +186,40 @@ def test_cli_resume_reuses_the_runs_own_preset(tiny_index, tmp_path, capsys):
     # naming a different setting on resume is refused with the differing field
     assert occtens_main(common + ["--resume", "--preset", "tiny", "--max-steps", "4"]) == 1
     assert "lr: 0.002 -> 0.001" in capsys.readouterr().err
+
+
+def test_class_balanced_weights_hand_computed():
+    from occtens.tokenizer.losses import class_balanced_weights
+
+    # counts 3, 1, 0 -> shares 0.75, 0.25; power 1: raw 4/3, 4, scaled by 1 / (0.75 * 4/3 + 0.25 * 4) = 1/2
+    assert class_balanced_weights([3, 1, 0], 1.0) == pytest.approx((2 / 3, 2.0, 2.0))
+    # power 0.5: raw 0.75^-0.5, 2; voxel mean 0.75^0.5 + 0.5
+    m = 0.75 ** 0.5 + 0.5
+    assert class_balanced_weights([3, 1, 0], 0.5) == pytest.approx((0.75 ** -0.5 / m, 2 / m, 2 / m))
+    assert class_balanced_weights([5, 7], 0.0) == pytest.approx((1.0, 1.0))
+    with pytest.raises(ValueError, match="positive total"):
+        class_balanced_weights([0, 0], 0.5)
+
+
+def test_class_balance_fits_weights_from_the_train_split_into_the_saved_config(tiny_index, tmp_path):
+    from occtens.data.windows import OccFrames
+    from occtens.tokenizer.losses import class_balanced_weights
+    from occtens.train.tokenizer_stage import class_counts
+
+    index = SceneIndex.load(tiny_index)
+    frames = OccFrames(index, "train")
+    direct = sum(np.bincount(np.asarray(frames[i]["labels"]).reshape(-1), minlength=18) for i in range(len(frames)))
+    assert class_counts(frames, 18, max_frames=10**6).tolist() == direct.tolist()
+    assert class_counts(frames, 18, max_frames=1).tolist() == np.bincount(
+        np.asarray(frames[0]["labels"]).reshape(-1), minlength=18).tolist()
+
+    p = tiny()
+    cfg = dataclasses.replace(p.tokenizer, loss=dataclasses.replace(p.tokenizer.loss, class_balance=0.5))
+    task = TokenizerTask(cfg, index, motion_cfg=p.motion, index_path=tiny_index)
+    expected = class_balanced_weights(class_counts(frames, 18), 0.5)
+    assert task.cfg.loss.class_weights == pytest.approx(expected)
+    assert max(expected) > 1.0 > min(expected)  # rare classes up, free down
+    tcfg = dataclasses.replace(p.tokenizer_train, max_steps=1, ckpt_every=100, val_every=0, log_every=1)
+    Trainer(task, tcfg, tmp_path / "run", progress=False, tensorboard=False).fit()
+    saved = load_tokenizer(tmp_path / "run").cfg
+    assert saved.loss.class_weights == pytest.approx(expected) and saved == task.cfg
