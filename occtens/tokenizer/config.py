@@ -28,6 +28,12 @@ class TokenizerLossConfig:
     # training step. > 0 computes it on this many voxels drawn uniformly per batch (a stochastic
     # estimate of the same per-class Jaccard surrogate); 0 = every voxel (exact, the default).
     lovasz_voxels: int = 0
+    # which lovasz_voxels voxels: "uniform" draws them at random; "hardest" takes those with the
+    # lowest probability of their true class and counts every other voxel as predicted right (zero
+    # error): the Lovasz extension at those errors, within max(1 - p_true) of the dropped voxels of
+    # the exact loss, and it keeps every voxel a rare class gets wrong (a uniform 10 % keeps 2 of a
+    # frame's 19 cone voxels)
+    lovasz_select: str = "uniform"
     # per-class CE weights (weighted mean, as torch's cross_entropy(weight=...)); None = unweighted.
     # Rare classes (a cone is 3e-5 of the voxels) get almost no CE gradient otherwise.
     class_weights: tuple[float, ...] | None = None
@@ -38,7 +44,10 @@ class TokenizerLossConfig:
     def validate(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if f.name == "class_weights":
+            if f.name == "lovasz_select":
+                if v not in ("uniform", "hardest"):
+                    raise ValueError(f"loss.lovasz_select must be 'uniform' or 'hardest', got {v!r}")
+            elif f.name == "class_weights":
                 if v is not None and not (len(v) > 0 and all(x >= 0 for x in v) and any(x > 0 for x in v)):
                     raise ValueError(f"loss.class_weights must be non-negative with one > 0, got {v}")
             elif not v >= 0:

@@ -51,27 +51,35 @@ def _probs_NK(logits_BKXYZ: Tensor) -> Tensor:
     return F.softmax(_flat_NK(logits_BKXYZ), dim=1)
 
 
-def lovasz_grad(gt_sorted_KP: Tensor) -> Tensor:
+def lovasz_grad(gt_sorted_KP: Tensor, fg_total_K: Tensor | None = None) -> Tensor:
     """Gradient of the Lovasz extension of the Jaccard loss at the sorted errors, per row.
 
     Row entries are 1 where the voxel belongs to the class, in order of decreasing error. Entry i
     is J(top i) - J(top i-1), where J(top i) = 1 - |gt \\ top_i| / |gt U top_i| is the Jaccard loss
-    when the i largest-error voxels are the mistakes.
+    when the i largest-error voxels are the mistakes. ``fg_total_K`` (default: the row sums) is
+    |gt| when the rows are a subset of the voxels whose other members count as predicted right.
     """
-    gts = gt_sorted_KP.sum(dim=1, keepdim=True)
+    gts = gt_sorted_KP.sum(dim=1, keepdim=True) if fg_total_K is None else fg_total_K.to(gt_sorted_KP.dtype)[:, None]
     intersection = gts - gt_sorted_KP.cumsum(dim=1)
     union = gts + (1.0 - gt_sorted_KP).cumsum(dim=1)
     jaccard = 1.0 - intersection / union
     return torch.cat([jaccard[:, :1], jaccard[:, 1:] - jaccard[:, :-1]], dim=1)
 
 
-def lovasz_softmax_flat(probs_KP: Tensor, labels_P: Tensor, classes: str = "present") -> Tensor:
-    """Lovasz-softmax of flattened probabilities (K, P) and labels (P,); mean over classes."""
+def lovasz_softmax_flat(probs_KP: Tensor, labels_P: Tensor, classes: str = "present",
+                        fg_total_K: Tensor | None = None) -> Tensor:
+    """Lovasz-softmax of flattened probabilities (K, P) and labels (P,); mean over classes.
+
+    ``fg_total_K``: per-class voxel counts of the whole set when the P voxels are a subset whose
+    other voxels are taken as perfectly predicted (zero error); "present" then means present in the
+    whole set. Default: the P voxels are the whole set.
+    """
     K = probs_KP.shape[0]
     fg_KP = F.one_hot(labels_P, K).t().to(probs_KP.dtype)
+    counts = fg_KP.sum(dim=1) if fg_total_K is None else fg_total_K
     if classes == "present":
-        keep = fg_KP.sum(dim=1) > 0
-        fg_KP, probs_KP = fg_KP[keep], probs_KP[keep]
+        keep = counts > 0
+        fg_KP, probs_KP, counts = fg_KP[keep], probs_KP[keep], counts[keep]
     elif classes != "all":
         raise ValueError(f"classes must be 'present' or 'all', got {classes!r}")
     if fg_KP.shape[0] == 0:
@@ -79,7 +87,7 @@ def lovasz_softmax_flat(probs_KP: Tensor, labels_P: Tensor, classes: str = "pres
     errors = (fg_KP - probs_KP).abs()
     errors_sorted, perm = torch.sort(errors, dim=1, descending=True)
     fg_sorted = torch.gather(fg_KP, 1, perm)
-    return (errors_sorted * lovasz_grad(fg_sorted)).sum(dim=1).mean()
+    return (errors_sorted * lovasz_grad(fg_sorted, None if fg_total_K is None else counts)).sum(dim=1).mean()
 
 
 def _lovasz_from_probs(probs_NK: Tensor, labels_N: Tensor, classes: str, max_voxels: int,
@@ -195,13 +203,18 @@ def fused_recon_loss(logits_NK: Tensor, labels_N: Tensor, w: TokenizerLossConfig
         p_sum = torch.zeros(K, dtype=torch.float64, device=dev)  # sum of p_c
         n_pos = torch.bincount(labels_N, minlength=K).to(torch.float64)
         ce_per_class = torch.zeros(K, dtype=torch.float64, device=dev)  # sum over y = c of -log p_c
+        hardest = w.lovasz > 0 and w.lovasz_select == "hardest" and 0 < w.lovasz_voxels < N
+        p_true_N = torch.empty(N if hardest else 0, dtype=z.dtype, device=dev)
         for s in range(0, N, chunk):
             zc, yc = z[s:s + chunk], labels_N[s:s + chunk]
             logp = torch.log_softmax(zc, dim=1)
             p = logp.exp()
             logp_true = logp.gather(1, yc.unsqueeze(1)).squeeze(1)
             ce_per_class.index_add_(0, yc, -logp_true.double())
-            inter.index_add_(0, yc, logp_true.exp().double())
+            p_true = logp_true.exp()
+            if hardest:
+                p_true_N[s:s + chunk] = p_true
+            inter.index_add_(0, yc, p_true.double())
             p_sum += p.sum(dim=0, dtype=torch.float64)
         if w.class_weights is None:
             cw = None
@@ -241,17 +254,23 @@ def fused_recon_loss(logits_NK: Tensor, labels_N: Tensor, w: TokenizerLossConfig
         if n_free > 0:
             geo = geo + _bce_to_one(x3)
 
-    # ---- Lovasz: autograd on the (sampled) subset
+    # ---- Lovasz: autograd on the (sampled or hardest) subset
     pick = None
+    fg_total = None
     if w.lovasz > 0:
         if 0 < w.lovasz_voxels < N:
-            pick = torch.randint(0, N, (w.lovasz_voxels,), generator=generator, device=dev)
+            if w.lovasz_select == "hardest":
+                # the voxels least sure of their true class; the others count as predicted right
+                pick = torch.topk(p_true_N, w.lovasz_voxels, largest=False, sorted=False).indices
+                fg_total = n_pos.to(z.dtype)
+            else:
+                pick = torch.randint(0, N, (w.lovasz_voxels,), generator=generator, device=dev)
             z_sub, y_sub = z[pick], labels_N[pick]
         else:
             z_sub, y_sub = z, labels_N
         with torch.enable_grad():
             z_sub = z_sub.detach().requires_grad_(need_grad)
-            lov = lovasz_softmax_flat(torch.softmax(z_sub, dim=1).t(), y_sub, "present")
+            lov = lovasz_softmax_flat(torch.softmax(z_sub, dim=1).t(), y_sub, "present", fg_total)
             g_lov = torch.autograd.grad(lov, z_sub)[0] if need_grad and lov.requires_grad else None
         lov = lov.detach()
     else:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -184,3 +185,39 @@ def test_fused_loss_without_grad_gives_the_value_only():
         got, _ = fused_recon_loss(_flat_NK(logits), y.reshape(-1), w, 17)
     torch.testing.assert_close(got, _reference_total(logits, y, w, None), rtol=1e-5, atol=1e-5)
     assert not got.requires_grad
+
+
+def test_hardest_voxel_lovasz_is_the_lovasz_extension_with_the_other_voxels_counted_right():
+    """lovasz_select="hardest": Lovasz on the M voxels least sure of their label equals the exact
+    Lovasz-softmax of logits where every other voxel is made perfectly right (value and gradient,
+    the other terms untouched), and stays within max(1 - p_true) of the dropped voxels of the exact loss."""
+    from occtens.tokenizer.config import TokenizerLossConfig
+    from occtens.tokenizer.losses import _flat_NK, fused_recon_loss
+
+    g = torch.Generator().manual_seed(5)
+    for y in (torch.randint(0, 18, (1, 6, 6, 5), generator=g),
+              torch.where(torch.rand(1, 6, 6, 5, generator=g) < 0.8, 17, torch.randint(0, 6, (1, 6, 6, 5), generator=g))):
+        yf = y.reshape(-1)
+        N, M = yf.numel(), 70
+        base = 4 * torch.randn(N, 18, generator=g, dtype=torch.float64)
+        base[torch.arange(N), yf] += 6.0  # most voxels fairly sure of their label
+        w = TokenizerLossConfig(lovasz_voxels=M, lovasz_select="hardest")
+        z = base.clone().requires_grad_()
+        got, parts = fused_recon_loss(z, yf, w, 17, chunk=29)
+        got.backward()
+        # the reference: the M lowest true-class probabilities kept, every other row a sure one-hot
+        p_true = torch.softmax(base, 1)[torch.arange(N), yf]
+        kept = torch.zeros(N, dtype=torch.bool)
+        kept[torch.argsort(p_true)[:M]] = True
+        ref_in = base.clone().requires_grad_()
+        sure = 1000.0 * torch.nn.functional.one_hot(yf, 18).double()
+        z_lov = torch.where(kept[:, None], ref_in, sure)
+        logits5 = lambda t: t.reshape(1, 6, 6, 5, 18).permute(0, 4, 1, 2, 3)  # noqa: E731
+        no_lov = dataclasses.replace(w, lovasz=0.0)
+        ref = _reference_total(logits5(ref_in), y, no_lov, None) + lovasz_softmax(logits5(z_lov), y)
+        ref.backward()
+        torch.testing.assert_close(got, ref, rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(z.grad, ref_in.grad, rtol=1e-7, atol=1e-10)
+        exact = lovasz_softmax(logits5(base), y)
+        assert abs(float(parts["lovasz"]) - float(exact)) <= float((1 - p_true[~kept]).max()) + 1e-12
+        assert float(parts["lovasz"]) <= float(exact) + 1e-12  # the extension is monotone in the errors

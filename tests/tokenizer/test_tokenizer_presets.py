@@ -42,6 +42,8 @@ def test_overrides_cli_and_yaml(tmp_path):
         get_preset("cpu", ["tokenizer.no_such_field=1"])
     w = get_preset("cpu", ["tokenizer.loss.class_weights=[" + ",".join(["2"] * 18) + "]"]).tokenizer.loss.class_weights
     assert w == (2.0,) * 18
+    with pytest.raises(ConfigError, match="lovasz_select must be"):
+        get_preset("cpu", ["tokenizer.loss.lovasz_select=best"])
     with pytest.raises(ConfigError, match="one weight per class"):
         get_preset("cpu", ["tokenizer.loss.class_weights=[1,2,3]"])
     with pytest.raises(ConfigError, match="class_weights must be non-negative"):
