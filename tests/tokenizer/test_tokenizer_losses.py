@@ -192,7 +192,7 @@ def test_hardest_voxel_lovasz_is_the_lovasz_extension_with_the_other_voxels_coun
     Lovasz-softmax of logits where every other voxel is made perfectly right (value and gradient,
     the other terms untouched), and stays within max(1 - p_true) of the dropped voxels of the exact loss."""
     from occtens.tokenizer.config import TokenizerLossConfig
-    from occtens.tokenizer.losses import _flat_NK, fused_recon_loss
+    from occtens.tokenizer.losses import fused_recon_loss
 
     g = torch.Generator().manual_seed(5)
     for y in (torch.randint(0, 18, (1, 6, 6, 5), generator=g),
