@@ -258,16 +258,13 @@ def fused_recon_loss(logits_NK: Tensor, labels_N: Tensor, w: TokenizerLossConfig
     pick = None
     fg_total = None
     if w.lovasz > 0:
-        if 0 < w.lovasz_voxels < N:
-            if w.lovasz_select == "hardest":
-                # the voxels least sure of their true class; the others count as predicted right
-                pick = torch.topk(p_true_N, w.lovasz_voxels, largest=False, sorted=False).indices
-                fg_total = n_pos.to(z.dtype)
-            else:
-                pick = torch.randint(0, N, (w.lovasz_voxels,), generator=generator, device=dev)
-            z_sub, y_sub = z[pick], labels_N[pick]
-        else:
-            z_sub, y_sub = z, labels_N
+        if hardest:
+            # the voxels least sure of their true class; the others count as predicted right
+            pick = torch.topk(p_true_N, w.lovasz_voxels, largest=False, sorted=False).indices
+            fg_total = n_pos.to(z.dtype)
+        elif 0 < w.lovasz_voxels < N:
+            pick = torch.randint(0, N, (w.lovasz_voxels,), generator=generator, device=dev)
+        z_sub, y_sub = (z, labels_N) if pick is None else (z[pick], labels_N[pick])
         with torch.enable_grad():
             z_sub = z_sub.detach().requires_grad_(need_grad)
             lov = lovasz_softmax_flat(torch.softmax(z_sub, dim=1).t(), y_sub, "present", fg_total)
@@ -317,7 +314,7 @@ def fused_recon_loss(logits_NK: Tensor, labels_N: Tensor, w: TokenizerLossConfig
             G = d_psum_f.expand_as(p) + onehot * d_inter_f
             is_free = (yc == free_index).to(p.dtype)
             G[:, free_index] += geo_free_f * is_free + geo_occ_f * (1.0 - is_free)
-            # softmax Jacobian row by row, plus CE's (p - onehot) / N
+            # softmax Jacobian row by row, plus CE's w_y (p - onehot) / sum of the voxels' w (w = 1 unweighted)
             gc = p * (G - (p * G).sum(dim=1, keepdim=True))
             if cw_f is None:
                 gc += ce_w * (p - onehot)
