@@ -97,6 +97,12 @@ class TokenizerConfig:
     # training cadence of quantizer.restart_dead_codes (read by the tokenizer training task)
     restart_every: int = 100  # optimiser steps between restarts; 0 = never
     restart_min_count: int = 1  # a code picked fewer times than this since the last restart is dead
+    # training only: over the first quantizer_warmup optimizer steps the decoder's input slides
+    # linearly from the encoder's F to the quantized f_hat ((1 - a) F + a f_hat, a = (step + 1) / N,
+    # still with F's gradient); the VQ loss trains the codes and the commitment from the first step.
+    # The autoencoder then learns its features before the quantizer's error sets in, instead of
+    # learning to decode codes that are still mostly wrong. 0 = quantized from the first step (VAR)
+    quantizer_warmup: int = 0
     # training only: each frame is seen under a random one of the 8 symmetries of the square BEV
     # plane (flip x, flip y, swap x and y); a mirrored street is still a street, and the small
     # synthetic / real training sets otherwise repeat the same buildings frame after frame
@@ -167,6 +173,8 @@ class TokenizerConfig:
             raise ValueError(f"channels must be positive, got {self.channels}")
         if self.restart_every < 0:
             raise ValueError(f"restart_every must be >= 0, got {self.restart_every}")
+        if not isinstance(self.quantizer_warmup, int) or self.quantizer_warmup < 0:
+            raise ValueError(f"quantizer_warmup must be an int >= 0 (optimizer steps), got {self.quantizer_warmup!r}")
         if self.full_res_blocks is not None and self.full_res_blocks < 0:
             raise ValueError(f"full_res_blocks must be >= 0 or null, got {self.full_res_blocks}")
         if not isinstance(self.out_hidden, int) or self.out_hidden < 0:

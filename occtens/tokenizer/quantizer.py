@@ -112,15 +112,20 @@ class MultiScaleQuantizer(nn.Module):
             raise ValueError(f"latent must be (B, {self.code_dim}, {S}, {S}), got {tuple(f_BCSS.shape)}")
 
     # ------------------------------------------------------------------ training
-    def quantize(self, f_BCSS: Tensor) -> QuantizerOutput:
+    def quantize(self, f_BCSS: Tensor, mix: float = 1.0) -> QuantizerOutput:
         """Training pass: f_hat (straight-through), VQ loss, indices and per-scale usage.
 
         The loss follows VAR: at every scale, on the cumulative f_hat so far,
         ``beta * ||sg(f_hat) - F||^2`` (commitment: pulls the encoder towards the codes) plus
         ``||f_hat - sg(F)||^2`` (pulls codes and Phi towards the encoder; the codebook is learnt by
         gradient), averaged over scales. ``f_hat_st`` carries f_hat's values and F's gradient.
+        ``mix`` < 1 (the quantizer warm-up, TokenizerConfig.quantizer_warmup) gives ``f_hat_st``
+        the values ``(1 - mix) F + mix f_hat`` instead, still with F's gradient; the loss, indices
+        and usage do not depend on it.
         """
         self._check_latent(f_BCSS)
+        if not 0.0 <= mix <= 1.0:
+            raise ValueError(f"quantizer mix must be in [0, 1], got {mix}")
         f_nograd = f_BCSS.detach()
         f_rest = f_nograd.clone()
         f_hat = torch.zeros_like(f_nograd)
@@ -142,7 +147,10 @@ class MultiScaleQuantizer(nn.Module):
             usage.append(counts)
             if self.training:
                 self._track(counts, r_NC.detach())
-        f_st = f_hat.detach() - f_nograd + f_BCSS  # straight-through: values of f_hat, gradient of F
+        if mix >= 1.0:
+            f_st = f_hat.detach() - f_nograd + f_BCSS  # straight-through: values of f_hat, gradient of F
+        else:
+            f_st = f_BCSS + mix * (f_hat.detach() - f_nograd)  # warm-up: part of the way from F to f_hat
         return QuantizerOutput(f_hat=f_hat.detach(), f_hat_st=f_st, vq_loss=vq_loss / K, indices=indices, usage=usage)
 
     # ------------------------------------------------------------------ dead codes

@@ -291,10 +291,14 @@ class SceneTokenizer(nn.Module):
     next_scale_input.__doc__ = MultiScaleQuantizer.next_scale_input.__doc__
 
     # ------------------------------------------------------------------ training
-    def forward(self, labels_BXYZ: Tensor) -> TokenizerOutput:
-        """Training pass: encode, quantize (straight-through), decode; losses are applied outside."""
+    def forward(self, labels_BXYZ: Tensor, quantizer_mix: float = 1.0) -> TokenizerOutput:
+        """Training pass: encode, quantize (straight-through), decode; losses are applied outside.
+
+        ``quantizer_mix`` < 1 decodes ``(1 - mix) F + mix f_hat`` (the quantizer warm-up, see
+        :meth:`MultiScaleQuantizer.quantize`); 1 decodes f_hat, as inference does.
+        """
         f = self.encode_latent(labels_BXYZ)
-        q = self.quantizer.quantize(f)
+        q = self.quantizer.quantize(f, quantizer_mix)
         return self._output(self._voxel_logits(q.f_hat_st), f_hat=q.f_hat, vq_loss=q.vq_loss, indices=q.indices,
                             usage=q.usage)
 

@@ -5,9 +5,11 @@
 the loss terms, voxel accuracy (all voxels and occupied voxels only, as sums / counts) and the
 fraction of the codebook each scale uses; every ``restart_every`` steps it calls the quantizer's
 dead-code restart (identical on every rank) with a generator seeded from (seed, step), so a
-resumed run restarts the same codes as an uninterrupted one. Validation reports reconstruction
-mIoU / IoU on the val split with the evaluation area's ``SemanticIoU`` (OccWorld protocol, free
-excluded) and codebook usage / perplexity with ``CodebookUsage``, counts summed over ranks.
+resumed run restarts the same codes as an uninterrupted one. With ``quantizer_warmup`` the
+decoder's input moves from F to f_hat over the first steps, a function of the step alone.
+Validation reports reconstruction mIoU / IoU on the val split with the evaluation area's
+``SemanticIoU`` (OccWorld protocol, free excluded) and codebook usage / perplexity with
+``CodebookUsage``, counts summed over ranks.
 
 Run folder (what ``occtens train tokenizer --out RUN_DIR`` leaves)::
 
@@ -42,8 +44,8 @@ from occtens.train.distributed import DistEnv, all_reduce_sum
 from occtens.train.logging import MetricWindow
 from occtens.train.trainer import TrainTask
 
-__all__ = ["TokenizerTask", "train_split_motions", "random_bev_symmetry", "class_counts", "MOTION_FILE",
-           "MOTION_REPORT_FILE"]
+__all__ = ["TokenizerTask", "quantizer_warmup_mix", "train_split_motions", "random_bev_symmetry", "class_counts",
+           "MOTION_FILE", "MOTION_REPORT_FILE"]
 
 MOTION_FILE = "motion_tokenizer.json"
 MOTION_REPORT_FILE = "motion_tokenizer_report.json"
@@ -100,6 +102,15 @@ def random_bev_symmetry(labels_BXYZ: torch.Tensor, generator: torch.Generator | 
     return torch.stack(out).contiguous()
 
 
+def quantizer_warmup_mix(step: int, warmup: int) -> float:
+    """How far the decoder's input is from F towards f_hat in the training step after ``step`` updates.
+
+    Linear: (step + 1) / warmup, so the first step already quantizes a little and step
+    ``warmup - 1`` (the warmup-th update) is fully quantized; 1 with no warm-up.
+    """
+    return 1.0 if warmup <= 0 else min(1.0, (step + 1) / warmup)
+
+
 class TokenizerTask(TrainTask):
     """Scene-tokenizer training on ``OccFrames`` of ``index``'s ``train_split`` (val on ``val_split``)."""
 
@@ -139,6 +150,7 @@ class TokenizerTask(TrainTask):
             self.cfg = cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, class_weights=weights))
         self.loss_fn = TokenizerLoss(cfg)
         self.model: SceneTokenizer | None = None
+        self.quantizer_mix = 1.0  # set per step by on_step_start (the quantizer warm-up)
 
     # ------------------------------------------------------------------ what the trainer asks
     def build_model(self) -> nn.Module:
@@ -175,9 +187,11 @@ class TokenizerTask(TrainTask):
         labels_BXYZ = batch["labels"]
         if self.cfg.augment:
             labels_BXYZ = random_bev_symmetry(labels_BXYZ)
-        out = model(labels_BXYZ)
+        out = model(labels_BXYZ, quantizer_mix=self.quantizer_mix)
         loss, parts = self.loss_fn(out, labels_BXYZ)
         metrics: dict[str, Any] = dict(parts)
+        if self.cfg.quantizer_warmup:
+            metrics["quantizer_mix"] = self.quantizer_mix
         with torch.no_grad():
             gt = out.flat_labels(labels_BXYZ)
             hit = out.logits_flat.argmax(1).eq(gt)
@@ -187,6 +201,9 @@ class TokenizerTask(TrainTask):
             for k, u in enumerate(out.usage):
                 metrics[f"usage_s{k}"] = (u > 0).float().mean()  # fraction of codes this rank's batch used
         return loss, metrics
+
+    def on_step_start(self, model: nn.Module, step: int, env: DistEnv) -> None:
+        self.quantizer_mix = quantizer_warmup_mix(step, self.cfg.quantizer_warmup)
 
     def on_step_end(self, model: nn.Module, step: int, env: DistEnv) -> Mapping[str, Any] | None:
         every = self.cfg.restart_every

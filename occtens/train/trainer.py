@@ -154,6 +154,12 @@ class TrainTask:
     def on_fit_start(self, model: nn.Module, run_dir: Path, env: DistEnv, resumed: bool) -> None:
         """Once, after the model is built (and restored on resume), before the first step."""
 
+    def on_step_start(self, model: nn.Module, step: int, env: DistEnv) -> None:
+        """Before each training step (``step`` = updates done so far): schedules the task keeps itself.
+
+        A pure function of ``step`` keeps a resumed run exact without any saved state.
+        """
+
     def on_step_end(self, model: nn.Module, step: int, env: DistEnv) -> Mapping[str, Any] | None:
         """After each optimizer update (``step`` = updates done). May return extra metrics to log."""
         return None
@@ -511,6 +517,7 @@ class Trainer:
             with anomaly:
                 while self.step < target:
                     batch = _to_device(next(batches), self.device)
+                    self.task.on_step_start(self.raw_model, self.step, env)
                     with self._autocast():
                         loss, metrics = self.task.training_step(self.model, batch)
                     if not isinstance(loss, torch.Tensor) or loss.numel() != 1:

@@ -105,6 +105,29 @@ def test_straight_through_gradient_reaches_encoder(model):
     assert g_code is None or g_code.abs().sum() == 0
 
 
+def test_quantizer_warmup_mix_blends_values_and_keeps_the_encoder_gradient(model):
+    """mix m: the decoder sees (1 - m) F + m f_hat, with d(input)/dF = identity; loss and codes unchanged."""
+    x = labels()
+    f = model.encode_latent(x).detach()
+    q = model.quantizer
+    full = q.quantize(f)
+    for m in (0.0, 0.25, 1.0):
+        fr = f.clone().requires_grad_(True)
+        out = q.quantize(fr, m)
+        torch.testing.assert_close(out.f_hat_st, (1 - m) * f + m * full.f_hat, rtol=0, atol=1e-6)
+        w = torch.randn_like(f)
+        (out.f_hat_st * w).sum().backward()
+        assert torch.equal(fr.grad, w)  # straight-through at every mix
+        assert torch.equal(out.vq_loss, full.vq_loss) and torch.equal(out.f_hat, full.f_hat)
+        assert all(torch.equal(a, b) for a, b in zip(out.indices, full.indices))
+    # mix 0 through the whole model decodes the encoder's F itself; mix 1 (the default) decodes f_hat
+    with torch.no_grad():
+        torch.testing.assert_close(model(x, quantizer_mix=0.0).logits, model.decode(f))
+        assert torch.equal(model(x, quantizer_mix=1.0).logits, model(x).logits)
+    with pytest.raises(ValueError, match="mix must be in"):
+        q.quantize(f, 1.5)
+
+
 def test_vq_loss_terms_go_to_the_right_side():
     """d vq / d F = 2 beta (F - f_hat) / n for one scale: the encoder gets the beta-weighted term."""
     torch.manual_seed(2)
@@ -158,6 +181,8 @@ def test_config_validation_names_the_field():
         small_cfg(grid_shape=(20, 20, 4))
     with pytest.raises(ValueError, match="channels"):
         small_cfg(channels=(8, 8))
+    with pytest.raises(ValueError, match="quantizer_warmup"):
+        small_cfg(quantizer_warmup=-1)
 
 
 def test_save_load_round_trip_and_refusals(tmp_path, model):

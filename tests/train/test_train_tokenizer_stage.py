@@ -99,6 +99,34 @@ def test_resume_is_bit_exact_with_dead_code_restarts(tiny_index, tmp_path):
     assert max(restarted) > 0  # restarts did happen (a 64-code book on a tiny batch has dead codes)
 
 
+def test_quantizer_warmup_schedule_is_logged_and_resumes_exactly(tiny_index, tmp_path):
+    """quantizer_warmup=3: the decoder input's mix is 1/3, 2/3, 1, 1 over steps 1-4 (a function of the
+    step alone), a run stopped at 2 and resumed equals the uninterrupted one, and the warm-up does
+    change training (the weights differ from a run without it)."""
+    from occtens.train.tokenizer_stage import quantizer_warmup_mix
+
+    assert [quantizer_warmup_mix(s, 3) for s in range(5)] == [1 / 3, 2 / 3, 1.0, 1.0, 1.0]
+    assert quantizer_warmup_mix(0, 0) == 1.0
+    p = tiny()
+    cfg = dataclasses.replace(p.tokenizer_train, max_steps=4, ckpt_every=100, val_every=0, log_every=1)
+    runs = {}
+    for name, warm in (("full", 3), ("plain", 0)):
+        task, _ = _task(tiny_index, quantizer_warmup=warm)
+        Trainer(task, cfg, tmp_path / name, progress=False, tensorboard=False).fit()
+        runs[name] = load_file(tmp_path / name / "model.safetensors")
+    mix = [float(r["quantizer_mix"]) for r in _rows(tmp_path / "full") if r["split"] == "train"]
+    np.testing.assert_allclose(mix, [1 / 3, 2 / 3, 1.0, 1.0])
+    assert "quantizer_mix" not in _rows(tmp_path / "plain")[0]
+    t1, _ = _task(tiny_index, quantizer_warmup=3)
+    Trainer(t1, cfg, tmp_path / "split", progress=False, tensorboard=False).fit(stop_at_step=2)
+    t2, _ = _task(tiny_index, quantizer_warmup=3)
+    Trainer(t2, cfg, tmp_path / "split", progress=False, tensorboard=False, resume=True).fit()
+    b = load_file(tmp_path / "split" / "model.safetensors")
+    for k in runs["full"]:
+        assert torch.equal(runs["full"][k], b[k]), k
+    assert any(not torch.equal(runs["full"][k], runs["plain"][k]) for k in runs["full"])
+
+
 def test_random_bev_symmetry_draws_all_eight_and_keeps_columns():
     from occtens.train.tokenizer_stage import random_bev_symmetry
 
