@@ -104,7 +104,9 @@ def cpu() -> Preset:
     frame). Dead codes are restarted every 100 steps: with 4096 codes and 853 picks per step, a
     shorter window would restart codes that are merely rare. Frames are augmented by the 8 BEV
     symmetries: without them the tokenizer memorised the training worlds (train-split recon mIoU 60
-    against val 38 after 50 minutes).
+    against val 38 after 50 minutes). The decoder's input slides from the encoder's F to f_hat over
+    the first 400 steps (``quantizer_warmup``): at 800 steps that gave val mIoU 34.7 against 26.5
+    without it (both with out_hidden=512; 16 val frames, one thread, the same schedule).
     """
     return Preset(
         name="cpu",
@@ -125,6 +127,7 @@ def cpu() -> Preset:
             beta=0.25,
             restart_bank_size=4096,
             restart_every=100,
+            quantizer_warmup=400,
             augment=True,
             loss=TokenizerLossConfig(lovasz_voxels=65536),
         ),
