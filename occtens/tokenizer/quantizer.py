@@ -147,10 +147,9 @@ class MultiScaleQuantizer(nn.Module):
             usage.append(counts)
             if self.training:
                 self._track(counts, r_NC.detach())
-        if mix >= 1.0:
-            f_st = f_hat.detach() - f_nograd + f_BCSS  # straight-through: values of f_hat, gradient of F
-        else:
-            f_st = f_BCSS + mix * (f_hat.detach() - f_nograd)  # warm-up: part of the way from F to f_hat
+        # straight-through: F's gradient, the values of F moved ``mix`` of the way to f_hat (all of it
+        # at mix = 1: exactly f_hat's values, since F + (f_hat - F) == (f_hat - F) + F in floating point)
+        f_st = f_BCSS + mix * (f_hat.detach() - f_nograd)
         return QuantizerOutput(f_hat=f_hat.detach(), f_hat_st=f_st, vq_loss=vq_loss / K, indices=indices, usage=usage)
 
     # ------------------------------------------------------------------ dead codes
