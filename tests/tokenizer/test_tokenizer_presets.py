@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -50,6 +52,20 @@ def test_overrides_cli_and_yaml(tmp_path):
         get_preset("cpu", ["tokenizer.loss.class_weights=[" + ",".join(["-1"] * 18) + "]"])
     with pytest.raises(ValueError, match="unknown preset"):
         get_preset("huge")
+
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+
+
+def test_shipped_cpu_long_config_is_its_command_line_form():
+    """configs/cpu_long.yaml gives exactly the preset that the README's ``--set`` flags give."""
+    from_yaml = get_preset("cpu", config_file=CONFIGS / "cpu_long.yaml")
+    from_flags = get_preset("cpu", ["tokenizer.scales=[1,5,10,15,20,25]", "tokenizer.out_hidden=512",
+                                    "tokenizer.loss.lovasz_select=hardest", "tokenizer_train.max_steps=12000",
+                                    "tokenizer_train.max_minutes=145"])
+    assert from_yaml == from_flags
+    assert from_yaml != get_preset("cpu")
+    assert 1 + from_yaml.tokenizer.tokens_per_frame == 1377  # the paper's scales
 
 
 def _one_step(preset_name: str) -> None:
