@@ -1,4 +1,4 @@
-# The CPU preset at length: the settings of the best two-core reconstruction runs (README, "Results").
+# The CPU preset at length: the settings of the best two-core reconstruction runs (README, "What the demo does").
 #   occtens train tokenizer --preset cpu --config configs/cpu_long.yaml --data DATA/index.json --out RUN
 # Against the 15-minute demo it adds the paper's six scales, a 512-wide 1x1 hidden layer before the
 # decoder's last conv and the hardest-voxel Lovasz subset, and trains 12000 steps (about two hours
