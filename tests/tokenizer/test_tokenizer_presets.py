@@ -58,11 +58,11 @@ CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
 
 def test_shipped_cpu_long_config_is_its_command_line_form():
-    """configs/cpu_long.yaml gives exactly the preset of its ``--set`` form (how the 12000-step run was started)."""
+    """configs/cpu_long.yaml gives exactly the preset of the equivalent ``--set`` flags."""
     from_yaml = get_preset("cpu", config_file=CONFIGS / "cpu_long.yaml")
     from_flags = get_preset("cpu", ["tokenizer.scales=[1,5,10,15,20,25]", "tokenizer.out_hidden=512",
-                                    "tokenizer.loss.lovasz_select=hardest", "tokenizer_train.max_steps=12000",
-                                    "tokenizer_train.max_minutes=145"])
+                                    "tokenizer.loss.lovasz_select=hardest", "tokenizer_train.max_steps=15000",
+                                    "tokenizer_train.max_minutes=155"])
     assert from_yaml == from_flags
     assert from_yaml != get_preset("cpu")
     assert 1 + from_yaml.tokenizer.tokens_per_frame == 1377  # the paper's scales
