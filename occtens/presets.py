@@ -22,28 +22,9 @@ from typing import Any, Callable
 from occtens.config import apply_overrides, load_yaml_overrides
 from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig, TokenizerLossConfig
 from occtens.train.config import TrainConfig
+from occtens.world.config import WorldConfig, WorldRecipe
 
-__all__ = ["Preset", "WorldSizes", "paper", "cpu", "tiny", "PRESET_NAMES", "get_preset"]
-
-
-@dataclass
-class WorldSizes:
-    """The TENSFormer's sizes (DESIGN 3.3 / 5), recorded here until the world model owns a config."""
-
-    width: int = 128
-    heads: int = 4
-    temporal_layers: int = 4  # stack 1: scale-wise temporal causal
-    spatial_layers: int = 4  # stack 2: frame-wise spatial
-    generation_layers: int = 4  # stack 3: scale-by-scale generation
-    history: int = 4  # H frames (2 s)
-    future: int = 6  # F frames (3 s)
-
-    def validate(self) -> None:
-        for name in ("width", "heads", "temporal_layers", "spatial_layers", "generation_layers", "history", "future"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"world.{name} must be >= 1, got {getattr(self, name)}")
-        if self.width % self.heads:
-            raise ValueError(f"world.width ({self.width}) must be divisible by world.heads ({self.heads})")
+__all__ = ["Preset", "paper", "cpu", "tiny", "PRESET_NAMES", "get_preset"]
 
 
 @dataclass
@@ -54,13 +35,22 @@ class Preset:
     tokenizer: TokenizerConfig
     motion: MotionTokenizerConfig
     tokenizer_train: TrainConfig
-    world: WorldSizes = field(default_factory=WorldSizes)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    world_recipe: WorldRecipe = field(default_factory=WorldRecipe)
+    world_train: TrainConfig = field(default_factory=TrainConfig)
+
+    def consistent(self) -> "Preset":
+        """This preset with the world model's vocabulary taken from its own tokenizers' configs."""
+        self.world = self.world.for_tokenizers(self.tokenizer, self.motion.num_bins)
+        return self
 
     def validate(self) -> None:
         self.tokenizer.validate()
         self.motion.validate()
         self.tokenizer_train.validate()
         self.world.validate()
+        self.world_recipe.validate()
+        self.world_train.validate()
 
 
 def paper() -> Preset:
@@ -87,8 +77,14 @@ def paper() -> Preset:
             batch_size=8, lr=1e-3, min_lr_ratio=0.01, weight_decay=0.01, warmup_steps=1000, max_steps=100_000,
             precision="bf16", ckpt_every=2000, log_every=50, val_every=5000, val_batches=200, num_workers=4,
         ),
-        world=WorldSizes(width=128, heads=4, temporal_layers=4, spatial_layers=4, generation_layers=4, history=4, future=6),
-    )
+        world=WorldConfig(width=128, heads=4, temporal_layers=4, spatial_layers=4, generation_layers=4, history=4,
+                          future=6, context_frames=10),
+        world_recipe=WorldRecipe(window=10),
+        world_train=TrainConfig(
+            batch_size=8, lr=4e-4, min_lr_ratio=0.01, weight_decay=0.05, warmup_steps=1000, max_steps=100_000,
+            precision="bf16", ckpt_every=2000, log_every=50, val_every=5000, val_batches=200, num_workers=4,
+        ),
+    ).consistent()
 
 
 def cpu() -> Preset:
@@ -137,8 +133,15 @@ def cpu() -> Preset:
             max_minutes=15.0, precision="fp32", ckpt_every=500, log_every=20, val_every=800, val_batches=16,
             num_workers=1,
         ),
-        world=WorldSizes(width=64, heads=4, temporal_layers=2, spatial_layers=2, generation_layers=2, history=4, future=6),
-    )
+        world=WorldConfig(width=128, heads=4, temporal_layers=2, spatial_layers=2, generation_layers=2, history=4,
+                          future=6, context_frames=10),
+        world_recipe=WorldRecipe(window=6),
+        world_train=TrainConfig(
+            batch_size=1, lr=1e-3, min_lr_ratio=0.05, weight_decay=0.01, warmup_steps=100, max_steps=3000,
+            max_minutes=175.0, precision="bf16", ckpt_every=250, log_every=20, val_every=500, val_batches=16,
+            num_workers=0,
+        ),
+    ).consistent()
 
 
 def tiny() -> Preset:
@@ -164,8 +167,14 @@ def tiny() -> Preset:
             batch_size=2, lr=1e-3, warmup_steps=1, max_steps=4, ckpt_every=2, log_every=1, val_every=2,
             val_batches=1, num_workers=0, device="cpu",
         ),
-        world=WorldSizes(width=32, heads=2, temporal_layers=1, spatial_layers=1, generation_layers=1, history=2, future=2),
-    )
+        world=WorldConfig(width=32, heads=2, temporal_layers=1, spatial_layers=1, generation_layers=1, history=2,
+                          future=2, context_frames=4),
+        world_recipe=WorldRecipe(window=4),
+        world_train=TrainConfig(
+            batch_size=2, lr=1e-3, warmup_steps=1, max_steps=4, ckpt_every=2, log_every=1, val_every=2,
+            val_batches=1, num_workers=0, device="cpu",
+        ),
+    ).consistent()
 
 
 _PRESETS: dict[str, Callable[[], Preset]] = {"paper": paper, "cpu": cpu, "tiny": tiny}
@@ -181,6 +190,6 @@ def get_preset(name: str, overrides: list[str] | dict[str, Any] | None = None,
         raise ValueError(f"unknown preset {name!r}; known: {list(PRESET_NAMES)}") from None
     if config_file is not None:
         preset = apply_overrides(preset, load_yaml_overrides(config_file))
-    preset = apply_overrides(preset, overrides)
+    preset = apply_overrides(preset, overrides).consistent()
     preset.validate()
     return preset

@@ -31,7 +31,7 @@ import torch
 from occtens.config import to_dict
 from occtens.io import atomic_save_npz, atomic_write_json
 
-__all__ = ["tokenize_split", "load_token_cache", "load_scene_tokens", "TokenCacheError", "FORMAT", "VERSION"]
+__all__ = ["tokenize_split", "load_token_cache", "weights_sha256", "load_scene_tokens", "TokenCacheError", "FORMAT", "VERSION"]
 
 FORMAT = "occtens-token-cache"
 VERSION = 1
@@ -45,7 +45,7 @@ def _safe_name(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]", "_", name)
 
 
-def _weights_sha(model) -> str:
+def weights_sha256(model) -> str:
     """Checksum of the weights as they are now (identifies the tokenizer that made the tokens)."""
     h = hashlib.sha256()
     for k, v in sorted(model.state_dict().items()):
@@ -121,7 +121,7 @@ def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_
         "format": FORMAT,
         "version": VERSION,
         "split": split,
-        "tokenizer": {"config": to_dict(model.cfg), "weights_sha256": _weights_sha(model)},
+        "tokenizer": {"config": to_dict(model.cfg), "weights_sha256": weights_sha256(model)},
         "scales": list(model.cfg.scales),
         "codebook_size": V,
         "index_dtype": np.dtype(idx_dtype).name,
@@ -150,7 +150,7 @@ def load_token_cache(cache_dir: str | Path, model=None) -> dict[str, Any]:
     if model is not None:
         if m["tokenizer"]["config"] != to_dict(model.cfg):
             raise TokenCacheError(f"{path}: tokens were made by a tokenizer with another config")
-        if m["tokenizer"]["weights_sha256"] != _weights_sha(model):
+        if m["tokenizer"]["weights_sha256"] != weights_sha256(model):
             raise TokenCacheError(f"{path}: tokens were made by a tokenizer with other weights")
     for e in m["scenes"]:
         if not (cache_dir / e["file"]).is_file():

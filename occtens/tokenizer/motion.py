@@ -148,6 +148,18 @@ class MotionTokenizer:
             return torch.from_numpy(tok).to(motions.device)
         return tok
 
+    def split_tokens(self, tokens) -> np.ndarray:
+        """(...) tokens -> (..., 3) int64 component bins (ix, iy, itheta)."""
+        t = _as_numpy(tokens).astype(np.int64)
+        vx, vy, _ = self.cfg.num_bins
+        return np.stack([t % vx, (t // vx) % vy, t // (vx * vy)], axis=-1)
+
+    def decode_bins(self, bins) -> np.ndarray:
+        """(..., 3) component bins -> (..., 3) float64 bin-centre motions."""
+        self._need_ranges()
+        b = _as_numpy(bins).astype(np.int64)
+        return self.range_min + (b + 0.5) * self.bin_width
+
     def decode(self, tokens):
         """(...) tokens -> (..., 3) bin-centre motions (float32 tensor for a tensor, float64 array otherwise)."""
         self._need_ranges()

@@ -22,7 +22,7 @@ from occtens.io import atomic_write_json
 __all__ = ["STAGES", "register", "add_common_args", "preset_overrides", "resolve_preset", "run_training"]
 
 # stage modules in --help order; each defines add_cli(stage_subparsers)
-STAGES = ("occtens.train.tokenizer_stage",)
+STAGES = ("occtens.train.tokenizer_stage", "occtens.train.world_stage")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -1,0 +1,252 @@
+"""Stage 2: train the TENSFormer world model on token windows of a frozen tokenizer.
+
+:class:`WorldTask` plugs the world area into the shared :class:`Trainer`: ``TENSFormer`` on
+:class:`~occtens.world.data.TokenWindows` of a token cache. Per step: the frozen scene tokenizer
+builds the next-scale inputs of every frame (float32, no gradient), the model gives the
+teacher-forced logits of the whole window in one pass, and the loss is
+``occ_weight * CE(scene tokens) + pose_weight * CE(pose tokens)`` (the pose CE is the sum of its
+three factorised components, i.e. the joint token's negative log-likelihood; frames with no
+previous frame carry no pose loss). Logged: per-scale token accuracy, pose accuracy (all three
+bins right) and per component.
+
+Run folder (``occtens train world --tokenizer TOK_RUN --out RUN_DIR``)::
+
+    RUN_DIR/config.json + model.safetensors   the TENSFormer (WorldConfig); extra.tokenizer names
+                                              the tokenizer (its source path and weights checksum)
+    RUN_DIR/tokenizer/                        a copy of that tokenizer (config.json + weights)
+    RUN_DIR/motion_tokenizer.json             the motion tokenizer the pose tokens come from
+    RUN_DIR/tokens/{train,val}/               the token caches the run trained on
+    RUN_DIR/run.json, train_config.json, metrics.csv, tb/, checkpoints/
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from occtens.pretrained import CheckpointError, save_pretrained
+from occtens.tokenizer.cache import TokenCacheError, load_token_cache, tokenize_split, weights_sha256
+from occtens.tokenizer.motion import MotionTokenizer
+from occtens.tokenizer.scene import SceneTokenizer, load_tokenizer
+from occtens.train.distributed import DistEnv
+from occtens.train.logging import MetricWindow
+from occtens.train.trainer import TrainTask
+from occtens.world.config import WorldConfig, WorldRecipe
+from occtens.world.data import TokenWindows, collate_token_windows
+from occtens.world.model import TENSFormer, unflatten_scales
+
+__all__ = ["WorldTask", "world_loss", "progressive_scales", "prepare_world_run", "TOKENIZER_DIR", "MOTION_FILE"]
+
+TOKENIZER_DIR = "tokenizer"
+MOTION_FILE = "motion_tokenizer.json"
+TOKENS_DIR = "tokens"
+
+
+def progressive_scales(step: int, num_scales: int, progressive_steps: int) -> int:
+    """How many scales (coarse first) the occupancy loss covers in the step after ``step`` updates."""
+    if progressive_steps <= 0:
+        return num_scales
+    return max(1, min(num_scales, math.ceil(num_scales * (step + 1) / progressive_steps)))
+
+
+def world_loss(logits: Any, batch: Mapping[str, torch.Tensor], cfg: WorldConfig, recipe: WorldRecipe,
+               scales_in_loss: int | None = None) -> tuple[torch.Tensor, dict[str, Any]]:
+    """(loss, metrics) of one teacher-forced pass (module docstring); metrics as (sum, count) pairs."""
+    occ, pose, valid = batch["occ"], batch["pose"], batch["pose_valid"]
+    K = cfg.num_scales
+    kmax = K if scales_in_loss is None else scales_in_loss
+    L_loss = sum(cfg.scale_lengths[:kmax])
+    occ_logits = logits.occ.float()
+    ce = F.cross_entropy(occ_logits[:, :, :L_loss].reshape(-1, cfg.codebook_size), occ[:, :, :L_loss].reshape(-1))
+    pose_ce_BT = sum(F.cross_entropy(lg.float().flatten(0, 1), pose[..., i].flatten(), reduction="none")
+                     for i, lg in enumerate(logits.pose)).reshape(valid.shape)
+    n_valid = valid.sum()
+    pose_loss = (pose_ce_BT * valid).sum() / n_valid.clamp(min=1)
+    loss = recipe.occ_weight * ce + recipe.pose_weight * pose_loss
+    metrics: dict[str, Any] = {"loss_occ": ce.detach(), "loss_pose": (pose_loss.detach() * n_valid, n_valid)}
+    with torch.no_grad():
+        hit = occ_logits.argmax(-1).eq(occ)  # (B, T, L)
+        start = 0
+        for k, n in enumerate(cfg.scale_lengths):
+            metrics[f"acc_s{k + 1}"] = hit[:, :, start:start + n].float().mean()
+            start += n
+        comp = torch.stack([lg.argmax(-1).eq(pose[..., i]) for i, lg in enumerate(logits.pose)], -1)  # (B, T, 3)
+        v = valid.float()
+        metrics["acc_pose"] = ((comp.all(-1).float() * v).sum(), v.sum())
+        for i, name in enumerate(("dx", "dy", "dtheta")):
+            metrics[f"acc_pose_{name}"] = ((comp[..., i].float() * v).sum(), v.sum())
+    return loss, metrics
+
+
+def prepare_world_run(tokenizer_dir: str | Path, index: Any, index_path: str | Path, out_dir: str | Path,
+                      splits: Iterable[str | None], device: str = "cpu", progress: bool = False) -> dict[str, Any]:
+    """Rank 0, before training: copy the tokenizer and its motion tokenizer into ``out_dir`` and
+    tokenize each split into ``out_dir/tokens/<split>`` (kept when already made by this tokenizer).
+
+    Refuses an existing run folder whose tokenizer copy differs from ``tokenizer_dir``'s.
+    Returns the tokenizer record saved with the world model.
+    """
+    src, out = Path(tokenizer_dir), Path(out_dir)
+    tok = load_tokenizer(src)
+    motion_path = src / MOTION_FILE
+    if not motion_path.is_file():
+        raise CheckpointError(f"{motion_path}: not found; the world model needs the motion tokenizer the "
+                              "tokenizer run fitted (occtens train tokenizer writes it)")
+    motion = MotionTokenizer.load(motion_path)
+    sha = weights_sha256(tok)
+    dst = out / TOKENIZER_DIR
+    if (dst / "config.json").is_file():
+        have = weights_sha256(load_tokenizer(dst))
+        if have != sha:
+            raise CheckpointError(f"{dst}: this run was started with another tokenizer (weights checksum "
+                                  f"{have[:12]}, --tokenizer {src} has {sha[:12]})")
+    else:
+        dst.mkdir(parents=True, exist_ok=True)
+        for name in ("config.json", "model.safetensors"):
+            shutil.copyfile(src / name, dst / name)
+    if not (out / MOTION_FILE).is_file():
+        motion.save(out / MOTION_FILE)
+    for split in splits:
+        if split is None:
+            continue
+        cache = out / TOKENS_DIR / split
+        try:
+            load_token_cache(cache, tok)
+            continue
+        except TokenCacheError:
+            pass
+        tokenize_split(tok, index, split, cache, motion, device=device, progress=progress,
+                       source={"checkpoint": str(src), "data": str(index_path)})
+    return {"source": str(src.resolve()), "weights_sha256": sha, "motion_vocab_size": motion.vocab_size}
+
+
+class WorldTask(TrainTask):
+    """World-model training on the token caches of ``run_dir`` (made by :func:`prepare_world_run`)."""
+
+    name = "world"
+
+    def __init__(self, cfg: WorldConfig, recipe: WorldRecipe, run_dir: str | Path, tokenizer_record: dict[str, Any],
+                 train_split: str = "train", val_split: str | None = "val") -> None:
+        recipe.validate()
+        self.run_dir = Path(run_dir)
+        self.tokenizer: SceneTokenizer = load_tokenizer(self.run_dir / TOKENIZER_DIR)
+        for p in self.tokenizer.parameters():
+            p.requires_grad_(False)
+        motion = MotionTokenizer.load(self.run_dir / MOTION_FILE)
+        self.cfg = cfg.for_tokenizers(self.tokenizer.cfg, motion.cfg.num_bins)
+        self.cfg.validate()
+        if recipe.window > self.cfg.context_frames:
+            raise ValueError(f"world_recipe.window ({recipe.window}) exceeds world.context_frames "
+                             f"({self.cfg.context_frames})")
+        self.recipe = recipe
+        self.tokenizer_record = tokenizer_record
+        self.train_split, self.val_split = train_split, val_split
+        self.scales_in_loss = self.cfg.num_scales
+
+    def build_model(self) -> nn.Module:
+        return TENSFormer(self.cfg)
+
+    def model_config(self) -> WorldConfig:
+        return self.cfg
+
+    def _windows(self, split: str) -> TokenWindows:
+        return TokenWindows(self.run_dir / TOKENS_DIR / split, self.recipe.window, self.recipe.window_stride,
+                            tokenizer=self.tokenizer)
+
+    def train_dataset(self) -> TokenWindows:
+        return self._windows(self.train_split)
+
+    def val_dataset(self) -> TokenWindows | None:
+        return None if self.val_split is None else self._windows(self.val_split)
+
+    def data_description(self) -> str:
+        return f"the {self.train_split!r} token cache of {self.run_dir} (windows of {self.recipe.window} frames)"
+
+    def collate(self, items: list[Any]) -> Any:
+        return collate_token_windows(items)
+
+    def on_fit_start(self, model: nn.Module, run_dir: Path, env: DistEnv, resumed: bool) -> None:
+        self.tokenizer.to(env.device)
+
+    def on_step_start(self, model: nn.Module, step: int, env: DistEnv) -> None:
+        self.scales_in_loss = progressive_scales(step, self.cfg.num_scales, self.recipe.progressive_steps)
+
+    @torch.no_grad()
+    def next_scale_inputs(self, occ_BTL: torch.Tensor) -> torch.Tensor:
+        """(B, T, L) scene tokens -> (B, T, M, C) teacher-forcing inputs from the frozen tokenizer, float32."""
+        B, T, L = occ_BTL.shape
+        with torch.autocast(device_type=occ_BTL.device.type, enabled=False):
+            idx = unflatten_scales(occ_BTL.reshape(B * T, L), self.cfg.scales)
+            nxt = self.tokenizer.teacher_forcing_inputs(idx)
+        return nxt.reshape(B, T, -1, self.cfg.code_dim)
+
+    def training_step(self, model: nn.Module, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, Any]]:
+        nxt = self.next_scale_inputs(batch["occ"])
+        logits = model(batch["occ"], batch["pose"], nxt)
+        loss, metrics = world_loss(logits, batch, self.cfg, self.recipe, self.scales_in_loss)
+        if self.recipe.progressive_steps:
+            metrics["scales_in_loss"] = float(self.scales_in_loss)
+        return loss, metrics
+
+    def validate(self, model: nn.Module, batches: Iterable[Any], env: DistEnv) -> dict[str, float]:
+        window = MetricWindow()
+        for batch in batches:
+            logits = model(batch["occ"], batch["pose"], self.next_scale_inputs(batch["occ"]))
+            loss, metrics = world_loss(logits, batch, self.cfg, self.recipe)
+            window.add({"loss": loss, **metrics}, default_count=batch["occ"].shape[0])
+        return window.reduce(env.device)
+
+    def export(self, model: nn.Module, run_dir: Path) -> None:
+        save_pretrained(run_dir, model, self.cfg, extra={"tokenizer": self.tokenizer_record})
+
+
+# ---------------------------------------------------------------------- CLI: occtens train world
+
+
+def add_cli(stages: Any) -> None:
+    """``occtens train world --preset P --data INDEX.json --tokenizer TOK_RUN --out RUN_DIR [...]``."""
+    from occtens.train.cli import add_common_args
+
+    p = stages.add_parser(
+        "world",
+        help="train the TENSFormer world model on a trained tokenizer",
+        description="Tokenize the index's splits with a trained tokenizer (kept in RUN_DIR/tokens) and train "
+        "the TENSFormer on windows of them; the model lands in RUN_DIR/config.json + model.safetensors.",
+    )
+    add_common_args(p)
+    p.add_argument("--tokenizer", required=True, metavar="TOK_RUN",
+                   help="a trained tokenizer run (config.json, model.safetensors, motion_tokenizer.json)")
+    p.set_defaults(func=_run_cli)
+
+
+def _run_cli(args: Any) -> int:
+    from occtens.data.index import SceneIndex
+    from occtens.train.cli import preset_record, resolve_preset, run_training
+    from occtens.train.distributed import barrier, broadcast_object, init_distributed
+
+    preset = resolve_preset(args, "world_train")
+    env = init_distributed(preset.world_train.device)
+    index = SceneIndex.load(args.data)
+    record, err = None, None
+    if env.is_main:
+        try:
+            record = prepare_world_run(args.tokenizer, index, args.data, args.out,
+                                       [args.train_split, args.val_split or None], device=str(env.device),
+                                       progress=not args.no_progress)
+        except (ValueError, OSError) as e:
+            err = e
+    record, err = broadcast_object((record, err))
+    if err is not None:
+        raise err
+    barrier()
+    task = WorldTask(preset.world, preset.world_recipe, args.out, record, train_split=args.train_split,
+                     val_split=args.val_split or None)
+    run = preset_record(preset, args)
+    run["tokenizer"] = record
+    return run_training(task, preset.world_train, args, run)

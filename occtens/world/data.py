@@ -1,0 +1,70 @@
+"""Training windows over a token cache (``occtens tokenize``): the world model never decodes a label file.
+
+:class:`TokenWindows` loads every scene of a cache once (a frame of the paper preset is 1376
+int16 tokens, so a whole split fits in memory) and yields windows of ``window`` consecutive
+frames of one scene, starting every ``stride`` frames::
+
+    occ         int64 (T, L)  scene tokens of each frame, scales flattened coarse to fine
+    pose        int64 (T, 3)  motion bins (dx, dy, dtheta) of each frame's pose token
+    pose_valid  bool  (T,)    False where the frame has no previous frame (a scene's first)
+
+The pose bins of a scene's first frame are those of zero motion (what the cache stores for it),
+and ``pose_valid`` keeps them out of the pose loss.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from occtens.tokenizer.cache import load_scene_tokens, load_token_cache
+from occtens.tokenizer.motion import MotionTokenizer
+
+__all__ = ["TokenWindows", "collate_token_windows"]
+
+
+class TokenWindows(Dataset):
+    """Windows of ``window`` frames over the scenes of the token cache in ``cache_dir``."""
+
+    def __init__(self, cache_dir: str | Path, window: int, stride: int = 1, tokenizer: Any | None = None) -> None:
+        if window < 1 or stride < 1:
+            raise ValueError(f"TokenWindows: window and stride must be >= 1, got {window}, {stride}")
+        self.cache_dir = Path(cache_dir)
+        self.manifest = load_token_cache(self.cache_dir, tokenizer)
+        self.motion = MotionTokenizer.load(self.cache_dir / self.manifest["motion_tokenizer"])
+        K = len(self.manifest["scales"])
+        self.scales = tuple(self.manifest["scales"])
+        self.window = int(window)
+        self._occ: list[np.ndarray] = []
+        self._pose: list[np.ndarray] = []
+        self._valid: list[np.ndarray] = []
+        self.windows: list[tuple[int, int]] = []
+        for entry in self.manifest["scenes"]:
+            d = load_scene_tokens(self.cache_dir, entry, K)
+            T = d["idx"][0].shape[0]
+            self._occ.append(np.concatenate([i.reshape(T, -1) for i in d["idx"]], axis=1).astype(np.int16 if
+                             self.manifest["codebook_size"] <= 32768 else np.int32))
+            self._pose.append(self.motion.split_tokens(d["motion_tokens"].astype(np.int64)))
+            self._valid.append(d["motion_valid"].astype(bool))
+            s = len(self._occ) - 1
+            self.windows.extend((s, t0) for t0 in range(0, T - window + 1, stride))
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        s, t0 = self.windows[i]
+        sl = slice(t0, t0 + self.window)
+        return {
+            "occ": torch.from_numpy(self._occ[s][sl].astype(np.int64)),
+            "pose": torch.from_numpy(self._pose[s][sl]),
+            "pose_valid": torch.from_numpy(self._valid[s][sl].copy()),
+        }
+
+
+def collate_token_windows(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    return {k: torch.stack([it[k] for it in items]) for k in items[0]}

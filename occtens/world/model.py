@@ -1,0 +1,220 @@
+"""The TENSFormer (DESIGN 3.3): scene by scene in time, scale by scale in space, the pose token first.
+
+A frame is N = 1 + sum_k s_k^2 tokens: its pose token (the ego motion since the previous frame,
+"scale 0") and its K token maps, coarse to fine. Three stacks:
+
+1. **temporal** (scale-wise temporal causal): the frames of a window, every token embedded with
+   its scale, position-within-scale and time; a token of frame t, scale k sees every token of
+   earlier frames and the tokens of frame t at scales <= k (block-prefix attention, no mask).
+2. **spatial** (frame-wise): full attention among the N outputs of one frame, frames batched
+   independently: the guidance G_t of frame t.
+3. **generation** (scale by scale): to generate frame t, [G_{t-1} | start | pose(P_t) |
+   input(scale 2) | ... | input(scale K)]; the guidance attends only to itself, every generation
+   block to the guidance, the earlier blocks and itself. With s_1 = 1 the generation part is N
+   long and output j predicts frame token j: the start predicts the pose, the pose predicts scale
+   1, input(scale k) (f_hat of the scales below k, area-downsampled to s_k, from the frozen
+   tokenizer) predicts scale k. G_{-1}, the guidance before a window's first frame, is a learned BOS.
+
+The module is pure: no tokenizer, no loss, no sampling. :meth:`forward` is the teacher-forced pass
+(training); the ``temporal_*`` / ``generation_*`` methods are the inference steps that
+:mod:`occtens.world.generate` drives with KV caches. Pose tokens are factorised into their
+(dx, dy, dtheta) bins: one embedding table and one head per component, so the motion vocabulary
+V_x * V_y * V_theta can be fine without a softmax over all of it.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from occtens.world.config import WorldConfig
+from occtens.world.layers import KVCache, Stack, sincos_1d
+
+__all__ = ["TENSFormer", "WorldLogits", "flatten_scales", "unflatten_scales"]
+
+
+def flatten_scales(idx_list: Sequence[Tensor]) -> Tensor:
+    """Per-scale token maps [(..., s_k, s_k)] -> (..., sum_k s_k^2), row-major within each scale."""
+    return torch.cat([i.flatten(-2) for i in idx_list], dim=-1)
+
+
+def unflatten_scales(idx_L: Tensor, scales: Sequence[int]) -> list[Tensor]:
+    """Inverse of :func:`flatten_scales`."""
+    out, start = [], 0
+    for s in scales:
+        out.append(idx_L[..., start:start + s * s].unflatten(-1, (s, s)))
+        start += s * s
+    if start != idx_L.shape[-1]:
+        raise ValueError(f"unflatten_scales: {idx_L.shape[-1]} tokens, scales {list(scales)} need {start}")
+    return out
+
+
+class WorldLogits(tuple):
+    """(occ (B, T, L, V), pose [(B, T, V_x), (B, T, V_y), (B, T, V_theta)]) of a teacher-forced pass."""
+
+    @property
+    def occ(self) -> Tensor:
+        return self[0]
+
+    @property
+    def pose(self) -> list[Tensor]:
+        return self[1]
+
+
+def _frame_embedding(cfg: WorldConfig) -> Tensor:
+    """(N, D) fixed embedding of every frame position: its scale index (0 = pose) plus its
+    position within the scale, as 1-D sine-cosine features of the row and of the column in
+    latent-grid units (centres of an s_k grid mapped onto the s_K grid, so one place has one
+    position at every scale)."""
+    D, S = cfg.width, cfg.scales[-1]
+    scale_ids = [0] + [k + 1 for k, n in enumerate(cfg.scale_lengths) for _ in range(n)]
+    emb = sincos_1d(torch.tensor(scale_ids), D)
+    rows, cols = [torch.zeros(1)], [torch.zeros(1)]
+    for s in cfg.scales:
+        c = (torch.arange(s, dtype=torch.float64) + 0.5) * (S / s)
+        rows.append(c.repeat_interleave(s))
+        cols.append(c.repeat(s))
+    pos = torch.cat([sincos_1d(torch.cat(rows), D // 2), sincos_1d(torch.cat(cols), D // 2)], dim=-1)
+    pos[0] = 0.0  # the pose token has no place in the map
+    return emb + pos
+
+
+class TENSFormer(nn.Module):
+    """See the module docstring. Shapes: B batch, T frames, N tokens per frame, L = N - 1 scene
+    tokens per frame, M next-scale inputs per frame (L - s_1^2), D width, C code dim, V codes."""
+
+    def __init__(self, cfg: WorldConfig) -> None:
+        super().__init__()
+        cfg.validate()
+        self.cfg = cfg
+        D, N = cfg.width, cfg.tokens_per_frame
+        self.N = N
+        self.tok_emb = nn.Embedding(cfg.codebook_size, D)
+        self.pose_emb = nn.ModuleList(nn.Embedding(v, D) for v in cfg.motion_bins)
+        self.next_in = nn.Linear(cfg.code_dim, D)
+        self.start = nn.Parameter(torch.zeros(1, 1, D))
+        self.bos = nn.Parameter(torch.zeros(1, N, D))
+        self.temporal = Stack(cfg.temporal_layers, D, cfg.heads, cfg.mlp_ratio)
+        self.spatial = Stack(cfg.spatial_layers, D, cfg.heads, cfg.mlp_ratio)
+        self.generation = Stack(cfg.generation_layers, D, cfg.heads, cfg.mlp_ratio)
+        self.occ_head = nn.Linear(D, cfg.codebook_size)
+        self.pose_heads = nn.ModuleList(nn.Linear(D, v) for v in cfg.motion_bins)
+        self.register_buffer("frame_emb", _frame_embedding(cfg), persistent=False)  # (N, D)
+        self.register_buffer("time_emb", sincos_1d(torch.arange(cfg.context_frames), D), persistent=False)
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.trunc_normal_(m.weight, std=0.02)
+                nn.init.zeros_(m.bias)
+            elif isinstance(m, nn.Embedding):
+                nn.init.normal_(m.weight, std=1.0)
+        nn.init.normal_(self.start, std=1.0)
+        nn.init.normal_(self.bos, std=1.0)
+
+    # ------------------------------------------------------------------ layouts
+    def temporal_block_ends(self, frames: int) -> list[int]:
+        """Block ends of ``frames`` consecutive frames in stack 1 (pose, scale 1, ..., scale K per frame)."""
+        return [t * self.N + e for t in range(frames) for e in self.cfg.frame_block_ends]
+
+    def generation_block_ends(self) -> list[int]:
+        """Stack 3 over [guidance | generation]: the guidance is one block, then the generation blocks."""
+        return [self.N] + [self.N + e for e in self.cfg.generation_block_ends]
+
+    def _time(self, t0: int, frames: int) -> Tensor:
+        if t0 < 0 or t0 + frames > self.cfg.context_frames:
+            raise ValueError(f"frames [{t0}, {t0 + frames}) exceed the model's {self.cfg.context_frames}-frame "
+                             "context (slide the window)")
+        return self.time_emb[t0:t0 + frames]
+
+    # ------------------------------------------------------------------ embeddings
+    def embed_pose(self, pose_bins_B3: Tensor) -> Tensor:
+        """(..., 3) motion bins -> (..., D): the sum of the three component embeddings."""
+        return sum(e(pose_bins_B3[..., i]) for i, e in enumerate(self.pose_emb))
+
+    def embed_frames(self, occ_idx_BTL: Tensor, pose_bins_BT3: Tensor, t0: int = 0) -> Tensor:
+        """Stack 1's input (B, T, N, D): pose then scene tokens, plus scale / position / time embeddings."""
+        T = occ_idx_BTL.shape[1]
+        x = torch.cat([self.embed_pose(pose_bins_BT3)[:, :, None], self.tok_emb(occ_idx_BTL)], dim=2)
+        return x + self.frame_emb + self._time(t0, T)[None, :, None]
+
+    def embed_generation(self, pose_bins_BT3: Tensor, next_in_BTMC: Tensor, t0: int = 0) -> Tensor:
+        """Stack 3's generation part (B, T, N, D) for teacher forcing: start, pose, next-scale inputs."""
+        B, T = pose_bins_BT3.shape[:2]
+        parts = [self.start.expand(B, T, -1)[:, :, None], self.embed_pose(pose_bins_BT3)[:, :, None],
+                 self.next_in(next_in_BTMC.to(self.next_in.weight.dtype))]
+        return torch.cat(parts, dim=2) + self.frame_emb + self._time(t0, T)[None, :, None]
+
+    def embed_generation_block(self, x_BMD: Tensor, start: int, t: int) -> Tensor:
+        """One generation block at inference: ``x_BMD`` (already embedded) for generation positions
+        [start, start + M) of frame time ``t``, plus their fixed embeddings."""
+        M = x_BMD.shape[1]
+        return x_BMD + self.frame_emb[start:start + M] + self._time(t, 1)
+
+    # ------------------------------------------------------------------ heads
+    def occ_logits(self, h_BLD: Tensor) -> Tensor:
+        return self.occ_head(h_BLD)
+
+    def pose_logits(self, h_BD: Tensor) -> list[Tensor]:
+        return [head(h_BD) for head in self.pose_heads]
+
+    # ------------------------------------------------------------------ training
+    def forward(self, occ_idx_BTL: Tensor, pose_bins_BT3: Tensor, next_in_BTMC: Tensor) -> WorldLogits:
+        """Teacher-forced logits of every frame of the window in one pass.
+
+        ``occ_idx_BTL``: scene tokens (:func:`flatten_scales` per frame); ``pose_bins_BT3``: motion
+        bins of each frame's pose token; ``next_in_BTMC``: the tokenizer's teacher-forcing inputs
+        per frame. Frame t is predicted from G_{t-1} (the BOS for t = 0).
+        """
+        B, T, L = occ_idx_BTL.shape
+        N, D = self.N, self.cfg.width
+        if L != N - 1:
+            raise ValueError(f"occ_idx has {L} tokens per frame, the model's scales need {N - 1}")
+        x1 = self.embed_frames(occ_idx_BTL, pose_bins_BT3)
+        h1 = self.temporal(x1.reshape(B, T * N, D), self.temporal_block_ends(T))
+        G = self.spatial(h1.reshape(B * T, N, D), None).reshape(B, T, N, D)
+        ctx = torch.cat([self.bos.expand(B, 1, N, D), G[:, :-1]], dim=1)
+        gen = self.embed_generation(pose_bins_BT3, next_in_BTMC)
+        h3 = self.generation(torch.cat([ctx, gen], dim=2).reshape(B * T, 2 * N, D), self.generation_block_ends())
+        h3 = h3[:, N:].reshape(B, T, N, D)
+        return WorldLogits((self.occ_logits(h3[:, :, 1:]), self.pose_logits(h3[:, :, 0])))
+
+    # ------------------------------------------------------------------ inference steps
+    def new_temporal_caches(self, batch: int, dtype: torch.dtype, device: torch.device | str) -> list[KVCache]:
+        return self.temporal.new_caches(batch, self.cfg.context_frames * self.N, dtype, device)
+
+    def new_generation_caches(self, batch: int, dtype: torch.dtype, device: torch.device | str) -> list[KVCache]:
+        return self.generation.new_caches(batch, 2 * self.N, dtype, device)
+
+    def temporal_step(self, x_BTND: Tensor, caches: Sequence[KVCache], t0: int) -> Tensor:
+        """Stack 1 on embedded frames [t0, t0 + T) of the window, appended to ``caches``: (B, T, N, D).
+
+        Prefill (the history) and step (one new frame) are the same call; earlier frames are read
+        from the caches.
+        """
+        B, T, N, D = x_BTND.shape
+        h = self.temporal(x_BTND.reshape(B, T * N, D), self.temporal_block_ends(T), caches, pos=t0 * N)
+        return h.reshape(B, T, N, D)
+
+    def guidance(self, h1_BTND: Tensor) -> Tensor:
+        """Stack 2: the guidance G (B, T, N, D) of each frame from its stack-1 outputs."""
+        B, T, N, D = h1_BTND.shape
+        return self.spatial(h1_BTND.reshape(B * T, N, D), None).reshape(B, T, N, D)
+
+    def generation_prefill(self, ctx_BND: Tensor, caches: Sequence[KVCache]) -> None:
+        """Write the guidance of the previous frame (or the BOS) into stack 3's caches, positions [0, N)."""
+        self.generation(ctx_BND, [ctx_BND.shape[1]], caches, pos=0)
+
+    def bos_context(self, batch: int) -> Tensor:
+        return self.bos.expand(batch, -1, -1)
+
+    def generation_step(self, x_BMD: Tensor, caches: Sequence[KVCache], start: int) -> Tensor:
+        """Stack 3 on one embedded generation block at generation positions [start, start + M):
+        hidden states (B, M, D) that predict frame tokens [start, start + M)."""
+        return self.generation(x_BMD, [x_BMD.shape[1]], caches, pos=self.N + start)
+
+    def start_block(self, batch: int) -> Tensor:
+        return self.start.expand(batch, -1, -1)

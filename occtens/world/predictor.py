@@ -1,0 +1,177 @@
+"""The trained world model behind the evaluation's Predictor interface (``occtens eval ... --predictor RUN``).
+
+:class:`WorldPredictor` tokenizes the history frames with the frozen scene tokenizer (float32),
+turns their ego motions into pose tokens, runs the one generation loop, and decodes the generated
+tokens back to occupancy; the generated pose tokens decode to per-step motions that chain into
+the planned trajectory. ``poses="predicted"`` (the default) draws the future pose tokens like any
+other token (forecasting and planning); ``poses="ground-truth"`` forces them to the batch's GT
+future motion (the "with GT poses" forecast, labelled so in every report), and
+:meth:`WorldPredictor.predict_controlled` forces them to a commanded motion (pose control).
+
+A run folder holds everything the predictor needs (see :mod:`occtens.train.world_stage`): the
+world model, a copy of its tokenizer whose checksum must equal the one recorded when the model
+was trained, and the motion tokenizer.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from occtens.grid import GridSpec
+from occtens.io import read_json
+from occtens.pretrained import CheckpointError, load_pretrained_config, load_pretrained_state
+from occtens.tokenizer.cache import weights_sha256
+from occtens.tokenizer.motion import MotionTokenizer, compose_trajectory
+from occtens.tokenizer.scene import SceneTokenizer, check_labels, load_tokenizer
+from occtens.world.config import SamplingConfig, WorldConfig
+from occtens.world.generate import Generation, generate
+from occtens.world.model import TENSFormer, flatten_scales, unflatten_scales
+
+__all__ = ["WorldPredictor", "load_world", "load_predictor", "POSE_KINDS"]
+
+POSE_KINDS = ("predicted", "ground-truth")
+TOKENIZER_DIR = "tokenizer"
+MOTION_FILE = "motion_tokenizer.json"
+
+
+def load_world(run_dir: str | Path, map_location: str | torch.device = "cpu",
+               tokenizer_dir: str | Path | None = None) -> tuple[TENSFormer, SceneTokenizer, MotionTokenizer]:
+    """The world model of ``run_dir`` with the tokenizers it was trained on, in eval mode.
+
+    ``tokenizer_dir`` (default ``run_dir/tokenizer``) must hold the very tokenizer the model was
+    trained with (same weights checksum), else a CheckpointError names both.
+    """
+    run_dir = Path(run_dir)
+    cfg = load_pretrained_config(run_dir, WorldConfig)
+    model = TENSFormer(cfg)
+    load_pretrained_state(run_dir, model, cfg)
+    meta = read_json(run_dir / "config.json", "model config", CheckpointError)
+    record = (meta.get("extra") or {}).get("tokenizer") or {}
+    tok_dir = Path(tokenizer_dir) if tokenizer_dir is not None else run_dir / TOKENIZER_DIR
+    tok = load_tokenizer(tok_dir)
+    sha = weights_sha256(tok)
+    if record.get("weights_sha256") != sha:
+        raise CheckpointError(f"{tok_dir}: this tokenizer (weights {sha[:12]}) is not the one "
+                              f"{run_dir} was trained with ({str(record.get('weights_sha256'))[:12]}, "
+                              f"from {record.get('source')})")
+    if tuple(tok.cfg.scales) != cfg.scales or tok.cfg.codebook_size != cfg.codebook_size:
+        raise CheckpointError(f"{tok_dir}: tokenizer scales / codebook differ from {run_dir / 'config.json'}")
+    motion = MotionTokenizer.load(run_dir / MOTION_FILE)
+    if tuple(motion.cfg.num_bins) != cfg.motion_bins:
+        raise CheckpointError(f"{run_dir / MOTION_FILE}: {motion.cfg.num_bins} motion bins, the model has "
+                              f"{cfg.motion_bins}")
+    for p in tok.parameters():
+        p.requires_grad_(False)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model.to(map_location).eval(), tok.to(map_location).eval(), motion
+
+
+class WorldPredictor:
+    """Forecast / plan / steer with a trained TENSFormer (module docstring)."""
+
+    def __init__(self, model: TENSFormer, tokenizer: SceneTokenizer, motion: MotionTokenizer, grid: GridSpec,
+                 device: str | torch.device = "cpu", sampling: SamplingConfig | None = None,
+                 poses: str = "predicted", name: str = "tensformer") -> None:
+        if poses not in POSE_KINDS:
+            raise ValueError(f"poses must be one of {POSE_KINDS}, got {poses!r}")
+        tg = tokenizer.cfg.grid_spec()
+        if tuple(tg.shape) != tuple(grid.shape) or tg.num_classes != grid.num_classes or tg.free_index != grid.free_index:
+            raise ValueError(f"the world model's tokenizer works on grid {tg.name} {tg.shape} ({tg.num_classes} "
+                             f"classes), the data is {grid.name} {grid.shape} ({grid.num_classes} classes)")
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.tokenizer = tokenizer.to(self.device).eval()
+        self.motion = motion
+        self.grid = grid
+        self.sampling = sampling or SamplingConfig()
+        self.sampling.validate()
+        self.poses = poses
+        self.name = name if poses == "predicted" else f"{name}+gt-poses"
+
+    # ------------------------------------------------------------------ tokens
+    @torch.no_grad()
+    def encode_history(self, labels_BHXYZ: torch.Tensor, motion_BH3: torch.Tensor,
+                       motion_valid_BH: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """History labels and ego motions -> (scene tokens (B, H, L), pose bins (B, H, 3))."""
+        B, H = labels_BHXYZ.shape[:2]
+        cfg = self.model.cfg
+        if not 1 <= H <= cfg.context_frames - 1:
+            raise ValueError(f"history of {H} frames: this model takes 1..{cfg.context_frames - 1} "
+                             f"(trained with {cfg.history})")
+        lab = torch.as_tensor(labels_BHXYZ).to(self.device).reshape(B * H, *labels_BHXYZ.shape[2:])
+        check_labels(lab, self.tokenizer.cfg)
+        with torch.autocast(device_type=self.device.type, enabled=False):
+            idx = self.tokenizer.encode(lab)
+        occ = flatten_scales(idx).reshape(B, H, -1)
+        m = torch.as_tensor(motion_BH3, dtype=torch.float64).cpu()
+        m = torch.where(torch.as_tensor(motion_valid_BH, dtype=torch.bool).cpu()[..., None], m, torch.zeros_like(m))
+        return occ, self.motion_bins(m)
+
+    def motion_bins(self, motion_BF3: torch.Tensor) -> torch.Tensor:
+        """(B, F, 3) motions -> (B, F, 3) long bins on the predictor's device (refuses NaN / inf)."""
+        m = torch.as_tensor(motion_BF3, dtype=torch.float64).cpu()
+        if not torch.isfinite(m).all():
+            raise ValueError("commanded / history motions contain NaN or inf")
+        return torch.from_numpy(self.motion.bins(m.numpy())).to(self.device)
+
+    @torch.no_grad()
+    def decode(self, gen: Generation) -> dict[str, torch.Tensor]:
+        """Generated tokens -> {"occ": uint8 (B, F, X, Y, Z), "traj": float32 (B, F, 2), "motion": (B, F, 3)}."""
+        B, Fr, L = gen.occ_idx.shape
+        with torch.autocast(device_type=self.device.type, enabled=False):
+            idx = unflatten_scales(gen.occ_idx.reshape(B * Fr, L), self.model.cfg.scales)
+            occ = self.tokenizer.decode_labels(self.tokenizer.indices_to_fhat(idx))
+        motion = self.motion.decode_bins(gen.pose_bins.cpu().numpy())  # (B, F, 3) float64
+        traj = compose_trajectory(motion)
+        return {"occ": occ.reshape(B, Fr, *occ.shape[1:]).cpu(), "traj": torch.from_numpy(traj).float(),
+                "motion": torch.from_numpy(motion).float()}
+
+    # ------------------------------------------------------------------ the Predictor interface
+    def _history(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, int, int]:
+        if "history" not in batch or "future" not in batch:
+            raise ValueError("batch must say its window sizes ('history', 'future'), as collate_windows does")
+        H, Fr = int(batch["history"]), int(batch["future"])
+        labels = torch.as_tensor(batch["labels"])
+        if labels.ndim != 5:
+            raise ValueError(f"batch labels must be (B, T, X, Y, Z), got shape {tuple(labels.shape)}")
+        occ, pose = self.encode_history(labels[:, :H], torch.as_tensor(batch["rel_motion"])[:, :H],
+                                        torch.as_tensor(batch["rel_motion_valid"])[:, :H])
+        return occ, pose, H, Fr
+
+    @torch.no_grad()
+    def forecast(self, occ_BHL: torch.Tensor, pose_BH3: torch.Tensor, steps: int,
+                 force_pose_BF3: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        gen = generate(self.model, self.tokenizer, occ_BHL, pose_BH3, steps, self.sampling, force_pose_BF3)
+        return self.decode(gen)
+
+    def predict(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+        occ, pose, H, Fr = self._history(batch)
+        force = None
+        if self.poses == "ground-truth":
+            rel = torch.as_tensor(batch["rel_motion"])
+            if rel.shape[1] < H + Fr:
+                raise ValueError("poses='ground-truth' needs the batch's future ego motion, which was hidden")
+            force = self.motion_bins(rel[:, H:H + Fr])
+        return self.forecast(occ, pose, Fr, force)
+
+    def predict_controlled(self, batch: dict[str, Any], motion_BF3: torch.Tensor) -> dict[str, torch.Tensor]:
+        occ, pose, H, Fr = self._history(batch)
+        m = torch.as_tensor(motion_BF3)
+        if tuple(m.shape) != (occ.shape[0], Fr, 3):
+            raise ValueError(f"commanded motion of shape {tuple(m.shape)}, expected {(occ.shape[0], Fr, 3)}")
+        return self.forecast(occ, pose, Fr, self.motion_bins(m))
+
+
+def load_predictor(run_dir: str | Path, grid: GridSpec, *, device: str | torch.device = "cpu",
+                   sampling: dict[str, Any] | SamplingConfig | None = None, poses: str = "predicted",
+                   tokenizer_dir: str | Path | None = None) -> WorldPredictor:
+    """``occtens eval --predictor RUN_DIR``: the world model of a run folder as a Predictor."""
+    s = sampling if isinstance(sampling, SamplingConfig) else SamplingConfig.from_dict(sampling)
+    model, tok, motion = load_world(run_dir, device, tokenizer_dir)
+    return WorldPredictor(model, tok, motion, grid, device=device, sampling=s, poses=poses,
+                          name=f"tensformer:{Path(run_dir).name}")

@@ -1,0 +1,44 @@
+"""Tiny world-model fixtures: a random tiny scene tokenizer and a matching TENSFormer."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from occtens.presets import get_preset
+from occtens.tokenizer.scene import SceneTokenizer
+from occtens.world.config import WorldConfig
+from occtens.world.model import TENSFormer, flatten_scales
+
+
+@pytest.fixture(scope="module")
+def tiny_tokenizer() -> SceneTokenizer:
+    torch.manual_seed(0)
+    tok = SceneTokenizer(get_preset("tiny").tokenizer).eval()
+    for p in tok.parameters():
+        p.requires_grad_(False)
+    return tok
+
+
+def tiny_world_config(tok: SceneTokenizer, **kw) -> WorldConfig:
+    base = dict(width=32, heads=2, temporal_layers=2, spatial_layers=1, generation_layers=2, history=2, future=3,
+                context_frames=5)
+    base.update(kw)
+    return WorldConfig(**base).for_tokenizers(tok.cfg, (5, 4, 3))
+
+
+@pytest.fixture(scope="module")
+def tiny_world(tiny_tokenizer) -> TENSFormer:
+    torch.manual_seed(1)
+    return TENSFormer(tiny_world_config(tiny_tokenizer)).eval()
+
+
+def random_window(tok: SceneTokenizer, model: TENSFormer, B: int, T: int, seed: int = 0):
+    """Random but self-consistent tokens: (occ (B, T, L), pose bins (B, T, 3), next-scale inputs (B, T, M, C))."""
+    g = torch.Generator().manual_seed(seed)
+    cfg = model.cfg
+    idx = [torch.randint(0, cfg.codebook_size, (B * T, s, s), generator=g) for s in cfg.scales]
+    occ = flatten_scales(idx).reshape(B, T, -1)
+    pose = torch.stack([torch.randint(0, v, (B, T), generator=g) for v in cfg.motion_bins], dim=-1)
+    nxt = tok.teacher_forcing_inputs(idx).reshape(B, T, -1, cfg.code_dim)
+    return occ, pose, nxt
