@@ -74,8 +74,14 @@ def preset_overrides(args: argparse.Namespace, train_section: str) -> list[str]:
              "batch_size": args.batch_size, "num_workers": args.num_workers, "device": args.device}
     for k, v in flags.items():
         if v is not None:
-            out.append(f"{train_section}.{k}={v}")
+            out.append(f"{train_section}.{k}={_yaml_number(v) if isinstance(v, float) else v}")
     return out
+
+
+def _yaml_number(v: float) -> str:
+    """A float as YAML reads it back as a float: YAML 1.1 takes ``1e-06`` for a string, ``1.0e-06`` not."""
+    s = repr(v)
+    return s.replace("e", ".0e", 1) if "e" in s and "." not in s else s
 
 
 def resolve_preset(args: argparse.Namespace, train_section: str) -> Any:

@@ -5,8 +5,8 @@
 builds the next-scale inputs of every frame (float32, no gradient), the model gives the
 teacher-forced logits of the whole window in one pass, and the loss is
 ``occ_weight * CE(scene tokens) + pose_weight * CE(pose tokens)`` (the pose CE is the sum of its
-three factorised components, i.e. the joint token's negative log-likelihood; frames with no
-previous frame carry no pose loss). Logged: per-scale token accuracy, pose accuracy (all three
+three factorised components, i.e. the joint token's negative log-likelihood, averaged over
+all frames; frames with no previous frame add nothing). Logged: per-scale token accuracy, pose accuracy (all three
 bins right) and per component.
 
 Run folder (``occtens train world --tokenizer TOK_RUN --out RUN_DIR``)::
@@ -66,10 +66,13 @@ def world_loss(logits: Any, batch: Mapping[str, torch.Tensor], cfg: WorldConfig,
     ce = F.cross_entropy(occ_logits[:, :, :L_loss].reshape(-1, cfg.codebook_size), occ[:, :, :L_loss].reshape(-1))
     pose_ce_BT = sum(F.cross_entropy(lg.float().flatten(0, 1), pose[..., i].flatten(), reduction="none")
                      for i, lg in enumerate(logits.pose)).reshape(valid.shape)
-    n_valid = valid.sum()
-    pose_loss = (pose_ce_BT * valid).sum() / n_valid.clamp(min=1)
+    # a mean over every frame (frames with no previous frame add 0), not over the valid ones: a
+    # per-sample mean, so W ranks of B / W windows average to exactly the loss of one process on B
+    pose_loss = (pose_ce_BT * valid).sum() / valid.numel()
     loss = recipe.occ_weight * ce + recipe.pose_weight * pose_loss
-    metrics: dict[str, Any] = {"loss_occ": ce.detach(), "loss_pose": (pose_loss.detach() * n_valid, n_valid)}
+    n_valid = valid.sum()
+    metrics: dict[str, Any] = {"loss_occ": ce.detach(),
+                               "loss_pose": ((pose_ce_BT * valid).sum().detach(), n_valid)}
     with torch.no_grad():
         hit = occ_logits.argmax(-1).eq(occ)  # (B, T, L)
         start = 0
