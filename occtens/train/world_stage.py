@@ -5,9 +5,9 @@
 builds the next-scale inputs of every frame (float32, no gradient), the model gives the
 teacher-forced logits of the whole window in one pass, and the loss is
 ``occ_weight * CE(scene tokens) + pose_weight * CE(pose tokens)`` (the pose CE is the sum of its
-three factorised components, i.e. the joint token's negative log-likelihood, averaged over
-all frames; frames with no previous frame add nothing). Logged: per-scale token accuracy, pose accuracy (all three
-bins right) and per component.
+three factorised components, i.e. the joint token's negative log-likelihood, averaged over all
+frames; frames with no previous frame add nothing). Logged: per-scale token accuracy, pose
+accuracy (all three bins right) and per component.
 
 Run folder (``occtens train world --tokenizer TOK_RUN --out RUN_DIR``)::
 
