@@ -99,7 +99,8 @@ def _example_forecast(index_path: Path, out_dir: Path, predictor_name: str) -> P
 
     from occtens.data.index import SceneIndex
     from occtens.data.windows import OccWindows, collate_windows
-    from occtens.eval.predictors import hide_future, make_baseline
+    from occtens.eval.batch import predictor_view
+    from occtens.eval.predictors import make_baseline
     from occtens.viz.forecast_file import save_forecast
 
     index = SceneIndex.load(index_path)
@@ -108,7 +109,7 @@ def _example_forecast(index_path: Path, out_dir: Path, predictor_name: str) -> P
     batch = collate_windows([item])
     predictor = make_baseline(predictor_name, index.grid)
     with torch.no_grad():
-        out = predictor.predict(hide_future(batch, index.grid.free_index))
+        out = predictor.predict(predictor_view(batch, predictor))
     path = out_dir / f"forecast_{predictor_name}.npz"
     return save_forecast(
         path,

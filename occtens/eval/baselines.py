@@ -12,8 +12,10 @@ future step: constant speed and yaw rate in the ego frame. The last step is fram
 H-2 (with H = 1, the scene's previous frame, per contract 4); where ``rel_motion_valid`` says there
 is no previous frame the ego is taken as standing still.
 
-Every predictor is batched and vectorized; a GT-pose baseline reads the future poses from the
-batch (they are not hidden: knowing them is its definition) and never the future labels.
+Every predictor is batched and vectorized. The GT-pose baselines declare ``poses =
+"ground-truth"`` (knowing the future poses is their definition), so the harness leaves those in
+their view of the batch (:mod:`occtens.eval.batch`); the others see the history only.
+:data:`BASELINES` is the one table of names.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from typing import Any
 
 import torch
 
-from occtens.eval.predictors import window_sizes
+from occtens.eval.batch import window_sizes
 from occtens.eval.warp import se2_from_motion, se2_from_poses, se2_power, traj_from_se2, warp_labels
 from occtens.grid import GridSpec
 
@@ -32,6 +34,9 @@ __all__ = [
     "EgoWarpCV",
     "ConstantVelocityPlanner",
     "GroundTruthPlanner",
+    "BASELINES",
+    "BASELINE_NAMES",
+    "cv_step_motion",
     "cv_future_poses",
     "gt_future_poses",
     "poses_from_motion",
@@ -42,16 +47,30 @@ def gt_future_poses(batch: dict[str, Any]) -> torch.Tensor:
     """(B, F, 3, 3): GT pose of each future frame in the last history frame's ego frame."""
     H, F = window_sizes(batch)
     e2g = torch.as_tensor(batch["ego2global"], dtype=torch.float64)  # (B, T, 4, 4)
+    if e2g.shape[1] < H + F:
+        raise ValueError(f"the batch holds {e2g.shape[1]} of {H + F} poses: the future poses are hidden from "
+                         f"a predictor that does not declare poses = 'ground-truth'")
     return se2_from_poses(e2g[:, H - 1 : H], e2g[:, H : H + F])
+
+
+def cv_step_motion(batch: dict[str, Any]) -> torch.Tensor:
+    """(B, 3) float64: the last history motion (zero where there is no previous frame)."""
+    H, _ = window_sizes(batch)
+    motion = torch.as_tensor(batch["rel_motion"], dtype=torch.float64)[:, H - 1]  # (B, 3)
+    valid = torch.as_tensor(batch["rel_motion_valid"], dtype=torch.bool)[:, H - 1]
+    return torch.where(valid[:, None], motion, torch.zeros_like(motion))
 
 
 def cv_future_poses(batch: dict[str, Any]) -> torch.Tensor:
     """(B, F, 3, 3): the last history motion repeated F times (constant velocity and yaw rate)."""
-    H, F = window_sizes(batch)
-    motion = torch.as_tensor(batch["rel_motion"], dtype=torch.float64)[:, H - 1]  # (B, 3)
-    valid = torch.as_tensor(batch["rel_motion_valid"], dtype=torch.bool)[:, H - 1]
-    motion = torch.where(valid[:, None], motion, torch.zeros_like(motion))
-    return se2_power(se2_from_motion(motion), F)
+    _, F = window_sizes(batch)
+    return se2_power(se2_from_motion(cv_step_motion(batch)), F)
+
+
+def _cv_motion(batch: dict[str, Any]) -> torch.Tensor:
+    """(B, F, 3) the constant-velocity motions of future frames 1..F (the ``motion`` output)."""
+    _, F = window_sizes(batch)
+    return cv_step_motion(batch)[:, None].expand(-1, F, -1)
 
 
 def poses_from_motion(motion_BF3: torch.Tensor) -> torch.Tensor:
@@ -109,6 +128,7 @@ class _EgoWarp:
 
 class EgoWarpGT(_EgoWarp):
     name = "ego-warp-gt"
+    poses = "ground-truth"
 
     def _poses(self, batch: dict[str, Any]) -> torch.Tensor:
         return gt_future_poses(batch)
@@ -119,6 +139,9 @@ class EgoWarpCV(_EgoWarp):
 
     def _poses(self, batch: dict[str, Any]) -> torch.Tensor:
         return cv_future_poses(batch)
+
+    def predict(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+        return {**super().predict(batch), "motion": _cv_motion(batch)}
 
 
 class ConstantVelocityPlanner:
@@ -134,6 +157,7 @@ class ConstantVelocityPlanner:
     def predict(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
         out = self._occ.predict(batch) if "labels" in batch else {}
         out["traj"] = traj_from_se2(cv_future_poses(batch))
+        out["motion"] = _cv_motion(batch)
         return out
 
 
@@ -141,6 +165,7 @@ class GroundTruthPlanner:
     """Oracle: returns the GT trajectory (checks the planning metric: L2 0, collisions excluded)."""
 
     name = "gt-traj"
+    poses = "ground-truth"
     needs_occupancy = False
 
     def __init__(self, grid: GridSpec):
@@ -151,3 +176,13 @@ class GroundTruthPlanner:
         out = self._occ.predict(batch) if "labels" in batch else {}
         out["traj"] = torch.as_tensor(batch["traj"], dtype=torch.float32).clone()
         return out
+
+
+BASELINES: dict[str, type] = {
+    "copy-last": CopyLast,
+    "ego-warp-gt": EgoWarpGT,
+    "ego-warp-cv": EgoWarpCV,
+    "cv-planner": ConstantVelocityPlanner,
+    "gt-traj": GroundTruthPlanner,
+}
+BASELINE_NAMES = tuple(BASELINES)

@@ -1,15 +1,20 @@
 """``occtens eval forecast|planning|control|longterm|table|recon``: thin layers over occtens.eval.
 
-Under ``torchrun`` each rank evaluates its share of the windows (gloo on CPU, NCCL when the
-predictor runs on GPU) and rank 0 writes FILE.json and FILE.md atomically.
+Under ``torchrun`` each rank evaluates its share of the windows (gloo with ``--device cpu``,
+NCCL with ``--device cuda``: each rank on cuda:LOCAL_RANK) and rank 0 writes FILE.json and FILE.md
+atomically. Every report says whether the predictor was given the ground-truth future poses
+(``"poses"``: "predicted", "ground-truth", or "commanded" for pose control).
 """
 
 from __future__ import annotations
 
 import argparse
-import os
+import functools
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
+
+from occtens.distributed import DistEnv, init_distributed, rank_world, shutdown_distributed
+from occtens.eval.batch import POSE_KINDS
 
 __all__ = ["register", "cmd_forecast", "cmd_planning", "cmd_control", "cmd_longterm", "cmd_table", "json_safe"]
 
@@ -30,6 +35,19 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--device", default="cpu",
+                   help="where a world model runs: cpu, cuda, cuda:N (default: cpu); under torchrun, cuda = "
+                        "cuda:LOCAL_RANK with NCCL. Baselines always run on the CPU")
+    p.add_argument("--poses", default=None, choices=POSE_KINDS,
+                   help="predicted: the predictor predicts its own future poses; ground-truth: a world model is "
+                        "given the GT future poses (the report says so). Default: the predictor's own kind "
+                        "(ground-truth for ego-warp-gt and gt-traj, predicted otherwise)")
+    samp = p.add_argument_group("world-model sampling (default: greedy)")
+    samp.add_argument("--temperature", type=float, default=None, help="sampling temperature > 0 (default 1 "
+                                                                      "once any sampling option is given)")
+    samp.add_argument("--top-k", type=int, default=None, help="sample from the k most likely tokens")
+    samp.add_argument("--top-p", type=float, default=None, help="nucleus sampling: the smallest set of mass >= p")
+    samp.add_argument("--seed", type=int, default=None, help="sampling seed (default 0 once sampling)")
     p.add_argument("--out", required=True, help="FILE.json (a Markdown table is written beside it as FILE.md)")
 
 
@@ -69,14 +87,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     recon.register(evalsub)
 
 
-def _init_distributed() -> bool:
-    """Join the torchrun process group when launched by torchrun (WORLD_SIZE > 1)."""
-    import torch.distributed as dist
+def _sampling(args: argparse.Namespace) -> dict[str, Any] | None:
+    """The sampling dict of ``load_predictor`` from the CLI options: None (greedy) when none is given."""
+    given = (args.temperature, args.top_k, args.top_p, args.seed)
+    if all(v is None for v in given):
+        return None
+    return {"temperature": 1.0 if args.temperature is None else args.temperature, "top_k": args.top_k,
+            "top_p": args.top_p, "seed": 0 if args.seed is None else args.seed}
 
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
-        dist.init_process_group(backend=os.environ.get("OCCTENS_DIST_BACKEND", "gloo"))
-        return True
-    return False
+
+def _in_process_group(cmd: Callable[[argparse.Namespace, DistEnv], int]) -> Callable[[argparse.Namespace], int]:
+    """Run an eval command inside the torchrun process group (a plain process without torchrun),
+    on the device ``--device`` names, and tear the group down afterwards."""
+
+    @functools.wraps(cmd)
+    def run(args: argparse.Namespace) -> int:
+        env = init_distributed(args.device)
+        try:
+            return cmd(args, env)
+        finally:
+            shutdown_distributed()
+
+    return run
 
 
 def _step_seconds(index: Any, override: float | None) -> float:
@@ -90,7 +122,7 @@ def _step_seconds(index: Any, override: float | None) -> float:
     return round(float(np.median(dts)) / 1e6, 3)
 
 
-def _setup(args: argparse.Namespace):
+def _setup(args: argparse.Namespace, env: DistEnv):
     from occtens.data.index import SceneIndex
     from occtens.eval.loop import EvalConfig
     from occtens.eval.predictors import load_predictor
@@ -114,7 +146,8 @@ def _setup(args: argparse.Namespace):
         num_workers=args.num_workers,
         step_seconds=_step_seconds(index, args.step_seconds),
     ).validate()
-    predictor = load_predictor(args.predictor, index.grid)
+    predictor = load_predictor(args.predictor, index.grid, device=str(env.device), sampling=_sampling(args),
+                               poses=args.poses)
     return index, cfg, predictor, out
 
 
@@ -132,7 +165,6 @@ def json_safe(x: Any) -> Any:
 
 
 def _write(out: Path, report: dict[str, Any], markdown: str) -> None:
-    from occtens.eval.loop import rank_world
     from occtens.io import atomic_write_json, atomic_write_text
 
     if rank_world()[0] != 0:
@@ -142,41 +174,31 @@ def _write(out: Path, report: dict[str, Any], markdown: str) -> None:
     print(f"wrote {out} and {out.with_suffix('.md')}")
 
 
-def _finish(started: bool) -> None:
-    import torch.distributed as dist
-
-    if started and dist.is_initialized():
-        dist.destroy_process_group()
-
-
 def _run_eval(args: argparse.Namespace, cfg: Any, ds: Any, evaluate: Any, markdown: Any,
               summary: tuple[str, ...] = ()) -> int:
-    """What every eval command shares: refuse an empty split, run ``evaluate()`` (under
-    torch.distributed when torchrun launched us), write the JSON + Markdown on rank 0."""
+    """What every eval command shares: refuse an empty split, run ``evaluate()``, write the JSON +
+    Markdown on rank 0."""
     if len(ds) == 0:
         raise ValueError(f"{args.data}: split {args.split!r} has no window of {cfg.history}+{cfg.future} frames")
-    started = _init_distributed()
-    try:
-        rep = evaluate()
-        rep.update({"data": str(args.data), "split": args.split})
-        _write(Path(args.out), rep, markdown(rep))
-        if summary:
-            _print_summary(rep, summary)
-    finally:
-        _finish(started)
+    rep = evaluate()
+    rep.update({"data": str(args.data), "split": args.split})
+    _write(Path(args.out), rep, markdown(rep))
+    if summary:
+        _print_summary(rep, summary)
     return 0
 
 
-def cmd_forecast(args: argparse.Namespace) -> int:
+@_in_process_group
+def cmd_forecast(args: argparse.Namespace, env: DistEnv) -> int:
     from occtens.eval.forecast import ExampleSaver, evaluate_forecast
-    from occtens.eval.loop import make_windows, rank_world
+    from occtens.eval.loop import make_windows
     from occtens.eval.tables import forecast_markdown
 
-    index, cfg, predictor, out = _setup(args)
+    index, cfg, predictor, out = _setup(args, env)
 
     def evaluate() -> dict[str, Any]:
         saver = None
-        if args.save_examples > 0 and rank_world()[0] == 0:  # ranks are known only once distributed is up
+        if args.save_examples > 0 and env.is_main:
             saver = ExampleSaver(out.with_name(out.stem + "_examples"), args.save_examples, index.grid,
                                  predictor.name, cfg.step_seconds)
         rep = evaluate_forecast(predictor, ds, index.grid, cfg, progress=not args.no_progress, on_batch=saver)
@@ -188,12 +210,13 @@ def cmd_forecast(args: argparse.Namespace) -> int:
     return _run_eval(args, cfg, ds, evaluate, forecast_markdown, ("miou", "iou"))
 
 
-def cmd_planning(args: argparse.Namespace) -> int:
+@_in_process_group
+def cmd_planning(args: argparse.Namespace, env: DistEnv) -> int:
     from occtens.eval.loop import PoseWindows, collate_pose_windows, make_windows
     from occtens.eval.planning import evaluate_planning
     from occtens.eval.tables import planning_markdown
 
-    index, cfg, predictor, out = _setup(args)
+    index, cfg, predictor, out = _setup(args, env)
     collate = None
     if getattr(predictor, "needs_occupancy", True):
         ds = make_windows(index, args.split, cfg, load_masks=False)
@@ -204,24 +227,28 @@ def cmd_planning(args: argparse.Namespace) -> int:
                      planning_markdown, ("l2_at", "collision_box"))
 
 
-def cmd_control(args: argparse.Namespace) -> int:
+@_in_process_group
+def cmd_control(args: argparse.Namespace, env: DistEnv) -> int:
     from occtens.eval.controllability import evaluate_controllability
     from occtens.eval.loop import make_windows
     from occtens.eval.tables import control_markdown
 
-    index, cfg, predictor, out = _setup(args)
+    if args.poses == "ground-truth":
+        raise ValueError("--poses ground-truth: pose control gives the predictor only the commanded motion")
+    index, cfg, predictor, out = _setup(args, env)
     ds = make_windows(index, args.split, cfg, load_masks=False)
     return _run_eval(args, cfg, ds,
                      lambda: evaluate_controllability(predictor, ds, index.grid, cfg, progress=not args.no_progress),
                      control_markdown)
 
 
-def cmd_longterm(args: argparse.Namespace) -> int:
+@_in_process_group
+def cmd_longterm(args: argparse.Namespace, env: DistEnv) -> int:
     from occtens.eval.longterm import evaluate_longterm
     from occtens.eval.loop import make_windows
     from occtens.eval.tables import longterm_markdown
 
-    index, cfg, predictor, out = _setup(args)
+    index, cfg, predictor, out = _setup(args, env)
     ds = make_windows(index, args.split, cfg, load_masks=False)
     return _run_eval(args, cfg, ds,
                      lambda: evaluate_longterm(predictor, ds, index.grid, cfg, chunk=args.chunk,
@@ -247,7 +274,6 @@ def cmd_table(args: argparse.Namespace) -> int:
 
 
 def _print_summary(rep: dict[str, Any], keys: tuple[str, ...]) -> None:
-    from occtens.eval.loop import rank_world
     from occtens.eval.tables import fmt
 
     if rank_world()[0] != 0:
@@ -256,4 +282,5 @@ def _print_summary(rep: dict[str, Any], keys: tuple[str, ...]) -> None:
     parts = []
     for k in keys:
         parts.append(f"{k}: " + " ".join(f"{h}={fmt(rep.get(f'{k}_{h}'))}" for h in heads) + f" avg={fmt(rep.get(f'{k}_avg'))}")
-    print(f"{rep.get('predictor')} [{rep['protocol']}, {rep['num_windows']} windows] " + "; ".join(parts))
+    print(f"{rep.get('predictor')} [{rep['protocol']}, {rep.get('poses')} poses, {rep['num_windows']} windows] "
+          + "; ".join(parts))

@@ -2,6 +2,9 @@
 
 For each window and each command (the GT future motion, or a perturbation of it: a turn, a lane
 change) the predictor generates F frames under the commanded motions (``predict_controlled``).
+The command is the only future motion it is given: its view of the batch is the history only
+(:func:`occtens.eval.batch.hide_future`), whatever pose kind it declares, and the report says
+``"poses": "commanded"``.
 Frame f is compared with frame f-1 (the last history frame for f = 0) *warped by the commanded
 motion of step f*: if the generator obeys the command, the static world (road, buildings,
 vegetation, ...) of frame f is the previous static world seen from the new pose. Only BEV cells
@@ -27,10 +30,10 @@ import torch
 from torch.utils.data import Dataset
 
 from occtens.eval.baselines import poses_from_motion
+from occtens.eval.batch import hide_future, window_sizes
 from occtens.eval.forecast import check_occ
 from occtens.eval.loop import EvalConfig, count_all, iterate_batches
 from occtens.eval.metrics import CountAccumulator, SemanticIoU
-from occtens.eval.predictors import hide_future, window_sizes
 from occtens.eval.warp import se2_from_motion, traj_from_se2, warp_labels
 from occtens.grid import GridSpec
 
@@ -129,7 +132,7 @@ def evaluate_controllability(
     name = getattr(predictor, "name", type(predictor).__name__)
     for batch in iterate_batches(dataset, cfg.batch_size, cfg.num_workers, collate_fn, progress, "control"):
         H, _ = window_sizes(batch)
-        hidden = hide_future(batch, grid.free_index)
+        hidden = hide_future(batch)
         last = torch.as_tensor(batch["labels"])[:, H - 1]
         B = last.shape[0]
         for key, make in commands.items():
@@ -144,7 +147,7 @@ def evaluate_controllability(
                 traj_n.add(key, torch.full((F,), B))
         n += B
     report: dict[str, Any] = {"protocol": cfg.protocol_name, "history": cfg.history, "future": F,
-                              "num_windows": count_all(n), "predictor": name,
+                              "num_windows": count_all(n), "predictor": name, "poses": "commanded",
                               "step_seconds": [round((k + 1) * cfg.step_seconds, 6) for k in range(F)],
                               "static_classes": [grid.class_names[c] for c in grid.static_classes], "commands": {}}
     traj_acc.all_reduce()

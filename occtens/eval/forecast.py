@@ -13,9 +13,10 @@ from typing import Any, Callable
 import torch
 from torch.utils.data import Dataset
 
+from occtens.eval.batch import pose_kind, predictor_view, window_sizes
 from occtens.eval.loop import EvalConfig, count_all, iterate_batches, report_header
 from occtens.eval.metrics import SemanticIoU
-from occtens.eval.predictors import Predictor, hide_future
+from occtens.eval.predictors import Predictor
 from occtens.grid import GridSpec
 
 __all__ = ["EMPTY_CLASS_RULE", "evaluate_forecast", "forecast_report", "check_occ", "ExampleSaver"]
@@ -85,7 +86,7 @@ def evaluate_forecast(
         B, T = labels.shape[:2]
         if T != H + F:
             raise ValueError(f"dataset windows have {T} frames, the evaluation expects history {H} + future {F}")
-        out = predictor.predict(hide_future(batch, grid.free_index))
+        out = predictor.predict(predictor_view(batch, predictor))
         occ = check_occ(out["occ"], B, F, grid, getattr(predictor, "name", type(predictor).__name__))
         mask = None
         if cfg.camera_mask:
@@ -97,7 +98,8 @@ def evaluate_forecast(
             on_batch(batch, out)
         n += B
     acc.all_reduce()
-    return forecast_report(acc, cfg, count_all(n), {"predictor": getattr(predictor, "name", type(predictor).__name__)})
+    return forecast_report(acc, cfg, count_all(n), {"predictor": getattr(predictor, "name", type(predictor).__name__),
+                                                    "poses": pose_kind(predictor)})
 
 
 class ExampleSaver:
@@ -120,7 +122,7 @@ class ExampleSaver:
     def __call__(self, batch: dict[str, Any], out: dict[str, torch.Tensor]) -> None:
         from occtens.viz.forecast_file import save_forecast
 
-        H = int(batch["history"]) if "history" in batch else batch["labels"].shape[1] - batch["traj"].shape[1]
+        H, _ = window_sizes(batch)
         for b in range(batch["labels"].shape[0]):
             if len(self.saved) >= self.limit:
                 return

@@ -1,7 +1,8 @@
 """Shared evaluation plumbing: window datasets per protocol, rank sharding, the batch loop.
 
-Sharding: under torch.distributed each rank takes windows ``rank, rank + W, ...`` (no padding:
-torch's DistributedSampler repeats windows to even the ranks out, which would count them twice).
+Sharding: under torch.distributed each rank takes windows ``rank, rank + W, ...``
+(:class:`occtens.distributed.ShardSampler`, no padding: torch's DistributedSampler repeats windows
+to even the ranks out, which would count them twice).
 Accumulators are all-reduced afterwards, so the result is the single-process result exactly.
 """
 
@@ -11,8 +12,9 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterator
 
 import torch
-import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, Subset
+
+from occtens.distributed import ShardSampler, all_reduce_sum, rank_world
 
 __all__ = [
     "PROTOCOLS",
@@ -20,7 +22,6 @@ __all__ = [
     "make_windows",
     "PoseWindows",
     "collate_pose_windows",
-    "rank_world",
     "iterate_batches",
     "count_all",
     "headline_indices",
@@ -81,12 +82,6 @@ def make_windows(index: Any, split: str | None, cfg: EvalConfig, load_masks: boo
     )
 
 
-def rank_world() -> tuple[int, int]:
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
-
-
 def iterate_batches(
     dataset: Dataset,
     batch_size: int = 1,
@@ -99,7 +94,7 @@ def iterate_batches(
     if collate_fn is None:
         from occtens.data.windows import collate_windows as collate_fn
     rank, world = rank_world()
-    shard = Subset(dataset, list(range(rank, len(dataset), world)))
+    shard = Subset(dataset, list(ShardSampler(len(dataset), world, rank)))
     loader = DataLoader(shard, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate_fn)
     from tqdm import tqdm
 
@@ -114,9 +109,7 @@ def iterate_batches(
 
 def count_all(n: int) -> int:
     """Sum an int over ranks."""
-    from occtens.eval.metrics import all_reduce_sum_
-
-    return int(all_reduce_sum_(torch.tensor([n], dtype=torch.int64))[0])
+    return int(all_reduce_sum(torch.tensor([n], dtype=torch.int64))[0])
 
 
 def headline_indices(future: int, step_seconds: float, seconds: tuple[float, ...] = (1.0, 2.0, 3.0)) -> dict[str, int]:

@@ -26,14 +26,14 @@ from typing import Any, Sequence
 
 import numpy as np
 import torch
-import torch.distributed as dist
+
+from occtens.distributed import all_reduce_sum
 
 __all__ = [
     "SemanticIoU",
     "CodebookUsage",
     "CountAccumulator",
     "to_long_tensor",
-    "all_reduce_sum_",
 ]
 
 
@@ -54,23 +54,6 @@ def _as_numpy(x: Any) -> np.ndarray:
             x = x.to(torch.uint8)
         return x.cpu().numpy()
     return np.asarray(x)
-
-
-def all_reduce_sum_(t: torch.Tensor) -> torch.Tensor:
-    """Sum ``t`` in place over all ranks when torch.distributed is initialised.
-
-    The accumulators keep their sums on the CPU; gloo reduces CPU tensors directly, NCCL only
-    CUDA ones, so under NCCL the sum travels through this rank's current CUDA device and back.
-    """
-    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
-        if dist.get_backend() == "nccl" and t.device.type != "cuda":
-            dev = torch.device("cuda", torch.cuda.current_device())
-            tmp = t.to(dev)
-            dist.all_reduce(tmp, op=dist.ReduceOp.SUM)
-            t.copy_(tmp.cpu())
-        else:
-            dist.all_reduce(t, op=dist.ReduceOp.SUM)
-    return t
 
 
 class SemanticIoU:
@@ -142,7 +125,7 @@ class SemanticIoU:
             self.update(pred_BF[:, t], gt_BF[:, t], t, None if mask_BF is None else mask_BF[:, t])
 
     def all_reduce(self) -> "SemanticIoU":
-        all_reduce_sum_(self.confusion)
+        all_reduce_sum(self.confusion)
         return self
 
     def merge_(self, other: "SemanticIoU") -> "SemanticIoU":
@@ -230,7 +213,7 @@ class CountAccumulator:
 
     def all_reduce(self) -> "CountAccumulator":
         for k in sorted(self.values):  # same order on every rank
-            all_reduce_sum_(self.values[k])
+            all_reduce_sum(self.values[k])
         return self
 
     def __getitem__(self, name: str) -> torch.Tensor:
@@ -271,7 +254,7 @@ class CodebookUsage:
             self.counts[k] += torch.bincount(i, minlength=self.codebook_size)
 
     def all_reduce(self) -> "CodebookUsage":
-        all_reduce_sum_(self.counts)
+        all_reduce_sum(self.counts)
         return self
 
     @staticmethod

@@ -28,7 +28,10 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from occtens.eval.metrics import CountAccumulator, all_reduce_sum_
+from occtens.distributed import all_reduce_sum
+from occtens.eval.batch import pose_kind, predictor_view
+from occtens.eval.loop import count_all, iterate_batches, report_header
+from occtens.eval.metrics import CountAccumulator
 
 __all__ = [
     "EGO_LENGTH",
@@ -227,7 +230,7 @@ class PlanningAccumulator:
         self.l2.all_reduce()
         self.counts.all_reduce()
         w = torch.tensor([self.windows, self.windows_without_agents], dtype=torch.int64)
-        all_reduce_sum_(w)
+        all_reduce_sum(w)
         self.windows, self.windows_without_agents = int(w[0]), int(w[1])
         return self
 
@@ -265,8 +268,6 @@ def _head(values: list, heads: dict[str, int], prefix: str, out: dict[str, Any])
 
 def planning_report(acc: PlanningAccumulator, cfg: Any, num_windows: int, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """The JSON report of ``occtens eval planning``: per-step lists, 1/2/3 s values, averages."""
-    from occtens.eval.loop import report_header
-
     res = acc.compute()
     out = report_header(cfg, num_windows)
     heads = out["headline_steps"]
@@ -288,17 +289,13 @@ def planning_report(acc: PlanningAccumulator, cfg: Any, num_windows: int, extra:
 def evaluate_planning(predictor: Any, dataset: Any, cfg: Any, collate_fn: Any = None, progress: bool = True,
                       bev: BEVSpec = BEVSpec()) -> dict[str, Any]:
     """Plan every window of ``dataset`` (this rank's share) with ``predictor`` and score the trajectories."""
-    from occtens.eval.loop import count_all, iterate_batches
-    from occtens.eval.predictors import hide_future
-
     cfg.validate()
     F = cfg.future
     acc = PlanningAccumulator(F, bev)
     name = getattr(predictor, "name", type(predictor).__name__)
-    free = dataset.index.grid.free_index if hasattr(dataset, "index") else 0
     n = 0
     for batch in iterate_batches(dataset, cfg.batch_size, cfg.num_workers, collate_fn, progress, "planning"):
-        out = predictor.predict(hide_future(batch, free))
+        out = predictor.predict(predictor_view(batch, predictor))
         if "traj" not in out:
             raise ValueError(f"predictor {name!r} returns no 'traj': it cannot be evaluated for planning")
         traj = torch.as_tensor(out["traj"]).to("cpu", torch.float64)
@@ -308,4 +305,4 @@ def evaluate_planning(predictor: Any, dataset: Any, cfg: Any, collate_fn: Any = 
         acc.update(traj, batch["traj"], batch["traj_valid"], batch["agents"])
         n += B
     acc.all_reduce()
-    return planning_report(acc, cfg, count_all(n), {"predictor": name})
+    return planning_report(acc, cfg, count_all(n), {"predictor": name, "poses": pose_kind(predictor)})

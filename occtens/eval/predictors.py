@@ -1,23 +1,28 @@
 """The one interface every forecaster / planner is evaluated through (contract 5).
 
-A predictor sees a collated batch of windows (``occtens.data.windows.collate_windows``) whose
-first H frames are the history. The evaluations hand it the batch with the future labels (and
-masks) *hidden* (overwritten with free, see :func:`hide_future`), so a predictor cannot read the
-answer by mistake; the future poses stay available because the GT-pose baselines and pose-control
-need them by definition. H and F are read from the batch: F = ``traj.shape[1]``, H = T - F.
+A predictor sees a collated batch of windows (``occtens.data.windows.collate_windows``) through
+:func:`occtens.eval.batch.hide_future`: the H history frames only, with ``history`` / ``future``
+ints telling it H and F (:func:`occtens.eval.batch.window_sizes`). The future ego poses are in its
+view only when it declares ``poses = "ground-truth"`` (needing them is its definition); by default
+(``"predicted"``) it predicts its own, and every report says which of the two it was.
 
-``predict(batch) -> {"occ": uint8 (B, F, X, Y, Z), "traj": float32 (B, F, 2) (optional)}``.
+``predict(batch) -> {"occ": uint8 (B, F, X, Y, Z), "traj": float32 (B, F, 2) (optional),
+"motion": float (B, F, 3) (optional)}``: ``traj`` are the future positions in the last history
+frame's ego frame, ``motion`` the predicted relative motions (dx, dy, dtheta) of future frames
+1..F, each in the previous frame's ego frame; a long rollout (:mod:`occtens.eval.longterm`)
+composes a ``"predicted"`` predictor's history poses from its own ``motion`` (standing still
+without one).
 
 A predictor that can be steered (pose control, DESIGN 4) also has
 ``predict_controlled(batch, motion_BF3) -> same dict``, where ``motion_BF3`` are the commanded
-relative motions (dx, dy, dtheta) of future frames 1..F, each in the previous frame's ego frame.
+relative motions of future frames 1..F (the only future motion it is given).
 
 A predictor with ``needs_occupancy = False`` (the pose-only planners) is evaluated for planning
 on pose-only windows (:class:`occtens.eval.loop.PoseWindows`: no label file is read); every other
 predictor gets the full windows.
 
-A trained world model plugs in through ``occtens.world.load_predictor(run_dir, grid) ->
-Predictor``: ``load_predictor`` below calls it for a folder argument.
+A trained world model plugs in through ``occtens.world.load_predictor(run_dir, grid, device=...,
+sampling=..., poses=...) -> Predictor``: :func:`load_predictor` below calls it for a folder.
 """
 
 from __future__ import annotations
@@ -27,17 +32,14 @@ from typing import Any, Protocol, runtime_checkable
 
 import torch
 
+import occtens.world as world
+from occtens.eval.baselines import BASELINE_NAMES, BASELINES
+from occtens.eval.batch import POSE_KINDS, pose_kind
 from occtens.grid import GridSpec
 
-__all__ = [
-    "Predictor",
-    "ControllablePredictor",
-    "window_sizes",
-    "hide_future",
-    "BASELINE_NAMES",
-    "make_baseline",
-    "load_predictor",
-]
+__all__ = ["Predictor", "ControllablePredictor", "SAMPLING_KEYS", "check_sampling", "make_baseline", "load_predictor"]
+
+SAMPLING_KEYS = ("temperature", "top_k", "top_p", "seed")
 
 
 @runtime_checkable
@@ -52,75 +54,56 @@ class ControllablePredictor(Predictor, Protocol):
     def predict_controlled(self, batch: dict[str, Any], motion_BF3: torch.Tensor) -> dict[str, torch.Tensor]: ...
 
 
-def window_sizes(batch: dict[str, Any]) -> tuple[int, int]:
-    """(H, F) of a collated batch: from its ``history`` / ``future`` entries, else F from ``traj``
-    (B, F, 2) and H = T - F."""
-    F = int(batch["future"]) if "future" in batch else int(batch["traj"].shape[1])
-    if "history" in batch:
-        return int(batch["history"]), F
-    T = int((batch["labels"] if "labels" in batch else batch["ego2global"]).shape[1])
-    if not 0 < F < T:
-        raise ValueError(f"batch has T={T} frames and F={F} future steps: need 0 < F < T")
-    return T - F, F
-
-
-def hide_future(batch: dict[str, Any], free_index: int) -> dict[str, Any]:
-    """Shallow copy of ``batch`` with future labels overwritten by free and masks dropped."""
-    out = dict(batch)
-    if "labels" not in batch:
-        return out
-    H, _ = window_sizes(batch)
-    labels = batch["labels"].clone()
-    labels[:, H:] = free_index
-    out["labels"] = labels
-    out.pop("mask_camera", None)
-    out.pop("mask_lidar", None)
-    return out
-
-
-def _baselines() -> dict[str, Any]:
-    from occtens.eval import baselines as b
-
-    return {
-        "copy-last": b.CopyLast,
-        "ego-warp-gt": b.EgoWarpGT,
-        "ego-warp-cv": b.EgoWarpCV,
-        "cv-planner": b.ConstantVelocityPlanner,
-        "gt-traj": b.GroundTruthPlanner,
-    }
-
-
-BASELINE_NAMES = ("copy-last", "ego-warp-gt", "ego-warp-cv", "cv-planner", "gt-traj")
+def check_sampling(sampling: dict[str, Any] | None) -> dict[str, Any] | None:
+    """Validate a sampling dict ``{"temperature": float > 0, "top_k": int >= 1 | None,
+    "top_p": float in (0, 1] | None, "seed": int}``; None means greedy decoding."""
+    if sampling is None:
+        return None
+    if set(sampling) != set(SAMPLING_KEYS):
+        raise ValueError(f"sampling must have exactly the keys {SAMPLING_KEYS}, got {sorted(sampling)}")
+    t, k, p, seed = (sampling[key] for key in SAMPLING_KEYS)
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not t > 0:
+        raise ValueError(f"sampling temperature must be > 0, got {t!r}")
+    if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 1):
+        raise ValueError(f"sampling top_k must be an int >= 1 or None, got {k!r}")
+    if p is not None and (isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 < p <= 1):
+        raise ValueError(f"sampling top_p must be in (0, 1] or None, got {p!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ValueError(f"sampling seed must be an int, got {seed!r}")
+    return {"temperature": float(t), "top_k": k, "top_p": None if p is None else float(p), "seed": seed}
 
 
 def make_baseline(name: str, grid: GridSpec) -> Predictor:
-    table = _baselines()
-    if name not in table:
+    if name not in BASELINES:
         raise ValueError(f"unknown baseline {name!r}; baselines: {', '.join(BASELINE_NAMES)}")
-    return table[name](grid)
+    return BASELINES[name](grid)
 
 
-def load_predictor(name_or_path: str, grid: GridSpec) -> Predictor:
+def load_predictor(name_or_path: str, grid: GridSpec, *, device: str = "cpu", sampling: dict[str, Any] | None = None,
+                   poses: str | None = None) -> Predictor:
     """A baseline by name, or a trained world model from its run folder.
 
-    The world model plugs in through ``occtens.world.load_predictor(path, grid)`` once that area
-    provides it; until then a folder gives a clear error.
+    ``poses``: "predicted" or "ground-truth" (given the GT future poses); None = the predictor's
+    own kind (a baseline's declared one, "predicted" for a world model). A baseline runs on the
+    CPU (``device`` does not move it) and samples nothing, so ``sampling`` or the other pose kind
+    is refused for it. A folder goes to ``occtens.world.load_predictor``, whose own errors
+    surface as they are.
     """
-    if name_or_path in BASELINE_NAMES:
-        return make_baseline(name_or_path, grid)
+    if poses is not None and poses not in POSE_KINDS:
+        raise ValueError(f"poses must be one of {POSE_KINDS}, got {poses!r}")
+    sampling = check_sampling(sampling)
+    if name_or_path in BASELINES:
+        predictor = make_baseline(name_or_path, grid)
+        if poses is not None and poses != pose_kind(predictor):
+            raise ValueError(f"baseline {name_or_path!r} uses {pose_kind(predictor)} poses by definition, "
+                             f"not {poses}")
+        if sampling is not None:
+            raise ValueError(f"baseline {name_or_path!r} samples nothing: the sampling options apply to a world model")
+        return predictor
     path = Path(name_or_path)
     if not path.is_dir():
         raise ValueError(
             f"--predictor {name_or_path!r} is neither a baseline name nor a checkpoint folder; "
             f"baselines: {', '.join(BASELINE_NAMES)}"
         )
-    try:
-        import occtens.world as world
-
-        loader = getattr(world, "load_predictor")
-    except (ImportError, AttributeError):
-        raise ValueError(
-            f"{path}: loading a world-model checkpoint needs occtens.world.load_predictor, which this "
-            f"install does not provide yet; baselines: {', '.join(BASELINE_NAMES)}"
-        ) from None
-    return loader(path, grid)
+    return world.load_predictor(path, grid, device=device, sampling=sampling, poses=poses or "predicted")

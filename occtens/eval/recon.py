@@ -10,22 +10,15 @@ world-th frame and the sums are all-reduced, so the numbers do not depend on the
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from occtens.distributed import ShardSampler, init_distributed, rank_world, shutdown_distributed
+
 __all__ = ["register", "evaluate_recon", "cmd_recon"]
-
-
-def _rank_world() -> tuple[int, int]:
-    import torch.distributed as dist
-
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
 
 
 def check_grid_matches(model, grid, where: str) -> None:
@@ -58,8 +51,8 @@ def evaluate_recon(model, frames, batch_size: int = 1, num_workers: int = 0, dev
         n = min(n, int(max_frames))
     if n == 0:
         raise ValueError("evaluate_recon: no frames to evaluate (empty split?)")
-    rank, world = _rank_world()
-    mine = list(range(rank, n, world))
+    rank, world = rank_world()
+    mine = list(ShardSampler(n, world, rank))
     grid = model.cfg.grid_spec()
     iou = SemanticIoU(grid.num_classes, grid.free_index, steps=1, class_names=grid.class_names)
     usage = CodebookUsage(model.cfg.codebook_size, len(model.cfg.scales))
@@ -109,7 +102,8 @@ def register(evalsub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="FILE.json for the metrics")
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--num-workers", type=int, default=0)
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N (default: cpu)")
+    p.add_argument("--device", default="cpu",
+                   help="cpu, cuda, cuda:N (default: cpu); under torchrun, cuda = cuda:LOCAL_RANK with NCCL")
     p.add_argument("--camera-mask", action="store_true", help="count only voxels with mask_camera = 1")
     p.add_argument("--max-frames", type=int, default=None, help="evaluate only the first N frames")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -117,8 +111,6 @@ def register(evalsub: argparse._SubParsersAction) -> None:
 
 
 def cmd_recon(args: argparse.Namespace) -> int:
-    import torch.distributed as dist
-
     from occtens.data.index import SceneIndex
     from occtens.data.windows import OccFrames
     from occtens.io import atomic_write_json
@@ -135,22 +127,18 @@ def cmd_recon(args: argparse.Namespace) -> int:
     frames = OccFrames(index, args.split, load_masks=args.camera_mask)
     if len(frames) == 0:
         raise ValueError(f"{args.data}: split {args.split!r} has no frames")
-    started = False
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
-        dist.init_process_group(backend=os.environ.get("OCCTENS_DIST_BACKEND", "gloo"))
-        started = True
+    env = init_distributed(args.device)
     try:
         rep = evaluate_recon(model, frames, batch_size=args.batch_size, num_workers=args.num_workers,
-                             device=args.device, camera_mask=args.camera_mask, max_frames=args.max_frames,
+                             device=env.device, camera_mask=args.camera_mask, max_frames=args.max_frames,
                              progress=not args.no_progress)
         rep.update({"checkpoint": str(args.checkpoint), "data": str(args.data), "split": args.split})
-        if _rank_world()[0] == 0:
+        if env.is_main:
             atomic_write_json(out, rep)
             cu = rep["codebook_usage"]
             print(f"recon [{args.split}, {rep['num_frames']} frames]: miou={rep['miou']:.2f} "
                   f"(present classes only: {rep['miou_present']:.2f}) iou={rep['iou']:.2f} "
                   f"codebook usage={cu['usage_all']:.3f} ({cu['codes_used_all']}/{cu['codebook_size']}); wrote {out}")
     finally:
-        if started and dist.is_initialized():
-            dist.destroy_process_group()
+        shutdown_distributed()
     return 0

@@ -1,6 +1,7 @@
 """Markdown tables laid out like the papers' (OccWorld / OccTENS Table 1 and the planning table).
 
-One row per method; a list of reports renders a comparison table.
+One row per method; a list of reports renders a comparison table. Every row says whether the
+method was given the ground-truth future poses (column "Poses": predicted / ground-truth).
 """
 
 from __future__ import annotations
@@ -30,6 +31,11 @@ def _row(cells: Sequence[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+def _method(rep: dict[str, Any]) -> list[str]:
+    """The first two cells of a method's row: its name and the kind of poses it was given."""
+    return [str(rep.get("predictor", "?")), str(rep.get("poses", "?"))]
+
+
 def forecast_markdown(reports: Sequence[dict[str, Any]] | dict[str, Any]) -> str:
     reports = [reports] if isinstance(reports, dict) else list(reports)
     r0 = reports[0]
@@ -38,28 +44,28 @@ def forecast_markdown(reports: Sequence[dict[str, Any]] | dict[str, Any]) -> str
         f"## 4D occupancy forecasting ({r0['protocol']} protocol, history {r0['history']}, "
         f"future {r0['future']}, {r0['num_windows']} windows)",
         "",
-        _row(["Method"] + [f"mIoU (%) {h}" for h in heads] + ["mIoU Avg."]
+        _row(["Method", "Poses"] + [f"mIoU (%) {h}" for h in heads] + ["mIoU Avg."]
              + [f"IoU (%) {h}" for h in heads] + ["IoU Avg."]),
-        _row(["---"] * (3 + 2 * len(heads))),
+        _row(["---"] * (4 + 2 * len(heads))),
     ]
     for r in reports:
-        lines.append(_row([str(r.get("predictor", "?"))] + [fmt(r.get(f"miou_{h}")) for h in heads]
+        lines.append(_row(_method(r) + [fmt(r.get(f"miou_{h}")) for h in heads]
                           + [fmt(r.get("miou_avg"))] + [fmt(r.get(f"iou_{h}")) for h in heads] + [fmt(r.get("iou_avg"))]))
     lines += [
         "",
         "mIoU over the classes present only (classes with no GT voxels at a step left out):",
         "",
-        _row(["Method"] + [f"mIoU-present {h}" for h in heads] + ["Avg."]),
-        _row(["---"] * (2 + len(heads))),
+        _row(["Method", "Poses"] + [f"mIoU-present {h}" for h in heads] + ["Avg."]),
+        _row(["---"] * (3 + len(heads))),
     ]
     for r in reports:
-        lines.append(_row([str(r.get("predictor", "?"))] + [fmt(r.get(f"miou_present_{h}")) for h in heads]
+        lines.append(_row(_method(r) + [fmt(r.get(f"miou_present_{h}")) for h in heads]
                           + [fmt(r.get("miou_present_avg"))]))
     for r in reports:
         steps = r["step_seconds"]
         lines += [
             "",
-            f"### Per-class IoU (%), {r.get('predictor', '?')}, every future step"
+            f"### Per-class IoU (%), {r.get('predictor', '?')} ({r.get('poses', '?')} poses), every future step"
             " (`*` = no GT voxels at that step: scored 100 under the occworld rule)",
             "",
             _row(["Class"] + [f"{s:g} s" for s in steps]),
@@ -90,14 +96,14 @@ def planning_markdown(reports: Sequence[dict[str, Any]] | dict[str, Any]) -> str
         lines += [
             f"### Convention: {conv}",
             "",
-            _row(["Method"] + [f"L2 (m) {h}" for h in heads] + ["L2 Avg."]
+            _row(["Method", "Poses"] + [f"L2 (m) {h}" for h in heads] + ["L2 Avg."]
                  + [f"Collision (%) {h}" for h in heads] + ["Coll. Avg."]
                  + [f"Coll. point (%) {h}" for h in heads] + ["Point Avg."]),
-            _row(["---"] * (4 + 3 * len(heads))),
+            _row(["---"] * (5 + 3 * len(heads))),
         ]
         for r in reports:
             lines.append(_row(
-                [str(r.get("predictor", "?"))]
+                _method(r)
                 + [fmt(r.get(f"{l2key}_{h}")) for h in heads] + [fmt(r.get(f"{l2key}_avg"))]
                 + [fmt(r.get(f"{cbox}_{h}")) for h in heads] + [fmt(r.get(f"{cbox}_avg"))]
                 + [fmt(r.get(f"{cpt}_{h}")) for h in heads] + [fmt(r.get(f"{cpt}_avg"))]
@@ -113,7 +119,8 @@ def planning_markdown(reports: Sequence[dict[str, Any]] | dict[str, Any]) -> str
 def control_markdown(rep: dict[str, Any]) -> str:
     steps = rep["step_seconds"]
     lines = [
-        f"## Pose controllability ({rep['predictor']}, {rep['num_windows']} windows, history {rep['history']})",
+        f"## Pose controllability ({rep['predictor']}, {rep.get('poses', '?')} poses, {rep['num_windows']} windows, "
+        f"history {rep['history']})",
         "",
         "Static-class agreement between each generated frame and the previous frame warped by the commanded "
         f"motion (static classes: {', '.join(rep['static_classes'])}).",
@@ -132,7 +139,8 @@ def control_markdown(rep: dict[str, Any]) -> str:
 def longterm_markdown(rep: dict[str, Any]) -> str:
     steps = rep["step_seconds"]
     lines = [
-        f"## Long-term rollout ({rep['predictor']}, {rep['num_windows']} windows, history {rep['history']}, "
+        f"## Long-term rollout ({rep['predictor']}, {rep.get('poses', '?')} poses, {rep['num_windows']} windows, "
+        f"history {rep['history']}, "
         f"{rep['future']} frames in chunks of {rep['chunk']})",
         "",
         _row(["Step (s)", "mIoU (%)", "mIoU-present (%)", "IoU (%)", "consecutive IoU (%)", "GT consecutive IoU (%)",

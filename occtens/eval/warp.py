@@ -20,7 +20,7 @@ import torch
 
 from occtens.grid import GridSpec
 
-__all__ = ["se2_from_motion", "se2_from_poses", "se2_power", "warp_labels", "traj_from_se2", "motion_from_se2"]
+__all__ = ["se2_from_motion", "se2_from_poses", "se2_power", "warp_labels", "traj_from_se2"]
 
 
 def se2_from_motion(motion_N3: torch.Tensor) -> torch.Tensor:
@@ -66,11 +66,6 @@ def se2_power(step_33: torch.Tensor, n: int) -> torch.Tensor:
 def traj_from_se2(T_NF33: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) poses -> (..., 2) positions (float32)."""
     return T_NF33[..., :2, 2].to(torch.float32)
-
-
-def motion_from_se2(T_33: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) -> (..., 3) (dx, dy, dtheta) float64."""
-    return torch.stack([T_33[..., 0, 2], T_33[..., 1, 2], torch.atan2(T_33[..., 1, 0], T_33[..., 0, 0])], dim=-1)
 
 
 def warp_labels(

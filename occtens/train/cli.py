@@ -107,7 +107,7 @@ def resolve_preset(args: argparse.Namespace, train_section: str) -> Any:
 def run_training(task: Any, train_cfg: Any, args: argparse.Namespace, run_record: dict[str, Any]) -> int:
     """Build the Trainer for ``task``, fit, print a summary on rank 0; map training failures to CLI errors."""
     from occtens.cli import CLIError
-    from occtens.train.distributed import barrier, init_distributed, shutdown_distributed
+    from occtens.distributed import barrier, init_distributed, shutdown_distributed
     from occtens.train.trainer import NonFiniteError, Trainer
 
     env = init_distributed(train_cfg.device)

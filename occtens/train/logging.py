@@ -23,7 +23,7 @@ from typing import Any, Mapping
 import torch
 
 from occtens.io import atomic_write_text
-from occtens.train.distributed import all_gather_objects, all_reduce_sum
+from occtens.distributed import all_gather_objects, all_reduce_sum
 
 __all__ = ["MetricWindow", "CsvLog", "TensorBoardLog", "metric_sum_count"]
 

@@ -40,7 +40,7 @@ from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig
 from occtens.tokenizer.losses import TokenizerLoss, class_balanced_weights
 from occtens.tokenizer.motion import MotionTokenizer, MotionTokenizerError
 from occtens.tokenizer.scene import SceneTokenizer, save_tokenizer
-from occtens.train.distributed import DistEnv, all_reduce_sum
+from occtens.distributed import DistEnv
 from occtens.train.logging import MetricWindow
 from occtens.train.trainer import TrainTask
 
@@ -227,9 +227,8 @@ class TokenizerTask(TrainTask):
             window.add({"loss": loss, **{k: v for k, v in parts.items()}}, default_count=labels.shape[0])
             iou.update(out.predicted_labels(), labels)
             usage.update(out.indices)
-        # counts summed over ranks (on the compute device: NCCL reduces CUDA tensors only)
-        iou.confusion = all_reduce_sum(iou.confusion.to(env.device)).cpu()
-        usage.counts = all_reduce_sum(usage.counts.to(env.device)).cpu()
+        iou.all_reduce()
+        usage.all_reduce()
         res: dict[str, float] = window.reduce(env.device)
         r = iou.compute()
         res["miou"], res["iou"], res["miou_present"] = r["miou"][0], r["iou"][0], r["miou_present"][0]

@@ -57,7 +57,7 @@ from occtens.train.checkpoint import (
     save_checkpoint,
 )
 from occtens.train.config import TrainConfig
-from occtens.train.distributed import (
+from occtens.distributed import (
     DistEnv,
     ResumableDistributedSampler,
     ShardSampler,

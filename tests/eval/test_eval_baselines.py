@@ -9,8 +9,18 @@ import pytest
 import torch
 
 from occtens.data.poses import future_trajectory, motion_to_matrix, relative_motions
-from occtens.eval.baselines import CopyLast, EgoWarpCV, EgoWarpGT, ConstantVelocityPlanner, cv_future_poses
-from occtens.eval.predictors import BASELINE_NAMES, hide_future, load_predictor
+from occtens.eval.baselines import (
+    BASELINE_NAMES,
+    BASELINES,
+    ConstantVelocityPlanner,
+    CopyLast,
+    EgoWarpCV,
+    EgoWarpGT,
+    GroundTruthPlanner,
+    cv_future_poses,
+)
+from occtens.eval.batch import hide_future, pose_kind, predictor_view, window_sizes
+from occtens.eval.predictors import load_predictor
 from occtens.eval.warp import se2_from_motion, warp_labels
 
 
@@ -87,7 +97,7 @@ def test_ego_warp_gt_recovers_moved_world(tiny_grid, tiny_builders):
     frames = [b["render"](world, p) for p in poses]
     H = 2
     batch = _batch_from_poses(frames, poses, H)
-    pred = EgoWarpGT(tiny_grid).predict(hide_future(batch, tiny_grid.free_index))["occ"]
+    pred = EgoWarpGT(tiny_grid).predict(predictor_view(batch, EgoWarpGT(tiny_grid)))["occ"]
     # where the warp had a source voxel, it must reproduce the rendered future frame exactly
     from occtens.eval.baselines import gt_future_poses
 
@@ -112,7 +122,7 @@ def test_ego_warp_cv_and_cv_planner(tiny_grid):
         poses.append(poses[-1] @ motion_to_matrix(5.0, 1.0, 0.3))  # the future (ignored by CV)
     frames = [L.numpy()] * len(poses)
     batch = _batch_from_poses(frames, poses, H=2)
-    out = EgoWarpCV(tiny_grid).predict(hide_future(batch, tiny_grid.free_index))
+    out = EgoWarpCV(tiny_grid).predict(hide_future(batch))
     X, Y, _ = tiny_grid.shape
     for f in range(3):
         k = 2 * (f + 1)
@@ -146,8 +156,8 @@ def test_copy_last_and_hidden_future(tiny_grid):
     L = _random_grid(tiny_grid, 4)
     frames = [np.zeros(tiny_grid.shape, np.uint8), L.numpy(), np.ones(tiny_grid.shape, np.uint8)]
     batch = _batch_from_poses(frames, [np.eye(4)] * 3, H=2)
-    hidden = hide_future(batch, tiny_grid.free_index)
-    assert bool((hidden["labels"][:, 2:] == tiny_grid.free_index).all())
+    hidden = hide_future(batch)
+    assert hidden["labels"].shape[1] == 2 and window_sizes(hidden) == (2, 1)
     assert torch.equal(batch["labels"][0, 2], torch.ones(tiny_grid.shape, dtype=torch.uint8))  # untouched
     out = CopyLast(tiny_grid).predict(hidden)["occ"]
     assert out.shape == (1, 1, *tiny_grid.shape) and torch.equal(out[0, 0], L)

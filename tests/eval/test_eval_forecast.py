@@ -172,3 +172,19 @@ def test_cli_table_combines_reports(tiny_index, tmp_path, capsys):
                      "--future", "3", "--no-progress", "--out", str(other)]) == 0
     assert cli_main(["eval", "table", outs[0], str(other), "--out", str(md)]) == 1
     assert "differ" in capsys.readouterr().err
+
+
+def test_cli_under_torchrun_equals_one_process(tiny_index, tmp_path):
+    """``eval longterm`` launched by torchrun (2 gloo ranks, --device cpu) writes the 1-process report."""
+    args = ["eval", "longterm", "--data", str(tiny_index), "--predictor", "ego-warp-cv", "--history", "2",
+            "--future", "5", "--chunk", "2", "--no-progress", "--device", "cpu"]
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    two = tmp_path / "two.json"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m",
+           "occtens.cli", *args, "--out", str(two)]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    one = tmp_path / "one.json"
+    assert cli_main([*args, "--out", str(one)]) == 0
+    rep_two, rep_one = json.loads(two.read_text()), json.loads(one.read_text())
+    assert rep_two == rep_one and rep_one["num_windows"] == 11 and rep_one["poses"] == "predicted"

@@ -13,7 +13,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_toy_task import ToyTask  # noqa: E402
 
 from occtens.train.config import TrainConfig  # noqa: E402
-from occtens.train.distributed import shutdown_distributed  # noqa: E402
+from occtens.distributed import shutdown_distributed  # noqa: E402
 from occtens.train.trainer import Trainer  # noqa: E402
 
 

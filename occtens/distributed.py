@@ -1,10 +1,11 @@
-"""The process group, the device, and the samplers that make the world size a deployment detail.
+"""The process group, the device, the collectives and the samplers: one place for all of them.
 
-One code path for ``python -m occtens.cli train ...`` (a single process, no process group) and
-``torchrun --nproc_per_node W -m occtens.cli train ...`` (``torch.distributed`` with gloo on CPU,
-NCCL on CUDA): the helpers here are no-ops when no process group is initialised.
+One code path for a single process (no process group) and ``torchrun --nproc_per_node W ...``
+(``torch.distributed``): every helper here is a no-op when no process group is initialised, so
+training, evaluation and the tokenizer's reconstruction run unchanged in either. The backend
+follows the device: NCCL for CUDA, gloo for CPU (:func:`backend_for`).
 
-Why a W-process run follows the 1-process run on the same global batch B: with
+Why a W-process training run follows the 1-process run on the same global batch B: with
 ``DistributedSampler`` rank r takes positions r, r + W, r + 2W, ... of the epoch's seeded
 permutation, so its i-th batch of b = B / W items covers positions [i*B, (i+1)*B) together with
 the other ranks' i-th batches: the *same set* of samples as the single process's i-th batch. Each
@@ -15,6 +16,9 @@ That holds for losses that are means of per-sample (or per-voxel) terms. Batch-l
 such as Lovasz-softmax or MonoScene's scal losses computed over all voxels of the batch, are
 per-rank statistics under DDP (as in every public DDP implementation of them): a W-process run
 then optimises a slightly different objective than one process on the whole global batch.
+
+Evaluation shards with :class:`ShardSampler`'s rule (rank r takes items r, r + W, ...; no
+padding) and sums integer counts with :func:`all_reduce_sum`, so its numbers do not depend on W.
 """
 
 from __future__ import annotations
@@ -30,8 +34,10 @@ from torch.utils.data import DistributedSampler, Sampler
 
 __all__ = [
     "DistEnv",
+    "backend_for",
     "init_distributed",
     "shutdown_distributed",
+    "rank_world",
     "all_reduce_sum",
     "all_gather_objects",
     "broadcast_object",
@@ -69,33 +75,57 @@ def _env_int(name: str, default: int) -> int:
         raise ValueError(f"environment variable {name}={v!r} is not an integer") from None
 
 
+def backend_for(device: torch.device) -> str:
+    """The collective backend for tensors on ``device``: NCCL for CUDA, gloo otherwise."""
+    return "nccl" if torch.device(device).type == "cuda" else "gloo"
+
+
+def _pick_device(device: str, world: int, local_rank: int) -> torch.device:
+    """``device`` ("auto", "cpu", "cuda", "cuda:N") -> the device this rank computes on.
+
+    Under torchrun (world > 1) each rank takes cuda:LOCAL_RANK, so an explicit index is refused
+    there; in a single process "cuda" is cuda:LOCAL_RANK (0) and "cuda:N" is that device.
+    """
+    if device == "auto":
+        use_cuda, index = torch.cuda.is_available(), None
+    else:
+        try:
+            asked = torch.device(device)
+        except RuntimeError:
+            asked = None
+        if asked is None or asked.type not in ("cpu", "cuda"):
+            raise ValueError(f"device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+        use_cuda, index = asked.type == "cuda", asked.index
+    if not use_cuda:
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} was asked for but CUDA is not available")
+    if index is not None and world > 1:
+        raise ValueError(f"device {device!r}: under torchrun each rank uses cuda:LOCAL_RANK; pass 'cuda'")
+    index = local_rank if index is None else index
+    if index >= torch.cuda.device_count():
+        raise ValueError(f"cuda:{index} asked for (LOCAL_RANK {local_rank}) but only "
+                         f"{torch.cuda.device_count()} CUDA device(s) are visible")
+    return torch.device("cuda", index)
+
+
 def init_distributed(device: str = "auto") -> DistEnv:
     """Read torchrun's environment (RANK, WORLD_SIZE, LOCAL_RANK) and set up the process group.
 
     Without that environment (or with WORLD_SIZE=1) no process group is created and the run is a
-    plain single process. ``device``: "auto" = cuda:LOCAL_RANK when CUDA is available, else cpu.
+    plain single process. ``device``: "auto" = cuda:LOCAL_RANK when CUDA is available, else cpu;
+    "cpu"; "cuda" (= cuda:LOCAL_RANK); "cuda:N" (single process only). The backend follows the
+    device (:func:`backend_for`). A process group that already exists is joined as it is.
     """
     world = _env_int("WORLD_SIZE", 1)
     rank = _env_int("RANK", 0)
     local_rank = _env_int("LOCAL_RANK", 0)
-    if device not in ("auto", "cpu", "cuda"):
-        raise ValueError(f"device must be 'auto', 'cpu' or 'cuda', got {device!r}")
-    use_cuda = torch.cuda.is_available() if device == "auto" else device == "cuda"
-    if use_cuda and not torch.cuda.is_available():
-        raise ValueError("device 'cuda' was asked for but CUDA is not available")
-    if use_cuda:
-        if local_rank >= torch.cuda.device_count():
-            raise ValueError(
-                f"LOCAL_RANK {local_rank} but only {torch.cuda.device_count()} CUDA device(s) are visible"
-            )
-        torch.cuda.set_device(local_rank)
-        dev = torch.device("cuda", local_rank)
-    else:
-        dev = torch.device("cpu")
+    dev = _pick_device(device, world, local_rank)
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
     if world > 1 and not dist.is_initialized():
-        backend = "nccl" if use_cuda else "gloo"
-        kwargs: dict[str, Any] = {"backend": backend}
-        if use_cuda:
+        kwargs: dict[str, Any] = {"backend": backend_for(dev)}
+        if dev.type == "cuda":
             kwargs["device_id"] = dev
         dist.init_process_group(**kwargs)
     if world > 1:
@@ -112,9 +142,32 @@ def _initialised() -> bool:
     return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
 
 
+def rank_world() -> tuple[int, int]:
+    """(rank, world size) of this process: (0, 1) without a process group."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _staging_device() -> torch.device:
+    """Where a CPU tensor travels for an NCCL collective: this rank's current CUDA device."""
+    return torch.device("cuda", torch.cuda.current_device())
+
+
 def all_reduce_sum(t: torch.Tensor) -> torch.Tensor:
-    """Sum ``t`` over ranks in place (no-op in a single process); returns ``t``."""
-    if _initialised():
+    """Sum ``t`` over ranks in place (no-op in a single process); returns ``t``.
+
+    gloo reduces tensors where they are; NCCL reduces CUDA tensors only, so a CPU tensor (the
+    metric accumulators keep their counts on the CPU) is copied to the current CUDA device,
+    reduced there and copied back into ``t``.
+    """
+    if not _initialised():
+        return t
+    if dist.get_backend() == "nccl" and t.device.type != "cuda":
+        staged = t.to(_staging_device(), copy=True)
+        dist.all_reduce(staged, op=dist.ReduceOp.SUM)
+        t.copy_(staged)
+    else:
         dist.all_reduce(t, op=dist.ReduceOp.SUM)
     return t
 
