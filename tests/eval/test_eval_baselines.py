@@ -171,3 +171,10 @@ def test_load_predictor_errors(tiny_grid, tmp_path):
         load_predictor("no-such-thing", tiny_grid)
     for name in BASELINE_NAMES:
         assert name in str(e.value)
+
+
+def test_one_table_of_baseline_names(tiny_grid):
+    assert BASELINE_NAMES == tuple(BASELINES) == ("copy-last", "ego-warp-gt", "ego-warp-cv", "cv-planner", "gt-traj")
+    for name, cls in BASELINES.items():
+        assert cls(tiny_grid).name == name
+    assert pose_kind(GroundTruthPlanner(tiny_grid)) == pose_kind(EgoWarpGT(tiny_grid)) == "ground-truth"
