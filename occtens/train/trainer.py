@@ -6,7 +6,7 @@ A task (:class:`TrainTask`) builds the model and its datasets and turns a batch 
 lerobot:
 
 - ``torchrun`` DDP (gloo on CPU, NCCL on CUDA) or a plain single process, same code path; the
-  global batch is fixed and the world size divides it (see :mod:`occtens.train.distributed` for
+  global batch is fixed and the world size divides it (see :mod:`occtens.distributed` for
   why W processes then follow the single-process trajectory);
 - autocast (bf16 on CPU/CUDA, fp16 on CUDA with a GradScaler), AdamW, linear warmup + cosine,
   global-norm gradient clipping;

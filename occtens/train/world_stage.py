@@ -34,7 +34,7 @@ from occtens.pretrained import CheckpointError, save_pretrained
 from occtens.tokenizer.cache import TokenCacheError, load_token_cache, tokenize_split, weights_sha256
 from occtens.tokenizer.motion import MotionTokenizer
 from occtens.tokenizer.scene import SceneTokenizer, load_tokenizer
-from occtens.train.distributed import DistEnv
+from occtens.distributed import DistEnv
 from occtens.train.logging import MetricWindow
 from occtens.train.trainer import TrainTask
 from occtens.world.config import WorldConfig, WorldRecipe
@@ -231,7 +231,7 @@ def add_cli(stages: Any) -> None:
 def _run_cli(args: Any) -> int:
     from occtens.data.index import SceneIndex
     from occtens.train.cli import preset_record, resolve_preset, run_training
-    from occtens.train.distributed import barrier, broadcast_object, init_distributed
+    from occtens.distributed import barrier, broadcast_object, init_distributed
 
     preset = resolve_preset(args, "world_train")
     env = init_distributed(preset.world_train.device)
