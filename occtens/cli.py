@@ -17,6 +17,7 @@ _AREAS = (
     "occtens.viz.cli",  # render
     "occtens.tokenizer.cli",  # tokenize
     "occtens.train.cli",  # train ...
+    "occtens.world.cli",  # forecast
     "occtens.eval.cli",  # eval ...
     "occtens.demo",  # demo
 )

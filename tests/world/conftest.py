@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import pytest
 import torch
+
+from occtens.cli import main
 
 from occtens.presets import get_preset
 from occtens.tokenizer.scene import SceneTokenizer
@@ -42,3 +47,28 @@ def random_window(tok: SceneTokenizer, model: TENSFormer, B: int, T: int, seed: 
     pose = torch.stack([torch.randint(0, v, (B, T), generator=g) for v in cfg.motion_bins], dim=-1)
     nxt = tok.teacher_forcing_inputs(idx).reshape(B, T, -1, cfg.code_dim)
     return occ, pose, nxt
+
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
+from train_tiny_data import make_tiny_index  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def tiny_runs(tmp_path_factory):
+    """A tiny index (3 train scenes + 1 val, 8 frames each) and a 4-step tiny tokenizer run."""
+    root = tmp_path_factory.mktemp("world_runs")
+    grid = get_preset("tiny").tokenizer.grid_spec()
+    index = make_tiny_index(root / "data", grid, train_scenes=3, val_scenes=1, frames=8)
+    assert main(["train", "tokenizer", "--preset", "tiny", "--data", str(index), "--out", str(root / "tok"),
+                 "--no-progress", "--no-tensorboard"]) == 0
+    return index, root / "tok"
+
+
+@pytest.fixture(scope="session")
+def tiny_world_run(tiny_runs, tmp_path_factory):
+    """A 4-step tiny world-model run on ``tiny_runs``."""
+    index, tok = tiny_runs
+    out = tmp_path_factory.mktemp("world_run") / "world"
+    assert main(["train", "world", "--preset", "tiny", "--data", str(index), "--tokenizer", str(tok), "--out",
+                 str(out), "--no-progress", "--no-tensorboard"]) == 0
+    return out

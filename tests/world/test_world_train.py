@@ -24,19 +24,6 @@ from occtens.world.config import WorldRecipe
 from occtens.world.model import WorldLogits
 
 REPO = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO / "tests" / "train"))
-from train_tiny_data import make_tiny_index  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def tiny_runs(tmp_path_factory):
-    """A tiny index (3 train scenes + 1 val, 8 frames each) and a 4-step tiny tokenizer run."""
-    root = tmp_path_factory.mktemp("world_train")
-    grid = get_preset("tiny").tokenizer.grid_spec()
-    index = make_tiny_index(root / "data", grid, train_scenes=3, val_scenes=1, frames=8)
-    assert main(["train", "tokenizer", "--preset", "tiny", "--data", str(index), "--out", str(root / "tok"),
-                 "--no-progress", "--no-tensorboard"]) == 0
-    return index, root / "tok"
 
 
 def _env():

@@ -1,0 +1,158 @@
+"""``occtens forecast``: forecast one scene with a trained world model and write what it generated.
+
+From ``--start K`` (default 0) the model's ``history`` frames of ``--scene`` are the input; it
+generates ``--steps`` frames (its own poses, or the per-step motions of ``--trajectory FILE``:
+pose control). Written under ``--out DIR``::
+
+    DIR/annotations.json + DIR/gts/<scene>/<token>/labels.npz   the forecast in the Occ3D layout
+                         (readable by `occtens index --source occ3d`; ego poses from the
+                         generated / commanded motion, masks all ones)
+    DIR/forecast.npz     the forecast file (history, prediction, GT future where the scene has it,
+                         trajectories) that `occtens render` draws
+    DIR/forecast.png / forecast.gif   GT-vs-prediction panel and animation (BEV)
+
+A trajectory file is JSON ``{"motion": [[dx, dy, dtheta], ...]}`` (metres / radians, each step
+in the previous frame's ego frame) or a ``.npy`` array of shape (steps, 3).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from occtens.data.index import SceneIndex
+from occtens.data.labels import load_labels
+from occtens.data.poses import relative_motions
+from occtens.io import atomic_save_npz, atomic_write_json
+from occtens.viz.animate import save_animation, save_png
+from occtens.viz.forecast_file import load_forecast, save_forecast
+from occtens.viz.panels import forecast_frames, forecast_panel
+from occtens.world.predictor import load_predictor
+
+__all__ = ["register", "cmd_forecast", "read_trajectory", "forecast_scene"]
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("forecast", help="forecast a scene with a trained world model (Occ3D files, renders, GIF)",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", required=True, metavar="RUN_DIR", help="a world-model run (occtens train world)")
+    p.add_argument("--data", required=True, metavar="INDEX.json", help="scene index (occtens index ...)")
+    p.add_argument("--scene", required=True, help="scene name in the index")
+    p.add_argument("--start", type=int, default=0, help="first history frame (default 0)")
+    p.add_argument("--steps", type=int, default=6, help="frames to generate (default 6 = 3 s)")
+    p.add_argument("--trajectory", metavar="FILE", help="commanded per-step motions (pose control): .json or .npy")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N (default cpu)")
+    p.add_argument("--temperature", type=float, default=0.0, help="0 = greedy (default); > 0 samples")
+    p.add_argument("--top-k", type=int, default=None)
+    p.add_argument("--top-p", type=float, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.set_defaults(func=cmd_forecast)
+
+
+def read_trajectory(path: str | Path, steps: int) -> np.ndarray:
+    """(steps, 3) float64 commanded motions from a .json / .npy file; refuses a wrong length or non-finite values."""
+    path = Path(path)
+    try:
+        if path.suffix.lower() == ".npy":
+            m = np.load(path, allow_pickle=False)
+        else:
+            d = json.loads(path.read_text())
+            if not isinstance(d, dict) or "motion" not in d:
+                raise ValueError('expected a JSON object {"motion": [[dx, dy, dtheta], ...]}')
+            m = np.asarray(d["motion"], dtype=np.float64)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: trajectory file not found") from None
+    except (OSError, ValueError, TypeError) as e:
+        raise ValueError(f"{path}: unreadable trajectory ({e})") from None
+    m = np.asarray(m, dtype=np.float64)
+    if m.shape != (steps, 3):
+        raise ValueError(f"{path}: trajectory of shape {m.shape}, expected ({steps}, 3) for --steps {steps}")
+    if not np.all(np.isfinite(m)):
+        raise ValueError(f"{path}: trajectory holds NaN or inf")
+    return m
+
+
+def _yaw_quaternion(yaw: float) -> list[float]:
+    return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+
+
+def forecast_scene(predictor: Any, index: SceneIndex, scene_name: str, start: int, steps: int,
+                   motion_F3: np.ndarray | None = None) -> dict[str, Any]:
+    """History labels, GT future (what the scene has of it), and the forecast of one scene."""
+    scene = index.scene(scene_name)
+    H = predictor.model.cfg.history
+    T = len(scene.frames)
+    if start < 0 or start + H > T:
+        raise ValueError(f"scene {scene_name!r} has {T} frames: --start {start} leaves no {H} history frames")
+    frames = scene.frames[start:start + H + steps]
+    labels = [load_labels(index.label_file(f), index.label_format, index.grid, masks=False).semantics for f in frames]
+    hist = torch.from_numpy(np.stack(labels[:H]))[None]
+    poses = scene.ego2global_array()
+    rel = relative_motions(poses)[start:start + H]
+    valid = np.arange(start, start + H) > 0
+    occ, pose = predictor.encode_history(hist, torch.from_numpy(rel)[None], torch.from_numpy(valid)[None])
+    force = None if motion_F3 is None else predictor.motion_bins(torch.from_numpy(motion_F3)[None])
+    out = predictor.forecast(occ, pose, steps, force)
+    gt = np.stack(labels[H:]) if len(labels) > H else None
+    gt_traj = None
+    if gt is not None and len(labels) == H + steps:
+        T0 = np.linalg.inv(poses[start + H - 1])
+        gt_traj = np.einsum("ij,tjk->tik", T0, poses[start + H:start + H + steps])[:, :2, 3]
+    return {"history": hist[0].numpy(), "pred": out["occ"][0].numpy(), "traj": out["traj"][0].numpy(),
+            "motion": out["motion"][0].numpy(), "gt": gt if gt is not None and len(gt) == steps else None,
+            "gt_traj": gt_traj, "pose0": poses[start + H - 1], "frames": frames}
+
+
+def _write_occ3d(out: Path, scene_name: str, res: dict[str, Any], dt_us: int) -> None:
+    """The forecast frames as an Occ3D-nuScenes release (annotations.json + gts/)."""
+    infos: dict[str, Any] = {}
+    pose = res["pose0"].copy()
+    t0 = res["frames"][len(res["history"]) - 1].timestamp
+    tokens = [f"{scene_name}-forecast-{k:02d}" for k in range(len(res["pred"]))]
+    for k, (tok, sem) in enumerate(zip(tokens, res["pred"])):
+        dx, dy, dth = res["motion"][k]
+        step = np.eye(4)
+        step[:2, :2] = [[math.cos(dth), -math.sin(dth)], [math.sin(dth), math.cos(dth)]]
+        step[:2, 3] = (dx, dy)
+        pose = pose @ step
+        rel = f"gts/{scene_name}/{tok}/labels.npz"
+        ones = np.ones_like(sem)
+        atomic_save_npz(out / rel, semantics=sem, mask_lidar=ones, mask_camera=ones)
+        infos[tok] = {"timestamp": int(t0 + (k + 1) * dt_us),
+                      "ego_pose": {"translation": pose[:3, 3].tolist(),
+                                   "rotation": _yaw_quaternion(math.atan2(pose[1, 0], pose[0, 0]))},
+                      "gt_path": rel, "prev": tokens[k - 1] if k else "", "next": tokens[k + 1] if k + 1 < len(tokens) else "",
+                      "camera_sensor": {}}
+    atomic_write_json(out / "annotations.json", {"train_split": [], "val_split": [scene_name],
+                                                 "scene_infos": {scene_name: infos}})
+
+
+def cmd_forecast(args: argparse.Namespace) -> int:
+    if args.steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {args.steps}")
+    out = Path(args.out)
+    motion = read_trajectory(args.trajectory, args.steps) if args.trajectory else None
+    index = SceneIndex.load(args.data)
+    sampling = {"temperature": args.temperature, "top_k": args.top_k, "top_p": args.top_p, "seed": args.seed}
+    predictor = load_predictor(args.checkpoint, index.grid, device=args.device, sampling=sampling)
+    res = forecast_scene(predictor, index, args.scene, args.start, args.steps, motion)
+    frames = res["frames"]
+    dt_us = int(np.median(np.diff([f.timestamp for f in frames]))) if len(frames) > 1 else 500_000
+    _write_occ3d(out, args.scene, res, dt_us)
+    fc_path = save_forecast(out / "forecast.npz", res["pred"], gt=res["gt"], history=res["history"], grid=index.grid,
+                            traj_pred=res["traj"], traj_gt=res["gt_traj"],
+                            meta={"model": predictor.name, "scene": args.scene, "start": args.start, "dt": dt_us / 1e6,
+                                  "poses": "commanded" if motion is not None else "predicted"})
+    fc = load_forecast(fc_path)
+    save_png(out / "forecast.png", forecast_panel(fc, view="bev"))
+    save_animation(out / "forecast.gif", forecast_frames(fc, view="bev"))
+    print(f"forecast {args.steps} frames of {args.scene} from frame {args.start} into {out} "
+          f"(annotations.json + gts/, forecast.npz, forecast.png, forecast.gif)")
+    return 0
