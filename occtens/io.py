@@ -1,15 +1,25 @@
-"""Crash-safe file writing: write to a temporary file beside the target, fsync, rename.
+"""Crash-safe file writing, and the checks every file name built from data or user input passes.
 
 A reader never sees a half-written file: either the old content or the new one. Every file the
 project writes that a later step trusts (indexes, label files, checkpoints, metric JSON) goes
-through these helpers.
+through the ``atomic_*`` helpers.
+
+Names that come from data (scene names, tokens, label paths in an index) go through
+:func:`safe_component` (one file name, never a path) or :func:`safe_relpath` (a path that stays
+inside its root), so a crafted index cannot make a command write or read outside the folders the
+user gave. Outputs go through :func:`check_output` / :func:`prepare_output_folder` before any long
+work starts, so a command never replaces one of its own inputs and a read-only folder is found
+at once, not after an hour of evaluation.
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
+import re
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any, Callable
@@ -24,7 +34,150 @@ __all__ = [
     "atomic_save_npz",
     "read_json",
     "fsync_dir",
+    "UnsafePathError",
+    "OutputError",
+    "ALLOW_OUTSIDE_ROOT_ENV",
+    "is_safe_component",
+    "safe_component",
+    "escapes_root",
+    "safe_relpath",
+    "check_output",
+    "prepare_output_folder",
 ]
+
+# characters kept in a file name built from data; everything else becomes "_"
+_UNSAFE_CHARS = re.compile(r"[^A-Za-z0-9._-]")
+_MAX_NAME = 200  # bytes: under every file system's 255 with room for a suffix
+# set to 1 to let an index name label files outside its root (absolute or ../ paths)
+ALLOW_OUTSIDE_ROOT_ENV = "OCCTENS_ALLOW_OUTSIDE_ROOT"
+
+
+class UnsafePathError(ValueError):
+    """A file name or path built from data that would leave the folder it belongs to."""
+
+
+class OutputError(ValueError):
+    """An output location that is one of the command's inputs, not writable, or not empty."""
+
+
+def is_safe_component(name: str) -> bool:
+    """True when ``name`` is usable as one file name as it is (no separator, no dot-name, short)."""
+    return (bool(name) and name not in (".", "..") and not name.startswith(".")
+            and not _UNSAFE_CHARS.search(name) and len(name.encode()) <= _MAX_NAME)
+
+
+def safe_component(name: str) -> str:
+    """``name`` as one file name inside a folder, never a path.
+
+    A name that is safe already is returned unchanged. Otherwise unsafe characters become ``_``,
+    a leading dot is replaced and the name is cut to a safe length, and 8 hex digits of the
+    name's SHA-256 are appended so that two different names never map to the same file
+    (``a/b`` -> ``a_b-<hash>``, while ``a_b`` stays ``a_b``).
+    """
+    name = str(name)
+    if is_safe_component(name):
+        return name
+    cleaned = _UNSAFE_CHARS.sub("_", name).lstrip(".")[: _MAX_NAME - 9] or "_"
+    return f"{cleaned}-{hashlib.sha256(name.encode('utf-8', 'surrogatepass')).hexdigest()[:8]}"
+
+
+def escapes_root(rel: str) -> bool:
+    """True when ``rel`` (a path string from data) is absolute or climbs out of its root with ``..``."""
+    s = str(rel).replace("\\", "/")
+    if "\0" in s or os.path.isabs(s) or re.match(r"^[A-Za-z]:", s):
+        return True
+    return os.path.normpath(s).split(os.sep)[0] == ".."
+
+
+def safe_relpath(root: str | os.PathLike, rel: str, allow_outside: bool | None = None) -> Path:
+    """``root / rel`` for a path ``rel`` taken from data; UnsafePathError if it leaves ``root``.
+
+    The check is on the path as written (``..`` segments, absolute paths), not on symlinks, so a
+    dataset folder that links to another disk keeps working. ``allow_outside=None`` reads the
+    environment variable ``OCCTENS_ALLOW_OUTSIDE_ROOT`` (``1`` allows), for users whose index
+    deliberately names label files elsewhere.
+    """
+    if escapes_root(rel):
+        if allow_outside is None:
+            allow_outside = os.environ.get(ALLOW_OUTSIDE_ROOT_ENV, "") == "1"
+        if not allow_outside:
+            raise UnsafePathError(
+                f"{rel!r} points outside {root} (set {ALLOW_OUTSIDE_ROOT_ENV}=1 to allow such paths)")
+        return Path(rel) if os.path.isabs(rel) else Path(root) / rel
+    return Path(root) / rel
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """Same file on disk (hard links and symlinks included) or, when one is missing, same resolved path."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return a.resolve() == b.resolve()
+
+
+def _probe_writable(folder: Path, what: str) -> None:
+    """Create and delete a file in ``folder`` (or its nearest existing parent): the only honest test
+    (``os.access`` says yes to root on a read-only file system)."""
+    probe = folder
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise OutputError(f"{what} {folder}: {probe} is a file, not a folder")
+    try:
+        with tempfile.TemporaryFile(dir=probe):
+            pass
+    except OSError as e:
+        raise OutputError(f"{what} {folder}: cannot write there ({e.strerror or e})") from None
+
+
+def check_output(out: str | os.PathLike, inputs: tuple[str | os.PathLike | None, ...] = (),
+                 what: str = "--out", folder: bool = False) -> Path:
+    """Refuse an output that is one of ``inputs`` (or, for an output folder, holds one), or that
+    cannot be written; returns ``out`` as a Path. Call it before the work that produces the output.
+
+    Inputs are compared as files (``os.path.samefile``), so ``./x.json``, an absolute spelling
+    and a hard link all count as the same file.
+    """
+    out = Path(out)
+    for given in inputs:
+        if given is None:
+            continue
+        inp = Path(given)
+        if not inp.exists():
+            continue
+        if _same_file(out, inp) or (folder and out.exists() and _inside(inp, out)):
+            raise OutputError(f"{what} {out}: is (or holds) the input {inp}; write the output elsewhere")
+    if out.is_dir() and not folder:
+        raise OutputError(f"{what} {out}: is a folder, expected a file name")
+    if out.exists() and folder and not out.is_dir():
+        raise OutputError(f"{what} {out}: is a file, expected a folder")
+    _probe_writable(out if folder else out.parent, what)
+    return out
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    try:
+        path.resolve().relative_to(folder.resolve())
+    except ValueError:
+        return False
+    return True
+
+
+def prepare_output_folder(out: str | os.PathLike, force: bool, what: str = "--out",
+                          inputs: tuple[str | os.PathLike | None, ...] = ()) -> Path:
+    """An output folder that is new or empty; a non-empty one only with ``force``, which removes it
+    whole (so no file of an earlier output is left beside the new one).
+
+    Refuses to remove a folder that holds the current working directory or one of ``inputs``.
+    """
+    out = check_output(out, inputs, what, folder=True)
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            raise OutputError(f"{what} {out}: folder is not empty; pass --force to replace it whole")
+        if _inside(Path.cwd(), out):
+            raise OutputError(f"{what} {out}: holds the current folder; refusing to remove it")
+        shutil.rmtree(out)
+    return out
 
 
 def fsync_dir(path: str | os.PathLike) -> None:

@@ -4,7 +4,7 @@ A dataset that fails half-way through a multi-hour training run is the expensive
 corrupt file, so :func:`check_path` looks at everything up front and keeps going after each
 problem: the index structure (time order, duplicated timestamps, poses, splits), gaps in time
 (a step longer than ``gap_factor`` x the dataset's median step), scenes too short for a window,
-duplicated frame tokens, ego jumps faster than 70 m/s, label files used twice, and every label file (missing, unreadable or corrupt npz, missing keys,
+ego jumps faster than 70 m/s, label files used twice, and every label file (missing, unreadable or corrupt npz, missing keys,
 wrong shapes or dtypes, out-of-range class ids). Each message names the file it is about.
 """
 
@@ -15,32 +15,18 @@ from pathlib import Path
 
 import numpy as np
 
-from occtens.data.index import Frame, IndexError_, Scene, SceneIndex
+from occtens.data.index import IndexError_, SceneIndex
 from occtens.data.labels import label_problems
 from occtens.data.readers.occ3d import read_occ3d
-from occtens.grid import GridSpec
-from occtens.io import read_json
+from occtens.io import UnsafePathError, read_json
 
 __all__ = ["check_index", "check_path", "load_index_unvalidated"]
 
 
 def load_index_unvalidated(path: str | Path) -> SceneIndex:
     """Read an index JSON *without* :meth:`SceneIndex.validate`, so its problems can be listed."""
-    path = Path(path)
     d = read_json(path, "JSON index", IndexError_, missing=FileNotFoundError, missing_msg="index file not found")
-    if not isinstance(d, dict) or d.get("format") != "occtens-scene-index":
-        raise IndexError_(f"{path}: not an occtens scene index")
-    try:
-        return SceneIndex(
-            grid=GridSpec.from_dict(d["grid"]),
-            label_format=str(d["label_format"]),
-            root=str(d["root"]),
-            scenes=[Scene(name=str(s["name"]), frames=[Frame.from_dict(f) for f in s["frames"]]) for s in d["scenes"]],
-            splits={str(k): [str(x) for x in v] for k, v in d.get("splits", {}).items()},
-            source=dict(d.get("source", {})),
-        )
-    except (KeyError, TypeError, ValueError) as e:
-        raise IndexError_(f"{path}: malformed index entry ({type(e).__name__}: {e})") from None
+    return SceneIndex.from_dict(d, str(path), validate=False)
 
 
 def _time_problems(
@@ -51,13 +37,12 @@ def _time_problems(
     pos = [d for d in steps if d > 0]
     median = float(np.median(pos)) if pos else 0.0
     for s in idx.scenes:
-        toks = [f.token for f in s.frames]
-        dup = sorted({t for t in toks if toks.count(t) > 1}) if len(set(toks)) < len(toks) else []
-        if dup:
-            out.append(f"{where}: scene {s.name}: duplicated frame token(s) {dup[:3]}")
         for i, (a, b) in enumerate(zip(s.frames, s.frames[1:])):
+            pa, pb = np.asarray(a.ego2global), np.asarray(b.ego2global)
+            if pa.shape != (4, 4) or pb.shape != (4, 4):
+                continue  # reported by idx.problems()
             dt = (b.timestamp - a.timestamp) / 1e6
-            dist = float(np.linalg.norm(np.asarray(b.ego2global)[:2, 3] - np.asarray(a.ego2global)[:2, 3]))
+            dist = float(np.linalg.norm(pb[:2, 3] - pa[:2, 3]))
             if dt > 0 and dist / dt > max_speed:
                 out.append(
                     f"{where}: scene {s.name} frame {i + 1} ({b.token}): ego jumps {dist:.1f} m in {dt:.2f} s "
@@ -94,7 +79,11 @@ def check_index(
     users: dict[str, list[str]] = {}
     paths: list[Path] = []
     for s, _, f in idx.iter_frames(None):
-        p = idx.label_file(f)
+        try:
+            p = idx.label_file(f)
+        except UnsafePathError:
+            continue  # reported by idx.problems(); never read
+
         key = str(p)
         if key not in users:
             paths.append(p)

@@ -26,11 +26,20 @@ needs only a converter. Layout (``version`` 1)::
 Agent boxes are in the **global** frame: ``center`` metres, ``size`` = (length along the
 heading, width, height) metres, ``yaw`` radians about +z, ``label`` a class id of ``grid``.
 Frames are in time order within a scene (validated on load and on save).
+
+Validation (:meth:`SceneIndex.problems`, run by every command that loads an index, and listed by
+``check-data``) also refuses what would make a later step silently wrong: a pose whose rotation
+is not a rotation (``|R R^T - I| > POSE_TOLERANCE`` or ``|det R - 1| > POSE_TOLERANCE``: the warps
+invert poses as R^T), fractional timestamps, a frame token used twice, negative box sizes, an
+index without scenes, scene names that are not plain file names (they name output files) and
+label paths that leave ``root`` (unless ``OCCTENS_ALLOW_OUTSIDE_ROOT=1``, see occtens.io).
 """
 
 from __future__ import annotations
 
 import math
+import os
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
@@ -38,13 +47,41 @@ from typing import Any, Iterator
 import numpy as np
 
 from occtens.grid import GridSpec
-from occtens.io import atomic_write_json, read_json
+from occtens.io import ALLOW_OUTSIDE_ROOT_ENV, atomic_write_json, escapes_root, is_safe_component, read_json, safe_relpath
 
-__all__ = ["INDEX_FORMAT", "INDEX_VERSION", "AgentBox", "Frame", "Scene", "SceneIndex", "IndexError_"]
+__all__ = ["INDEX_FORMAT", "INDEX_VERSION", "POSE_TOLERANCE", "AgentBox", "Frame", "Scene", "SceneIndex",
+           "IndexError_", "parse_timestamp", "pose_problem"]
 
 INDEX_FORMAT = "occtens-scene-index"
 INDEX_VERSION = 1
 LABEL_FORMATS = ("occ3d", "waymo")
+# max |R R^T - I| and |det R - 1| of a pose: float64 poses from quaternions are exact to 1e-15, and
+# 1e-5 moves a point 50 m away by 0.5 mm (a voxel is 400 mm), while a scaled or sheared R fails
+POSE_TOLERANCE = 1e-5
+
+
+def parse_timestamp(value: Any) -> int:
+    """A timestamp in integer microseconds; ValueError for a fraction (never silently truncated)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"timestamp {value!r} is not a number")
+    if isinstance(value, (float, np.floating)) and not float(value).is_integer():
+        raise ValueError(f"timestamp {value!r} is not a whole number of microseconds")
+    return int(value)
+
+
+def pose_problem(m: np.ndarray) -> str | None:
+    """Why ``m`` is not a rigid ego->global transform, or None when it is one."""
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        return f"ego2global is not a finite 4x4 matrix (shape {m.shape})"
+    if not np.allclose(m[3], [0, 0, 0, 1]):
+        return "ego2global last row is not [0 0 0 1]"
+    R = m[:3, :3]
+    ortho = float(np.abs(R @ R.T - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if ortho > POSE_TOLERANCE or abs(det - 1.0) > POSE_TOLERANCE:
+        return (f"ego2global rotation is not a rotation (|R R^T - I| = {ortho:.3g}, det R = {det:.6g}; "
+                f"tolerance {POSE_TOLERANCE:g}): scaled, sheared or mirrored")
+    return None
 
 
 class IndexError_(ValueError):
@@ -95,7 +132,7 @@ class Frame:
         agents = d.get("agents")
         return cls(
             token=str(d["token"]),
-            timestamp=int(d["timestamp"]),
+            timestamp=parse_timestamp(d["timestamp"]),
             label_path=str(d["label_path"]),
             ego2global=np.asarray(d["ego2global"], dtype=np.float64),
             agents=None if agents is None else [AgentBox.from_dict(a) for a in agents],
@@ -141,8 +178,8 @@ class SceneIndex:
         return [s for s in self.scenes if s.name in names]
 
     def label_file(self, frame: Frame) -> Path:
-        p = Path(frame.label_path)
-        return p if p.is_absolute() else Path(self.root) / p
+        """The frame's label file under ``root``; UnsafePathError for a path that leaves it."""
+        return safe_relpath(self.root, frame.label_path)
 
     def iter_frames(self, split: str | None = None) -> Iterator[tuple[Scene, int, Frame]]:
         for s in self.split_scenes(split):
@@ -159,44 +196,56 @@ class SceneIndex:
         out: list[str] = []
         if self.label_format not in LABEL_FORMATS:
             out.append(f"label_format {self.label_format!r} is not one of {LABEL_FORMATS}")
+        if not self.scenes:
+            out.append("index has no scenes")
         names = [s.name for s in self.scenes]
-        dup = sorted({n for n in names if names.count(n) > 1})
-        if dup:
-            out.append(f"duplicated scene names: {dup}")
+        dup_names = _repeated(names)
+        if dup_names:
+            out.append(f"duplicated scene names: {dup_names}")
+        unsafe = [n for n in names if not is_safe_component(n)]
+        if unsafe:
+            out.append(f"scene names that are not plain file names (outputs are named after scenes): {unsafe[:5]}")
+        dup_tokens = _repeated([f.token for s in self.scenes for f in s.frames])
+        if dup_tokens:
+            out.append(f"frame tokens used more than once: {dup_tokens[:5]}")
         known = set(names)
         for split, members in self.splits.items():
             missing = [m for m in members if m not in known]
             if missing:
                 out.append(f"split {split!r} names scenes not in the index: {missing[:5]}")
+        outside = [f.label_path for s in self.scenes for f in s.frames if escapes_root(f.label_path)]
+        if outside and os.environ.get(ALLOW_OUTSIDE_ROOT_ENV, "") != "1":
+            out.append(f"{len(outside)} label path(s) point outside root {self.root}, e.g. {outside[0]!r} "
+                       f"(set {ALLOW_OUTSIDE_ROOT_ENV}=1 to allow)")
         for s in self.scenes:
             if not s.frames:
                 out.append(f"scene {s.name}: has no frames")
             for i, f in enumerate(s.frames):
-                m = np.asarray(f.ego2global)
-                if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-                    out.append(f"scene {s.name} frame {i} ({f.token}): ego2global is not a finite 4x4 matrix")
-                elif not np.allclose(m[3], [0, 0, 0, 1]):
-                    out.append(f"scene {s.name} frame {i} ({f.token}): ego2global last row is not [0 0 0 1]")
-                if i > 0:
-                    prev = s.frames[i - 1]
-                    if f.timestamp == prev.timestamp:
-                        out.append(
-                            f"scene {s.name} frame {i} ({f.token}): duplicated timestamp {f.timestamp} "
-                            f"(same as frame {i - 1})"
-                        )
-                    elif f.timestamp < prev.timestamp:
-                        out.append(
-                            f"scene {s.name} frame {i} ({f.token}): timestamp {f.timestamp} is earlier "
-                            f"than frame {i - 1}'s {prev.timestamp} (broken time order)"
-                        )
-                if f.agents is not None:
-                    for a in f.agents:
-                        if not 0 <= a.label < self.grid.num_classes:
-                            out.append(f"scene {s.name} frame {i}: agent label {a.label} out of range")
-                            break
-                        if not all(math.isfinite(v) for v in (*a.center, *a.size, a.yaw)):
-                            out.append(f"scene {s.name} frame {i}: agent box has non-finite values")
-                            break
+                out.extend(f"scene {s.name} frame {i} ({f.token}): {p}" for p in self._frame_problems(s, i, f))
+        return out
+
+    def _frame_problems(self, s: Scene, i: int, f: Frame) -> list[str]:
+        out: list[str] = []
+        pose = pose_problem(np.asarray(f.ego2global))
+        if pose:
+            out.append(pose)
+        if i > 0:
+            prev = s.frames[i - 1]
+            if f.timestamp == prev.timestamp:
+                out.append(f"duplicated timestamp {f.timestamp} (same as frame {i - 1})")
+            elif f.timestamp < prev.timestamp:
+                out.append(f"timestamp {f.timestamp} is earlier than frame {i - 1}'s {prev.timestamp} "
+                           "(broken time order)")
+        for a in f.agents or ():
+            if not 0 <= a.label < self.grid.num_classes:
+                out.append(f"agent label {a.label} out of range")
+            elif not all(math.isfinite(v) for v in (*a.center, *a.size, a.yaw)):
+                out.append("agent box has non-finite values")
+            elif min(a.size) < 0:
+                out.append(f"agent box has a negative size {list(a.size)}")
+            else:
+                continue
+            break  # one message per frame
         return out
 
     def validate(self, where: str = "index") -> "SceneIndex":
@@ -219,7 +268,8 @@ class SceneIndex:
         }
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any], where: str = "index") -> "SceneIndex":
+    def from_dict(cls, d: dict[str, Any], where: str = "index", validate: bool = True) -> "SceneIndex":
+        """Parse an index dict; ``validate=False`` keeps its structural problems for ``check-data`` to list."""
         if not isinstance(d, dict) or d.get("format") != INDEX_FORMAT:
             raise IndexError_(f"{where}: not an occtens scene index (format != {INDEX_FORMAT!r})")
         if d.get("version") != INDEX_VERSION:
@@ -235,15 +285,20 @@ class SceneIndex:
                 splits={str(k): [str(x) for x in v] for k, v in d.get("splits", {}).items()},
                 source=dict(d.get("source", {})),
             )
-        except (KeyError, TypeError, ValueError) as e:
+        except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as e:
             raise IndexError_(f"{where}: malformed index entry ({type(e).__name__}: {e})") from None
-        return idx.validate(where)
+        return idx.validate(where) if validate else idx
 
     def save(self, path: str | Path) -> Path:
         self.validate(str(path))
         return atomic_write_json(path, self.to_dict(), indent=None)
 
     @classmethod
-    def load(cls, path: str | Path) -> "SceneIndex":
+    def load(cls, path: str | Path, validate: bool = True) -> "SceneIndex":
         data = read_json(path, "JSON index", IndexError_, missing_msg="index file not found")
-        return cls.from_dict(data, str(path))
+        return cls.from_dict(data, str(path), validate)
+
+
+def _repeated(items: list[str]) -> list[str]:
+    """The items that occur more than once, sorted."""
+    return sorted(x for x, n in Counter(items).items() if n > 1)

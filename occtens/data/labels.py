@@ -15,19 +15,27 @@ Formats:
   0/1 uint8 (any non-zero state counts as visible).
 
 Speed: an npz is a zip of ``.npy`` members and ``np.load`` is lazy, but each key access goes
-through several small reads. Here each requested member is decompressed in one call and wrapped
-with ``np.frombuffer`` (no copy); unrequested keys (e.g. masks) are never decompressed.
+through several small reads. Here each requested member is decompressed in one call into one
+buffer and wrapped with ``np.frombuffer`` (no copy); unrequested keys (e.g. masks) are never
+decompressed.
+
+Memory: a 1 MB npz can hold a member that inflates to gigabytes. Before anything is inflated,
+the zip's declared size of the member is compared with what the grid can hold, and the ``.npy``
+header (shape, dtype) is read and checked against the grid and the declared size; zipfile never
+inflates past the declared size. So a label file never takes more memory than its grid's arrays.
 """
 
 from __future__ import annotations
 
 import ast
 import functools
+import math
 import os
 import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -65,39 +73,71 @@ def _parse_header(text: bytes) -> tuple[np.dtype, tuple[int, ...], bool]:
     return np.dtype(header["descr"]), tuple(int(s) for s in header["shape"]), bool(header["fortran_order"])
 
 
-def _parse_npy(data: bytes, where: str, key: str) -> np.ndarray:
-    """Bytes of one ``.npy`` member -> array, validating the header."""
-    if data[:6] != b"\x93NUMPY":
+# a .npy header is ~128 bytes; anything near this is not a label file
+_MAX_HEADER = 1 << 16
+# the widest dtype a member may have and still get a clear "wrong dtype" message (complex128)
+_MAX_ITEMSIZE = 16
+
+
+def _npy_header(f: Any, where: str, key: str) -> tuple[np.dtype, tuple[int, ...], bool, int]:
+    """Read a ``.npy`` header from the open member ``f`` -> (dtype, shape, fortran, header bytes)."""
+    prefix = f.read(8)
+    if prefix[:6] != b"\x93NUMPY":
         raise LabelError(f"{where}: member {key!r} is not a .npy array (bad magic)")
-    major = data[6]
-    if major == 1:
-        hlen = int.from_bytes(data[8:10], "little")
-        start = 10
-    elif major in (2, 3):
-        hlen = int.from_bytes(data[8:12], "little")
-        start = 12
-    else:
+    major = prefix[6]
+    if major not in (1, 2, 3):
         raise LabelError(f"{where}: member {key!r} has unsupported .npy version {major}")
+    size_bytes = f.read(2 if major == 1 else 4)
+    hlen = int.from_bytes(size_bytes, "little")
+    if hlen > _MAX_HEADER:
+        raise LabelError(f"{where}: member {key!r} has a {hlen}-byte .npy header (corrupt)")
+    text = f.read(hlen)
     try:
-        dtype, shape, fortran = _parse_header(bytes(data[start : start + hlen]))
+        dtype, shape, fortran = _parse_header(bytes(text))
     except Exception as e:  # malformed header text of a corrupt file
         raise LabelError(f"{where}: member {key!r} has a corrupt .npy header ({type(e).__name__})") from None
     if dtype.hasobject:
         raise LabelError(f"{where}: member {key!r} holds Python objects (dtype {dtype}); refusing to unpickle")
-    count = int(np.prod(shape, dtype=np.int64))
-    offset = start + hlen
-    if len(data) - offset != count * dtype.itemsize:
-        raise LabelError(
-            f"{where}: member {key!r} is truncated or padded: {len(data) - offset} bytes of data for shape "
-            f"{shape} {dtype}"
-        )
-    # bytearray: a writable buffer, so callers may modify or torch.from_numpy the result
-    arr = np.frombuffer(bytearray(data), dtype=dtype, count=count, offset=offset)
+    return dtype, shape, fortran, 8 + len(size_bytes) + hlen
+
+
+def _read_member(zf: zipfile.ZipFile, member: str, where: str, key: str, grid: GridSpec | None) -> np.ndarray:
+    """One ``.npy`` member -> array, checking its declared size and header before inflating it."""
+    declared = zf.getinfo(member).file_size
+    if grid is not None:
+        limit = math.prod(grid.shape) * _MAX_ITEMSIZE + _MAX_HEADER
+        if declared > limit:
+            raise LabelError(f"{where}: member {key!r} would inflate to {declared} bytes, more than a "
+                             f"{tuple(grid.shape)} grid holds; refusing to decompress it")
+    with zf.open(member) as f:
+        dtype, shape, fortran, offset = _npy_header(f, where, key)
+        if grid is not None:
+            _check_shape(shape, key, grid, where)
+        nbytes = math.prod(shape) * dtype.itemsize
+        if declared - offset != nbytes:
+            raise LabelError(
+                f"{where}: member {key!r} is truncated or padded: {declared - offset} bytes of data for shape "
+                f"{shape} {dtype}"
+            )
+        # one writable buffer, so callers may modify or torch.from_numpy the result
+        buf = bytearray(nbytes)
+        view, got = memoryview(buf), 0
+        while got < nbytes:
+            n = f.readinto(view[got:])
+            if not n:
+                raise LabelError(f"{where}: member {key!r} is truncated ({got} of {nbytes} bytes)")
+            got += n
+    arr = np.frombuffer(buf, dtype=dtype, count=math.prod(shape))
     return arr.reshape(shape, order="F" if fortran else "C")
 
 
-def read_npz_arrays(path: str | os.PathLike, keys: tuple[str, ...] | list[str]) -> dict[str, np.ndarray]:
-    """Read only ``keys`` from an npz file; LabelError naming the file on any problem."""
+def read_npz_arrays(path: str | os.PathLike, keys: tuple[str, ...] | list[str],
+                    grid: GridSpec | None = None) -> dict[str, np.ndarray]:
+    """Read only ``keys`` from an npz file; LabelError naming the file on any problem.
+
+    With ``grid`` given, a member whose declared size or header shape does not fit the grid is
+    refused before it is decompressed.
+    """
     path = Path(path)
     where = str(path)
     out: dict[str, np.ndarray] = {}
@@ -109,7 +149,7 @@ def read_npz_arrays(path: str | os.PathLike, keys: tuple[str, ...] | list[str]) 
                 if member not in names:
                     have = sorted(n[:-4] if n.endswith(".npy") else n for n in names)
                     raise LabelError(f"{where}: missing key {key!r} (keys: {have})")
-                out[key] = _parse_npy(zf.read(member), where, key)
+                out[key] = _read_member(zf, member, where, key, grid)
     except LabelError:
         raise
     except FileNotFoundError:
@@ -118,18 +158,17 @@ def read_npz_arrays(path: str | os.PathLike, keys: tuple[str, ...] | list[str]) 
         raise LabelError(f"{where}: is a directory, expected an npz label file") from None
     except zipfile.BadZipFile as e:
         raise LabelError(f"{where}: not a valid npz (zip) archive, truncated or corrupt ({e})") from None
-    except (zlib.error, EOFError, OSError, ValueError, NotImplementedError, RuntimeError) as e:
+    except (zlib.error, EOFError, OSError, ValueError, NotImplementedError, RuntimeError, OverflowError) as e:
         raise LabelError(f"{where}: corrupt npz archive ({type(e).__name__}: {e})") from None
     return out
 
 
-def _check_shape(arr: np.ndarray, key: str, grid: GridSpec, where: str) -> None:
-    if tuple(arr.shape) != tuple(grid.shape):
-        raise LabelError(f"{where}: {key!r} has shape {tuple(arr.shape)}, expected {tuple(grid.shape)} ({grid.name})")
+def _check_shape(shape: tuple[int, ...], key: str, grid: GridSpec, where: str) -> None:
+    if tuple(shape) != tuple(grid.shape):
+        raise LabelError(f"{where}: {key!r} has shape {tuple(shape)}, expected {tuple(grid.shape)} ({grid.name})")
 
 
 def _decode_mask(arr: np.ndarray, key: str, grid: GridSpec, where: str) -> np.ndarray:
-    _check_shape(arr, key, grid, where)
     if arr.dtype not in _MASK_DTYPES:
         raise LabelError(f"{where}: {key!r} has dtype {arr.dtype}, expected uint8 or bool")
     if arr.dtype == np.bool_:
@@ -165,10 +204,9 @@ def load_labels(
         raise LabelError(f"{where}: unknown label format {label_format!r}; known: {sorted(LABEL_KEYS)}")
     sem_key, lidar_key, cam_key = LABEL_KEYS[label_format]
     keys = (sem_key, lidar_key, cam_key) if masks else (sem_key,)
-    arrays = read_npz_arrays(path, keys)
+    arrays = read_npz_arrays(path, keys, grid)
 
     sem = arrays[sem_key]
-    _check_shape(sem, sem_key, grid, where)
     if sem.dtype != np.uint8:
         raise LabelError(f"{where}: {sem_key!r} has dtype {sem.dtype}, expected uint8")
     if label_format == "waymo":

@@ -27,7 +27,6 @@ __all__ = [
     "pose_matrix",
     "invert_pose",
     "yaw_of",
-    "transform_points",
     "relative_motion",
     "relative_motions",
     "motion_to_matrix",
@@ -85,12 +84,6 @@ def yaw_of(T: np.ndarray) -> np.ndarray | float:
     T = np.asarray(T, dtype=np.float64)
     y = np.arctan2(T[..., 1, 0], T[..., 0, 0])
     return float(y) if y.ndim == 0 else y
-
-
-def transform_points(T: np.ndarray, pts_N3: np.ndarray) -> np.ndarray:
-    """Apply (4, 4) ``T`` to (N, 3) points."""
-    pts_N3 = np.asarray(pts_N3, dtype=np.float64)
-    return pts_N3 @ T[:3, :3].T + T[:3, 3]
 
 
 def relative_motion(T_prev: np.ndarray, T_cur: np.ndarray) -> tuple[float, float, float]:

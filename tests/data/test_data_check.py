@@ -55,7 +55,7 @@ def _broken_tiny_dataset(tmp_path):
         ("s2 frame 9", "gap in time"),
         ("s3", "too short (4 frames"),
         ("s1 frame 10", "ego jumps"),
-        ("s1", "duplicated frame token"),
+        ("s1-tok000", "frame tokens used more than once"),
     ]
     return path, expected, truth
 

@@ -59,15 +59,16 @@ def test_pickle_with_other_global_is_refused(tmp_path):
 
 @pytest.mark.parametrize("protocol", [2, 4, 5])
 def test_numpy_and_containers_round_trip(protocol):
+    # protocol 2 writes a set as a call of builtins.set, which the unpickler refuses (see test_bad_inputs)
     obj = {
         "a": np.arange(6, dtype=np.float32).reshape(2, 3),
-        "s": {1, 2},
+        "s": {1, 2} if protocol >= 4 else [1, 2],
         "t": (np.float64(1.5), np.int32(3), np.array(["car", "bus"])),
         "b": b"\x00\x01",
     }
     back = loads_pickle(pickle.dumps(obj, protocol=protocol))
     np.testing.assert_array_equal(back["a"], obj["a"])
-    assert back["s"] == {1, 2} and back["t"][0] == 1.5 and back["t"][2].tolist() == ["car", "bus"]
+    assert back["s"] == obj["s"] and back["t"][0] == 1.5 and back["t"][2].tolist() == ["car", "bus"]
     assert back["b"] == b"\x00\x01"
 
 

@@ -26,8 +26,9 @@ from pathlib import Path
 from typing import Any
 
 
-from occtens.data.index import AgentBox, Frame, Scene, SceneIndex
+from occtens.data.index import AgentBox, Frame, Scene, SceneIndex, parse_timestamp
 from occtens.data.poses import pose_matrix
+from occtens.data.readers.common import finish_index
 from occtens.grid import OCC3D_NUSCENES, GridSpec
 from occtens.io import read_json
 
@@ -132,7 +133,7 @@ def read_occ3d(
         frames: list[Frame] = []
         for token, info in infos.items():
             try:
-                ts = int(info["timestamp"])
+                ts = parse_timestamp(info["timestamp"])
                 ep = info["ego_pose"]
                 T = pose_matrix(ep["translation"], ep["rotation"])
             except (KeyError, TypeError, ValueError) as e:
@@ -178,9 +179,4 @@ def read_occ3d(
             "agents": None if agents_path is None else str(agents_path),
         },
     )
-    if problems is not None:
-        problems.extend(collected)
-        return idx
-    if collected:
-        raise Occ3DError("; ".join(collected))
-    return idx.validate(str(ann_path))
+    return finish_index(idx, collected, problems, Occ3DError, str(ann_path))

@@ -43,8 +43,9 @@ from typing import Any
 
 import numpy as np
 
-from occtens.data.index import AgentBox, Frame, Scene, SceneIndex
+from occtens.data.index import AgentBox, Frame, Scene, SceneIndex, parse_timestamp
 from occtens.data.poses import pose_matrix
+from occtens.data.readers.common import finish_index
 from occtens.data.safe_pickle import load_pickle
 from occtens.grid import OCC3D_NUSCENES, GridSpec
 
@@ -174,7 +175,7 @@ def read_occworld_pkl(
         for i, f in enumerate(frames_in):
             token = str(f.get("token", f"#{i}"))
             try:
-                ts = int(f["timestamp"])
+                ts = parse_timestamp(f["timestamp"])
                 E = pose_matrix(f["ego2global_translation"], f["ego2global_rotation"])
                 if f.get("occ_path"):
                     occ = _norm_occ_path(f["occ_path"])
@@ -232,9 +233,4 @@ def read_occworld_pkl(
             "dropped_box_names": dict(dropped),
         },
     )
-    if problems is not None:
-        problems.extend(collected)
-        return idx
-    if collected:
-        raise OccWorldError("; ".join(collected))
-    return idx.validate(where)
+    return finish_index(idx, collected, problems, OccWorldError, where)

@@ -26,14 +26,15 @@ file are fine (counted in the index's ``source``).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
-from occtens.data.index import Frame, Scene, SceneIndex
+from occtens.data.index import Frame, Scene, SceneIndex, parse_timestamp
+from occtens.data.readers.common import finish_index
 from occtens.data.safe_pickle import load_pickle
 from occtens.grid import OCC3D_WAYMO, GridSpec
+from occtens.io import read_json
 
 __all__ = ["read_waymo", "WaymoError", "POSES_FORMAT"]
 
@@ -77,7 +78,7 @@ def _poses_from_infos(path: Path) -> dict[tuple[str, str], tuple[int, np.ndarray
                 sidx = int(info["image"]["image_idx"])
             scene, frame = f"{(sidx // 1000) % 1000:03d}", f"{sidx % 1000:03d}"
             pose = np.asarray(info["pose"], dtype=np.float64)
-            ts = int(info["timestamp"])
+            ts = parse_timestamp(info["timestamp"])
         except (KeyError, TypeError, ValueError) as e:
             raise WaymoError(f"{path}: entry {i}: needs sample_idx (or image.image_idx), pose, timestamp ({type(e).__name__}: {e})") from None
         if pose.shape != (4, 4):
@@ -87,10 +88,7 @@ def _poses_from_infos(path: Path) -> dict[tuple[str, str], tuple[int, np.ndarray
 
 
 def _poses_from_json(path: Path) -> dict[str, tuple[int, np.ndarray]]:
-    try:
-        d = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise WaymoError(f"{path}: not a readable poses file ({e})") from None
+    d = read_json(path, "poses file", WaymoError)
     if not isinstance(d, dict) or d.get("format") != POSES_FORMAT:
         raise WaymoError(f"{path}: not an {POSES_FORMAT} file")
     out: dict[str, tuple[int, np.ndarray]] = {}
@@ -99,8 +97,10 @@ def _poses_from_json(path: Path) -> dict[str, tuple[int, np.ndarray]]:
             pose = np.asarray(fr["ego2global"], dtype=np.float64)
             if pose.shape != (4, 4):
                 raise WaymoError(f"{path}: frame {name}: ego2global has shape {pose.shape}, expected (4, 4)")
-            out[str(name)] = (int(fr["timestamp"]), pose)
-    except (KeyError, TypeError, AttributeError) as e:
+            out[str(name)] = (parse_timestamp(fr["timestamp"]), pose)
+    except WaymoError:
+        raise
+    except (KeyError, TypeError, AttributeError, ValueError) as e:
         raise WaymoError(f"{path}: malformed poses entry ({type(e).__name__}: {e})") from None
     return out
 
@@ -164,9 +164,4 @@ def read_waymo(
         source={"reader": "waymo", "infos": None if infos is None else str(Path(infos).resolve()), "suffix": suffix,
                 "posed_frames_without_labels": unlabelled},
     )
-    if problems is not None:
-        problems.extend(collected)
-        return idx
-    if collected:
-        raise WaymoError("; ".join(collected))
-    return idx.validate(str(root))
+    return finish_index(idx, collected, problems, WaymoError, str(root))
