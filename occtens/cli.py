@@ -2,13 +2,20 @@
 
 Every area of the package contributes its subcommands through a ``register(subparsers)``
 function in its own ``cli`` module, so this file only lists the areas.
+
+Errors a user can cause (bad files, bad arguments, a read-only or full disk, too little memory)
+are printed as one line naming the file and the problem, with exit status 1; the readers raise
+ValueError subclasses with that line. Any other exception is a bug and keeps its traceback.
+``--debug`` (or ``OCCTENS_DEBUG=1``) shows the traceback of the one-line errors too.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+from typing import Callable
 
 # areas in the order their commands appear in --help
 _AREAS = (
@@ -26,11 +33,53 @@ class CLIError(Exception):
     """An error to report to the user as one line, without a traceback."""
 
 
+def int_at_least(low: int) -> Callable[[str], int]:
+    """argparse ``type=``: an integer >= ``low`` (``--workers -4`` is refused, not clamped)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"{value} is below the smallest meaningful value {low}")
+        return value
+
+    return parse
+
+
+def float_above(low: float) -> Callable[[str], float]:
+    """argparse ``type=``: a finite float > ``low``."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not low < value < float("inf"):
+            raise argparse.ArgumentTypeError(f"{value} must be a finite number above {low:g}")
+        return value
+
+    return parse
+
+
+def _error_line(e: BaseException) -> str:
+    """The one line printed for a user-facing error."""
+    if isinstance(e, KeyError) and e.args:
+        return str(e.args[0])
+    if isinstance(e, MemoryError):
+        return "out of memory (an input is larger than this machine can hold; try fewer workers or a smaller batch)"
+    if isinstance(e, OSError) and e.strerror:  # raised by the OS: read-only folder, full disk, permissions
+        return f"{e.filename if e.filename is not None else 'file system'}: {e.strerror}"
+    return str(e)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="occtens", description=__doc__.splitlines()[0])
     from occtens import __version__
 
     parser.add_argument("--version", action="version", version=f"occtens {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of every error (or OCCTENS_DEBUG=1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for mod in _AREAS:
         importlib.import_module(mod).register(sub)
@@ -43,12 +92,14 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    debug = args.debug or os.environ.get("OCCTENS_DEBUG", "") == "1"
     try:
         rc = args.func(args)
-    except (CLIError, FileNotFoundError, ValueError, KeyError) as e:
+    except (CLIError, FileNotFoundError, ValueError, KeyError, OSError, MemoryError) as e:
+        if debug:
+            raise
         # user-facing errors: the readers and configs raise these with the file and the problem
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
-        print(f"occtens {args.command}: error: {msg}", file=sys.stderr)
+        print(f"occtens {args.command}: error: {_error_line(e)}", file=sys.stderr)
         return 1
     return int(rc or 0)
 

@@ -164,7 +164,7 @@ def run_demo(out: str | Path, settings: DemoSettings = DemoSettings()) -> Path:
 
     # 1. data: the synthetic world, written in the Occ3D-nuScenes layout, read back like the release
     _run(["synth", "--out", str(data), "--train-scenes", str(s.train_scenes), "--val-scenes", str(s.val_scenes),
-          "--frames", str(s.frames), "--seed", str(s.seed), "--workers", str(s.workers), "--quiet"], log)
+          "--frames", str(s.frames), "--seed", str(s.seed), "--workers", str(s.workers), "--quiet", "--force"], log)
     _run(["index", "--source", "occ3d", "--root", str(data), "--out", str(index)], log)
     _run(["check-data", str(index), "--quiet"], log)
     idx = _read_json(index)

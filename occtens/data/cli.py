@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
+
+from occtens.cli import float_above, int_at_least
 
 __all__ = ["register", "cmd_index", "cmd_check_data"]
 
@@ -19,9 +22,19 @@ def _summary(idx) -> str:
     return f"{len(idx.scenes)} scenes, {idx.num_frames} frames (splits: {splits})"
 
 
+def _index_inputs(args: argparse.Namespace) -> tuple[Path | None, ...]:
+    """The files ``index`` reads, which its ``--out`` must not replace."""
+    root = Path(args.root) if args.root else None
+    ann = None if root is None else root / args.annotations
+    agents = Path(args.agents) if args.agents else (None if root is None else root / "agents.json")
+    return (ann, agents, *(Path(p) if p else None for p in (args.pkl, args.infos)))
+
+
 def cmd_index(args: argparse.Namespace) -> int:
     from occtens.cli import CLIError
+    from occtens.io import check_output
 
+    check_output(args.out, _index_inputs(args))
     src = args.source
     if src == "occ3d":
         if not args.root:
@@ -50,7 +63,10 @@ def cmd_index(args: argparse.Namespace) -> int:
 
 def cmd_check_data(args: argparse.Namespace) -> int:
     from occtens.data.check import check_path
+    from occtens.io import check_output
 
+    if args.json:
+        check_output(args.json, (args.path, Path(args.path) / args.annotations), what="--json")
     idx, problems = check_path(
         args.path,
         annotations=args.annotations,
@@ -93,10 +109,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     c = sub.add_parser("check-data", help="list every problem of a dataset (exit 1 if any)")
     c.add_argument("path", help="an index JSON, or an Occ3D root folder with annotations.json")
     c.add_argument("--annotations", default="annotations.json")
-    c.add_argument("--min-frames", type=int, default=10, help="shorter scenes are reported (default 10 = 4 + 6)")
-    c.add_argument("--gap-factor", type=float, default=1.5, help="a step longer than this x the median is a gap")
+    c.add_argument("--min-frames", type=int_at_least(1), default=10, help="shorter scenes are reported (default 10 = 4 + 6)")
+    c.add_argument("--gap-factor", type=float_above(1.0), default=1.5,
+                   help="a step longer than this x the median is a gap (> 1)")
     c.add_argument("--no-masks", action="store_true", help="do not decode the visibility masks")
-    c.add_argument("--workers", type=int, default=2, help="decoding threads")
+    c.add_argument("--workers", type=int_at_least(1), default=2, help="decoding threads")
     c.add_argument("--json", help="also write the problem list to this JSON file")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_check_data)

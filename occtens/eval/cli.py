@@ -11,6 +11,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from occtens.cli import int_at_least
+
 __all__ = ["register", "cmd_forecast", "cmd_planning", "cmd_control", "cmd_longterm", "cmd_table", "json_safe"]
 
 
@@ -42,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     pf = evalsub.add_parser("forecast", help="4D occupancy forecasting mIoU / IoU (OccWorld protocol)")
     _common(pf)
     pf.add_argument("--camera-mask", action="store_true", help="count only voxels with mask_camera = 1")
-    pf.add_argument("--save-examples", type=int, default=0, metavar="N",
+    pf.add_argument("--save-examples", type=int_at_least(0), default=0, metavar="N",
                     help="also write the first N windows as forecast files (FILE_examples/, for occtens render)")
     pf.set_defaults(func=cmd_forecast)
 
@@ -94,6 +96,7 @@ def _setup(args: argparse.Namespace):
     from occtens.data.index import SceneIndex
     from occtens.eval.loop import EvalConfig
     from occtens.eval.predictors import load_predictor
+    from occtens.io import check_output
 
     out = Path(args.out)
     if args.threads is not None:
@@ -104,6 +107,8 @@ def _setup(args: argparse.Namespace):
         torch.set_num_threads(args.threads)
     if out.suffix.lower() != ".json":
         raise ValueError(f"--out {out}: expected a .json file name (the table goes beside it as .md)")
+    for target in (out, out.with_suffix(".md")):
+        check_output(target, (args.data, args.predictor))
     index = SceneIndex.load(args.data)
     cfg = EvalConfig(
         protocol=args.protocol,
@@ -231,7 +236,9 @@ def cmd_longterm(args: argparse.Namespace) -> int:
 
 def cmd_table(args: argparse.Namespace) -> int:
     from occtens.eval.tables import forecast_markdown, planning_markdown
-    from occtens.io import atomic_write_text, read_json
+    from occtens.io import atomic_write_text, check_output, read_json
+
+    check_output(args.out, tuple(args.reports))
 
     reps = [read_json(path, "JSON report", ValueError, missing=FileNotFoundError, missing_msg="report not found")
             for path in args.reports]

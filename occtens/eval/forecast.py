@@ -17,6 +17,7 @@ from occtens.eval.loop import EvalConfig, count_all, iterate_batches, report_hea
 from occtens.eval.metrics import SemanticIoU
 from occtens.eval.predictors import Predictor, hide_future
 from occtens.grid import GridSpec
+from occtens.io import safe_component
 
 __all__ = ["EMPTY_CLASS_RULE", "evaluate_forecast", "forecast_report", "check_occ", "ExampleSaver"]
 
@@ -125,7 +126,7 @@ class ExampleSaver:
             if len(self.saved) >= self.limit:
                 return
             scene, start = batch["scene"][b], int(batch["start"][b])
-            path = self.folder / f"{scene}_{start:04d}.npz"
+            path = self.folder / f"{safe_component(scene)}_{start:04d}.npz"
             save_forecast(
                 path, out["occ"][b], gt=batch["labels"][b, H:], history=batch["labels"][b, :H], grid=self.grid,
                 traj_pred=None if "traj" not in out else out["traj"][b], traj_gt=batch["traj"][b],

@@ -121,12 +121,13 @@ def cmd_recon(args: argparse.Namespace) -> int:
 
     from occtens.data.index import SceneIndex
     from occtens.data.windows import OccFrames
-    from occtens.io import atomic_write_json
+    from occtens.io import atomic_write_json, check_output
     from occtens.tokenizer.scene import load_tokenizer
 
     out = Path(args.out)
     if out.suffix.lower() != ".json":
         raise ValueError(f"--out {out}: expected a .json file name")
+    check_output(out, (args.data, args.checkpoint))
     if args.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
     model = load_tokenizer(args.checkpoint)

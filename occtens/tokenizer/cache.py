@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +28,7 @@ import numpy as np
 import torch
 
 from occtens.config import to_dict
-from occtens.io import atomic_save_npz, atomic_write_json
+from occtens.io import atomic_save_npz, atomic_write_json, safe_component
 
 __all__ = ["tokenize_split", "load_token_cache", "load_scene_tokens", "TokenCacheError", "FORMAT", "VERSION"]
 
@@ -42,7 +41,7 @@ class TokenCacheError(ValueError):
 
 
 def _safe_name(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]", "_", name)
+    return safe_component(name)
 
 
 def _weights_sha(model) -> str:

@@ -59,11 +59,13 @@ def cmd_tokenize(args: argparse.Namespace) -> int:
     from occtens.data.index import SceneIndex
     from occtens.data.poses import relative_motions
     from occtens.eval.recon import check_grid_matches
+    from occtens.io import check_output
     from occtens.tokenizer.cache import tokenize_split
     from occtens.tokenizer.scene import load_tokenizer
 
     if args.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
+    check_output(args.out, (args.data, args.checkpoint), folder=True)
     model = load_tokenizer(args.checkpoint)
     index = SceneIndex.load(args.data)
     check_grid_matches(model, index.grid, str(args.data))

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from occtens.config import to_dict
-from occtens.io import atomic_write_json
+from occtens.io import atomic_write_json, check_output
 
 __all__ = ["STAGES", "register", "add_common_args", "preset_overrides", "resolve_preset", "run_training"]
 
@@ -110,6 +110,7 @@ def run_training(task: Any, train_cfg: Any, args: argparse.Namespace, run_record
     from occtens.train.distributed import barrier, init_distributed, shutdown_distributed
     from occtens.train.trainer import NonFiniteError, Trainer
 
+    check_output(args.out, (args.data, args.config), folder=True)
     env = init_distributed(train_cfg.device)
     trainer = None
     try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import time
 
+from occtens.io import check_output
 from occtens.viz.animate import MissingExtraError
 from occtens.viz.inputs import MASKS, render_path
 from occtens.viz.panels import VIEWS
@@ -13,10 +14,12 @@ from occtens.viz.render import IsoCamera
 
 def _size(s: str) -> tuple[int, int]:
     try:
-        w, h = s.lower().split("x")
-        return int(w), int(h)
+        w, h = (int(v) for v in s.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"--size {s!r}: expected WIDTHxHEIGHT, e.g. 800x600") from None
+    if not (16 <= w <= 8192 and 16 <= h <= 8192):
+        raise argparse.ArgumentTypeError(f"--size {s!r}: each side must be 16..8192 pixels")
+    return w, h
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -46,6 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_render(args: argparse.Namespace) -> int:
     from occtens.cli import CLIError
 
+    check_output(args.out, (args.path,))
     cam = IsoCamera(width=args.size[0], height=args.size[1], azimuth=args.azimuth, elevation=args.elevation)
     t0 = time.perf_counter()
     try:

@@ -87,7 +87,7 @@ def test_render_scene_folder_in_time_order(occ3d_root, tmp_path):
 def test_render_scene_index(occ3d_root, tmp_path, capsys):
     root, tokens, _ = occ3d_root
     scenes = [
-        Scene(name, [Frame(tok, 1_000_000 + 500_000 * t, f"gts/scene-1/{tok}/labels.npz", np.eye(4))
+        Scene(name, [Frame(f"{name}-{tok}", 1_000_000 + 500_000 * t, f"gts/scene-1/{tok}/labels.npz", np.eye(4))
                      for t, tok in enumerate(tokens)])
         for name in ("scene-1", "scene-2")
     ]

@@ -21,7 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "`occtens index --source occ3d` reads them like the real release. Deterministic for a seed."
         ),
     )
-    p.add_argument("--out", required=True, help="output folder (created if missing)")
+    p.add_argument("--out", required=True, help="output folder (created if missing; must be empty unless --force)")
+    p.add_argument("--force", action="store_true", help="replace a non-empty --out folder whole (its old files go)")
     p.add_argument("--train-scenes", type=int, default=d.train_scenes, help=f"train scenes (default {d.train_scenes})")
     p.add_argument("--val-scenes", type=int, default=d.val_scenes, help=f"val scenes, other worlds (default {d.val_scenes})")
     p.add_argument("--frames", type=int, default=d.frames, help=f"keyframes per scene at 2 Hz (default {d.frames})")
@@ -34,6 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
+    from occtens.io import prepare_output_folder
+
     from .generate import generate_dataset
 
     cfg = SynthConfig(
@@ -45,6 +48,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
         workers=args.workers,
         compress_level=args.compress_level,
     ).validate()
+    prepare_output_folder(args.out, args.force)
     s = generate_dataset(args.out, cfg, progress=not args.quiet)
     present = s.classes_present()
     print(
