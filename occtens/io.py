@@ -132,8 +132,8 @@ def _probe_writable(folder: Path, what: str) -> None:
 
 def check_output(out: str | os.PathLike, inputs: tuple[str | os.PathLike | None, ...] = (),
                  what: str = "--out", folder: bool = False) -> Path:
-    """Refuse an output that is one of ``inputs`` (or, for an output folder, holds one), or that
-    cannot be written; returns ``out`` as a Path. Call it before the work that produces the output.
+    """Refuse an output that is one of ``inputs``, or that cannot be written; returns ``out`` as a
+    Path. Call it before the work that produces the output.
 
     Inputs are compared as files (``os.path.samefile``), so ``./x.json``, an absolute spelling
     and a hard link all count as the same file.
@@ -145,8 +145,8 @@ def check_output(out: str | os.PathLike, inputs: tuple[str | os.PathLike | None,
         inp = Path(given)
         if not inp.exists():
             continue
-        if _same_file(out, inp) or (folder and out.exists() and _inside(inp, out)):
-            raise OutputError(f"{what} {out}: is (or holds) the input {inp}; write the output elsewhere")
+        if _same_file(out, inp):
+            raise OutputError(f"{what} {out}: is the input {inp}; write the output elsewhere")
     if out.is_dir() and not folder:
         raise OutputError(f"{what} {out}: is a folder, expected a file name")
     if out.exists() and folder and not out.is_dir():
@@ -174,8 +174,9 @@ def prepare_output_folder(out: str | os.PathLike, force: bool, what: str = "--ou
     if out.is_dir() and any(out.iterdir()):
         if not force:
             raise OutputError(f"{what} {out}: folder is not empty; pass --force to replace it whole")
-        if _inside(Path.cwd(), out):
-            raise OutputError(f"{what} {out}: holds the current folder; refusing to remove it")
+        for keep in (Path.cwd(), *(Path(p) for p in inputs if p is not None)):
+            if _inside(keep, out):
+                raise OutputError(f"{what} {out}: holds {keep}; refusing to remove it")
         shutil.rmtree(out)
     return out
 

@@ -3,11 +3,20 @@
 ``config.json`` records the config's kind and fields, plus the SHA-256 and size of the weights
 file, so that loading refuses a config that does not match the model and a truncated or swapped
 weights file, instead of loading something that runs but is wrong.
+
+The config is tied to its weights too: ``checksum`` is the SHA-256 of the kind, the config fields
+and the weights entry as saved, so editing e.g. ``scales`` or ``beta`` in ``config.json`` (which
+changes what the model computes without changing any tensor shape) is refused. A config whose
+fields give other tensor shapes than the weights is refused by the strict load. The weights file
+must be a plain file name inside the folder. Folders saved before the checksum existed load
+with a warning (:data:`NO_CHECKSUM_WARNING`), so that earlier runs stay usable.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
+import warnings
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -16,7 +25,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from occtens.config import ConfigError, from_dict, to_dict
-from occtens.io import atomic_write_bytes, atomic_write_json, read_json
+from occtens.io import atomic_write_bytes, atomic_write_json, is_safe_component, read_json
 
 __all__ = ["save_pretrained", "load_pretrained_config", "load_pretrained_state", "CheckpointError"]
 
@@ -24,6 +33,7 @@ C = TypeVar("C")
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
+NO_CHECKSUM_WARNING = "has no config checksum (saved by an older version): its fields are not verified"
 
 
 class CheckpointError(ValueError):
@@ -43,26 +53,45 @@ def save_pretrained(out_dir: str | Path, model: torch.nn.Module, config: Any, ki
         "weights": {"file": WEIGHTS_FILE, "sha256": hashlib.sha256(blob).hexdigest(), "bytes": len(blob)},
         "extra": extra or {},
     }
+    meta["checksum"] = _config_checksum(meta)
     atomic_write_json(out_dir / CONFIG_FILE, meta)
     return out_dir
 
 
-def _read_meta(run_dir: Path) -> dict[str, Any]:
+def _config_checksum(meta: dict[str, Any]) -> str:
+    """SHA-256 of what config.json vouches for: kind, config fields and the weights entry."""
+    vouched = {k: meta[k] for k in ("kind", "config", "weights")}
+    return hashlib.sha256(json.dumps(vouched, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _read_meta(run_dir: Path, kind: str | None) -> dict[str, Any]:
+    """config.json, checked: its structure, its ``kind`` (when given), then its checksum."""
     path = run_dir / CONFIG_FILE
     meta = read_json(path, "model config", CheckpointError,
                      missing_msg=f"not found (is {run_dir} a saved model folder?)")
     if not isinstance(meta, dict) or not {"kind", "config", "weights"} <= set(meta):
         raise CheckpointError(f"{path}: not an occtens model config (needs kind, config, weights)")
+    w = meta["weights"]
+    if (not isinstance(meta["config"], dict) or not isinstance(w, dict) or not isinstance(w.get("file"), str)
+            or not isinstance(w.get("sha256"), str) or type(w.get("bytes")) is not int):
+        raise CheckpointError(f"{path}: malformed: 'config' must be a mapping and 'weights' a mapping of "
+                              "file (str), sha256 (str), bytes (int)")
+    if not is_safe_component(w["file"]):
+        raise CheckpointError(f"{path}: weights file {w['file']!r} is not a file name inside {run_dir}")
+    if kind is not None and meta["kind"] != kind:
+        raise CheckpointError(f"{path}: holds a {meta['kind']!r} model, expected {kind!r}")
+    if "checksum" not in meta:
+        warnings.warn(f"{path}: {NO_CHECKSUM_WARNING}", stacklevel=3)
+    elif meta["checksum"] != _config_checksum(meta):
+        raise CheckpointError(f"{path}: config fields or weights entry were changed after saving "
+                              "(checksum differs); the weights were trained with another config")
     return meta
 
 
 def load_pretrained_config(run_dir: str | Path, cls: type[C], kind: str | None = None) -> C:
     """The validated config saved in ``run_dir``; refuses another kind."""
     run_dir = Path(run_dir)
-    meta = _read_meta(run_dir)
-    want = kind or cls.__name__
-    if meta["kind"] != want:
-        raise CheckpointError(f"{run_dir / CONFIG_FILE}: holds a {meta['kind']!r} model, expected {want!r}")
+    meta = _read_meta(run_dir, kind or cls.__name__)
     try:
         return from_dict(cls, meta["config"])
     except ConfigError as e:
@@ -73,11 +102,8 @@ def load_pretrained_state(run_dir: str | Path, model: torch.nn.Module, config: A
                           kind: str | None = None) -> torch.nn.Module:
     """Load verified weights into ``model`` (strict). If ``config`` is given it must equal the saved one."""
     run_dir = Path(run_dir)
-    meta = _read_meta(run_dir)
+    meta = _read_meta(run_dir, None if config is None else kind or type(config).__name__)
     if config is not None:
-        want = kind or type(config).__name__
-        if meta["kind"] != want:
-            raise CheckpointError(f"{run_dir / CONFIG_FILE}: holds a {meta['kind']!r} model, expected {want!r}")
         # through the dataclass first: a field added after the checkpoint was written reads as its
         # default (new fields must default to the behaviour that existed before them)
         try:

@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from occtens.data.index import IndexError_, SceneIndex
-from occtens.data.labels import label_problems
+from occtens.data.labels import LabelError, label_header_problems, label_problems
 from occtens.data.readers.occ3d import read_occ3d
 from occtens.io import UnsafePathError, read_json
 
-__all__ = ["check_index", "check_path", "load_index_unvalidated"]
+__all__ = ["check_index", "check_path", "check_split_headers", "load_index_unvalidated"]
 
 
 def load_index_unvalidated(path: str | Path) -> SceneIndex:
@@ -137,3 +137,19 @@ def check_path(
         return idx, problems
     idx = load_index_unvalidated(path)
     return idx, check_index(idx, str(path), min_frames, gap_factor, masks, workers, progress)
+
+
+def check_split_headers(idx: SceneIndex, split: str | None, where: str = "index", masks: bool = False,
+                        shown: int = 5) -> int:
+    """Before a long run: every label file of ``split`` exists and has the right sizes and headers.
+
+    Reads only zip directories and ``.npy`` headers (no voxel is decompressed), so a bad file is
+    found at start-up rather than at the step that first loads it. Raises LabelError naming the
+    first ``shown`` bad files and how many there are; returns the number of files checked.
+    """
+    paths = sorted({idx.label_file(f) for _, _, f in idx.iter_frames(split)})
+    bad = [p for path in paths for p in label_header_problems(path, idx.label_format, idx.grid, masks=masks)]
+    if bad:
+        raise LabelError(f"{where}: {len(bad)} of {len(paths)} label files of split {split!r} are unusable: "
+                         + "; ".join(bad[:shown]) + ("; ..." if len(bad) > shown else ""))
+    return len(paths)

@@ -35,13 +35,14 @@ import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, TypeVar
 
 import numpy as np
 
 from occtens.grid import GridSpec
 
-__all__ = ["LabelError", "LabelFrame", "LABEL_KEYS", "load_labels", "read_npz_arrays", "label_problems"]
+__all__ = ["LabelError", "LabelFrame", "LABEL_KEYS", "load_labels", "read_npz_arrays", "npz_headers", "label_problems",
+           "label_header_problems"]
 
 
 class LabelError(ValueError):
@@ -63,6 +64,7 @@ LABEL_KEYS: dict[str, tuple[str, str, str]] = {
     "waymo": ("voxel_label", "origin_voxel_state", "final_voxel_state"),
 }
 
+_SEM_DTYPES = (np.dtype(np.uint8),)
 _MASK_DTYPES = (np.dtype(np.uint8), np.dtype(np.bool_))
 
 
@@ -101,46 +103,15 @@ def _npy_header(f: Any, where: str, key: str) -> tuple[np.dtype, tuple[int, ...]
     return dtype, shape, fortran, 8 + len(size_bytes) + hlen
 
 
-def _read_member(zf: zipfile.ZipFile, member: str, where: str, key: str, grid: GridSpec | None) -> np.ndarray:
-    """One ``.npy`` member -> array, checking its declared size and header before inflating it."""
-    declared = zf.getinfo(member).file_size
-    if grid is not None:
-        limit = math.prod(grid.shape) * _MAX_ITEMSIZE + _MAX_HEADER
-        if declared > limit:
-            raise LabelError(f"{where}: member {key!r} would inflate to {declared} bytes, more than a "
-                             f"{tuple(grid.shape)} grid holds; refusing to decompress it")
-    with zf.open(member) as f:
-        dtype, shape, fortran, offset = _npy_header(f, where, key)
-        if grid is not None:
-            _check_shape(shape, key, grid, where)
-        nbytes = math.prod(shape) * dtype.itemsize
-        if declared - offset != nbytes:
-            raise LabelError(
-                f"{where}: member {key!r} is truncated or padded: {declared - offset} bytes of data for shape "
-                f"{shape} {dtype}"
-            )
-        # one writable buffer, so callers may modify or torch.from_numpy the result
-        buf = bytearray(nbytes)
-        view, got = memoryview(buf), 0
-        while got < nbytes:
-            n = f.readinto(view[got:])
-            if not n:
-                raise LabelError(f"{where}: member {key!r} is truncated ({got} of {nbytes} bytes)")
-            got += n
-    arr = np.frombuffer(buf, dtype=dtype, count=math.prod(shape))
-    return arr.reshape(shape, order="F" if fortran else "C")
+T = TypeVar("T")
 
 
-def read_npz_arrays(path: str | os.PathLike, keys: tuple[str, ...] | list[str],
-                    grid: GridSpec | None = None) -> dict[str, np.ndarray]:
-    """Read only ``keys`` from an npz file; LabelError naming the file on any problem.
-
-    With ``grid`` given, a member whose declared size or header shape does not fit the grid is
-    refused before it is decompressed.
-    """
-    path = Path(path)
+def _map_members(path: str | os.PathLike, keys: tuple[str, ...] | list[str], grid: GridSpec | None,
+                 use: Callable[[Any, str, str, np.dtype, tuple[int, ...], bool], T]) -> dict[str, T]:
+    """``use(member_file, where, key, dtype, shape, fortran)`` for each key's member, positioned after
+    its header; the declared size and the header are checked first. LabelError names the file."""
     where = str(path)
-    out: dict[str, np.ndarray] = {}
+    out: dict[str, T] = {}
     try:
         with zipfile.ZipFile(path) as zf:
             names = set(zf.namelist())
@@ -149,7 +120,18 @@ def read_npz_arrays(path: str | os.PathLike, keys: tuple[str, ...] | list[str],
                 if member not in names:
                     have = sorted(n[:-4] if n.endswith(".npy") else n for n in names)
                     raise LabelError(f"{where}: missing key {key!r} (keys: {have})")
-                out[key] = _read_member(zf, member, where, key, grid)
+                declared = zf.getinfo(member).file_size
+                if grid is not None and declared > math.prod(grid.shape) * _MAX_ITEMSIZE + _MAX_HEADER:
+                    raise LabelError(f"{where}: member {key!r} would inflate to {declared} bytes, more than a "
+                                     f"{tuple(grid.shape)} grid holds; refusing to decompress it")
+                with zf.open(member) as f:
+                    dtype, shape, fortran, offset = _npy_header(f, where, key)
+                    if grid is not None:
+                        _check_shape(shape, key, grid, where)
+                    if declared - offset != math.prod(shape) * dtype.itemsize:
+                        raise LabelError(f"{where}: member {key!r} is truncated or padded: {declared - offset} "
+                                         f"bytes of data for shape {shape} {dtype}")
+                    out[key] = use(f, where, key, dtype, shape, fortran)
     except LabelError:
         raise
     except FileNotFoundError:
@@ -163,14 +145,48 @@ def read_npz_arrays(path: str | os.PathLike, keys: tuple[str, ...] | list[str],
     return out
 
 
+def _read_data(f: Any, where: str, key: str, dtype: np.dtype, shape: tuple[int, ...], fortran: bool) -> np.ndarray:
+    """The rest of a member, after its header, as an array (one writable buffer, no extra copy)."""
+    count = math.prod(shape)
+    buf = bytearray(count * dtype.itemsize)  # writable: callers may modify or torch.from_numpy it
+    view, got = memoryview(buf), 0
+    while got < len(buf):
+        n = f.readinto(view[got:])
+        if not n:
+            raise LabelError(f"{where}: member {key!r} is truncated ({got} of {len(buf)} bytes)")
+        got += n
+    return np.frombuffer(buf, dtype=dtype, count=count).reshape(shape, order="F" if fortran else "C")
+
+
+def read_npz_arrays(path: str | os.PathLike, keys: tuple[str, ...] | list[str],
+                    grid: GridSpec | None = None) -> dict[str, np.ndarray]:
+    """Read only ``keys`` from an npz file; LabelError naming the file on any problem.
+
+    With ``grid`` given, a member whose declared size or header shape does not fit the grid is
+    refused before it is decompressed.
+    """
+    return _map_members(path, keys, grid, _read_data)
+
+
+def npz_headers(path: str | os.PathLike, keys: tuple[str, ...] | list[str],
+                grid: GridSpec | None = None) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
+    """(dtype, shape) of ``keys`` from their headers, with the checks of :func:`read_npz_arrays`,
+    without decompressing the data (a quick check of a whole split)."""
+    return _map_members(path, keys, grid, lambda f, where, key, dtype, shape, fortran: (dtype, shape))
+
+
 def _check_shape(shape: tuple[int, ...], key: str, grid: GridSpec, where: str) -> None:
     if tuple(shape) != tuple(grid.shape):
         raise LabelError(f"{where}: {key!r} has shape {tuple(shape)}, expected {tuple(grid.shape)} ({grid.name})")
 
 
+def _check_dtype(dtype: np.dtype, key: str, allowed: tuple[np.dtype, ...], where: str) -> None:
+    if dtype not in allowed:
+        raise LabelError(f"{where}: {key!r} has dtype {dtype}, expected {' or '.join(d.name for d in allowed)}")
+
+
 def _decode_mask(arr: np.ndarray, key: str, grid: GridSpec, where: str) -> np.ndarray:
-    if arr.dtype not in _MASK_DTYPES:
-        raise LabelError(f"{where}: {key!r} has dtype {arr.dtype}, expected uint8 or bool")
+    _check_dtype(arr.dtype, key, _MASK_DTYPES, where)
     if arr.dtype == np.bool_:
         return arr.view(np.uint8)
     if arr.max(initial=0) > 1:
@@ -207,8 +223,7 @@ def load_labels(
     arrays = read_npz_arrays(path, keys, grid)
 
     sem = arrays[sem_key]
-    if sem.dtype != np.uint8:
-        raise LabelError(f"{where}: {sem_key!r} has dtype {sem.dtype}, expected uint8")
+    _check_dtype(sem.dtype, sem_key, _SEM_DTYPES, where)
     if label_format == "waymo":
         mapped = _waymo_lut(grid)[sem]
         if mapped.max(initial=0) == 255:
@@ -230,6 +245,22 @@ def load_labels(
         frame.mask_lidar = _decode_mask(arrays[lidar_key], lidar_key, grid, where)
         frame.mask_camera = _decode_mask(arrays[cam_key], cam_key, grid, where)
     return frame
+
+
+def label_header_problems(path: str | os.PathLike, label_format: str, grid: GridSpec,
+                          masks: bool = True) -> list[str]:
+    """The problems a label file's sizes and headers show (missing, corrupt, wrong shape or dtype),
+    without decompressing its voxels: fast enough to run over a whole split before training."""
+    where = str(path)
+    sem_key, lidar_key, cam_key = LABEL_KEYS[label_format]
+    keys = (sem_key, lidar_key, cam_key) if masks else (sem_key,)
+    try:
+        heads = npz_headers(path, keys, grid)
+        for key, (dtype, _) in heads.items():
+            _check_dtype(dtype, key, _SEM_DTYPES if key == sem_key else _MASK_DTYPES, where)
+    except LabelError as e:
+        return [str(e)]
+    return []
 
 
 def label_problems(path: str | os.PathLike, label_format: str, grid: GridSpec, masks: bool = True) -> list[str]:

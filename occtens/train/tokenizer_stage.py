@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from occtens.data.check import check_split_headers
 from occtens.data.index import SceneIndex
 from occtens.data.poses import relative_motions
 from occtens.data.windows import OccFrames, collate_frames
@@ -138,6 +139,8 @@ class TokenizerTask(TrainTask):
         for split in (train_split, val_split):
             if split is not None and split not in index.splits:
                 raise ValueError(f"{where}: has no split {split!r}; splits: {sorted(index.splits)}")
+            if split is not None:
+                check_split_headers(index, split, where)  # a bad label file fails now, not mid-run
         self.cfg, self.index, self.where = cfg, index, where
         self.motion_cfg = motion_cfg
         self.train_split, self.val_split = train_split, val_split

@@ -203,7 +203,7 @@ def test_save_load_round_trip_and_refusals(tmp_path, model):
     bad.mkdir()
     (bad / "config.json").write_text(json.dumps(meta))
     (bad / "model.safetensors").write_bytes((run / "model.safetensors").read_bytes())
-    with pytest.raises(CheckpointError, match="do not fit"):
+    with pytest.raises(CheckpointError, match="checksum differs"):
         load_tokenizer(bad)
     # another kind of model folder
     meta2 = dict(json.loads((run / "config.json").read_text()), kind="TrainConfig")

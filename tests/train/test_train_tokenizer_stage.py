@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_tiny_data import make_tiny_index  # noqa: E402
 
 from occtens.cli import main as occtens_main  # noqa: E402
-from occtens.data.index import SceneIndex  # noqa: E402
+from occtens.data.index import Frame, Scene, SceneIndex  # noqa: E402
 from occtens.data.poses import relative_motions  # noqa: E402
 from occtens.grid import get_grid  # noqa: E402
 from occtens.presets import tiny  # noqa: E402
@@ -160,8 +160,13 @@ def test_resume_is_bit_exact_with_augmentation(tiny_index, tmp_path):
     assert any(not torch.equal(a[k], c[k]) for k in a)  # the augmentation did change what was trained on
 
 
+def _one() -> Scene:
+    """A one-frame scene in no split (an index needs a scene; the splits stay empty)."""
+    return Scene("s", [Frame("t", 0, "gts/s/t/labels.npz", np.eye(4))])
+
+
 def test_grid_mismatch_is_a_clear_error(tmp_path):
-    idx = SceneIndex(grid=get_grid("occ3d-nuscenes"), label_format="occ3d", root=str(tmp_path), scenes=[],
+    idx = SceneIndex(grid=get_grid("occ3d-nuscenes"), label_format="occ3d", root=str(tmp_path), scenes=[_one()],
                      splits={"train": [], "val": []})
     path = idx.save(tmp_path / "index.json")
     with pytest.raises(ValueError, match=r"index.json: its grid .* does not fit the tokenizer \(shape \(200, 200, 16\)"):
@@ -170,7 +175,7 @@ def test_grid_mismatch_is_a_clear_error(tmp_path):
 
 def test_empty_train_split_is_a_clear_cli_error(tmp_path, capsys):
     grid = tiny().tokenizer.grid_spec()
-    path = SceneIndex(grid=grid, label_format="occ3d", root=str(tmp_path), scenes=[],
+    path = SceneIndex(grid=grid, label_format="occ3d", root=str(tmp_path), scenes=[_one()],
                       splits={"train": [], "val": []}).save(tmp_path / "index.json")
     rc = occtens_main(["train", "tokenizer", "--preset", "tiny", "--data", str(path), "--out", str(tmp_path / "r"),
                        "--no-progress", "--no-tensorboard"])
