@@ -131,3 +131,34 @@ def test_rng_round_trip_through_a_checkpoint(tmp_path):
     restore_rng_state(load_checkpoint(p)["rng"])  # weights_only load of the converted state
     got = (random.random(), np.random.randn(3), torch.rand(3))
     assert got[0] == want[0] and np.array_equal(got[1], want[1]) and torch.equal(got[2], want[2])
+
+
+def test_state_manifest_and_folders_are_synced_before_latest_moves(tmp_path, monkeypatch):
+    """A crash right after ``latest`` moves must find the files it names on disk: every fsync of the
+    new checkpoint (state, manifest, its folder, the parent's rename) comes before that replace."""
+    import os
+
+    events: list[tuple[str, str]] = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}")))
+        real_fsync(fd)
+
+    def replace(src, dst):
+        events.append(("replace", str(dst)))
+        real_replace(src, dst)
+
+    root = tmp_path / "checkpoints"
+    save_checkpoint(root, 1, _state(1.0))
+    events.clear()
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    save_checkpoint(root, 2, _state(2.0))
+    moved = events.index(("replace", str(root / "latest")))
+    before = [p for kind, p in events[:moved] if kind == "fsync"]
+    tmp_dir = [p for p in before if os.path.basename(p).startswith(".step_00000002.tmp-")]
+    assert any(p.endswith("/state.pt") and ".step_00000002.tmp-" in p for p in before), events
+    assert any(p.endswith("/manifest.json") and ".step_00000002.tmp-" in p for p in before), events
+    assert tmp_dir, f"the new checkpoint's folder was not synced: {events}"
+    assert str(root) in before[before.index(tmp_dir[0]) + 1:], f"the rename in {root} was not synced: {events}"
