@@ -150,7 +150,7 @@ def check_output(out: str | os.PathLike, inputs: tuple[str | os.PathLike | None,
     if out.is_dir() and not folder:
         raise OutputError(f"{what} {out}: is a folder, expected a file name")
     if out.exists() and folder and not out.is_dir():
-        raise OutputError(f"{what} {out}: is a file, expected a folder")
+        raise OutputError(f"{what} {out}: is a file, not a folder")
     _probe_writable(out if folder else out.parent, what)
     return out
 
