@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import sys
-from typing import Callable
+from typing import Any, Callable
 
 # areas in the order their commands appear in --help
 _AREAS = (
@@ -33,34 +34,29 @@ class CLIError(Exception):
     """An error to report to the user as one line, without a traceback."""
 
 
-def int_at_least(low: int) -> Callable[[str], int]:
-    """argparse ``type=``: an integer >= ``low`` (``--workers -4`` is refused, not clamped)."""
+def _bounded(kind: type, low: float, strict: bool) -> Callable[[str], Any]:
+    """argparse ``type=``: a finite ``kind`` (int or float) >= ``low`` (> ``low`` when ``strict``)."""
 
-    def parse(text: str) -> int:
+    def parse(text: str) -> Any:
         try:
-            value = int(text)
+            value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"{value} is below the smallest meaningful value {low}")
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
+        if not math.isfinite(value) or (value <= low if strict else value < low):
+            raise argparse.ArgumentTypeError(f"{value} must be {'>' if strict else '>='} {low:g}")
         return value
 
     return parse
+
+
+def int_at_least(low: int) -> Callable[[str], int]:
+    """argparse ``type=``: an integer >= ``low`` (``--workers -4`` is refused, not clamped)."""
+    return _bounded(int, low, strict=False)
 
 
 def float_above(low: float) -> Callable[[str], float]:
     """argparse ``type=``: a finite float > ``low``."""
-
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-        if not low < value < float("inf"):
-            raise argparse.ArgumentTypeError(f"{value} must be a finite number above {low:g}")
-        return value
-
-    return parse
+    return _bounded(float, low, strict=True)
 
 
 def _error_line(e: BaseException) -> str:

@@ -215,6 +215,15 @@ def _call(module: str, name: str, args: bytes = b"(S'x'\nt") -> bytes:
 
 Case = Callable[[Workspace], tuple[list[str], "Raises | Lists | Usage"]]
 
+# what a crafted info pickle would call to run code: each is refused by name
+DANGEROUS_GLOBALS = [("os", "system"), ("posix", "system"), ("subprocess", "Popen"), ("builtins", "getattr"),
+                     ("builtins", "eval"), ("builtins", "exec"), ("builtins", "__import__"), ("numpy", "load")]
+
+
+def _refused_global(module: str, name: str) -> Case:
+    return lambda ws: (ws.pickle_file(_call(module, name)),
+                       Raises(UnsafePickleError, rf"global {re.escape(module)}\.{re.escape(name)} "))
+
 CASES: dict[str, Case] = {
     # ---- issue 1: names built from data, label paths outside the root
     "scene name escapes the output folder": lambda ws: (
@@ -286,21 +295,7 @@ CASES: dict[str, Case] = {
         (lambda p: ["render", str(p), "--out", str(p)])(next((ws.layout() / "gts" / "s1").glob("*/labels.npz"))),
         Raises(OutputError, r"labels\.npz: is the input")),
     # ---- issue 4: pickles that run code or take gigabytes
-    "pickle naming os.system": lambda ws: (ws.pickle_file(_call("os", "system")), Raises(UnsafePickleError, r"global os\.system")),
-    "pickle naming posix.system": lambda ws: (ws.pickle_file(_call("posix", "system")),
-                                              Raises(UnsafePickleError, r"global posix\.system")),
-    "pickle naming subprocess.Popen": lambda ws: (ws.pickle_file(_call("subprocess", "Popen")),
-                                                  Raises(UnsafePickleError, r"global subprocess\.Popen")),
-    "pickle naming builtins.getattr": lambda ws: (ws.pickle_file(_call("builtins", "getattr")),
-                                                  Raises(UnsafePickleError, r"global builtins\.getattr")),
-    "pickle naming builtins.eval": lambda ws: (ws.pickle_file(_call("builtins", "eval")),
-                                               Raises(UnsafePickleError, r"global builtins\.eval")),
-    "pickle naming builtins.exec": lambda ws: (ws.pickle_file(_call("builtins", "exec")),
-                                               Raises(UnsafePickleError, r"global builtins\.exec")),
-    "pickle naming builtins.__import__": lambda ws: (ws.pickle_file(_call("builtins", "__import__")),
-                                                     Raises(UnsafePickleError, r"global builtins\.__import__")),
-    "pickle naming numpy.load": lambda ws: (ws.pickle_file(_call("numpy", "load")),
-                                            Raises(UnsafePickleError, r"global numpy\.load")),
+    **{f"pickle naming {m}.{n}": _refused_global(m, n) for m, n in DANGEROUS_GLOBALS},
     "36-byte pickle asking for a 2.2 GB bytearray": lambda ws: (
         ws.pickle_file(_call("builtins", "bytearray", b"(I2200000000\nt")), Raises(UnsafePickleError, r"builtins\.bytearray")),
     "set(range(10**11))": lambda ws: (
@@ -333,11 +328,11 @@ CASES: dict[str, Case] = {
     "truncated label file in the train split": lambda ws: (
         _truncated_train_label(ws), Raises(LabelError, r"1 of 12 label files of split 'train' are unusable: .*s1-tok004")),
     # ---- issue 7: meaningless arguments
-    "check-data --workers -4": lambda ws: (ws.check(ws.inp, "--workers", "-4"), Usage(r"--workers: -4 is below")),
-    "check-data --min-frames -1": lambda ws: (ws.check(ws.inp, "--min-frames", "-1"), Usage(r"--min-frames: -1 is below")),
-    "check-data --gap-factor -1": lambda ws: (ws.check(ws.inp, "--gap-factor", "-1"), Usage(r"--gap-factor: -1\.0 must be")),
+    "check-data --workers -4": lambda ws: (ws.check(ws.inp, "--workers", "-4"), Usage(r"--workers: -4 must be >= 1")),
+    "check-data --min-frames -1": lambda ws: (ws.check(ws.inp, "--min-frames", "-1"), Usage(r"--min-frames: -1 must be >= 1")),
+    "check-data --gap-factor -1": lambda ws: (ws.check(ws.inp, "--gap-factor", "-1"), Usage(r"--gap-factor: -1\.0 must be > 1")),
     "eval --save-examples -3": lambda ws: (ws.eval_forecast(ws.inp, "--save-examples", "-3"),
-                                           Usage(r"--save-examples: -3 is below")),
+                                           Usage(r"--save-examples: -3 must be >= 0")),
     "render --size 100000x100000": lambda ws: (["render", str(ws.inp), "--out", str(ws.out / "x.png"), "--size",
                                                 "100000x100000"], Usage(r"each side must be 16\.\.8192")),
 }
