@@ -15,9 +15,8 @@ Formats:
   0/1 uint8 (any non-zero state counts as visible).
 
 Speed: an npz is a zip of ``.npy`` members and ``np.load`` is lazy, but each key access goes
-through several small reads. Here each requested member is decompressed in one call into one
-buffer and wrapped with ``np.frombuffer`` (no copy); unrequested keys (e.g. masks) are never
-decompressed.
+through several small reads. Here each requested member is decompressed in one call and wrapped
+with ``np.frombuffer`` (no copy); unrequested keys (e.g. masks) are never decompressed.
 
 Memory: a 1 MB npz can hold a member that inflates to gigabytes. Before anything is inflated,
 the zip's declared size of the member is compared with what the grid can hold, and the ``.npy``
@@ -107,9 +106,9 @@ T = TypeVar("T")
 
 
 def _map_members(path: str | os.PathLike, keys: tuple[str, ...] | list[str], grid: GridSpec | None,
-                 use: Callable[[Any, str, str, np.dtype, tuple[int, ...], bool], T]) -> dict[str, T]:
-    """``use(member_file, where, key, dtype, shape, fortran)`` for each key's member, positioned after
-    its header; the declared size and the header are checked first. LabelError names the file."""
+                 use: Callable[[zipfile.ZipFile, str, np.dtype, tuple[int, ...], bool, int], T]) -> dict[str, T]:
+    """``use(zf, member, dtype, shape, fortran, offset)`` for each key's member, once its
+    declared size and its header (read alone: a few KB inflated) are checked. LabelError names the file."""
     where = str(path)
     out: dict[str, T] = {}
     try:
@@ -128,10 +127,10 @@ def _map_members(path: str | os.PathLike, keys: tuple[str, ...] | list[str], gri
                     dtype, shape, fortran, offset = _npy_header(f, where, key)
                     if grid is not None:
                         _check_shape(shape, key, grid, where)
-                    if declared - offset != math.prod(shape) * dtype.itemsize:
-                        raise LabelError(f"{where}: member {key!r} is truncated or padded: {declared - offset} "
-                                         f"bytes of data for shape {shape} {dtype}")
-                    out[key] = use(f, where, key, dtype, shape, fortran)
+                if declared - offset != math.prod(shape) * dtype.itemsize:
+                    raise LabelError(f"{where}: member {key!r} is truncated or padded: {declared - offset} "
+                                     f"bytes of data for shape {shape} {dtype}")
+                out[key] = use(zf, member, dtype, shape, fortran, offset)
     except LabelError:
         raise
     except FileNotFoundError:
@@ -145,17 +144,14 @@ def _map_members(path: str | os.PathLike, keys: tuple[str, ...] | list[str], gri
     return out
 
 
-def _read_data(f: Any, where: str, key: str, dtype: np.dtype, shape: tuple[int, ...], fortran: bool) -> np.ndarray:
-    """The rest of a member, after its header, as an array (one writable buffer, no extra copy)."""
-    count = math.prod(shape)
-    buf = bytearray(count * dtype.itemsize)  # writable: callers may modify or torch.from_numpy it
-    view, got = memoryview(buf), 0
-    while got < len(buf):
-        n = f.readinto(view[got:])
-        if not n:
-            raise LabelError(f"{where}: member {key!r} is truncated ({got} of {len(buf)} bytes)")
-        got += n
-    return np.frombuffer(buf, dtype=dtype, count=count).reshape(shape, order="F" if fortran else "C")
+def _read_data(zf: zipfile.ZipFile, member: str, dtype: np.dtype, shape: tuple[int, ...], fortran: bool,
+               offset: int) -> np.ndarray:
+    """The member as an array: inflated in one call (zipfile's fastest path, capped at the declared
+    size), then wrapped without a copy."""
+    # bytearray: a writable buffer, so callers may modify or torch.from_numpy the result
+    data = bytearray(zf.read(member))
+    arr = np.frombuffer(data, dtype=dtype, count=math.prod(shape), offset=offset)
+    return arr.reshape(shape, order="F" if fortran else "C")
 
 
 def read_npz_arrays(path: str | os.PathLike, keys: tuple[str, ...] | list[str],
@@ -172,7 +168,7 @@ def npz_headers(path: str | os.PathLike, keys: tuple[str, ...] | list[str],
                 grid: GridSpec | None = None) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
     """(dtype, shape) of ``keys`` from their headers, with the checks of :func:`read_npz_arrays`,
     without decompressing the data (a quick check of a whole split)."""
-    return _map_members(path, keys, grid, lambda f, where, key, dtype, shape, fortran: (dtype, shape))
+    return _map_members(path, keys, grid, lambda zf, member, dtype, shape, fortran, offset: (dtype, shape))
 
 
 def _check_shape(shape: tuple[int, ...], key: str, grid: GridSpec, where: str) -> None:
