@@ -59,3 +59,40 @@ def test_config_written_before_a_new_field_loads_with_its_default(tmp_path):
     assert torch.equal(net.weight, _net(NetConfig()).weight)
     with pytest.raises(CheckpointError, match=r"differs .*\['augment'\]"):
         load_pretrained_state(tmp_path, net, NetConfigV2(augment=True), kind="NetConfig")
+
+
+def test_config_is_tied_to_its_weights(tmp_path):
+    """Editing a field that changes no tensor shape is refused by the checksum; a config whose fields
+    give other shapes is refused by the strict load even when its checksum is made to match."""
+    import json
+
+    from occtens.pretrained import _config_checksum
+
+    cfg = NetConfig()
+    save_pretrained(tmp_path, _net(cfg), cfg)
+    path = tmp_path / "config.json"
+    saved = json.loads(path.read_text())
+    edited = dict(saved, config={"width": 8})
+    path.write_text(json.dumps(edited))
+    with pytest.raises(CheckpointError, match="checksum differs"):
+        load_pretrained_config(tmp_path, NetConfig)
+    path.write_text(json.dumps(dict(edited, checksum=_config_checksum(edited))))
+    with pytest.raises(CheckpointError, match="do not fit the model"):
+        load_pretrained_state(tmp_path, _net(NetConfig(width=8)), NetConfig(width=8))
+
+
+def test_folder_saved_before_the_checksum_loads_with_a_warning(tmp_path):
+    import json
+
+    cfg = NetConfig()
+    net = _net(cfg)
+    save_pretrained(tmp_path, net, cfg)
+    meta = json.loads((tmp_path / "config.json").read_text())
+    del meta["checksum"]
+    (tmp_path / "config.json").write_text(json.dumps(meta))
+    with pytest.warns(UserWarning, match="no config checksum"):
+        back = load_pretrained_config(tmp_path, NetConfig)
+    other = torch.nn.Linear(4, 2)
+    with pytest.warns(UserWarning, match="no config checksum"):
+        load_pretrained_state(tmp_path, other, back)
+    assert torch.equal(other.weight, net.weight)
