@@ -50,7 +50,7 @@ from occtens.grid import GridSpec
 from occtens.io import ALLOW_OUTSIDE_ROOT_ENV, atomic_write_json, escapes_root, is_safe_component, read_json, safe_relpath
 
 __all__ = ["INDEX_FORMAT", "INDEX_VERSION", "POSE_TOLERANCE", "AgentBox", "Frame", "Scene", "SceneIndex",
-           "IndexError_", "parse_timestamp", "pose_problem"]
+           "IndexError_", "parse_timestamp", "pose_problems"]
 
 INDEX_FORMAT = "occtens-scene-index"
 INDEX_VERSION = 1
@@ -69,19 +69,31 @@ def parse_timestamp(value: Any) -> int:
     return int(value)
 
 
-def pose_problem(m: np.ndarray) -> str | None:
-    """Why ``m`` is not a rigid ego->global transform, or None when it is one."""
-    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-        return f"ego2global is not a finite 4x4 matrix (shape {m.shape})"
-    if not np.allclose(m[3], [0, 0, 0, 1]):
-        return "ego2global last row is not [0 0 0 1]"
-    R = m[:3, :3]
-    ortho = float(np.abs(R @ R.T - np.eye(3)).max())
-    det = float(np.linalg.det(R))
-    if ortho > POSE_TOLERANCE or abs(det - 1.0) > POSE_TOLERANCE:
-        return (f"ego2global rotation is not a rotation (|R R^T - I| = {ortho:.3g}, det R = {det:.6g}; "
-                f"tolerance {POSE_TOLERANCE:g}): scaled, sheared or mirrored")
-    return None
+def pose_problems(poses: list[np.ndarray]) -> list[str | None]:
+    """For each pose, why it is not a rigid ego->global transform, or None when it is one
+    (vectorised: an index of 34k frames is checked in a fraction of a second)."""
+    out: list[str | None] = [f"ego2global is not a finite 4x4 matrix (shape {m.shape})" for m in poses]
+    square = [i for i, m in enumerate(poses) if m.shape == (4, 4)]
+    if not square:
+        return out
+    P = np.stack([poses[i] for i in square])
+    finite = np.isfinite(P).all(axis=(1, 2))
+    P = np.where(finite[:, None, None], P, np.eye(4))  # keep the maths below warning-free
+    last_row = np.isclose(P[:, 3], [0.0, 0.0, 0.0, 1.0]).all(axis=1)
+    R = P[:, :3, :3]
+    ortho = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    for j, i in enumerate(square):
+        if not finite[j]:
+            continue
+        if not last_row[j]:
+            out[i] = "ego2global last row is not [0 0 0 1]"
+        elif ortho[j] > POSE_TOLERANCE or abs(det[j] - 1.0) > POSE_TOLERANCE:
+            out[i] = (f"ego2global rotation is not a rotation (|R R^T - I| = {ortho[j]:.3g}, det R = {det[j]:.6g}; "
+                      f"tolerance {POSE_TOLERANCE:g}): scaled, sheared or mirrored")
+        else:
+            out[i] = None
+    return out
 
 
 class IndexError_(ValueError):
@@ -217,18 +229,20 @@ class SceneIndex:
         if outside and os.environ.get(ALLOW_OUTSIDE_ROOT_ENV, "") != "1":
             out.append(f"{len(outside)} label path(s) point outside root {self.root}, e.g. {outside[0]!r} "
                        f"(set {ALLOW_OUTSIDE_ROOT_ENV}=1 to allow)")
+        poses = iter(pose_problems([np.asarray(f.ego2global) for s in self.scenes for f in s.frames]))
         for s in self.scenes:
             if not s.frames:
                 out.append(f"scene {s.name}: has no frames")
             for i, f in enumerate(s.frames):
+                pose = next(poses)
+                if pose:
+                    out.append(f"scene {s.name} frame {i} ({f.token}): {pose}")
                 out.extend(f"scene {s.name} frame {i} ({f.token}): {p}" for p in self._frame_problems(s, i, f))
         return out
 
     def _frame_problems(self, s: Scene, i: int, f: Frame) -> list[str]:
+        """Time order and agent boxes of frame ``i`` (poses are checked for all frames at once)."""
         out: list[str] = []
-        pose = pose_problem(np.asarray(f.ego2global))
-        if pose:
-            out.append(pose)
         if i > 0:
             prev = s.frames[i - 1]
             if f.timestamp == prev.timestamp:
