@@ -38,6 +38,7 @@ __all__ = [
     "OutputError",
     "ALLOW_OUTSIDE_ROOT_ENV",
     "is_safe_component",
+    "name_escapes",
     "safe_component",
     "escapes_root",
     "safe_relpath",
@@ -64,6 +65,12 @@ def is_safe_component(name: str) -> bool:
     """True when ``name`` is usable as one file name as it is (no separator, no dot-name, short)."""
     return (bool(name) and name not in (".", "..") and not name.startswith(".")
             and not _UNSAFE_CHARS.search(name) and len(name.encode()) <= _MAX_NAME)
+
+
+def name_escapes(name: str) -> bool:
+    """True when ``name``, used as a file name in a folder, would point elsewhere (a separator, a
+    dot-name, NUL, empty). Other odd characters are merely replaced by :func:`safe_component`."""
+    return name in ("", ".", "..") or any(c in name for c in "/\\\0")
 
 
 def safe_component(name: str) -> str:

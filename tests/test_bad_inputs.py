@@ -228,10 +228,10 @@ CASES: dict[str, Case] = {
     # ---- issue 1: names built from data, label paths outside the root
     "scene name escapes the output folder": lambda ws: (
         ws.eval_forecast(ws.index(lambda d: d["scenes"][0].update(name="../../somewhere/evil")), "--save-examples", "2"),
-        Raises(IndexError_, r"not plain file names.*\.\./\.\./somewhere/evil")),
+        Raises(IndexError_, r"would name files outside an output folder.*\.\./\.\./somewhere/evil")),
     "check-data names the escaping scene": lambda ws: (
         ws.check(ws.index(lambda d: d["scenes"][0].update(name="../../somewhere/evil"))),
-        Lists(r"not plain file names.*somewhere/evil")),
+        Lists(r"would name files outside an output folder.*somewhere/evil")),
     "label path climbs out of the root": lambda ws: (
         ws.eval_forecast(ws.index(lambda d: _frames(d)[0].update(label_path="../../../etc/passwd"))),
         Raises(IndexError_, r"point outside root .*'\.\./\.\./\.\./etc/passwd'")),
@@ -397,7 +397,7 @@ def test_protocol_2_bytes_still_load():
 
 @pytest.mark.parametrize("name, want", [
     ("scene-0103", "scene-0103"), ("a_b", "a_b"),
-    ("a/b", "a_b-c14cddc0"), ("../../somewhere/evil", "_.._somewhere_evil-"), ("..", "_-"), (".hidden", "hidden-"),
+    ("a/b", "a_b-c14cddc0"), ("my scene", "my_scene-"), ("../../somewhere/evil", "_.._somewhere_evil-"), ("..", "_-"), (".hidden", "hidden-"),
 ])
 def test_safe_component(name, want):
     got = safe_component(name)

@@ -31,7 +31,7 @@ Validation (:meth:`SceneIndex.problems`, run by every command that loads an inde
 ``check-data``) also refuses what would make a later step silently wrong: a pose whose rotation
 is not a rotation (``|R R^T - I| > POSE_TOLERANCE`` or ``|det R - 1| > POSE_TOLERANCE``: the warps
 invert poses as R^T), fractional timestamps, a frame token used twice, negative box sizes, an
-index without scenes, scene names that are not plain file names (they name output files) and
+index without scenes, scene names that would name files outside an output folder and
 label paths that leave ``root`` (unless ``OCCTENS_ALLOW_OUTSIDE_ROOT=1``, see occtens.io).
 """
 
@@ -47,7 +47,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from occtens.grid import GridSpec
-from occtens.io import ALLOW_OUTSIDE_ROOT_ENV, atomic_write_json, escapes_root, is_safe_component, read_json, safe_relpath
+from occtens.io import ALLOW_OUTSIDE_ROOT_ENV, atomic_write_json, escapes_root, name_escapes, read_json, safe_relpath
 
 __all__ = ["INDEX_FORMAT", "INDEX_VERSION", "POSE_TOLERANCE", "AgentBox", "Frame", "Scene", "SceneIndex",
            "IndexError_", "parse_timestamp", "pose_problems"]
@@ -214,9 +214,9 @@ class SceneIndex:
         dup_names = _repeated(names)
         if dup_names:
             out.append(f"duplicated scene names: {dup_names}")
-        unsafe = [n for n in names if not is_safe_component(n)]
+        unsafe = [n for n in names if name_escapes(n)]
         if unsafe:
-            out.append(f"scene names that are not plain file names (outputs are named after scenes): {unsafe[:5]}")
+            out.append(f"scene names that would name files outside an output folder: {unsafe[:5]}")
         dup_tokens = _repeated([f.token for s in self.scenes for f in s.frames])
         if dup_tokens:
             out.append(f"frame tokens used more than once: {dup_tokens[:5]}")
