@@ -30,6 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from occtens.io import check_output
 from occtens.pretrained import CheckpointError, save_pretrained
 from occtens.tokenizer.cache import TokenCacheError, load_token_cache, tokenize_split, weights_sha256
 from occtens.tokenizer.motion import MotionTokenizer
@@ -234,6 +235,7 @@ def _run_cli(args: Any) -> int:
     from occtens.distributed import barrier, broadcast_object, init_distributed
 
     preset = resolve_preset(args, "world_train")
+    check_output(args.out, (args.data, args.config, args.tokenizer), folder=True)
     env = init_distributed(preset.world_train.device)
     index = SceneIndex.load(args.data)
     record, err = None, None

@@ -29,7 +29,7 @@ import torch
 from occtens.data.index import SceneIndex
 from occtens.data.labels import load_labels
 from occtens.data.poses import relative_motions
-from occtens.io import atomic_save_npz, atomic_write_json
+from occtens.io import atomic_save_npz, atomic_write_json, check_output, safe_component
 from occtens.viz.animate import save_animation, save_png
 from occtens.viz.forecast_file import load_forecast, save_forecast
 from occtens.viz.panels import forecast_frames, forecast_panel
@@ -115,14 +115,15 @@ def _write_occ3d(out: Path, scene_name: str, res: dict[str, Any], dt_us: int) ->
     infos: dict[str, Any] = {}
     pose = res["pose0"].copy()
     t0 = res["frames"][len(res["history"]) - 1].timestamp
-    tokens = [f"{scene_name}-forecast-{k:02d}" for k in range(len(res["pred"]))]
+    safe = safe_component(scene_name)
+    tokens = [f"{safe}-forecast-{k:02d}" for k in range(len(res["pred"]))]
     for k, (tok, sem) in enumerate(zip(tokens, res["pred"])):
         dx, dy, dth = res["motion"][k]
         step = np.eye(4)
         step[:2, :2] = [[math.cos(dth), -math.sin(dth)], [math.sin(dth), math.cos(dth)]]
         step[:2, 3] = (dx, dy)
         pose = pose @ step
-        rel = f"gts/{scene_name}/{tok}/labels.npz"
+        rel = f"gts/{safe}/{tok}/labels.npz"
         ones = np.ones_like(sem)
         atomic_save_npz(out / rel, semantics=sem, mask_lidar=ones, mask_camera=ones)
         infos[tok] = {"timestamp": int(t0 + (k + 1) * dt_us),
@@ -139,6 +140,7 @@ def cmd_forecast(args: argparse.Namespace) -> int:
         raise ValueError(f"--steps must be >= 1, got {args.steps}")
     out = Path(args.out)
     motion = read_trajectory(args.trajectory, args.steps) if args.trajectory else None
+    check_output(out, (args.data, args.checkpoint, args.trajectory), folder=True)
     index = SceneIndex.load(args.data)
     sampling = {"temperature": args.temperature, "top_k": args.top_k, "top_p": args.top_p, "seed": args.seed}
     predictor = load_predictor(args.checkpoint, index.grid, device=args.device, sampling=sampling)
