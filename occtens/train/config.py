@@ -18,14 +18,18 @@ Precision = Literal["fp32", "bf16", "fp16"]
 
 @dataclass
 class TrainConfig:
-    """How to train. ``batch_size`` is the *global* batch: each of W ranks gets batch_size / W.
+    """How to train. ``batch_size`` is the *global* batch of one optimizer step.
 
-    Keeping the global batch fixed (not the per-rank one) is what makes a 2-process run follow
-    the same optimisation trajectory as a 1-process run, so the world size is a deployment
-    detail, not a hyperparameter.
+    ``batch_size = world_size x grad_accum x micro-batch``: each of W ranks runs ``grad_accum``
+    forward / backward passes of ``batch_size / (W * grad_accum)`` samples per step. Keeping the
+    global batch fixed (not the per-rank one) is what makes a 2-process run, or a run that
+    accumulates gradients over micro-batches, follow the same optimisation trajectory as one
+    process on the whole batch, so the world size and the accumulation are deployment details
+    (memory, speed), not hyperparameters.
     """
 
-    batch_size: int = 8  # global, over all ranks; must be divisible by the world size
+    batch_size: int = 8  # global, over all ranks and micro-batches; world size x grad_accum must divide it
+    grad_accum: int = 1  # micro-batches per optimizer step on each rank (gradients summed, then one update)
     lr: float = 2e-4  # peak learning rate, reached at the end of warmup
     min_lr_ratio: float = 0.0  # cosine decays from lr to lr * min_lr_ratio at max_steps
     weight_decay: float = 0.01
@@ -51,6 +55,8 @@ class TrainConfig:
         """Raise ValueError naming the first bad field."""
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.grad_accum < 1:
+            raise ValueError(f"grad_accum must be >= 1, got {self.grad_accum}")
         if not (self.lr > 0):
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if not (0.0 <= self.min_lr_ratio <= 1.0):
@@ -86,10 +92,15 @@ class TrainConfig:
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
 
-    def per_rank_batch(self, world_size: int) -> int:
-        """The batch each rank loads; refuses a global batch the world size does not divide."""
-        if self.batch_size % world_size != 0:
+    def micro_batch(self, world_size: int) -> int:
+        """The batch of one forward / backward pass on one rank: ``batch_size / (world_size * grad_accum)``.
+
+        Refuses a global batch that the world size times ``grad_accum`` does not divide.
+        """
+        parts = world_size * self.grad_accum
+        if self.batch_size % parts != 0:
             raise ValueError(
-                f"batch_size {self.batch_size} (global) is not divisible by the world size {world_size}"
+                f"batch_size {self.batch_size} (global) is not divisible by world size {world_size} x "
+                f"grad_accum {self.grad_accum} = {parts}; choose a batch_size that is a multiple of {parts}"
             )
-        return self.batch_size // world_size
+        return self.batch_size // parts

@@ -1,8 +1,10 @@
 """Learning-rate schedule: linear warmup, then cosine decay to ``lr * min_lr_ratio``.
 
-``lr_factor(step)`` is the multiplier of the peak ``lr`` used for the optimiser update that
-follows ``step`` completed updates (step 0 = the first update). It is a pure function of the
-step, so a resumed run gets exactly the learning rates of an uninterrupted one.
+``lr_factor(cfg, step)`` is the multiplier of the peak ``lr`` used for the optimiser update that
+follows ``step`` completed updates (step 0 = the first update), and ``lr_at(cfg, step)`` the rate
+itself. Both are pure functions of the config and the step: a resumed run rebuilds its scheduler
+at the checkpoint's step (:func:`build_scheduler`) and gets exactly the learning rates of an
+uninterrupted one, under the resumed config (which may extend ``max_steps``).
 
 - warmup (``step < warmup_steps``): ``(step + 1) / warmup_steps`` - the first update already
   moves (factor 1/W, not 0), the W-th update uses the peak (a run shorter than its warmup, e.g. a
@@ -14,42 +16,37 @@ step, so a resumed run gets exactly the learning rates of an uninterrupted one.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
 
 from occtens.train.config import TrainConfig
 
-__all__ = ["WarmupCosine", "lr_at", "build_scheduler"]
+__all__ = ["lr_factor", "lr_at", "build_scheduler"]
 
 
-class WarmupCosine:
-    """Callable step -> lr factor for ``torch.optim.lr_scheduler.LambdaLR``.
-
-    A class (not a closure) so that LambdaLR's ``state_dict`` stores its plain-number fields.
-    """
-
-    def __init__(self, warmup_steps: int, max_steps: int, min_ratio: float = 0.0) -> None:
-        if warmup_steps < 0 or max_steps < 1:
-            raise ValueError(f"bad schedule: warmup_steps={warmup_steps}, max_steps={max_steps}")
-        self.warmup_steps = int(warmup_steps)
-        self.max_steps = int(max_steps)
-        self.min_ratio = float(min_ratio)
-
-    def __call__(self, step: int) -> float:
-        if step >= self.max_steps:
-            return self.min_ratio
-        if step < self.warmup_steps:  # (warmup_steps >= max_steps: the run ends on the ramp)
-            return (step + 1) / self.warmup_steps
-        p = (step - self.warmup_steps) / (self.max_steps - self.warmup_steps)
-        return self.min_ratio + (1.0 - self.min_ratio) * 0.5 * (1.0 + math.cos(math.pi * p))
+def lr_factor(cfg: TrainConfig, step: int) -> float:
+    """The multiple of ``cfg.lr`` for the update after ``step`` completed updates."""
+    if step >= cfg.max_steps:
+        return cfg.min_lr_ratio
+    if step < cfg.warmup_steps:  # (warmup_steps >= max_steps: the run ends on the ramp)
+        return (step + 1) / cfg.warmup_steps
+    p = (step - cfg.warmup_steps) / (cfg.max_steps - cfg.warmup_steps)
+    return cfg.min_lr_ratio + (1.0 - cfg.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * p))
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
     """The learning rate of the update after ``step`` completed updates."""
-    return cfg.lr * WarmupCosine(cfg.warmup_steps, cfg.max_steps, cfg.min_lr_ratio)(step)
+    return cfg.lr * lr_factor(cfg, step)
 
 
-def build_scheduler(optimizer: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
-    """LambdaLR over every param group (each group's ``initial_lr`` is the peak lr)."""
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, WarmupCosine(cfg.warmup_steps, cfg.max_steps, cfg.min_lr_ratio))
+def build_scheduler(optimizer: torch.optim.Optimizer, cfg: TrainConfig,
+                    step: int = 0) -> torch.optim.lr_scheduler.LambdaLR:
+    """LambdaLR over every param group, positioned for the update after ``step`` completed updates.
+
+    Each group's rate is its ``initial_lr`` (the peak, ``cfg.lr`` unless the task's groups set
+    their own) times :func:`lr_factor`, so the default group follows :func:`lr_at`. ``step > 0``
+    (a resume) needs the optimizer's ``initial_lr`` entries, which its restored state_dict holds.
+    """
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, functools.partial(lr_factor, cfg), last_epoch=step - 1)

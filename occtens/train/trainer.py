@@ -8,14 +8,19 @@ lerobot:
 - ``torchrun`` DDP (gloo on CPU, NCCL on CUDA) or a plain single process, same code path; the
   global batch is fixed and the world size divides it (see :mod:`occtens.train.distributed` for
   why W processes then follow the single-process trajectory);
+- gradient accumulation (``grad_accum`` micro-batches per step, each loss divided by
+  ``grad_accum``, DDP's all-reduce in the last backward only), so a long-sequence model keeps
+  its global batch on less memory: the micro-batches of a step are the same samples as one
+  pass over the whole batch;
 - autocast (bf16 on CPU/CUDA, fp16 on CUDA with a GradScaler), AdamW, linear warmup + cosine,
   global-norm gradient clipping;
 - stop by ``max_steps`` (the schedule's length), ``max_minutes`` (this invocation's wall clock),
   SIGTERM / SIGINT, or ``fit(stop_at_step=N)``: every such stop is a normal end that writes a
   final checkpoint and exports the model;
 - periodic verified checkpoints (:mod:`occtens.train.checkpoint`) holding weights, optimizer,
-  scheduler, scaler, every rank's RNG states, the data position (epoch + batches consumed in it),
-  the partial metric window and the configs, so ``resume=True`` continues bit for bit;
+  scaler, every rank's RNG states, the data position (epoch + micro-batches consumed in it), the
+  partial metric window and the configs, so ``resume=True`` continues bit for bit (the learning
+  rate is rebuilt from the step: :func:`occtens.train.schedule.lr_at`);
 - a non-finite loss or gradient norm on any rank stops every rank before the optimizer step, with
   the step in the message, and writes no checkpoint;
 - rank 0 logs to ``metrics.csv`` and TensorBoard (metrics reduced as sums / counts over ranks)
@@ -93,9 +98,11 @@ class TrainTask:
 
     Required: :meth:`build_model`, :meth:`train_dataset`, :meth:`training_step`.
     ``training_step`` receives the model *as wrapped by the trainer* (DDP in a multi-process run:
-    call it, so gradients synchronise) and returns ``(loss, metrics)``: ``loss`` a scalar mean
-    over the rank's batch (all ranks get equal batches, so DDP's gradient average is the global
-    mean), ``metrics`` a dict of scalars (means over the rank's batch) or ``(sum, count)`` pairs.
+    call it, so gradients synchronise) and one micro-batch (``grad_accum`` of them per optimizer
+    step), and returns ``(loss, metrics)``: ``loss`` a scalar mean over the micro-batch (all
+    micro-batches have equal size, so the trainer's scaling makes the update the mean gradient of
+    the global batch), ``metrics`` a dict of scalars (means over the micro-batch) or
+    ``(sum, count)`` pairs.
     The hooks below receive the bare module.
     """
 
@@ -155,7 +162,7 @@ class TrainTask:
         """Once, after the model is built (and restored on resume), before the first step."""
 
     def on_step_start(self, model: nn.Module, step: int, env: DistEnv) -> None:
-        """Before each training step (``step`` = updates done so far): schedules the task keeps itself.
+        """Before each optimizer step and its micro-batches (``step`` = updates done so far): the task's own schedules.
 
         A pure function of ``step`` keeps a resumed run exact without any saved state.
         """
@@ -229,6 +236,33 @@ def _to_device(x: Any, device: torch.device) -> Any:
     return x
 
 
+def _stop_reason(time_up: bool, signalled: bool) -> str | None:
+    """Why the loop ends after this step, short of its target; None: it goes on.
+
+    Both are requests that some rank saw (agreed in :meth:`Trainer._agree`); the budget names the
+    stop when both arrive in the same step.
+    """
+    if time_up:
+        return "max_minutes"
+    if signalled:
+        return "signal"
+    return None
+
+
+@dataclass
+class _Loop:
+    """What :meth:`Trainer.fit` carries from one step to the next."""
+
+    target: int  # the step this fit ends at: max_steps, or an earlier stop_at_step
+    deadline: float | None  # time.monotonic() at which max_minutes runs out
+    stopped_by: str  # the reason so far; a time / signal stop replaces it
+    last_saved_step: int | None  # the step of the newest checkpoint this run has (None: none yet)
+    window_t0: float = field(default_factory=time.monotonic)
+    window_steps: int = 0  # optimizer steps in the open metric window (for samples_per_s)
+    last_train: dict[str, float] = field(default_factory=dict)
+    last_val: dict[str, float] = field(default_factory=dict)
+
+
 class Trainer:
     """Train ``task`` under ``cfg`` into ``run_dir``. See the module docstring.
 
@@ -256,17 +290,41 @@ class Trainer:
         self.env = env or init_distributed(cfg.device)
         self.device = self.env.device
         self.progress = progress and self.env.is_main
-        self.per_rank_batch = cfg.per_rank_batch(self.env.world_size)
-        if cfg.precision == "fp16" and self.device.type != "cuda":
+        self.micro_batch = cfg.micro_batch(self.env.world_size)
+        self._configure_device()
+        ckpt_path = self._choose_checkpoint(resume, resume_from)
+        ckpt = self._load_resumable(ckpt_path)
+        self._build_model()
+        self.window = MetricWindow()
+        self.step = 0
+        self.epoch = 0
+        self.batch_in_epoch = 0  # micro-batches this rank has taken from the current epoch
+        self.resumed_from: Path | None = ckpt_path
+        # per-rank training randomness (dropout, ...) differs between ranks but is reproducible
+        seed_everything(cfg.seed + 1 + self.env.rank)
+        if ckpt is not None:
+            self._restore(ckpt)
+        self.scheduler = build_scheduler(self.optimizer, cfg, self.step)
+        self._build_data()
+        self.model = self._parallel_model()
+        self._open_logs(resuming=ckpt_path is not None or resume, tensorboard=tensorboard)
+        task.on_fit_start(self.raw_model, self.run_dir, self.env, resumed=ckpt is not None)
+        self._stop_signal = False
+
+    # ------------------------------------------------------------------ set-up
+
+    def _configure_device(self) -> None:
+        if self.cfg.precision == "fp16" and self.device.type != "cuda":
             raise ValueError("precision 'fp16' needs CUDA (GradScaler); use 'bf16' or 'fp32' on CPU")
         if self.device.type == "cuda":
             # fixed input shapes: let cuDNN pick the fastest kernels, unless bit-exact resume on GPU is asked
-            torch.backends.cudnn.benchmark = not cfg.deterministic
-            if cfg.deterministic:
+            torch.backends.cudnn.benchmark = not self.cfg.deterministic
+            if self.cfg.deterministic:
                 os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
                 torch.use_deterministic_algorithms(True, warn_only=True)
 
-        # ---- which checkpoint (decided on rank 0, so that every rank agrees)
+    def _choose_checkpoint(self, resume: bool, resume_from: str | Path | None) -> Path | None:
+        """The checkpoint to continue from (None: a fresh run), decided on rank 0 so that every rank agrees."""
         ckpt_path: Path | None = None
         refusal: Exception | None = None
         if self.env.is_main:
@@ -286,74 +344,73 @@ class Trainer:
         if refusal is not None:
             raise refusal
         barrier()
-        ckpt = load_checkpoint(ckpt_path) if ckpt_path is not None else None
-        if ckpt is not None:
-            self._check_resumable(ckpt, ckpt_path)
+        return ckpt_path
 
-        # ---- model, optimizer, schedule (seeded identically on every rank)
-        seed_everything(cfg.seed)
-        raw = task.build_model()
+    def _load_resumable(self, path: Path | None) -> dict[str, Any] | None:
+        if path is None:
+            return None
+        ckpt = load_checkpoint(path)
+        self._check_resumable(ckpt, path)
+        return ckpt
+
+    def _build_model(self) -> None:
+        """The task's model on the device, its AdamW and GradScaler; seeded identically on every rank."""
+        seed_everything(self.cfg.seed)
+        raw = self.task.build_model()
         if not isinstance(raw, nn.Module):
-            raise TypeError(f"{type(task).__name__}.build_model() must return an nn.Module, got {type(raw).__name__}")
+            raise TypeError(f"{type(self.task).__name__}.build_model() must return an nn.Module, got {type(raw).__name__}")
         self.raw_model = raw.to(self.device)
+        self._params = [p for p in self.raw_model.parameters() if p.requires_grad]
+        cfg = self.cfg
         self.optimizer = torch.optim.AdamW(
-            task.param_groups(self.raw_model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps
+            self.task.param_groups(self.raw_model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps
         )
-        self.scheduler = build_scheduler(self.optimizer, cfg)
         self.scaler = torch.amp.GradScaler("cuda", enabled=(cfg.precision == "fp16"))
-        self.window = MetricWindow()
-        self.step = 0
-        self.epoch = 0
-        self.batch_in_epoch = 0
-        self.resumed_from: Path | None = None
-        # per-rank training randomness (dropout, ...) differs between ranks but is reproducible
-        seed_everything(cfg.seed + 1 + self.env.rank)
-        if ckpt is not None:
-            self._restore(ckpt)
-            self.resumed_from = ckpt_path
 
-        # ---- data
-        self.train_data = task.train_dataset()
+    def _build_data(self) -> None:
+        """The training set (at least one global batch), its resumable sampler, and the val set."""
+        self.train_data = self.task.train_dataset()
         n = len(self.train_data)  # type: ignore[arg-type]
         if n == 0:
-            raise ValueError(f"{task.data_description()} is empty: nothing to train on")
-        if n < cfg.batch_size:
+            raise ValueError(f"{self.task.data_description()} is empty: nothing to train on")
+        if n < self.cfg.batch_size:
             raise ValueError(
-                f"{task.data_description()} has {n} sample(s), fewer than one global batch of {cfg.batch_size}; "
-                "lower batch_size or add data"
+                f"{self.task.data_description()} has {n} sample(s), fewer than one global batch of "
+                f"{self.cfg.batch_size}; lower batch_size or add data"
             )
         self.sampler = ResumableDistributedSampler(
-            self.train_data, num_replicas=self.env.world_size, rank=self.env.rank, seed=cfg.seed, shuffle=True
+            self.train_data, num_replicas=self.env.world_size, rank=self.env.rank, seed=self.cfg.seed, shuffle=True
         )
-        self.batches_per_epoch = (n // self.env.world_size) // self.per_rank_batch
-        self.val_data = task.val_dataset()
+        self.batches_per_epoch = (n // self.env.world_size) // self.micro_batch  # micro-batches per rank
+        self.val_data = self.task.val_dataset()
 
-        # ---- parallelism, applied from outside the model
-        if self.env.distributed:
-            self.model: nn.Module = DDP(
-                self.raw_model,
-                device_ids=[self.device.index] if self.device.type == "cuda" else None,
-                find_unused_parameters=task.find_unused_parameters,
-            )
-        else:
-            self.model = self.raw_model
+    def _parallel_model(self) -> nn.Module:
+        """The model the training step calls: DDP around the bare module in a multi-process run."""
+        if not self.env.distributed:
+            return self.raw_model
+        return DDP(
+            self.raw_model,
+            device_ids=[self.device.index] if self.device.type == "cuda" else None,
+            find_unused_parameters=self.task.find_unused_parameters,
+        )
 
-        # ---- logs (rank 0)
+    def _open_logs(self, resuming: bool, tensorboard: bool) -> None:
+        """Rank 0: metrics.csv, TensorBoard (both cut back to the resumed step) and the training config."""
         self.csv: CsvLog | None = None
         self.tb: TensorBoardLog | None = None
-        if self.env.is_main:
-            resume_step = self.step if ckpt_path is not None or resume else None
-            self.csv = CsvLog(self.run_dir / METRICS_CSV, resume_step=resume_step)
-            if tensorboard:
-                self.tb = TensorBoardLog(self.run_dir / TB_DIR, resume_step=resume_step)
-            save_config(cfg, self.run_dir / TRAIN_CONFIG_FILE)
-        task.on_fit_start(self.raw_model, self.run_dir, self.env, resumed=ckpt is not None)
-        self._stop_signal = False
+        if not self.env.is_main:
+            return
+        resume_step = self.step if resuming else None
+        self.csv = CsvLog(self.run_dir / METRICS_CSV, resume_step=resume_step)
+        if tensorboard:
+            self.tb = TensorBoardLog(self.run_dir / TB_DIR, resume_step=resume_step)
+        save_config(self.cfg, self.run_dir / TRAIN_CONFIG_FILE)
 
     # ------------------------------------------------------------------ checkpoint state
 
     def _check_resumable(self, ckpt: Mapping[str, Any], path: Path) -> None:
-        saved = ckpt.get("train_config", {})
+        # a field the checkpoint predates takes its default (the behaviour the run was trained with)
+        saved = {**to_dict(TrainConfig()), **ckpt.get("train_config", {})}
         now = to_dict(self.cfg)
         diff = sorted(k for k in set(saved) | set(now) if k not in RESUME_MUTABLE_FIELDS and saved.get(k) != now.get(k))
         if diff:
@@ -383,45 +440,41 @@ class Trainer:
             "model_config": to_dict(mc) if mc is not None else None,
             "model": {k: v.detach().cpu() for k, v in self.raw_model.state_dict().items()},
             "optimizer": self.optimizer.state_dict(),
+            # for inspection: a resume rebuilds the schedule from the step and the config (lr_at)
             "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else None,
             "ranks": per_rank,  # per rank: RNG states, open metric window, task state
         }
 
     def _restore(self, ckpt: Mapping[str, Any]) -> None:
+        """Weights, optimizer (with each group's ``initial_lr``, the schedule's peak), scaler, position, rank state."""
         try:
             self.raw_model.load_state_dict(ckpt["model"], strict=True)
         except RuntimeError as e:
             raise CheckpointError(f"checkpoint weights do not fit the model: {e}") from None
         self.optimizer.load_state_dict(ckpt["optimizer"])
-        self.scheduler.load_state_dict(ckpt["scheduler"])
-        # a resumed run may extend max_steps: the schedule follows the (possibly new) config
-        self.scheduler.lr_lambdas[0].max_steps = self.cfg.max_steps
-        self._set_lr_for_step(int(ckpt["step"]))
         if ckpt.get("scaler") is not None and self.scaler.is_enabled():
             self.scaler.load_state_dict(ckpt["scaler"])
         self.step = int(ckpt["step"])
         self.epoch = int(ckpt["epoch"])
         self.batch_in_epoch = int(ckpt["batch_in_epoch"])
-        ranks = ckpt["ranks"]
-        if int(ckpt["world_size"]) == self.env.world_size:
-            restore_rng_state(ranks[self.env.rank]["rng"], self.device)
-            self.window.load_state_dict(ranks[self.env.rank]["window"], self.device)
-            self.task.load_state_dict(ranks[self.env.rank].get("task", {}))
-        else:
-            warnings.warn(
-                f"resuming a {ckpt['world_size']}-process checkpoint with {self.env.world_size} processes: "
-                "data order and weights continue exactly, per-rank RNG streams are re-seeded",
-                stacklevel=2,
-            )
-            seed_everything(self.cfg.seed + 1 + self.env.rank + 7919 * self.step)
-            self.task.load_state_dict({})  # per-rank task state does not map onto another world size
+        self._restore_rank_state(ckpt)
 
-    def _set_lr_for_step(self, step: int) -> None:
-        fn = self.scheduler.lr_lambdas[0]
-        for g, base in zip(self.optimizer.param_groups, self.scheduler.base_lrs):
-            g["lr"] = base * fn(step)
-        self.scheduler._last_lr = [g["lr"] for g in self.optimizer.param_groups]  # noqa: SLF001
+    def _restore_rank_state(self, ckpt: Mapping[str, Any]) -> None:
+        """This rank's RNG streams, open metric window and task state, when the world size is the same."""
+        if int(ckpt["world_size"]) == self.env.world_size:
+            mine = ckpt["ranks"][self.env.rank]
+            restore_rng_state(mine["rng"], self.device)
+            self.window.load_state_dict(mine["window"], self.device)
+            self.task.load_state_dict(mine.get("task", {}))
+            return
+        warnings.warn(
+            f"resuming a {ckpt['world_size']}-process checkpoint with {self.env.world_size} processes: "
+            "data order and weights continue exactly, per-rank RNG streams are re-seeded",
+            stacklevel=3,
+        )
+        seed_everything(self.cfg.seed + 1 + self.env.rank + 7919 * self.step)
+        self.task.load_state_dict({})  # per-rank task state does not map onto another world size
 
     def save(self) -> Path | None:
         """Write a checkpoint of the current state (all ranks call; rank 0 writes)."""
@@ -441,7 +494,7 @@ class Trainer:
         nw = self.cfg.num_workers
         return DataLoader(
             dataset,
-            batch_size=self.per_rank_batch,
+            batch_size=self.micro_batch,
             sampler=sampler,
             drop_last=isinstance(sampler, ResumableDistributedSampler),
             num_workers=nw,
@@ -453,9 +506,13 @@ class Trainer:
         )
 
     def _train_batches(self) -> Iterator[Any]:
-        """Endless batches; ``epoch`` / ``batch_in_epoch`` always count the batches handed out."""
+        """Endless micro-batches; ``epoch`` / ``batch_in_epoch`` always count the micro-batches handed out.
+
+        The position counts micro-batches, not steps, so an epoch may end inside a step; every
+        checkpoint is taken between steps, where it holds ``grad_accum`` x steps micro-batches.
+        """
         while True:
-            self.sampler.set_position(self.epoch, self.batch_in_epoch, self.per_rank_batch)
+            self.sampler.set_position(self.epoch, self.batch_in_epoch, self.micro_batch)
             seed = (self.cfg.seed * 1_000_003 + self.epoch * 7_919 + self.env.rank) % (2**63)
             loader = self._loader(self.train_data, self.sampler, seed)
             got = False
@@ -490,109 +547,30 @@ class Trainer:
             old.append((s, signal.signal(s, handler)))
         return old
 
+    def _progress_bar(self) -> Any:
+        if not self.progress:
+            return None
+        from tqdm import tqdm
+
+        return tqdm(total=self.cfg.max_steps, initial=self.step, desc=f"train {self.task.name}", dynamic_ncols=True,
+                    file=sys.stderr)
+
     def fit(self, stop_at_step: int | None = None) -> TrainResult:
         """Train until ``max_steps`` (or an earlier stop); write the final checkpoint and the export."""
-        cfg, env = self.cfg, self.env
+        cfg = self.cfg
         target = cfg.max_steps if stop_at_step is None else min(cfg.max_steps, stop_at_step)
-        t_start = time.monotonic()
-        deadline = t_start + cfg.max_minutes * 60.0 if cfg.max_minutes else None
-        params = [p for p in self.raw_model.parameters() if p.requires_grad]
-        clip = cfg.grad_clip if cfg.grad_clip else math.inf
-        last_val: dict[str, float] = {}
-        last_train: dict[str, float] = {}
-        last_saved_step = self.step if self.resumed_from is not None else None
-        stopped_by = "stop_at" if target < cfg.max_steps else "max_steps"
-        pbar = None
-        if self.progress:
-            from tqdm import tqdm
-
-            pbar = tqdm(total=cfg.max_steps, initial=self.step, desc=f"train {self.task.name}", dynamic_ncols=True,
-                        file=sys.stderr)
+        loop = _Loop(target=target,
+                     deadline=time.monotonic() + cfg.max_minutes * 60.0 if cfg.max_minutes else None,
+                     stopped_by="stop_at" if target < cfg.max_steps else "max_steps",
+                     last_saved_step=self.step if self.resumed_from is not None else None)
+        pbar = self._progress_bar()
         old_handlers = self._install_signal_handlers()
         anomaly = torch.autograd.set_detect_anomaly(True) if cfg.detect_anomaly else contextlib.nullcontext()
-        window_t0, window_steps = time.monotonic(), 0
         batches = self._train_batches()
         self.model.train()
         try:
             with anomaly:
-                while self.step < target:
-                    batch = _to_device(next(batches), self.device)
-                    self.task.on_step_start(self.raw_model, self.step, env)
-                    with self._autocast():
-                        loss, metrics = self.task.training_step(self.model, batch)
-                    if not isinstance(loss, torch.Tensor) or loss.numel() != 1:
-                        raise TypeError(f"{type(self.task).__name__}.training_step must return a scalar loss tensor")
-                    loss32 = loss.float().reshape(())
-                    if self.scaler.is_enabled():
-                        self.scaler.scale(loss32).backward()
-                        self.scaler.unscale_(self.optimizer)
-                    else:
-                        loss32.backward()
-                    gnorm = torch.nn.utils.clip_grad_norm_(params, clip)
-                    time_up = deadline is not None and time.monotonic() >= deadline
-                    # one collective per step: mean loss, non-finite flags and stop requests, so every
-                    # rank takes the same decision (a rank that stopped alone would hang the others)
-                    flags = torch.stack([
-                        loss32.detach(),
-                        (~torch.isfinite(loss32.detach())).float(),
-                        (~torch.isfinite(gnorm.detach().float())).float(),
-                        torch.tensor(float(time_up), device=self.device),
-                        torch.tensor(float(self._stop_signal), device=self.device),
-                    ])
-                    loss_sum, bad_loss, bad_grad, any_time_up, any_signal = all_reduce_sum(flags).tolist()
-                    if bad_loss:
-                        raise NonFiniteError(
-                            f"step {self.step + 1}: the loss is not finite (NaN/inf) on {int(bad_loss)} rank(s); "
-                            f"stopped before the update, no checkpoint written from this state"
-                            + self._last_ckpt_note()
-                        )
-                    if bad_grad and not self.scaler.is_enabled():
-                        raise NonFiniteError(
-                            f"step {self.step + 1}: the gradient norm is not finite (NaN/inf); stopped before the "
-                            f"update, no checkpoint written from this state" + self._last_ckpt_note()
-                        )
-                    lr_used = self.optimizer.param_groups[0]["lr"]
-                    if self.scaler.is_enabled():  # fp16: overflowing grads make the scaler skip the step
-                        self.scaler.step(self.optimizer)
-                        self.scaler.update()
-                    else:
-                        self.optimizer.step()
-                    self.scheduler.step()
-                    self.optimizer.zero_grad(set_to_none=True)
-                    self.step += 1
-                    window_steps += 1
-                    step_metrics = dict(metrics)
-                    step_metrics["loss"] = loss32.detach()
-                    step_metrics["grad_norm"] = gnorm.detach().float()
-                    extra = self.task.on_step_end(self.raw_model, self.step, env)
-                    if extra:
-                        step_metrics.update(extra)
-                    self.window.add(step_metrics, default_count=self.per_rank_batch)
-                    if pbar is not None:
-                        pbar.set_postfix(loss=f"{loss_sum / env.world_size:.4g}", lr=f"{lr_used:.3g}", refresh=False)
-                        pbar.update(1)
-
-                    stop_now = any_time_up > 0 or any_signal > 0
-                    if self.step % cfg.log_every == 0 or self.step == target or stop_now:
-                        elapsed = max(time.monotonic() - window_t0, 1e-9)
-                        # a stop short of max_steps leaves the window open: it travels in the checkpoint,
-                        # so the resumed run logs the same values as an uninterrupted one
-                        keep_open = self.step % cfg.log_every != 0 and self.step < cfg.max_steps
-                        last_train = self.window.reduce(self.device, clear=not keep_open)
-                        last_train["lr"] = lr_used  # the rate of the update just made
-                        last_train["epoch"] = self.epoch + self.batch_in_epoch / max(1, self.batches_per_epoch)
-                        last_train["samples_per_s"] = window_steps * cfg.batch_size / elapsed
-                        self._log("train", last_train)
-                        if not keep_open:
-                            window_t0, window_steps = time.monotonic(), 0
-                    if cfg.val_every and self.step % cfg.val_every == 0 and self.step != target and not stop_now:
-                        last_val = self.validate()
-                    if self.step % cfg.ckpt_every == 0 and not stop_now and self.step != target:
-                        self.save()
-                        last_saved_step = self.step
-                    if stop_now:
-                        stopped_by = "max_minutes" if any_time_up > 0 else "signal"
-                        break
+                self._run(loop, batches, pbar)
         except BaseException:
             self.close()
             raise
@@ -602,16 +580,160 @@ class Trainer:
                 signal.signal(s, h)
             if pbar is not None:
                 pbar.close()
+        return self._finish(loop)
 
-        # normal end (any stop above): final validation, checkpoint and export
-        last_val = self.validate() or last_val
-        ckpt = self.save() if last_saved_step != self.step else (latest_checkpoint(self.ckpt_root) if env.is_main else None)
-        if env.is_main:
+    def _run(self, loop: _Loop, batches: Iterator[Any], pbar: Any) -> None:
+        while self.step < loop.target:
+            loss, lr, stop = self._train_step(batches, loop.deadline)
+            loop.window_steps += 1
+            if pbar is not None:
+                pbar.set_postfix(loss=f"{loss:.4g}", lr=f"{lr:.3g}", refresh=False)
+                pbar.update(1)
+            self._after_step(loop, lr, stopping=stop is not None)
+            if stop is not None:
+                loop.stopped_by = stop
+                return
+
+    def _train_step(self, batches: Iterator[Any], deadline: float | None) -> tuple[float, float, str | None]:
+        """One optimizer update; returns the step's loss (mean over ranks), the lr it used, the agreed stop."""
+        self.task.on_step_start(self.raw_model, self.step, self.env)
+        loss = self._accumulate_gradients(batches)
+        if self.scaler.is_enabled():
+            self.scaler.unscale_(self.optimizer)
+        gnorm = torch.nn.utils.clip_grad_norm_(self._params, self.cfg.grad_clip or math.inf)
+        loss_mean, stop = self._agree(loss, gnorm, time_up=deadline is not None and time.monotonic() >= deadline)
+        lr = self._update()
+        extra = self.task.on_step_end(self.raw_model, self.step, self.env)
+        # per-step values count for the rank's whole share of the global batch, like the micro-batch means
+        self.window.add({"grad_norm": gnorm.detach().float(), **(extra or {})},
+                        default_count=self.micro_batch * self.cfg.grad_accum)
+        return loss_mean, lr, stop
+
+    def _accumulate_gradients(self, batches: Iterator[Any]) -> torch.Tensor:
+        """Forward and backward over ``grad_accum`` micro-batches; returns their mean loss, detached.
+
+        Each micro-batch loss is a mean over its samples: divided by ``grad_accum``, the summed
+        gradients are the mean over the rank's share of the global batch, and DDP's average over
+        ranks the mean over all of it. DDP all-reduces once, in the last micro-batch's backward.
+        """
+        accum = self.cfg.grad_accum
+        total: torch.Tensor | None = None
+        for i in range(accum):
+            batch = _to_device(next(batches), self.device)
+            with self._grad_sync(last=i == accum - 1):
+                with self._autocast():
+                    loss, metrics = self.task.training_step(self.model, batch)
+                loss32 = self._scalar_loss(loss)
+                self._backward(loss32 / accum)
+            self.window.add({**metrics, "loss": loss32.detach()}, default_count=self.micro_batch)
+            total = loss32.detach() if total is None else total + loss32.detach()
+        assert total is not None
+        return total / accum
+
+    def _grad_sync(self, last: bool) -> contextlib.AbstractContextManager:
+        """DDP's gradient all-reduce only in the last micro-batch's backward (``no_sync`` before it)."""
+        if last or not isinstance(self.model, DDP):
+            return contextlib.nullcontext()
+        return self.model.no_sync()
+
+    def _scalar_loss(self, loss: Any) -> torch.Tensor:
+        if not isinstance(loss, torch.Tensor) or loss.numel() != 1:
+            raise TypeError(f"{type(self.task).__name__}.training_step must return a scalar loss tensor")
+        return loss.float().reshape(())
+
+    def _backward(self, loss: torch.Tensor) -> None:
+        (self.scaler.scale(loss) if self.scaler.is_enabled() else loss).backward()
+
+    def _agree(self, loss: torch.Tensor, gnorm: torch.Tensor, time_up: bool) -> tuple[float, str | None]:
+        """One collective per step: the mean loss, non-finite flags and stop requests of every rank.
+
+        Every rank takes the same decision (a rank that stopped alone would hang the others): a
+        non-finite loss or gradient raises :class:`NonFiniteError` everywhere, before the update.
+        Returns the loss averaged over ranks and the stop reason (:func:`_stop_reason`).
+        """
+        flags = torch.stack([
+            loss,
+            (~torch.isfinite(loss)).float(),
+            (~torch.isfinite(gnorm.detach().float())).float(),
+            torch.tensor(float(time_up), device=self.device),
+            torch.tensor(float(self._stop_signal), device=self.device),
+        ])
+        loss_sum, bad_loss, bad_grad, any_time_up, any_signal = all_reduce_sum(flags).tolist()
+        self._check_finite(bad_loss, bad_grad)
+        return loss_sum / self.env.world_size, _stop_reason(any_time_up > 0, any_signal > 0)
+
+    def _check_finite(self, bad_loss_ranks: float, bad_grad_ranks: float) -> None:
+        if bad_loss_ranks:
+            raise NonFiniteError(
+                f"step {self.step + 1}: the loss is not finite (NaN/inf) on {int(bad_loss_ranks)} rank(s); "
+                f"stopped before the update, no checkpoint written from this state" + self._last_ckpt_note()
+            )
+        if bad_grad_ranks and not self.scaler.is_enabled():  # fp16: the scaler skips overflowing steps itself
+            raise NonFiniteError(
+                f"step {self.step + 1}: the gradient norm is not finite (NaN/inf); stopped before the "
+                f"update, no checkpoint written from this state" + self._last_ckpt_note()
+            )
+
+    def _update(self) -> float:
+        """The optimizer step, the schedule's step, zeroed gradients; returns the lr the update used."""
+        lr = self.optimizer.param_groups[0]["lr"]
+        if self.scaler.is_enabled():  # fp16: overflowing grads make the scaler skip the step
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+        else:
+            self.optimizer.step()
+        self.scheduler.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.step += 1
+        return lr
+
+    def _after_step(self, loop: _Loop, lr: float, stopping: bool) -> None:
+        """The periodic actions after an update: a train log line, validation, a checkpoint.
+
+        The last step of a fit (its target or a stop request) logs here; its validation and
+        checkpoint are the end's (:meth:`_finish`), written once.
+        """
+        at_end = stopping or self.step == loop.target
+        if self.step % self.cfg.log_every == 0 or at_end:
+            self._log_train(loop, lr)
+        if at_end:
+            return
+        if self.cfg.val_every and self.step % self.cfg.val_every == 0:
+            loop.last_val = self.validate()
+        if self.step % self.cfg.ckpt_every == 0:
+            self.save()
+            loop.last_saved_step = self.step
+
+    def _log_train(self, loop: _Loop, lr: float) -> None:
+        """Reduce the metric window into one train log line.
+
+        A stop short of max_steps off the ``log_every`` grid leaves the window open: it travels in
+        the checkpoint, so the resumed run logs the same values as an uninterrupted one.
+        """
+        elapsed = max(time.monotonic() - loop.window_t0, 1e-9)
+        keep_open = self.step % self.cfg.log_every != 0 and self.step < self.cfg.max_steps
+        metrics = self.window.reduce(self.device, clear=not keep_open)
+        metrics["lr"] = lr  # the rate of the update just made
+        metrics["epoch"] = self.epoch + self.batch_in_epoch / max(1, self.batches_per_epoch)
+        metrics["samples_per_s"] = loop.window_steps * self.cfg.batch_size / elapsed
+        self._log("train", metrics)
+        loop.last_train = metrics
+        if not keep_open:
+            loop.window_t0, loop.window_steps = time.monotonic(), 0
+
+    def _finish(self, loop: _Loop) -> TrainResult:
+        """Every normal end: a final validation, a checkpoint (unless this step has one), the export."""
+        last_val = self.validate() or loop.last_val
+        if loop.last_saved_step != self.step:
+            ckpt = self.save()
+        else:
+            ckpt = latest_checkpoint(self.ckpt_root) if self.env.is_main else None
+        if self.env.is_main:
             self.task.export(self.raw_model, self.run_dir)
         barrier()
         self.close()
-        return TrainResult(step=self.step, stopped_by=stopped_by, run_dir=self.run_dir, checkpoint=ckpt,
-                           last_train_metrics=last_train, last_val_metrics=last_val)
+        return TrainResult(step=self.step, stopped_by=loop.stopped_by, run_dir=self.run_dir, checkpoint=ckpt,
+                           last_train_metrics=loop.last_train, last_val_metrics=last_val)
 
     def _last_ckpt_note(self) -> str:
         try:
@@ -627,7 +749,7 @@ class Trainer:
             self.tb.log(self.step, split, metrics)
 
     def validate(self) -> dict[str, float]:
-        """Run the task's validation on the val split (each rank its shard); log on rank 0."""
+        """Run the task's validation on the val split (each rank its shard, in micro-batches); log on rank 0."""
         if self.val_data is None:
             return {}
         n = len(self.val_data)  # type: ignore[arg-type]
@@ -637,7 +759,8 @@ class Trainer:
             return {}
         sampler = ShardSampler(n, self.env.world_size, self.env.rank)
         loader = self._loader(self.val_data, sampler, generator_seed=self.cfg.seed)
-        cap = self.cfg.val_batches
+        # val_batches counts global batches: grad_accum micro-batches each
+        cap = None if self.cfg.val_batches is None else self.cfg.val_batches * self.cfg.grad_accum
 
         def batches() -> Iterator[Any]:
             for i, b in enumerate(loader):

@@ -20,6 +20,7 @@ def test_round_trip_and_overrides():
     "override, field",
     [
         ("batch_size=0", "batch_size"),
+        ("grad_accum=0", "grad_accum"),
         ("lr=0", "lr"),
         ("warmup_steps=-1", "warmup_steps"),
         ("betas=[0.9, 1.0]", "betas"),
@@ -36,8 +37,12 @@ def test_bad_fields_are_named(override, field):
         apply_overrides(base, [override])
 
 
-def test_per_rank_batch():
+def test_micro_batch_divides_the_global_batch():
     cfg = TrainConfig(batch_size=8)
-    assert cfg.per_rank_batch(1) == 8 and cfg.per_rank_batch(2) == 4 and cfg.per_rank_batch(8) == 1
-    with pytest.raises(ValueError, match="not divisible by the world size 3"):
-        cfg.per_rank_batch(3)
+    assert cfg.micro_batch(1) == 8 and cfg.micro_batch(2) == 4 and cfg.micro_batch(8) == 1
+    with pytest.raises(ValueError, match="not divisible by world size 3 x grad_accum 1 = 3"):
+        cfg.micro_batch(3)
+    acc = TrainConfig(batch_size=12, grad_accum=3)
+    assert acc.micro_batch(1) == 4 and acc.micro_batch(2) == 2 and acc.micro_batch(4) == 1
+    with pytest.raises(ValueError, match="world size 8 x grad_accum 3 = 24; choose a batch_size that is a multiple of 24"):
+        acc.micro_batch(8)

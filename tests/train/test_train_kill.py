@@ -37,8 +37,8 @@ def _run(run_dir, *extra, timeout=120):
                           capture_output=True, text=True, timeout=timeout)
 
 
-def _start_and_signal(run_dir, sig, after_step):
-    proc = subprocess.Popen([sys.executable, str(WORKER), str(run_dir), str(STEPS)], env=_env(),
+def _start_and_signal(run_dir, sig, after_step, *extra):
+    proc = subprocess.Popen([sys.executable, str(WORKER), str(run_dir), str(STEPS), *extra], env=_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     latest = Path(run_dir) / "checkpoints" / "latest"
     deadline = time.monotonic() + 60
@@ -57,12 +57,21 @@ def _steps(run_dir):
         return [(r["step"], r["split"]) for r in csv.DictReader(f)]
 
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory):
+def _uninterrupted(tmp_path_factory, *extra):
     d = tmp_path_factory.mktemp("ref")
-    p = _run(d)
+    p = _run(d, *extra)
     assert p.returncode == 0 and f"STOPPED max_steps {STEPS}" in p.stdout, p.stderr[-2000:]
     return load_file(d / "model.safetensors"), d
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    return _uninterrupted(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def reference_accum(tmp_path_factory):
+    return _uninterrupted(tmp_path_factory, "--grad-accum", "2")
 
 
 def _assert_same(reference, run_dir):
@@ -111,3 +120,16 @@ def test_sigterm_is_a_clean_resumable_stop(reference, tmp_path):
     p = _run(tmp_path, "--resume")
     assert p.returncode == 0 and f"STOPPED max_steps {STEPS}" in p.stdout, p.stderr[-2000:]
     _assert_same(reference, tmp_path)
+
+
+@pytest.mark.slow
+def test_sigkill_with_gradient_accumulation_then_resume_is_bit_exact(reference_accum, tmp_path):
+    """Batch 4 as 2 micro-batches of 2 (dropout on, a mask per micro-batch): the checkpoint's position
+    counts micro-batches and its RNG state sits between steps, so the resumed run is the uninterrupted one."""
+    rc, _, _ = _start_and_signal(tmp_path, signal.SIGKILL, 14, "--grad-accum", "2")
+    assert rc == -signal.SIGKILL
+    state = load_checkpoint(latest_checkpoint(tmp_path / "checkpoints"))
+    assert 14 <= state["step"] < STEPS and state["train_config"]["grad_accum"] == 2
+    p = _run(tmp_path, "--resume", "--grad-accum", "2")
+    assert p.returncode == 0 and f"STOPPED max_steps {STEPS}" in p.stdout, p.stderr[-2000:]
+    _assert_same(reference_accum, tmp_path)

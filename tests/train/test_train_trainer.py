@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from train_toy_task import ToyConfig, ToyData, ToyNet, ToyTask  # noqa: E402
 from occtens.pretrained import CheckpointError, load_pretrained_state  # noqa: E402
 from occtens.train.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint  # noqa: E402
 from occtens.train.config import TrainConfig  # noqa: E402
-from occtens.train.trainer import NonFiniteError, Trainer  # noqa: E402
+from occtens.train.trainer import NonFiniteError, Trainer, seed_everything  # noqa: E402
 
 
 def _cfg(**kw) -> TrainConfig:
@@ -48,19 +49,24 @@ def _assert_same_training_state(dir_a, dir_b):
     assert torch.equal(a["ranks"][0]["rng"]["torch"], b["ranks"][0]["rng"]["torch"])
 
 
-@pytest.mark.parametrize("num_workers, stop_at", [(0, 3), (0, 5), (2, 3)])
-def test_stop_and_resume_is_bit_exact(tmp_path, num_workers, stop_at):
+def _task20():
+    return ToyTask(n_train=20, cfg=ToyConfig(dropout=0.3))
+
+
+@pytest.mark.parametrize("num_workers, stop_at, grad_accum", [(0, 3, 1), (0, 5, 1), (2, 3, 1), (0, 3, 2), (0, 5, 2)])
+def test_stop_and_resume_is_bit_exact(tmp_path, num_workers, stop_at, grad_accum):
     """6 steps at once == stop at `stop_at` + resume to 6 (dropout on: RNG state must be restored).
 
-    20 samples / batch 4 = 5 batches per epoch: stop_at=5 stops exactly on the epoch boundary and
+    20 samples / batch 4 = 5 steps per epoch: stop_at=5 stops exactly on the epoch boundary and
     the resumed run must start epoch 1's (reshuffled) order; log_every=2 with stop_at=3 splits a
-    metric window across the checkpoint.
+    metric window across the checkpoint. With grad_accum=2 the position counts micro-batches of 2
+    (10 per epoch) and every micro-batch draws its own dropout masks.
     """
-    cfg = _cfg(num_workers=num_workers, val_every=4)
-    full = _trainer(tmp_path / "full", cfg).fit()
-    first = _trainer(tmp_path / "split", cfg).fit(stop_at_step=stop_at)
+    cfg = _cfg(num_workers=num_workers, val_every=4, grad_accum=grad_accum)
+    full = _trainer(tmp_path / "full", cfg, task=_task20()).fit()
+    first = _trainer(tmp_path / "split", cfg, task=_task20()).fit(stop_at_step=stop_at)
     assert first.step == stop_at and first.stopped_by == "stop_at" and first.checkpoint is not None
-    second = _trainer(tmp_path / "split", cfg, resume=True).fit()
+    second = _trainer(tmp_path / "split", cfg, task=_task20(), resume=True).fit()
     assert full.step == second.step == 6
     _assert_same_training_state(tmp_path / "full", tmp_path / "split")
     ra, rb = _rows(tmp_path / "full"), _rows(tmp_path / "split")
@@ -75,6 +81,47 @@ def test_stop_and_resume_is_bit_exact(tmp_path, num_workers, stop_at):
     vb = {r["step"]: r["mse"] for r in rb if r["split"] == "val"}
     assert set(va) == {"4", "6"}  # validation at val_every=4 and at the end
     assert all(vb[s] == va[s] for s in va)  # (the stopped run also validated at its stop)
+
+
+def test_gradient_accumulation_equals_the_whole_batch(tmp_path):
+    """Batch 4 as 2 micro-batches of 2 == batch 4 in one pass, over 6 steps (epoch 1 starts at step 6).
+
+    The micro-batches of a step are the samples of the one-pass batch (the position counts
+    micro-batches: 10 per epoch of 20), and each loss divided by 2 makes the summed gradient the
+    batch mean: weights equal to float round-off (1e-6, where a wrong order moves them ~1e-2),
+    and the logged gradient norm equal too (it would double without the division, which AdamW's
+    scale invariance would hide in the weights). Logged means over micro-batches equal the batch's,
+    and so does validation, which runs in micro-batches too.
+    """
+    cfg = _cfg(max_steps=6, log_every=1)
+    whole, accum = ToyTask(n_train=20), ToyTask(n_train=20)
+    a = _trainer(tmp_path / "whole", cfg, task=whole).fit()
+    b = _trainer(tmp_path / "accum", dataclasses.replace(cfg, grad_accum=2), task=accum).fit()
+    assert (whole.calls, accum.calls) == (6, 12)
+    ta = load_checkpoint(latest_checkpoint(tmp_path / "whole" / "checkpoints"))
+    tb = load_checkpoint(latest_checkpoint(tmp_path / "accum" / "checkpoints"))
+    assert (ta["epoch"], ta["batch_in_epoch"], tb["epoch"], tb["batch_in_epoch"]) == (1, 1, 1, 2)
+    seed_everything(cfg.seed)  # as the trainer does before build_model: the initial weights
+    init = ToyNet(ToyConfig()).state_dict()
+    moved = 0.0
+    for k in ta["model"]:
+        torch.testing.assert_close(tb["model"][k], ta["model"][k], rtol=0, atol=1e-6)
+        moved = max(moved, (ta["model"][k] - init[k]).abs().max().item())
+    assert moved > 1e-2
+    ra = {r["step"]: r for r in _rows(tmp_path / "whole") if r["split"] == "train"}
+    rb = {r["step"]: r for r in _rows(tmp_path / "accum") if r["split"] == "train"}
+    assert set(ra) == set(rb) == {str(s) for s in range(1, 7)}
+    for s in ra:
+        for key in ("loss", "grad_norm", "mse_sum", "abs_err", "epoch"):
+            assert float(rb[s][key]) == pytest.approx(float(ra[s][key]), rel=1e-5, abs=1e-9), (s, key)
+        assert rb[s]["lr"] == ra[s]["lr"] and float(rb[s]["samples_per_s"]) > 0
+    assert a.last_val_metrics.keys() == b.last_val_metrics.keys() == {"mse"}
+    assert b.last_val_metrics["mse"] == pytest.approx(a.last_val_metrics["mse"], rel=1e-5)
+
+
+def test_batch_not_divisible_by_accumulation_is_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match="batch_size 4 .* world size 1 x grad_accum 3 = 3"):
+        _trainer(tmp_path, _cfg(grad_accum=3))
 
 
 def test_crash_and_resume_from_last_periodic_checkpoint(tmp_path):
