@@ -11,13 +11,24 @@ MonoScene's definitions, with the grid's ``free_index`` (17 on Occ3D-nuScenes) a
 - Lovasz-softmax (Berman et al.): the Lovasz extension of the per-class Jaccard loss applied to the
   per-voxel errors |1[y = c] - p_c| of the softmax probabilities, mean over present classes.
 
-All computed in float32 (or the logits' own float64) whatever the autocast dtype of the logits.
-Training goes through :func:`fused_recon_loss` (:class:`TokenizerLoss`), which gives the same value
-and gradient as composing the standalone terms with autograd, with far less memory traffic; the
-standalone functions stay as the readable reference it is tested against.
+Two ways in, one set of definitions:
+
+- training: :class:`TokenizerLoss` hands the decoder's ``logits_flat`` (N, K), in the decoder's
+  own voxel order and cast to float32 if autocast made them half precision, with the labels put
+  in that order (``TokenizerOutput.flat_labels``), to :func:`fused_recon_loss`: every term is a
+  sum or a sort over voxels, so their order does not matter (beyond which voxels a uniform
+  Lovasz draw picks). It gives the same value and
+  gradient as composing the standalone terms with autograd, with far less memory traffic, and
+  reads no tensor value back to the host;
+- reference: :func:`lovasz_softmax`, :func:`geo_scal_loss` and :func:`sem_scal_loss` take
+  (B, K, X, Y, Z) logits, flattened by ``_flat_NK`` (computed in float32 whatever the autocast
+  dtype, or in the logits' own float64); they are the readable definitions the fused loss is
+  tested against.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -39,8 +50,8 @@ def _bce_to_one(x: Tensor) -> Tensor:
 def _flat_NK(logits_BKXYZ: Tensor) -> Tensor:
     """(B, K, X, Y, Z) logits -> (N, K) float32, N = B*X*Y*Z voxels in [b, x, y, z] order.
 
-    The decoder's logits are a channels-last view (classes innermost in memory), so this is a free
-    view for them; every loss then reads contiguous rows instead of striding over 640k voxels.
+    For the reference losses: a free view when the classes are innermost in memory (as in
+    ``TokenizerOutput.logits``), a copy otherwise.
     """
     K = logits_BKXYZ.shape[1]
     flat = logits_BKXYZ.movedim(1, -1).reshape(-1, K)
@@ -73,21 +84,24 @@ def lovasz_softmax_flat(probs_KP: Tensor, labels_P: Tensor, classes: str = "pres
     ``fg_total_K``: per-class voxel counts of the whole set when the P voxels are a subset whose
     other voxels are taken as perfectly predicted (zero error); "present" then means present in the
     whole set. Default: the P voxels are the whole set.
+
+    Absent classes are masked out of the mean rather than indexed away, so that how many classes
+    are present never has to reach the host (a GPU would stall on it); their rows are finite
+    (|gt| = 0 gives a Jaccard loss of 1 from the first voxel on) and weigh nothing.
     """
+    if classes not in ("present", "all"):
+        raise ValueError(f"classes must be 'present' or 'all', got {classes!r}")
     K = probs_KP.shape[0]
     fg_KP = F.one_hot(labels_P, K).t().to(probs_KP.dtype)
-    counts = fg_KP.sum(dim=1) if fg_total_K is None else fg_total_K
-    if classes == "present":
-        keep = counts > 0
-        fg_KP, probs_KP, counts = fg_KP[keep], probs_KP[keep], counts[keep]
-    elif classes != "all":
-        raise ValueError(f"classes must be 'present' or 'all', got {classes!r}")
-    if fg_KP.shape[0] == 0:
-        return probs_KP.sum() * 0.0
-    errors = (fg_KP - probs_KP).abs()
-    errors_sorted, perm = torch.sort(errors, dim=1, descending=True)
+    counts_K = fg_KP.sum(dim=1) if fg_total_K is None else fg_total_K
+    errors_KP = (fg_KP - probs_KP).abs()
+    errors_sorted, perm = torch.sort(errors_KP, dim=1, descending=True)
     fg_sorted = torch.gather(fg_KP, 1, perm)
-    return (errors_sorted * lovasz_grad(fg_sorted, None if fg_total_K is None else counts)).sum(dim=1).mean()
+    per_class_K = (errors_sorted * lovasz_grad(fg_sorted, fg_total_K)).sum(dim=1)
+    if classes == "all":
+        return per_class_K.mean()
+    keep_K = counts_K > 0
+    return torch.where(keep_K, per_class_K, 0.0).sum() / keep_K.sum().clamp_min(1)
 
 
 def _lovasz_from_probs(probs_NK: Tensor, labels_N: Tensor, classes: str, max_voxels: int,
@@ -178,6 +192,151 @@ class _InjectGrad(torch.autograd.Function):
         return grad * grad_output, None, None
 
 
+@dataclass
+class _ClassSums:
+    """Pass 1 of :func:`fused_recon_loss`: per-class sums over the N voxels, float64.
+
+    The scene-class-affinity terms and CE see the voxels only through these.
+    """
+
+    n: int  # voxels
+    inter_K: Tensor  # sum over the voxels of class c of p_c (their true-class probability)
+    psum_K: Tensor  # sum over all voxels of p_c
+    npos_K: Tensor  # voxels of class c
+    nll_K: Tensor  # sum over the voxels of class c of -log p_c
+    p_true_N: Tensor  # each voxel's true-class probability (kept only when asked, else empty)
+
+
+def _class_sums(z_NK: Tensor, labels_N: Tensor, chunk: int, keep_p_true: bool) -> _ClassSums:
+    N, K = z_NK.shape
+    f64 = {"dtype": torch.float64, "device": z_NK.device}
+    s = _ClassSums(n=N, inter_K=torch.zeros(K, **f64), psum_K=torch.zeros(K, **f64), npos_K=torch.zeros(K, **f64),
+                   nll_K=torch.zeros(K, **f64),
+                   p_true_N=torch.empty(N if keep_p_true else 0, dtype=z_NK.dtype, device=z_NK.device))
+    for a in range(0, N, chunk):
+        zc, yc = z_NK[a:a + chunk], labels_N[a:a + chunk]
+        logp = torch.log_softmax(zc, dim=1)
+        logp_true = logp.gather(1, yc.unsqueeze(1)).squeeze(1)
+        s.nll_K.index_add_(0, yc, -logp_true.double())
+        p_true = logp_true.exp()
+        if keep_p_true:
+            s.p_true_N[a:a + chunk] = p_true
+        s.inter_K.index_add_(0, yc, p_true.double())
+        s.psum_K += logp.exp().sum(dim=0, dtype=torch.float64)
+        # counted here, not by bincount, which reads the largest label back to the host on a GPU
+        s.npos_K.index_add_(0, yc, torch.ones_like(p_true, dtype=torch.float64))
+    return s
+
+
+def _cross_entropy(s: _ClassSums, class_weights: tuple[float, ...] | None) -> tuple[Tensor, Tensor | float]:
+    """CE as torch's (weighted) mean, and its normaliser: N, or the sum of the voxels' class weights."""
+    if class_weights is None:
+        return s.nll_K.sum() / float(s.n), float(s.n)
+    cw_K = torch.tensor(class_weights, dtype=torch.float64, device=s.nll_K.device)
+    norm = (cw_K * s.npos_K).sum()
+    return (cw_K * s.nll_K).sum() / norm.clamp_min(_EPS), norm
+
+
+def _sem_scal(s: _ClassSums, weight: float) -> tuple[Tensor, Tensor, Tensor]:
+    """sem_scal over the present classes, and ``weight`` x its derivatives by ``inter_K`` and ``psum_K``."""
+    inter, p_sum, n_pos = s.inter_K, s.psum_K, s.npos_K
+    n_neg = s.n - n_pos
+    present, has_p, has_neg = n_pos > 0, p_sum > 0, n_neg > 0
+    n_present = present.sum().to(torch.float64).clamp_min(1.0)
+    prec_x = inter / p_sum.clamp_min(_EPS)
+    rec_x = inter / n_pos.clamp_min(1.0)
+    spec_x = ((s.n - p_sum) - (n_pos - inter)) / n_neg.clamp_min(1.0)  # sum over negatives of (1 - p_c), per negative
+    zero = torch.zeros_like(inter)
+    per_class = (torch.where(has_p, _bce_to_one(prec_x), zero) + _bce_to_one(rec_x)
+                 + torch.where(has_neg, _bce_to_one(spec_x), zero))
+    sem = torch.where(present, per_class, zero).sum() / n_present
+    scale = weight / n_present
+    gp = torch.where(has_p & present, _bce_grad(prec_x), zero)
+    gr = torch.where(present, _bce_grad(rec_x), zero)
+    gs = torch.where(has_neg & present, _bce_grad(spec_x), zero)
+    d_inter = scale * (gp / p_sum.clamp_min(_EPS) + gr / n_pos.clamp_min(1.0) + gs / n_neg.clamp_min(1.0))
+    d_psum = scale * (-gp * inter / p_sum.clamp_min(_EPS) ** 2 - gs / n_neg.clamp_min(1.0))
+    return sem, d_inter, d_psum
+
+
+def _geo_scal(s: _ClassSums, free_index: int, weight: float) -> tuple[Tensor, Tensor, Tensor]:
+    """geo_scal on p_occ = 1 - p_free, and ``weight`` x its derivative by one voxel's p_free (occupied, free).
+
+    A term whose denominator is empty (an all-free batch has no recall) is 0, selected on the
+    device rather than branched on in Python.
+    """
+    n_free, free_hit, s_free = s.npos_K[free_index], s.inter_K[free_index], s.psum_K[free_index]
+    t_sum = s.n - n_free  # occupied voxels in the target
+    g_inter = t_sum - (s_free - free_hit)  # sum over occupied voxels of p_occ
+    g_psum = s.n - s_free  # sum of p_occ
+    has_p, has_occ, has_free = g_psum > 0, t_sum > 0, n_free > 0
+    x1, x2 = g_inter / g_psum.clamp_min(_EPS), g_inter / t_sum.clamp_min(1.0)
+    x3 = free_hit / n_free.clamp_min(1.0)
+    zero, one = torch.zeros_like(x1), torch.ones_like(x1)
+    geo = (zero + torch.where(has_p, _bce_to_one(x1), zero) + torch.where(has_occ, _bce_to_one(x2), zero)
+           + torch.where(has_free, _bce_to_one(x3), zero))
+    # d/d p_free of one voxel: -d/d g_inter on occupied voxels, -d/d g_psum on all, + d/d free_hit on
+    # free ones; the denominators are 1 where their term is off, so that no branch divides by 0
+    gp_d, t_d, f_d = torch.where(has_p, g_psum, one), torch.where(has_occ, t_sum, one), torch.where(has_free, n_free, one)
+    d_ginter = (zero + torch.where(has_p, _bce_grad(x1) / gp_d, zero)
+                + torch.where(has_occ, _bce_grad(x2) / t_d, zero))
+    d_gpsum = zero - torch.where(has_p, _bce_grad(x1) * g_inter / gp_d ** 2, zero)
+    d_fhit = torch.where(has_free, _bce_grad(x3) / f_d, zero)
+    return geo, weight * (-d_ginter - d_gpsum), weight * (d_fhit - d_gpsum)
+
+
+def _lovasz_on_hardest(w: TokenizerLossConfig, n_voxels: int) -> bool:
+    return w.lovasz > 0 and w.lovasz_select == "hardest" and 0 < w.lovasz_voxels < n_voxels
+
+
+def _lovasz_subset(z_NK: Tensor, labels_N: Tensor, w: TokenizerLossConfig, s: _ClassSums,
+                   generator: torch.Generator | None, need_grad: bool) -> tuple[Tensor, Tensor | None, Tensor | None]:
+    """Lovasz-softmax through autograd on all, a uniform draw of, or the hardest ``w.lovasz_voxels`` voxels.
+
+    Returns the value, its gradient by those voxels' logits (None without grad) and which voxels
+    they are (None: all of them, in order).
+    """
+    N = z_NK.shape[0]
+    pick, fg_total = None, None
+    if _lovasz_on_hardest(w, N):
+        # the voxels least sure of their true class; the others count as predicted right
+        pick = torch.topk(s.p_true_N, w.lovasz_voxels, largest=False, sorted=False).indices
+        fg_total = s.npos_K.to(z_NK.dtype)
+    elif 0 < w.lovasz_voxels < N:
+        pick = torch.randint(0, N, (w.lovasz_voxels,), generator=generator, device=z_NK.device)
+    z_sub, y_sub = (z_NK, labels_N) if pick is None else (z_NK[pick], labels_N[pick])
+    with torch.enable_grad():
+        z_sub = z_sub.detach().requires_grad_(need_grad)
+        lov = lovasz_softmax_flat(torch.softmax(z_sub, dim=1).t(), y_sub, "present", fg_total)
+        g_lov = torch.autograd.grad(lov, z_sub)[0] if need_grad and lov.requires_grad else None
+    return lov.detach(), g_lov, pick
+
+
+def _logit_grad(z_NK: Tensor, labels_N: Tensor, d_psum_K: Tensor, d_inter_K: Tensor, geo_occ: Tensor,
+                geo_free: Tensor, free_index: int, ce_w: Tensor | float, cw_K: Tensor | None, chunk: int) -> Tensor:
+    """Pass 2: d loss / d logits of CE and the scene-class-affinity terms, chunk by chunk.
+
+    dL/dp of a voxel is ``d_psum`` everywhere, plus ``d_inter`` on its true class, plus the geo
+    term on the free class; the softmax Jacobian is applied row by row, and CE adds
+    ``ce_w w_y (p - onehot)`` (``w_y`` = 1 unweighted).
+    """
+    grad = torch.empty_like(z_NK)
+    for a in range(0, z_NK.shape[0], chunk):
+        zc, yc = z_NK[a:a + chunk], labels_N[a:a + chunk]
+        p = torch.softmax(zc, dim=1)
+        onehot = torch.zeros_like(p).scatter_(1, yc.unsqueeze(1), 1.0)
+        G = d_psum_K.expand_as(p) + onehot * d_inter_K
+        is_free = (yc == free_index).to(p.dtype)
+        G[:, free_index] += geo_free * is_free + geo_occ * (1.0 - is_free)
+        gc = p * (G - (p * G).sum(dim=1, keepdim=True))
+        if cw_K is None:
+            gc += ce_w * (p - onehot)
+        else:
+            gc += (ce_w * cw_K[yc]).unsqueeze(1) * (p - onehot)
+        grad[a:a + chunk] = gc
+    return grad
+
+
 def fused_recon_loss(logits_NK: Tensor, labels_N: Tensor, w: TokenizerLossConfig, free_index: int,
                      generator: torch.Generator | None = None, chunk: int = 1 << 16) -> tuple[Tensor, dict[str, Tensor]]:
     """``w.ce CE + w.lovasz Lovasz + w.geo_scal geo_scal + w.sem_scal sem_scal`` of (N, K) logits, in chunks.
@@ -191,142 +350,36 @@ def fused_recon_loss(logits_NK: Tensor, labels_N: Tensor, w: TokenizerLossConfig
     the voxels only through per-class sums (true-class probability, probability mass, counts), so
     one pass over chunks gathers those sums and a second writes d loss / d logits per chunk
     (softmax Jacobian applied row by row) while each chunk is still in cache. Lovasz needs a sort
-    over its (sampled) voxels and goes through autograd on that subset only.
+    over its (sampled) voxels and goes through autograd on that subset only. Nothing here reads a
+    tensor value back to the host: cases such as absent classes or an all-free batch are
+    selected on the device.
     """
-    N, K = logits_NK.shape
-    dev = logits_NK.device
     need_grad = torch.is_grad_enabled() and logits_NK.requires_grad
-    with torch.no_grad():
-        z = logits_NK.detach()
-        # ---- pass 1: per-class sums
-        inter = torch.zeros(K, dtype=torch.float64, device=dev)  # sum over y = c of p_c
-        p_sum = torch.zeros(K, dtype=torch.float64, device=dev)  # sum of p_c
-        n_pos = torch.bincount(labels_N, minlength=K).to(torch.float64)
-        ce_per_class = torch.zeros(K, dtype=torch.float64, device=dev)  # sum over y = c of -log p_c
-        hardest = w.lovasz > 0 and w.lovasz_select == "hardest" and 0 < w.lovasz_voxels < N
-        p_true_N = torch.empty(N if hardest else 0, dtype=z.dtype, device=dev)
-        for s in range(0, N, chunk):
-            zc, yc = z[s:s + chunk], labels_N[s:s + chunk]
-            logp = torch.log_softmax(zc, dim=1)
-            p = logp.exp()
-            logp_true = logp.gather(1, yc.unsqueeze(1)).squeeze(1)
-            ce_per_class.index_add_(0, yc, -logp_true.double())
-            p_true = logp_true.exp()
-            if hardest:
-                p_true_N[s:s + chunk] = p_true
-            inter.index_add_(0, yc, p_true.double())
-            p_sum += p.sum(dim=0, dtype=torch.float64)
-        if w.class_weights is None:
-            cw = None
-            ce_norm = float(N)
-            ce = ce_per_class.sum() / ce_norm
-        else:
-            cw = torch.tensor(w.class_weights, dtype=torch.float64, device=dev)
-            ce_norm = float((cw * n_pos).sum())  # sum of the voxels' weights
-            ce = (cw * ce_per_class).sum() / max(ce_norm, _EPS)
-        # ---- sem_scal over present classes (free included)
-        n_neg = N - n_pos
-        present = n_pos > 0
-        n_present = int(present.sum())
-        prec_x = inter / p_sum.clamp_min(_EPS)
-        rec_x = inter / n_pos.clamp_min(1.0)
-        spec_num = (N - p_sum) - (n_pos - inter)
-        spec_x = spec_num / n_neg.clamp_min(1.0)
-        has_p, has_neg = p_sum > 0, n_neg > 0
-        zero = torch.zeros_like(inter)
-        per_class = (torch.where(has_p, _bce_to_one(prec_x), zero) + _bce_to_one(rec_x)
-                     + torch.where(has_neg, _bce_to_one(spec_x), zero))
-        sem = per_class[present].sum() / max(n_present, 1)
-        # ---- geo_scal on p_occ = 1 - p_free
-        t_sum = N - n_pos[free_index]  # occupied voxels in the target
-        n_free = n_pos[free_index]
-        free_hit = inter[free_index]  # sum over free voxels of p_free
-        s_free = p_sum[free_index]
-        g_inter = t_sum - (s_free - free_hit)  # sum over occupied voxels of p_occ
-        g_psum = N - s_free  # sum of p_occ
-        geo = torch.zeros((), dtype=torch.float64, device=dev)
-        x1, x2 = g_inter / g_psum.clamp_min(_EPS), g_inter / t_sum.clamp_min(1.0)
-        x3 = free_hit / n_free.clamp_min(1.0)
-        if g_psum > 0:
-            geo = geo + _bce_to_one(x1)
-        if t_sum > 0:
-            geo = geo + _bce_to_one(x2)
-        if n_free > 0:
-            geo = geo + _bce_to_one(x3)
-
-    # ---- Lovasz: autograd on the (sampled or hardest) subset
-    pick = None
-    fg_total = None
-    if w.lovasz > 0:
-        if hardest:
-            # the voxels least sure of their true class; the others count as predicted right
-            pick = torch.topk(p_true_N, w.lovasz_voxels, largest=False, sorted=False).indices
-            fg_total = n_pos.to(z.dtype)
-        elif 0 < w.lovasz_voxels < N:
-            pick = torch.randint(0, N, (w.lovasz_voxels,), generator=generator, device=dev)
-        z_sub, y_sub = (z, labels_N) if pick is None else (z[pick], labels_N[pick])
-        with torch.enable_grad():
-            z_sub = z_sub.detach().requires_grad_(need_grad)
-            lov = lovasz_softmax_flat(torch.softmax(z_sub, dim=1).t(), y_sub, "present", fg_total)
-            g_lov = torch.autograd.grad(lov, z_sub)[0] if need_grad and lov.requires_grad else None
-        lov = lov.detach()
-    else:
-        lov, g_lov = logits_NK.new_zeros(()), None
-
+    z = logits_NK.detach()
     dt = z.dtype
+    with torch.no_grad():
+        s = _class_sums(z, labels_N, chunk, keep_p_true=_lovasz_on_hardest(w, z.shape[0]))
+        ce, ce_norm = _cross_entropy(s, w.class_weights)
+        sem, d_inter, d_psum = _sem_scal(s, w.sem_scal)
+        geo, geo_occ, geo_free = _geo_scal(s, free_index, w.geo_scal)
+    if w.lovasz > 0:
+        lov, g_lov, pick = _lovasz_subset(z, labels_N, w, s, generator, need_grad)
+    else:
+        lov, g_lov, pick = z.new_zeros(()), None, None
     total = (w.ce * ce + w.lovasz * lov.double() + w.geo_scal * geo + w.sem_scal * sem).to(dt)
     parts = {"ce": ce.to(dt), "lovasz": lov.to(dt), "geo_scal": geo.to(dt), "sem_scal": sem.to(dt)}
     if not need_grad:
         return total, parts
-
     with torch.no_grad():
-        # d loss / d inter_c and d loss / d p_sum_c of the sem term (present classes only)
-        scale = w.sem_scal / max(n_present, 1)
-        gp = torch.where(has_p & present, _bce_grad(prec_x), zero)
-        gr = torch.where(present, _bce_grad(rec_x), zero)
-        gs = torch.where(has_neg & present, _bce_grad(spec_x), zero)
-        d_inter = scale * (gp / p_sum.clamp_min(_EPS) + gr / n_pos.clamp_min(1.0) + gs / n_neg.clamp_min(1.0))
-        d_psum = scale * (-gp * inter / p_sum.clamp_min(_EPS) ** 2 - gs / n_neg.clamp_min(1.0))
-        # geo term as d / d p_free of one voxel: -d/d g_inter on occupied voxels, -d/d g_psum on all,
-        # + d/d free_hit on free voxels
-        d_ginter = torch.zeros((), dtype=torch.float64, device=dev)
-        d_gpsum = torch.zeros((), dtype=torch.float64, device=dev)
-        d_fhit = torch.zeros((), dtype=torch.float64, device=dev)
-        if g_psum > 0:
-            d_ginter = d_ginter + _bce_grad(x1) / g_psum
-            d_gpsum = d_gpsum - _bce_grad(x1) * g_inter / g_psum ** 2
-        if t_sum > 0:
-            d_ginter = d_ginter + _bce_grad(x2) / t_sum
-        if n_free > 0:
-            d_fhit = _bce_grad(x3) / n_free
-        geo_occ = w.geo_scal * (-d_ginter - d_gpsum)  # added to dL/dp_free of an occupied voxel
-        geo_free = w.geo_scal * (d_fhit - d_gpsum)  # ... of a free voxel
-        d_inter_f, d_psum_f = d_inter.float(), d_psum.float()
-        geo_occ_f, geo_free_f = float(geo_occ), float(geo_free)
-        ce_w = w.ce / max(ce_norm, _EPS)
-        cw_f = None if cw is None else cw.to(z.dtype)
-        grad = torch.empty_like(z)
-        for s in range(0, N, chunk):
-            zc, yc = z[s:s + chunk], labels_N[s:s + chunk]
-            p = torch.softmax(zc, dim=1)
-            onehot = torch.zeros_like(p).scatter_(1, yc.unsqueeze(1), 1.0)
-            # dL/dp (n, K): d_psum everywhere, d_inter on the true class, the geo term on free
-            G = d_psum_f.expand_as(p) + onehot * d_inter_f
-            is_free = (yc == free_index).to(p.dtype)
-            G[:, free_index] += geo_free_f * is_free + geo_occ_f * (1.0 - is_free)
-            # softmax Jacobian row by row, plus CE's w_y (p - onehot) / sum of the voxels' w (w = 1 unweighted)
-            gc = p * (G - (p * G).sum(dim=1, keepdim=True))
-            if cw_f is None:
-                gc += ce_w * (p - onehot)
-            else:
-                gc += (ce_w * cw_f[yc]).unsqueeze(1) * (p - onehot)
-            grad[s:s + chunk] = gc
+        ce_w = (w.ce / ce_norm.clamp_min(_EPS)).to(dt) if isinstance(ce_norm, Tensor) else w.ce / max(ce_norm, _EPS)
+        cw_K = None if w.class_weights is None else torch.tensor(w.class_weights, dtype=dt, device=z.device)
+        grad = _logit_grad(z, labels_N, d_psum.to(dt), d_inter.to(dt), geo_occ.to(dt), geo_free.to(dt), free_index,
+                           ce_w, cw_K, chunk)
         if g_lov is not None:
-            g_lov = w.lovasz * g_lov
             if pick is None:
-                grad += g_lov
+                grad += w.lovasz * g_lov
             else:
-                grad.index_add_(0, pick, g_lov)
+                grad.index_add_(0, pick, w.lovasz * g_lov)
     return _InjectGrad.apply(logits_NK, total, grad), parts
 
 

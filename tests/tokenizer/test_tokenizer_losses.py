@@ -6,6 +6,7 @@ import dataclasses
 import itertools
 import math
 
+import pytest
 import torch
 
 from occtens.tokenizer.losses import geo_scal_loss, lovasz_softmax, sem_scal_loss
@@ -221,3 +222,48 @@ def test_hardest_voxel_lovasz_is_the_lovasz_extension_with_the_other_voxels_coun
         exact = lovasz_softmax(logits5(base), y)
         assert abs(float(parts["lovasz"]) - float(exact)) <= float((1 - p_true[~kept]).max()) + 1e-12
         assert float(parts["lovasz"]) <= float(exact) + 1e-12  # the extension is monotone in the errors
+
+
+def test_lovasz_absent_classes_weigh_nothing():
+    """A class absent from the target is masked out of the mean (not indexed away): adding an
+    absent class to K leaves value and gradient unchanged; with no class present the loss is 0."""
+    from occtens.tokenizer.losses import lovasz_softmax_flat
+
+    g = torch.Generator().manual_seed(8)
+    p = torch.softmax(torch.randn(5, 3, generator=g, dtype=torch.float64), 1)
+    y = torch.tensor([0, 2, 2, 0, 2])  # class 1 absent
+    base = p.t().clone().requires_grad_()
+    got = lovasz_softmax_flat(base, y)
+    got.backward()
+    want_per_class = []
+    for c in (0, 2):
+        gt = {i for i in range(5) if int(y[i]) == c}
+        m = [abs((1.0 if int(y[i]) == c else 0.0) - float(p[i, c])) for i in range(5)]
+        want_per_class.append(lovasz_extension_by_integration(m, gt))
+    assert math.isclose(float(got.detach()), sum(want_per_class) / 2, rel_tol=1e-12)
+    assert torch.all(base.grad[1] == 0)  # the absent class's row gets no gradient
+    empty = lovasz_softmax_flat(p.t(), y, fg_total_K=torch.zeros(3, dtype=torch.float64))
+    assert float(empty) == 0.0
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA: host syncs exist only against a device")
+def test_fused_loss_reads_nothing_back_to_the_host_on_cuda():
+    """Forward and backward of the fused loss under CUDA's sync debug mode, which raises on any
+    synchronising call (.item(), a bool of a tensor, bincount's max, a mask index's nonzero)."""
+    from occtens.tokenizer.config import TokenizerLossConfig
+    from occtens.tokenizer.losses import fused_recon_loss
+
+    g = torch.Generator(device="cuda").manual_seed(0)
+    y = torch.randint(0, 18, (4096,), generator=g, device="cuda")
+    y[:2048] = 17  # mostly free, some classes absent from chunks
+    for w in (TokenizerLossConfig(), TokenizerLossConfig(lovasz_voxels=500),
+              TokenizerLossConfig(lovasz_voxels=500, lovasz_select="hardest")):
+        z = torch.randn(4096, 18, generator=g, device="cuda", requires_grad=True)
+        torch.cuda.synchronize()
+        torch.cuda.set_sync_debug_mode("error")
+        try:
+            total, _ = fused_recon_loss(z, y, w, 17, chunk=1000)
+            total.backward()
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+        assert torch.isfinite(z.grad).all()
