@@ -146,11 +146,10 @@ def geo_scal_loss(logits_BKXYZ: Tensor, labels_BXYZ: Tensor, free_index: int) ->
     return _geo_from_probs(_probs_NK(logits_BKXYZ), labels_BXYZ.reshape(-1).long(), free_index)
 
 
-def _sem_from_probs(probs_NK: Tensor, labels_N: Tensor, p_true_N: Tensor | None = None) -> Tensor:
+def _sem_from_probs(probs_NK: Tensor, labels_N: Tensor) -> Tensor:
     N, K = probs_NK.shape
     # per class without a one-hot: the probability of the true class, summed per true class
-    if p_true_N is None:
-        p_true_N = probs_NK.gather(1, labels_N.unsqueeze(1)).squeeze(1)
+    p_true_N = probs_NK.gather(1, labels_N.unsqueeze(1)).squeeze(1)
     inter = torch.zeros(K, dtype=probs_NK.dtype, device=probs_NK.device).index_add(0, labels_N, p_true_N)
     n_pos = torch.bincount(labels_N, minlength=K).to(probs_NK.dtype)
     n_neg = N - n_pos

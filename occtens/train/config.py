@@ -57,6 +57,8 @@ class TrainConfig:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.grad_accum < 1:
             raise ValueError(f"grad_accum must be >= 1, got {self.grad_accum}")
+        if self.batch_size % self.grad_accum != 0:  # (the world size is checked by micro_batch, at run time)
+            raise ValueError(f"grad_accum {self.grad_accum} does not divide batch_size {self.batch_size} (the global batch)")
         if not (self.lr > 0):
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if not (0.0 <= self.min_lr_ratio <= 1.0):

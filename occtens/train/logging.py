@@ -64,9 +64,6 @@ class MetricWindow:
             self.sums[k] = self.sums.get(k, 0.0) + s
             self.counts[k] = self.counts.get(k, 0.0) + c
 
-    def __len__(self) -> int:
-        return len(self.sums)
-
     def reduce(self, device: torch.device, clear: bool = True) -> dict[str, float]:
         """All-reduce sums and counts over ranks, return the means; ``clear`` empties the window.
 

@@ -11,7 +11,8 @@ lerobot:
 - gradient accumulation (``grad_accum`` micro-batches per step, each loss divided by
   ``grad_accum``, DDP's all-reduce in the last backward only), so a long-sequence model keeps
   its global batch on less memory: the micro-batches of a step are the same samples as one
-  pass over the whole batch;
+  pass over the whole batch (the update is the same for losses that are means of per-sample
+  terms; a batch-level statistic such as Lovasz becomes one per micro-batch, as under DDP);
 - autocast (bf16 on CPU/CUDA, fp16 on CUDA with a GradScaler), AdamW, linear warmup + cosine,
   global-norm gradient clipping;
 - stop by ``max_steps`` (the schedule's length), ``max_minutes`` (this invocation's wall clock),

@@ -21,6 +21,7 @@ def test_round_trip_and_overrides():
     [
         ("batch_size=0", "batch_size"),
         ("grad_accum=0", "grad_accum"),
+        ("grad_accum=3", "grad_accum 3 does not divide batch_size 8"),
         ("lr=0", "lr"),
         ("warmup_steps=-1", "warmup_steps"),
         ("betas=[0.9, 1.0]", "betas"),
@@ -43,6 +44,7 @@ def test_micro_batch_divides_the_global_batch():
     with pytest.raises(ValueError, match="not divisible by world size 3 x grad_accum 1 = 3"):
         cfg.micro_batch(3)
     acc = TrainConfig(batch_size=12, grad_accum=3)
+    acc.validate()
     assert acc.micro_batch(1) == 4 and acc.micro_batch(2) == 2 and acc.micro_batch(4) == 1
     with pytest.raises(ValueError, match="world size 8 x grad_accum 3 = 24; choose a batch_size that is a multiple of 24"):
         acc.micro_batch(8)

@@ -18,7 +18,7 @@ def test_window_weights_by_count_not_mean_of_means():
     out = w.reduce(torch.device("cpu"))
     assert out["acc"] == pytest.approx(0.4)
     assert out["loss"] == pytest.approx((2 * 2 + 4 * 6) / 8)  # scalars weighted by the batch
-    assert len(w) == 0 and w.reduce(torch.device("cpu")) == {}
+    assert w.reduce(torch.device("cpu")) == {}  # reduce cleared the window
 
 
 def test_window_state_round_trip():

@@ -17,7 +17,7 @@ from train_toy_task import ToyConfig, ToyData, ToyNet, ToyTask  # noqa: E402
 from occtens.pretrained import CheckpointError, load_pretrained_state  # noqa: E402
 from occtens.train.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint  # noqa: E402
 from occtens.train.config import TrainConfig  # noqa: E402
-from occtens.train.trainer import NonFiniteError, Trainer, seed_everything  # noqa: E402
+from occtens.train.trainer import NonFiniteError, Trainer, _stop_reason, seed_everything  # noqa: E402
 
 
 def _cfg(**kw) -> TrainConfig:
@@ -120,8 +120,9 @@ def test_gradient_accumulation_equals_the_whole_batch(tmp_path):
 
 
 def test_batch_not_divisible_by_accumulation_is_a_clear_error(tmp_path):
-    with pytest.raises(ValueError, match="batch_size 4 .* world size 1 x grad_accum 3 = 3"):
+    with pytest.raises(ValueError, match="grad_accum 3 does not divide batch_size 4"):
         _trainer(tmp_path, _cfg(grad_accum=3))
+    assert not tmp_path.joinpath("metrics.csv").exists() and not tmp_path.joinpath("checkpoints").exists()
 
 
 def test_crash_and_resume_from_last_periodic_checkpoint(tmp_path):
@@ -182,6 +183,25 @@ def test_existing_run_needs_resume_and_same_config(tmp_path):
     # extending max_steps is allowed: the run continues from step 2 to 4
     res = _trainer(tmp_path, _cfg(max_steps=4, warmup_steps=1), resume=True).fit()
     assert res.step == 4
+
+
+def test_checkpoint_without_a_newer_field_resumes_with_its_default(tmp_path):
+    """A checkpoint written before grad_accum existed trained with its default (1): it resumes under
+    grad_accum 1; another grad_accum (the data position's unit) is refused, naming the field."""
+    cfg = _cfg(max_steps=2, warmup_steps=1)
+    _trainer(tmp_path, cfg).fit()
+    ckpt = load_checkpoint(latest_checkpoint(tmp_path / "checkpoints"))
+    del ckpt["train_config"]["grad_accum"]
+    tr = _trainer(tmp_path, dataclasses.replace(cfg, max_steps=3), resume=True)
+    tr._check_resumable(ckpt, tmp_path / "old")  # no error
+    with pytest.raises(CheckpointError, match=r"different training config \(grad_accum: 1 -> 2\)"):
+        _trainer(tmp_path, dataclasses.replace(cfg, grad_accum=2), resume=True)
+
+
+def test_stop_reason_prefers_the_time_budget():
+    assert _stop_reason(False, False) is None
+    assert _stop_reason(True, False) == _stop_reason(True, True) == "max_minutes"
+    assert _stop_reason(False, True) == "signal"
 
 
 def test_max_minutes_is_a_normal_resumable_end(tmp_path):
