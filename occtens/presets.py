@@ -82,7 +82,7 @@ def paper() -> Preset:
             beta=0.25,
             loss=TokenizerLossConfig(ce=10.0, lovasz=1.0, geo_scal=0.3, sem_scal=0.5, vq=1.0),
         ),
-        motion=MotionTokenizerConfig(num_bins=(32, 16, 16)),
+        motion=MotionTokenizerConfig(num_bins=(128, 64, 128)),
         tokenizer_train=TrainConfig(
             batch_size=8, lr=1e-3, min_lr_ratio=0.01, weight_decay=0.01, warmup_steps=1000, max_steps=100_000,
             precision="bf16", ckpt_every=2000, log_every=50, val_every=5000, val_batches=200, num_workers=4,
@@ -131,7 +131,7 @@ def cpu() -> Preset:
             augment=True,
             loss=TokenizerLossConfig(lovasz_voxels=65536),
         ),
-        motion=MotionTokenizerConfig(num_bins=(32, 16, 16)),
+        motion=MotionTokenizerConfig(num_bins=(128, 64, 128)),
         tokenizer_train=TrainConfig(
             batch_size=1, lr=3e-3, min_lr_ratio=0.05, weight_decay=0.0, warmup_steps=100, max_steps=1600,
             max_minutes=15.0, precision="fp32", ckpt_every=500, log_every=20, val_every=800, val_batches=16,

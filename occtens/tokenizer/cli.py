@@ -17,7 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--motion", default=None,
                    help="motion tokenizer JSON to use (default: RUN/motion_tokenizer.json if present, else fit "
                         "one on this split's motions; tokenize val with the train cache's file)")
-    p.add_argument("--motion-bins", default="32,16,16", help="V_x,V_y,V_theta when a motion tokenizer is fitted here")
+    p.add_argument("--motion-bins", default="128,64,128", help="V_x,V_y,V_theta when a motion tokenizer is fitted here")
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--num-workers", type=int, default=0)
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N (default: cpu)")

@@ -215,15 +215,17 @@ class TokenizerConfig:
 
 @dataclass
 class MotionTokenizerConfig:
-    """Uniform bins over (dx, dy, dtheta) of the relative ego motion (DESIGN 3.2).
+    """Uniform bins over (dx, dy, dtheta) of the relative ego motion, zero motion a bin centre (DESIGN 3.2).
 
     ``range_min`` / ``range_max`` fix the ranges; left ``None`` they are fitted from training
     motions by :meth:`MotionTokenizer.fit` as the ``fit_percentile`` / ``100 - fit_percentile``
     percentiles (robust to a few bad poses), widened by ``fit_margin`` of the span on each side.
-    ``dt`` is the time between frames (2 Hz keyframes), used for the planning-floor horizons.
+    Either way the range is widened to contain zero and then to the narrowest bins with a centre
+    at exactly zero (see :mod:`occtens.tokenizer.motion`). ``dt`` is the time between frames
+    (2 Hz keyframes), used for the planning-floor horizons.
     """
 
-    num_bins: tuple[int, int, int] = (32, 16, 16)
+    num_bins: tuple[int, int, int] = (128, 64, 128)
     range_min: tuple[float, float, float] | None = None
     range_max: tuple[float, float, float] | None = None
     fit_percentile: float = 0.5
@@ -238,6 +240,8 @@ class MotionTokenizerConfig:
     def validate(self) -> None:
         if len(self.num_bins) != 3 or min(self.num_bins) < 1:
             raise ValueError(f"num_bins must be 3 positive ints (V_x, V_y, V_theta), got {self.num_bins}")
+        if self.vocab_size > 2**31 - 1:
+            raise ValueError(f"num_bins {self.num_bins}: {self.vocab_size} tokens do not fit the token cache's int32")
         if (self.range_min is None) != (self.range_max is None):
             raise ValueError("range_min and range_max must both be given or both be None (fitted)")
         if self.range_min is not None and self.range_max is not None:

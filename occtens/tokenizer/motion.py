@@ -1,18 +1,31 @@
 """Motion tokenizer: relative ego motion (dx, dy, dtheta) <-> one token (DESIGN 3.2).
 
-Each component is cut into uniform bins over a range (configured, or fitted to the training
-motions as robust percentiles); token = ix + iy * V_x + itheta * V_x * V_y; a token decodes to its
-bin centres. Motions outside the range are clamped into the edge bins and counted, since a world
-model can only ever say what its vocabulary holds: :meth:`MotionTokenizer.round_trip_error` reports
-what that costs, per step and as the planning L2 floor at 1 / 2 / 3 s.
+Each component is cut into ``V`` uniform bins of width ``w`` placed so that zero motion is a bin
+centre exactly: bin ``b`` decodes to ``(b - z) * w`` with ``z`` the zero bin, so a stopped or
+straight-driving ego decodes to exactly (0, 0, 0) instead of a bias that compounds over the
+horizon. ``w`` and ``z`` are the smallest width and its zero bin whose V bins cover the range
+(configured, or fitted to the training motions as robust percentiles) widened to contain zero.
+One token is the paper's ``ix + iy * V_x + itheta * V_x * V_y``; the world model's factorised pose
+heads predict the three component bins (:meth:`MotionTokenizer.split_tokens`,
+:meth:`~MotionTokenizer.join_bins`, :meth:`~MotionTokenizer.decode_bins`).
 
-Saved as one JSON file (config + fitted ranges), written atomically; loading refuses a file of
-another format, version or config.
+Why uniform bins: the planning floor is dominated by errors that repeat step after step (a
+constant speed lands in the same bin every step, so the dx error grows linearly with the
+horizon, and a heading error grows the lateral error quadratically), so what matters is the
+largest bin width where motions are common; with factorised heads a fine grid (hundreds of bins
+per component) costs the world model only a wider softmax per head, and a uniform grid keeps
+zero a centre for any range, including asymmetric ones (dx is almost never negative).
+
+Motions outside the covered range are clamped into the edge bins and counted, since a world
+model can only ever say what its vocabulary holds: :meth:`MotionTokenizer.round_trip_error`
+reports what that costs, per step and as the planning L2 floor at 1 / 2 / 3 s.
+
+Saved as one JSON file (config + bin widths and zero bins), written atomically; loading refuses a
+file of another format, version or config.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -20,13 +33,13 @@ import numpy as np
 import torch
 
 from occtens.config import ConfigError, from_dict, to_dict
-from occtens.io import atomic_write_json
+from occtens.io import atomic_write_json, read_json
 from occtens.tokenizer.config import MotionTokenizerConfig
 
-__all__ = ["MotionTokenizer", "MotionTokenizerError", "compose_trajectory"]
+__all__ = ["MotionTokenizer", "MotionTokenizerError", "compose_trajectory", "zero_centred_bins"]
 
 FORMAT = "occtens-motion-tokenizer"
-VERSION = 1
+VERSION = 2  # 1: bins from range_min, without a centre at zero
 
 
 class MotionTokenizerError(ValueError):
@@ -52,19 +65,33 @@ def compose_trajectory(motions_NT3: np.ndarray) -> np.ndarray:
     return pos
 
 
-class MotionTokenizer:
-    """Uniform (dx, dy, dtheta) quantizer; ``fit`` it on training motions unless ranges are configured."""
+def zero_centred_bins(lo: float, hi: float, V: int) -> tuple[float, int]:
+    """The narrowest ``V`` equal bins with a centre at 0 that cover ``[min(lo, 0), max(hi, 0)]``.
 
-    def __init__(self, cfg: MotionTokenizerConfig, range_min: tuple[float, float, float] | None = None,
-                 range_max: tuple[float, float, float] | None = None) -> None:
+    Returns ``(w, z)``: bin ``b`` is centred at ``(b - z) * w`` and covers ``(b - z -/+ 0.5) * w``,
+    so the bins span ``[-(z + 0.5) w, (V - z - 0.5) w]``. For each zero bin z the width must cover
+    both sides, ``w(z) = max(-lo / (z + 0.5), hi / (V - z - 0.5))``; the smallest over z wins
+    (ties to the lower z).
+    """
+    lo, hi = min(float(lo), 0.0), max(float(hi), 0.0)
+    if not hi > lo:
+        raise ValueError(f"range [{lo}, {hi}] is empty")
+    z = np.arange(V, dtype=np.float64)
+    w = np.maximum(-lo / (z + 0.5), hi / (V - z - 0.5))
+    best = int(np.argmin(w))
+    return float(w[best]), best
+
+
+class MotionTokenizer:
+    """Zero-centred uniform (dx, dy, dtheta) quantizer; ``fit`` it on training motions unless ranges are configured."""
+
+    def __init__(self, cfg: MotionTokenizerConfig) -> None:
         cfg.validate()
         self.cfg = cfg
-        lo = range_min if range_min is not None else cfg.range_min
-        hi = range_max if range_max is not None else cfg.range_max
-        self.range_min: np.ndarray | None = None if lo is None else np.asarray(lo, dtype=np.float64)
-        self.range_max: np.ndarray | None = None if hi is None else np.asarray(hi, dtype=np.float64)
-        if self.range_min is not None:
-            self._check_ranges("MotionTokenizer")
+        self.bin_width: np.ndarray | None = None  # (3,) float64
+        self.zero_bin: np.ndarray | None = None  # (3,) int64
+        if cfg.range_min is not None and cfg.range_max is not None:
+            self._set_bins(np.asarray(cfg.range_min, dtype=np.float64), np.asarray(cfg.range_max, dtype=np.float64))
         self.num_clamped = np.zeros(3, dtype=np.int64)  # per component, over all encode calls
         self.num_encoded = 0
 
@@ -74,28 +101,47 @@ class MotionTokenizer:
         return self.cfg.vocab_size
 
     @property
-    def fitted(self) -> bool:
-        return self.range_min is not None
+    def num_bins(self) -> tuple[int, int, int]:
+        """(V_x, V_y, V_theta): the sizes of the three factorised pose heads."""
+        return self.cfg.num_bins
 
     @property
-    def bin_width(self) -> np.ndarray:
-        self._need_ranges()
-        return (self.range_max - self.range_min) / np.asarray(self.cfg.num_bins, dtype=np.float64)
+    def fitted(self) -> bool:
+        return self.bin_width is not None
 
-    def _need_ranges(self) -> None:
-        if self.range_min is None:
+    @property
+    def range_min(self) -> np.ndarray:
+        """(3,) lower edge of the first bin of each component (motions below it are clamped)."""
+        self._need_bins()
+        return -(self.zero_bin + 0.5) * self.bin_width
+
+    @property
+    def range_max(self) -> np.ndarray:
+        """(3,) upper edge of the last bin of each component (motions above it are clamped)."""
+        self._need_bins()
+        return (np.asarray(self.num_bins) - self.zero_bin - 0.5) * self.bin_width
+
+    def _need_bins(self) -> None:
+        if self.bin_width is None:
             raise MotionTokenizerError("motion tokenizer has no ranges: configure range_min/range_max or call fit()")
 
-    def _check_ranges(self, where: str) -> None:
-        for name, r in (("range_min", self.range_min), ("range_max", self.range_max)):
-            if r is None or r.shape != (3,) or not np.all(np.isfinite(r)):
-                raise MotionTokenizerError(f"{where}: {name} must be 3 finite numbers, got {r}")
-        if not np.all(self.range_max > self.range_min):
-            raise MotionTokenizerError(f"{where}: range_max {self.range_max} must exceed range_min {self.range_min}")
+    def _set_bins(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Bins that cover [lo, hi] (and zero) per component, zero on a bin centre."""
+        wz = [zero_centred_bins(a, b, V) for a, b, V in zip(lo, hi, self.num_bins)]
+        self.bin_width = np.array([w for w, _ in wz], dtype=np.float64)
+        self.zero_bin = np.array([z for _, z in wz], dtype=np.int64)
+        self._check_bins("MotionTokenizer")
+
+    def _check_bins(self, where: str) -> None:
+        w, z = self.bin_width, self.zero_bin
+        if w is None or w.shape != (3,) or not np.all(np.isfinite(w)) or not np.all(w > 0):
+            raise MotionTokenizerError(f"{where}: bin_width must be 3 finite numbers > 0, got {w}")
+        if z is None or z.shape != (3,) or np.any(z < 0) or np.any(z >= np.asarray(self.num_bins)):
+            raise MotionTokenizerError(f"{where}: zero_bin must be 3 bins within num_bins {self.num_bins}, got {z}")
 
     # ------------------------------------------------------------------ fitting
     def fit(self, motions: np.ndarray | torch.Tensor) -> "MotionTokenizer":
-        """Set the ranges from training motions (..., 3): robust percentiles widened by a margin.
+        """Set the bins from training motions (..., 3): robust percentiles widened by a margin (and to zero).
 
         Ranges given in the config win: then this only checks there is data and returns.
         """
@@ -106,60 +152,81 @@ class MotionTokenizer:
         if self.cfg.range_min is not None:
             return self
         p = self.cfg.fit_percentile
-        lo = np.percentile(m, p, axis=0)
-        hi = np.percentile(m, 100.0 - p, axis=0)
-        span = hi - lo
-        # a component that never varies (e.g. a straight-driving toy set) still needs a non-empty range;
+        lo = np.minimum(np.percentile(m, p, axis=0), 0.0)
+        hi = np.maximum(np.percentile(m, 100.0 - p, axis=0), 0.0)
+        # a component that never moves (e.g. dy of a straight-driving toy set) still needs bins;
         # spans below a micrometre / microradian are float noise (e.g. 1e-17 from pose round trips)
-        flat = ~(span > 1e-6)
-        half = np.maximum(np.abs(lo), 1e-3) / 2
-        lo, hi = np.where(flat, lo - half, lo), np.where(flat, hi + half, hi)
+        flat = ~(hi - lo > 1e-6)
+        lo, hi = np.where(flat, lo - 1e-3, lo), np.where(flat, hi + 1e-3, hi)
         span = hi - lo
-        self.range_min = lo - self.cfg.fit_margin * span
-        self.range_max = hi + self.cfg.fit_margin * span
-        self._check_ranges("fit")
+        self._set_bins(lo - self.cfg.fit_margin * span, hi + self.cfg.fit_margin * span)
         return self
 
     # ------------------------------------------------------------------ tokens
     def bins(self, motions: np.ndarray | torch.Tensor) -> np.ndarray:
-        """(..., 3) motions -> (..., 3) int64 bin indices (clamped into range, and counted)."""
-        self._need_ranges()
+        """(..., 3) motions -> (..., 3) int64 bin indices (nearest centre, clamped into range, and counted)."""
+        self._need_bins()
         m = _as_numpy(motions).astype(np.float64)
         if m.shape[-1] != 3:
             raise ValueError(f"motions must end in 3 components (dx, dy, dtheta), got shape {m.shape}")
         if not np.all(np.isfinite(m)):
             raise ValueError("motions contain NaN or inf")
-        V = np.asarray(self.cfg.num_bins)
-        u = (m - self.range_min) / (self.range_max - self.range_min) * V
-        out = np.floor(u).astype(np.int64)
-        clamped = (out < 0) | (out > V - 1)
-        # the top edge itself belongs to the last bin, not out of range
-        clamped &= ~np.isclose(m, self.range_max)
+        V = np.asarray(self.num_bins)
+        u = m / self.bin_width + self.zero_bin  # in bin units; bin b covers [b - 0.5, b + 0.5)
+        # a motion on the covered range's outer edge (up to float rounding) is inside, not clamped
+        clamped = (u < -0.5 - 1e-9) | (u > V - 0.5 + 1e-9)
         self.num_clamped += clamped.reshape(-1, 3).sum(0)
         self.num_encoded += int(np.prod(m.shape[:-1]))
-        return np.clip(out, 0, V - 1)
+        return np.clip(np.floor(u + 0.5).astype(np.int64), 0, V - 1)
+
+    def join_bins(self, bins):
+        """(..., 3) component bins -> (...) tokens ``ix + iy * V_x + itheta * V_x * V_y`` (numpy or torch, int64)."""
+        self._check_bin_range(bins)
+        vx, vy, _ = self.num_bins
+        return bins[..., 0] + bins[..., 1] * vx + bins[..., 2] * (vx * vy)
+
+    def split_tokens(self, tokens):
+        """(...) tokens -> (..., 3) int64 component bins (ix, iy, itheta); numpy or torch, on the tokens' device."""
+        if (tokens < 0).any() or (tokens >= self.vocab_size).any():
+            raise ValueError(f"motion tokens must be in [0, {self.vocab_size}), got {tokens.min()}..{tokens.max()}")
+        vx, vy, _ = self.num_bins
+        parts = [tokens % vx, (tokens // vx) % vy, tokens // (vx * vy)]
+        if isinstance(tokens, torch.Tensor):
+            return torch.stack(parts, dim=-1).long()
+        return np.stack(parts, axis=-1).astype(np.int64)
+
+    def decode_bins(self, bins):
+        """(..., 3) component bins -> (..., 3) bin-centre motions ``(b - z) * w`` (zero bin -> exactly 0).
+
+        A tensor gives a float32 tensor on its device, anything else a float64 array.
+        """
+        self._need_bins()
+        self._check_bin_range(bins)
+        if isinstance(bins, torch.Tensor):
+            z = torch.as_tensor(self.zero_bin, device=bins.device)
+            w = torch.as_tensor(self.bin_width, dtype=torch.float64, device=bins.device)
+            return ((bins.long() - z).double() * w).float()
+        return (np.asarray(bins, dtype=np.int64) - self.zero_bin) * self.bin_width
+
+    def _check_bin_range(self, bins) -> None:
+        V = np.asarray(self.num_bins)
+        if bins.shape[-1] != 3:
+            raise ValueError(f"motion bins must end in 3 components (ix, iy, itheta), got shape {tuple(bins.shape)}")
+        b = _as_numpy(bins).reshape(-1, 3)
+        if b.size and (np.any(b < 0) or np.any(b >= V)):
+            raise ValueError(f"motion bins must be in [0, {tuple(V)}) per component, got {b.min(0)}..{b.max(0)}")
 
     def encode(self, motions):
-        """(..., 3) motions -> (...) long tokens; numpy in -> numpy out, torch in -> torch out."""
-        b = self.bins(motions)
-        vx, vy, _ = self.cfg.num_bins
-        tok = b[..., 0] + b[..., 1] * vx + b[..., 2] * (vx * vy)
+        """(..., 3) motions -> (...) int64 tokens; numpy in -> numpy out, torch in -> torch out."""
+        tok = self.join_bins(self.bins(motions))
         if isinstance(motions, torch.Tensor):
             return torch.from_numpy(tok).to(motions.device)
         return tok
 
     def decode(self, tokens):
         """(...) tokens -> (..., 3) bin-centre motions (float32 tensor for a tensor, float64 array otherwise)."""
-        self._need_ranges()
-        t = _as_numpy(tokens).astype(np.int64)
-        if t.size and (t.min() < 0 or t.max() >= self.vocab_size):
-            raise ValueError(f"motion tokens must be in [0, {self.vocab_size}), got {t.min()}..{t.max()}")
-        vx, vy, _ = self.cfg.num_bins
-        b = np.stack([t % vx, (t // vx) % vy, t // (vx * vy)], axis=-1)
-        m = self.range_min + (b + 0.5) * self.bin_width
-        if isinstance(tokens, torch.Tensor):
-            return torch.from_numpy(m.astype(np.float32)).to(tokens.device)
-        return m
+        t = tokens.long() if isinstance(tokens, torch.Tensor) else np.asarray(tokens).astype(np.int64)
+        return self.decode_bins(self.split_tokens(t))
 
     def round_trip_error(self, motions, horizons_s: tuple[float, ...] = (1.0, 2.0, 3.0)) -> dict[str, Any]:
         """What decode(encode(m)) loses: per-step errors and the planning L2 floor.
@@ -206,9 +273,9 @@ class MotionTokenizer:
 
     # ------------------------------------------------------------------ files
     def to_dict(self) -> dict[str, Any]:
-        self._need_ranges()
+        self._need_bins()
         return {"format": FORMAT, "version": VERSION, "config": to_dict(self.cfg),
-                "range_min": self.range_min.tolist(), "range_max": self.range_max.tolist()}
+                "bin_width": self.bin_width.tolist(), "zero_bin": self.zero_bin.tolist()}
 
     def save(self, path: str | Path) -> Path:
         return atomic_write_json(path, self.to_dict())
@@ -216,16 +283,13 @@ class MotionTokenizer:
     @classmethod
     def load(cls, path: str | Path, expected_config: MotionTokenizerConfig | None = None) -> "MotionTokenizer":
         path = Path(path)
-        try:
-            d = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise MotionTokenizerError(f"{path}: motion tokenizer file not found") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise MotionTokenizerError(f"{path}: unreadable ({e})") from None
+        d = read_json(path, "motion tokenizer file", MotionTokenizerError)
         if not isinstance(d, dict) or d.get("format") != FORMAT:
             raise MotionTokenizerError(f"{path}: not an {FORMAT} file")
         if d.get("version") != VERSION:
-            raise MotionTokenizerError(f"{path}: version {d.get('version')!r}, this code reads {VERSION}")
+            raise MotionTokenizerError(
+                f"{path}: version {d.get('version')!r}, this code reads {VERSION} (bins centred on zero motion); "
+                "fit a new one: delete the file and re-run `occtens tokenize` or `occtens train tokenizer`")
         try:
             cfg = from_dict(MotionTokenizerConfig, d["config"])
         except (ConfigError, KeyError) as e:
@@ -234,14 +298,13 @@ class MotionTokenizer:
             a, b = to_dict(cfg), to_dict(expected_config)
             diff = sorted(k for k in a if a[k] != b.get(k))
             raise MotionTokenizerError(f"{path}: saved motion tokenizer config differs from the expected one in {diff}")
-        try:
-            lo = np.asarray(d["range_min"], dtype=np.float64)
-            hi = np.asarray(d["range_max"], dtype=np.float64)
-        except (KeyError, TypeError, ValueError) as e:
-            raise MotionTokenizerError(f"{path}: missing or bad ranges ({e})") from None
         tok = cls(cfg)
-        tok.range_min, tok.range_max = lo, hi
-        tok._check_ranges(str(path))
+        try:
+            tok.bin_width = np.asarray(d["bin_width"], dtype=np.float64)
+            tok.zero_bin = np.asarray(d["zero_bin"], dtype=np.int64)
+        except (KeyError, TypeError, ValueError) as e:
+            raise MotionTokenizerError(f"{path}: missing or bad bins ({e})") from None
+        tok._check_bins(str(path))
         return tok
 
 
