@@ -4,10 +4,12 @@ Public API (contracts 7 and 10)::
 
     cfg = presets.get_preset("cpu").tokenizer            # TokenizerConfig
     tok = SceneTokenizer(cfg)                           # or load_tokenizer(RUN_DIR) (eval mode)
+    tok = load_frozen_tokenizer(RUN_DIR)                 # the world model's: eval, no gradients
     idx = tok.encode(labels_BXYZ)                        # [ (B, s_k, s_k) long ] per scale
     f_hat = tok.indices_to_fhat(idx)                     # (B, C, S, S)
     x_tf = tok.teacher_forcing_inputs(idx)               # (B, sum_{k>=2} s_k^2, C): world-model inputs
     f_hat, x_next = tok.next_scale_input(k, f_hat, idx_k)  # the same, one scale at a time (k 0-based)
+                                                         # (token paths: float32, autocast off)
     logits = tok.decode(f_hat)                           # (B, num_classes, X, Y, Z)
     labels = tok.decode_labels(f_hat)                    # uint8 (B, X, Y, Z)
     out = tok(labels_BXYZ)                               # training pass -> TokenizerOutput
@@ -16,6 +18,7 @@ Public API (contracts 7 and 10)::
 
     mt = MotionTokenizer(MotionTokenizerConfig()).fit(train_motions_N3)
     tokens = mt.encode(motions_..3); motions = mt.decode(tokens); mt.round_trip_error(seqs)
+    bins = mt.split_tokens(tokens); tokens = mt.join_bins(bins); motions = mt.decode_bins(bins)  # (..., 3)
 """
 
 from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig, TokenizerLossConfig
@@ -26,6 +29,7 @@ from occtens.tokenizer.scene import (
     LabelRangeError,
     SceneTokenizer,
     TokenizerOutput,
+    load_frozen_tokenizer,
     load_tokenizer,
     save_tokenizer,
 )
@@ -41,5 +45,6 @@ __all__ = [
     "MotionTokenizer",
     "LabelRangeError",
     "load_tokenizer",
+    "load_frozen_tokenizer",
     "save_tokenizer",
 ]

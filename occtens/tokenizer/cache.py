@@ -3,6 +3,7 @@
 Layout of ``OUT``::
 
     OUT/manifest.json            format, version, tokenizer config + weights checksum, scales,
+                                 the precision (float32) and device the tokens were made with,
                                  the motion tokenizer file, and per scene {name, file, frames}
     OUT/motion_tokenizer.json    the motion tokenizer used (fitted here or copied from --motion)
     OUT/scenes/<scene>.npz       per scene, frames in time order:
@@ -14,13 +15,15 @@ Layout of ``OUT``::
 
 Every file is written atomically and the manifest last, so a crash leaves either no manifest or
 one that lists only complete scene files. :func:`load_token_cache` checks the manifest against
-the tokenizer that will consume it.
+the tokenizer that will consume it. The tokens are the float32 choices of
+:meth:`SceneTokenizer.encode` (autocast off); the device is recorded because float32 results can
+differ between devices (CUDA convolutions use TF32 by default), which flips rare near-ties
+between two codes.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 import re
 from pathlib import Path
 from typing import Any
@@ -29,12 +32,12 @@ import numpy as np
 import torch
 
 from occtens.config import to_dict
-from occtens.io import atomic_save_npz, atomic_write_json
+from occtens.io import atomic_save_npz, atomic_write_json, read_json
 
 __all__ = ["tokenize_split", "load_token_cache", "load_scene_tokens", "TokenCacheError", "FORMAT", "VERSION"]
 
 FORMAT = "occtens-token-cache"
-VERSION = 1
+VERSION = 2  # 1: no precision / device recorded (tokens possibly made under autocast)
 
 
 class TokenCacheError(ValueError):
@@ -125,6 +128,8 @@ def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_
         "scales": list(model.cfg.scales),
         "codebook_size": V,
         "index_dtype": np.dtype(idx_dtype).name,
+        "precision": "float32",
+        "device": str(torch.device(device)),
         "motion_tokenizer": "motion_tokenizer.json",
         "motion_vocab_size": motion_tokenizer.vocab_size,
         "num_frames": sum(e["frames"] for e in entries),
@@ -139,14 +144,13 @@ def load_token_cache(cache_dir: str | Path, model=None) -> dict[str, Any]:
     """The manifest of a token cache; with ``model`` given, refuses tokens made by another tokenizer."""
     cache_dir = Path(cache_dir)
     path = cache_dir / "manifest.json"
-    try:
-        m = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise TokenCacheError(f"{path}: not found (run `occtens tokenize` first, or the run did not finish)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise TokenCacheError(f"{path}: unreadable ({e})") from None
-    if not isinstance(m, dict) or m.get("format") != FORMAT or m.get("version") != VERSION:
-        raise TokenCacheError(f"{path}: not an {FORMAT} v{VERSION} manifest")
+    m = read_json(path, "token cache manifest", TokenCacheError,
+                  missing_msg="not found (run `occtens tokenize` first, or the run did not finish)")
+    if not isinstance(m, dict) or m.get("format") != FORMAT:
+        raise TokenCacheError(f"{path}: not an {FORMAT} manifest")
+    if m.get("version") != VERSION:
+        raise TokenCacheError(f"{path}: token cache version {m.get('version')!r}, this code reads {VERSION} "
+                              "(tokens made in float32, precision and device recorded): re-run `occtens tokenize`")
     if model is not None:
         if m["tokenizer"]["config"] != to_dict(model.cfg):
             raise TokenCacheError(f"{path}: tokens were made by a tokenizer with another config")

@@ -10,7 +10,7 @@ from pathlib import Path
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this area's subcommands to the ``occtens`` parser."""
     p = sub.add_parser("tokenize", help="tokenize a split with a trained scene tokenizer (token cache for the world model)")
-    p.add_argument("--checkpoint", required=True, help="tokenizer folder (config.json + model.safetensors) or its run folder")
+    p.add_argument("--checkpoint", required=True, help="tokenizer run folder (config.json + model.safetensors)")
     p.add_argument("--data", required=True, help="scene index JSON (the output of `occtens index`)")
     p.add_argument("--split", default="train", help="split of the index (default: train)")
     p.add_argument("--out", required=True, help="output folder (manifest.json, scenes/*.npz, motion_tokenizer.json)")
@@ -32,10 +32,9 @@ def _motion_tokenizer(args: argparse.Namespace, index):
 
     if args.motion is not None:
         return MotionTokenizer.load(args.motion), str(args.motion)
-    ckpt = Path(args.checkpoint)
-    for cand in (ckpt / "motion_tokenizer.json", ckpt.parent / "motion_tokenizer.json"):
-        if cand.is_file():
-            return MotionTokenizer.load(cand), str(cand)
+    cand = Path(args.checkpoint) / "motion_tokenizer.json"
+    if cand.is_file():
+        return MotionTokenizer.load(cand), str(cand)
     try:
         bins = tuple(int(v) for v in args.motion_bins.split(","))
     except ValueError:

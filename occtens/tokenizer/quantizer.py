@@ -12,18 +12,42 @@ Use sites:
   :meth:`restart_dead_codes`;
 - tokenizing a dataset: :meth:`encode`;
 - the world model: :meth:`indices_to_fhat`, :meth:`teacher_forcing_inputs`, :meth:`next_scale_input`.
+
+Every one of them runs in float32 with autocast off (:func:`float32`), as VAR's quantizer does: the
+nearest-code choice is an argmin over distances that differ in the third or fourth digit, so
+under bf16 autocast a few percent of the codes change, and the tokens a world model trains on
+under autocast would not be the ones the float32 token cache holds.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from typing import Callable, TypeVar
 
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["Phi", "MultiScaleQuantizer", "QuantizerOutput"]
+__all__ = ["Phi", "MultiScaleQuantizer", "QuantizerOutput", "float32"]
+
+M = TypeVar("M", bound=Callable)
+
+
+def float32(method: M) -> M:
+    """Run a module's method with autocast off on the device of its first parameter.
+
+    The method itself casts its tensor inputs with ``.float()``; the parameters are float32.
+    """
+
+    @functools.wraps(method)
+    def run(self: nn.Module, *args, **kwargs):
+        device_type = next(self.parameters()).device.type
+        with torch.autocast(device_type=device_type, enabled=False):
+            return method(self, *args, **kwargs)
+
+    return run  # type: ignore[return-value]
 
 
 class Phi(nn.Module):
@@ -92,6 +116,7 @@ class MultiScaleQuantizer(nn.Module):
         d_NV = r.pow(2).sum(1, keepdim=True) - 2.0 * r @ E.t() + E.pow(2).sum(1)[None, :]
         return d_NV.argmin(dim=1)
 
+    @float32
     def scale_contribution(self, k: int, idx_Bss: Tensor) -> Tensor:
         """h_k = Phi(upsample(E[idx_k], S)) (B, C, S, S): what scale k adds to f_hat."""
         S = self.latent_size
@@ -112,6 +137,7 @@ class MultiScaleQuantizer(nn.Module):
             raise ValueError(f"latent must be (B, {self.code_dim}, {S}, {S}), got {tuple(f_BCSS.shape)}")
 
     # ------------------------------------------------------------------ training
+    @float32
     def quantize(self, f_BCSS: Tensor, mix: float = 1.0) -> QuantizerOutput:
         """Training pass: f_hat (straight-through), VQ loss, indices and per-scale usage.
 
@@ -126,6 +152,7 @@ class MultiScaleQuantizer(nn.Module):
         self._check_latent(f_BCSS)
         if not 0.0 <= mix <= 1.0:
             raise ValueError(f"quantizer mix must be in [0, 1], got {mix}")
+        f_BCSS = f_BCSS.float()
         f_nograd = f_BCSS.detach()
         f_rest = f_nograd.clone()
         f_hat = torch.zeros_like(f_nograd)
@@ -225,10 +252,11 @@ class MultiScaleQuantizer(nn.Module):
 
     # ------------------------------------------------------------------ inference / world model
     @torch.no_grad()
+    @float32
     def encode(self, f_BCSS: Tensor) -> list[Tensor]:
         """Latent -> indices per scale, each (B, s_k, s_k) long (the same choices as :meth:`quantize`)."""
         self._check_latent(f_BCSS)
-        f_rest = f_BCSS.clone()
+        f_rest = f_BCSS.float().clone()
         out: list[Tensor] = []
         for k, s in enumerate(self.scales):
             r_BCss = self._downsample(f_rest, s)
@@ -241,6 +269,7 @@ class MultiScaleQuantizer(nn.Module):
         if len(idx_list) != len(self.scales):
             raise ValueError(f"expected indices for {len(self.scales)} scales, got {len(idx_list)}")
 
+    @float32
     def indices_to_fhat(self, idx_list: list[Tensor]) -> Tensor:
         """Indices per scale -> f_hat (B, C, S, S) = sum_k h_k."""
         self._check_indices(idx_list)
@@ -250,6 +279,7 @@ class MultiScaleQuantizer(nn.Module):
             f_hat = h if f_hat is None else f_hat + h
         return f_hat  # type: ignore[return-value]
 
+    @float32
     def teacher_forcing_inputs(self, idx_list: list[Tensor]) -> Tensor:
         """The world model's next-scale inputs (B, sum_{k>=2} s_k^2, C).
 
@@ -269,6 +299,7 @@ class MultiScaleQuantizer(nn.Module):
             return self.codebook.weight.new_zeros(B, 0, self.code_dim)
         return torch.cat(blocks, dim=1)
 
+    @float32
     def next_scale_input(self, k: int, f_hat_BCSS: Tensor | None, idx_k: Tensor) -> tuple[Tensor, Tensor | None]:
         """One inference step: add scale ``k`` (0-based) to f_hat, return the input for scale k + 1.
 
@@ -279,7 +310,7 @@ class MultiScaleQuantizer(nn.Module):
         if not 0 <= k < len(self.scales):
             raise ValueError(f"scale index k={k} outside 0..{len(self.scales) - 1}")
         h = self.scale_contribution(k, idx_k)
-        f_hat = h if f_hat_BCSS is None or k == 0 else f_hat_BCSS + h
+        f_hat = h if f_hat_BCSS is None or k == 0 else f_hat_BCSS.float() + h
         if k == len(self.scales) - 1:
             return f_hat, None
         nxt = self._downsample(f_hat, self.scales[k + 1])

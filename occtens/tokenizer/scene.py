@@ -11,6 +11,9 @@ layers work on patch x patch columns folded into channels, so nothing runs at fu
 Methods by use site (contract 7): :meth:`SceneTokenizer.encode`, :meth:`indices_to_fhat`,
 :meth:`teacher_forcing_inputs`, :meth:`next_scale_input`, :meth:`decode`, :meth:`decode_labels`;
 training: :meth:`forward` -> :class:`TokenizerOutput` (the losses live in ``losses.py``).
+``encode`` (encoder and quantizer) and the quantizer's token paths run in float32 with autocast
+off, so tokens do not depend on the precision the caller runs in; the world model loads the
+tokenizer with :func:`load_frozen_tokenizer`.
 """
 
 from __future__ import annotations
@@ -23,12 +26,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from occtens.config import to_dict
 from occtens.pretrained import CheckpointError, load_pretrained_config, load_pretrained_state, save_pretrained
 from occtens.tokenizer.config import TokenizerConfig
-from occtens.tokenizer.quantizer import MultiScaleQuantizer
+from occtens.tokenizer.quantizer import MultiScaleQuantizer, float32
 
-__all__ = ["SceneTokenizer", "TokenizerOutput", "LabelRangeError", "load_tokenizer", "save_tokenizer",
-           "check_labels"]
+__all__ = ["SceneTokenizer", "TokenizerOutput", "LabelRangeError", "load_tokenizer", "load_frozen_tokenizer",
+           "save_tokenizer", "check_labels"]
 
 KIND = "TokenizerConfig"
 
@@ -170,10 +174,6 @@ class TokenizerOutput:
         K = self.logits_flat.shape[1]
         return _from_voxel_order(self.logits_flat, self.batch_size, self.grid_shape, self.patch, K).permute(0, 4, 1, 2, 3)
 
-    def usage_fraction(self) -> list[float]:
-        """Per scale, the fraction of the codebook used in this batch (for logs)."""
-        return [float((u > 0).float().mean()) for u in self.usage]
-
 
 def _to_voxel_order(v_BXYZ: Tensor, p: int) -> Tensor:
     """(B, X, Y, Z) -> (B, X/p, Y/p, p, p, Z) contiguous (patch-major voxel order); p = 1: unchanged."""
@@ -273,8 +273,9 @@ class SceneTokenizer(nn.Module):
 
     # ------------------------------------------------------------------ token use sites
     @torch.no_grad()
+    @float32
     def encode(self, labels_BXYZ: Tensor) -> list[Tensor]:
-        """Labels -> token indices per scale, each (B, s_k, s_k) long."""
+        """Labels -> token indices per scale, each (B, s_k, s_k) long (float32 whatever the autocast)."""
         return self.quantizer.encode(self.encode_latent(labels_BXYZ))
 
     def indices_to_fhat(self, idx_list: list[Tensor]) -> Tensor:
@@ -311,21 +312,29 @@ def save_tokenizer(run_dir: str | Path, model: SceneTokenizer, extra: dict | Non
 
 def load_tokenizer(run_dir: str | Path, expected_config: TokenizerConfig | None = None,
                    map_location: str | torch.device = "cpu") -> SceneTokenizer:
-    """The trained tokenizer in ``run_dir`` in eval mode; refuses a mismatched config or bad weights.
+    """The trained tokenizer in ``run_dir`` (``config.json`` + ``model.safetensors``) in eval mode.
 
-    ``run_dir`` may be a training run whose weights sit in ``run_dir/model`` (the folder holding
-    ``config.json`` is searched first at ``run_dir`` itself).
+    Refuses a config other than ``expected_config`` (when given) and weights that do not match
+    ``config.json``.
     """
     run_dir = Path(run_dir)
-    if not (run_dir / "config.json").is_file() and (run_dir / "model" / "config.json").is_file():
-        run_dir = run_dir / "model"
     cfg = load_pretrained_config(run_dir, TokenizerConfig, kind=KIND)
     if expected_config is not None and cfg != expected_config:
-        from occtens.config import to_dict
-
         a, b = to_dict(cfg), to_dict(expected_config)
         diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
         raise CheckpointError(f"{run_dir / 'config.json'}: saved tokenizer config differs from the expected one in {diff}")
     model = SceneTokenizer(cfg)
     load_pretrained_state(run_dir, model, cfg, kind=KIND)
     return model.to(map_location).eval()
+
+
+def load_frozen_tokenizer(run_dir: str | Path, map_location: str | torch.device = "cpu") -> SceneTokenizer:
+    """The tokenizer as the world model's fixed dependency: eval mode, no parameter requires grad.
+
+    Its token paths (``encode``, ``indices_to_fhat``, ``teacher_forcing_inputs``,
+    ``next_scale_input``) run in float32 with autocast off, so a world model trained or run under
+    bf16 autocast sees the same tokens and inputs as the float32 token cache.
+    """
+    model = load_tokenizer(run_dir, map_location=map_location)
+    model.requires_grad_(False)
+    return model

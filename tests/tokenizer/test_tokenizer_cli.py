@@ -67,6 +67,7 @@ def test_tokenize_writes_a_cache_that_matches_encode(setup, capsys):
     man = load_token_cache(out, model)
     assert [e["name"] for e in man["scenes"]] == ["s0", "s1"] and man["num_frames"] == 5
     assert man["index_dtype"] == "int16"
+    assert (man["precision"], man["device"]) == ("float32", "cpu")
     index = SceneIndex.load(data)
     from occtens.data.labels import load_labels
 
@@ -85,6 +86,12 @@ def test_tokenize_writes_a_cache_that_matches_encode(setup, capsys):
     other = SceneTokenizer(model.cfg)
     with pytest.raises(TokenCacheError, match="other weights"):
         load_token_cache(out, other)
+    # a cache of the previous version (no precision recorded) is refused with what to do
+    old = json.loads((out / "manifest.json").read_text())
+    old["version"] = 1
+    (out / "manifest.json").write_text(json.dumps(old))
+    with pytest.raises(TokenCacheError, match=r"manifest.json: token cache version 1.*re-run `occtens tokenize`"):
+        load_token_cache(out, model)
     # val tokenized with the train cache's motion tokenizer
     assert main(["tokenize", "--checkpoint", str(run), "--data", str(data), "--split", "val", "--out", str(tmp / "tv"),
                  "--motion", str(out / "motion_tokenizer.json"), "--no-progress"]) == 0
