@@ -66,10 +66,11 @@ def _train_step_worker(preset: str, threads: int, repeats: int, batch: int, prec
     from occtens.presets import get_preset
     from occtens.tokenizer import SceneTokenizer, TokenizerLoss
 
-    cfg = get_preset(preset).tokenizer
+    p = get_preset(preset)
+    cfg = p.tokenizer
     torch.manual_seed(0)
     model = SceneTokenizer(cfg).train()
-    loss_fn = TokenizerLoss(cfg)
+    loss_fn = TokenizerLoss(p.tokenizer_recipe.loss, cfg.free_index)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     x = _labels(cfg, batch)
     rss0 = _status_kib("VmRSS")
@@ -100,7 +101,8 @@ def main() -> None:
     from occtens.presets import get_preset
     from occtens.tokenizer import SceneTokenizer
 
-    cfg = get_preset(args.preset).tokenizer
+    preset = get_preset(args.preset)
+    cfg = preset.tokenizer
     torch.manual_seed(0)
     model = SceneTokenizer(cfg).eval()
     n_params = sum(p.numel() for p in model.parameters())
@@ -118,7 +120,7 @@ def main() -> None:
                              args.repeats)
         print(f"  {precision:4s} encode {enc / args.batch:8.1f} ms/frame   decode {dec / args.batch:8.1f} ms/frame")
     if args.loss:
-        _bench_loss(cfg, x, args.repeats)
+        _bench_loss(cfg, preset.tokenizer_recipe.loss, x, args.repeats)
     if args.skip_train:
         return
     ctx_mp = mp.get_context("spawn")
@@ -133,12 +135,11 @@ def main() -> None:
               f"{r['rss_before_mib']:.0f} MiB before the first step)")
 
 
-def _bench_loss(cfg, labels, repeats: int) -> None:
+def _bench_loss(cfg, w, labels, repeats: int) -> None:
     import torch.nn.functional as F
 
     from occtens.tokenizer.losses import fused_recon_loss, geo_scal_loss, lovasz_softmax, sem_scal_loss
 
-    w = cfg.loss
     B = labels.shape[0]
     X, Y, Z = cfg.grid_spec().shape
     K = cfg.num_classes

@@ -6,6 +6,7 @@
 tokenizer:
   scales: [1, 5, 10, 15, 20, 25]
   out_hidden: 512
+tokenizer_recipe:
   loss:
     lovasz_select: hardest
 tokenizer_train:

@@ -7,10 +7,11 @@
   50 x 50 and 25 x 25, 4096 codes of 32 dims, batch 1).
 - :func:`tiny`: for tests: a 32 x 32 x 4 grid whose forward/backward runs in milliseconds.
 
-Each returns a :class:`Preset` bundling the scene tokenizer, the motion tokenizer, the
-tokenizer-stage :class:`TrainConfig` and the world model's sizes. Overrides go through
-:func:`occtens.config.apply_overrides` on the whole bundle, e.g.
-``get_preset("cpu", ["tokenizer.codebook_size=1024", "tokenizer_train.max_steps=50"])``.
+Each returns a :class:`Preset` bundling the scene tokenizer (network), its training recipe, the
+motion tokenizer, the tokenizer-stage :class:`TrainConfig` and the world model's sizes. Overrides
+go through :func:`occtens.config.apply_overrides` on the whole bundle, e.g.
+``get_preset("cpu", ["tokenizer.codebook_size=1024", "tokenizer_recipe.loss.lovasz_select=hardest",
+"tokenizer_train.max_steps=50"])``.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from occtens.config import apply_overrides, load_yaml_overrides
-from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig, TokenizerLossConfig
+from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig, TokenizerLossConfig, TokenizerRecipe
 from occtens.train.config import TrainConfig
 
 __all__ = ["Preset", "WorldSizes", "paper", "cpu", "tiny", "PRESET_NAMES", "get_preset"]
@@ -52,12 +53,15 @@ class Preset:
 
     name: str
     tokenizer: TokenizerConfig
+    tokenizer_recipe: TokenizerRecipe  # how the tokenizer stage trains it (not saved in config.json)
     motion: MotionTokenizerConfig
     tokenizer_train: TrainConfig
     world: WorldSizes = field(default_factory=WorldSizes)
 
     def validate(self) -> None:
         self.tokenizer.validate()
+        self.tokenizer_recipe.validate()
+        self.tokenizer_recipe.check_fits(self.tokenizer)
         self.motion.validate()
         self.tokenizer_train.validate()
         self.world.validate()
@@ -80,8 +84,8 @@ def paper() -> Preset:
             phi_count=4,
             phi_ratio=0.5,
             beta=0.25,
-            loss=TokenizerLossConfig(ce=10.0, lovasz=1.0, geo_scal=0.3, sem_scal=0.5, vq=1.0),
         ),
+        tokenizer_recipe=TokenizerRecipe(loss=TokenizerLossConfig(ce=10.0, lovasz=1.0, geo_scal=0.3, sem_scal=0.5, vq=1.0)),
         motion=MotionTokenizerConfig(num_bins=(128, 64, 128)),
         tokenizer_train=TrainConfig(
             batch_size=8, lr=1e-3, min_lr_ratio=0.01, weight_decay=0.01, warmup_steps=1000, max_steps=100_000,
@@ -94,19 +98,17 @@ def paper() -> Preset:
 def cpu() -> Preset:
     """The CPU demo: full 200 x 200 x 16 grid, no conv at full resolution, 4096 codes, five scales up to 25.
 
-    Measured on two cores, most of a training step is per-voxel work (embedding, class head, loss
-    over 640k voxels x 18 classes), not the convs. So the tokenizer folds 4 x 4 columns into
-    channels on the way in and out (``patch``: its convs run at 50 x 50 and 25 x 25, 128 wide),
-    trains at batch 1 (twice the optimizer steps per minute of batch 2, which learnt faster per
-    wall-clock minute in the same 8-minute comparison), and keeps the paper's 4096 codes, which
-    cost the tokenizer almost nothing. The latent keeps all 625 positions; the coarse scales are few
-    and small, which keeps the world model's sequence short (1 + 1 + 9 + 49 + 169 + 625 tokens per
-    frame). Dead codes are restarted every 100 steps: with 4096 codes and 853 picks per step, a
-    shorter window would restart codes that are merely rare. Frames are augmented by the 8 BEV
-    symmetries: without them the tokenizer memorised the training worlds (train-split recon mIoU 60
-    against val 38 after 50 minutes). The decoder's input slides from the encoder's F to f_hat over
-    the first 400 steps (``quantizer_warmup``): at 800 steps that gave val mIoU 34.7 against 26.5
-    without it (both with out_hidden=512; 16 val frames, one thread, the same schedule).
+    On two cores most of a training step is per-voxel work (embedding, class head, loss over 640k
+    voxels x 18 classes), not the convs. So the tokenizer folds 4 x 4 columns into channels on the
+    way in and out (``patch``: its convs run at 50 x 50 and 25 x 25, 128 wide), trains at batch 1
+    (twice the optimizer steps per minute of batch 2), and keeps the paper's 4096 codes, which cost
+    the tokenizer almost nothing. The latent keeps all 625 positions; the coarse scales are few and
+    small, which keeps the world model's sequence short (1 + 1 + 9 + 49 + 169 + 625 tokens per
+    frame). The recipe restarts dead codes every 100 steps (with 4096 codes and 853 picks per step,
+    a shorter window would restart codes that are merely rare), shows each frame under one of the
+    8 BEV symmetries (the small training sets otherwise let the tokenizer memorise their worlds),
+    and slides the decoder's input from the encoder's F to f_hat over the first 400 steps
+    (``quantizer_warmup``, see :class:`TokenizerRecipe`).
     """
     return Preset(
         name="cpu",
@@ -125,12 +127,9 @@ def cpu() -> Preset:
             phi_count=2,
             phi_ratio=0.5,
             beta=0.25,
-            restart_bank_size=4096,
-            restart_every=100,
-            quantizer_warmup=400,
-            augment=True,
-            loss=TokenizerLossConfig(lovasz_voxels=65536),
         ),
+        tokenizer_recipe=TokenizerRecipe(loss=TokenizerLossConfig(lovasz_voxels=65536), restart_every=100,
+                                         restart_bank_size=4096, quantizer_warmup=400, augment=True),
         motion=MotionTokenizerConfig(num_bins=(128, 64, 128)),
         tokenizer_train=TrainConfig(
             batch_size=1, lr=3e-3, min_lr_ratio=0.05, weight_decay=0.0, warmup_steps=100, max_steps=1600,
@@ -157,8 +156,8 @@ def tiny() -> Preset:
             codebook_size=64,
             scales=(1, 2, 4),
             phi_count=2,
-            restart_bank_size=256,
         ),
+        tokenizer_recipe=TokenizerRecipe(restart_bank_size=256),
         motion=MotionTokenizerConfig(num_bins=(8, 4, 4)),
         tokenizer_train=TrainConfig(
             batch_size=2, lr=1e-3, warmup_steps=1, max_steps=4, ckpt_every=2, log_every=1, val_every=2,

@@ -12,16 +12,17 @@ Public API (contracts 7 and 10)::
                                                          # (token paths: float32, autocast off)
     logits = tok.decode(f_hat)                           # (B, num_classes, X, Y, Z)
     labels = tok.decode_labels(f_hat)                    # uint8 (B, X, Y, Z)
+    recipe = presets.get_preset("cpu").tokenizer_recipe  # TokenizerRecipe: how it is trained
     out = tok(labels_BXYZ)                               # training pass -> TokenizerOutput
-    loss, parts = TokenizerLoss(cfg)(out, labels_BXYZ)
-    tok.quantizer.restart_dead_codes(cfg.restart_min_count, generator=g)   # every cfg.restart_every steps
+    loss, parts = TokenizerLoss(recipe.loss, cfg.free_index)(out, labels_BXYZ)
+    tok.quantizer.restart_dead_codes(recipe.restart_min_count, generator=g)   # every recipe.restart_every steps
 
     mt = MotionTokenizer(MotionTokenizerConfig()).fit(train_motions_N3)
     tokens = mt.encode(motions_..3); motions = mt.decode(tokens); mt.round_trip_error(seqs)
     bins = mt.split_tokens(tokens); tokens = mt.join_bins(bins); motions = mt.decode_bins(bins)  # (..., 3)
 """
 
-from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig, TokenizerLossConfig
+from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig, TokenizerLossConfig, TokenizerRecipe
 from occtens.tokenizer.losses import TokenizerLoss
 from occtens.tokenizer.motion import MotionTokenizer
 from occtens.tokenizer.quantizer import MultiScaleQuantizer
@@ -37,6 +38,7 @@ from occtens.tokenizer.scene import (
 __all__ = [
     "TokenizerConfig",
     "TokenizerLossConfig",
+    "TokenizerRecipe",
     "MotionTokenizerConfig",
     "SceneTokenizer",
     "TokenizerOutput",

@@ -1,8 +1,10 @@
-"""Typed configs of the two tokenizers (DESIGN 3.1, 3.2), saved beside their weights.
+"""Typed configs of the two tokenizers (DESIGN 3.1, 3.2) and of how the scene tokenizer is trained.
 
 One dataclass per component, validated on construction through :func:`occtens.config.from_dict`
-(and by calling :meth:`validate` directly). Every number that changes the network's shapes or the
-meaning of a token lives here, so ``config.json`` identifies exactly one model.
+(and by calling :meth:`validate` directly). :class:`TokenizerConfig` holds every number that
+changes the network's shapes or the meaning of a token and nothing else, so ``config.json``
+identifies exactly one model; :class:`TokenizerRecipe` (loss weights, dead-code restarts,
+quantizer warm-up, augmentation) is how one run trained it, saved with the run's training config.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from dataclasses import dataclass, field
 
 from occtens.grid import GridSpec, get_grid
 
-__all__ = ["TokenizerLossConfig", "TokenizerConfig", "MotionTokenizerConfig"]
+__all__ = ["TokenizerLossConfig", "TokenizerRecipe", "TokenizerConfig", "MotionTokenizerConfig"]
 
 
 @dataclass
@@ -55,8 +57,55 @@ class TokenizerLossConfig:
 
 
 @dataclass
+class TokenizerRecipe:
+    """How the scene tokenizer is trained (read by the tokenizer training task), not what it is.
+
+    Saved with the run's training config (``RUN_DIR/tokenizer_recipe.json``, and the preset in
+    ``run.json``); a resume must use the same recipe.
+    """
+
+    loss: TokenizerLossConfig = field(default_factory=TokenizerLossConfig)
+    # cadence of quantizer.restart_dead_codes
+    restart_every: int = 100  # optimiser steps between restarts; 0 = never
+    restart_min_count: int = 1  # a code picked fewer times than this since the last restart is dead
+    restart_bank_size: int = 4096  # recent residual vectors kept to restart dead codes on
+    # over the first quantizer_warmup optimizer steps the decoder's input slides linearly from the
+    # encoder's F to the quantized f_hat ((1 - a) F + a f_hat, a = (step + 1) / N, still with F's
+    # gradient: SceneTokenizer.forward's quantizer_mix); the VQ loss trains the codes and the
+    # commitment from the first step. The autoencoder then learns its features before the
+    # quantizer's error sets in, instead of learning to decode codes that are still mostly wrong.
+    # 0 = quantized from the first step (VAR)
+    quantizer_warmup: int = 0
+    # each frame is seen under a random one of the 8 symmetries of the square BEV plane (flip x,
+    # flip y, swap x and y); a mirrored street is still a street, and the small synthetic / real
+    # training sets otherwise repeat the same buildings frame after frame
+    augment: bool = False
+
+    def validate(self) -> None:
+        self.loss.validate()
+        for name in ("restart_every", "restart_min_count", "restart_bank_size", "quantizer_warmup"):
+            v = getattr(self, name)
+            low = 0 if name in ("restart_every", "quantizer_warmup") else 1
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"{name} must be an int >= {low}, got {v!r}")
+
+    def check_fits(self, cfg: "TokenizerConfig") -> None:
+        """Refuse a recipe whose per-class weights do not match the tokenizer's grid."""
+        grid = cfg.grid_spec()
+        w = self.loss.class_weights
+        if w is not None and len(w) != grid.num_classes:
+            raise ValueError(
+                f"loss.class_weights: need one weight per class of grid {grid.name} ({grid.num_classes}), got {len(w)}"
+            )
+
+    def __post_init__(self) -> None:
+        if self.loss.class_weights is not None:
+            self.loss.class_weights = tuple(float(w) for w in self.loss.class_weights)
+
+
+@dataclass
 class TokenizerConfig:
-    """The scene tokenizer: encoder, multi-scale residual quantizer, decoder, loss weights.
+    """The scene tokenizer's network: encoder, multi-scale residual quantizer, decoder.
 
     ``grid`` names a built-in :class:`GridSpec`; ``grid_shape`` optionally replaces its (X, Y, Z)
     with a smaller one (same classes, free index, voxel size), which is how the test preset gets a
@@ -89,25 +138,12 @@ class TokenizerConfig:
     scales: tuple[int, ...] = (1, 5, 10, 15, 20, 25)
     phi_count: int = 4  # shared Phi convs, picked by k / (K - 1)
     phi_ratio: float = 0.5  # a in Phi(h) = (1 - a) h + a conv3x3(h)
-    beta: float = 0.25  # commitment weight (the encoder's term of the VQ loss)
-    restart_bank_size: int = 4096  # recent residual vectors kept for dead-code restarts
+    # commitment weight (the encoder's term of the VQ loss): a training weight, kept here because
+    # the quantizer computes its VQ loss itself
+    beta: float = 0.25
     # initial P(free) of every voxel (the class head's bias): most voxels are free, so starting at
     # the prior instead of uniform saves the first few hundred steps of learning just that; None = 0 bias
     free_prior: float | None = 0.9
-    # training cadence of quantizer.restart_dead_codes (read by the tokenizer training task)
-    restart_every: int = 100  # optimiser steps between restarts; 0 = never
-    restart_min_count: int = 1  # a code picked fewer times than this since the last restart is dead
-    # training only: over the first quantizer_warmup optimizer steps the decoder's input slides
-    # linearly from the encoder's F to the quantized f_hat ((1 - a) F + a f_hat, a = (step + 1) / N,
-    # still with F's gradient); the VQ loss trains the codes and the commitment from the first step.
-    # The autoencoder then learns its features before the quantizer's error sets in, instead of
-    # learning to decode codes that are still mostly wrong. 0 = quantized from the first step (VAR)
-    quantizer_warmup: int = 0
-    # training only: each frame is seen under a random one of the 8 symmetries of the square BEV
-    # plane (flip x, flip y, swap x and y); a mirrored street is still a street, and the small
-    # synthetic / real training sets otherwise repeat the same buildings frame after frame
-    augment: bool = False
-    loss: TokenizerLossConfig = field(default_factory=TokenizerLossConfig)
 
     # ------------------------------------------------------------------ derived
     def grid_spec(self) -> GridSpec:
@@ -165,16 +201,11 @@ class TokenizerConfig:
                 f"channels: need log2(downsample / patch) + 1 = {self.num_downsamples + 1} widths "
                 f"(the first conv's resolution down to the latent), got {len(self.channels)}"
             )
-        for name in ("embed_dim", "head_dim", "code_dim", "codebook_size", "phi_count", "restart_bank_size",
-                     "restart_min_count"):
+        for name in ("embed_dim", "head_dim", "code_dim", "codebook_size", "phi_count"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if min(self.channels) < 1:
             raise ValueError(f"channels must be positive, got {self.channels}")
-        if self.restart_every < 0:
-            raise ValueError(f"restart_every must be >= 0, got {self.restart_every}")
-        if not isinstance(self.quantizer_warmup, int) or self.quantizer_warmup < 0:
-            raise ValueError(f"quantizer_warmup must be an int >= 0 (optimizer steps), got {self.quantizer_warmup!r}")
         if self.full_res_blocks is not None and self.full_res_blocks < 0:
             raise ValueError(f"full_res_blocks must be >= 0 or null, got {self.full_res_blocks}")
         if not isinstance(self.out_hidden, int) or self.out_hidden < 0:
@@ -196,17 +227,9 @@ class TokenizerConfig:
             raise ValueError(f"phi_ratio must be in [0, 1], got {self.phi_ratio}")
         if not self.beta >= 0.0:
             raise ValueError(f"beta must be >= 0, got {self.beta}")
-        self.loss.validate()
-        if self.loss.class_weights is not None and len(self.loss.class_weights) != grid.num_classes:
-            raise ValueError(
-                f"loss.class_weights: need one weight per class of grid {grid.name} ({grid.num_classes}), "
-                f"got {len(self.loss.class_weights)}"
-            )
 
     def __post_init__(self) -> None:
         # tuples from JSON lists; validate() runs in from_dict and when a model is built from it
-        if self.loss.class_weights is not None:
-            self.loss.class_weights = tuple(float(w) for w in self.loss.class_weights)
         self.channels = tuple(int(c) for c in self.channels)
         self.scales = tuple(int(s) for s in self.scales)
         if self.grid_shape is not None:

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from occtens.tokenizer.config import TokenizerConfig, TokenizerLossConfig
+from occtens.tokenizer.config import TokenizerLossConfig
 
 __all__ = ["lovasz_softmax", "geo_scal_loss", "sem_scal_loss", "TokenizerLoss", "lovasz_grad", "fused_recon_loss",
            "class_balanced_weights"]
@@ -39,8 +39,8 @@ def _bce_to_one(x: Tensor) -> Tensor:
 def _flat_NK(logits_BKXYZ: Tensor) -> Tensor:
     """(B, K, X, Y, Z) logits -> (N, K) float32, N = B*X*Y*Z voxels in [b, x, y, z] order.
 
-    The decoder's logits are a channels-last view (classes innermost in memory), so this is a free
-    view for them; every loss then reads contiguous rows instead of striding over 640k voxels.
+    For the standalone reference losses, which take logits in the natural layout; training hands
+    the decoder's (N, K) ``logits_flat`` to :func:`fused_recon_loss` directly.
     """
     K = logits_BKXYZ.shape[1]
     flat = logits_BKXYZ.movedim(1, -1).reshape(-1, K)
@@ -352,16 +352,16 @@ def class_balanced_weights(counts_K, power: float) -> tuple[float, ...]:
 
 
 class TokenizerLoss(nn.Module):
-    """``TokenizerLoss(cfg)(out, labels) -> (total, parts)`` (contract 10).
+    """``TokenizerLoss(recipe.loss, cfg.free_index)(out, labels) -> (total, parts)`` (contract 10).
 
     ``parts`` holds each detached unweighted term (``ce``, ``lovasz``, ``geo_scal``, ``sem_scal``,
     ``vq``) for the logs (accuracy is left to the caller, who may already have the argmax).
     """
 
-    def __init__(self, cfg: TokenizerConfig) -> None:
+    def __init__(self, weights: TokenizerLossConfig, free_index: int) -> None:
         super().__init__()
-        self.w = cfg.loss
-        self.free_index = cfg.free_index
+        self.w = weights
+        self.free_index = int(free_index)
 
     def forward(self, out, labels_BXYZ: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         logits_NK = out.logits_flat

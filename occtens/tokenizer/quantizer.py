@@ -138,20 +138,20 @@ class MultiScaleQuantizer(nn.Module):
 
     # ------------------------------------------------------------------ training
     @float32
-    def quantize(self, f_BCSS: Tensor, mix: float = 1.0) -> QuantizerOutput:
+    def quantize(self, f_BCSS: Tensor, quantizer_mix: float = 1.0) -> QuantizerOutput:
         """Training pass: f_hat (straight-through), VQ loss, indices and per-scale usage.
 
         The loss follows VAR: at every scale, on the cumulative f_hat so far,
         ``beta * ||sg(f_hat) - F||^2`` (commitment: pulls the encoder towards the codes) plus
         ``||f_hat - sg(F)||^2`` (pulls codes and Phi towards the encoder; the codebook is learnt by
         gradient), averaged over scales. ``f_hat_st`` carries f_hat's values and F's gradient.
-        ``mix`` < 1 (the quantizer warm-up, TokenizerConfig.quantizer_warmup) gives ``f_hat_st``
-        the values ``(1 - mix) F + mix f_hat`` instead, still with F's gradient; the loss, indices
+        ``quantizer_mix`` = a < 1 (the quantizer warm-up, TokenizerRecipe.quantizer_warmup) gives
+        ``f_hat_st`` the values ``(1 - a) F + a f_hat`` instead, still with F's gradient; the loss, indices
         and usage do not depend on it.
         """
         self._check_latent(f_BCSS)
-        if not 0.0 <= mix <= 1.0:
-            raise ValueError(f"quantizer mix must be in [0, 1], got {mix}")
+        if not 0.0 <= quantizer_mix <= 1.0:
+            raise ValueError(f"quantizer_mix must be in [0, 1], got {quantizer_mix}")
         f_BCSS = f_BCSS.float()
         f_nograd = f_BCSS.detach()
         f_rest = f_nograd.clone()
@@ -174,9 +174,9 @@ class MultiScaleQuantizer(nn.Module):
             usage.append(counts)
             if self.training:
                 self._track(counts, r_NC.detach())
-        # straight-through: F's gradient, the values of F moved ``mix`` of the way to f_hat (all of it
-        # at mix = 1: exactly f_hat's values, since F + (f_hat - F) == (f_hat - F) + F in floating point)
-        f_st = f_BCSS + mix * (f_hat.detach() - f_nograd)
+        # straight-through: F's gradient, the values of F moved ``quantizer_mix`` of the way to f_hat
+        # (all of it at 1: exactly f_hat's values, since F + (f_hat - F) == (f_hat - F) + F in floating point)
+        f_st = f_BCSS + quantizer_mix * (f_hat.detach() - f_nograd)
         return QuantizerOutput(f_hat=f_hat.detach(), f_hat_st=f_st, vq_loss=vq_loss / K, indices=indices, usage=usage)
 
     # ------------------------------------------------------------------ dead codes
@@ -212,8 +212,7 @@ class MultiScaleQuantizer(nn.Module):
         return self._counts_since_restart
 
     @torch.no_grad()
-    def restart_dead_codes(self, min_count: int = 1, generator: torch.Generator | None = None,
-                           noise: float = 0.0) -> int:
+    def restart_dead_codes(self, min_count: int = 1, generator: torch.Generator | None = None) -> int:
         """Move codes picked fewer than ``min_count`` times since the last restart onto recent residuals.
 
         Identical on every DDP rank: the counts are all-reduced (so all ranks agree which codes are
@@ -234,11 +233,7 @@ class MultiScaleQuantizer(nn.Module):
             if not distributed or dist.get_rank() == 0:
                 gen_device = generator.device if generator is not None else torch.device("cpu")
                 pick = torch.randint(0, bank.shape[0], (n_dead,), generator=generator, device=gen_device)
-                new = bank[pick.to(W.device)]
-                if noise > 0:  # optional jitter so codes drawn from one vector do not stay twins
-                    eps = torch.randn(new.shape, generator=generator, device=gen_device).to(W.device)
-                    new = new + noise * new.std() * eps
-                W[dead] = new.to(W.dtype)
+                W[dead] = bank[pick.to(W.device)].to(W.dtype)
         elif n_dead:
             n_dead = 0  # nothing to draw from yet (no training pass on this rank)
         if distributed:

@@ -18,9 +18,11 @@ tokenizer with :func:`load_frozen_tokenizer`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -194,9 +196,13 @@ def _from_voxel_order(flat: Tensor, B: int, grid_shape: tuple[int, int, int], p:
 
 
 class SceneTokenizer(nn.Module):
-    """Occupancy labels <-> K token maps; see the module docstring for the shape story."""
+    """Occupancy labels <-> K token maps; see the module docstring for the shape story.
 
-    def __init__(self, cfg: TokenizerConfig) -> None:
+    ``restart_bank_size`` (a training setting, :class:`TokenizerRecipe`) bounds the residuals the
+    quantizer keeps in training mode for dead-code restarts; it is not part of the weights.
+    """
+
+    def __init__(self, cfg: TokenizerConfig, restart_bank_size: int = 4096) -> None:
         super().__init__()
         cfg.validate()
         self.cfg = cfg
@@ -208,7 +214,7 @@ class SceneTokenizer(nn.Module):
         self.encoder = Encoder(Z * cfg.embed_dim, cfg.channels, cfg.num_res_blocks, cfg.code_dim,
                                cfg.full_res_blocks, cfg.stem_kernel, cfg.patch)
         self.quantizer = MultiScaleQuantizer(
-            cfg.codebook_size, cfg.code_dim, cfg.scales, cfg.phi_count, cfg.phi_ratio, cfg.beta, cfg.restart_bank_size
+            cfg.codebook_size, cfg.code_dim, cfg.scales, cfg.phi_count, cfg.phi_ratio, cfg.beta, restart_bank_size
         )
         self.decoder = Decoder(cfg.code_dim, cfg.channels, cfg.num_res_blocks, Z * cfg.head_dim,
                                cfg.full_res_blocks, cfg.stem_kernel, cfg.patch, cfg.out_hidden)
@@ -295,7 +301,7 @@ class SceneTokenizer(nn.Module):
     def forward(self, labels_BXYZ: Tensor, quantizer_mix: float = 1.0) -> TokenizerOutput:
         """Training pass: encode, quantize (straight-through), decode; losses are applied outside.
 
-        ``quantizer_mix`` < 1 decodes ``(1 - mix) F + mix f_hat`` (the quantizer warm-up, see
+        ``quantizer_mix`` = a < 1 decodes ``(1 - a) F + a f_hat`` (the quantizer warm-up, see
         :meth:`MultiScaleQuantizer.quantize`); 1 decodes f_hat, as inference does.
         """
         f = self.encode_latent(labels_BXYZ)
@@ -310,21 +316,36 @@ def save_tokenizer(run_dir: str | Path, model: SceneTokenizer, extra: dict | Non
     return save_pretrained(run_dir, model, model.cfg, kind=KIND, extra=extra)
 
 
+@dataclass
+class _SavedTokenizerConfig(TokenizerConfig):
+    """A ``config.json`` as read: the network's fields, plus the training-recipe fields that
+    configs written before :class:`TokenizerRecipe` existed carried (read, then ignored)."""
+
+    restart_every: Any = None
+    restart_min_count: Any = None
+    restart_bank_size: Any = None
+    quantizer_warmup: Any = None
+    augment: Any = None
+    loss: Any = None
+
+
 def load_tokenizer(run_dir: str | Path, expected_config: TokenizerConfig | None = None,
                    map_location: str | torch.device = "cpu") -> SceneTokenizer:
     """The trained tokenizer in ``run_dir`` (``config.json`` + ``model.safetensors``) in eval mode.
 
     Refuses a config other than ``expected_config`` (when given) and weights that do not match
-    ``config.json``.
+    ``config.json``. A ``config.json`` that still lists the training recipe beside the network
+    loads; those fields are ignored.
     """
     run_dir = Path(run_dir)
-    cfg = load_pretrained_config(run_dir, TokenizerConfig, kind=KIND)
+    saved = load_pretrained_config(run_dir, _SavedTokenizerConfig, kind=KIND)
+    cfg = TokenizerConfig(**{f.name: getattr(saved, f.name) for f in dataclasses.fields(TokenizerConfig)})
     if expected_config is not None and cfg != expected_config:
         a, b = to_dict(cfg), to_dict(expected_config)
         diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
         raise CheckpointError(f"{run_dir / 'config.json'}: saved tokenizer config differs from the expected one in {diff}")
     model = SceneTokenizer(cfg)
-    load_pretrained_state(run_dir, model, cfg, kind=KIND)
+    load_pretrained_state(run_dir, model)  # the weights' size and checksum against config.json
     return model.to(map_location).eval()
 
 

@@ -3,10 +3,12 @@
 :class:`TokenizerTask` plugs the tokenizer area's pieces into the shared :class:`Trainer`:
 ``SceneTokenizer`` + ``TokenizerLoss`` on ``OccFrames`` (contracts 4, 7, 10). Per step it logs
 the loss terms, voxel accuracy (all voxels and occupied voxels only, as sums / counts) and the
-fraction of the codebook each scale uses; every ``restart_every`` steps it calls the quantizer's
-dead-code restart (identical on every rank) with a generator seeded from (seed, step), so a
-resumed run restarts the same codes as an uninterrupted one. With ``quantizer_warmup`` the
-decoder's input moves from F to f_hat over the first steps, a function of the step alone.
+fraction of the codebook each scale uses. How it trains is the :class:`TokenizerRecipe` (loss
+weights, restarts, warm-up, augmentation), apart from the network's :class:`TokenizerConfig`:
+every ``restart_every`` steps it calls the quantizer's dead-code restart (identical on every rank)
+with a generator seeded from (seed, step), so a resumed run restarts the same codes as an
+uninterrupted one; with ``quantizer_warmup`` the decoder's input moves from F to f_hat over the
+first steps, a function of the step alone.
 Validation reports reconstruction mIoU / IoU on the val split with the evaluation area's
 ``SemanticIoU`` (OccWorld protocol, free excluded) and codebook usage / perplexity with
 ``CodebookUsage``, counts summed over ranks.
@@ -14,6 +16,7 @@ Validation reports reconstruction mIoU / IoU on the val split with the evaluatio
 Run folder (what ``occtens train tokenizer --out RUN_DIR`` leaves)::
 
     RUN_DIR/config.json + model.safetensors   the trained SceneTokenizer (load_tokenizer(RUN_DIR))
+    RUN_DIR/tokenizer_recipe.json             the TokenizerRecipe it was trained with (fitted class weights included)
     RUN_DIR/motion_tokenizer.json             MotionTokenizer fitted on the train split's relative motions
     RUN_DIR/motion_tokenizer_report.json      its round-trip error and planning-L2 floor on the train split
     RUN_DIR/run.json                          the full preset + data arguments this run was started with
@@ -35,8 +38,10 @@ from occtens.data.index import SceneIndex
 from occtens.data.poses import relative_motions
 from occtens.data.windows import OccFrames, collate_frames
 from occtens.eval.metrics import CodebookUsage, SemanticIoU
-from occtens.io import atomic_write_json
-from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig
+from occtens.config import from_dict, to_dict
+from occtens.io import atomic_write_json, read_json
+from occtens.pretrained import CheckpointError
+from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig, TokenizerRecipe
 from occtens.tokenizer.losses import TokenizerLoss, class_balanced_weights
 from occtens.tokenizer.motion import MotionTokenizer, MotionTokenizerError
 from occtens.tokenizer.scene import SceneTokenizer, save_tokenizer
@@ -45,10 +50,21 @@ from occtens.train.logging import MetricWindow
 from occtens.train.trainer import TrainTask
 
 __all__ = ["TokenizerTask", "quantizer_warmup_mix", "train_split_motions", "random_bev_symmetry", "class_counts",
-           "MOTION_FILE", "MOTION_REPORT_FILE"]
+           "MOTION_FILE", "MOTION_REPORT_FILE", "RECIPE_FILE", "load_recipe"]
 
 MOTION_FILE = "motion_tokenizer.json"
 MOTION_REPORT_FILE = "motion_tokenizer_report.json"
+RECIPE_FILE = "tokenizer_recipe.json"
+
+
+def load_recipe(run_dir: str | Path) -> TokenizerRecipe:
+    """The :class:`TokenizerRecipe` a tokenizer run in ``run_dir`` trained with."""
+    path = Path(run_dir) / RECIPE_FILE
+    d = read_json(path, "tokenizer recipe", CheckpointError)
+    try:
+        return from_dict(TokenizerRecipe, d)
+    except ValueError as e:
+        raise CheckpointError(f"{path}: {e}") from None
 
 
 def train_split_motions(index: SceneIndex, split: str | None) -> list[np.ndarray]:
@@ -121,6 +137,7 @@ class TokenizerTask(TrainTask):
         cfg: TokenizerConfig,
         index: SceneIndex,
         *,
+        recipe: TokenizerRecipe | None = None,
         motion_cfg: MotionTokenizerConfig | None = None,
         index_path: str | Path | None = None,
         train_split: str | None = "train",
@@ -138,23 +155,27 @@ class TokenizerTask(TrainTask):
         for split in (train_split, val_split):
             if split is not None and split not in index.splits:
                 raise ValueError(f"{where}: has no split {split!r}; splits: {sorted(index.splits)}")
+        recipe = recipe if recipe is not None else TokenizerRecipe()
+        recipe.validate()
+        recipe.check_fits(cfg)
         self.cfg, self.index, self.where = cfg, index, where
         self.motion_cfg = motion_cfg
         self.train_split, self.val_split = train_split, val_split
         self.seed = seed
         self.cache = cache
-        if cfg.loss.class_balance > 0 and cfg.loss.class_weights is None and train_split is not None:
-            # fitted before the model is built, so the exported config.json carries the weights used
+        if recipe.loss.class_balance > 0 and recipe.loss.class_weights is None and train_split is not None:
+            # fitted before training starts, so the saved recipe carries the weights used
             counts = class_counts(OccFrames(index, train_split), cfg.num_classes)
-            weights = class_balanced_weights(counts, cfg.loss.class_balance)
-            self.cfg = cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, class_weights=weights))
-        self.loss_fn = TokenizerLoss(cfg)
+            weights = class_balanced_weights(counts, recipe.loss.class_balance)
+            recipe = dataclasses.replace(recipe, loss=dataclasses.replace(recipe.loss, class_weights=weights))
+        self.recipe = recipe
+        self.loss_fn = TokenizerLoss(recipe.loss, cfg.free_index)
         self.model: SceneTokenizer | None = None
         self.quantizer_mix = 1.0  # set per step by on_step_start (the quantizer warm-up)
 
     # ------------------------------------------------------------------ what the trainer asks
     def build_model(self) -> nn.Module:
-        self.model = SceneTokenizer(self.cfg)
+        self.model = SceneTokenizer(self.cfg, restart_bank_size=self.recipe.restart_bank_size)
         return self.model
 
     @property
@@ -185,12 +206,12 @@ class TokenizerTask(TrainTask):
     # ------------------------------------------------------------------ steps
     def training_step(self, model: nn.Module, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, Any]]:
         labels_BXYZ = batch["labels"]
-        if self.cfg.augment:
+        if self.recipe.augment:
             labels_BXYZ = random_bev_symmetry(labels_BXYZ)
         out = model(labels_BXYZ, quantizer_mix=self.quantizer_mix)
         loss, parts = self.loss_fn(out, labels_BXYZ)
         metrics: dict[str, Any] = dict(parts)
-        if self.cfg.quantizer_warmup:
+        if self.recipe.quantizer_warmup:
             metrics["quantizer_mix"] = self.quantizer_mix
         with torch.no_grad():
             gt = out.flat_labels(labels_BXYZ)
@@ -203,15 +224,15 @@ class TokenizerTask(TrainTask):
         return loss, metrics
 
     def on_step_start(self, model: nn.Module, step: int, env: DistEnv) -> None:
-        self.quantizer_mix = quantizer_warmup_mix(step, self.cfg.quantizer_warmup)
+        self.quantizer_mix = quantizer_warmup_mix(step, self.recipe.quantizer_warmup)
 
     def on_step_end(self, model: nn.Module, step: int, env: DistEnv) -> Mapping[str, Any] | None:
-        every = self.cfg.restart_every
+        every = self.recipe.restart_every
         if not every or step % every != 0:
             return None
         g = torch.Generator()
         g.manual_seed(self.seed * 1_000_003 + step)
-        n = model.quantizer.restart_dead_codes(self.cfg.restart_min_count, generator=g)
+        n = model.quantizer.restart_dead_codes(self.recipe.restart_min_count, generator=g)
         # the same number on every rank: log it as a plain scalar (a rank-mean of equal values)
         return {"codes_restarted": float(n)}
 
@@ -244,7 +265,8 @@ class TokenizerTask(TrainTask):
 
     # ------------------------------------------------------------------ start / end
     def on_fit_start(self, model: nn.Module, run_dir: Path, env: DistEnv, resumed: bool) -> None:
-        """Rank 0 fits the motion tokenizer on the train split's relative motions (cheap, deterministic)."""
+        """Saves the recipe (a resume must train with the one saved); rank 0 fits the motion tokenizer."""
+        self._save_recipe(run_dir, env, resumed)
         if self.motion_cfg is None or not env.is_main:
             return
         per_scene = train_split_motions(self.index, self.train_split)
@@ -265,6 +287,18 @@ class TokenizerTask(TrainTask):
                 "split": self.train_split, "fit_motions": int(motions.shape[0]), "sequences": len(per_scene),
                 "steps_per_sequence": int(t_min), "range_min": tok.range_min.tolist(),
                 "range_max": tok.range_max.tolist(), **report})
+
+    def _save_recipe(self, run_dir: Path, env: DistEnv, resumed: bool) -> None:
+        """Rank 0 writes RECIPE_FILE; on resume every rank first refuses a recipe other than the saved one."""
+        path = run_dir / RECIPE_FILE
+        now = to_dict(self.recipe)
+        if resumed and path.is_file():
+            saved = to_dict(load_recipe(run_dir))
+            if saved != now:
+                diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+                raise CheckpointError(f"{path}: cannot resume under a different tokenizer recipe (differs in {diff})")
+        if env.is_main:
+            atomic_write_json(path, now)
 
     def export(self, model: nn.Module, run_dir: Path) -> None:
         save_tokenizer(run_dir, model)
@@ -301,7 +335,7 @@ def _run_cli(args: Any) -> int:
     preset = resolve_preset(args, "tokenizer_train")
     index = SceneIndex.load(args.data)
     task = TokenizerTask(
-        preset.tokenizer, index, motion_cfg=preset.motion, index_path=args.data,
+        preset.tokenizer, index, recipe=preset.tokenizer_recipe, motion_cfg=preset.motion, index_path=args.data,
         train_split=args.train_split, val_split=args.val_split or None, seed=preset.tokenizer_train.seed,
     )
     return run_training(task, preset.tokenizer_train, args, preset_record(preset, args))

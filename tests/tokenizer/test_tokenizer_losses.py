@@ -119,13 +119,13 @@ def test_tokenizer_loss_parts_equal_the_standalone_terms():
     from occtens.presets import tiny
     from occtens.tokenizer.losses import TokenizerLoss
 
-    cfg = tiny().tokenizer
+    p = tiny()
     g = torch.Generator().manual_seed(3)
     logits = torch.randn(2, 18, 32, 32, 4, generator=g, dtype=torch.float64)
     y = torch.randint(0, 18, (2, 32, 32, 4), generator=g)
     out = SimpleNamespace(logits_flat=logits.movedim(1, -1).reshape(-1, 18), vq_loss=torch.tensor(0.5, dtype=torch.float64),
                           flat_labels=lambda lab: lab.reshape(-1).long())
-    total, parts = TokenizerLoss(cfg)(out, y)
+    total, parts = TokenizerLoss(p.tokenizer_recipe.loss, p.tokenizer.free_index)(out, y)
     torch.testing.assert_close(parts["ce"], torch.nn.functional.cross_entropy(logits, y))
     torch.testing.assert_close(parts["lovasz"], lovasz_softmax(logits, y))
     torch.testing.assert_close(parts["geo_scal"], geo_scal_loss(logits, y, 17))

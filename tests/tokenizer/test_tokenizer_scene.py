@@ -13,6 +13,8 @@ from occtens.tokenizer import (
     SceneTokenizer,
     TokenizerConfig,
     TokenizerLoss,
+    TokenizerLossConfig,
+    TokenizerRecipe,
     load_tokenizer,
     save_tokenizer,
 )
@@ -124,7 +126,7 @@ def test_quantizer_warmup_mix_blends_values_and_keeps_the_encoder_gradient(model
     with torch.no_grad():
         torch.testing.assert_close(model(x, quantizer_mix=0.0).logits, model.decode(f))
         assert torch.equal(model(x, quantizer_mix=1.0).logits, model(x).logits)
-    with pytest.raises(ValueError, match="mix must be in"):
+    with pytest.raises(ValueError, match="quantizer_mix must be in"):
         q.quantize(f, 1.5)
 
 
@@ -182,7 +184,9 @@ def test_config_validation_names_the_field():
     with pytest.raises(ValueError, match="channels"):
         small_cfg(channels=(8, 8))
     with pytest.raises(ValueError, match="quantizer_warmup"):
-        small_cfg(quantizer_warmup=-1)
+        TokenizerRecipe(quantizer_warmup=-1).validate()
+    with pytest.raises(ValueError, match="restart_min_count"):
+        TokenizerRecipe(restart_min_count=0).validate()
 
 
 def test_save_load_round_trip_and_refusals(tmp_path, model):
@@ -217,12 +221,36 @@ def test_save_load_round_trip_and_refusals(tmp_path, model):
         load_tokenizer(run)
 
 
+def test_config_json_holds_the_network_only_and_old_ones_with_the_recipe_load(tmp_path, model):
+    """config.json lists exactly TokenizerConfig's fields; one written when it also carried the
+    training recipe (restart_every, ..., loss) loads, the recipe ignored, the network still checked."""
+    import dataclasses
+
+    run = tmp_path / "run"
+    save_tokenizer(run, model)
+    meta = json.loads((run / "config.json").read_text())
+    assert set(meta["config"]) == {f.name for f in dataclasses.fields(TokenizerConfig)}
+    assert not {"restart_every", "quantizer_warmup", "augment", "loss", "restart_bank_size"} & set(meta["config"])
+    meta["config"].update(restart_every=100, restart_min_count=1, restart_bank_size=4096, quantizer_warmup=400,
+                          augment=True, loss={"ce": 10.0, "lovasz": 1.0, "lovasz_voxels": 65536})
+    (run / "config.json").write_text(json.dumps(meta))
+    old = load_tokenizer(run, expected_config=model.cfg)
+    assert old.cfg == model.cfg
+    assert all(torch.equal(a, b) for a, b in zip(old.state_dict().values(), model.state_dict().values()))
+    with pytest.raises(CheckpointError, match="code_dim"):
+        load_tokenizer(run, expected_config=small_cfg(code_dim=16))
+    meta["config"]["no_such_field"] = 1
+    (run / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="no_such_field"):
+        load_tokenizer(run)
+
+
 def test_loss_backward_and_parts(model):
     x = labels()
     out = model(x)
-    total, parts = TokenizerLoss(model.cfg)(out, x)
+    w = TokenizerLossConfig(ce=3.0, lovasz=0.5, geo_scal=0.2, sem_scal=0.7, vq=2.0)
+    total, parts = TokenizerLoss(w, model.cfg.free_index)(out, x)
     assert set(parts) >= {"ce", "lovasz", "geo_scal", "sem_scal", "vq"}
-    w = model.cfg.loss
     want = w.ce * parts["ce"] + w.lovasz * parts["lovasz"] + w.geo_scal * parts["geo_scal"] \
         + w.sem_scal * parts["sem_scal"] + w.vq * parts["vq"]
     torch.testing.assert_close(total.detach(), want)
@@ -269,7 +297,7 @@ def test_patch_fold_replaces_the_full_resolution_level():
     x = labels()
     out = m(x)
     assert out.logits.shape == (2, 18, 16, 16, 4) and [i.shape[1] for i in out.indices] == [1, 2]
-    total, parts = TokenizerLoss(cfg)(out, x)
+    total, parts = TokenizerLoss(TokenizerLossConfig(), cfg.free_index)(out, x)
     # the loss reads logits in patch-major voxel order and reorders the labels to match: the same
     # value as the reference terms on the natural (B, K, X, Y, Z) logits
     from occtens.tokenizer.losses import geo_scal_loss, sem_scal_loss
@@ -324,7 +352,7 @@ def test_decoder_out_hidden_layer_is_on_the_path():
     x = labels()
     out = m(x)
     assert out.logits.shape == (2, 18, 16, 16, 4)
-    TokenizerLoss(m.cfg)(out, x)[0].backward()
+    TokenizerLoss(TokenizerLossConfig(), m.cfg.free_index)(out, x)[0].backward()
     assert m.decoder.hidden.weight.grad.abs().sum() > 0
     f1, f2 = torch.randn(2, 1, 8, 2, 2).unbind(0)
     with torch.no_grad():

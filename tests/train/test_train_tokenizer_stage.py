@@ -19,6 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_tiny_data import make_tiny_index  # noqa: E402
 
 from occtens.cli import main as occtens_main  # noqa: E402
+from occtens.config import to_dict  # noqa: E402
 from occtens.data.index import SceneIndex  # noqa: E402
 from occtens.data.poses import relative_motions  # noqa: E402
 from occtens.grid import get_grid  # noqa: E402
@@ -26,7 +27,7 @@ from occtens.presets import tiny  # noqa: E402
 from occtens.tokenizer import load_tokenizer  # noqa: E402
 from occtens.tokenizer.motion import MotionTokenizer  # noqa: E402
 from occtens.train.checkpoint import latest_checkpoint, load_checkpoint  # noqa: E402
-from occtens.train.tokenizer_stage import TokenizerTask  # noqa: E402
+from occtens.train.tokenizer_stage import TokenizerTask, load_recipe  # noqa: E402
 from occtens.train.trainer import Trainer  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
@@ -74,10 +75,11 @@ def test_cli_trains_two_steps_and_exports(tiny_index, tmp_path, capsys):
     assert 0.0 < float(val[0]["codebook_usage"]) <= 1.0
 
 
-def _task(index_path, **cfg_kw):
+def _task(index_path, **recipe_kw):
     p = tiny()
-    cfg = dataclasses.replace(p.tokenizer, **cfg_kw)
-    return TokenizerTask(cfg, SceneIndex.load(index_path), motion_cfg=p.motion, index_path=index_path), p
+    recipe = dataclasses.replace(p.tokenizer_recipe, **recipe_kw)
+    return TokenizerTask(p.tokenizer, SceneIndex.load(index_path), recipe=recipe, motion_cfg=p.motion,
+                         index_path=index_path), p
 
 
 def test_resume_is_bit_exact_with_dead_code_restarts(tiny_index, tmp_path):
@@ -207,13 +209,19 @@ def test_cli_resume_reuses_the_runs_own_preset(tiny_index, tmp_path, capsys):
     out = str(tmp_path / "run")
     common = ["train", "tokenizer", "--data", str(tiny_index), "--out", out, "--no-progress", "--no-tensorboard"]
     assert occtens_main(common + ["--preset", "tiny", "--set", "tokenizer_train.lr=0.002",
-                                  "--set", "tokenizer.restart_every=1", "--max-steps", "2"]) == 0
+                                  "--set", "tokenizer_recipe.restart_every=1", "--max-steps", "2"]) == 0
     assert occtens_main(common + ["--resume", "--max-steps", "3"]) == 0, capsys.readouterr().err
     ck = load_checkpoint(latest_checkpoint(tmp_path / "run" / "checkpoints"))
-    assert ck["step"] == 3 and ck["train_config"]["lr"] == 0.002 and ck["model_config"]["restart_every"] == 1
+    assert ck["step"] == 3 and ck["train_config"]["lr"] == 0.002 and ck["model_config"] == to_dict(tiny().tokenizer)
+    assert load_recipe(tmp_path / "run").restart_every == 1
     # naming a different setting on resume is refused with the differing field
     assert occtens_main(common + ["--resume", "--preset", "tiny", "--max-steps", "4"]) == 1
     assert "lr: 0.002 -> 0.001" in capsys.readouterr().err
+    # ... the training recipe too, though it is not part of the model's config
+    assert occtens_main(common + ["--resume", "--preset", "tiny", "--set", "tokenizer_train.lr=0.002",
+                                  "--set", "tokenizer_recipe.restart_every=2", "--max-steps", "4"]) == 1
+    err = capsys.readouterr().err
+    assert "tokenizer_recipe.json: cannot resume under a different tokenizer recipe (differs in ['restart_every'])" in err
 
 
 def test_class_balanced_weights_hand_computed():
@@ -229,7 +237,7 @@ def test_class_balanced_weights_hand_computed():
         class_balanced_weights([0, 0], 0.5)
 
 
-def test_class_balance_fits_weights_from_the_train_split_into_the_saved_config(tiny_index, tmp_path):
+def test_class_balance_fits_weights_from_the_train_split_into_the_saved_recipe(tiny_index, tmp_path):
     from occtens.data.windows import OccFrames
     from occtens.tokenizer.losses import class_balanced_weights
     from occtens.train.tokenizer_stage import class_counts
@@ -242,12 +250,13 @@ def test_class_balance_fits_weights_from_the_train_split_into_the_saved_config(t
         np.asarray(frames[0]["labels"]).reshape(-1), minlength=18).tolist()
 
     p = tiny()
-    cfg = dataclasses.replace(p.tokenizer, loss=dataclasses.replace(p.tokenizer.loss, class_balance=0.5))
-    task = TokenizerTask(cfg, index, motion_cfg=p.motion, index_path=tiny_index)
+    recipe = dataclasses.replace(p.tokenizer_recipe, loss=dataclasses.replace(p.tokenizer_recipe.loss, class_balance=0.5))
+    task = TokenizerTask(p.tokenizer, index, recipe=recipe, motion_cfg=p.motion, index_path=tiny_index)
     expected = class_balanced_weights(class_counts(frames, 18), 0.5)
-    assert task.cfg.loss.class_weights == pytest.approx(expected)
+    assert task.recipe.loss.class_weights == pytest.approx(expected)
     assert max(expected) > 1.0 > min(expected)  # rare classes up, free down
     tcfg = dataclasses.replace(p.tokenizer_train, max_steps=1, ckpt_every=100, val_every=0, log_every=1)
     Trainer(task, tcfg, tmp_path / "run", progress=False, tensorboard=False).fit()
-    saved = load_tokenizer(tmp_path / "run").cfg
-    assert saved.loss.class_weights == pytest.approx(expected) and saved == task.cfg
+    saved = load_recipe(tmp_path / "run")
+    assert saved.loss.class_weights == pytest.approx(expected) and saved == task.recipe
+    assert load_tokenizer(tmp_path / "run").cfg == p.tokenizer
