@@ -26,9 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _motion_tokenizer(args: argparse.Namespace, index):
-    from occtens.data.poses import relative_motions
     from occtens.tokenizer.config import MotionTokenizerConfig
-    from occtens.tokenizer.motion import MotionTokenizer
+    from occtens.tokenizer.motion import MotionTokenizer, split_motions
 
     if args.motion is not None:
         return MotionTokenizer.load(args.motion), str(args.motion)
@@ -43,8 +42,7 @@ def _motion_tokenizer(args: argparse.Namespace, index):
         raise ValueError(f"--motion-bins {args.motion_bins!r}: expected three integers like 32,16,16")
     cfg = MotionTokenizerConfig(num_bins=bins)  # type: ignore[arg-type]
     cfg.validate()
-    motions = [relative_motions(s.ego2global_array())[1:] for s in index.split_scenes(args.split)]
-    motions = [m for m in motions if len(m)]
+    motions = split_motions(index, args.split)
     if not motions:
         raise ValueError(f"{args.data}: split {args.split!r} has no consecutive frames to fit a motion tokenizer to")
     if args.split != "train":
@@ -56,9 +54,9 @@ def _motion_tokenizer(args: argparse.Namespace, index):
 
 def cmd_tokenize(args: argparse.Namespace) -> int:
     from occtens.data.index import SceneIndex
-    from occtens.data.poses import relative_motions
     from occtens.eval.recon import check_grid_matches
     from occtens.tokenizer.cache import tokenize_split
+    from occtens.tokenizer.motion import split_motions
     from occtens.tokenizer.scene import load_tokenizer
 
     if args.batch_size < 1:
@@ -72,8 +70,7 @@ def cmd_tokenize(args: argparse.Namespace) -> int:
     man = tokenize_split(model, index, args.split, args.out, motion_tok, batch_size=args.batch_size,
                          num_workers=args.num_workers, device=args.device, progress=not args.no_progress,
                          source={"checkpoint": str(args.checkpoint), "data": str(args.data), "motion": motion_src})
-    seqs = [relative_motions(s.ego2global_array())[1:] for s in index.split_scenes(args.split)]
-    rt = motion_tok.round_trip_error([m for m in seqs if len(m)])
+    rt = motion_tok.round_trip_error(split_motions(index, args.split))
     floor = " ".join(f"{k}={v:.3f}" for k, v in rt["planning_l2_floor"].items())
     print(f"tokenized {man['num_frames']} frames of {len(man['scenes'])} scenes ({args.split}) into {args.out}; "
           f"motion tokens ({motion_src}): xy L2 mean {rt['xy_l2_mean']:.4f} m, clamped {rt['clamped']}, "

@@ -33,10 +33,12 @@ import numpy as np
 import torch
 
 from occtens.config import ConfigError, from_dict, to_dict
+from occtens.data.index import SceneIndex
+from occtens.data.poses import relative_motions
 from occtens.io import atomic_write_json, read_json
 from occtens.tokenizer.config import MotionTokenizerConfig
 
-__all__ = ["MotionTokenizer", "MotionTokenizerError", "compose_trajectory", "zero_centred_bins"]
+__all__ = ["MotionTokenizer", "MotionTokenizerError", "compose_trajectory", "zero_centred_bins", "split_motions"]
 
 FORMAT = "occtens-motion-tokenizer"
 VERSION = 2  # 1: bins from range_min, without a centre at zero
@@ -63,6 +65,13 @@ def compose_trajectory(motions_NT3: np.ndarray) -> np.ndarray:
         th = th + m[:, j, 2]
         pos[:, j] = p
     return pos
+
+
+def split_motions(index: SceneIndex, split: str | None) -> list[np.ndarray]:
+    """Per scene of ``split`` with >= 2 frames: the (T - 1, 3) relative ego motions (dx, dy, dtheta)
+    of its later frames (row 0 of :func:`relative_motions` is not a motion)."""
+    return [relative_motions(scene.ego2global_array())[1:] for scene in index.split_scenes(split)
+            if len(scene.frames) >= 2]
 
 
 def zero_centred_bins(lo: float, hi: float, V: int) -> tuple[float, int]:
@@ -163,8 +172,13 @@ class MotionTokenizer:
         return self
 
     # ------------------------------------------------------------------ tokens
-    def bins(self, motions: np.ndarray | torch.Tensor) -> np.ndarray:
-        """(..., 3) motions -> (..., 3) int64 bin indices (nearest centre, clamped into range, and counted)."""
+    def bins(self, motions):
+        """(..., 3) motions -> (..., 3) int64 bins (nearest centre, clamped into range, and counted);
+        numpy in -> numpy out, torch in -> torch out (on the motions' device)."""
+        b = self._bins(motions)
+        return torch.from_numpy(b).to(motions.device) if isinstance(motions, torch.Tensor) else b
+
+    def _bins(self, motions: np.ndarray | torch.Tensor) -> np.ndarray:
         self._need_bins()
         m = _as_numpy(motions).astype(np.float64)
         if m.shape[-1] != 3:
@@ -218,7 +232,7 @@ class MotionTokenizer:
 
     def encode(self, motions):
         """(..., 3) motions -> (...) int64 tokens; numpy in -> numpy out, torch in -> torch out."""
-        tok = self.join_bins(self.bins(motions))
+        tok = self.join_bins(self._bins(motions))
         if isinstance(motions, torch.Tensor):
             return torch.from_numpy(tok).to(motions.device)
         return tok

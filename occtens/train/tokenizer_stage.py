@@ -35,7 +35,6 @@ import torch
 from torch import nn
 
 from occtens.data.index import SceneIndex
-from occtens.data.poses import relative_motions
 from occtens.data.windows import OccFrames, collate_frames
 from occtens.eval.metrics import CodebookUsage, SemanticIoU
 from occtens.config import from_dict, to_dict
@@ -43,13 +42,13 @@ from occtens.io import atomic_write_json, read_json
 from occtens.pretrained import CheckpointError
 from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig, TokenizerRecipe
 from occtens.tokenizer.losses import TokenizerLoss, class_balanced_weights
-from occtens.tokenizer.motion import MotionTokenizer, MotionTokenizerError
+from occtens.tokenizer.motion import MotionTokenizer, MotionTokenizerError, split_motions
 from occtens.tokenizer.scene import SceneTokenizer, save_tokenizer
 from occtens.train.distributed import DistEnv, all_reduce_sum
 from occtens.train.logging import MetricWindow
 from occtens.train.trainer import TrainTask
 
-__all__ = ["TokenizerTask", "quantizer_warmup_mix", "train_split_motions", "random_bev_symmetry", "class_counts",
+__all__ = ["TokenizerTask", "quantizer_warmup_mix", "random_bev_symmetry", "class_counts",
            "MOTION_FILE", "MOTION_REPORT_FILE", "RECIPE_FILE", "load_recipe"]
 
 MOTION_FILE = "motion_tokenizer.json"
@@ -65,12 +64,6 @@ def load_recipe(run_dir: str | Path) -> TokenizerRecipe:
         return from_dict(TokenizerRecipe, d)
     except ValueError as e:
         raise CheckpointError(f"{path}: {e}") from None
-
-
-def train_split_motions(index: SceneIndex, split: str | None) -> list[np.ndarray]:
-    """Per scene of ``split`` with >= 2 frames: (T - 1, 3) relative ego motions (dx, dy, dtheta) of its later frames."""
-    return [relative_motions(scene.ego2global_array())[1:]  # row 0 is not a motion
-            for scene in index.split_scenes(split) if len(scene.frames) >= 2]
 
 
 def class_counts(frames: OccFrames, num_classes: int, max_frames: int = 64) -> np.ndarray:
@@ -269,7 +262,7 @@ class TokenizerTask(TrainTask):
         self._save_recipe(run_dir, env, resumed)
         if self.motion_cfg is None or not env.is_main:
             return
-        per_scene = train_split_motions(self.index, self.train_split)
+        per_scene = split_motions(self.index, self.train_split)
         motions = np.concatenate(per_scene, 0) if per_scene else np.zeros((0, 3))
         tok = MotionTokenizer(self.motion_cfg)
         try:
@@ -280,13 +273,12 @@ class TokenizerTask(TrainTask):
                 return
         tok.save(run_dir / MOTION_FILE)
         if per_scene:
-            # round trip over whole scenes (windows never straddle two scenes), cropped to the shortest
-            t_min = min(m.shape[0] for m in per_scene)
-            report = tok.round_trip_error(np.stack([m[:t_min] for m in per_scene]))
+            # round trip over whole scenes (windows never straddle two scenes)
+            report = tok.round_trip_error(per_scene)
             atomic_write_json(run_dir / MOTION_REPORT_FILE, {
                 "split": self.train_split, "fit_motions": int(motions.shape[0]), "sequences": len(per_scene),
-                "steps_per_sequence": int(t_min), "range_min": tok.range_min.tolist(),
-                "range_max": tok.range_max.tolist(), **report})
+                "range_min": tok.range_min.tolist(), "range_max": tok.range_max.tolist(),
+                "zero_bin": tok.zero_bin.tolist(), **report})
 
     def _save_recipe(self, run_dir: Path, env: DistEnv, resumed: bool) -> None:
         """Rank 0 writes RECIPE_FILE; on resume every rank first refuses a recipe other than the saved one."""

@@ -10,7 +10,13 @@ import pytest
 import torch
 
 from occtens.tokenizer import MotionTokenizerConfig
-from occtens.tokenizer.motion import MotionTokenizer, MotionTokenizerError, compose_trajectory, zero_centred_bins
+from occtens.tokenizer.motion import (
+    MotionTokenizer,
+    MotionTokenizerError,
+    compose_trajectory,
+    split_motions,
+    zero_centred_bins,
+)
 
 GOALS = {"1s": 0.05, "2s": 0.10, "3s": 0.20}  # planning-floor goals (issue 14, item 3)
 
@@ -115,6 +121,9 @@ def test_split_join_round_trip_and_layout():
     assert bt.dtype == torch.int64 and bt.shape == (6, 10, 3)
     assert torch.equal(tok.join_bins(bt), tt)
     np.testing.assert_array_equal(tok.decode_bins(bt).numpy(), tok.decode(t).astype(np.float32).reshape(6, 10, 3))
+    m = tok.decode(t)
+    assert torch.equal(tok.bins(torch.from_numpy(m)), torch.from_numpy(b))  # torch in, torch out
+    np.testing.assert_array_equal(tok.join_bins(tok.bins(m)), tok.encode(m))
     with pytest.raises(ValueError, match="bins must be in"):
         tok.join_bins(np.array([5, 0, 0]))
     with pytest.raises(ValueError, match="bins must be in"):
@@ -195,10 +204,9 @@ def _preset_motion(name):
 def test_planning_floor_on_the_real_fixture_is_below_the_goals(nuscenes_fixtures, preset):
     """The trajectories of the nuScenes mini val pickle, ranges fitted on them (its only split)."""
     from occtens.data.readers.occworld import read_occworld_pkl
-    from occtens.train.tokenizer_stage import train_split_motions
 
     index = read_occworld_pkl(nuscenes_fixtures / "nuscenes_mini_infos_val.pkl", nuscenes_fixtures)
-    seqs = train_split_motions(index, None)
+    seqs = split_motions(index, None)
     assert sum(len(s) for s in seqs) == 79  # 2 scenes, 81 frames
     tok = MotionTokenizer(_preset_motion(preset)).fit(np.concatenate(seqs))
     floor = tok.round_trip_error(seqs)["planning_l2_floor"]
