@@ -85,7 +85,9 @@ def paper() -> Preset:
             phi_ratio=0.5,
             beta=0.25,
         ),
-        tokenizer_recipe=TokenizerRecipe(loss=TokenizerLossConfig(ce=10.0, lovasz=1.0, geo_scal=0.3, sem_scal=0.5, vq=1.0)),
+        tokenizer_recipe=TokenizerRecipe(
+            loss=TokenizerLossConfig(ce=10.0, lovasz=1.0, geo_scal=0.3, sem_scal=0.5, vq=1.0),
+        ),
         motion=MotionTokenizerConfig(num_bins=(128, 64, 128)),
         tokenizer_train=TrainConfig(
             batch_size=8, lr=1e-3, min_lr_ratio=0.01, weight_decay=0.01, warmup_steps=1000, max_steps=100_000,

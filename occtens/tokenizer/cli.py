@@ -7,6 +7,9 @@ import sys
 from pathlib import Path
 
 
+DEFAULT_MOTION_BINS = (128, 64, 128)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this area's subcommands to the ``occtens`` parser."""
     p = sub.add_parser("tokenize", help="tokenize a split with a trained scene tokenizer (token cache for the world model)")
@@ -17,7 +20,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--motion", default=None,
                    help="motion tokenizer JSON to use (default: RUN/motion_tokenizer.json if present, else fit "
                         "one on this split's motions; tokenize val with the train cache's file)")
-    p.add_argument("--motion-bins", default="128,64,128", help="V_x,V_y,V_theta when a motion tokenizer is fitted here")
+    p.add_argument("--motion-bins", default=None, metavar="VX,VY,VTHETA",
+                   help="fit a motion tokenizer with these bins on this split's motions instead of using "
+                        "RUN/motion_tokenizer.json (default when one is fitted: "
+                        f"{','.join(map(str, DEFAULT_MOTION_BINS))})")
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--num-workers", type=int, default=0)
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N (default: cpu)")
@@ -32,14 +38,9 @@ def _motion_tokenizer(args: argparse.Namespace, index):
     if args.motion is not None:
         return MotionTokenizer.load(args.motion), str(args.motion)
     cand = Path(args.checkpoint) / "motion_tokenizer.json"
-    if cand.is_file():
+    if args.motion_bins is None and cand.is_file():
         return MotionTokenizer.load(cand), str(cand)
-    try:
-        bins = tuple(int(v) for v in args.motion_bins.split(","))
-    except ValueError:
-        raise ValueError(f"--motion-bins {args.motion_bins!r}: expected three integers like 32,16,16") from None
-    if len(bins) != 3:
-        raise ValueError(f"--motion-bins {args.motion_bins!r}: expected three integers like 32,16,16")
+    bins = DEFAULT_MOTION_BINS if args.motion_bins is None else _parse_bins(args.motion_bins)
     cfg = MotionTokenizerConfig(num_bins=bins)  # type: ignore[arg-type]
     cfg.validate()
     motions = split_motions(index, args.split)
@@ -50,6 +51,16 @@ def _motion_tokenizer(args: argparse.Namespace, index):
     import numpy as np
 
     return MotionTokenizer(cfg).fit(np.concatenate(motions, 0)), f"fitted on {args.split}"
+
+
+def _parse_bins(text: str) -> tuple[int, int, int]:
+    try:
+        bins = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        bins = ()
+    if len(bins) != 3:
+        raise ValueError(f"--motion-bins {text!r}: expected three integers like 128,64,128")
+    return bins  # type: ignore[return-value]
 
 
 def cmd_tokenize(args: argparse.Namespace) -> int:

@@ -303,7 +303,7 @@ class MotionTokenizer:
         if d.get("version") != VERSION:
             raise MotionTokenizerError(
                 f"{path}: version {d.get('version')!r}, this code reads {VERSION} (bins centred on zero motion); "
-                "fit a new one: delete the file and re-run `occtens tokenize` or `occtens train tokenizer`")
+                "fit a new one (`occtens tokenize --motion-bins 128,64,128 ...` fits one on the split)")
         try:
             cfg = from_dict(MotionTokenizerConfig, d["config"])
         except (ConfigError, KeyError) as e:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -80,7 +81,8 @@ def test_tokenize_writes_a_cache_that_matches_encode(setup, capsys):
     assert list(s0["frame_tokens"]) == ["s0-0", "s0-1", "s0-2"]
     assert s0["motion_valid"].tolist() == [False, True, True]
     np.testing.assert_allclose(s0["motion"][1], [2.0 * np.cos(0.0) + 0.1 * 0, 0.1, 0.02], atol=1e-5)
-    mt = MotionTokenizer.load(out / "motion_tokenizer.json")
+    mt_path = out / "motion_tokenizer.json"
+    mt = MotionTokenizer.load(mt_path)
     np.testing.assert_array_equal(s0["motion_tokens"], mt.encode(s0["motion"].astype(np.float64)))
     # a cache checked against another tokenizer is refused
     other = SceneTokenizer(model.cfg)
@@ -96,6 +98,17 @@ def test_tokenize_writes_a_cache_that_matches_encode(setup, capsys):
     assert main(["tokenize", "--checkpoint", str(run), "--data", str(data), "--split", "val", "--out", str(tmp / "tv"),
                  "--motion", str(out / "motion_tokenizer.json"), "--no-progress"]) == 0
     assert json.loads((tmp / "tv" / "manifest.json").read_text())["num_frames"] == 2
+    # a run folder's motion tokenizer is used unless --motion-bins asks for a new fit; a file of
+    # the previous version (bins without a centre at zero) is refused with what to do
+    (run / "motion_tokenizer.json").write_text(json.dumps({**json.loads(mt_path.read_text()), "version": 1}))
+    args = ["tokenize", "--checkpoint", str(run), "--data", str(data), "--out", str(tmp / "t2"), "--no-progress"]
+    capsys.readouterr()
+    assert main(args) == 1
+    assert re.search(r"run/motion_tokenizer.json: version 1, .*--motion-bins", capsys.readouterr().err)
+    assert main(args + ["--motion-bins", "16,8,8"]) == 0
+    assert MotionTokenizer.load(tmp / "t2" / "motion_tokenizer.json").num_bins == (16, 8, 8)
+    assert main(args + ["--motion-bins", "16,8"]) == 1
+    assert "--motion-bins '16,8': expected three integers" in capsys.readouterr().err
 
 
 def test_eval_recon_writes_metrics(setup, capsys):

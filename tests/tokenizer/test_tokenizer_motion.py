@@ -174,8 +174,10 @@ def test_save_load_and_refusals(tmp_path):
     with pytest.raises(MotionTokenizerError, match="num_bins"):
         MotionTokenizer.load(p, expected_config=MotionTokenizerConfig(num_bins=(8, 4, 5)))
     good = json.loads(p.read_text())
-    for name, change, match in [("v1", {"version": 1}, "version 1.*re-run"), ("w", {"bin_width": [1.0, 0.0, 1.0]}, "bin_width"),
-                                ("z", {"zero_bin": [0, 4, 0]}, "zero_bin"), ("m", {"zero_bin": None}, "bad bins")]:
+    bad = [("v1", {"version": 1}, "version 1, this code reads 2.*--motion-bins"),
+           ("w", {"bin_width": [1.0, 0.0, 1.0]}, "bin_width"), ("z", {"zero_bin": [0, 4, 0]}, "zero_bin"),
+           ("m", {"zero_bin": None}, "bad bins")]
+    for name, change, match in bad:
         (tmp_path / f"{name}.json").write_text(json.dumps({**good, **change}))
         with pytest.raises(MotionTokenizerError, match=match):
             MotionTokenizer.load(tmp_path / f"{name}.json")

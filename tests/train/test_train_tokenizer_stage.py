@@ -221,7 +221,8 @@ def test_cli_resume_reuses_the_runs_own_preset(tiny_index, tmp_path, capsys):
     assert occtens_main(common + ["--resume", "--preset", "tiny", "--set", "tokenizer_train.lr=0.002",
                                   "--set", "tokenizer_recipe.restart_every=2", "--max-steps", "4"]) == 1
     err = capsys.readouterr().err
-    assert "tokenizer_recipe.json: cannot resume under a different tokenizer recipe (differs in ['restart_every'])" in err
+    assert "tokenizer_recipe.json: cannot resume under a different tokenizer recipe (differs in ['restart_every'])" \
+        in err
 
 
 def test_class_balanced_weights_hand_computed():
@@ -250,7 +251,8 @@ def test_class_balance_fits_weights_from_the_train_split_into_the_saved_recipe(t
         np.asarray(frames[0]["labels"]).reshape(-1), minlength=18).tolist()
 
     p = tiny()
-    recipe = dataclasses.replace(p.tokenizer_recipe, loss=dataclasses.replace(p.tokenizer_recipe.loss, class_balance=0.5))
+    loss = dataclasses.replace(p.tokenizer_recipe.loss, class_balance=0.5)
+    recipe = dataclasses.replace(p.tokenizer_recipe, loss=loss)
     task = TokenizerTask(p.tokenizer, index, recipe=recipe, motion_cfg=p.motion, index_path=tiny_index)
     expected = class_balanced_weights(class_counts(frames, 18), 0.5)
     assert task.recipe.loss.class_weights == pytest.approx(expected)
