@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from occtens.tokenizer.config import TokenizerConfig, TokenizerLossConfig
+from occtens.tokenizer.config import TokenizerLossConfig
 
 __all__ = ["lovasz_softmax", "geo_scal_loss", "sem_scal_loss", "TokenizerLoss", "lovasz_grad", "fused_recon_loss",
            "class_balanced_weights"]
@@ -404,16 +404,16 @@ def class_balanced_weights(counts_K, power: float) -> tuple[float, ...]:
 
 
 class TokenizerLoss(nn.Module):
-    """``TokenizerLoss(cfg)(out, labels) -> (total, parts)`` (contract 10).
+    """``TokenizerLoss(recipe.loss, cfg.free_index)(out, labels) -> (total, parts)`` (contract 10).
 
     ``parts`` holds each detached unweighted term (``ce``, ``lovasz``, ``geo_scal``, ``sem_scal``,
     ``vq``) for the logs (accuracy is left to the caller, who may already have the argmax).
     """
 
-    def __init__(self, cfg: TokenizerConfig) -> None:
+    def __init__(self, weights: TokenizerLossConfig, free_index: int) -> None:
         super().__init__()
-        self.w = cfg.loss
-        self.free_index = cfg.free_index
+        self.w = weights
+        self.free_index = int(free_index)
 
     def forward(self, out, labels_BXYZ: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         logits_NK = out.logits_flat

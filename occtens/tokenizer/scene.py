@@ -11,24 +11,30 @@ layers work on patch x patch columns folded into channels, so nothing runs at fu
 Methods by use site (contract 7): :meth:`SceneTokenizer.encode`, :meth:`indices_to_fhat`,
 :meth:`teacher_forcing_inputs`, :meth:`next_scale_input`, :meth:`decode`, :meth:`decode_labels`;
 training: :meth:`forward` -> :class:`TokenizerOutput` (the losses live in ``losses.py``).
+``encode`` (encoder and quantizer) and the quantizer's token paths run in float32 with autocast
+off, so tokens do not depend on the precision the caller runs in; the world model loads the
+tokenizer with :func:`load_frozen_tokenizer`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from occtens.config import to_dict
 from occtens.pretrained import CheckpointError, load_pretrained_config, load_pretrained_state, save_pretrained
 from occtens.tokenizer.config import TokenizerConfig
-from occtens.tokenizer.quantizer import MultiScaleQuantizer
+from occtens.tokenizer.quantizer import MultiScaleQuantizer, float32
 
-__all__ = ["SceneTokenizer", "TokenizerOutput", "LabelRangeError", "load_tokenizer", "save_tokenizer",
-           "check_labels"]
+__all__ = ["SceneTokenizer", "TokenizerOutput", "LabelRangeError", "load_tokenizer", "load_frozen_tokenizer",
+           "save_tokenizer", "check_labels"]
 
 KIND = "TokenizerConfig"
 
@@ -170,10 +176,6 @@ class TokenizerOutput:
         K = self.logits_flat.shape[1]
         return _from_voxel_order(self.logits_flat, self.batch_size, self.grid_shape, self.patch, K).permute(0, 4, 1, 2, 3)
 
-    def usage_fraction(self) -> list[float]:
-        """Per scale, the fraction of the codebook used in this batch (for logs)."""
-        return [float((u > 0).float().mean()) for u in self.usage]
-
 
 def _to_voxel_order(v_BXYZ: Tensor, p: int) -> Tensor:
     """(B, X, Y, Z) -> (B, X/p, Y/p, p, p, Z) contiguous (patch-major voxel order); p = 1: unchanged."""
@@ -194,9 +196,13 @@ def _from_voxel_order(flat: Tensor, B: int, grid_shape: tuple[int, int, int], p:
 
 
 class SceneTokenizer(nn.Module):
-    """Occupancy labels <-> K token maps; see the module docstring for the shape story."""
+    """Occupancy labels <-> K token maps; see the module docstring for the shape story.
 
-    def __init__(self, cfg: TokenizerConfig) -> None:
+    ``restart_bank_size`` (a training setting, :class:`TokenizerRecipe`) bounds the residuals the
+    quantizer keeps in training mode for dead-code restarts; it is not part of the weights.
+    """
+
+    def __init__(self, cfg: TokenizerConfig, restart_bank_size: int = 4096) -> None:
         super().__init__()
         cfg.validate()
         self.cfg = cfg
@@ -208,7 +214,7 @@ class SceneTokenizer(nn.Module):
         self.encoder = Encoder(Z * cfg.embed_dim, cfg.channels, cfg.num_res_blocks, cfg.code_dim,
                                cfg.full_res_blocks, cfg.stem_kernel, cfg.patch)
         self.quantizer = MultiScaleQuantizer(
-            cfg.codebook_size, cfg.code_dim, cfg.scales, cfg.phi_count, cfg.phi_ratio, cfg.beta, cfg.restart_bank_size
+            cfg.codebook_size, cfg.code_dim, cfg.scales, cfg.phi_count, cfg.phi_ratio, cfg.beta, restart_bank_size
         )
         self.decoder = Decoder(cfg.code_dim, cfg.channels, cfg.num_res_blocks, Z * cfg.head_dim,
                                cfg.full_res_blocks, cfg.stem_kernel, cfg.patch, cfg.out_hidden)
@@ -273,8 +279,9 @@ class SceneTokenizer(nn.Module):
 
     # ------------------------------------------------------------------ token use sites
     @torch.no_grad()
+    @float32
     def encode(self, labels_BXYZ: Tensor) -> list[Tensor]:
-        """Labels -> token indices per scale, each (B, s_k, s_k) long."""
+        """Labels -> token indices per scale, each (B, s_k, s_k) long (float32 whatever the autocast)."""
         return self.quantizer.encode(self.encode_latent(labels_BXYZ))
 
     def indices_to_fhat(self, idx_list: list[Tensor]) -> Tensor:
@@ -294,7 +301,7 @@ class SceneTokenizer(nn.Module):
     def forward(self, labels_BXYZ: Tensor, quantizer_mix: float = 1.0) -> TokenizerOutput:
         """Training pass: encode, quantize (straight-through), decode; losses are applied outside.
 
-        ``quantizer_mix`` < 1 decodes ``(1 - mix) F + mix f_hat`` (the quantizer warm-up, see
+        ``quantizer_mix`` = a < 1 decodes ``(1 - a) F + a f_hat`` (the quantizer warm-up, see
         :meth:`MultiScaleQuantizer.quantize`); 1 decodes f_hat, as inference does.
         """
         f = self.encode_latent(labels_BXYZ)
@@ -309,23 +316,46 @@ def save_tokenizer(run_dir: str | Path, model: SceneTokenizer, extra: dict | Non
     return save_pretrained(run_dir, model, model.cfg, kind=KIND, extra=extra)
 
 
+@dataclass
+class _SavedTokenizerConfig(TokenizerConfig):
+    """A ``config.json`` as read: the network's fields, plus the training-recipe fields that
+    configs written before :class:`TokenizerRecipe` existed carried (read, then ignored)."""
+
+    restart_every: Any = None
+    restart_min_count: Any = None
+    restart_bank_size: Any = None
+    quantizer_warmup: Any = None
+    augment: Any = None
+    loss: Any = None
+
+
 def load_tokenizer(run_dir: str | Path, expected_config: TokenizerConfig | None = None,
                    map_location: str | torch.device = "cpu") -> SceneTokenizer:
-    """The trained tokenizer in ``run_dir`` in eval mode; refuses a mismatched config or bad weights.
+    """The trained tokenizer in ``run_dir`` (``config.json`` + ``model.safetensors``) in eval mode.
 
-    ``run_dir`` may be a training run whose weights sit in ``run_dir/model`` (the folder holding
-    ``config.json`` is searched first at ``run_dir`` itself).
+    Refuses a config other than ``expected_config`` (when given) and weights that do not match
+    ``config.json``. A ``config.json`` that still lists the training recipe beside the network
+    loads; those fields are ignored.
     """
     run_dir = Path(run_dir)
-    if not (run_dir / "config.json").is_file() and (run_dir / "model" / "config.json").is_file():
-        run_dir = run_dir / "model"
-    cfg = load_pretrained_config(run_dir, TokenizerConfig, kind=KIND)
+    saved = load_pretrained_config(run_dir, _SavedTokenizerConfig, kind=KIND)
+    cfg = TokenizerConfig(**{f.name: getattr(saved, f.name) for f in dataclasses.fields(TokenizerConfig)})
     if expected_config is not None and cfg != expected_config:
-        from occtens.config import to_dict
-
         a, b = to_dict(cfg), to_dict(expected_config)
         diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
         raise CheckpointError(f"{run_dir / 'config.json'}: saved tokenizer config differs from the expected one in {diff}")
     model = SceneTokenizer(cfg)
-    load_pretrained_state(run_dir, model, cfg, kind=KIND)
+    load_pretrained_state(run_dir, model)  # the weights' size and checksum against config.json
     return model.to(map_location).eval()
+
+
+def load_frozen_tokenizer(run_dir: str | Path, map_location: str | torch.device = "cpu") -> SceneTokenizer:
+    """The tokenizer as the world model's fixed dependency: eval mode, no parameter requires grad.
+
+    Its token paths (``encode``, ``indices_to_fhat``, ``teacher_forcing_inputs``,
+    ``next_scale_input``) run in float32 with autocast off, so a world model trained or run under
+    bf16 autocast sees the same tokens and inputs as the float32 token cache.
+    """
+    model = load_tokenizer(run_dir, map_location=map_location)
+    model.requires_grad_(False)
+    return model

@@ -34,7 +34,7 @@ from occtens.io import check_output
 from occtens.pretrained import CheckpointError, save_pretrained
 from occtens.tokenizer.cache import TokenCacheError, load_token_cache, tokenize_split, weights_sha256
 from occtens.tokenizer.motion import MotionTokenizer
-from occtens.tokenizer.scene import SceneTokenizer, load_tokenizer
+from occtens.tokenizer.scene import SceneTokenizer, load_frozen_tokenizer, load_tokenizer
 from occtens.distributed import DistEnv
 from occtens.train.logging import MetricWindow
 from occtens.train.trainer import TrainTask
@@ -139,9 +139,7 @@ class WorldTask(TrainTask):
                  train_split: str = "train", val_split: str | None = "val") -> None:
         recipe.validate()
         self.run_dir = Path(run_dir)
-        self.tokenizer: SceneTokenizer = load_tokenizer(self.run_dir / TOKENIZER_DIR)
-        for p in self.tokenizer.parameters():
-            p.requires_grad_(False)
+        self.tokenizer: SceneTokenizer = load_frozen_tokenizer(self.run_dir / TOKENIZER_DIR)
         motion = MotionTokenizer.load(self.run_dir / MOTION_FILE)
         self.cfg = cfg.for_tokenizers(self.tokenizer.cfg, motion.cfg.num_bins)
         self.cfg.validate()
@@ -185,9 +183,7 @@ class WorldTask(TrainTask):
     def next_scale_inputs(self, occ_BTL: torch.Tensor) -> torch.Tensor:
         """(B, T, L) scene tokens -> (B, T, M, C) teacher-forcing inputs from the frozen tokenizer, float32."""
         B, T, L = occ_BTL.shape
-        with torch.autocast(device_type=occ_BTL.device.type, enabled=False):
-            idx = unflatten_scales(occ_BTL.reshape(B * T, L), self.cfg.scales)
-            nxt = self.tokenizer.teacher_forcing_inputs(idx)
+        nxt = self.tokenizer.teacher_forcing_inputs(unflatten_scales(occ_BTL.reshape(B * T, L), self.cfg.scales))
         return nxt.reshape(B, T, -1, self.cfg.code_dim)
 
     def training_step(self, model: nn.Module, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, Any]]:

@@ -26,7 +26,7 @@ from occtens.io import read_json
 from occtens.pretrained import CheckpointError, load_pretrained_config, load_pretrained_state
 from occtens.tokenizer.cache import weights_sha256
 from occtens.tokenizer.motion import MotionTokenizer, compose_trajectory
-from occtens.tokenizer.scene import SceneTokenizer, check_labels, load_tokenizer
+from occtens.tokenizer.scene import SceneTokenizer, check_labels, load_frozen_tokenizer
 from occtens.world.config import SamplingConfig, WorldConfig
 from occtens.world.generate import Generation, generate
 from occtens.world.model import TENSFormer, flatten_scales, unflatten_scales
@@ -52,7 +52,7 @@ def load_world(run_dir: str | Path, map_location: str | torch.device = "cpu",
     meta = read_json(run_dir / "config.json", "model config", CheckpointError)
     record = (meta.get("extra") or {}).get("tokenizer") or {}
     tok_dir = Path(tokenizer_dir) if tokenizer_dir is not None else run_dir / TOKENIZER_DIR
-    tok = load_tokenizer(tok_dir)
+    tok = load_frozen_tokenizer(tok_dir)
     sha = weights_sha256(tok)
     if record.get("weights_sha256") != sha:
         raise CheckpointError(f"{tok_dir}: this tokenizer (weights {sha[:12]}) is not the one "
@@ -64,10 +64,7 @@ def load_world(run_dir: str | Path, map_location: str | torch.device = "cpu",
     if tuple(motion.cfg.num_bins) != cfg.motion_bins:
         raise CheckpointError(f"{run_dir / MOTION_FILE}: {motion.cfg.num_bins} motion bins, the model has "
                               f"{cfg.motion_bins}")
-    for p in tok.parameters():
-        p.requires_grad_(False)
-    for p in model.parameters():
-        p.requires_grad_(False)
+    model.requires_grad_(False)
     return model.to(map_location).eval(), tok.to(map_location).eval(), motion
 
 
@@ -105,9 +102,7 @@ class WorldPredictor:
                              f"(trained with {cfg.history})")
         lab = torch.as_tensor(labels_BHXYZ).to(self.device).reshape(B * H, *labels_BHXYZ.shape[2:])
         check_labels(lab, self.tokenizer.cfg)
-        with torch.autocast(device_type=self.device.type, enabled=False):
-            idx = self.tokenizer.encode(lab)
-        occ = flatten_scales(idx).reshape(B, H, -1)
+        occ = flatten_scales(self.tokenizer.encode(lab)).reshape(B, H, -1)
         m = torch.as_tensor(motion_BH3, dtype=torch.float64).cpu()
         m = torch.where(torch.as_tensor(motion_valid_BH, dtype=torch.bool).cpu()[..., None], m, torch.zeros_like(m))
         return occ, self.motion_bins(m)
