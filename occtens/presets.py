@@ -16,6 +16,8 @@ go through :func:`occtens.config.apply_overrides` on the whole bundle, e.g.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -178,7 +180,26 @@ def tiny() -> Preset:
     ).consistent()
 
 
-_PRESETS: dict[str, Callable[[], Preset]] = {"paper": paper, "cpu": cpu, "tiny": tiny}
+SCALE_LISTS: dict[int, tuple[int, ...]] = {
+    2: (1, 25),
+    4: (1, 7, 15, 25),
+    6: (1, 5, 10, 15, 20, 25),  # the paper's
+    8: (1, 4, 7, 10, 14, 18, 21, 25),
+}
+
+
+def cpu_scales(n: int) -> Preset:
+    """The ``cpu`` preset with ``n`` tokenizer scales up to 25 (the scale-count ablation, DESIGN 3.5)."""
+    p = cpu()
+    p.tokenizer = dataclasses.replace(p.tokenizer, scales=SCALE_LISTS[n])
+    p.name = f"cpu-scales{n}"
+    return p.consistent()
+
+
+_PRESETS: dict[str, Callable[[], Preset]] = {
+    "paper": paper, "cpu": cpu, "tiny": tiny,
+    **{f"cpu-scales{n}": functools.partial(cpu_scales, n) for n in SCALE_LISTS},
+}
 PRESET_NAMES = tuple(_PRESETS)
 
 

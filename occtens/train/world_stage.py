@@ -65,26 +65,28 @@ def world_loss(logits: Any, batch: Mapping[str, torch.Tensor], cfg: WorldConfig,
     L_loss = sum(cfg.scale_lengths[:kmax])
     occ_logits = logits.occ.float()
     ce = F.cross_entropy(occ_logits[:, :, :L_loss].reshape(-1, cfg.codebook_size), occ[:, :, :L_loss].reshape(-1))
-    pose_ce_BT = sum(F.cross_entropy(lg.float().flatten(0, 1), pose[..., i].flatten(), reduction="none")
-                     for i, lg in enumerate(logits.pose)).reshape(valid.shape)
-    # a mean over every frame (frames with no previous frame add 0), not over the valid ones: a
-    # per-sample mean, so W ranks of B / W windows average to exactly the loss of one process on B
-    pose_loss = (pose_ce_BT * valid).sum() / valid.numel()
-    loss = recipe.occ_weight * ce + recipe.pose_weight * pose_loss
-    n_valid = valid.sum()
-    metrics: dict[str, Any] = {"loss_occ": ce.detach(),
-                               "loss_pose": ((pose_ce_BT * valid).sum().detach(), n_valid)}
+    metrics: dict[str, Any] = {"loss_occ": ce.detach()}
+    loss = recipe.occ_weight * ce
+    if logits.pose is not None:
+        pose_ce_BT = sum(F.cross_entropy(lg.float().flatten(0, 1), pose[..., i].flatten(), reduction="none")
+                         for i, lg in enumerate(logits.pose)).reshape(valid.shape)
+        # a mean over every frame (frames with no previous frame add 0), not over the valid ones: a
+        # per-sample mean, so W ranks of B / W windows average to exactly the loss of one process on B
+        pose_loss = (pose_ce_BT * valid).sum() / valid.numel()
+        loss = loss + recipe.pose_weight * pose_loss
+        metrics["loss_pose"] = ((pose_ce_BT * valid).sum().detach(), valid.sum())
     with torch.no_grad():
         hit = occ_logits.argmax(-1).eq(occ)  # (B, T, L)
         start = 0
         for k, n in enumerate(cfg.scale_lengths):
             metrics[f"acc_s{k + 1}"] = hit[:, :, start:start + n].float().mean()
             start += n
-        comp = torch.stack([lg.argmax(-1).eq(pose[..., i]) for i, lg in enumerate(logits.pose)], -1)  # (B, T, 3)
-        v = valid.float()
-        metrics["acc_pose"] = ((comp.all(-1).float() * v).sum(), v.sum())
-        for i, name in enumerate(("dx", "dy", "dtheta")):
-            metrics[f"acc_pose_{name}"] = ((comp[..., i].float() * v).sum(), v.sum())
+        if logits.pose is not None:
+            comp = torch.stack([lg.argmax(-1).eq(pose[..., i]) for i, lg in enumerate(logits.pose)], -1)  # (B, T, 3)
+            v = valid.float()
+            metrics["acc_pose"] = ((comp.all(-1).float() * v).sum(), v.sum())
+            for i, name in enumerate(("dx", "dy", "dtheta")):
+                metrics[f"acc_pose_{name}"] = ((comp[..., i].float() * v).sum(), v.sum())
     return loss, metrics
 
 
@@ -180,8 +182,11 @@ class WorldTask(TrainTask):
         self.scales_in_loss = progressive_scales(step, self.cfg.num_scales, self.recipe.progressive_steps)
 
     @torch.no_grad()
-    def next_scale_inputs(self, occ_BTL: torch.Tensor) -> torch.Tensor:
-        """(B, T, L) scene tokens -> (B, T, M, C) teacher-forcing inputs from the frozen tokenizer, float32."""
+    def next_scale_inputs(self, occ_BTL: torch.Tensor) -> torch.Tensor | None:
+        """(B, T, L) scene tokens -> (B, T, M, C) teacher-forcing inputs from the frozen tokenizer,
+        float32 (None for NTP, whose inputs are the tokens themselves)."""
+        if self.cfg.variant == "ntp":
+            return None
         B, T, L = occ_BTL.shape
         nxt = self.tokenizer.teacher_forcing_inputs(unflatten_scales(occ_BTL.reshape(B * T, L), self.cfg.scales))
         return nxt.reshape(B, T, -1, self.cfg.code_dim)

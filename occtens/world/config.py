@@ -15,17 +15,22 @@ from typing import Any, Literal
 
 __all__ = ["WorldConfig", "WorldRecipe", "SamplingConfig", "VARIANTS"]
 
-VARIANTS = ("tens",)
+VARIANTS = ("tens", "ntp", "nondecomposed")
 
 
 @dataclass
 class WorldConfig:
-    """The TENSFormer's shape (DESIGN 3.3).
+    """The TENSFormer's shape (DESIGN 3.3) and its ablations (DESIGN 3.5).
 
     Sequence layout of one frame (``tokens_per_frame`` = N = 1 + sum_k s_k^2): position 0 is the
     pose token (scale 0), then every scale's token map flattened row-major, coarse to fine.
     ``context_frames`` is the longest window stack 1 attends over (the range of its time
     embedding); longer rollouts slide over it (:mod:`occtens.world.generate`).
+
+    ``variant``: ``"tens"`` (the paper's model); ``"ntp"`` (next-token prediction: stack 3 runs
+    token by token in raster order, its inputs the previous tokens' embeddings); ``"nondecomposed"``
+    (one frame-wise causal stack of ``temporal_layers + spatial_layers`` layers instead of stacks
+    1 + 2). ``pose_token=False`` drops the pose token (no pose aggregation: forecasting only).
     """
 
     width: int = 128
@@ -42,7 +47,7 @@ class WorldConfig:
     codebook_size: int = 4096
     code_dim: int = 128
     motion_bins: tuple[int, int, int] = (32, 16, 16)
-    variant: Literal["tens"] = "tens"
+    variant: Literal["tens", "ntp", "nondecomposed"] = "tens"
     pose_token: bool = True  # False: the no-pose-aggregation ablation (forecasting only)
 
     def __post_init__(self) -> None:
@@ -64,25 +69,30 @@ class WorldConfig:
         return sum(self.scale_lengths)
 
     @property
+    def pose_slots(self) -> int:
+        """1 with a pose token, 0 without."""
+        return int(self.pose_token)
+
+    @property
     def tokens_per_frame(self) -> int:
-        """N: the pose token plus every scale's tokens."""
-        return 1 + self.occ_tokens_per_frame
+        """N: the pose token (if any) plus every scale's tokens."""
+        return self.pose_slots + self.occ_tokens_per_frame
 
     @property
     def frame_block_ends(self) -> tuple[int, ...]:
-        """Ends of the (pose, scale 1, ..., scale K) blocks within a frame: (1, 1 + s_1^2, ...)."""
-        ends, e = [1], 1
+        """Ends of the (pose, scale 1, ..., scale K) blocks within a frame: (1, 1 + s_1^2, ...)
+        (without a pose token: (s_1^2, s_1^2 + s_2^2, ...))."""
+        ends, e = ([1], 1) if self.pose_token else ([], 0)
         for n in self.scale_lengths:
             e += n
             ends.append(e)
         return tuple(ends)
 
     @property
-    def generation_block_ends(self) -> tuple[int, ...]:
-        """Ends of the (start, pose, input(scale 2), ..., input(scale K)) blocks of stack 3's
-        generation part. With s_1 = 1 they are the frame's own block ends: output position j
-        predicts frame token j (the start predicts the pose, the pose predicts scale 1, ...)."""
-        return self.frame_block_ends
+    def scale_starts(self) -> tuple[int, ...]:
+        """Frame position of each scale's first token."""
+        ends = self.frame_block_ends
+        return tuple(ends[self.pose_slots + k - 1] if self.pose_slots + k > 0 else 0 for k in range(self.num_scales))
 
     def validate(self) -> None:
         for name in ("width", "heads", "temporal_layers", "spatial_layers", "generation_layers", "history",

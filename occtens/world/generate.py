@@ -7,9 +7,10 @@ guidance for the next frame. History frames are prefilled once. When stack 1's w
 (``context_frames``), it slides: the last ``keep`` frames' tokens are prefilled again at time
 indices 0.. (no tokenizer work: the frames are kept as tokens), so a rollout can run any length.
 
-What is drawn at each point is decided by a *chooser*, ``choose(kind, logits, frame, scale)``
-(``kind`` is "pose" with a list of three (B, V_c) logits, or "occ" with (B, s_k^2, V) logits),
-which returns the tokens. :func:`generate` uses the sampling chooser (greedy / temperature /
+What is drawn at each point is decided by a *chooser*, ``choose(kind, logits, frame, start)``
+(``kind`` is "pose" with a list of three (B, V_c) logits, or "occ" with (B, M, V) logits of the
+M tokens from frame position ``start`` on: a scale block, or one token for NTP), which returns
+the tokens. :func:`generate` uses the sampling chooser (greedy / temperature /
 top-k / top-p from a seeded generator), with the pose tokens forced to commanded bins for pose
 control; a test drives the same loop with a chooser that returns known tokens to check the
 cached logits against the teacher-forced pass.
@@ -33,10 +34,11 @@ Chooser = Callable[[str, "Tensor | list[Tensor]", int, int], Tensor]
 
 @dataclass
 class Generation:
-    """The tokens of the generated frames: scene tokens (B, F, L) and pose bins (B, F, 3)."""
+    """The tokens of the generated frames: scene tokens (B, F, L) and pose bins (B, F, 3) (None
+    for a model without a pose token)."""
 
     occ_idx: Tensor
-    pose_bins: Tensor
+    pose_bins: Tensor | None
 
 
 def sample_logits(logits_BMV: Tensor, cfg: SamplingConfig, generator: torch.Generator | None) -> Tensor:
@@ -58,89 +60,168 @@ def sample_logits(logits_BMV: Tensor, cfg: SamplingConfig, generator: torch.Gene
     return torch.multinomial(probs, 1, generator=generator).reshape(logits.shape[:-1])
 
 
+class _CachedEngine:
+    """The stacks through preallocated KV caches: each step computes only its new positions."""
+
+    def __init__(self, model: TENSFormer, B: int, dtype: torch.dtype, device: torch.device) -> None:
+        self.model = model
+        self.tcache = model.new_temporal_caches(B, dtype, device)
+        self.gcache = model.new_generation_caches(B, dtype, device)
+
+    def frames(self, x_BTND: Tensor, t0: int) -> Tensor:
+        """Stack 1 outputs of embedded frames at window times [t0, t0 + T) (earlier ones cached)."""
+        return self.model.temporal_step(x_BTND, self.tcache, t0)
+
+    def begin(self, ctx_BND: Tensor) -> None:
+        self.model.generation_prefill(ctx_BND, self.gcache)
+
+    def step(self, x_BMD: Tensor, start: int) -> Tensor:
+        return self.model.generation_step(x_BMD, self.gcache, start)
+
+
+class _UncachedEngine:
+    """The same steps recomputed from scratch over everything so far (the no-KV-cache reference)."""
+
+    def __init__(self, model: TENSFormer) -> None:
+        self.model = model
+        self.window: Tensor | None = None
+        self.seq: list[Tensor] = []
+        self.ends: list[int] = []
+
+    def frames(self, x_BTND: Tensor, t0: int) -> Tensor:
+        m = self.model
+        self.window = x_BTND if t0 == 0 else torch.cat([self.window[:, :t0], x_BTND], dim=1)
+        B, T, N, D = self.window.shape
+        h = m.temporal(self.window.reshape(B, T * N, D), m.temporal_block_ends(T)).reshape(B, T, N, D)
+        return h[:, t0:]
+
+    def begin(self, ctx_BND: Tensor) -> None:
+        self.seq, self.ends = [ctx_BND], [ctx_BND.shape[1]]
+
+    def step(self, x_BMD: Tensor, start: int) -> Tensor:
+        M = x_BMD.shape[1]
+        self.seq.append(x_BMD)
+        self.ends.append(self.model.N + start + M)
+        return self.model.generation(torch.cat(self.seq, dim=1), self.ends)[:, -M:]
+
+
+def _tens_frame(model: TENSFormer, tokenizer: object, eng: _CachedEngine | _UncachedEngine, B: int, t: int, f: int,
+                choose: Chooser) -> tuple[Tensor, Tensor | None]:
+    """Stack 3 for one frame, block by block: (pose,) scale 1, ..., scale K. Returns (occ (B, L), bins)."""
+    cfg = model.cfg
+    starts, dtype = cfg.scale_starts, model.start.dtype
+    h = eng.step(model.embed_generation_block(model.start_block(B), 0, t), 0)
+    pose_bins = None
+    if model.P:
+        pose_bins = choose("pose", model.pose_logits(h[:, 0]), f, 0)
+        h = eng.step(model.embed_generation_block(model.embed_pose(pose_bins)[:, None], 1, t), 1)
+    f_hat = None
+    scale_tokens = []
+    for k, s in enumerate(cfg.scales):
+        idx_k = choose("occ", model.occ_logits(h), f, starts[k])  # (B, s_k^2)
+        scale_tokens.append(idx_k)
+        if k == cfg.num_scales - 1:
+            break
+        f_hat, nxt_BMC = tokenizer.next_scale_input(k, f_hat, idx_k.reshape(B, s, s))
+        x = model.embed_next_scale(nxt_BMC.to(dtype))
+        h = eng.step(model.embed_generation_block(x, starts[k + 1], t), starts[k + 1])
+    return torch.cat(scale_tokens, dim=1), pose_bins
+
+
+def _ntp_frame(model: TENSFormer, eng: _CachedEngine | _UncachedEngine, B: int, t: int, f: int,
+               choose: Chooser) -> tuple[Tensor, Tensor | None]:
+    """Stack 3 for one frame, one token per step in raster order (the NTP ablation)."""
+    h = eng.step(model.embed_generation_block(model.start_block(B), 0, t), 0)
+    pose_bins, tokens = None, []
+    for j in range(model.N):
+        if j < model.P:
+            pose_bins = choose("pose", model.pose_logits(h[:, 0]), f, 0)
+            x = model.embed_pose(pose_bins)[:, None]
+        else:
+            tok = choose("occ", model.occ_logits(h), f, j)  # (B, 1)
+            tokens.append(tok)
+            x = model.tok_emb(tok)
+        if j == model.N - 1:
+            break
+        h = eng.step(model.embed_generation_block(x, j + 1, t), j + 1)
+    return torch.cat(tokens, dim=1), pose_bins
+
+
 @torch.no_grad()
-def run_generation(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, hist_pose_BH3: Tensor, steps: int,
-                   choose: Chooser, keep: int | None = None) -> Generation:
+def run_generation(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, hist_pose_BH3: Tensor | None,
+                   steps: int, choose: Chooser, keep: int | None = None, use_cache: bool = True) -> Generation:
     """The loop itself (module docstring): ``steps`` frames after the given history.
 
     ``tokenizer`` supplies ``next_scale_input`` (the frozen scene tokenizer). ``keep``: frames
-    kept when stack 1's window slides (default: the model's history length).
+    kept when stack 1's window slides (default: the model's history length). ``choose`` gets the
+    frame position of the first token the logits predict (0 = the pose token).
+    ``use_cache=False`` recomputes every step from scratch instead of reading KV caches: the same
+    tokens and logits, much slower (the reference the latency benchmark compares against).
     """
     cfg = model.cfg
     B, H, L = hist_occ_BHL.shape
-    N, K = model.N, cfg.num_scales
-    if L != N - 1:
-        raise ValueError(f"history has {L} scene tokens per frame, the model needs {N - 1}")
+    if L != cfg.occ_tokens_per_frame:
+        raise ValueError(f"history has {L} scene tokens per frame, the model needs {cfg.occ_tokens_per_frame}")
     if not 1 <= H <= cfg.context_frames - 1:
         raise ValueError(f"history of {H} frames: the model's window holds 1..{cfg.context_frames - 1} given frames")
     keep = cfg.history if keep is None else keep
     keep = max(1, min(keep, cfg.context_frames - 1))
     dev = hist_occ_BHL.device
-    dtype = next(model.parameters()).dtype
-    tcache = model.new_temporal_caches(B, dtype, dev)
-    gcache = model.new_generation_caches(B, dtype, dev)
-    ends = cfg.frame_block_ends
+    eng = _CachedEngine(model, B, next(model.parameters()).dtype, dev) if use_cache else _UncachedEngine(model)
+    if not model.P:
+        hist_pose_BH3 = None
 
     occ_hist = [hist_occ_BHL[:, i] for i in range(H)]
-    pose_hist = [hist_pose_BH3[:, i] for i in range(H)]
-    h1 = model.temporal_step(model.embed_frames(hist_occ_BHL, hist_pose_BH3, 0), tcache, 0)
+    pose_hist = None if hist_pose_BH3 is None else [hist_pose_BH3[:, i] for i in range(H)]
+    h1 = eng.frames(model.embed_frames(hist_occ_BHL, hist_pose_BH3, 0), 0)
     ctx = model.guidance(h1[:, -1:])[:, 0]
     n = H  # frames in stack 1's window
     out_occ, out_pose = [], []
     for f in range(steps):
         if n == cfg.context_frames:  # slide: re-prefill the last `keep` frames at times 0..keep-1
             occ_w = torch.stack(occ_hist[-keep:], 1)
-            pose_w = torch.stack(pose_hist[-keep:], 1)
-            model.temporal_step(model.embed_frames(occ_w, pose_w, 0), tcache, 0)
+            pose_w = None if pose_hist is None else torch.stack(pose_hist[-keep:], 1)
+            eng.frames(model.embed_frames(occ_w, pose_w, 0), 0)
             n = keep
         t = n
-        model.generation_prefill(ctx, gcache)
-        h = model.generation_step(model.embed_generation_block(model.start_block(B), 0, t), gcache, 0)
-        pose_bins = choose("pose", model.pose_logits(h[:, 0]), f, -1).to(dev)  # (B, 3)
-        x = model.embed_pose(pose_bins)[:, None]
-        h = model.generation_step(model.embed_generation_block(x, 1, t), gcache, 1)
-        f_hat = None
-        scale_tokens = []
-        for k in range(K):
-            s = cfg.scales[k]
-            idx_k = choose("occ", model.occ_logits(h), f, k).to(dev)  # (B, s_k^2)
-            scale_tokens.append(idx_k)
-            if k == K - 1:
-                break
-            f_hat, nxt_BMC = tokenizer.next_scale_input(k, f_hat, idx_k.reshape(B, s, s))
-            start = ends[k + 1]
-            x = model.next_in(nxt_BMC.to(dtype))
-            h = model.generation_step(model.embed_generation_block(x, start, t), gcache, start)
-        occ = torch.cat(scale_tokens, dim=1)  # (B, L)
+        eng.begin(ctx)
+        if cfg.variant == "ntp":
+            occ, pose_bins = _ntp_frame(model, eng, B, t, f, choose)
+        else:
+            occ, pose_bins = _tens_frame(model, tokenizer, eng, B, t, f, choose)
         out_occ.append(occ)
-        out_pose.append(pose_bins)
         occ_hist.append(occ)
-        pose_hist.append(pose_bins)
-        h1 = model.temporal_step(model.embed_frames(occ[:, None], pose_bins[:, None], t), tcache, t)
-        ctx = model.guidance(h1)[:, 0]
+        if pose_bins is not None:
+            pose_bins = pose_bins.to(dev)
+            out_pose.append(pose_bins)
+            pose_hist.append(pose_bins)
+        x = model.embed_frames(occ[:, None], None if pose_bins is None else pose_bins[:, None], t)
+        ctx = model.guidance(eng.frames(x, t))[:, 0]
         n += 1
-    return Generation(occ_idx=torch.stack(out_occ, 1), pose_bins=torch.stack(out_pose, 1))
+    return Generation(occ_idx=torch.stack(out_occ, 1), pose_bins=torch.stack(out_pose, 1) if out_pose else None)
 
 
 def generate(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, hist_pose_BH3: Tensor, steps: int,
              sampling: SamplingConfig | None = None, force_pose_BF3: Tensor | None = None,
-             keep: int | None = None) -> Generation:
+             keep: int | None = None, use_cache: bool = True) -> Generation:
     """Forecast ``steps`` frames; with ``force_pose_BF3`` (motion bins) the pose tokens are the
     commanded ones (pose control), else they are drawn like every other token (planning reads them).
     """
     sampling = sampling or SamplingConfig()
     sampling.validate()
+    if force_pose_BF3 is not None and not model.P:
+        raise ValueError("this world model has no pose token: it cannot be steered by a trajectory")
     if force_pose_BF3 is not None and tuple(force_pose_BF3.shape) != (hist_occ_BHL.shape[0], steps, 3):
         raise ValueError(f"forced pose bins of shape {tuple(force_pose_BF3.shape)}, expected "
                          f"{(hist_occ_BHL.shape[0], steps, 3)}")
     gen = torch.Generator(device=hist_occ_BHL.device)
     gen.manual_seed(int(sampling.seed))
 
-    def choose(kind: str, logits: Tensor | Sequence[Tensor], frame: int, scale: int) -> Tensor:
+    def choose(kind: str, logits: Tensor | Sequence[Tensor], frame: int, start: int) -> Tensor:
         if kind == "pose":
             if force_pose_BF3 is not None:
                 return force_pose_BF3[:, frame].long()
             return torch.stack([sample_logits(lg, sampling, gen) for lg in logits], dim=-1)
         return sample_logits(logits, sampling, gen)  # type: ignore[arg-type]
 
-    return run_generation(model, tokenizer, hist_occ_BHL, hist_pose_BH3, steps, choose, keep)
+    return run_generation(model, tokenizer, hist_occ_BHL, hist_pose_BH3, steps, choose, keep, use_cache)

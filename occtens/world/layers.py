@@ -13,6 +13,7 @@ buffers written at positions, no concatenation per step) and attends to its fill
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Sequence
 
@@ -62,6 +63,19 @@ class KVCache(nn.Module):
         self.v[:, :, :keep] = self.v[:, :, drop:drop + keep].clone()
 
 
+MAX_BLOCK_CALLS = 32  # more query blocks than this (token-level causality): one call with a boolean mask
+
+
+@functools.lru_cache(maxsize=64)
+def prefix_mask(q_offset: int, block_ends: tuple[int, ...], num_keys: int, device: torch.device) -> Tensor:
+    """(L, S) bool: query i (in block b) may see key j iff j < q_offset + block_ends[b]. Built once
+    per layout, only for layouts of many small blocks (a frame pair of NTP, not a whole window)."""
+    ends = torch.tensor(block_ends, device=device)
+    sizes = torch.diff(ends, prepend=ends.new_zeros(1))
+    q_end = torch.repeat_interleave(ends + q_offset, sizes)
+    return torch.arange(num_keys, device=device)[None, :] < q_end[:, None]
+
+
 def block_prefix_attention(q_BhLd: Tensor, k_BhSd: Tensor, v_BhSd: Tensor, q_offset: int,
                            block_ends: Sequence[int] | None) -> Tensor:
     """Attention where the queries of block i see keys [0, q_offset + block_ends[i]).
@@ -78,6 +92,10 @@ def block_prefix_attention(q_BhLd: Tensor, k_BhSd: Tensor, v_BhSd: Tensor, q_off
     if len(block_ends) == 1:
         e = q_offset + L
         return F.scaled_dot_product_attention(q_BhLd, k_BhSd[:, :, :e], v_BhSd[:, :, :e])
+    if len(block_ends) > MAX_BLOCK_CALLS:
+        e = q_offset + L
+        mask = prefix_mask(q_offset, tuple(block_ends), e, q_BhLd.device)
+        return F.scaled_dot_product_attention(q_BhLd, k_BhSd[:, :, :e], v_BhSd[:, :, :e], attn_mask=mask)
     outs, start = [], 0
     for end in block_ends:
         e = q_offset + end

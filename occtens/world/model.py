@@ -20,6 +20,11 @@ The module is pure: no tokenizer, no loss, no sampling. :meth:`forward` is the t
 :mod:`occtens.world.generate` drives with KV caches. Pose tokens are factorised into their
 (dx, dy, dtheta) bins: one embedding table and one head per component, so the motion vocabulary
 V_x * V_y * V_theta can be fine without a softmax over all of it.
+
+The ablations of DESIGN 3.5 are the same module with another layout (``WorldConfig.variant``,
+``pose_token``): NTP makes every generation position its own block with the previous token's
+embedding as input; the non-decomposed model has one frame-wise causal stack and no stack 2;
+without a pose token the start position predicts scale 1.
 """
 
 from __future__ import annotations
@@ -52,14 +57,14 @@ def unflatten_scales(idx_L: Tensor, scales: Sequence[int]) -> list[Tensor]:
 
 
 class WorldLogits(tuple):
-    """(occ (B, T, L, V), pose [(B, T, V_x), (B, T, V_y), (B, T, V_theta)]) of a teacher-forced pass."""
+    """(occ (B, T, L, V), pose [(B, T, V_x), (B, T, V_y), (B, T, V_theta)] or None) of a teacher-forced pass."""
 
     @property
     def occ(self) -> Tensor:
         return self[0]
 
     @property
-    def pose(self) -> list[Tensor]:
+    def pose(self) -> list[Tensor] | None:
         return self[1]
 
 
@@ -68,16 +73,16 @@ def _frame_embedding(cfg: WorldConfig) -> Tensor:
     position within the scale, as 1-D sine-cosine features of the row and of the column in
     latent-grid units (centres of an s_k grid mapped onto the s_K grid, so one place has one
     position at every scale)."""
-    D, S = cfg.width, cfg.scales[-1]
-    scale_ids = [0] + [k + 1 for k, n in enumerate(cfg.scale_lengths) for _ in range(n)]
+    D, S, P = cfg.width, cfg.scales[-1], cfg.pose_slots
+    scale_ids = [0] * P + [k + 1 for k, n in enumerate(cfg.scale_lengths) for _ in range(n)]
     emb = sincos_1d(torch.tensor(scale_ids), D)
-    rows, cols = [torch.zeros(1)], [torch.zeros(1)]
+    rows, cols = [torch.zeros(P)], [torch.zeros(P)]
     for s in cfg.scales:
         c = (torch.arange(s, dtype=torch.float64) + 0.5) * (S / s)
         rows.append(c.repeat_interleave(s))
         cols.append(c.repeat(s))
     pos = torch.cat([sincos_1d(torch.cat(rows), D // 2), sincos_1d(torch.cat(cols), D // 2)], dim=-1)
-    pos[0] = 0.0  # the pose token has no place in the map
+    pos[:P] = 0.0  # the pose token has no place in the map
     return emb + pos
 
 
@@ -91,16 +96,21 @@ class TENSFormer(nn.Module):
         self.cfg = cfg
         D, N = cfg.width, cfg.tokens_per_frame
         self.N = N
+        self.P = cfg.pose_slots
         self.tok_emb = nn.Embedding(cfg.codebook_size, D)
-        self.pose_emb = nn.ModuleList(nn.Embedding(v, D) for v in cfg.motion_bins)
-        self.next_in = nn.Linear(cfg.code_dim, D)
+        self.pose_emb = nn.ModuleList(nn.Embedding(v, D) for v in cfg.motion_bins) if cfg.pose_token else None
+        self.next_in = nn.Linear(cfg.code_dim, D) if cfg.variant != "ntp" else None
         self.start = nn.Parameter(torch.zeros(1, 1, D))
         self.bos = nn.Parameter(torch.zeros(1, N, D))
-        self.temporal = Stack(cfg.temporal_layers, D, cfg.heads, cfg.mlp_ratio)
-        self.spatial = Stack(cfg.spatial_layers, D, cfg.heads, cfg.mlp_ratio)
+        if cfg.variant == "nondecomposed":  # one frame-wise causal stack in place of stacks 1 + 2
+            self.temporal = Stack(cfg.temporal_layers + cfg.spatial_layers, D, cfg.heads, cfg.mlp_ratio)
+            self.spatial = None
+        else:
+            self.temporal = Stack(cfg.temporal_layers, D, cfg.heads, cfg.mlp_ratio)
+            self.spatial = Stack(cfg.spatial_layers, D, cfg.heads, cfg.mlp_ratio)
         self.generation = Stack(cfg.generation_layers, D, cfg.heads, cfg.mlp_ratio)
         self.occ_head = nn.Linear(D, cfg.codebook_size)
-        self.pose_heads = nn.ModuleList(nn.Linear(D, v) for v in cfg.motion_bins)
+        self.pose_heads = nn.ModuleList(nn.Linear(D, v) for v in cfg.motion_bins) if cfg.pose_token else None
         self.register_buffer("frame_emb", _frame_embedding(cfg), persistent=False)  # (N, D)
         self.register_buffer("time_emb", sincos_1d(torch.arange(cfg.context_frames), D), persistent=False)
         self._init_weights()
@@ -117,12 +127,18 @@ class TENSFormer(nn.Module):
 
     # ------------------------------------------------------------------ layouts
     def temporal_block_ends(self, frames: int) -> list[int]:
-        """Block ends of ``frames`` consecutive frames in stack 1 (pose, scale 1, ..., scale K per frame)."""
+        """Block ends of ``frames`` consecutive frames in stack 1: (pose, scale 1, ..., scale K) per
+        frame; the non-decomposed stack is causal over whole frames."""
+        if self.cfg.variant == "nondecomposed":
+            return [(t + 1) * self.N for t in range(frames)]
         return [t * self.N + e for t in range(frames) for e in self.cfg.frame_block_ends]
 
     def generation_block_ends(self) -> list[int]:
-        """Stack 3 over [guidance | generation]: the guidance is one block, then the generation blocks."""
-        return [self.N] + [self.N + e for e in self.cfg.generation_block_ends]
+        """Stack 3 over [guidance | generation]: the guidance is one block, then the generation
+        blocks (the frame's own blocks; for NTP every position)."""
+        N = self.N
+        gen = range(1, N + 1) if self.cfg.variant == "ntp" else self.cfg.frame_block_ends
+        return [N] + [N + e for e in gen]
 
     def _time(self, t0: int, frames: int) -> Tensor:
         if t0 < 0 or t0 + frames > self.cfg.context_frames:
@@ -133,19 +149,38 @@ class TENSFormer(nn.Module):
     # ------------------------------------------------------------------ embeddings
     def embed_pose(self, pose_bins_B3: Tensor) -> Tensor:
         """(..., 3) motion bins -> (..., D): the sum of the three component embeddings."""
+        if self.pose_emb is None:
+            raise ValueError("this world model has no pose token (pose_token=False)")
         return sum(e(pose_bins_B3[..., i]) for i, e in enumerate(self.pose_emb))
 
-    def embed_frames(self, occ_idx_BTL: Tensor, pose_bins_BT3: Tensor, t0: int = 0) -> Tensor:
+    def embed_next_scale(self, next_in_BMC: Tensor) -> Tensor:
+        """Next-scale inputs (f_hat of the coarser scales, C dims) -> (..., D)."""
+        return self.next_in(next_in_BMC.to(self.next_in.weight.dtype))
+
+    def _token_embeddings(self, occ_idx_BTL: Tensor, pose_bins_BT3: Tensor | None) -> Tensor:
+        """(B, T, N, D) raw embeddings of a frame's tokens (pose first when the model has one)."""
+        x = self.tok_emb(occ_idx_BTL)
+        if self.P:
+            x = torch.cat([self.embed_pose(pose_bins_BT3)[:, :, None], x], dim=2)
+        return x
+
+    def embed_frames(self, occ_idx_BTL: Tensor, pose_bins_BT3: Tensor | None, t0: int = 0) -> Tensor:
         """Stack 1's input (B, T, N, D): pose then scene tokens, plus scale / position / time embeddings."""
         T = occ_idx_BTL.shape[1]
-        x = torch.cat([self.embed_pose(pose_bins_BT3)[:, :, None], self.tok_emb(occ_idx_BTL)], dim=2)
-        return x + self.frame_emb + self._time(t0, T)[None, :, None]
+        return self._token_embeddings(occ_idx_BTL, pose_bins_BT3) + self.frame_emb + self._time(t0, T)[None, :, None]
 
-    def embed_generation(self, pose_bins_BT3: Tensor, next_in_BTMC: Tensor, t0: int = 0) -> Tensor:
-        """Stack 3's generation part (B, T, N, D) for teacher forcing: start, pose, next-scale inputs."""
-        B, T = pose_bins_BT3.shape[:2]
-        parts = [self.start.expand(B, T, -1)[:, :, None], self.embed_pose(pose_bins_BT3)[:, :, None],
-                 self.next_in(next_in_BTMC.to(self.next_in.weight.dtype))]
+    def embed_generation(self, occ_idx_BTL: Tensor, pose_bins_BT3: Tensor | None, next_in_BTMC: Tensor | None,
+                         t0: int = 0) -> Tensor:
+        """Stack 3's generation part (B, T, N, D) for teacher forcing: start, then what is known
+        before each frame position (the pose, then the next-scale inputs; for NTP the previous
+        token's embedding)."""
+        B, T = occ_idx_BTL.shape[:2]
+        start = self.start.expand(B, T, -1)[:, :, None]
+        if self.cfg.variant == "ntp":
+            parts = [start, self._token_embeddings(occ_idx_BTL, pose_bins_BT3)[:, :, :-1]]
+        else:
+            parts = [start] + ([self.embed_pose(pose_bins_BT3)[:, :, None]] if self.P else [])
+            parts.append(self.embed_next_scale(next_in_BTMC))
         return torch.cat(parts, dim=2) + self.frame_emb + self._time(t0, T)[None, :, None]
 
     def embed_generation_block(self, x_BMD: Tensor, start: int, t: int) -> Tensor:
@@ -159,28 +194,31 @@ class TENSFormer(nn.Module):
         return self.occ_head(h_BLD)
 
     def pose_logits(self, h_BD: Tensor) -> list[Tensor]:
+        if self.pose_heads is None:
+            raise ValueError("this world model has no pose token (pose_token=False)")
         return [head(h_BD) for head in self.pose_heads]
 
     # ------------------------------------------------------------------ training
-    def forward(self, occ_idx_BTL: Tensor, pose_bins_BT3: Tensor, next_in_BTMC: Tensor) -> WorldLogits:
+    def forward(self, occ_idx_BTL: Tensor, pose_bins_BT3: Tensor | None, next_in_BTMC: Tensor | None) -> WorldLogits:
         """Teacher-forced logits of every frame of the window in one pass.
 
         ``occ_idx_BTL``: scene tokens (:func:`flatten_scales` per frame); ``pose_bins_BT3``: motion
-        bins of each frame's pose token; ``next_in_BTMC``: the tokenizer's teacher-forcing inputs
-        per frame. Frame t is predicted from G_{t-1} (the BOS for t = 0).
+        bins of each frame's pose token (unused without one); ``next_in_BTMC``: the tokenizer's
+        teacher-forcing inputs per frame (unused by NTP). Frame t is predicted from G_{t-1} (the BOS
+        for t = 0). Without a pose token the pose logits are None.
         """
         B, T, L = occ_idx_BTL.shape
-        N, D = self.N, self.cfg.width
-        if L != N - 1:
-            raise ValueError(f"occ_idx has {L} tokens per frame, the model's scales need {N - 1}")
+        N, D, P = self.N, self.cfg.width, self.P
+        if L != N - P:
+            raise ValueError(f"occ_idx has {L} tokens per frame, the model's scales need {N - P}")
         x1 = self.embed_frames(occ_idx_BTL, pose_bins_BT3)
-        h1 = self.temporal(x1.reshape(B, T * N, D), self.temporal_block_ends(T))
-        G = self.spatial(h1.reshape(B * T, N, D), None).reshape(B, T, N, D)
+        h1 = self.temporal(x1.reshape(B, T * N, D), self.temporal_block_ends(T)).reshape(B, T, N, D)
+        G = self.guidance(h1)
         ctx = torch.cat([self.bos.expand(B, 1, N, D), G[:, :-1]], dim=1)
-        gen = self.embed_generation(pose_bins_BT3, next_in_BTMC)
+        gen = self.embed_generation(occ_idx_BTL, pose_bins_BT3, next_in_BTMC)
         h3 = self.generation(torch.cat([ctx, gen], dim=2).reshape(B * T, 2 * N, D), self.generation_block_ends())
         h3 = h3[:, N:].reshape(B, T, N, D)
-        return WorldLogits((self.occ_logits(h3[:, :, 1:]), self.pose_logits(h3[:, :, 0])))
+        return WorldLogits((self.occ_logits(h3[:, :, P:]), self.pose_logits(h3[:, :, 0]) if P else None))
 
     # ------------------------------------------------------------------ inference steps
     def new_temporal_caches(self, batch: int, dtype: torch.dtype, device: torch.device | str) -> list[KVCache]:
@@ -200,7 +238,10 @@ class TENSFormer(nn.Module):
         return h.reshape(B, T, N, D)
 
     def guidance(self, h1_BTND: Tensor) -> Tensor:
-        """Stack 2: the guidance G (B, T, N, D) of each frame from its stack-1 outputs."""
+        """Stack 2: the guidance G (B, T, N, D) of each frame from its stack-1 outputs (the
+        non-decomposed model's single stack already gives it)."""
+        if self.spatial is None:
+            return h1_BTND
         B, T, N, D = h1_BTND.shape
         return self.spatial(h1_BTND.reshape(B * T, N, D), None).reshape(B, T, N, D)
 

@@ -76,6 +76,8 @@ class WorldPredictor:
                  poses: str = "predicted", name: str = "tensformer") -> None:
         if poses not in POSE_KINDS:
             raise ValueError(f"poses must be one of {POSE_KINDS}, got {poses!r}")
+        if poses == "ground-truth" and not model.cfg.pose_token:
+            raise ValueError("poses='ground-truth': this world model has no pose token to force")
         tg = tokenizer.cfg.grid_spec()
         if tuple(tg.shape) != tuple(grid.shape) or tg.num_classes != grid.num_classes or tg.free_index != grid.free_index:
             raise ValueError(f"the world model's tokenizer works on grid {tg.name} {tg.shape} ({tg.num_classes} "
@@ -116,15 +118,18 @@ class WorldPredictor:
 
     @torch.no_grad()
     def decode(self, gen: Generation) -> dict[str, torch.Tensor]:
-        """Generated tokens -> {"occ": uint8 (B, F, X, Y, Z), "traj": float32 (B, F, 2), "motion": (B, F, 3)}."""
+        """Generated tokens -> {"occ": uint8 (B, F, X, Y, Z), "traj": float32 (B, F, 2), "motion": (B, F, 3)}
+        (occupancy only for a model without a pose token)."""
         B, Fr, L = gen.occ_idx.shape
         with torch.autocast(device_type=self.device.type, enabled=False):
             idx = unflatten_scales(gen.occ_idx.reshape(B * Fr, L), self.model.cfg.scales)
             occ = self.tokenizer.decode_labels(self.tokenizer.indices_to_fhat(idx))
-        motion = self.motion.decode_bins(gen.pose_bins.cpu().numpy())  # (B, F, 3) float64
-        traj = compose_trajectory(motion)
-        return {"occ": occ.reshape(B, Fr, *occ.shape[1:]).cpu(), "traj": torch.from_numpy(traj).float(),
-                "motion": torch.from_numpy(motion).float()}
+        out = {"occ": occ.reshape(B, Fr, *occ.shape[1:]).cpu()}
+        if gen.pose_bins is not None:  # a model without a pose token plans nothing
+            motion = self.motion.decode_bins(gen.pose_bins.cpu().numpy())  # (B, F, 3) float64
+            out["traj"] = torch.from_numpy(compose_trajectory(motion)).float()
+            out["motion"] = torch.from_numpy(motion).float()
+        return out
 
     # ------------------------------------------------------------------ the Predictor interface
     def _history(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, int, int]:

@@ -41,100 +41,111 @@ def test_layout_sizes_paper():
     assert cfg.frame_block_ends == (1, 2, 27, 127, 352, 752, 1377)
 
 
-def _perturb_outputs(model, tok, frame: int, pos: int):
-    """Teacher-forced logits of a window before / after changing frame `frame`'s token `pos`
-    (pos 0 = the pose token, else scene token pos - 1)."""
+VARIANTS = [dict(), dict(variant="ntp"), dict(variant="nondecomposed"), dict(pose_token=False)]
+VARIANT_IDS = ["tens", "ntp", "nondecomposed", "no-pose"]
+
+
+@pytest.fixture(scope="module", params=VARIANTS, ids=VARIANT_IDS)
+def variant_world(request, tiny_tokenizer):
+    torch.manual_seed(2)
+    return TENSFormer(tiny_world_config(tiny_tokenizer, **request.param)).eval()
+
+
+def _changed_outputs(model, tok, frame: int, pos: int):
+    """(T, N) bool: which teacher-forced outputs (output j of frame t predicts frame token j) change
+    when frame ``frame``'s token at frame position ``pos`` changes."""
     occ, pose, _ = random_window(tok, model, 1, 4, seed=3)
-    cfg = model.cfg
+    cfg, P = model.cfg, model.P
 
     def run(o, p):
         idx = unflatten_scales(o.reshape(4, -1), cfg.scales)
         nxt = tok.teacher_forcing_inputs(idx).reshape(1, 4, -1, cfg.code_dim)
-        out = model(o, p, nxt)
-        return out.occ, torch.cat(out.pose, -1)
+        return model(o, p, nxt)
 
-    a_occ, a_pose = run(occ, pose)
+    a = run(occ, pose)
     occ2, pose2 = occ.clone(), pose.clone()
-    if pos == 0:
+    if pos < P:
         pose2[0, frame, 0] = (pose2[0, frame, 0] + 1) % cfg.motion_bins[0]
     else:
-        occ2[0, frame, pos - 1] = (occ2[0, frame, pos - 1] + 1) % cfg.codebook_size
-    b_occ, b_pose = run(occ2, pose2)
-    # outputs at generation position j of frame t (0 = pose prediction, j = scene token j - 1)
+        occ2[0, frame, pos - P] = (occ2[0, frame, pos - P] + 1) % cfg.codebook_size
+    b = run(occ2, pose2)
     changed = torch.zeros(4, model.N, dtype=torch.bool)
-    changed[:, 0] = (a_pose - b_pose).abs().amax(-1)[0] > 1e-6
-    changed[:, 1:] = (a_occ - b_occ).abs().amax(-1)[0] > 1e-6
+    if P:
+        changed[:, 0] = (torch.cat(a.pose, -1) - torch.cat(b.pose, -1)).abs().amax(-1)[0] > 1e-6
+    changed[:, P:] = (a.occ - b.occ).abs().amax(-1)[0] > 1e-6
     return changed
 
 
 @pytest.mark.parametrize("frame,pos", [(1, 0), (1, 1), (1, 3), (2, 9), (0, 20)])
-def test_causality_by_perturbation(tiny_world, tiny_tokenizer, frame, pos):
-    """Changing token `pos` of frame t may change only: frame t's predictions of tokens in
-    later scale blocks (through the next-scale inputs, or the pose input for pos 0) and every
-    prediction of later frames; never frame t's own earlier blocks nor earlier frames."""
-    model, cfg = tiny_world, tiny_world.cfg
-    changed = _perturb_outputs(model, tiny_tokenizer, frame, pos)
-    ends = cfg.frame_block_ends
-    block = next(i for i, e in enumerate(ends) if pos < e)  # 0 = pose, k = scale k
+def test_causality_by_perturbation(variant_world, tiny_tokenizer, frame, pos):
+    """Changing the token at position ``pos`` of frame t may change only frame t's predictions of
+    positions in later blocks (later tokens for NTP) and predictions of later frames; never frame
+    t's own block or earlier blocks, nor earlier frames."""
+    model, cfg = variant_world, variant_world.cfg
+    changed = _changed_outputs(model, tiny_tokenizer, frame, pos)
+    ends = [e - model.N for e in model.generation_block_ends()[1:]]  # generation blocks in frame positions
+    first_allowed = next(e for e in ends if pos < e)  # outputs from the block after pos's block on
     assert not changed[:frame].any(), "an earlier frame saw a later token"
-    # in frame t, output j predicts token j: it may see token pos only if token pos is in an
-    # earlier block of the frame (pose input for j >= 1; scale k's tokens feed input(scale k+1))
-    first_allowed = ends[block]  # outputs of the blocks after pos's block
     assert not changed[frame, :first_allowed].any(), "a prediction saw its own or a later block"
-    if block < len(ends) - 1:
+    if first_allowed < model.N:
         assert changed[frame, first_allowed:].any(), "the next blocks of the frame ignore the token"
     if frame + 1 < 4:
         assert changed[frame + 1:].any(), "later frames ignore the token"
 
 
-def test_cached_generation_matches_teacher_forcing(tiny_world, tiny_tokenizer):
-    """Driving the generation loop with the window's own tokens reproduces the teacher-forced logits."""
-    model, tok = tiny_world.double(), tiny_tokenizer.double()
+def _forced_chooser(model, occ, pose, H, got_occ, got_pose):
+    """A chooser that records the logits and returns the window's own tokens."""
+    P = model.P
+
+    def choose(kind, logits, f, start):
+        t = H + f
+        if kind == "pose":
+            for i, lg in enumerate(logits):
+                got_pose[i][:, t] = lg
+            return pose[:, t]
+        M = logits.shape[1]
+        got_occ[:, t, start - P:start - P + M] = logits
+        return occ[:, t, start - P:start - P + M]
+
+    return choose
+
+
+def test_cached_generation_matches_teacher_forcing(variant_world, tiny_tokenizer):
+    """Driving the generation loop with the window's own tokens reproduces the teacher-forced
+    logits (float64, every variant)."""
+    model, tok = variant_world.double(), tiny_tokenizer.double()
     try:
         B, T, H = 2, 5, 2
         occ, pose, nxt = random_window(tok, model, B, T, seed=5)
         ref = model(occ, pose, nxt.double())
         got_occ = torch.zeros_like(ref.occ)
-        got_pose = [torch.zeros_like(p) for p in ref.pose]
-        ends = model.cfg.frame_block_ends
-
-        def choose(kind, logits, f, k):
-            t = H + f
-            if kind == "pose":
-                for i, lg in enumerate(logits):
-                    got_pose[i][:, t] = lg
-                return pose[:, t]
-            got_occ[:, t, ends[k] - 1:ends[k + 1] - 1] = logits
-            return occ[:, t, ends[k] - 1:ends[k + 1] - 1]
-
-        gen = run_generation(model, tok, occ[:, :H], pose[:, :H], T - H, choose)
-        assert torch.equal(gen.occ_idx, occ[:, H:]) and torch.equal(gen.pose_bins, pose[:, H:])
-        assert (got_occ[:, H:] - ref.occ[:, H:]).abs().max() < 1e-5
-        for g, r in zip(got_pose, ref.pose):
-            assert (g[:, H:] - r[:, H:]).abs().max() < 1e-5
+        got_pose = [torch.zeros_like(p) for p in ref.pose] if model.P else []
+        gen = run_generation(model, tok, occ[:, :H], pose[:, :H], T - H,
+                             _forced_chooser(model, occ, pose, H, got_occ, got_pose))
+        assert torch.equal(gen.occ_idx, occ[:, H:])
+        assert (got_occ[:, H:] - ref.occ[:, H:]).abs().max() < 1e-9
+        if model.P:
+            assert torch.equal(gen.pose_bins, pose[:, H:])
+            for g, r in zip(got_pose, ref.pose):
+                assert (g[:, H:] - r[:, H:]).abs().max() < 1e-9
+        else:
+            assert gen.pose_bins is None
     finally:
         model.float()
         tok.float()
 
 
 def test_cached_generation_float32(tiny_world, tiny_tokenizer):
+    """The paper model in float32: cached logits within 1e-5 of the teacher-forced ones."""
     model, tok = tiny_world, tiny_tokenizer
     B, T, H = 1, 4, 2
     occ, pose, nxt = random_window(tok, model, B, T, seed=6)
     ref = model(occ, pose, nxt)
-    worst = []
-    ends = model.cfg.frame_block_ends
-
-    def choose(kind, logits, f, k):
-        t = H + f
-        if kind == "pose":
-            worst.extend((lg - r[:, t]).abs().max().item() for lg, r in zip(logits, ref.pose))
-            return pose[:, t]
-        worst.append((logits - ref.occ[:, t, ends[k] - 1:ends[k + 1] - 1]).abs().max().item())
-        return occ[:, t, ends[k] - 1:ends[k + 1] - 1]
-
-    run_generation(model, tok, occ[:, :H], pose[:, :H], T - H, choose)
-    assert max(worst) < 1e-5
+    got_occ = torch.zeros_like(ref.occ)
+    got_pose = [torch.zeros_like(p) for p in ref.pose]
+    run_generation(model, tok, occ[:, :H], pose[:, :H], T - H, _forced_chooser(model, occ, pose, H, got_occ, got_pose))
+    assert (got_occ[:, H:] - ref.occ[:, H:]).abs().max() < 1e-5
+    assert max((g[:, H:] - r[:, H:]).abs().max() for g, r in zip(got_pose, ref.pose)) < 1e-5
 
 
 def test_model_refuses_wrong_token_count(tiny_world, tiny_tokenizer):
@@ -143,8 +154,40 @@ def test_model_refuses_wrong_token_count(tiny_world, tiny_tokenizer):
         tiny_world(occ[..., :-1], pose, nxt)
 
 
+def test_variant_layouts():
+    from occtens.world.config import WorldConfig
+
+    assert WorldConfig(pose_token=False).frame_block_ends == (1, 26, 126, 351, 751, 1376)
+    assert WorldConfig(pose_token=False).scale_starts == (0, 1, 26, 126, 351, 751)
+    assert WorldConfig().scale_starts == (1, 2, 27, 127, 352, 752)
+
+
 def test_window_longer_than_context_is_refused(tiny_tokenizer):
     model = TENSFormer(tiny_world_config(tiny_tokenizer, context_frames=3))
     occ, pose, nxt = random_window(tiny_tokenizer, model, 1, 4)
     with pytest.raises(ValueError, match="context"):
         model(occ, pose, nxt)
+
+
+def test_uncached_loop_equals_cached_loop(variant_world, tiny_tokenizer):
+    """The no-KV-cache reference gives the same logits as the cached loop (sliding window included)."""
+    from occtens.world.generate import run_generation as run
+
+    model = variant_world
+    B, T, H = 1, 6, 2
+    occ, pose, _ = random_window(tiny_tokenizer, model, B, T, seed=9)
+    logs = {True: [], False: []}
+
+    def chooser(cache):
+        def choose(kind, logits, f, start):
+            t = H + f
+            logs[cache].append(torch.cat(list(logits), -1) if kind == "pose" else logits)
+            if kind == "pose":
+                return pose[:, t]
+            return occ[:, t, start - model.P:start - model.P + logits.shape[1]]
+        return choose
+
+    for cache in (True, False):
+        run(model, tiny_tokenizer, occ[:, :H], pose[:, :H], T - H, chooser(cache), use_cache=cache)
+    assert len(logs[True]) == len(logs[False])
+    assert max((a - b).abs().max().item() for a, b in zip(logs[True], logs[False])) < 1e-4
