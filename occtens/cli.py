@@ -27,6 +27,7 @@ _AREAS = (
     "occtens.train.cli",  # train ...
     "occtens.world.cli",  # forecast
     "occtens.eval.cli",  # eval ...
+    "occtens.bench",  # bench latency
     "occtens.demo",  # demo
 )
 

@@ -1,0 +1,159 @@
+"""``occtens bench latency``: the 6-frame forecast's latency, split into encoding, generation, decoding.
+
+Random weights (the cost does not depend on them) at a preset's sizes; a batch of random
+occupancy histories (``--history`` frames, default the preset's) is encoded by the scene
+tokenizer, the world model generates ``--future`` frames, the tokenizer decodes them. Each stage
+is the median over ``--repeats`` runs after ``--warmup`` (CUDA-synchronised on a GPU, see
+:func:`occtens.eval.latency.time_stages`). In the same run it times the NTP variant (same sizes,
+one token per step) and the generation loop without KV caches, and reports both as ratios to the
+measured model. NTP is slow on a CPU: ``--ntp-frames N`` times N generated frames and scales
+the figure to ``--future`` frames (the output says so). GFLOP are counted by
+``torch.utils.flop_counter`` over one forecast (matmuls, attention, convolutions), not guessed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import resource
+import sys
+from typing import Any
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from occtens.eval.latency import time_stages
+from occtens.presets import PRESET_NAMES, get_preset
+from occtens.tokenizer.scene import SceneTokenizer
+from occtens.world.config import VARIANTS
+from occtens.world.generate import generate
+from occtens.world.model import TENSFormer, flatten_scales, unflatten_scales
+
+__all__ = ["register", "forecast_latency", "cmd_latency"]
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    b = sub.add_parser("bench", help="benchmarks that print figures (latency)")
+    bsub = b.add_subparsers(dest="bench_command", metavar="BENCH")
+    b.set_defaults(func=lambda args: (b.print_help(), 2)[1])
+    p = bsub.add_parser("latency", help="6-frame forecast latency: encode / generate / decode, vs NTP and no KV cache",
+                        description=__doc__.splitlines()[0])
+    p.add_argument("--preset", choices=PRESET_NAMES, default="paper")
+    p.add_argument("--variant", choices=VARIANTS, default="tens")
+    p.add_argument("--no-pose", action="store_true", help="the variant without a pose token")
+    p.add_argument("--dtype", choices=("fp32", "bf16"), default="fp32")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--history", type=int, default=None, help="history frames (default: the preset's)")
+    p.add_argument("--future", type=int, default=None, help="generated frames (default: the preset's)")
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--ntp-frames", type=int, default=None, help="time NTP on this many frames and scale (default: all)")
+    p.add_argument("--no-compare", action="store_true", help="skip the NTP and no-KV-cache comparisons")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    p.set_defaults(func=cmd_latency)
+
+
+def _build(preset: str, variant: str, pose_token: bool, device: torch.device) -> tuple[Any, SceneTokenizer, TENSFormer]:
+    p = get_preset(preset)
+    torch.manual_seed(0)
+    tok = SceneTokenizer(p.tokenizer).to(device).eval().requires_grad_(False)
+    cfg = dataclasses.replace(p.world, variant=variant, pose_token=pose_token)
+    return p, tok, TENSFormer(cfg).to(device).eval().requires_grad_(False)
+
+
+def _stages(tok: SceneTokenizer, model: TENSFormer, B: int, H: int, F: int, use_cache: bool = True):
+    """(encode, generate, decode) callables chained by time_stages."""
+    cfg = model.cfg
+
+    def encode(labels_BHXYZ: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        idx = tok.encode(labels_BHXYZ.flatten(0, 1))
+        occ = flatten_scales(idx).reshape(B, H, -1)
+        return occ, torch.zeros(B, H, 3, dtype=torch.long, device=occ.device)
+
+    def gen(x: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        return generate(model, tok, x[0], x[1], F, use_cache=use_cache).occ_idx
+
+    def decode(occ_BFL: torch.Tensor) -> torch.Tensor:
+        idx = unflatten_scales(occ_BFL.flatten(0, 1), cfg.scales)
+        return tok.decode_labels(tok.indices_to_fhat(idx))
+
+    return [("encode", encode), ("generate", gen), ("decode", decode)]
+
+
+def forecast_latency(preset: str = "paper", variant: str = "tens", pose_token: bool = True, dtype: str = "fp32",
+                     device: str = "cpu", batch: int = 1, history: int | None = None, future: int | None = None,
+                     warmup: int = 2, repeats: int = 5, compare: bool = True,
+                     ntp_frames: int | None = None) -> dict[str, Any]:
+    """Median seconds per stage of a ``future``-frame forecast (module docstring), as a dict."""
+    dev = torch.device(device)
+    p, tok, model = _build(preset, variant, pose_token, dev)
+    H = history or p.world.history
+    F = future or p.world.future
+    if H + F > model.cfg.context_frames:
+        model_cfg = dataclasses.replace(model.cfg, context_frames=H + F)
+        model = TENSFormer(model_cfg).to(dev).eval().requires_grad_(False)
+    grid = p.tokenizer.grid_spec()
+    g = torch.Generator().manual_seed(1)
+    labels = torch.randint(0, grid.num_classes, (batch, H, *grid.shape), generator=g, dtype=torch.uint8).to(dev)
+    ac = (torch.autocast(device_type=dev.type, dtype=torch.bfloat16) if dtype == "bf16" else contextlib.nullcontext())
+
+    def timed(m: TENSFormer, frames: int, use_cache: bool = True, reps: int = repeats) -> dict[str, float]:
+        with ac:
+            return time_stages(_stages(tok, m, batch, H, frames, use_cache), labels, warmup, reps, dev)["median_s"]
+
+    med = timed(model, F)
+    with ac, FlopCounterMode(display=False) as fc:
+        x = labels
+        for _, fn in _stages(tok, model, batch, H, F):
+            x = fn(x)
+    out: dict[str, Any] = {
+        "preset": preset, "variant": variant + ("" if pose_token else "+no-pose"), "dtype": dtype,
+        "threads": torch.get_num_threads(), "device": str(dev), "batch": batch, "history": H, "future": F,
+        "encode_s": med["encode"], "generate_s": med["generate"], "decode_s": med["decode"], "total_s": med["total"],
+        "tokens": F * model.cfg.tokens_per_frame * batch, "gflop": fc.get_total_flops() / 1e9,
+        "repeats": repeats, "warmup": warmup,
+    }
+    if compare:
+        if variant != "ntp":
+            _, _, ntp = _build(preset, "ntp", pose_token, dev)
+            nf = min(F, ntp_frames or F)
+            m = timed(ntp, nf, reps=max(1, min(repeats, 2)))
+            scale = F / nf
+            out["ntp_total_s"] = m["encode"] + scale * m["generate"] + scale * m["decode"]
+            out["ntp_frames_timed"] = nf
+            out["ntp_ratio"] = out["ntp_total_s"] / out["total_s"]
+        m = timed(model, F, use_cache=False, reps=max(1, min(repeats, 3)))
+        out["nocache_total_s"] = m["total"]
+        out["nocache_ratio"] = m["total"] / out["total_s"]
+    out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return out
+
+
+def cmd_latency(args: argparse.Namespace) -> int:
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {args.threads}")
+        torch.set_num_threads(args.threads)
+    if args.batch < 1 or args.repeats < 1 or args.warmup < 0:
+        raise ValueError("--batch and --repeats must be >= 1, --warmup >= 0")
+    r = forecast_latency(args.preset, args.variant, not args.no_pose, args.dtype, args.device, args.batch,
+                         args.history, args.future, args.warmup, args.repeats, not args.no_compare, args.ntp_frames)
+    if args.json:
+        print(json.dumps(r))
+        return 0
+    print(f"{r['preset']} {r['variant']} {r['dtype']} on {r['device']} ({r['threads']} threads), batch {r['batch']}: "
+          f"{r['future']}-frame forecast from {r['history']} frames, median of {r['repeats']} after {r['warmup']}")
+    print(f"  encode {r['encode_s']:.3f} s  generate {r['generate_s']:.3f} s  decode {r['decode_s']:.3f} s  "
+          f"total {r['total_s']:.3f} s  ({r['tokens']} tokens, {r['gflop']:.1f} GFLOP, "
+          f"{r['gflop'] / r['total_s']:.1f} GFLOP/s, peak RSS {r['peak_rss_mib']:.0f} MiB)")
+    if "ntp_total_s" in r:
+        scaled = "" if r["ntp_frames_timed"] == r["future"] else f" (timed on {r['ntp_frames_timed']} frames, scaled)"
+        print(f"  NTP {r['ntp_total_s']:.3f} s = {r['ntp_ratio']:.1f}x{scaled}")
+    if "nocache_total_s" in r:
+        print(f"  without KV cache {r['nocache_total_s']:.3f} s = {r['nocache_ratio']:.1f}x")
+    sys.stdout.flush()
+    return 0

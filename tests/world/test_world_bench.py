@@ -1,0 +1,31 @@
+"""`occtens bench latency`: one JSON object with the fields the ablation table reads, consistent ratios."""
+
+from __future__ import annotations
+
+import json
+import math
+
+from occtens.cli import main
+
+KEYS = {"preset", "variant", "dtype", "threads", "device", "encode_s", "generate_s", "decode_s", "total_s",
+        "ntp_total_s", "nocache_total_s", "ntp_ratio", "nocache_ratio", "tokens", "gflop", "peak_rss_mib"}
+
+
+def test_latency_json(capsys):
+    assert main(["bench", "latency", "--preset", "tiny", "--repeats", "1", "--warmup", "0", "--json",
+                 "--threads", "1", "--ntp-frames", "1"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert KEYS <= set(r)
+    assert r["preset"] == "tiny" and r["variant"] == "tens" and r["threads"] == 1 and r["ntp_frames_timed"] == 1
+    assert math.isclose(r["ntp_ratio"], r["ntp_total_s"] / r["total_s"])
+    assert math.isclose(r["nocache_ratio"], r["nocache_total_s"] / r["total_s"])
+    assert r["tokens"] == 2 * (1 + 1 + 4 + 16) and r["gflop"] > 0 and r["peak_rss_mib"] > 0
+    for k in ("encode_s", "generate_s", "decode_s"):
+        assert 0 < r[k] <= r["total_s"]
+
+
+def test_latency_text_for_a_variant(capsys):
+    assert main(["bench", "latency", "--preset", "tiny", "--variant", "nondecomposed", "--no-pose", "--repeats", "1",
+                 "--warmup", "0", "--no-compare", "--dtype", "bf16"]) == 0
+    out = capsys.readouterr().out
+    assert "tiny nondecomposed+no-pose bf16" in out and "NTP" not in out
