@@ -22,7 +22,7 @@ import sys
 from typing import Any
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from occtens.eval.latency import time_stages
 from occtens.presets import PRESET_NAMES, get_preset
@@ -31,7 +31,7 @@ from occtens.world.config import VARIANTS
 from occtens.world.generate import generate
 from occtens.world.model import TENSFormer, flatten_scales, unflatten_scales
 
-__all__ = ["register", "forecast_latency", "cmd_latency"]
+__all__ = ["register", "forecast_latency", "count_gflop", "cmd_latency"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -55,6 +55,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-compare", action="store_true", help="skip the NTP and no-KV-cache comparisons")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     p.set_defaults(func=cmd_latency)
+
+
+def _cpu_sdpa_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+    """FLOPs of torch's CPU flash-attention kernel, which flop_counter does not map (QK^T and PV)."""
+    return sdpa_flop_count(query_shape, key_shape, value_shape)
+
+
+def count_gflop(fn: Any, x: Any) -> tuple[Any, float]:
+    """Run ``fn(x)`` under torch's FLOP counter (with the CPU attention kernel mapped); (result, GFLOP)."""
+    mapping = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa_flops}
+    with FlopCounterMode(display=False, custom_mapping=mapping) as fc:
+        y = fn(x)
+    return y, fc.get_total_flops() / 1e9
 
 
 def _build(preset: str, variant: str, pose_token: bool, device: torch.device) -> tuple[Any, SceneTokenizer, TENSFormer]:
@@ -106,15 +119,17 @@ def forecast_latency(preset: str = "paper", variant: str = "tens", pose_token: b
             return time_stages(_stages(tok, m, batch, H, frames, use_cache), labels, warmup, reps, dev)["median_s"]
 
     med = timed(model, F)
-    with ac, FlopCounterMode(display=False) as fc:
+    gflop: dict[str, float] = {}
+    with ac:
         x = labels
-        for _, fn in _stages(tok, model, batch, H, F):
-            x = fn(x)
+        for name, fn in _stages(tok, model, batch, H, F):
+            x, gflop[name] = count_gflop(fn, x)
     out: dict[str, Any] = {
         "preset": preset, "variant": variant + ("" if pose_token else "+no-pose"), "dtype": dtype,
         "threads": torch.get_num_threads(), "device": str(dev), "batch": batch, "history": H, "future": F,
         "encode_s": med["encode"], "generate_s": med["generate"], "decode_s": med["decode"], "total_s": med["total"],
-        "tokens": F * model.cfg.tokens_per_frame * batch, "gflop": fc.get_total_flops() / 1e9,
+        "tokens": F * model.cfg.tokens_per_frame * batch, "gflop": sum(gflop.values()),
+        "gflop_per_stage": gflop,
         "repeats": repeats, "warmup": warmup,
     }
     if compare:
