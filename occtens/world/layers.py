@@ -63,17 +63,31 @@ class KVCache(nn.Module):
         self.v[:, :, :keep] = self.v[:, :, drop:drop + keep].clone()
 
 
-MAX_BLOCK_CALLS = 32  # more query blocks than this (token-level causality): one call with a boolean mask
+SMALL_BLOCK = 64  # consecutive query blocks shorter than this share one call with a small boolean mask
 
 
-@functools.lru_cache(maxsize=64)
-def prefix_mask(q_offset: int, block_ends: tuple[int, ...], num_keys: int, device: torch.device) -> Tensor:
-    """(L, S) bool: query i (in block b) may see key j iff j < q_offset + block_ends[b]. Built once
-    per layout, only for layouts of many small blocks (a frame pair of NTP, not a whole window)."""
-    ends = torch.tensor(block_ends, device=device)
-    sizes = torch.diff(ends, prepend=ends.new_zeros(1))
+@functools.lru_cache(maxsize=256)
+def run_mask(q_offset: int, run_ends: tuple[int, ...], run_start: int, device: torch.device) -> Tensor:
+    """(M, S) bool for a run of consecutive query blocks [run_start, run_ends[-1]) (relative to
+    ``q_offset``): query i of block b sees key j iff j < q_offset + run_ends[b], S = q_offset + run_ends[-1]."""
+    ends = torch.tensor(run_ends, device=device)
+    sizes = torch.diff(ends, prepend=ends.new_full((1,), run_start))
     q_end = torch.repeat_interleave(ends + q_offset, sizes)
-    return torch.arange(num_keys, device=device)[None, :] < q_end[:, None]
+    return torch.arange(q_offset + run_ends[-1], device=device)[None, :] < q_end[:, None]
+
+
+def _runs(block_ends: Sequence[int]) -> list[tuple[int, tuple[int, ...]]]:
+    """Group block ends into calls: each big block alone, runs of small blocks together."""
+    runs: list[tuple[int, list[int]]] = []
+    start = 0
+    for end in block_ends:
+        small = end - start < SMALL_BLOCK
+        if small and runs and runs[-1][2]:  # type: ignore[misc]
+            runs[-1][1].append(end)
+        else:
+            runs.append((start, [end], small))  # type: ignore[arg-type]
+        start = end
+    return [(r[0], tuple(r[1])) for r in runs]
 
 
 def block_prefix_attention(q_BhLd: Tensor, k_BhSd: Tensor, v_BhSd: Tensor, q_offset: int,
@@ -82,26 +96,22 @@ def block_prefix_attention(q_BhLd: Tensor, k_BhSd: Tensor, v_BhSd: Tensor, q_off
 
     ``q_BhLd`` holds the queries of positions [q_offset, q_offset + L); ``block_ends`` are the ends
     of the query blocks relative to ``q_offset`` (increasing, the last = L). ``None``: every query
-    sees all S keys (one block).
+    sees all S keys (one block). A block of its own is one unmasked call on a prefix of the keys; a
+    run of small blocks (the pose and scale 1, or NTP's single tokens) is one call with a boolean
+    mask of the run's queries by its keys, never a mask over the whole sequence.
     """
     L = q_BhLd.shape[2]
     if block_ends is None:
         return F.scaled_dot_product_attention(q_BhLd, k_BhSd, v_BhSd)
     if not block_ends or block_ends[-1] != L:
         raise ValueError(f"block_prefix_attention: block ends {list(block_ends)[-3:]} must end at L={L}")
-    if len(block_ends) == 1:
-        e = q_offset + L
-        return F.scaled_dot_product_attention(q_BhLd, k_BhSd[:, :, :e], v_BhSd[:, :, :e])
-    if len(block_ends) > MAX_BLOCK_CALLS:
-        e = q_offset + L
-        mask = prefix_mask(q_offset, tuple(block_ends), e, q_BhLd.device)
-        return F.scaled_dot_product_attention(q_BhLd, k_BhSd[:, :, :e], v_BhSd[:, :, :e], attn_mask=mask)
-    outs, start = [], 0
-    for end in block_ends:
-        e = q_offset + end
-        outs.append(F.scaled_dot_product_attention(q_BhLd[:, :, start:end], k_BhSd[:, :, :e], v_BhSd[:, :, :e]))
-        start = end
-    return torch.cat(outs, dim=2)
+    outs = []
+    for start, ends in _runs(block_ends):
+        e = q_offset + ends[-1]
+        q = q_BhLd[:, :, start:ends[-1]]
+        mask = None if len(ends) == 1 else run_mask(q_offset, ends, start, q.device)
+        outs.append(F.scaled_dot_product_attention(q, k_BhSd[:, :, :e], v_BhSd[:, :, :e], attn_mask=mask))
+    return outs[0] if len(outs) == 1 else torch.cat(outs, dim=2)
 
 
 class Attention(nn.Module):

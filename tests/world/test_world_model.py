@@ -191,3 +191,22 @@ def test_uncached_loop_equals_cached_loop(variant_world, tiny_tokenizer):
         run(model, tiny_tokenizer, occ[:, :H], pose[:, :H], T - H, chooser(cache), use_cache=cache)
     assert len(logs[True]) == len(logs[False])
     assert max((a - b).abs().max().item() for a, b in zip(logs[True], logs[False])) < 1e-4
+
+
+def test_block_prefix_attention_groups_small_blocks_exactly():
+    """Runs of small blocks (masked calls) and big blocks (prefix calls) mixed, with a query offset."""
+    from occtens.world.layers import _runs
+
+    torch.manual_seed(1)
+    ends = [1, 2, 5, 80, 81, 82, 83, 200]
+    assert _runs(ends) == [(0, (1, 2, 5)), (5, (80,)), (80, (81, 82, 83)), (83, (200,))]
+    off = 7
+    q = torch.randn(1, 2, 200, 4, dtype=torch.float64)
+    k, v = (torch.randn(1, 2, off + 200, 4, dtype=torch.float64) for _ in range(2))
+    mask = torch.zeros(200, off + 200, dtype=torch.bool)
+    start = 0
+    for e in ends:
+        mask[start:e, :off + e] = True
+        start = e
+    ref = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    assert torch.allclose(block_prefix_attention(q, k, v, off, ends), ref, atol=1e-12)
