@@ -11,7 +11,8 @@ from occtens.tokenizer.config import TokenizerLossConfig
 
 PAPER_WEIGHTS = {"ce": 10.0, "lovasz": 1.0, "geo_scal": 0.3, "sem_scal": 0.5, "vq": 1.0}
 # every preset trains with the paper's weights (the cpu preset through the defaults)
-PRESET_WEIGHTS = {"paper": PAPER_WEIGHTS, "cpu": PAPER_WEIGHTS, "tiny": PAPER_WEIGHTS}
+PRESET_WEIGHTS = {"paper": PAPER_WEIGHTS, "cpu": PAPER_WEIGHTS, "tiny": PAPER_WEIGHTS,
+                  **{f"cpu-scales{n}": PAPER_WEIGHTS for n in (2, 4, 6, 8)}}
 
 
 def _weights(loss: TokenizerLossConfig) -> dict[str, float]:
