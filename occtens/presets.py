@@ -109,6 +109,12 @@ def cpu() -> Preset:
     8 BEV symmetries (the small training sets otherwise let the tokenizer memorise their worlds),
     and slides the decoder's input from the encoder's F to f_hat over the first 400 steps
     (``quantizer_warmup``, see :class:`TokenizerRecipe`).
+
+    The world model is the paper's width (128, 4 heads) with 2 + 2 + 2 layers, trained on windows
+    of 6 frames (4 history + 2 future; stack 1's context is 6 frames and slides at inference), in
+    float32: on two cores a step costs roughly as much as the attention over the window's tokens,
+    whose CPU backward runs no faster in bf16 than in fp32, and both the step cost and the
+    number of steps three hours allow are in docs/experiments.md.
     """
     return Preset(
         name="cpu",
@@ -137,11 +143,11 @@ def cpu() -> Preset:
             num_workers=1,
         ),
         world=WorldConfig(width=128, heads=4, temporal_layers=2, spatial_layers=2, generation_layers=2, history=4,
-                          future=6, context_frames=10),
+                          future=6, context_frames=6),
         world_recipe=WorldRecipe(window=6),
         world_train=TrainConfig(
             batch_size=1, lr=1e-3, min_lr_ratio=0.05, weight_decay=0.01, warmup_steps=100, max_steps=3000,
-            max_minutes=175.0, precision="bf16", ckpt_every=250, log_every=20, val_every=500, val_batches=16,
+            max_minutes=175.0, precision="fp32", ckpt_every=250, log_every=20, val_every=500, val_batches=16,
             num_workers=0,
         ),
     ).consistent()
