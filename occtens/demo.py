@@ -101,7 +101,7 @@ def _example_forecast(index_path: Path, out_dir: Path, predictor_name: str) -> P
     from occtens.data.windows import OccWindows, collate_windows
     from occtens.eval.batch import predictor_view
     from occtens.eval.predictors import make_baseline
-    from occtens.viz.forecast_file import save_forecast
+    from occtens.data.forecast_file import save_forecast
 
     index = SceneIndex.load(index_path)
     ds = OccWindows(index, "val", history=4, future=6, starts="first")

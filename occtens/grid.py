@@ -65,6 +65,22 @@ class GridSpec:
             if not 0 <= c < len(self.class_names):
                 raise ValueError(f"GridSpec {self.name}: static class {c} out of range")
 
+    # ------------------------------------------------------------------ compatibility
+    def mismatch(self, other: "GridSpec") -> str | None:
+        """Why labels on ``other`` cannot feed a model built for this grid (shape, class count,
+        free index), or None when they can."""
+        if tuple(other.shape) != tuple(self.shape):
+            return f"shape {tuple(other.shape)} vs {tuple(self.shape)}"
+        if other.num_classes != self.num_classes or other.free_index != self.free_index:
+            return f"{other.num_classes} classes (free {other.free_index}) vs {self.num_classes} (free {self.free_index})"
+        return None
+
+    def check_fits(self, data_grid: "GridSpec", where: str, model: str = "the model", hint: str = "") -> None:
+        """Raise ValueError naming ``where`` when data on ``data_grid`` does not fit this (a model's) grid."""
+        bad = self.mismatch(data_grid)
+        if bad:
+            raise ValueError(f"{where}: data grid {data_grid.name} does not fit {model} (grid {self.name}: {bad}){hint}")
+
     # ------------------------------------------------------------------ derived geometry
     @property
     def num_classes(self) -> int:

@@ -121,7 +121,7 @@ class ExampleSaver:
         self.saved: list[str] = []
 
     def __call__(self, batch: dict[str, Any], out: dict[str, torch.Tensor]) -> None:
-        from occtens.viz.forecast_file import save_forecast
+        from occtens.data.forecast_file import save_forecast
 
         H, _ = window_sizes(batch)
         for b in range(batch["labels"].shape[0]):

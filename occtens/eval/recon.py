@@ -21,16 +21,6 @@ from occtens.distributed import ShardSampler, init_distributed, rank_world, shut
 __all__ = ["register", "evaluate_recon", "cmd_recon"]
 
 
-def check_grid_matches(model, grid, where: str) -> None:
-    """Refuse data whose grid does not fit the tokenizer (shape, class count, free index)."""
-    mg = model.cfg.grid_spec()
-    if tuple(grid.shape) != tuple(mg.shape) or grid.num_classes != mg.num_classes or grid.free_index != mg.free_index:
-        raise ValueError(
-            f"{where}: data grid {grid.name} {tuple(grid.shape)} ({grid.num_classes} classes, free {grid.free_index}) "
-            f"does not fit the tokenizer's {mg.name} {tuple(mg.shape)} ({mg.num_classes} classes, free {mg.free_index})"
-        )
-
-
 @torch.no_grad()
 def evaluate_recon(model, frames, batch_size: int = 1, num_workers: int = 0, device: str | torch.device = "cpu",
                    camera_mask: bool = False, max_frames: int | None = None, progress: bool = False) -> dict[str, Any]:
@@ -124,7 +114,7 @@ def cmd_recon(args: argparse.Namespace) -> int:
         raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
     model = load_tokenizer(args.checkpoint)
     index = SceneIndex.load(args.data)
-    check_grid_matches(model, index.grid, str(args.data))
+    model.cfg.grid_spec().check_fits(index.grid, str(args.data), "the tokenizer")
     frames = OccFrames(index, args.split, load_masks=args.camera_mask)
     if len(frames) == 0:
         raise ValueError(f"{args.data}: split {args.split!r} has no frames")

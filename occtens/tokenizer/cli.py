@@ -65,7 +65,6 @@ def _parse_bins(text: str) -> tuple[int, int, int]:
 
 def cmd_tokenize(args: argparse.Namespace) -> int:
     from occtens.data.index import SceneIndex
-    from occtens.eval.recon import check_grid_matches
     from occtens.io import check_output
     from occtens.tokenizer.cache import tokenize_split
     from occtens.tokenizer.motion import split_motions
@@ -76,7 +75,7 @@ def cmd_tokenize(args: argparse.Namespace) -> int:
     check_output(args.out, (args.data, args.checkpoint), folder=True)
     model = load_tokenizer(args.checkpoint)
     index = SceneIndex.load(args.data)
-    check_grid_matches(model, index.grid, str(args.data))
+    model.cfg.grid_spec().check_fits(index.grid, str(args.data), "the tokenizer")
     if index.split_scenes(args.split) == []:
         raise ValueError(f"{args.data}: split {args.split!r} has no scenes")
     motion_tok, motion_src = _motion_tokenizer(args, index)

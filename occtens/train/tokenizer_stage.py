@@ -82,16 +82,6 @@ def class_counts(frames: OccFrames, num_classes: int, max_frames: int = 64) -> n
     return counts
 
 
-def _grid_mismatch(index: SceneIndex, cfg: TokenizerConfig) -> str | None:
-    g, t = index.grid, cfg.grid_spec()
-    if tuple(g.shape) != tuple(t.shape):
-        return f"shape {tuple(g.shape)} vs the tokenizer's {tuple(t.shape)}"
-    if g.num_classes != t.num_classes or g.free_index != t.free_index:
-        return (f"{g.num_classes} classes (free {g.free_index}) vs the tokenizer's "
-                f"{t.num_classes} (free {t.free_index})")
-    return None
-
-
 def random_bev_symmetry(labels_BXYZ: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
     """Each frame under one of the 8 symmetries of the square BEV plane, drawn uniformly.
 
@@ -140,12 +130,8 @@ class TokenizerTask(TrainTask):
         cache: bool | int = False,
     ) -> None:
         where = str(index_path) if index_path is not None else "the scene index"
-        bad = _grid_mismatch(index, cfg)
-        if bad:
-            raise ValueError(
-                f"{where}: its grid {index.grid.name} does not fit the tokenizer ({bad}); pick a preset for this "
-                "dataset or set tokenizer.grid / tokenizer.grid_shape"
-            )
+        cfg.grid_spec().check_fits(index.grid, where, "the tokenizer",
+                                   "; pick a preset for this dataset or set tokenizer.grid / tokenizer.grid_shape")
         for split in (train_split, val_split):
             if split is not None and split not in index.splits:
                 raise ValueError(f"{where}: has no split {split!r}; splits: {sorted(index.splits)}")

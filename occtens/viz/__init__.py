@@ -1,10 +1,11 @@
-"""occtens.viz: software renderer (iso voxel view, BEV), panels, animations, forecast files, HTML report.
+"""occtens.viz: software renderer (iso voxel view, BEV), panels, animations, HTML report.
+
+Forecast files (what the panels draw) are a data format: :mod:`occtens.data.forecast_file`.
 
 Everything is numpy + Pillow, so pictures are made on headless machines with the base install.
 """
 
 from occtens.viz.animate import MissingExtraError, save_animation, save_gif, save_mp4, save_png
-from occtens.viz.forecast_file import Forecast, ForecastError, load_forecast, save_forecast
 from occtens.viz.panels import compose_grid, forecast_frames, forecast_panel, legend_image, render_view
 from occtens.viz.render import IsoCamera, render_bev, render_iso, top_class_bev
 from occtens.viz.report import Report
@@ -24,9 +25,5 @@ __all__ = [
     "save_mp4",
     "save_animation",
     "MissingExtraError",
-    "Forecast",
-    "ForecastError",
-    "save_forecast",
-    "load_forecast",
     "Report",
 ]

@@ -25,7 +25,7 @@ import numpy as np
 from occtens.data.labels import load_labels
 from occtens.grid import OCC3D_NUSCENES, OCC3D_WAYMO, GridSpec
 from occtens.viz.animate import save_animation, save_png
-from occtens.viz.forecast_file import is_forecast_file, load_forecast
+from occtens.data.forecast_file import is_forecast_file, load_forecast
 from occtens.viz.panels import classes_present, compose_grid, forecast_frames, forecast_panel, render_view
 from occtens.viz.render import IsoCamera
 

@@ -223,7 +223,7 @@ def _forecast_layout(fc, tile: int, camera: IsoCamera | None):
 
 
 def forecast_panel(fc, view: str = "bev", tile: int = 200, camera: IsoCamera | None = None, title: str | None = None) -> np.ndarray:
-    """One PNG-able image of a :class:`~occtens.viz.forecast_file.Forecast`.
+    """One PNG-able image of a :class:`~occtens.data.forecast_file.Forecast`.
 
     Columns are time (history frames, then the future steps); rows are GT (history + GT future)
     and prediction. Trajectories are in the last history frame's ego frame, so they are drawn on

@@ -31,7 +31,7 @@ from occtens.data.labels import load_labels
 from occtens.data.poses import relative_motions
 from occtens.io import atomic_save_npz, atomic_write_json, check_output, safe_component
 from occtens.viz.animate import save_animation, save_png
-from occtens.viz.forecast_file import load_forecast, save_forecast
+from occtens.data.forecast_file import load_forecast, save_forecast
 from occtens.viz.panels import forecast_frames, forecast_panel
 from occtens.world.predictor import load_predictor
 

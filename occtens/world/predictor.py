@@ -78,10 +78,7 @@ class WorldPredictor:
             raise ValueError(f"poses must be one of {POSE_KINDS}, got {poses!r}")
         if poses == "ground-truth" and not model.cfg.pose_token:
             raise ValueError("poses='ground-truth': this world model has no pose token to force")
-        tg = tokenizer.cfg.grid_spec()
-        if tuple(tg.shape) != tuple(grid.shape) or tg.num_classes != grid.num_classes or tg.free_index != grid.free_index:
-            raise ValueError(f"the world model's tokenizer works on grid {tg.name} {tg.shape} ({tg.num_classes} "
-                             f"classes), the data is {grid.name} {grid.shape} ({grid.num_classes} classes)")
+        tokenizer.cfg.grid_spec().check_fits(grid, "world model", "its tokenizer")
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.tokenizer = tokenizer.to(self.device).eval()

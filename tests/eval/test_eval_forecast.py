@@ -68,7 +68,7 @@ def test_cli_forecast_writes_json_and_markdown(tiny_index, tmp_path, capsys):
                    "--out", str(out)])
     assert rc == 0
     rep = json.loads(out.read_text())
-    from occtens.viz.forecast_file import load_forecast
+    from occtens.data.forecast_file import load_forecast
 
     assert len(rep["examples"]) == 3
     fc = load_forecast(rep["examples"][0])

@@ -171,7 +171,7 @@ def test_grid_mismatch_is_a_clear_error(tmp_path):
     idx = SceneIndex(grid=get_grid("occ3d-nuscenes"), label_format="occ3d", root=str(tmp_path), scenes=[_one()],
                      splits={"train": [], "val": []})
     path = idx.save(tmp_path / "index.json")
-    with pytest.raises(ValueError, match=r"index.json: its grid .* does not fit the tokenizer \(shape \(200, 200, 16\)"):
+    with pytest.raises(ValueError, match=r"index.json: data grid .* does not fit the tokenizer \(grid .*: shape \(200, 200, 16\)"):
         TokenizerTask(tiny().tokenizer, SceneIndex.load(path), index_path=path)
 
 

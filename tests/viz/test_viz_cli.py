@@ -12,7 +12,7 @@ from PIL import Image
 from occtens.cli import main
 from occtens.data.index import Frame, Scene, SceneIndex
 from occtens.grid import OCC3D_NUSCENES as G
-from occtens.viz.forecast_file import save_forecast
+from occtens.data.forecast_file import save_forecast
 from occtens.viz.inputs import frames_from_folder, parse_frames
 
 

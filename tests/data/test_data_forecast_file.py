@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from occtens.grid import OCC3D_NUSCENES, OCC3D_WAYMO, GridSpec
-from occtens.viz.forecast_file import ForecastError, is_forecast_file, load_forecast, save_forecast
+from occtens.data.forecast_file import ForecastError, is_forecast_file, load_forecast, save_forecast
 
 TINY = GridSpec(
     name="tiny-fc",
