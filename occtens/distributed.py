@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import torch
 import torch.distributed as dist
@@ -41,6 +41,7 @@ __all__ = [
     "all_reduce_sum",
     "all_gather_objects",
     "broadcast_object",
+    "decide_on_main",
     "barrier",
     "ResumableDistributedSampler",
     "ShardSampler",
@@ -193,6 +194,24 @@ def broadcast_object(obj: Any, src: int = 0) -> Any:
 def barrier() -> None:
     if _initialised():
         dist.barrier()
+
+
+def decide_on_main(decide: Callable[[], Any], is_main: bool,
+                   errors: tuple[type[BaseException], ...] = (ValueError, OSError)) -> Any:
+    """Run ``decide()`` on rank 0 only and give its result to every rank; if it raised one of
+    ``errors``, every rank raises that error (a rank that raised alone would leave the others
+    waiting in the next collective). Ends with a barrier."""
+    result, error = None, None
+    if is_main:
+        try:
+            result = decide()
+        except errors as e:
+            error = e
+    result, error = broadcast_object((result, error))
+    if error is not None:
+        raise error
+    barrier()
+    return result
 
 
 class ResumableDistributedSampler(DistributedSampler):

@@ -105,3 +105,13 @@ def test_init_single_process_devices(monkeypatch):
     with pytest.raises(ValueError, match="only 2 CUDA"):
         D.init_distributed("cuda:2")
     assert fake.init_kwargs is None  # one process: no process group
+
+
+def test_decide_on_main_single_process():
+    from occtens.distributed import decide_on_main
+
+    assert decide_on_main(lambda: 41 + 1, True) == 42
+    with pytest.raises(ValueError, match="refused"):
+        decide_on_main(lambda: (_ for _ in ()).throw(ValueError("refused")), True)
+    calls = []
+    assert decide_on_main(lambda: calls.append(1), False) is None and calls == []  # not rank 0: never runs

@@ -71,6 +71,7 @@ from occtens.distributed import (
     all_reduce_sum,
     barrier,
     broadcast_object,
+    decide_on_main,
     init_distributed,
 )
 from occtens.train.logging import CsvLog, MetricWindow, TensorBoardLog
@@ -326,26 +327,20 @@ class Trainer:
 
     def _choose_checkpoint(self, resume: bool, resume_from: str | Path | None) -> Path | None:
         """The checkpoint to continue from (None: a fresh run), decided on rank 0 so that every rank agrees."""
-        ckpt_path: Path | None = None
-        refusal: Exception | None = None
-        if self.env.is_main:
-            try:
-                if resume_from is not None:
-                    ckpt_path = Path(resume_from)
-                elif resume:
-                    ckpt_path = latest_checkpoint(self.ckpt_root)
-                elif latest_checkpoint(self.ckpt_root) is not None or (self.run_dir / METRICS_CSV).exists():
-                    raise ValueError(f"{self.run_dir}: already holds a training run; pass --resume to continue it "
-                                     "or choose a new --out")
-                self.run_dir.mkdir(parents=True, exist_ok=True)
-            except (ValueError, OSError) as e:
-                refusal = e
-        # every rank raises the same error (a rank that raised alone would leave the others waiting)
-        ckpt_path, refusal = broadcast_object((ckpt_path, refusal))
-        if refusal is not None:
-            raise refusal
-        barrier()
-        return ckpt_path
+        def decide() -> Path | None:
+            if resume_from is not None:
+                path = Path(resume_from)
+            elif resume:
+                path = latest_checkpoint(self.ckpt_root)
+            elif latest_checkpoint(self.ckpt_root) is not None or (self.run_dir / METRICS_CSV).exists():
+                raise ValueError(f"{self.run_dir}: already holds a training run; pass --resume to continue it "
+                                 "or choose a new --out")
+            else:
+                path = None
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            return path
+
+        return decide_on_main(decide, self.env.is_main)
 
     def _load_resumable(self, path: Path | None) -> dict[str, Any] | None:
         if path is None:

@@ -233,24 +233,16 @@ def add_cli(stages: Any) -> None:
 def _run_cli(args: Any) -> int:
     from occtens.data.index import SceneIndex
     from occtens.train.cli import preset_record, resolve_preset, run_training
-    from occtens.distributed import barrier, broadcast_object, init_distributed
+    from occtens.distributed import decide_on_main, init_distributed
 
     preset = resolve_preset(args, "world_train")
     check_output(args.out, (args.data, args.config, args.tokenizer), folder=True)
     env = init_distributed(preset.world_train.device)
     index = SceneIndex.load(args.data)
-    record, err = None, None
-    if env.is_main:
-        try:
-            record = prepare_world_run(args.tokenizer, index, args.data, args.out,
-                                       [args.train_split, args.val_split or None], device=str(env.device),
-                                       progress=not args.no_progress)
-        except (ValueError, OSError) as e:
-            err = e
-    record, err = broadcast_object((record, err))
-    if err is not None:
-        raise err
-    barrier()
+    record = decide_on_main(lambda: prepare_world_run(args.tokenizer, index, args.data, args.out,
+                                                      [args.train_split, args.val_split or None],
+                                                      device=str(env.device), progress=not args.no_progress),
+                            env.is_main)
     task = WorldTask(preset.world, preset.world_recipe, args.out, record, train_split=args.train_split,
                      val_split=args.val_split or None)
     run = preset_record(preset, args)
