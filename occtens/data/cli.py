@@ -4,14 +4,18 @@
     occtens index --source occworld-pkl --pkl INFOS.pkl --data-root DIR [--split val] [--no-agents] --out INDEX.json
     occtens index --source waymo --root LABELS [--infos WAYMO_INFOS.pkl] [--split val] --out INDEX.json
     occtens check-data PATH   (an index JSON, or an Occ3D root with annotations.json)
+    occtens data stats [INDEX ...] [--labels FILE.npz ...] [--max-frames N] [--json OUT]
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
-__all__ = ["register", "cmd_index", "cmd_check_data"]
+from occtens.grid import GRIDS
+
+__all__ = ["register", "cmd_index", "cmd_check_data", "cmd_data_stats"]
 
 
 def _summary(idx) -> str:
@@ -74,6 +78,23 @@ def cmd_check_data(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_data_stats(args: argparse.Namespace) -> int:
+    from occtens.cli import CLIError
+    from occtens.data.index import SceneIndex
+    from occtens.data.stats import format_table, index_stats, label_files_stats
+    from occtens.grid import get_grid
+    from occtens.io import atomic_write_json
+
+    if not args.index and not args.labels:
+        raise CLIError("data stats needs an INDEX or --labels FILE.npz (nothing to measure)")
+    reports = [index_stats(SceneIndex.load(p), Path(p).name, args.max_frames) for p in args.index]
+    reports += label_files_stats(args.labels or [], get_grid(args.grid))
+    print(format_table(reports, ranges=args.ranges))
+    if args.json:
+        atomic_write_json(args.json, {"reports": [r.to_dict() for r in reports]})
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this area's subcommands to the ``occtens`` parser."""
     p = sub.add_parser("index", help="convert a dataset layout to the project's JSON scene index")
@@ -100,4 +121,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--json", help="also write the problem list to this JSON file")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_check_data)
+
+    d = sub.add_parser("data", help="dataset tools: `data stats`")
+    ds = d.add_subparsers(dest="data_cmd", required=True).add_parser(
+        "stats", help="realism statistics of indexed datasets and bare label files, side by side"
+    )
+    ds.add_argument("index", nargs="*", help="scene index JSON files (one column each)")
+    ds.add_argument("--labels", nargs="+", help="bare Occ3D label files (one column each, no motion rows)")
+    ds.add_argument("--grid", default="occ3d-nuscenes", choices=sorted(GRIDS), help="grid of the --labels files")
+    ds.add_argument("--max-frames", type=int, help="measure this many label frames per index, spread evenly")
+    ds.add_argument("--ranges", action="store_true", help="also print the per-frame min-max")
+    ds.add_argument("--json", help="also write the figures to this JSON file")
+    ds.set_defaults(func=cmd_data_stats)
 
