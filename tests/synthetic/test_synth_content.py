@@ -30,11 +30,13 @@ def _frames(root: Path):
 
 
 def test_agent_boxes_match_the_voxels(tiny_synth):
+    """Agents are labelled where the lidar hit them (Occ3D style): a box near the ego is labelled
+    over much of its footprint, far boxes less (the lidar is sparser there and others occlude
+    them), and no agent voxel lies outside a box of its class."""
     root, _ = tiny_synth
-    n_checked = 0
     covered_cols = 0
     total_cols = 0
-    per_box = []
+    near_cov, far_cov = [], []
     for scene, tok, info, boxes in _frames(root):
         sem = load_labels(root, info)["semantics"]
         pose = pose_xyyaw(info)
@@ -51,8 +53,8 @@ def test_agent_boxes_match_the_voxels(tiny_synth):
             if ii.min() == 0 or jj.min() == 0 or ii.max() == 199 or jj.max() == 199:
                 continue
             has = (sem[f] == b["label"]).any(-1)
-            per_box.append(has.mean())
-            n_checked += 1
+            d = float(np.hypot(b["center"][0] - pose[0], b["center"][1] - pose[1]))
+            (near_cov if d < 20.0 else far_cov).append(has.mean())
         # the converse: agent-class voxels lie inside (or one cell next to) a box of that class
         for cls in AGENT_CLASSES:
             cols = (sem == cls).any(-1)
@@ -68,9 +70,10 @@ def test_agent_boxes_match_the_voxels(tiny_synth):
                     grown |= np.roll(np.roll(near, di, 0), dj, 1)
             covered_cols += int((cols & grown).sum())
             total_cols += int(cols.sum())
-    assert n_checked >= 20, n_checked
-    per_box = np.asarray(per_box)
-    assert np.median(per_box) == 1.0 and per_box.mean() > 0.95, per_box.mean()
+    near_cov, far_cov = np.asarray(near_cov), np.asarray(far_cov)
+    assert len(near_cov) >= 10 and len(far_cov) >= 10, (len(near_cov), len(far_cov))
+    assert (near_cov > 0).mean() >= 0.9 and np.median(near_cov) >= 0.5, near_cov
+    assert far_cov.mean() < near_cov.mean(), (far_cov.mean(), near_cov.mean())
     assert covered_cols / total_cols > 0.97, covered_cols / total_cols
 
 

@@ -77,11 +77,12 @@ def test_perception_copy_is_noisy_but_close(tiny_synth):
     assert 0.002 < changed < 0.2, changed
     iou = (occ_gt & occ_n).sum() / (occ_gt | occ_n).sum()
     assert 0.4 < iou < 0.98, iou
-    # errors grow with range: near columns agree more than far ones
+    # errors grow with range: occupied voxels near the ego keep their label more often than far
+    # ones (over occupied voxels: far away most of the grid is unlabelled air, which agrees)
     r = np.hypot(*np.meshgrid(np.arange(200) - 99.5, np.arange(200) - 99.5, indexing="ij")) * 0.4
-    near, far = r < 15, (r > 30) & (r < 40)
-    acc = (gt == noisy).mean(-1)
-    assert acc[near].mean() > acc[far].mean()
+    near, far = (r < 15)[..., None] & occ_gt, ((r > 30) & (r < 40))[..., None] & occ_gt
+    assert near.sum() > 500 and far.sum() > 500, (near.sum(), far.sum())
+    assert (gt == noisy)[near].mean() > (gt == noisy)[far].mean() + 0.05
 
 
 def test_same_seed_is_byte_identical_and_workers_do_not_matter(tmp_path):

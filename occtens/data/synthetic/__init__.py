@@ -16,14 +16,19 @@ tree, so they are other maps):
 3. ``world``: the static world as 0.2 m rasters in global coordinates (ground class and height
    with a per-world offset and gentle slopes, buildings as facade shells, trees with trunks and
    crowns, hedges, poles, benches, barriers, cones, parking lots, parks, courtyards).
-4. ``frames``: per keyframe, a gather of the rasters at the ego grid's cell centres, the moving
-   agents rasterized as boxes, columns filled by height; ``mask_lidar`` / ``mask_camera`` from a
-   2.5-D ray cast and six camera frustums.
-5. ``noise``: the optional perception-noised copy; ``generate``: the layout on disk.
+4. ``lidar``: a 32-beam spinning lidar (nuScenes mounting height) swept over the scene, keyframes
+   and the sweeps between them; the static world's returns accumulate in the global frame over
+   the whole scene, each agent's in its own box frame.
+5. ``frames``: per keyframe, the returns that fall into the ego grid become labels (the class of
+   the surface hit; every other voxel free), as in Occ3D; ``mask_lidar`` is every labelled
+   voxel plus the free space a 2.5-D ray cast from the current frame sees, ``mask_camera`` that
+   cast inside six camera frustums. ``style="clean"`` labels the whole world instead (gathered
+   from the rasters, agents as boxes), the project's earlier look.
+6. ``noise``: the optional perception-noised copy; ``generate``: the layout on disk.
 
-The labels are the whole world around the ego (ground everywhere except inside buildings, whose
-interiors no sensor reaches and are free, as in Occ3D); what the sensors actually see is what the
-masks say. Deterministic: the same config gives byte-identical files.
+So the labels are sparse where Occ3D's are: empty columns behind buildings and far away,
+fragmented facades and crowns (glass and gaps return nothing), scan rings on distant ground,
+agents seen from one side. Deterministic: the same config gives byte-identical files.
 """
 
 from .config import SynthConfig

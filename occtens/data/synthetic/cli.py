@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .config import SynthConfig
+from .config import STYLES, SynthConfig
 
 __all__ = ["register", "cmd_synth"]
 
@@ -26,6 +26,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--val-scenes", type=int, default=d.val_scenes, help=f"val scenes, other worlds (default {d.val_scenes})")
     p.add_argument("--frames", type=int, default=d.frames, help=f"keyframes per scene at 2 Hz (default {d.frames})")
     p.add_argument("--seed", type=int, default=d.seed, help=f"random seed (default {d.seed})")
+    p.add_argument("--style", choices=STYLES, default=d.style,
+                   help="lidar: label what a simulated lidar hit, as Occ3D (default); clean: the whole world")
+    p.add_argument("--lidar-sweeps", type=int, default=d.lidar_sweeps,
+                   help=f"lidar sweeps per keyframe interval (default {d.lidar_sweeps})")
     p.add_argument("--perception-noise", action="store_true", help="also write a perception-noised copy under OUT/perception/")
     p.add_argument("--workers", type=int, default=d.workers, help="parallel processes (output is identical for any value)")
     p.add_argument("--compress-level", type=int, default=d.compress_level, help="zlib level of the npz files, 0-9")
@@ -41,6 +45,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
         val_scenes=args.val_scenes,
         frames=args.frames,
         seed=args.seed,
+        style=args.style,
+        lidar_sweeps=args.lidar_sweeps,
         perception_noise=bool(args.perception_noise),
         workers=args.workers,
         compress_level=args.compress_level,

@@ -9,7 +9,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any
 
-__all__ = ["SynthConfig"]
+__all__ = ["STYLES", "SynthConfig"]
+
+STYLES = ("lidar", "clean")
 
 
 @dataclass
@@ -25,6 +27,11 @@ class SynthConfig:
     A scene is a function of (seed, split, scene index, frames, frame interval): the traffic
     around the ego is spawned along the route it can reach in the scene's duration, so a longer
     scene is another world, not an extension of the shorter one.
+    ``style``: ``"lidar"`` labels what a simulated 32-beam lidar hit over the scene's sweeps,
+    as Occ3D does (sparse, fragmented, the default); ``"clean"`` labels the whole world (every
+    surface, also what no sensor could see), the older look. ``lidar_sweeps``: lidar sweeps per
+    keyframe interval (the keyframe's own included; nuScenes records 10 at 20 Hz, fewer keep
+    generation fast and already cover what a sequence sees).
     ``perception_noise``: also write a noised copy of the labels under ``<out>/perception/``.
     ``compress_level``: zlib level of the npz files (1 is ~3x faster than numpy's 6, files
     ~1.6x larger). ``workers``: processes generating scenes in parallel (output is identical
@@ -36,6 +43,8 @@ class SynthConfig:
     frames: int = 40
     seed: int = 0
     frame_interval_us: int = 500_000
+    style: str = "lidar"
+    lidar_sweeps: int = 4
     perception_noise: bool = False
     compress_level: int = 1
     workers: int = 1
@@ -63,6 +72,10 @@ class SynthConfig:
             raise ValueError(f"SynthConfig.compress_level must be an int in [0, 9], got {self.compress_level!r}")
         if not isinstance(self.workers, int) or self.workers < 1:
             raise ValueError(f"SynthConfig.workers must be an int >= 1, got {self.workers!r}")
+        if self.style not in STYLES:
+            raise ValueError(f"SynthConfig.style must be one of {STYLES}, got {self.style!r}")
+        if not isinstance(self.lidar_sweeps, int) or not 1 <= self.lidar_sweeps <= 10:
+            raise ValueError(f"SynthConfig.lidar_sweeps must be an int in [1, 10], got {self.lidar_sweeps!r}")
         if not isinstance(self.perception_noise, bool):
             raise ValueError(f"SynthConfig.perception_noise must be a bool, got {self.perception_noise!r}")
         return self

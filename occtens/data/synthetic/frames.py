@@ -28,7 +28,7 @@ from occtens.grid import GridSpec
 from .traffic import C
 from .world import NO_GROUND, NONE, WorldRaster, vehicle_top_profile
 
-__all__ = ["CAMERAS", "LIDAR", "AgentPose", "FrameRenderer"]
+__all__ = ["CAMERAS", "LIDAR", "AGENT_CELL", "AgentPose", "FrameRenderer"]
 
 # (name, x, y, yaw deg, horizontal fov deg, vertical fov deg), ego frame, nuScenes-like rig
 CAMERAS = (
@@ -41,7 +41,15 @@ CAMERAS = (
 )
 CAMERA_HEIGHT = 1.51  # m above the ground under the ego
 # lidar: position in the ego frame, height above ground, vertical fov, max range
-LIDAR = dict(x=0.94, y=0.0, height=1.84, fov_down=-30.0, fov_up=10.0, max_range=60.0)
+# lidar: position in the ego frame, height above ground, vertical fov and beams (a Velodyne
+# HDL-32E, as on the nuScenes car), max range; azimuths per sweep and range step of the
+# simulated sweeps (lidar.py)
+LIDAR = dict(
+    x=0.94, y=0.0, height=1.84, fov_down=-30.67, fov_up=10.67, max_range=60.0, beams=32, azimuths=1080, dr=0.35,
+)
+
+GROUND_CLASSES = np.array([C["driveable_surface"], C["other_flat"], C["sidewalk"], C["terrain"]], np.uint8)
+AGENT_CELL = 0.2  # m, resolution of an agent's accumulated lidar returns in its box frame
 
 
 @dataclass
@@ -52,6 +60,19 @@ class AgentPose:
     yaw: float
     size: tuple[float, float, float]
     z0: float  # ground height under the box (world)
+
+
+def voxel_span(bot: np.ndarray, top: np.ndarray, zmin: float, vz: float) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel levels [lo, hi) that a body from height ``bot`` to ``top`` (world z) occupies:
+    rounded to the nearest voxel boundary, at least one voxel. The one rounding rule of every
+    non-ground layer (the labels, the lidar's faces and where its returns land)."""
+    lo = np.floor((bot - zmin) / vz + 0.5)
+    return lo, np.maximum(np.floor((top - zmin) / vz + 0.5), lo + 1)
+
+
+def ground_level(gh: np.ndarray, zmin: float, vz: float) -> np.ndarray:
+    """The voxel level holding the ground surface at height ``gh``."""
+    return np.floor((gh - zmin) / vz)
 
 
 class FrameRenderer:
@@ -117,8 +138,7 @@ class FrameRenderer:
     ) -> tuple[np.ndarray, float]:
         """(X, Y, Z) uint8 labels in the ego frame, and the ground height under the ego (world z)."""
         c, s = np.cos(ego_yaw), np.sin(ego_yaw)
-        wx = ego_x + c * self.cx - s * self.cy
-        wy = ego_y + s * self.cx + c * self.cy
+        wx, wy = self._world_xy(ego_x, ego_y, ego_yaw)
         flat = world.cell_of(wx, wy)
         hts, cls2 = world.packed()
         h = hts[flat]  # (X, Y, 5): one row gather instead of five
@@ -160,11 +180,10 @@ class FrameRenderer:
             dtop[i0:i1, j0:j1][m] = a.z0 + top[m]
         # fill columns: per column one voxel-index span per layer, as a 16-bit mask (cheap (X, Y)
         # integer ops), expanded once per layer; later layers overwrite earlier ones
-        inv = 1.0 / self.vz
         Z = self.Z
         sem = np.full((*gcls.shape, Z), self.grid.free_index, np.uint8)
         # ground: the voxel holding the surface
-        kg = np.floor((gh - self.zmin) * inv).astype(np.int32)
+        kg = ground_level(gh, self.zmin, self.vz).astype(np.int32)
         g_bits = np.where((kg >= 0) & (kg < Z) & (gcls != NO_GROUND), np.int32(1) << np.clip(kg, 0, Z - 1), 0)
         np.copyto(sem, gcls[..., None], where=_unpack(g_bits, Z).view(bool))
         # canopy, object, agent: voxels k with round(bot) <= k < max(round(top), round(bot) + 1)
@@ -173,14 +192,82 @@ class FrameRenderer:
             (ocls, obot, otop, ocls != NONE),
             (dcls, dbot, dtop, dcls != NONE),
         ):
-            lo = np.floor((bot - self.zmin) * inv + 0.5)
-            hi = np.maximum(np.floor((top - self.zmin) * inv + 0.5), lo + 1)
+            lo, hi = voxel_span(bot, top, self.zmin, self.vz)
             lo = np.clip(lo, -1, Z + 1).astype(np.int32)
             hi = np.where(present, np.clip(hi, -1, Z + 1), -1).astype(np.int32)
             m = _unpack(_range_bits(lo, hi - 1, Z), Z).view(bool)
             np.copyto(sem, cls_[..., None] if np.ndim(cls_) else cls_, where=m)
         g_ego = world.ground_at(ego_x, ego_y)
         return sem, g_ego
+
+    def _world_xy(self, ego_x: float, ego_y: float, ego_yaw: float) -> tuple[np.ndarray, np.ndarray]:
+        """World coordinates of the ego grid's (X, Y) cell centres."""
+        c, s = np.cos(ego_yaw), np.sin(ego_yaw)
+        return ego_x + c * self.cx - s * self.cy, ego_y + s * self.cx + c * self.cy
+
+    def observed(
+        self, world: WorldRaster, static_hits: np.ndarray, agent_hits: dict[int, np.ndarray],
+        ego_x: float, ego_y: float, ego_yaw: float, agents: list[tuple[int, AgentPose]],
+    ) -> tuple[np.ndarray, float]:
+        """Occ3D-style labels: the static world's class at the voxels the scene's lidar returns fell
+        into, the agents' accumulated returns at their current boxes, everything else free; and
+        the ground height under the ego (world z).
+
+        ``static_hits`` is (NX * NY,) uint16 over the world raster (bit k: a return in level k); an
+        ego voxel takes the returns of the four 0.2 m raster cells it covers, each with the class
+        of its own cell by the layer rules of :meth:`semantics` (object over crown over ground;
+        where two cells disagree, a non-ground class wins), worked out for the hit voxels only.
+        ``agent_hits[i]``: (K, 3) box-frame cells of agent i."""
+        wx, wy = self._world_xy(ego_x, ego_y, ego_yaw)
+        half = 0.25 * self.vx  # the four raster cells around the voxel centre
+        free = np.uint8(self.grid.free_index)
+        sem = np.full((*self.cx.shape, self.Z), free, np.uint8)
+        parts = [self._hit_classes(world, static_hits, wx + ox, wy + oy) for ox in (-half, half) for oy in (-half, half)]
+        col, k, cls = (np.concatenate(v) for v in zip(*parts))
+        ground = np.isin(cls, GROUND_CLASSES)
+        flat = sem.reshape(-1, self.Z)
+        for sel in (ground, ~ground & (cls != free)):
+            flat[col[sel], k[sel]] = cls[sel]
+        for idx, a in agents:
+            cells = agent_hits.get(idx)
+            if cells is not None:
+                self._place_agent(sem, cells, a, ego_x, ego_y, ego_yaw)
+        return sem, world.ground_at(ego_x, ego_y)
+
+    def _hit_classes(
+        self, world: WorldRaster, static_hits: np.ndarray, wx: np.ndarray, wy: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(column, level, class) of every return stored at the raster cells under (wx, wy)."""
+        cell = world.cell_of(wx, wy).ravel()
+        bits = static_hits[cell]
+        cols = np.flatnonzero(bits)
+        j, k = np.nonzero(_unpack(bits[cols], self.Z))
+        col = cols[j]
+        hts, cls2 = world.packed()
+        h, c2 = hts[cell[col]], cls2[cell[col]]
+        gh = h[:, 0]
+        o_lo, o_hi = voxel_span(h[:, 1] + gh, h[:, 2] + gh, self.zmin, self.vz)
+        c_lo, c_hi = voxel_span(h[:, 3] + gh, h[:, 4] + gh, self.zmin, self.vz)
+        in_obj = (c2[:, 1] != NONE) & (k >= o_lo) & (k < o_hi)
+        in_crown = (h[:, 4] > h[:, 3]) & (k >= c_lo) & (k < c_hi)
+        on_ground = (c2[:, 0] != NO_GROUND) & (k == ground_level(gh, self.zmin, self.vz))
+        free = np.uint8(self.grid.free_index)
+        cls = np.where(in_obj, c2[:, 1], np.where(in_crown, np.uint8(C["vegetation"]), np.where(on_ground, c2[:, 0], free)))
+        return col, k, cls
+
+    def _place_agent(self, sem: np.ndarray, cells: np.ndarray, a: AgentPose, ego_x: float, ego_y: float, ego_yaw: float) -> None:
+        """Write an agent's box-frame return cells into ``sem`` at its pose (ego frame)."""
+        loc = (cells.astype(np.float32) + 0.5) * AGENT_CELL
+        c, s = np.cos(a.yaw - ego_yaw), np.sin(a.yaw - ego_yaw)
+        ce, se = np.cos(ego_yaw), np.sin(ego_yaw)
+        ex = ce * (a.x - ego_x) + se * (a.y - ego_y)
+        ey = -se * (a.x - ego_x) + ce * (a.y - ego_y)
+        X, Y, Z = sem.shape
+        ix = np.floor((ex + c * loc[:, 0] - s * loc[:, 1] - self.grid.range_min[0]) / self.vx).astype(np.int64)
+        iy = np.floor((ey + s * loc[:, 0] + c * loc[:, 1] - self.grid.range_min[1]) / self.vy).astype(np.int64)
+        iz = np.floor((a.z0 + loc[:, 2] - self.zmin) / self.vz).astype(np.int64)
+        ok = (ix >= 0) & (ix < X) & (iy >= 0) & (iy < Y) & (iz >= 0) & (iz < Z)
+        sem[ix[ok], iy[ok], iz[ok]] = a.label
 
     # ------------------------------------------------------------------ visibility
     def masks(self, sem: np.ndarray, ground_ego: float) -> tuple[np.ndarray, np.ndarray]:

@@ -35,11 +35,12 @@ from occtens.grid import OCC3D_NUSCENES, GridSpec
 from occtens.io import atomic_write_bytes, atomic_write_json
 
 from .config import SynthConfig
-from .frames import AgentPose, FrameRenderer
+from .frames import LIDAR, AgentPose, FrameRenderer
+from .lidar import Scanner, scan_scene
 from .network import make_network
 from .noise import perceive
-from .traffic import simulate_world
-from .world import paint_world
+from .traffic import Trajectories, simulate_world
+from .world import RES, WorldRaster, paint_world
 
 __all__ = [
     "SynthSummary", "SceneResult", "generate_dataset", "generate_scene", "scene_name", "scene_rngs", "frame_token", "npz_bytes",
@@ -47,7 +48,8 @@ __all__ = [
 
 SPLITS = {"train": 1, "val": 2}
 AGENT_RADIUS = 75.0  # m: boxes listed per frame (the collision raster spans +-50 m)
-WINDOW_MARGIN = 60.0  # m around the ego path that is rasterized (grid half-diagonal is 56.6 m)
+# m around the ego path that is rasterized: the grid's half-diagonal (56.6 m) and the lidar's range
+WINDOW_MARGIN = float(LIDAR["max_range"]) + 2.0
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 
 
@@ -121,54 +123,37 @@ def _round(x: float, nd: int) -> float:
 
 
 def generate_scene(cfg: SynthConfig, split: str, idx: int, out_dir: str | os.PathLike, renderer: FrameRenderer | None = None) -> SceneResult:
-    """Draw one world, simulate it, and write its frames (and their noised copies)."""
+    """Draw one world, simulate it, scan it (style "lidar"), and write its frames (and their noised copies)."""
     grid = OCC3D_NUSCENES
     out = Path(out_dir)
     renderer = renderer or FrameRenderer(grid)
     rng_world, rng_noise = scene_rngs(cfg.seed, split, idx)
     name = scene_name(cfg.seed, split, idx)
-    dt = cfg.frame_interval_us / 1e6
     net = make_network(rng_world)
-    traj, statics, facts = simulate_world(net, rng_world, cfg.frames, dt)
+    traj, statics, facts = simulate_world(net, rng_world, cfg.frames, cfg.frame_interval_us / 1e6)
     ego_xy = traj.xy[0]
-    lo = ego_xy.min(0) - WINDOW_MARGIN
-    hi = ego_xy.max(0) + WINDOW_MARGIN
-    world = paint_world(net, rng_world, lo, hi, statics, facts["zones"])
-    # static boxes: ground height once
-    st_z = [world.ground_at(a.x, a.y) for a in world.statics]
-    st_xy = np.array([[a.x, a.y] for a in world.statics]).reshape(-1, 2)
+    world = paint_world(net, rng_world, ego_xy.min(0) - WINDOW_MARGIN, ego_xy.max(0) + WINDOW_MARGIN, statics, facts["zones"])
+    hits = None
+    if cfg.style == "lidar":
+        hits = scan_scene(Scanner(world, grid), rng_world, traj.labels, traj.sizes, traj.xy, traj.yaw, cfg.lidar_sweeps)
     base_ts = 1_600_000_000_000_000 + ((cfg.seed % 10_000) * 10_000 + SPLITS[split] * 1000 + idx) * 3_600_000_000
     tokens = [frame_token(cfg.seed, split, idx, f) for f in range(cfg.frames)]
     infos: dict[str, dict[str, Any]] = {}
     agents_out: dict[str, list[dict[str, Any]]] = {}
     counts = np.zeros(grid.num_classes, np.int64)
-    for f in range(cfg.frames):
-        tok = tokens[f]
-        ex, ey = _round(ego_xy[f, 0], 4), _round(ego_xy[f, 1], 4)
-        yaw = float(traj.yaw[0, f])
-        qw, qz = _round(math.cos(yaw / 2), 9), _round(math.sin(yaw / 2), 9)
+    static_boxes = _StaticBoxes(world)
+    for f, tok in enumerate(tokens):
+        ex, ey, qw, qz = _written_pose(traj, f)
         yaw_w = 2.0 * math.atan2(qz, qw)  # render from exactly what is written
-        # moving agents near the ego (index 0 is the ego itself: not labelled, as in Occ3D)
-        d = np.hypot(traj.xy[1:, f, 0] - ex, traj.xy[1:, f, 1] - ey)
-        near = np.nonzero(d < AGENT_RADIUS)[0] + 1
-        poses = []
-        boxes = []
-        for i in near:
-            x, y = float(traj.xy[i, f, 0]), float(traj.xy[i, f, 1])
-            if not (world.x0 < x < world.x0 + world.shape[0] * 0.2 and world.y0 < y < world.y0 + world.shape[1] * 0.2):
-                continue
-            size = tuple(float(v) for v in traj.sizes[i])
-            z0 = world.ground_at(x, y)
-            p = AgentPose(int(traj.labels[i]), x, y, float(traj.yaw[i, f]), size, z0)  # type: ignore[arg-type]
-            poses.append(p)
-            boxes.append(_box(p))
-        if len(st_xy):
-            ds = np.hypot(st_xy[:, 0] - ex, st_xy[:, 1] - ey)
-            for k in np.nonzero(ds < AGENT_RADIUS)[0]:
-                a = world.statics[k]
-                boxes.append(_box(AgentPose(a.label, a.x, a.y, a.yaw, a.size, st_z[k])))
-        sem, g_ego = renderer.semantics(world, ex, ey, yaw_w, poses)
+        moving = _moving_agents(world, traj, f, ex, ey)
+        agents_out[tok] = [_box(p) for _, p in moving] + static_boxes.near(ex, ey)
+        if hits is None:
+            sem, g_ego = renderer.semantics(world, ex, ey, yaw_w, [p for _, p in moving])
+        else:
+            sem, g_ego = renderer.observed(world, hits.static, hits.agents, ex, ey, yaw_w, moving)
         ml, mc = renderer.masks(sem, g_ego)
+        if hits is not None:  # a labelled voxel was hit by some sweep: observed, as in Occ3D's
+            ml |= (sem != grid.free_index).view(np.uint8)  # accumulated lidar visibility
         counts += np.bincount(sem.ravel(), minlength=grid.num_classes)
         rel = f"gts/{name}/{tok}/labels.npz"
         atomic_write_bytes(out / rel, npz_bytes({"semantics": sem, "mask_lidar": ml, "mask_camera": mc}, cfg.compress_level))
@@ -185,8 +170,41 @@ def generate_scene(cfg: SynthConfig, split: str, idx: int, out_dir: str | os.Pat
             "next": tokens[f + 1] if f + 1 < cfg.frames else "",
             "camera_sensor": {},
         }
-        agents_out[tok] = boxes
     return SceneResult(name, split, infos, agents_out, counts, traj.speed[0].copy())
+
+
+def _written_pose(traj: Trajectories, f: int) -> tuple[float, float, float, float]:
+    """The ego pose of frame f as written to annotations.json: x, y and the (w, z) quaternion."""
+    yaw = float(traj.yaw[0, f])
+    return (
+        _round(traj.xy[0, f, 0], 4), _round(traj.xy[0, f, 1], 4), _round(math.cos(yaw / 2), 9), _round(math.sin(yaw / 2), 9),
+    )
+
+
+def _moving_agents(world: WorldRaster, traj: Trajectories, f: int, ex: float, ey: float) -> list[tuple[int, AgentPose]]:
+    """(trajectory index, pose) of the moving agents near the ego at frame f, inside the world raster
+    (index 0 is the ego itself: never labelled, as in Occ3D)."""
+    d = np.hypot(traj.xy[1:, f, 0] - ex, traj.xy[1:, f, 1] - ey)
+    out = []
+    for i in np.nonzero(d < AGENT_RADIUS)[0] + 1:
+        x, y = float(traj.xy[i, f, 0]), float(traj.xy[i, f, 1])
+        if not (world.x0 < x < world.x0 + world.shape[0] * RES and world.y0 < y < world.y0 + world.shape[1] * RES):
+            continue
+        size = tuple(float(v) for v in traj.sizes[i])
+        out.append((int(i), AgentPose(int(traj.labels[i]), x, y, float(traj.yaw[i, f]), size, world.ground_at(x, y))))  # type: ignore[arg-type]
+    return out
+
+
+class _StaticBoxes:
+    """The parked vehicles' boxes (ground height looked up once), listed per frame near the ego."""
+
+    def __init__(self, world: WorldRaster):
+        self.poses = [AgentPose(a.label, a.x, a.y, a.yaw, a.size, world.ground_at(a.x, a.y)) for a in world.statics]
+        self.xy = np.array([[a.x, a.y] for a in world.statics]).reshape(-1, 2)
+
+    def near(self, ex: float, ey: float) -> list[dict[str, Any]]:
+        d = np.hypot(self.xy[:, 0] - ex, self.xy[:, 1] - ey)
+        return [_box(self.poses[k]) for k in np.nonzero(d < AGENT_RADIUS)[0]]
 
 
 def _box(p: AgentPose) -> dict[str, Any]:

@@ -71,10 +71,6 @@ class Street:
         sgn = -d if self.axis == 0 else d  # right-hand traffic
         return sgn * (self.median / 2 + (lane + 0.5) * LANE_W)
 
-    def side_of(self, d: int) -> int:
-        """The p side (+1/-1) on which traffic of direction ``d`` drives."""
-        return -d if self.axis == 0 else d
-
     def to_world(self, u: np.ndarray, p: np.ndarray) -> np.ndarray:
         """(N,) u, p -> (N, 2) world x, y."""
         u = np.asarray(u, dtype=np.float64)

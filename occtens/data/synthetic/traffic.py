@@ -40,6 +40,8 @@ SIZES = {
     C["pedestrian"]: ((0.7, 0.65, 1.72), (0.1, 0.08, 0.12)),
 }
 
+STANDING_PEDESTRIANS = 1 / 3
+PARKED_BICYCLES = 0.8
 SUBSTEP = 0.25  # s (IDM is stable at this step for these accelerations)
 
 
@@ -246,15 +248,25 @@ def _spawn_parked(rng: np.random.Generator, net: Network, s: Street, ulo: float,
 
 def _spawn_walkers(rng: np.random.Generator, s: Street, ulo: float, uhi: float, duration: float, sp: _Spawned) -> None:
     """Pedestrians and cyclists on both sidewalks of ``s`` (they cross side streets on the
-    crosswalks, where vehicles yield to them: walkers are obstacles in the IDM)."""
+    crosswalks, where vehicles yield to them: walkers are obstacles in the IDM). As in nuScenes,
+    about a third of the pedestrians stand (waiting, talking) and most bicycles are parked."""
     for side in (-1, 1):
         for u in _spawn_u(rng, ulo, uhi, 12.0, 60.0):
             ped = rng.random() < 0.85
             lab = C["pedestrian"] if ped else C["bicycle"]
-            spd = float(rng.uniform(0.8, 1.7)) if ped else float(rng.uniform(2.5, 5.0))
+            size = agent_size(rng, lab)
             dd = int(rng.choice([-1, 1]))
-            route = sidewalk_route(s, side, float(rng.uniform(0.25, 0.75)), dd, u, spd * duration + 5.0)
-            sp.walkers.append((route, lab, agent_size(rng, lab), spd))
+            frac = float(rng.uniform(0.25, 0.75))
+            if not ped and rng.random() < PARKED_BICYCLES:
+                p = s.edge(side) + s.verge + 0.5
+                xy = s.to_world(np.array([u]), np.array([s.centre(u) + side * p]))[0]
+                yaw = s.heading(dd) + float(rng.uniform(-0.3, 0.3))
+                sp.statics.append(StaticAgent(lab, float(xy[0]), float(xy[1]), yaw, size))
+                continue
+            standing = ped and rng.random() < STANDING_PEDESTRIANS
+            spd = 0.0 if standing else float(rng.uniform(0.8, 1.7)) if ped else float(rng.uniform(2.5, 5.0))
+            route = sidewalk_route(s, side, frac, dd, u, spd * duration + 5.0)
+            sp.walkers.append((route, lab, size, spd))
 
 
 def simulate_world(

@@ -1,0 +1,312 @@
+"""Occ3D-style labelling: a simulated spinning lidar decides which voxels get a label.
+
+Occ3D labels a voxel only when some lidar return of the sequence fell into it: the static
+scene's returns are accumulated over every sweep of the scene in the global frame, each agent's
+in its own box frame, and everything else is free. That is what makes real frames sparse (empty
+columns behind buildings and far away, fragmented facades, scan rings on the ground, agents
+seen from one side). This module simulates that.
+
+A sweep is cast in the world: ``LIDAR["azimuths"]`` azimuths x range samples every
+``LIDAR["dr"]`` metres; at every sample the 2.5-D world gives a *floor* (the top face of the
+ground-standing stack: ground, buildings, poles, parked and moving vehicles) and a *canopy*
+interval (tree crowns). Beam b (32 beams, uniform in elevation, as a Velodyne HDL-32E) is stopped
+at a sample when its height there is below the floor or inside the canopy. With the beams as the
+bits of one 64-bit word per sample, "which beams are stopped here" is a table lookup of the
+elevation slope, and "which beams stop here first" is one running OR along the range: the whole
+sweep is a handful of vectorised array operations.
+
+Static returns are set in a per-world-cell (0.2 m) x 16-level boolean accumulator; agent returns
+as 0.2 m cells of the agent's box frame. ``FrameRenderer.semantics`` then keeps only the labels
+the accumulators hold (generate.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from occtens.grid import GridSpec
+
+from .frames import AGENT_CELL, LIDAR, AgentPose, ground_level, voxel_span
+from .traffic import C
+from .world import NO_GROUND, NONE, RES, WorldRaster, vehicle_top_profile
+
+__all__ = ["ScanHits", "Scanner", "scan_scene", "sweep_times"]
+
+SILENT_FACADE = 0.4  # chance that a facade voxel (0.4 m block x level) never returns
+SILENT_CROWN = 0.35  # same for a tree crown voxel
+_LEVELS = 64  # face levels of the beam table (25.6 m above the grid floor: above every beam in range)
+
+
+def sweep_times(frames: int, sweeps_per_frame: int) -> np.ndarray:
+    """Sweep times in keyframe units: every keyframe and ``sweeps_per_frame - 1`` between each pair."""
+    t = np.arange((frames - 1) * sweeps_per_frame + 1) / sweeps_per_frame
+    return t
+
+
+@dataclass
+class ScanHits:
+    """What the lidar saw over a whole scene.
+
+    ``static``: (NX * NY,) uint16 over the world raster's cells, bit k = a return in z level k;
+    ``agents``: per moving-agent index, (K, 3) int16 unique cells of the box frame (0.2 m; x along
+    the heading, y across, z above the ground under the box centre)."""
+
+    static: np.ndarray
+    agents: dict[int, np.ndarray]
+
+
+class Scanner:
+    """Precomputes the sweep geometry and the world's per-cell floor / canopy levels, then casts sweeps.
+
+    Every face a beam can be stopped by is a voxel boundary (the world is labelled in voxels), so
+    per cell three small level numbers describe it (floor top, canopy bottom and top) and, per
+    sweep, one (range sample, level) table of beam bits answers "which beams pass below this
+    face here". The sensor sits at its raster cell's centre (0.1 m at most from the true mount),
+    so a sample's raster cell is the sensor's plus a precomputed offset."""
+
+    def __init__(self, world: WorldRaster, grid: GridSpec):
+        self.world = world
+        self.Z = grid.shape[2]
+        self.zmin = grid.range_min[2]
+        self.vz = grid.voxel_size[2]
+        A, dr = int(LIDAR["azimuths"]), float(LIDAR["dr"])
+        self.r = (np.arange(int(LIDAR["max_range"] / dr)) + 1.0) * dr
+        az = (np.arange(A) + 0.5) * (2 * np.pi / A)
+        ox = np.cos(az)[None, :] * self.r[:, None]
+        oy = np.sin(az)[None, :] * self.r[:, None]
+        ny = world.shape[1]
+        self.off = (np.floor(ox / RES + 0.5).astype(np.int32) * ny + np.floor(oy / RES + 0.5).astype(np.int32))
+        self.ox, self.oy = ox.astype(np.float32), oy.astype(np.float32)
+        self.row = (np.arange(len(self.r), dtype=np.int32) * _LEVELS)[:, None]
+        self.tan_b = np.tan(np.radians(np.linspace(LIDAR["fov_down"], LIDAR["fov_up"], int(LIDAR["beams"]))))
+        self._cell_levels()
+
+    def _cell_levels(self) -> None:
+        """Per world cell, with the voxel rounding of ``FrameRenderer.semantics`` (so a return lands on
+        a labelled voxel): ``word`` packs floor top + 1, canopy bottom, canopy top + 1 (levels, 0 =
+        none) for the beam test; ``levels`` = (ground or stack bottom, floor top, canopy bottom,
+        canopy top, each + 1 in a byte of one word) for placing a return."""
+        w = self.world
+        gh = w.gh.ravel()
+        has_g = w.gcls.ravel() != NO_GROUND
+        kg = ground_level(gh, self.zmin, self.vz)
+        has_o = w.ocls.ravel() != NONE
+        olo, ohi = voxel_span(w.obot.ravel() + gh, w.otop.ravel() + gh, self.zmin, self.vz)
+        none = -1.0
+        ktop = np.maximum(np.where(has_g, kg, none), np.where(has_o, ohi - 1, none))
+        kbot = np.where(has_g, kg, olo)
+        has_c = w.ctop.ravel() > w.cbot.ravel()
+        clo, chi = voxel_span(w.cbot.ravel() + gh, w.ctop.ravel() + gh, self.zmin, self.vz)
+        chi = chi - 1
+        top_l = np.clip(ktop + 1, 0, _LEVELS - 1)  # 0: nothing stands here (building interiors)
+        c_lo = np.where(has_c, np.clip(clo, 1, _LEVELS - 1), 0)
+        c_hi = np.where(has_c, np.clip(chi + 1, 1, _LEVELS - 1), 0)
+        self.word = (top_l.astype(np.uint32) | (c_lo.astype(np.uint32) << 8) | (c_hi.astype(np.uint32) << 16))
+        # levels + 1 in one byte each (a return below the grid or above level 254 is dropped anyway)
+        lv = [np.clip(v + 1, 0, 255).astype(np.uint32) for v in (kbot, ktop, clo, chi)]
+        self.levels = lv[0] | (lv[1] << 8) | (lv[2] << 16) | (lv[3] << 24)
+
+    def _table(self, zs: float) -> np.ndarray:
+        """(R * _LEVELS,) uint64: bit b set where beam b passes at or below level face k at range r."""
+        face = self.zmin + np.arange(_LEVELS) * self.vz
+        slope = (face[None, :] - zs) / self.r[:, None]
+        n = np.searchsorted(self.tan_b, slope, side="right").astype(np.uint64)
+        t = np.left_shift(np.uint64(1), n) - np.uint64(1)
+        t[:, 0] = 0  # level 0 is "no face"
+        return t.ravel()
+
+    def sweep(
+        self, sx: float, sy: float, zs: float, agents: list[tuple[int, AgentPose]], acc: np.ndarray, agent_hits: dict
+    ) -> None:
+        """Cast one sweep from sensor (sx, sy, zs) (world) and record its first returns."""
+        w = self.world
+        nx, ny = w.shape
+        i0 = min(max(int((sx - w.x0) / RES), 0), nx - 1)
+        j0 = min(max(int((sy - w.y0) / RES), 0), ny - 1)
+        sxq, syq = w.x0 + (i0 + 0.5) * RES, w.y0 + (j0 + 0.5) * RES
+        cell = self.off + np.int32(i0 * ny + j0)
+        np.clip(cell, 0, nx * ny - 1, out=cell)
+        word = self.word[cell]
+        floor_l = (word & np.uint32(0xFF)).astype(np.int32)
+        owner = self._agents_into_floor(floor_l, sxq, syq, agents)
+        table = self._table(zs)
+        floor_bits = table[self.row + floor_l]
+        hit = floor_bits
+        canopy = np.flatnonzero(word >> np.uint32(8))  # most samples have no tree crown over them
+        if len(canopy):
+            wc = word.ravel()[canopy]
+            rc = self.row.ravel()[canopy // word.shape[1]]
+            c_lo = ((wc >> np.uint32(8)) & np.uint32(0xFF)).astype(np.int32)
+            c_hi = (wc >> np.uint32(16)).astype(np.int32)
+            hit = floor_bits.copy()
+            hit.ravel()[canopy] |= table[rc + c_hi] & ~table[rc + c_lo]
+        first = _first_hits(hit)
+        flat = np.flatnonzero(first)
+        if not len(flat):
+            return
+        row, beam = _set_bits(first.ravel()[flat])
+        ri, ai = np.divmod(flat[row], first.shape[1])
+        z = zs + self.tan_b[beam] * self.r[ri]
+        on_floor = (floor_bits[ri, ai] >> beam.astype(np.uint64)) & np.uint64(1) == 1
+        who = np.where(on_floor, owner[ri, ai], -1)
+        st = who < 0
+        c = cell[ri[st], ai[st]]
+        lv = self.levels[c]
+        lo = np.where(on_floor[st], lv, lv >> np.uint32(16))  # (bottom, top) of the stack or the crown
+        k = np.floor((z[st] - self.zmin) / self.vz).astype(np.int32)
+        k = np.clip(k, (lo & np.uint32(0xFF)).astype(np.int32) - 1, ((lo >> np.uint32(8)) & np.uint32(0xFF)).astype(np.int32) - 1)
+        ok = (k >= 0) & (k < self.Z)
+        acc[c[ok], k[ok]] = True
+        if not st.all():
+            ag = ~st
+            self._agent_returns(who[ag], sxq + self.ox[ri[ag], ai[ag]], syq + self.oy[ri[ag], ai[ag]], z[ag], agents, agent_hits)
+
+    def _agents_into_floor(self, floor_l: np.ndarray, sx: float, sy: float, agents: list[tuple[int, AgentPose]]) -> np.ndarray:
+        """Raise the floor levels to the agents' tops inside their footprints; (R, A) int32 owner
+        (the agent's slot in ``agents``, -1 where the static world is the floor)."""
+        owner = np.full(floor_l.shape, -1, np.int32)
+        R, A = floor_l.shape
+        da = 2 * np.pi / A
+        dr = float(LIDAR["dr"])
+        for slot, (_, a) in enumerate(agents):
+            ex, ey = a.x - sx, a.y - sy
+            d = float(np.hypot(ex, ey))
+            rad = 0.5 * float(np.hypot(a.size[0], a.size[1]))
+            if d - rad > self.r[-1] or d <= rad + 0.5:
+                continue
+            half = np.arcsin(min(rad / d, 1.0))
+            centre = np.arctan2(ey, ex) % (2 * np.pi)
+            aa = np.arange(int(np.floor((centre - half) / da)), int(np.ceil((centre + half) / da)) + 1) % A
+            r0 = max(int((d - rad) / dr) - 1, 0)
+            r1 = min(int((d + rad) / dr) + 1, R)
+            px = self.ox[r0:r1][:, aa] - np.float32(ex)
+            py = self.oy[r0:r1][:, aa] - np.float32(ey)
+            c, s = np.cos(a.yaw), np.sin(a.yaw)
+            lx = c * px + s * py
+            ly = -s * px + c * py
+            m = (np.abs(lx) <= a.size[0] / 2) & (np.abs(ly) <= a.size[1] / 2)
+            if not m.any():
+                continue
+            top = a.z0 + vehicle_top_profile(a.label, lx, ly, a.size)
+            lev = np.clip(np.floor((top - self.zmin) / self.vz + 0.5), 1, _LEVELS - 1).astype(np.int32)
+            sub = floor_l[r0:r1][:, aa]
+            win = m & (lev > sub)
+            sub[win] = lev[win]
+            floor_l[r0:r1, aa] = sub
+            own = owner[r0:r1][:, aa]
+            own[win] = slot
+            owner[r0:r1, aa] = own
+        return owner
+
+    def _agent_returns(self, who: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, agents, agent_hits: dict) -> None:
+        for slot in np.unique(who):
+            idx, a = agents[int(slot)]
+            m = who == slot
+            c, s = np.cos(a.yaw), np.sin(a.yaw)
+            px, py = x[m] - a.x, y[m] - a.y
+            local = np.stack([c * px + s * py, -s * px + c * py, np.clip(z[m] - a.z0, 0.0, a.size[2])], -1)
+            agent_hits.setdefault(idx, []).append(np.floor(local / AGENT_CELL).astype(np.int16))
+
+
+_BIT_OF_POW2_MOD67 = np.full(67, -1, np.int64)  # 2**k mod 67 is distinct for k < 64
+_BIT_OF_POW2_MOD67[[(1 << k) % 67 for k in range(64)]] = np.arange(64)
+
+
+def _set_bits(words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(word index, bit index) of every set bit of uint64 ``words``: peel the lowest set bit per
+    round (a first-return word holds a few beams, so a few rounds over a shrinking array)."""
+    idx = np.arange(len(words))
+    w = words.copy()
+    rows, bits = [], []
+    while len(w):
+        low = w & (~w + np.uint64(1))
+        rows.append(idx)
+        bits.append(_BIT_OF_POW2_MOD67[(low % np.uint64(67)).astype(np.int64)])
+        w ^= low
+        keep = w != 0
+        w, idx = w[keep], idx[keep]
+    return np.concatenate(rows), np.concatenate(bits)
+
+
+def _first_hits(hit: np.ndarray) -> np.ndarray:
+    """Per azimuth, the bits that are set at a range sample and at no nearer one."""
+    first = np.empty_like(hit)
+    seen = np.zeros(hit.shape[1], hit.dtype)
+    for i in range(len(hit)):
+        np.bitwise_and(hit[i], ~seen, out=first[i])
+        seen |= hit[i]
+    return first
+
+
+def _interp_poses(xy: np.ndarray, yaw: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (N, 2) and headings (N,) at fractional keyframe time ``t`` (linear, shortest turn)."""
+    i0 = min(int(np.floor(t)), xy.shape[1] - 1)
+    i1 = min(i0 + 1, xy.shape[1] - 1)
+    w = t - i0
+    dyaw = np.arctan2(np.sin(yaw[:, i1] - yaw[:, i0]), np.cos(yaw[:, i1] - yaw[:, i0]))
+    return xy[:, i0] * (1 - w) + xy[:, i1] * w, yaw[:, i0] + w * dyaw
+
+
+def scan_scene(
+    scanner: Scanner, rng: np.random.Generator, labels: np.ndarray, sizes: np.ndarray, xy: np.ndarray, yaw: np.ndarray,
+    sweeps_per_frame: int,
+) -> ScanHits:
+    """Every sweep of a scene. Row 0 of the (N, T, ...) trajectories is the ego (the sensor, never
+    hit); rows 1.. are the moving agents, hit in their own box frames."""
+    w = scanner.world
+    acc = np.zeros((w.shape[0] * w.shape[1], scanner.Z), bool)
+    raw: dict[int, list[np.ndarray]] = {}
+    reach = float(LIDAR["max_range"]) + 10.0
+    for t in sweep_times(xy.shape[1], sweeps_per_frame):
+        p, h = _interp_poses(xy, yaw, float(t))
+        c, s = np.cos(h[0]), np.sin(h[0])
+        sx = p[0, 0] + c * LIDAR["x"] - s * LIDAR["y"]
+        sy = p[0, 1] + s * LIDAR["x"] + c * LIDAR["y"]
+        zs = w.ground_at(p[0, 0], p[0, 1]) + LIDAR["height"]
+        near = np.nonzero(np.hypot(p[1:, 0] - sx, p[1:, 1] - sy) < reach)[0] + 1
+        z0 = w.gh.ravel()[w.cell_of(p[near, 0], p[near, 1])]
+        agents = [
+            (int(i), AgentPose(int(labels[i]), float(p[i, 0]), float(p[i, 1]), float(h[i]), tuple(sizes[i]), float(z)))
+            for i, z in zip(near, z0)
+        ]
+        scanner.sweep(float(sx), float(sy), float(zs), agents, acc, raw)
+    _silent_surfaces(w, int(rng.integers(2**63)), acc)
+    words = np.packbits(acc, axis=1, bitorder="little").view("<u2")[:, 0]
+    return ScanHits(words, {i: _unique_cells(np.concatenate(v)) for i, v in raw.items()})
+
+
+def _unique_cells(c: np.ndarray) -> np.ndarray:
+    """Unique rows of (K, 3) int16 cells (one 1-D unique over packed keys: far faster than axis=0)."""
+    k = (c[:, 0].astype(np.int64) + 2**15) << 32 | (c[:, 1].astype(np.int64) + 2**15) << 16 | (c[:, 2].astype(np.int64) + 2**15)
+    u = np.unique(k)
+    return np.stack([(u >> 32) - 2**15, ((u >> 16) & 0xFFFF) - 2**15, (u & 0xFFFF) - 2**15], -1).astype(np.int16)
+
+
+def _silent_surfaces(world: WorldRaster, seed: int, acc: np.ndarray) -> None:
+    """Clear the returns of facade and crown voxels that send nothing back to any sweep.
+
+    Glass, dark paint and the gaps of a tree crown return nothing, whatever the angle, so real
+    facades and crowns are fragmented (their highest labelled voxel changes from column to
+    column). Decided per 0.4 m block of the raster and level (a voxel is silent as a whole) by a
+    hash of (seed, block, level): only the facade and crown cells are visited."""
+    ny = world.shape[1]
+    shell = ((world.ocls == C["manmade"]) & (world.otop > 2.5)).ravel()
+    crown = (world.ctop > world.cbot).ravel()
+    cells = np.flatnonzero(shell | crown)
+    if not len(cells):
+        return
+    p = np.where(shell[cells], SILENT_FACADE, SILENT_CROWN)
+    ii, jj = np.divmod(cells, ny)
+    block = ((ii // 2) * ((ny + 1) // 2) + jj // 2).astype(np.uint64)
+    key = (block[:, None] * np.uint64(acc.shape[1]) + np.arange(acc.shape[1], dtype=np.uint64)[None, :]) ^ np.uint64(seed)
+    u = _mix64(key).astype(np.float64) / 2.0**64
+    acc[cells] &= ~(u < p[:, None])
+
+
+def _mix64(x: np.ndarray) -> np.ndarray:
+    """A 64-bit integer hash (splitmix64's finaliser): uniform bits from consecutive keys."""
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
