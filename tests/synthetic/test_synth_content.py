@@ -168,8 +168,12 @@ def test_ego_motion_is_non_trivial():
     assert v.std() > 1.5 and v.max() > 8.0, (v.std(), v.max())
     assert (v < 0.3).mean() > 0.01 and stop_and_go >= 1
     assert yr.max() > 0.3, "some frames turn"
-    assert events["left"] + events["right"] >= 1 and events["lane_change"] >= 1, events
-    assert (yr < 0.02).mean() > 0.5, "and most frames drive straight, as in nuScenes"
+    assert events["left"] + events["right"] >= 5 and events["lane_change"] >= 1, events
+    # the fixture's 81 keyframes: |yaw rate| p50 1.1 deg/s (lane keeping is never exact), p90 21
+    # deg/s (turns), 51 % of steps under 0.02 rad/s
+    assert np.percentile(yr, 90) > np.radians(10.0), np.degrees(np.percentile(yr, 90))
+    assert np.radians(0.3) < np.median(yr) < np.radians(3.0), np.degrees(np.median(yr))
+    assert 0.35 < (yr < 0.02).mean() < 0.75, "about half the frames drive straight, as in nuScenes"
 
 
 def test_agents_move_on_their_own(tiny_synth):

@@ -215,7 +215,8 @@ def _bezier(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray, n: int = 40) -> np.n
 
 
 def _finish(
-    pts: list[np.ndarray], stop_marks: list[tuple[int, tuple[int, int], int]], event_marks: list[tuple[str, int]] | None = None
+    pts: list[np.ndarray], stop_marks: list[tuple[int, tuple[int, int], int]], event_marks: list[tuple[str, int]] | None = None,
+    wobble: np.ndarray | None = None,
 ) -> Route:
     dense = np.concatenate(pts, 0)
     seg = np.hypot(*np.diff(dense, axis=0).T)
@@ -227,6 +228,8 @@ def _finish(
     xy = np.stack([np.interp(s, cum, dense[:, 0]), np.interp(s, cum, dense[:, 1])], -1)
     if len(xy) < 3:
         xy = np.concatenate([xy, xy[-1:] + [[DS, 0.0]], xy[-1:] + [[2 * DS, 0.0]]], 0)
+    if wobble is not None:
+        xy = xy + _lateral_wobble(xy, wobble)
     g = np.gradient(xy, axis=0)
     heading = np.arctan2(g[:, 1], g[:, 0])
     kappa = np.abs(np.gradient(np.unwrap(heading))) / DS
@@ -242,6 +245,17 @@ def _finish(
     return Route(xy=xy, heading=heading, vlimit=vlim_ahead, stops=stops, events=events)
 
 
+def _lateral_wobble(xy: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """(P, 2) offsets across the path: drivers never hold a lane exactly, they drift and correct
+    (two sinusoids, rows of ``w`` = (amplitude m, wavelength m, phase)), which gives the small
+    steady yaw rates of real driving between the turns."""
+    t = np.gradient(xy, axis=0)
+    t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
+    s = np.arange(len(xy)) * DS
+    off = sum(a * np.sin(2 * np.pi * s / lam + ph) for a, lam, ph in w)
+    return np.stack([-t[:, 1], t[:, 0]], -1) * off[:, None]
+
+
 def build_route(
     net: Network,
     rng: np.random.Generator,
@@ -253,13 +267,15 @@ def build_route(
     pull_radius: float = 130.0,
     lane_change_p: float = 0.3,
     turn_p: float = 0.45,
+    wobble: float = 0.25,
 ) -> Route:
     """A vehicle route from (street sid, direction d, lane, u0) of at least ``length`` metres.
 
     At every intersection the vehicle goes straight or turns (right turns end in the outer lane,
     left turns in the inner one); on 2-lane streets it changes lanes now and then (and before a
     turn when it is in the wrong lane). Beyond ``pull_radius`` from the origin, turns that head
-    back toward the origin are preferred, so routes stay inside the rasterized window.
+    back toward the origin are preferred, so routes stay inside the rasterized window. The driver
+    drifts across the lane by up to about ``wobble`` metres (:func:`_lateral_wobble`).
     """
     st = net.street(sid)
     pts: list[np.ndarray] = []
@@ -345,7 +361,8 @@ def build_route(
         npts += len(arc) - 1
         total += float(np.hypot(*np.diff(arc, axis=0).T).sum())
         st, d, lane, cur_u, off = other, nd, nlane, u_exit, n_off
-    return _finish(pts, marks, events)
+    w = np.stack([rng.uniform(0.4, 1.0, 2) * wobble / 2, rng.uniform(20.0, 50.0, 2), rng.uniform(0, 2 * np.pi, 2)], -1)
+    return _finish(pts, marks, events, w)
 
 
 def sidewalk_route(st: Street, side: int, frac: float, d: int, u0: float, length: float) -> Route:

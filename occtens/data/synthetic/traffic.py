@@ -40,6 +40,7 @@ SIZES = {
     C["pedestrian"]: ((0.7, 0.65, 1.72), (0.1, 0.08, 0.12)),
 }
 
+EGO_GREEN = 0.8  # chance that the ego's light is green when it arrives (_green_wave)
 STANDING_PEDESTRIANS = 1 / 3
 PARKED_BICYCLES = 0.8
 SUBSTEP = 0.25  # s (IDM is stable at this step for these accelerations)
@@ -141,7 +142,7 @@ class _Spawned:
 
 def _spawn_ego(net: Network, rng: np.random.Generator, duration: float) -> tuple[Route, float, float]:
     """The ego's route (long enough for the scene at its desired speed), desired and initial speed."""
-    ego_v0 = float(rng.uniform(6.0, 14.0))
+    ego_v0 = float(rng.uniform(8.0, 16.0))
     near = [s for s in net.streets if abs(s.base) < 60.0]
     wide = [s for s in near if s.lanes > 1]
     if wide and rng.random() < 0.6:  # multi-lane streets more often: room for lane changes
@@ -149,11 +150,15 @@ def _spawn_ego(net: Network, rng: np.random.Generator, duration: float) -> tuple
     st = near[int(rng.integers(len(near)))]
     d = int(rng.choice([-1, 1]))
     lane = int(rng.integers(st.lanes))
-    u0 = float(rng.uniform(-40.0, 40.0))
+    # start on the approach to an intersection near the origin, so most scenes hold a turn or a
+    # crossing (nuScenes scenes were picked for that: the fixture's yaw-rate p90 is 21 deg/s)
+    cu = net.cross_u[st.sid]
+    u_c = float(cu[np.argmin(np.abs(cu - float(rng.uniform(-40.0, 40.0))))])
+    u0 = u_c - d * float(rng.uniform(8.0, 40.0))
     while _near_crossing(net, st.sid, u0, 4.0):
-        u0 += 7.0
-    ego_route = build_route(net, rng, st.sid, d, lane, u0, ego_v0 * 1.25 * duration + 60.0, lane_change_p=0.7, turn_p=0.65)
-    ego_v_init = 0.0 if rng.random() < 0.2 else ego_v0 * float(rng.uniform(0.4, 1.0))
+        u0 -= d * 7.0
+    ego_route = build_route(net, rng, st.sid, d, lane, u0, ego_v0 * 1.25 * duration + 60.0, lane_change_p=0.7, turn_p=0.9, wobble=0.4)
+    ego_v_init = 0.0 if rng.random() < 0.1 else ego_v0 * float(rng.uniform(0.4, 1.0))
     return ego_route, ego_v0, ego_v_init
 
 
@@ -269,6 +274,229 @@ def _spawn_walkers(rng: np.random.Generator, s: Street, ulo: float, uhi: float, 
             sp.walkers.append((route, lab, size, spd))
 
 
+def _spawn_scene(net: Network, rng: np.random.Generator, duration: float) -> _Spawned:
+    """The ego, then every street's traffic, parked vehicles and walkers in the region the ego can
+    reach in ``duration`` plus the view radius."""
+    ego_route, ego_v0, ego_v_init = _spawn_ego(net, rng, duration)
+    reach = min(len(ego_route.xy) - 1, int((ego_v0 * 1.25 * duration + 10.0) / DS))
+    pts = ego_route.xy[: reach + 1]
+    lo = pts.min(0) - 65.0
+    hi = pts.max(0) + 65.0
+    sp = _Spawned(routes=[ego_route], labels=[C["car"]], sizes=[(4.08, 1.85, 1.6)], v0s=[ego_v0], vinit=[ego_v_init])
+    for st in net.streets:
+        # the u-range of this street inside the region (skip streets that miss it)
+        p_lo, p_hi, u_lo, u_hi = (lo[1], hi[1], lo[0], hi[0]) if st.axis == 0 else (lo[0], hi[0], lo[1], hi[1])
+        if not (p_lo - st.amp - 20 < st.base < p_hi + st.amp + 20):
+            continue
+        _spawn_moving(net, rng, st, u_lo, u_hi, duration, ego_route.xy[0], sp)
+        _spawn_parked(rng, net, st, u_lo, u_hi, sp)
+        _spawn_walkers(rng, st, u_lo, u_hi, duration, sp)
+    return sp
+
+
+def _green_wave(net: Network, rng: np.random.Generator, route: Route, v0: float) -> None:
+    """Most of the time the ego arrives at its lights on green: the light's phase is shifted so
+    that, at the ego's estimated arrival, its approach is mid-green. (nuScenes scenes were chosen
+    for their driving; the fixture's ego never waits.) Changes the network's schedule, so every
+    vehicle still sees one consistent set of lights."""
+    for s_stop, key, axis in route.stops:
+        if rng.random() >= EGO_GREEN:
+            continue
+        cyc, split = net.light_cycle[key], net.light_split[key]
+        switch = cyc * split
+        target = 0.4 * (switch - 2.5) if axis == 0 else switch + 0.4 * (cyc - switch - 2.5)
+        net.light_offset[key] = float((target - s_stop / (0.8 * v0)) % cyc)
+
+
+@dataclass
+class _StopLines:
+    """Per (vehicle, stop on its route): arc length and the light's schedule (cycle inf = no light)."""
+
+    s: np.ndarray  # (n, K)
+    cycle: np.ndarray
+    offset: np.ndarray
+    split: np.ndarray
+    axis: np.ndarray
+
+    @classmethod
+    def of(cls, net: Network, routes: list[Route]) -> "_StopLines":
+        n, K = len(routes), max(1, max(len(r.stops) for r in routes))
+        out = cls(np.full((n, K), np.inf), np.full((n, K), np.inf), np.zeros((n, K)), np.full((n, K), 0.5),
+                  np.zeros((n, K), dtype=np.int64))
+        for i, r in enumerate(routes):
+            for k, (sv, key, axis) in enumerate(r.stops):
+                if key in net.light_cycle:
+                    out.s[i, k], out.cycle[i, k] = sv, net.light_cycle[key]
+                    out.offset[i, k], out.split[i, k], out.axis[i, k] = net.light_offset[key], net.light_split[key], axis
+        return out
+
+    def gap(self, t: float, s_pos: np.ndarray, L: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """(n,) distance to the nearest red stop line ahead (inf: none), ignoring lines too close
+        to stop at comfortably (the vehicle goes through on amber)."""
+        has = np.isfinite(self.cycle)
+        cyc = np.where(has, self.cycle, 1.0)
+        ph = (t + self.offset) % cyc
+        switch = cyc * self.split
+        green = np.where(self.axis == 0, ph < switch - 2.5, (ph >= switch) & (ph < cyc - 2.5))
+        ds = self.s - s_pos[:, None] - L[:, None] / 2
+        active = has & ~green & (ds > -0.5) & (ds < 70.0) & (ds > (v**2 / 8.0 - 1.0)[:, None])
+        return np.where(active, np.maximum(ds, 0.05), np.inf).min(axis=1)
+
+
+@dataclass
+class _Walkers:
+    """Walkers' routes and arc lengths on the substep clock (kinematic, with pauses)."""
+
+    xy: np.ndarray
+    hd: np.ndarray
+    s: np.ndarray  # (nw, steps + 1)
+    sizes: np.ndarray  # (nw, 3)
+
+    @classmethod
+    def of(cls, rng: np.random.Generator, walkers: list, steps: int, duration: float) -> "_Walkers | None":
+        if not walkers:
+            return None
+        nw = len(walkers)
+        W_xy, W_hd, _, W_len = _route_arrays([w[0] for w in walkers])
+        spd = np.array([w[3] for w in walkers])
+        tgrid = np.arange(steps + 1) * SUBSTEP
+        moving = np.ones((nw, steps + 1))
+        for i in range(nw):
+            if rng.random() < 0.4:
+                t0 = float(rng.uniform(0, max(duration, 1.0)))
+                moving[i, (tgrid >= t0) & (tgrid < t0 + float(rng.uniform(2.0, 8.0)))] = 0.0
+        ws = np.concatenate([np.zeros((nw, 1)), np.cumsum(moving[:, :-1] * spd[:, None] * SUBSTEP, 1)], 1)
+        return cls(W_xy, W_hd, np.minimum(ws, W_len[:, None]), np.array([w[2] for w in walkers]))
+
+
+def _obstacles(pos, hd, v, L, W, tpos, thd, ti, trailers, walk: _Walkers | None, step: int):
+    """Everything a vehicle can queue behind: (positions, lengths, widths, headings, speeds)."""
+    o_pos, o_hd, o_v = [pos, tpos], [hd, thd], [v, v[ti]]
+    o_len = [L, np.array([tr[2][0] for tr in trailers]) if trailers else np.zeros(0)]
+    o_wid = [W, np.array([tr[2][1] for tr in trailers]) if trailers else np.zeros(0)]
+    if walk is not None:
+        wp, wh = _at(walk.xy, walk.hd, walk.s[:, step])
+        o_pos.append(wp)
+        o_len.append(walk.sizes[:, 0])
+        o_wid.append(walk.sizes[:, 1])
+        o_hd.append(wh)
+        o_v.append(np.zeros(len(wp)))
+    return tuple(np.concatenate(x) for x in (o_pos, o_len, o_wid, o_hd, o_v))
+
+
+def _leader(pos, hd, s_pos, R_vl, L, W, obs, n_trailers: int, ti: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) gap to the nearest obstacle in each vehicle's corridor ahead (inf: none) and its speed
+    along the vehicle's heading."""
+    op, ol, ow, oh, ov = obs
+    n = len(pos)
+    rel = op[None, :, :] - pos[:, None, :]  # (n, M, 2)
+    c, sn = np.cos(hd)[:, None], np.sin(hd)[:, None]
+    lx = rel[..., 0] * c + rel[..., 1] * sn
+    ly = -rel[..., 0] * sn + rel[..., 1] * c
+    cosdh = np.cos(oh[None, :] - hd[:, None])
+    cand = (lx > 0.1) & (np.abs(ly) < (W[:, None] + ow[None, :]) / 2 + 0.35) & (lx < 80.0)
+    # oncoming traffic in the corridor ahead is a turning conflict: the turning vehicle yields
+    # (a straight one does not, nor does the one with the lower index when both turn, so
+    # two vehicles never wait for each other)
+    f_here = np.clip(s_pos / DS, 0, R_vl.shape[1] - 1).astype(int)
+    turning = R_vl[np.arange(n), f_here] < 9.0
+    idx_o = np.concatenate([np.arange(n), np.full(len(op) - n, -1)])
+    turning_o = np.concatenate([turning, np.zeros(len(op) - n, bool)])
+    yields = turning[:, None] & (~turning_o[None, :] | (np.arange(n)[:, None] > idx_o[None, :]))
+    cand &= (cosdh > -0.5) | yields
+    cand[np.arange(n), np.arange(n)] = False
+    if n_trailers:  # a truck does not follow its own trailer (which is behind it anyway)
+        cand[ti, n + np.arange(n_trailers)] = False
+    gap = np.where(cand, lx - (L[:, None] + ol[None, :]) / 2, np.inf)
+    j = np.argmin(gap, axis=1)
+    g = gap[np.arange(n), j]
+    return g, np.where(np.isfinite(g), ov[j] * np.clip(cosdh[np.arange(n), j], 0, 1), 0.0)
+
+
+def _idm(v, g, vl, v_des, amax_i) -> np.ndarray:
+    """Intelligent Driver Model acceleration (comfortable braking 2.5, jam distance 2.2 m, headway 1.3 s)."""
+    bcomf, s0, thw = 2.5, 2.2, 1.3
+    sstar = s0 + v * thw + v * (v - vl) / (2 * np.sqrt(amax_i * bcomf))
+    ratio = np.where(np.isfinite(g), np.maximum(sstar, 0.0) / np.maximum(g, 0.05), 0.0)
+    return np.clip(amax_i * (1 - (v / v_des) ** 4 - ratio**2), -7.5, amax_i)
+
+
+@dataclass
+class _Drive:
+    """Output of the vehicle simulation at the keyframes: vehicles and trailers, (n, T, ...)."""
+
+    veh_xy: np.ndarray
+    veh_yaw: np.ndarray
+    veh_v: np.ndarray
+    tr_xy: np.ndarray
+    tr_yaw: np.ndarray
+    tr_v: np.ndarray
+    ego_s_end: float
+
+
+def _drive(net, rng, sp: _Spawned, walk: _Walkers | None, ego_event, frames: int, dt_frame: float, steps: int) -> _Drive:
+    """Simulate the vehicles (IDM) on the substep clock and record them at every keyframe."""
+    routes, trailers = sp.routes, sp.trailers
+    n = len(routes)
+    R_xy, R_hd, R_vl, R_len = _route_arrays(routes)
+    L = np.array([sz[0] for sz in sp.sizes])
+    W = np.array([sz[1] for sz in sp.sizes])
+    v0 = np.array(sp.v0s)
+    s_pos = np.zeros(n)
+    for tp in trailers:
+        s_pos[tp[0]] = tp[1]
+    v = np.array(sp.vinit)
+    lights = _StopLines.of(net, routes)
+    out_idx = np.round(np.arange(frames) * dt_frame / SUBSTEP).astype(int)
+    nt = len(trailers)
+    out = _Drive(np.zeros((n, frames, 2)), np.zeros((n, frames)), np.zeros((n, frames)),
+                 np.zeros((nt, frames, 2)), np.zeros((nt, frames)), np.zeros((nt, frames)), 0.0)
+    amax_i = np.full(n, 1.6)
+    amax_i[0] = float(rng.uniform(1.2, 2.4))
+    ti = np.array([tr[0] for tr in trailers], dtype=int)
+    tlag = np.array([tr[1] for tr in trailers])
+    out_k = 0
+    for step in range(steps + 1):
+        t = step * SUBSTEP
+        pos, hd = _at(R_xy, R_hd, s_pos)
+        tpos, thd = _at(R_xy[ti], R_hd[ti], np.maximum(s_pos[ti] - tlag, 0.0)) if nt else (np.zeros((0, 2)), np.zeros(0))
+        if out_k < frames and step == out_idx[out_k]:
+            out.veh_xy[:, out_k], out.veh_yaw[:, out_k], out.veh_v[:, out_k] = pos, hd, v
+            if nt:
+                out.tr_xy[:, out_k], out.tr_yaw[:, out_k], out.tr_v[:, out_k] = tpos, thd, v[ti]
+            out_k += 1
+        if step == steps:
+            break
+        obs = _obstacles(pos, hd, v, L, W, tpos, thd, ti, trailers, walk, step)
+        g, vl = _leader(pos, hd, s_pos, R_vl, L, W, obs, nt, ti)
+        gstop = lights.gap(t, s_pos, L, v)
+        closer = gstop < g
+        g = np.where(closer, gstop, g)
+        vl = np.where(closer, 0.0, vl)
+        if ego_event is not None and ego_event[0] <= t < ego_event[1]:
+            g[0] = min(g[0], max(4.0 + v[0] ** 2 / (2 * 3.0) - (t - ego_event[0]) * v[0], 0.05))
+            vl[0] = 0.0
+        # curve speed limit at the current position
+        f = np.clip(s_pos / DS, 0, R_vl.shape[1] - 1).astype(int)
+        v_des = np.maximum(np.minimum(v0, R_vl[np.arange(n), f]), 0.5)
+        v = np.maximum(v + _idm(v, g, vl, v_des, amax_i) * SUBSTEP, 0.0)
+        s_pos = np.minimum(s_pos + v * SUBSTEP, R_len)
+    out.ego_s_end = float(s_pos[0])
+    return out
+
+
+def _walker_frames(walk: _Walkers, frames: int, dt_frame: float, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Walkers' positions, headings and speeds at the keyframes."""
+    out_idx = np.round(np.arange(frames) * dt_frame / SUBSTEP).astype(int)
+    nw = len(walk.s)
+    wxy, wyaw, wv = np.zeros((nw, frames, 2)), np.zeros((nw, frames)), np.zeros((nw, frames))
+    wspeed = np.gradient(walk.s, axis=1) / SUBSTEP if steps > 0 else np.zeros_like(walk.s)
+    for k, st_i in enumerate(out_idx):
+        wxy[:, k], wyaw[:, k] = _at(walk.xy, walk.hd, walk.s[:, st_i])
+        wv[:, k] = wspeed[:, st_i]
+    return wxy, wyaw, wv
+
+
 def simulate_world(
     net: Network, rng: np.random.Generator, frames: int, dt_frame: float
 ) -> tuple[Trajectories, list[StaticAgent], dict]:
@@ -279,207 +507,29 @@ def simulate_world(
     lane changes the ego made within the scene).
     """
     duration = (frames - 1) * dt_frame
-    ego_route, ego_v0, ego_v_init = _spawn_ego(net, rng, duration)
-    # region of interest: the part of the ego route it can reach, plus the view radius
-    reach = min(len(ego_route.xy) - 1, int((ego_v0 * 1.25 * duration + 10.0) / DS))
-    pts = ego_route.xy[: reach + 1]
-    lo = pts.min(0) - 65.0
-    hi = pts.max(0) + 65.0
-    ego_xy0 = ego_route.xy[0]
-
-    sp = _Spawned(routes=[ego_route], labels=[C["car"]], sizes=[(4.08, 1.85, 1.6)], v0s=[ego_v0], vinit=[ego_v_init])
-    for s in net.streets:
-        # the u-range of this street inside the region (skip streets that miss it)
-        if s.axis == 0:
-            if not (lo[1] - s.amp - 20 < s.base < hi[1] + s.amp + 20):
-                continue
-            ulo, uhi = lo[0], hi[0]
-        else:
-            if not (lo[0] - s.amp - 20 < s.base < hi[0] + s.amp + 20):
-                continue
-            ulo, uhi = lo[1], hi[1]
-        _spawn_moving(net, rng, s, ulo, uhi, duration, ego_xy0, sp)
-        _spawn_parked(rng, net, s, ulo, uhi, sp)
-        _spawn_walkers(rng, s, ulo, uhi, duration, sp)
-    routes, labels, sizes, v0s, vinit = sp.routes, sp.labels, sp.sizes, sp.v0s, sp.vinit
-    trailer_parent, statics, zones, walkers = sp.trailers, sp.statics, sp.zones, sp.walkers
-
-    # ---------------------------------------------------------------- simulate vehicles (IDM)
-    n = len(routes)
-    R_xy, R_hd, R_vl, R_len = _route_arrays(routes)
-    L = np.array([sz[0] for sz in sizes])
-    W = np.array([sz[1] for sz in sizes])
-    v0 = np.array(v0s)
-    s_pos = np.zeros(n)
-    for tp in trailer_parent:
-        s_pos[tp[0]] = tp[1]
-    v = np.array(vinit)
-    # stop lines: per (vehicle, stop) the arc length and the light's schedule (cycle inf = no light)
-    K = max(1, max(len(r.stops) for r in routes))
-    stop_s = np.full((n, K), np.inf)
-    stop_cyc = np.full((n, K), np.inf)
-    stop_off = np.zeros((n, K))
-    stop_split = np.full((n, K), 0.5)
-    stop_axis = np.zeros((n, K), dtype=np.int64)
-    for i, r in enumerate(routes):
-        for k, (sv, key, axis) in enumerate(r.stops):
-            if key in net.light_cycle:
-                stop_s[i, k] = sv
-                stop_cyc[i, k] = net.light_cycle[key]
-                stop_off[i, k] = net.light_offset[key]
-                stop_split[i, k] = net.light_split[key]
-                stop_axis[i, k] = axis
-    has_light = np.isfinite(stop_cyc)
-    cyc_safe = np.where(has_light, stop_cyc, 1.0)
+    sp = _spawn_scene(net, rng, duration)
+    _green_wave(net, rng, sp.routes[0], sp.v0s[0])
     # an extra stop event for the ego now and then (yielding, a jam ahead): (t_from, t_to)
     ego_event = None
-    if rng.random() < 0.2 and duration > 6:
+    if rng.random() < 0.1 and duration > 6:
         t_from = float(rng.uniform(1.0, duration * 0.6))
         ego_event = (t_from, t_from + float(rng.uniform(2.0, 5.0)))
-    # walkers: kinematic arc length with pauses, precomputed on the substep clock
     steps = int(round(duration / SUBSTEP))
-    nw = len(walkers)
-    tgrid = np.arange(steps + 1) * SUBSTEP
-    if nw:
-        W_xy, W_hd, _, W_len = _route_arrays([w[0] for w in walkers])
-        spd = np.array([w[3] for w in walkers])
-        moving = np.ones((nw, steps + 1))
-        for i in range(nw):
-            if rng.random() < 0.4:
-                t0 = float(rng.uniform(0, max(duration, 1.0)))
-                moving[i, (tgrid >= t0) & (tgrid < t0 + float(rng.uniform(2.0, 8.0)))] = 0.0
-        ws = np.concatenate([np.zeros((nw, 1)), np.cumsum(moving[:, :-1] * spd[:, None] * SUBSTEP, 1)], 1)
-        ws = np.minimum(ws, W_len[:, None])
-        w_sizes = np.array([w[2] for w in walkers])
-    else:
-        W_xy = W_hd = ws = None
-        w_sizes = np.zeros((0, 3))
-    trailers = trailer_parent
-    out_idx = np.round(np.arange(frames) * dt_frame / SUBSTEP).astype(int)
-    veh_xy = np.zeros((n, frames, 2))
-    veh_yaw = np.zeros((n, frames))
-    veh_v = np.zeros((n, frames))
-    tr_xy = np.zeros((len(trailers), frames, 2))
-    tr_yaw = np.zeros((len(trailers), frames))
-    tr_v = np.zeros((len(trailers), frames))
-    amax, bcomf, s0, thw = 1.6, 2.5, 2.2, 1.3
-    amax_i = np.full(n, amax)
-    amax_i[0] = float(rng.uniform(1.2, 2.4))
-    out_k = 0
-    for step in range(steps + 1):
-        t = step * SUBSTEP
-        pos, hd = _at(R_xy, R_hd, s_pos)
-        if trailers:
-            ti = np.array([tr[0] for tr in trailers])
-            tlag = np.array([tr[1] for tr in trailers])
-            tpos, thd = _at(R_xy[ti], R_hd[ti], np.maximum(s_pos[ti] - tlag, 0.0))
-        else:
-            ti = np.zeros(0, int)
-            tpos, thd = np.zeros((0, 2)), np.zeros(0)
-        if out_k < frames and step == out_idx[out_k]:
-            veh_xy[:, out_k] = pos
-            veh_yaw[:, out_k] = hd
-            veh_v[:, out_k] = v
-            if trailers:
-                tr_xy[:, out_k] = tpos
-                tr_yaw[:, out_k] = thd
-                tr_v[:, out_k] = v[ti]
-            out_k += 1
-        if step == steps:
-            break
-        # obstacles: vehicles, trailers, walkers
-        o_pos = [pos, tpos]
-        o_len = [L, np.array([tr[2][0] for tr in trailers]) if trailers else np.zeros(0)]
-        o_wid = [W, np.array([tr[2][1] for tr in trailers]) if trailers else np.zeros(0)]
-        o_hd = [hd, thd]
-        o_v = [v, v[ti]]
-        if nw:
-            wp, wh = _at(W_xy, W_hd, ws[:, step])
-            o_pos.append(wp)
-            o_len.append(w_sizes[:, 0])
-            o_wid.append(w_sizes[:, 1])
-            o_hd.append(wh)
-            o_v.append(np.zeros(nw))
-        op = np.concatenate(o_pos)
-        ol = np.concatenate(o_len)
-        ow = np.concatenate(o_wid)
-        oh = np.concatenate(o_hd)
-        ov = np.concatenate(o_v)
-        rel = op[None, :, :] - pos[:, None, :]  # (n, M, 2)
-        c, sn = np.cos(hd)[:, None], np.sin(hd)[:, None]
-        lx = rel[..., 0] * c + rel[..., 1] * sn
-        ly = -rel[..., 0] * sn + rel[..., 1] * c
-        cosdh = np.cos(oh[None, :] - hd[:, None])
-        cand = (lx > 0.1) & (np.abs(ly) < (W[:, None] + ow[None, :]) / 2 + 0.35) & (lx < 80.0)
-        # oncoming traffic in the corridor ahead is a turning conflict: the turning vehicle yields
-        # (a straight one does not, nor does the one with the lower index when both turn, so
-        # two vehicles never wait for each other)
-        f_here = np.clip(s_pos / DS, 0, R_vl.shape[1] - 1).astype(int)
-        turning = R_vl[np.arange(n), f_here] < 9.0
-        idx_o = np.concatenate([np.arange(n), np.full(len(op) - n, -1)])
-        turning_o = np.concatenate([turning, np.zeros(len(op) - n, bool)])
-        yields = turning[:, None] & (~turning_o[None, :] | (np.arange(n)[:, None] > idx_o[None, :]))
-        cand &= (cosdh > -0.5) | yields
-        cand[np.arange(n), np.arange(n)] = False
-        if trailers:  # a truck does not follow its own trailer (which is behind it anyway)
-            cand[ti, n + np.arange(len(trailers))] = False
-        gap = np.where(cand, lx - (L[:, None] + ol[None, :]) / 2, np.inf)
-        j = np.argmin(gap, axis=1)
-        g = gap[np.arange(n), j]
-        vl = np.where(np.isfinite(g), ov[j] * np.clip(cosdh[np.arange(n), j], 0, 1), 0.0)
-        # red lights: a stop line ahead whose light is red, unless too close to stop comfortably
-        ph = (t + stop_off) % cyc_safe
-        switch = cyc_safe * stop_split
-        green = np.where(stop_axis == 0, ph < switch - 2.5, (ph >= switch) & (ph < cyc_safe - 2.5))
-        ds_ = stop_s - s_pos[:, None] - L[:, None] / 2
-        active = has_light & ~green & (ds_ > -0.5) & (ds_ < 70.0) & (ds_ > (v**2 / 8.0 - 1.0)[:, None])
-        gstop = np.where(active, np.maximum(ds_, 0.05), np.inf).min(axis=1)
-        closer = gstop < g
-        g = np.where(closer, gstop, g)
-        vl = np.where(closer, 0.0, vl)
-        if ego_event is not None and ego_event[0] <= t < ego_event[1]:
-            g[0] = min(g[0], max(4.0 + v[0] ** 2 / (2 * 3.0) - (t - ego_event[0]) * v[0], 0.05))
-            vl[0] = 0.0
-        # curve speed limit at the current position
-        f = np.clip(s_pos / DS, 0, R_vl.shape[1] - 1).astype(int)
-        v_des = np.minimum(v0, R_vl[np.arange(n), f])
-        v_des = np.maximum(v_des, 0.5)
-        sstar = s0 + v * thw + v * (v - vl) / (2 * np.sqrt(amax_i * bcomf))
-        ratio = np.where(np.isfinite(g), np.maximum(sstar, 0.0) / np.maximum(g, 0.05), 0.0)
-        a = amax_i * (1 - (v / v_des) ** 4 - ratio**2)
-        a = np.clip(a, -7.5, amax_i)
-        v = np.maximum(v + a * SUBSTEP, 0.0)
-        s_pos = np.minimum(s_pos + v * SUBSTEP, R_len)
-    # pack moving agents: vehicles, trailers, walkers
-    all_lab = list(labels) + [C["trailer"]] * len(trailers) + [w[1] for w in walkers]
-    all_size = list(sizes) + [tr[2] for tr in trailers] + [w[2] for w in walkers]
-    xy_parts = [veh_xy, tr_xy]
-    yaw_parts = [veh_yaw, tr_yaw]
-    v_parts = [veh_v, tr_v]
-    if nw:
-        wxy = np.zeros((nw, frames, 2))
-        wyaw = np.zeros((nw, frames))
-        wv = np.zeros((nw, frames))
-        wspeed = np.gradient(ws, axis=1) / SUBSTEP if steps > 0 else np.zeros_like(ws)
-        for k, st_i in enumerate(out_idx):
-            p, h = _at(W_xy, W_hd, ws[:, st_i])
-            wxy[:, k] = p
-            wyaw[:, k] = h
-            wv[:, k] = wspeed[:, st_i]
-        xy_parts.append(wxy)
-        yaw_parts.append(wyaw)
-        v_parts.append(wv)
+    walk = _Walkers.of(rng, sp.walkers, steps, duration)
+    drive = _drive(net, rng, sp, walk, ego_event, frames, dt_frame, steps)
+    parts = [(drive.veh_xy, drive.veh_yaw, drive.veh_v), (drive.tr_xy, drive.tr_yaw, drive.tr_v)]
+    if walk is not None:
+        parts.append(_walker_frames(walk, frames, dt_frame, steps))
     traj = Trajectories(
-        labels=np.asarray(all_lab, dtype=np.int64),
-        sizes=np.asarray(all_size, dtype=np.float64).reshape(-1, 3),
-        xy=np.concatenate(xy_parts, 0),
-        yaw=np.concatenate(yaw_parts, 0),
-        speed=np.concatenate(v_parts, 0),
+        labels=np.asarray(list(sp.labels) + [C["trailer"]] * len(sp.trailers) + [w[1] for w in sp.walkers], dtype=np.int64),
+        sizes=np.asarray(list(sp.sizes) + [tr[2] for tr in sp.trailers] + [w[2] for w in sp.walkers], dtype=np.float64).reshape(-1, 3),
+        xy=np.concatenate([p[0] for p in parts], 0),
+        yaw=np.concatenate([p[1] for p in parts], 0),
+        speed=np.concatenate([p[2] for p in parts], 0),
     )
-    ego_s_end = float(s_pos[0])
     facts = {
-        "zones": zones,
+        "zones": sp.zones,
         # what the ego actually did within the simulated time (for tests and summaries)
-        "ego_events": [k for k, s in ego_route.events if s <= ego_s_end],
+        "ego_events": [k for k, s in sp.routes[0].events if s <= drive.ego_s_end],
     }
-    return traj, statics, facts
+    return traj, sp.statics, facts
