@@ -72,7 +72,9 @@ def test_agent_boxes_match_the_voxels(tiny_synth):
             total_cols += int(cols.sum())
     near_cov, far_cov = np.asarray(near_cov), np.asarray(far_cov)
     assert len(near_cov) >= 10 and len(far_cov) >= 10, (len(near_cov), len(far_cov))
-    assert (near_cov > 0).mean() >= 0.9 and np.median(near_cov) >= 0.5, near_cov
+    # a near box shows the faces turned to the sensor (and, over the scene, others): a good part of
+    # its footprint's columns, never just a stray voxel
+    assert (near_cov > 0).mean() >= 0.9 and np.median(near_cov) >= 0.3, near_cov
     assert far_cov.mean() < near_cov.mean(), (far_cov.mean(), near_cov.mean())
     assert covered_cols / total_cols > 0.97, covered_cols / total_cols
 

@@ -26,6 +26,7 @@ __all__ = ["RES", "WorldRaster", "paint_world", "vehicle_top_profile"]
 RES = 0.2
 NONE = 255  # no object in the cell
 NO_GROUND = 255  # no ground either (building interiors)
+KERB = 0.16  # m, sidewalk above the road
 SHELL_CELLS = 3  # facade thickness in raster cells (0.6 m > one voxel: never missed by the gather)
 
 
@@ -251,23 +252,49 @@ def paint_world(
     nx = int(np.ceil((hi[0] - x0) / RES))
     ny = int(np.ceil((hi[1] - y0) / RES))
     P = _Painter(x0, y0, nx, ny)
+    base, hills = _ground_surface(P, rng)
+    bands = [(st, *b) for st in net.streets if (b := P.street_band(st)) is not None]
+    _paint_sidewalks(P, bands)
+    _paint_roads(P, bands)
+    _paint_medians(P, rng, bands)
+    _paint_blocks(P, net, rng, statics)
+    zone_set = {(z[0], z[1]): z for z in zones}
+    for st, s, sp in bands:
+        for side in (-1, 1):
+            _paint_street_side(P, net, rng, st, s, sp, side, zone_set.get((st.sid, side)))
+    _stray_cones(P, rng, bands)
+    kept = [a for a in statics if P.inside(a.x, a.y, margin=-1.0)]
+    for a in kept:
+        P.vehicle(a)
+    park_like = (P.gcls == C["terrain"]) & (P.edge > 2.0)
+    gh = base + P.lift + np.where(park_like, hills, 0.0)
+    return WorldRaster(
+        x0=x0, y0=y0, gcls=P.gcls, gh=gh.astype(np.float32), ocls=P.ocls, obot=P.obot, otop=P.otop,
+        cbot=P.cbot, ctop=P.ctop, statics=kept,
+    )
+
+
+def _ground_surface(P: _Painter, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The base ground height (m, world z) and the hills of park and garden terrain.
+
+    A per-world offset puts the road at voxel 0, 1 or 2 (real frames differ too); a slope of up to
+    1 % and low-frequency undulation of about +-0.5 m move it over a frame, so the road of one
+    frame spans a few levels as in real data, kept inside the grid's lowest metres (ego poses have
+    z = 0, so heights are absolute)."""
     X, Y = P.X, P.Y
-    # ---------------------------------------------------------------- ground surface
-    # the road surface lands at voxel index 0, 1 or 2 depending on the world (real frames differ too)
     g0 = float(rng.uniform(-0.9, 0.05))
-    sx, sy = rng.uniform(-0.0015, 0.0015, 2)
+    sx, sy = rng.uniform(-0.01, 0.01, 2)
     base = (g0 + sx * (X - X.mean()))[:, None].astype(np.float32) + (sy * (Y - Y.mean()))[None, :].astype(np.float32)
-    base += _smooth_noise(rng, X, Y, 90.0, 0.18)
-    base = np.clip(base, -0.95, 0.15)
-    hills = np.maximum(_smooth_noise(rng, X, Y, 25.0, 1.2), 0.0)  # used on park/garden terrain only
+    base += _smooth_noise(rng, X, Y, 60.0, 0.5)
+    base = np.clip(base, -0.95, 0.8)
+    hills = np.maximum(_smooth_noise(rng, X, Y, 25.0, 1.2), 0.0)
     P.lift[:] = 0.12
-    # ---------------------------------------------------------------- streets
-    bands = []
-    for st in net.streets:
-        b = P.street_band(st)
-        if b is not None:
-            bands.append((st, b[0], b[1]))
-    for st, s, sp in bands:  # verges, sidewalks, edge distance
+    return base, hills
+
+
+def _paint_sidewalks(P: _Painter, bands: list) -> None:
+    """Verges and sidewalks (kerb height above the road), and each cell's distance beyond them."""
+    for st, s, sp in bands:
         for side in (-1, 1):
             e = st.edge(side)
             d = side * sp
@@ -278,128 +305,125 @@ def paint_world(
             g[walk] = C["sidewalk"]
             lf = P.lift[s]
             lf[verge] = 0.1
-            lf[walk] = 0.16
+            lf[walk] = KERB
             out = d - (e + st.verge + st.sidewalk)
             ed = P.edge[s]
             sel = d >= 0 if side > 0 else d < 0
             np.minimum(ed, np.where(sel, out, np.inf).astype(np.float32), out=ed)
-            P.edge[s] = ed
-    for st, s, sp in bands:  # roads on top
+
+
+def _paint_roads(P: _Painter, bands: list) -> None:
+    for st, s, sp in bands:
         m = (sp >= -st.edge(-1)) & (sp <= st.edge(1))
         P.gcls[s][m] = C["driveable_surface"]
         P.lift[s][m] = 0.0
         P.road[s][m] += 1
         P.edge[s][m] = -1.0
-    for st, s, sp in bands:  # medians where only this road is
+
+
+def _paint_medians(P: _Painter, rng: np.random.Generator, bands: list) -> None:
+    """Raised medians where only this road is, some with a barrier or a hedge along them."""
+    for st, s, sp in bands:
         if st.median <= 0:
             continue
         m = (np.abs(sp) < st.median / 2) & (P.road[s] == 1)
         P.gcls[s][m] = C["other_flat"]
         P.lift[s][m] = 0.15
-        if rng.random() < 0.5:  # a barrier or hedge along the median
+        if rng.random() < 0.5:
             if rng.random() < 0.5:
-                mm = m & (np.abs(sp) < 0.3)
-                P.obj(s, mm, C["barrier"], 0.0, 0.9)
+                P.obj(s, m & (np.abs(sp) < 0.3), C["barrier"], 0.0, 0.9)
             else:
-                mm = m & (np.abs(sp) < 0.5)
-                P.obj(s, mm, C["vegetation"], 0.0, float(rng.uniform(0.8, 1.4)))
-    # ---------------------------------------------------------------- blocks
+                P.obj(s, m & (np.abs(sp) < 0.5), C["vegetation"], 0.0, float(rng.uniform(0.8, 1.4)))
+
+
+def _paint_blocks(P: _Painter, net: Network, rng: np.random.Generator, statics: list[StaticAgent]) -> None:
+    """Every block between consecutive streets that the window touches."""
     xs = sorted([s for s in net.streets if s.axis == 1], key=lambda s: s.base)
     ys = sorted([s for s in net.streets if s.axis == 0], key=lambda s: s.base)
     for a, b in zip(xs[:-1], xs[1:]):
         xa, xb = a.base + a.outer - a.amp, b.base - b.outer + b.amp
-        if xb < X[0] - 5 or xa > X[-1] + 5:
+        if xb < P.X[0] - 5 or xa > P.X[-1] + 5:
             continue
         for c, d in zip(ys[:-1], ys[1:]):
             ya, yb = c.base + c.outer - c.amp, d.base - d.outer + d.amp
-            if yb < Y[0] - 5 or ya > Y[-1] + 5:
+            if yb < P.Y[0] - 5 or ya > P.Y[-1] + 5:
                 continue
             brng = np.random.default_rng([int(rng.integers(2**31)), a.sid, c.sid])
-            _paint_block(P, brng, xa, xb, ya, yb, hills, statics)
-    # ---------------------------------------------------------------- street furniture
-    zone_set = {(z[0], z[1]): z for z in zones}
-    for st, s, sp in bands:
-        u_all = X if st.axis == 0 else Y
-        ulo, uhi = float(u_all[0]), float(u_all[-1])
-        for side in (-1, 1):
-            e = st.edge(side)
-            walk_in = e + st.verge
-            # trees along the sidewalk (in the verge when there is one)
-            if st.trees:
-                off = e + (st.verge / 2 if st.verge >= 1.0 else 0.9)
-                u = ulo + float(rng.uniform(0, 10))
-                while u < uhi:
-                    p = float(st.centre(u)) + side * off
-                    x, y = st.to_world(np.array([u]), np.array([p]))[0]
-                    if _clear(net, st, u, 2.0) and rng.random() < 0.85:
-                        P.tree(x, y, rng)
-                    u += float(rng.uniform(7.0, 14.0))
-            # poles (manmade) near the curb, bins / benches (others) on the sidewalk
-            u = ulo + float(rng.uniform(0, 20))
-            while u < uhi:
-                if _clear(net, st, u, 1.0):
-                    p = float(st.centre(u)) + side * (walk_in + 0.35)
-                    x, y = st.to_world(np.array([u]), np.array([p]))[0]
-                    P.rect(x - 0.2, x + 0.2, y - 0.2, y + 0.2, C["manmade"], -0.4, float(rng.uniform(4.5, 8.0)))
-                u += float(rng.uniform(18.0, 35.0))
-            u = ulo + float(rng.uniform(0, 25))
-            while u < uhi:
-                if _clear(net, st, u, 1.0):
-                    p = float(st.centre(u)) + side * (walk_in + st.sidewalk - float(rng.uniform(0.5, 1.0)))
-                    x, y = st.to_world(np.array([u]), np.array([p]))[0]
-                    w = float(rng.uniform(0.5, 1.6))
-                    P.rect(x - w / 2, x + w / 2, y - w / 2, y + w / 2, C["others"], 0.0, float(rng.uniform(0.6, 1.3)))
-                u += float(rng.uniform(12.0, 40.0))
-            # a run of barriers at the road edge now and then
-            if rng.random() < 0.2:
-                ua = float(rng.uniform(ulo, uhi))
-                ub = ua + float(rng.uniform(10.0, 40.0))
-                m = (side * sp > e - 0.5) & (side * sp < e - 0.05)
-                uu = (X[s[0]] if st.axis == 0 else Y[s[1]])
-                inrun = (uu > ua) & (uu < ub)
-                m &= inrun[:, None] if st.axis == 0 else inrun[None, :]
-                m &= P.road[s] == 1
-                P.obj(s, m, C["barrier"], 0.0, 1.0)
-            # construction zone on this side's parking lane: cones, barriers, a fence
-            z = zone_set.get((st.sid, side))
-            if z is not None:
-                _, _, za, zb = z
-                inner = st.travel_half + 0.35
-                u = za
-                while u <= zb:
-                    p = float(st.centre(u)) + side * inner
-                    x, y = st.to_world(np.array([u]), np.array([p]))[0]
-                    P.rect(x - 0.2, x + 0.2, y - 0.2, y + 0.2, C["traffic_cone"], 0.0, 0.75)
-                    u += 2.5
-                for ue in (za - 1.0, zb + 1.0):
-                    pa = float(st.centre(ue)) + side * (st.travel_half + 0.3)
-                    pb = float(st.centre(ue)) + side * (st.travel_half + PARK_W - 0.1)
-                    (xa_, ya_), (xb_, yb_) = st.to_world(np.array([ue, ue]), np.array([pa, pb]))
-                    P.rect(min(xa_, xb_) - 0.25, max(xa_, xb_) + 0.25, min(ya_, yb_) - 0.25, max(ya_, yb_) + 0.25, C["barrier"], 0.0, 1.0)
-    # a few stray cones at the curbs
+            _paint_block(P, brng, xa, xb, ya, yb, statics)
+
+
+def _point(st: Street, u: float, p: float) -> tuple[float, float]:
+    """World (x, y) of street coordinates (u along, p across)."""
+    x, y = st.to_world(np.array([u]), np.array([p]))[0]
+    return float(x), float(y)
+
+
+def _paint_street_side(P: _Painter, net: Network, rng: np.random.Generator, st: Street, s, sp, side: int, zone) -> None:
+    """Street furniture on one side of a street: trees, poles, bins and benches, barrier runs and
+    the construction zone of its parking lane (if any)."""
+    u_all = P.X if st.axis == 0 else P.Y
+    ulo, uhi = float(u_all[0]), float(u_all[-1])
+    e = st.edge(side)
+    walk_in = e + st.verge
+    if st.trees:  # along the sidewalk (in the verge when there is one)
+        off = e + (st.verge / 2 if st.verge >= 1.0 else 0.9)
+        for u in _along(rng, ulo, uhi, 10.0, 7.0, 14.0):
+            if _clear(net, st, u, 2.0) and rng.random() < 0.85:
+                P.tree(*_point(st, u, float(st.centre(u)) + side * off), rng)
+    for u in _along(rng, ulo, uhi, 20.0, 18.0, 35.0):  # poles (manmade) near the kerb
+        if _clear(net, st, u, 1.0):
+            x, y = _point(st, u, float(st.centre(u)) + side * (walk_in + 0.35))
+            P.rect(x - 0.2, x + 0.2, y - 0.2, y + 0.2, C["manmade"], -0.4, float(rng.uniform(4.5, 8.0)))
+    for u in _along(rng, ulo, uhi, 25.0, 12.0, 40.0):  # bins and benches (others) on the sidewalk
+        if _clear(net, st, u, 1.0):
+            x, y = _point(st, u, float(st.centre(u)) + side * (walk_in + st.sidewalk - float(rng.uniform(0.5, 1.0))))
+            w = float(rng.uniform(0.5, 1.6))
+            P.rect(x - w / 2, x + w / 2, y - w / 2, y + w / 2, C["others"], 0.0, float(rng.uniform(0.6, 1.3)))
+    if rng.random() < 0.2:  # a run of barriers at the road edge now and then
+        ua = float(rng.uniform(ulo, uhi))
+        ub = ua + float(rng.uniform(10.0, 40.0))
+        m = (side * sp > e - 0.5) & (side * sp < e - 0.05)
+        uu = P.X[s[0]] if st.axis == 0 else P.Y[s[1]]
+        inrun = (uu > ua) & (uu < ub)
+        m &= inrun[:, None] if st.axis == 0 else inrun[None, :]
+        P.obj(s, m & (P.road[s] == 1), C["barrier"], 0.0, 1.0)
+    if zone is not None:
+        _construction_zone(P, st, side, zone[2], zone[3])
+
+
+def _along(rng: np.random.Generator, ulo: float, uhi: float, start: float, gap_lo: float, gap_hi: float):
+    """Positions along a street from a random start, at random gaps."""
+    u = ulo + float(rng.uniform(0, start))
+    while u < uhi:
+        yield u
+        u += float(rng.uniform(gap_lo, gap_hi))
+
+
+def _construction_zone(P: _Painter, st: Street, side: int, za: float, zb: float) -> None:
+    """Cones along the parking lane's inner edge and a barrier across each end."""
+    inner = st.travel_half + 0.35
+    u = za
+    while u <= zb:
+        x, y = _point(st, u, float(st.centre(u)) + side * inner)
+        P.rect(x - 0.2, x + 0.2, y - 0.2, y + 0.2, C["traffic_cone"], 0.0, 0.75)
+        u += 2.5
+    for ue in (za - 1.0, zb + 1.0):
+        xa, ya = _point(st, ue, float(st.centre(ue)) + side * (st.travel_half + 0.3))
+        xb, yb = _point(st, ue, float(st.centre(ue)) + side * (st.travel_half + PARK_W - 0.1))
+        P.rect(min(xa, xb) - 0.25, max(xa, xb) + 0.25, min(ya, yb) - 0.25, max(ya, yb) + 0.25, C["barrier"], 0.0, 1.0)
+
+
+def _stray_cones(P: _Painter, rng: np.random.Generator, bands: list) -> None:
+    """A few cones at the kerbs, alone or in short rows."""
+    if not bands:
+        return
     for _ in range(int(rng.integers(2, 8))):
-        st = bands[int(rng.integers(len(bands)))][0] if bands else None
-        if st is None:
-            break
-        u = float(rng.uniform(X[0], X[-1]) if st.axis == 0 else rng.uniform(Y[0], Y[-1]))
+        st = bands[int(rng.integers(len(bands)))][0]
+        u = float(rng.uniform(P.X[0], P.X[-1]) if st.axis == 0 else rng.uniform(P.Y[0], P.Y[-1]))
         side = int(rng.choice([-1, 1]))
-        p = float(st.centre(u)) + side * (st.edge(side) - 0.4)
-        x, y = st.to_world(np.array([u]), np.array([p]))[0]
+        x, y = _point(st, u, float(st.centre(u)) + side * (st.edge(side) - 0.4))
         for k in range(int(rng.integers(1, 4))):
             P.rect(x - 0.2 + 1.2 * k, x + 0.2 + 1.2 * k, y - 0.2, y + 0.2, C["traffic_cone"], 0.0, 0.75)
-    # ---------------------------------------------------------------- parked vehicles
-    kept = []
-    for a in statics:
-        if P.inside(a.x, a.y, margin=-1.0):
-            P.vehicle(a)
-            kept.append(a)
-    # ---------------------------------------------------------------- finalize ground
-    park_like = np.isin(P.gcls, [C["terrain"]]) & (P.edge > 2.0)
-    gh = base + P.lift + np.where(park_like, hills, 0.0)
-    return WorldRaster(
-        x0=x0, y0=y0, gcls=P.gcls, gh=gh.astype(np.float32), ocls=P.ocls, obot=P.obot, otop=P.otop,
-        cbot=P.cbot, ctop=P.ctop, statics=kept,
-    )
 
 
 def _clear(net: Network, st: Street, u: float, margin: float) -> bool:
@@ -414,71 +438,101 @@ def _clear(net: Network, st: Street, u: float, margin: float) -> bool:
     return True
 
 
-def _paint_block(P: _Painter, rng: np.random.Generator, xa: float, xb: float, ya: float, yb: float, hills: np.ndarray, statics: list[StaticAgent]) -> None:
+def _paint_block(P: _Painter, rng: np.random.Generator, xa: float, xb: float, ya: float, yb: float, statics: list[StaticAgent]) -> None:
     """Fill one block (the nominal rectangle inside its four streets' sidewalks)."""
     if xb - xa < 12 or yb - ya < 12:
         return
     r = rng.random()
-    kind = "urban" if r < 0.5 else "residential" if r < 0.72 else "park" if r < 0.87 else "lot"
-    if kind in ("urban", "residential"):
-        small = kind == "residential"
-        # buildings along each of the four sides
-        for side in range(4):
-            horizontal = side in (0, 1)  # along x
-            a0, a1 = (xa, xb) if horizontal else (ya, yb)
-            t = a0 + float(rng.uniform(0, 4))
-            while t < a1 - 6:
-                w = float(rng.uniform(7, 14) if small else rng.uniform(10, 30))
-                depth = float(rng.uniform(7, 12) if small else rng.uniform(14, 32))
-                setback = float(rng.uniform(3.0, 7.0) if small else rng.uniform(0.0, 2.5))
-                h = float(rng.uniform(3.5, 8.0) if small else rng.choice([rng.uniform(4, 8), rng.uniform(8, 40)]))
-                t1 = min(t + w, a1)
-                if horizontal:
-                    yy = (ya + setback, ya + setback + depth) if side == 0 else (yb - setback - depth, yb - setback)
-                    P.building(t, t1, yy[0], yy[1], h, setback - 0.01)
-                    if small and rng.random() < 0.6:  # hedge or fence in the front garden
-                        yh = (ya + 0.6, ya + 1.4) if side == 0 else (yb - 1.4, yb - 0.6)
-                        cls = C["vegetation"] if rng.random() < 0.6 else C["manmade"]
-                        P.rect(t, t1 - 1.5, yh[0], yh[1], cls, 0.0, float(rng.uniform(0.9, 1.8)), setback=0.2)
-                    if small and rng.random() < 0.5:
-                        P.tree((t + t1) / 2, (yy[0] + ya) / 2 if side == 0 else (yy[1] + yb) / 2, rng, 0.8)
-                else:
-                    xx = (xa + setback, xa + setback + depth) if side == 2 else (xb - setback - depth, xb - setback)
-                    P.building(xx[0], xx[1], t, t1, h, setback - 0.01)
-                    if small and rng.random() < 0.6:
-                        xh = (xa + 0.6, xa + 1.4) if side == 2 else (xb - 1.4, xb - 0.6)
-                        cls = C["vegetation"] if rng.random() < 0.6 else C["manmade"]
-                        P.rect(xh[0], xh[1], t, t1 - 1.5, cls, 0.0, float(rng.uniform(0.9, 1.8)), setback=0.2)
-                t = t1 + float(rng.choice([0.0, rng.uniform(0.0, 6.0)]) if not small else rng.uniform(2.0, 8.0))
-        if not small:
-            # urban interiors: paved courtyards (other_flat) and more buildings behind the front row
-            s = P.sl(xa + 8, xb - 8, ya + 8, yb - 8)
-            if s is not None and rng.random() < 0.6:
-                g = P.gcls[s]
-                m = (g == C["terrain"]) & (P.ocls[s] == NONE)
-                g[m] = C["other_flat"]
-                P.lift[s][m] = 0.05
-            for _ in range(int(rng.integers(1, 5))):
-                w, dpt = float(rng.uniform(10, 30)), float(rng.uniform(10, 25))
-                cx, cy = float(rng.uniform(xa + 20, max(xa + 21, xb - 20))), float(rng.uniform(ya + 20, max(ya + 21, yb - 20)))
-                P.building(cx - w / 2, cx + w / 2, cy - dpt / 2, cy + dpt / 2, float(rng.uniform(6, 40)), 2.0)
-        # courtyard trees
-        for _ in range(int(rng.integers(0, 6))):
-            P.tree(float(rng.uniform(xa + 15, max(xa + 16, xb - 15))), float(rng.uniform(ya + 15, max(ya + 16, yb - 15))), rng)
-        return
-    if kind == "park":
-        # hedge ring with gaps, many trees, benches
-        for (x_a, x_b, y_a, y_b) in ((xa, xb, ya + 0.5, ya + 1.5), (xa, xb, yb - 1.5, yb - 0.5), (xa + 0.5, xa + 1.5, ya, yb), (xb - 1.5, xb - 0.5, ya, yb)):
-            if rng.random() < 0.7:
-                P.rect(x_a, x_b, y_a, y_b, C["vegetation"], 0.0, float(rng.uniform(0.8, 1.6)), setback=0.2)
-        n = int((xb - xa) * (yb - ya) / float(rng.uniform(60, 160)))
-        for _ in range(min(n, 150)):
-            P.tree(float(rng.uniform(xa + 3, xb - 3)), float(rng.uniform(ya + 3, yb - 3)), rng, float(rng.uniform(0.8, 1.3)))
-        for _ in range(int(rng.integers(0, 5))):
-            x, y = float(rng.uniform(xa + 5, xb - 5)), float(rng.uniform(ya + 5, yb - 5))
-            P.rect(x - 0.9, x + 0.9, y - 0.3, y + 0.3, C["others"], 0.0, 0.8)
-        return
-    # parking lot: other_flat with rows of parked vehicles, lamp poles, a barrier edge
+    if r < 0.72:
+        _built_block(P, rng, xa, xb, ya, yb, residential=r >= 0.5)
+    elif r < 0.87:
+        _park_block(P, rng, xa, xb, ya, yb)
+    else:
+        _parking_lot(P, rng, xa, xb, ya, yb, statics)
+
+
+def _building_size(rng: np.random.Generator, residential: bool) -> tuple[float, float, float, float]:
+    """(frontage, depth, setback from the sidewalk, height) of one building.
+
+    Heights are spread: many low buildings (their roofs inside the 5.4 m grid), some mid-rise
+    and tall ones (their walls leave the grid), so neighbouring roof lines differ."""
+    if residential:
+        return float(rng.uniform(7, 14)), float(rng.uniform(7, 12)), float(rng.uniform(3.0, 7.0)), float(rng.uniform(2.8, 7.5))
+    h = float(rng.choice([rng.uniform(3.0, 6.0), rng.uniform(6.0, 12.0), rng.uniform(12.0, 40.0)], p=[0.4, 0.35, 0.25]))
+    return float(rng.uniform(10, 30)), float(rng.uniform(14, 32)), float(rng.uniform(0.0, 2.5)), h
+
+
+def _built_block(P: _Painter, rng: np.random.Generator, xa: float, xb: float, ya: float, yb: float, residential: bool) -> None:
+    """Buildings along the four sides (with gardens for houses), courtyards and back buildings for
+    urban blocks, and courtyard trees."""
+    for side in range(4):
+        _building_row(P, rng, xa, xb, ya, yb, side, residential)
+    if not residential:
+        s = P.sl(xa + 8, xb - 8, ya + 8, yb - 8)
+        if s is not None and rng.random() < 0.6:  # paved courtyard (other_flat)
+            g = P.gcls[s]
+            m = (g == C["terrain"]) & (P.ocls[s] == NONE)
+            g[m] = C["other_flat"]
+            P.lift[s][m] = 0.05
+        for _ in range(int(rng.integers(1, 5))):
+            w, dpt = float(rng.uniform(10, 30)), float(rng.uniform(10, 25))
+            cx, cy = float(rng.uniform(xa + 20, max(xa + 21, xb - 20))), float(rng.uniform(ya + 20, max(ya + 21, yb - 20)))
+            P.building(cx - w / 2, cx + w / 2, cy - dpt / 2, cy + dpt / 2, float(rng.uniform(4, 40)), 2.0)
+    for _ in range(int(rng.integers(0, 6))):
+        P.tree(float(rng.uniform(xa + 15, max(xa + 16, xb - 15))), float(rng.uniform(ya + 15, max(ya + 16, yb - 15))), rng)
+
+
+def _building_row(P: _Painter, rng: np.random.Generator, xa: float, xb: float, ya: float, yb: float, side: int, residential: bool) -> None:
+    """Buildings along one side of a block (0: low y, 1: high y, 2: low x, 3: high x). Each is a
+    main body and, often, a wing of another height set back from the street (L- and stepped
+    shapes), in the block's own (t along the side, q into the block) coordinates."""
+    horizontal = side in (0, 1)
+    a0, a1 = (xa, xb) if horizontal else (ya, yb)
+    q0, sign = {0: (ya, 1), 1: (yb, -1), 2: (xa, 1), 3: (xb, -1)}[side]
+
+    def rect(t0: float, t1: float, qa: float, qb: float):  # block coordinates -> world rectangle
+        lo, hi = sorted((q0 + sign * qa, q0 + sign * qb))
+        return (t0, t1, lo, hi) if horizontal else (lo, hi, t0, t1)
+
+    t = a0 + float(rng.uniform(0, 4))
+    while t < a1 - 6:
+        w, depth, setback, h = _building_size(rng, residential)
+        t1 = min(t + w, a1)
+        P.building(*rect(t, t1, setback, setback + depth), h, setback - 0.01)
+        if rng.random() < 0.5:  # a wing behind part of the frontage, lower or higher
+            tw = t + float(rng.uniform(0.0, 0.5)) * (t1 - t)
+            P.building(*rect(tw, t1, setback + depth, setback + depth + float(rng.uniform(4, 10))),
+                       max(2.8, h * float(rng.uniform(0.4, 1.4))), setback - 0.01)
+        if residential:
+            _front_garden(P, rng, rect, t, t1, setback)
+        t = t1 + (float(rng.uniform(2.0, 8.0)) if residential else float(rng.choice([0.0, rng.uniform(0.0, 6.0)])))
+
+
+def _front_garden(P: _Painter, rng: np.random.Generator, rect, t: float, t1: float, setback: float) -> None:
+    """A hedge or fence along a house's front garden and a tree in it, each now and then."""
+    if rng.random() < 0.6:
+        cls = C["vegetation"] if rng.random() < 0.6 else C["manmade"]
+        P.rect(*rect(t, t1 - 1.5, 0.6, 1.4), cls, 0.0, float(rng.uniform(0.9, 1.8)), setback=0.2)
+    if rng.random() < 0.5:
+        xa, xb, ya, yb = rect(t, t1, 0.0, setback)
+        P.tree((xa + xb) / 2, (ya + yb) / 2, rng, 0.8)
+
+
+def _park_block(P: _Painter, rng: np.random.Generator, xa: float, xb: float, ya: float, yb: float) -> None:
+    """A hedge ring with gaps, many trees of varied size, benches."""
+    for (x_a, x_b, y_a, y_b) in ((xa, xb, ya + 0.5, ya + 1.5), (xa, xb, yb - 1.5, yb - 0.5), (xa + 0.5, xa + 1.5, ya, yb), (xb - 1.5, xb - 0.5, ya, yb)):
+        if rng.random() < 0.7:
+            P.rect(x_a, x_b, y_a, y_b, C["vegetation"], 0.0, float(rng.uniform(0.8, 1.6)), setback=0.2)
+    n = int((xb - xa) * (yb - ya) / float(rng.uniform(60, 160)))
+    for _ in range(min(n, 150)):
+        P.tree(float(rng.uniform(xa + 3, xb - 3)), float(rng.uniform(ya + 3, yb - 3)), rng, float(rng.uniform(0.6, 1.4)))
+    for _ in range(int(rng.integers(0, 5))):
+        x, y = float(rng.uniform(xa + 5, xb - 5)), float(rng.uniform(ya + 5, yb - 5))
+        P.rect(x - 0.9, x + 0.9, y - 0.3, y + 0.3, C["others"], 0.0, 0.8)
+
+
+def _parking_lot(P: _Painter, rng: np.random.Generator, xa: float, xb: float, ya: float, yb: float, statics: list[StaticAgent]) -> None:
+    """other_flat with rows of parked cars, lamp poles and a barrier edge."""
     s = P.sl(xa + 1, xb - 1, ya + 1, yb - 1)
     if s is None:
         return
