@@ -47,7 +47,7 @@ from .labels import load_labels
 
 __all__ = [
     "FRAME_STATS", "MOTION_STATS", "StatRow", "StatsReport", "frame_stats", "motion_stats", "index_stats",
-    "label_files_stats", "format_table", "components",
+    "label_files_stats", "format_table", "components", "reference_band",
 ]
 
 GROUND = ("driveable_surface", "other_flat", "sidewalk", "terrain")
@@ -357,6 +357,15 @@ def label_files_stats(paths: Sequence[str | Path], grid: GridSpec, label_format:
         fs = frame_stats(lab.semantics, lab.mask_lidar, lab.mask_camera, grid)
         out.append(_report(Path(p).name, [fs], {r.key: math.nan for r in MOTION_STATS}))
     return out
+
+
+def reference_band(values: Sequence[float]) -> tuple[float, float]:
+    """The range a statistic of a look-alike dataset should fall in, given reference values
+    (e.g. the real frames): their span widened on each side by half its width or a quarter of
+    its midpoint, whichever is wider (issue 16; 4.9 and 6.1 % occupied give 3.5-7.5 %)."""
+    lo, hi = float(min(values)), float(max(values))
+    pad = max((hi - lo) / 2, abs(lo + hi) / 8)
+    return lo - pad, hi + pad
 
 
 def _fmt(v: float, unit: str) -> str:

@@ -149,6 +149,13 @@ def test_motion_rows_from_poses_and_boxes():
     assert rep.frames == 0 and "motion rows only" in rep.note
 
 
+def test_reference_band():
+    lo, hi = S.reference_band([6.1, 4.9])  # the example: a quarter of the midpoint wins
+    assert (lo, hi) == pytest.approx((4.9 - 5.5 / 4, 6.1 + 5.5 / 4))
+    assert S.reference_band([1.0, 6.0]) == pytest.approx((-1.5, 8.5))  # half the width wins
+    assert S.reference_band([20.0]) == pytest.approx((15.0, 25.0))  # one value: +-a quarter
+
+
 def _require_fixtures() -> None:
     if not (FIX / "occ3d_frame_a_labels.npz").is_file():
         pytest.skip(f"real fixtures not found at {FIX}")

@@ -36,6 +36,9 @@ __all__ = ["ScanHits", "Scanner", "scan_scene", "sweep_times"]
 
 SILENT_FACADE = 0.4  # chance that a facade voxel (0.4 m block x level) never returns
 SILENT_CROWN = 0.35  # same for a tree crown voxel
+SILENT_GLASS = 0.5  # chance that an agent's cell above 55 % of its height (windows) never returns
+SILENT_BODY = 0.15  # same below (dark paint, wheels)
+GRAZING_SLOPE = 0.07  # beam slope (4 deg down) below which ground echoes fade (Scanner.sweep)
 _LEVELS = 64  # face levels of the beam table (25.6 m above the grid floor: above every beam in range)
 
 
@@ -118,9 +121,13 @@ class Scanner:
         return t.ravel()
 
     def sweep(
-        self, sx: float, sy: float, zs: float, agents: list[tuple[int, AgentPose]], acc: np.ndarray, agent_hits: dict
+        self, sx: float, sy: float, zs: float, agents: list[tuple[int, AgentPose]], acc: np.ndarray, agent_hits: dict,
+        seed: int = 0,
     ) -> None:
-        """Cast one sweep from sensor (sx, sy, zs) (world) and record its first returns."""
+        """Cast one sweep from sensor (sx, sy, zs) (world) and record its first returns.
+
+        A ground return at a grazing beam comes back only with probability (slope / 0.07)^2 (the
+        laser's echo off asphalt fades with incidence), decided by a hash of (``seed``, return)."""
         w = self.world
         nx, ny = w.shape
         i0 = min(max(int((sx - w.x0) / RES), 0), nx - 1)
@@ -158,6 +165,11 @@ class Scanner:
         k = np.floor((z[st] - self.zmin) / self.vz).astype(np.int32)
         k = np.clip(k, (lo & np.uint32(0xFF)).astype(np.int32) - 1, ((lo >> np.uint32(8)) & np.uint32(0xFF)).astype(np.int32) - 1)
         ok = (k >= 0) & (k < self.Z)
+        ground = on_floor[st] & (k == (lv & np.uint32(0xFF)).astype(np.int32) - 1)
+        if ground.any():
+            slope = self.tan_b[beam[st][ground]]
+            u = _mix64(np.uint64(seed) * np.uint64(1 << 20) + np.flatnonzero(ground).astype(np.uint64)) >> np.uint64(11)
+            ok[ground] &= u.astype(np.float64) / 2.0**53 < np.minimum((slope / GRAZING_SLOPE) ** 2, 1.0)
         acc[c[ok], k[ok]] = True
         if not st.all():
             ag = ~st
@@ -259,7 +271,8 @@ def scan_scene(
     acc = np.zeros((w.shape[0] * w.shape[1], scanner.Z), bool)
     raw: dict[int, list[np.ndarray]] = {}
     reach = float(LIDAR["max_range"]) + 10.0
-    for t in sweep_times(xy.shape[1], sweeps_per_frame):
+    seed = int(rng.integers(2**40))
+    for i, t in enumerate(sweep_times(xy.shape[1], sweeps_per_frame)):
         p, h = _interp_poses(xy, yaw, float(t))
         c, s = np.cos(h[0]), np.sin(h[0])
         sx = p[0, 0] + c * LIDAR["x"] - s * LIDAR["y"]
@@ -271,10 +284,22 @@ def scan_scene(
             (int(i), AgentPose(int(labels[i]), float(p[i, 0]), float(p[i, 1]), float(h[i]), tuple(sizes[i]), float(z)))
             for i, z in zip(near, z0)
         ]
-        scanner.sweep(float(sx), float(sy), float(zs), agents, acc, raw)
-    _silent_surfaces(w, int(rng.integers(2**63)), acc)
+        scanner.sweep(float(sx), float(sy), float(zs), agents, acc, raw, seed + i)
+    _silent_surfaces(w, seed, acc)
     words = np.packbits(acc, axis=1, bitorder="little").view("<u2")[:, 0]
-    return ScanHits(words, {i: _unique_cells(np.concatenate(v)) for i, v in raw.items()})
+    agents = {i: _glass_removed(_unique_cells(np.concatenate(v)), float(sizes[i][2]), seed + i) for i, v in raw.items()}
+    return ScanHits(words, agents)
+
+
+def _glass_removed(cells: np.ndarray, height: float, seed: int) -> np.ndarray:
+    """Drop the box-frame cells of an agent that return nothing: windows (the upper part of the
+    body, ``SILENT_GLASS``) and dark paint (``SILENT_BODY`` elsewhere), by a hash of the cell.
+    Real agents are labelled in pieces for that reason, not only because of the scan pattern."""
+    z = (cells[:, 2] + 0.5) * AGENT_CELL
+    p = np.where(z > 0.55 * height, SILENT_GLASS, SILENT_BODY)
+    key = (cells.astype(np.int64) + 2**15).astype(np.uint64)
+    h = _mix64((key[:, 0] << np.uint64(32)) ^ (key[:, 1] << np.uint64(16)) ^ key[:, 2] ^ (np.uint64(seed) << np.uint64(48)))
+    return cells[(h >> np.uint64(11)).astype(np.float64) / 2.0**53 >= p]
 
 
 def _unique_cells(c: np.ndarray) -> np.ndarray:

@@ -40,8 +40,8 @@ SIZES = {
     C["pedestrian"]: ((0.7, 0.65, 1.72), (0.1, 0.08, 0.12)),
 }
 
-EGO_GREEN = 0.8  # chance that the ego's light is green when it arrives (_green_wave)
-STANDING_PEDESTRIANS = 1 / 3
+EGO_GREEN = 0.9  # chance that the ego's light is green when it arrives (_green_wave)
+STANDING_PEDESTRIANS = 0.25
 PARKED_BICYCLES = 0.8
 SUBSTEP = 0.25  # s (IDM is stable at this step for these accelerations)
 
@@ -251,10 +251,12 @@ def _spawn_parked(rng: np.random.Generator, net: Network, s: Street, ulo: float,
             sp.statics.append(StaticAgent(C["construction_vehicle"], float(xy[0]), float(xy[1]), yaw0, agent_size(rng, C["construction_vehicle"])))
 
 
-def _spawn_walkers(rng: np.random.Generator, s: Street, ulo: float, uhi: float, duration: float, sp: _Spawned) -> None:
+def _spawn_walkers(
+    net: Network, rng: np.random.Generator, s: Street, ulo: float, uhi: float, duration: float, sp: _Spawned
+) -> None:
     """Pedestrians and cyclists on both sidewalks of ``s`` (they cross side streets on the
     crosswalks, where vehicles yield to them: walkers are obstacles in the IDM). As in nuScenes,
-    about a third of the pedestrians stand (waiting, talking) and most bicycles are parked."""
+    a quarter of the pedestrians stand still all along (waiting, talking; others pause) and most bicycles are parked."""
     for side in (-1, 1):
         for u in _spawn_u(rng, ulo, uhi, 12.0, 60.0):
             ped = rng.random() < 0.85
@@ -268,7 +270,8 @@ def _spawn_walkers(rng: np.random.Generator, s: Street, ulo: float, uhi: float, 
                 yaw = s.heading(dd) + float(rng.uniform(-0.3, 0.3))
                 sp.statics.append(StaticAgent(lab, float(xy[0]), float(xy[1]), yaw, size))
                 continue
-            standing = ped and rng.random() < STANDING_PEDESTRIANS
+            # nobody stands on a crosswalk (traffic would wait behind them for the whole scene)
+            standing = ped and rng.random() < STANDING_PEDESTRIANS and not _near_crossing(net, s.sid, u, 3.0)
             spd = 0.0 if standing else float(rng.uniform(0.8, 1.7)) if ped else float(rng.uniform(2.5, 5.0))
             route = sidewalk_route(s, side, frac, dd, u, spd * duration + 5.0)
             sp.walkers.append((route, lab, size, spd))
@@ -290,7 +293,7 @@ def _spawn_scene(net: Network, rng: np.random.Generator, duration: float) -> _Sp
             continue
         _spawn_moving(net, rng, st, u_lo, u_hi, duration, ego_route.xy[0], sp)
         _spawn_parked(rng, net, st, u_lo, u_hi, sp)
-        _spawn_walkers(rng, st, u_lo, u_hi, duration, sp)
+        _spawn_walkers(net, rng, st, u_lo, u_hi, duration, sp)
     return sp
 
 
