@@ -2,7 +2,8 @@
 
 Default settings (40 frames per scene at 2 Hz, default class mix) at a reduced scene count, into
 a temporary folder. Prints frames/s single-process and with ``--workers`` processes, plus a
-per-stage breakdown of one scene (world + traffic, semantics, masks, npz encode + atomic write).
+per-stage breakdown of one scene (world + traffic, lidar sweeps, labels, masks, npz encode + atomic
+write).
 
     python benchmarks/bench_synth.py [--scenes 4] [--workers 2] [--perception-noise]
 """
@@ -22,7 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from occtens.data.synthetic import SynthConfig, generate_dataset  # noqa: E402
 from occtens.data.synthetic.frames import FrameRenderer  # noqa: E402
-from occtens.data.synthetic.generate import npz_bytes  # noqa: E402
+from occtens.data.synthetic.generate import WINDOW_MARGIN, npz_bytes  # noqa: E402
+from occtens.data.synthetic.lidar import Scanner, scan_scene  # noqa: E402
 from occtens.data.synthetic.network import make_network  # noqa: E402
 from occtens.data.synthetic.traffic import simulate_world  # noqa: E402
 from occtens.data.synthetic.world import paint_world  # noqa: E402
@@ -36,29 +38,36 @@ def _cpu_seconds() -> float:
     return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
 
 
-def _stages(frames: int, tmp: Path) -> None:
+def _stages(frames: int, tmp: Path, sweeps: int) -> None:
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
     net = make_network(rng)
     traj, statics, facts = simulate_world(net, rng, frames, 0.5)
     t1 = time.perf_counter()
     xy = traj.xy[0]
-    world = paint_world(net, rng, xy.min(0) - 60, xy.max(0) + 60, statics, facts["zones"])
+    world = paint_world(net, rng, xy.min(0) - WINDOW_MARGIN, xy.max(0) + WINDOW_MARGIN, statics, facts["zones"])
     t2 = time.perf_counter()
+    hits = scan_scene(Scanner(world, OCC3D_NUSCENES), rng, traj.labels, traj.sizes, traj.xy, traj.yaw, sweeps)
+    t3 = time.perf_counter()
     R = FrameRenderer(OCC3D_NUSCENES)
-    ts = {"semantics": 0.0, "masks": 0.0, "write": 0.0}
+    static = R.static_codes(world, hits.static)
+    ts = {"labels": 0.0, "masks": 0.0, "write": 0.0}
     for f in range(frames):
         a = time.perf_counter()
-        sem, g = R.semantics(world, float(xy[f, 0]), float(xy[f, 1]), float(traj.yaw[0, f]), [])
+        sem, g = R.observed(world, static, hits.agents, float(xy[f, 0]), float(xy[f, 1]), float(traj.yaw[0, f]), [])
         b = time.perf_counter()
         ml, mc = R.masks(sem, g)
         c = time.perf_counter()
         atomic_write_bytes(tmp / f"{f}.npz", npz_bytes({"semantics": sem, "mask_lidar": ml, "mask_camera": mc}, 1))
         d = time.perf_counter()
-        ts["semantics"] += b - a
+        ts["labels"] += b - a
         ts["masks"] += c - b
         ts["write"] += d - c
-    print(f"  per scene: network + traffic {1e3 * (t1 - t0):.0f} ms, world raster {1e3 * (t2 - t1):.0f} ms")
+    n_sweeps = (frames - 1) * sweeps + 1
+    print(
+        f"  per scene: network + traffic {1e3 * (t1 - t0):.0f} ms, world raster {1e3 * (t2 - t1):.0f} ms, "
+        f"lidar {n_sweeps} sweeps {1e3 * (t3 - t2):.0f} ms ({1e3 * (t3 - t2) / n_sweeps:.1f} ms/sweep)"
+    )
     print("  per frame: " + ", ".join(f"{k} {1e3 * v / frames:.1f} ms" for k, v in ts.items()) + " (static world only)")
 
 
@@ -88,7 +97,7 @@ def main() -> None:
             )
         print("stage breakdown (one scene, one process):")
         (Path(tmp) / "stages").mkdir()
-        _stages(args.frames, Path(tmp) / "stages")
+        _stages(args.frames, Path(tmp) / "stages", SynthConfig().lidar_sweeps)
 
 
 if __name__ == "__main__":

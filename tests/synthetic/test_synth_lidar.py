@@ -113,10 +113,11 @@ def test_a_scene_scan_labels_the_hits_and_moves_agents_with_their_boxes():
     sizes = np.array([[4.08, 1.85, 1.6], [4.5, 1.9, 1.6]])
     hits = scan_scene(Scanner(world, G), np.random.default_rng(0), labels, sizes, xy, yaw, 2)
     R = FrameRenderer(G)
+    static = R.static_codes(world, hits.static)
     occupied = []
     for f in (0, T - 1):
         pose = AgentPose(CAR, float(car_xy[f, 0]), float(car_xy[f, 1]), 0.0, tuple(sizes[1]), GH)
-        sem, g = R.observed(world, hits.static, hits.agents, float(ego_xy[f, 0]), 0.0, 0.0, [(1, pose)])
+        sem, g = R.observed(world, static, hits.agents, float(ego_xy[f, 0]), 0.0, 0.0, [(1, pose)])
         assert g == pytest.approx(GH)
         assert set(np.unique(sem)) <= {ROAD, MANMADE, CAR, FREE}
         road_cols = (sem == ROAD).any(-1).mean()

@@ -30,8 +30,8 @@ class SynthConfig:
     ``style``: ``"lidar"`` labels what a simulated 32-beam lidar hit over the scene's sweeps,
     as Occ3D does (sparse, fragmented, the default); ``"clean"`` labels the whole world (every
     surface, also what no sensor could see), the older look. ``lidar_sweeps``: lidar sweeps per
-    keyframe interval (the keyframe's own included; nuScenes records 10 at 20 Hz, fewer keep
-    generation fast and already cover what a sequence sees).
+    keyframe interval (the keyframe's own included; nuScenes records 10 at 20 Hz; 3 keep generation
+    fast and, accumulated over a 40-frame scene, already give real frames' statistics).
     ``perception_noise``: also write a noised copy of the labels under ``<out>/perception/``.
     ``compress_level``: zlib level of the npz files (1 is ~3x faster than numpy's 6, files
     ~1.6x larger). ``workers``: processes generating scenes in parallel (output is identical
@@ -44,7 +44,7 @@ class SynthConfig:
     seed: int = 0
     frame_interval_us: int = 500_000
     style: str = "lidar"
-    lidar_sweeps: int = 4
+    lidar_sweeps: int = 3
     perception_noise: bool = False
     compress_level: int = 1
     workers: int = 1

@@ -28,7 +28,7 @@ from occtens.grid import GridSpec
 from .traffic import C
 from .world import NO_GROUND, NONE, WorldRaster, vehicle_top_profile
 
-__all__ = ["CAMERAS", "LIDAR", "AGENT_CELL", "AgentPose", "FrameRenderer"]
+__all__ = ["CAMERAS", "LIDAR", "AGENT_CELL", "AgentPose", "FrameRenderer", "StaticCodes"]
 
 # (name, x, y, yaw deg, horizontal fov deg, vertical fov deg), ego frame, nuScenes-like rig
 CAMERAS = (
@@ -48,8 +48,18 @@ LIDAR = dict(
     x=0.94, y=0.0, height=1.84, fov_down=-30.67, fov_up=10.67, max_range=60.0, beams=32, azimuths=1080, dr=0.35,
 )
 
-GROUND_CLASSES = np.array([C["driveable_surface"], C["other_flat"], C["sidewalk"], C["terrain"]], np.uint8)
+# label codes of the static returns (FrameRenderer.static_codes): class | 32 for ground, | 64 for
+# anything else, 0 for nothing, so the largest code of merged cells is the label to keep
+_CLASS_BITS, _GROUND_CODE, _OBJECT_CODE = 31, 32, 64
 AGENT_CELL = 0.2  # m, resolution of an agent's accumulated lidar returns in its box frame
+
+
+@dataclass
+class StaticCodes:
+    """Per world raster cell, a row of ``codes`` ((K + 1, Z) uint8; row K: no returns)."""
+
+    row: np.ndarray  # (NX * NY,) int32
+    codes: np.ndarray
 
 
 @dataclass
@@ -205,55 +215,55 @@ class FrameRenderer:
         c, s = np.cos(ego_yaw), np.sin(ego_yaw)
         return ego_x + c * self.cx - s * self.cy, ego_y + s * self.cx + c * self.cy
 
-    def observed(
-        self, world: WorldRaster, static_hits: np.ndarray, agent_hits: dict[int, np.ndarray],
-        ego_x: float, ego_y: float, ego_yaw: float, agents: list[tuple[int, AgentPose]],
-    ) -> tuple[np.ndarray, float]:
-        """Occ3D-style labels: the static world's class at the voxels the scene's lidar returns fell
-        into, the agents' accumulated returns at their current boxes, everything else free; and
-        the ground height under the ego (world z).
+    def static_codes(self, world: WorldRaster, static_hits: np.ndarray) -> "StaticCodes":
+        """The labels of a scene's static returns, worked out once per scene for the raster cells
+        that hold any: per (cell, level) the class by the layer rules of :meth:`semantics` (object
+        over crown over ground), coded so that a larger code wins when cells are merged.
 
-        ``static_hits`` is (NX * NY,) uint16 over the world raster (bit k: a return in level k); an
-        ego voxel takes the returns of the four 0.2 m raster cells it covers, each with the class
-        of its own cell by the layer rules of :meth:`semantics` (object over crown over ground;
-        where two cells disagree, a non-ground class wins), worked out for the hit voxels only.
-        ``agent_hits[i]``: (K, 3) box-frame cells of agent i."""
-        wx, wy = self._world_xy(ego_x, ego_y, ego_yaw)
-        half = 0.25 * self.vx  # the four raster cells around the voxel centre
-        free = np.uint8(self.grid.free_index)
-        sem = np.full((*self.cx.shape, self.Z), free, np.uint8)
-        parts = [self._hit_classes(world, static_hits, wx + ox, wy + oy) for ox in (-half, half) for oy in (-half, half)]
-        col, k, cls = (np.concatenate(v) for v in zip(*parts))
-        ground = np.isin(cls, GROUND_CLASSES)
-        flat = sem.reshape(-1, self.Z)
-        for sel in (ground, ~ground & (cls != free)):
-            flat[col[sel], k[sel]] = cls[sel]
-        for idx, a in agents:
-            cells = agent_hits.get(idx)
-            if cells is not None:
-                self._place_agent(sem, cells, a, ego_x, ego_y, ego_yaw)
-        return sem, world.ground_at(ego_x, ego_y)
-
-    def _hit_classes(
-        self, world: WorldRaster, static_hits: np.ndarray, wx: np.ndarray, wy: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(column, level, class) of every return stored at the raster cells under (wx, wy)."""
-        cell = world.cell_of(wx, wy).ravel()
-        bits = static_hits[cell]
-        cols = np.flatnonzero(bits)
-        j, k = np.nonzero(_unpack(bits[cols], self.Z))
-        col = cols[j]
+        ``static_hits`` is (NX * NY,) uint16 (bit k: a return in level k)."""
+        cells = np.flatnonzero(static_hits)
+        row = np.full(len(static_hits), len(cells), np.int32)  # the last row of codes is all "nothing"
+        row[cells] = np.arange(len(cells), dtype=np.int32)
+        j, k = np.nonzero(_unpack(static_hits[cells], self.Z))
         hts, cls2 = world.packed()
-        h, c2 = hts[cell[col]], cls2[cell[col]]
+        h, c2 = hts[cells[j]], cls2[cells[j]]
         gh = h[:, 0]
         o_lo, o_hi = voxel_span(h[:, 1] + gh, h[:, 2] + gh, self.zmin, self.vz)
         c_lo, c_hi = voxel_span(h[:, 3] + gh, h[:, 4] + gh, self.zmin, self.vz)
         in_obj = (c2[:, 1] != NONE) & (k >= o_lo) & (k < o_hi)
         in_crown = (h[:, 4] > h[:, 3]) & (k >= c_lo) & (k < c_hi)
         on_ground = (c2[:, 0] != NO_GROUND) & (k == ground_level(gh, self.zmin, self.vz))
-        free = np.uint8(self.grid.free_index)
-        cls = np.where(in_obj, c2[:, 1], np.where(in_crown, np.uint8(C["vegetation"]), np.where(on_ground, c2[:, 0], free)))
-        return col, k, cls
+        code = np.where(
+            in_obj, _OBJECT_CODE + c2[:, 1].astype(np.int32),
+            np.where(in_crown, _OBJECT_CODE + C["vegetation"], np.where(on_ground, _GROUND_CODE + c2[:, 0].astype(np.int32), 0)),
+        )
+        codes = np.zeros((len(cells) + 1, self.Z), np.uint8)
+        codes[j, k] = code
+        return StaticCodes(row, codes)
+
+    def observed(
+        self, world: WorldRaster, static: "StaticCodes", agent_hits: dict[int, np.ndarray],
+        ego_x: float, ego_y: float, ego_yaw: float, agents: list[tuple[int, AgentPose]],
+    ) -> tuple[np.ndarray, float]:
+        """Occ3D-style labels: the static world's class at the voxels the scene's lidar returns fell
+        into, the agents' accumulated returns at their current boxes, everything else free; and
+        the ground height under the ego (world z).
+
+        An ego voxel takes the returns of the four 0.2 m raster cells it covers (``static``, from
+        :meth:`static_codes`); where they disagree, a non-ground class wins over a ground one.
+        ``agent_hits[i]``: (K, 3) box-frame cells of agent i."""
+        wx, wy = self._world_xy(ego_x, ego_y, ego_yaw)
+        half = 0.25 * self.vx  # the four raster cells around the voxel centre
+        code = np.zeros((*self.cx.shape, self.Z), np.uint8)
+        for ox in (-half, half):
+            for oy in (-half, half):
+                np.maximum(code, static.codes[static.row[world.cell_of(wx + ox, wy + oy)]], out=code)
+        sem = np.where(code > 0, code & np.uint8(_CLASS_BITS), np.uint8(self.grid.free_index)).astype(np.uint8)
+        for idx, a in agents:
+            cells = agent_hits.get(idx)
+            if cells is not None:
+                self._place_agent(sem, cells, a, ego_x, ego_y, ego_yaw)
+        return sem, world.ground_at(ego_x, ego_y)
 
     def _place_agent(self, sem: np.ndarray, cells: np.ndarray, a: AgentPose, ego_x: float, ego_y: float, ego_yaw: float) -> None:
         """Write an agent's box-frame return cells into ``sem`` at its pose (ego frame)."""

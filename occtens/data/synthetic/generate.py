@@ -133,9 +133,10 @@ def generate_scene(cfg: SynthConfig, split: str, idx: int, out_dir: str | os.Pat
     traj, statics, facts = simulate_world(net, rng_world, cfg.frames, cfg.frame_interval_us / 1e6)
     ego_xy = traj.xy[0]
     world = paint_world(net, rng_world, ego_xy.min(0) - WINDOW_MARGIN, ego_xy.max(0) + WINDOW_MARGIN, statics, facts["zones"])
-    hits = None
+    hits = static = None
     if cfg.style == "lidar":
         hits = scan_scene(Scanner(world, grid), rng_world, traj.labels, traj.sizes, traj.xy, traj.yaw, cfg.lidar_sweeps)
+        static = renderer.static_codes(world, hits.static)
     base_ts = 1_600_000_000_000_000 + ((cfg.seed % 10_000) * 10_000 + SPLITS[split] * 1000 + idx) * 3_600_000_000
     tokens = [frame_token(cfg.seed, split, idx, f) for f in range(cfg.frames)]
     infos: dict[str, dict[str, Any]] = {}
@@ -150,7 +151,7 @@ def generate_scene(cfg: SynthConfig, split: str, idx: int, out_dir: str | os.Pat
         if hits is None:
             sem, g_ego = renderer.semantics(world, ex, ey, yaw_w, [p for _, p in moving])
         else:
-            sem, g_ego = renderer.observed(world, hits.static, hits.agents, ex, ey, yaw_w, moving)
+            sem, g_ego = renderer.observed(world, static, hits.agents, ex, ey, yaw_w, moving)
         ml, mc = renderer.masks(sem, g_ego)
         if hits is not None:  # a labelled voxel was hit by some sweep: observed, as in Occ3D's
             ml |= (sem != grid.free_index).view(np.uint8)  # accumulated lidar visibility
