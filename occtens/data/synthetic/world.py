@@ -184,11 +184,16 @@ class _Painter:
         if dd is None:
             return
         s, d2 = dd
-        q2 = d2 / crown_r**2
+        # an irregular outline: the radius swells and shrinks with the angle (lobes of branches)
+        ang = np.arctan2(self.Y[s[1]][None, :] - cy, self.X[s[0]][:, None] - cx)
+        a3, a5, p3, p5 = rng.uniform(0.0, 0.18), rng.uniform(0.0, 0.12), rng.uniform(0, 2 * np.pi), rng.uniform(0, 2 * np.pi)
+        lobes = 1.0 - a3 - a5 + a3 * np.cos(3 * ang + p3) + a5 * np.cos(5 * ang + p5)
+        q2 = d2 / (crown_r * lobes) ** 2
         m = q2 < 1.0
         e = np.sqrt(np.clip(1 - q2, 0, 1))
         bot = crown_base + 0.5 * crown_h * (1 - e)
         top = crown_base + crown_h - 0.35 * crown_h * (1 - e)
+        top = top + rng.uniform(-0.4, 0.4, top.shape).astype(np.float32)  # a leafy, uneven top
         cb = self.cbot[s]
         ct = self.ctop[s]
         cb[m] = np.minimum(cb[m], bot[m])
