@@ -5,14 +5,20 @@ faces the sensor and kept in their box frame."""
 from __future__ import annotations
 
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from occtens.data.synthetic.frames import AGENT_CELL, LIDAR, AgentPose, FrameRenderer
-from occtens.data.synthetic.lidar import Scanner, scan_scene
-from occtens.data.synthetic.world import NONE, RES, WorldRaster
-from occtens.grid import OCC3D_NUSCENES as G
+sys.path.insert(0, str(Path(__file__).parent))
+from synth_helpers import load_json, load_labels  # noqa: E402
+
+from occtens.data.synthetic import SynthConfig, generate_dataset  # noqa: E402
+from occtens.data.synthetic.frames import AGENT_CELL, LIDAR, AgentPose, FrameRenderer  # noqa: E402
+from occtens.data.synthetic.lidar import Scanner, scan_scene  # noqa: E402
+from occtens.data.synthetic.world import NONE, RES, WorldRaster  # noqa: E402
+from occtens.grid import OCC3D_NUSCENES as G  # noqa: E402
 
 ROAD, MANMADE, CAR, FREE = 11, 15, 4, 17
 GH = -0.2  # ground surface: inside level 2 (-0.2 m is 0.8 m above the grid floor at -1.0 m)
@@ -128,3 +134,33 @@ def test_a_scene_scan_labels_the_hits_and_moves_agents_with_their_boxes():
     for (cx, cy), f in zip(occupied, (0, T - 1)):  # the car's voxels are at its box, in world terms
         assert len(cx) > 20
         assert np.all(np.abs(cx - car_xy[f, 0]) < 2.25 + 0.5) and np.all(np.abs(cy - car_xy[f, 1]) < 0.95 + 0.5)
+
+
+def test_lidar_style_labels_a_sparse_observed_part_of_the_clean_world(tmp_path):
+    """The same seed in both styles: the lidar-style static labels are the clean world's labels at
+    the voxels that were hit (the world is the same), far fewer of them, and all lidar-visible."""
+    roots = {}
+    for style in ("lidar", "clean"):
+        roots[style] = tmp_path / style
+        generate_dataset(roots[style], SynthConfig(train_scenes=1, val_scenes=0, frames=4, seed=8, style=style))
+    infos = {k: load_json(r / "annotations.json")["scene_infos"] for k, r in roots.items()}
+    assert infos["lidar"] == infos["clean"]  # same world, same poses
+    static = np.array(G.static_classes)
+    for info in next(iter(infos["lidar"].values())).values():
+        lab = load_labels(roots["lidar"], info)
+        clean = load_labels(roots["clean"], info)["semantics"]
+        sem = lab["semantics"]
+        occ = sem != FREE
+        assert occ.mean() < 0.6 * (clean != FREE).mean()
+        assert np.all(lab["mask_lidar"][occ] == 1)
+        # an ego voxel merges the returns of the four raster cells it covers while the clean label
+        # is the one of its centre cell: compare with the clean labels of the voxel and its x/y
+        # neighbours (at the same level)
+        ii, jj, kk = np.nonzero(occ & np.isin(sem, static))
+        ok = (ii > 0) & (ii < 199) & (jj > 0) & (jj < 199)
+        ii, jj, kk = ii[ok], jj[ok], kk[ok]
+        same = np.zeros(len(ii), bool)
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                same |= clean[ii + di, jj + dj, kk] == sem[ii, jj, kk]
+        assert len(ii) > 5000 and same.mean() > 0.99, same.mean()

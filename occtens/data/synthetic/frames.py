@@ -1,20 +1,25 @@
 """One ego-centric Occ3D frame from the world rasters: semantics, mask_lidar, mask_camera.
 
-Semantics: the ego grid's 200 x 200 cell centres are moved to world coordinates with the ego
-pose and gather the world rasters (nearest cell, 0.2 m); moving agents are rasterized as
-oriented boxes straight into the ego grid; columns are filled by height (ground surface voxel,
-canopy, object, agent, in that order of precedence).
+Labels, two ways. ``observed`` (the default, Occ3D-style): the ego grid takes the scene's
+accumulated lidar returns (lidar.py) that fall into it, each with the class of the surface it
+hit (``static_codes``, once per scene), plus every agent's box-frame returns placed at its
+current box; all other voxels are free. ``semantics`` (``style="clean"``): the ego grid's cell
+centres gather the world rasters (nearest cell, 0.2 m), moving agents are rasterized as
+oriented boxes, columns are filled by height (ground surface voxel, canopy, object, agent, in
+that order of precedence), so every surface is labelled, seen or not.
 
 Visibility is a 2.5-D ray cast from the lidar, vectorized over 1440 azimuths x 0.4 m range
 steps. Per column the occupancy reduces to a *floor* (the top of the occupied run that reaches
 down to sensor height: ground, cars, buildings) and a *ceiling* (the bottom of anything hanging
 above it: tree crowns). Along each ray the running maximum of the floor's elevation slope is the
 horizon and the running minimum of the ceiling's is the overhang; a voxel is observed when part
-of it lies between them, inside the lidar's vertical field of view (-30 deg .. +10 deg) and
+of it lies between them, inside the lidar's vertical field of view (-30.67 .. +10.67 deg) and
 range, and the ray through it goes on to hit something (rays into the sky return nothing, which
 is why real Occ3D masks leave most of the air unobserved). ``mask_camera`` is the observed set
 inside the union of six nuScenes-like camera frustums (mounting positions, yaws and fields of
-view of the real rig), so it is a subset of ``mask_lidar`` as in the release.
+view of the real rig), so it is a subset of ``mask_lidar`` as in the release. (With
+``observed`` labels, generate.py adds every labelled voxel to ``mask_lidar``: each was hit by
+some sweep of the scene, as Occ3D's accumulated lidar visibility has it.)
 """
 
 from __future__ import annotations
