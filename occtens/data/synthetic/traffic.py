@@ -221,7 +221,11 @@ def _spawn_parked(rng: np.random.Generator, net: Network, s: Street, ulo: float,
         if rng.random() < 0.3:
             zu = float(rng.uniform(ulo + 20, max(ulo + 21, uhi - 40)))
             zone = (zu, zu + float(rng.uniform(18.0, 35.0)))
-            sp.zones.append((s.sid, side, zone[0], zone[1]))
+            # never at an intersection: turning traffic cuts the corner through the parking lane
+            if any(_near_crossing(net, s.sid, u, 8.0) for u in np.arange(zone[0] - 4.0, zone[1] + 4.0, 2.0)):
+                zone = None
+            else:
+                sp.zones.append((s.sid, side, zone[0], zone[1]))
         off = side * (s.travel_half + PARK_W / 2)
         dd = side if s.axis == 1 else -side  # parked along the travel direction of that side
         yaw0 = s.heading(dd)
