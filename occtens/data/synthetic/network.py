@@ -1,8 +1,9 @@
 """The road network of one synthetic world, and lane-following routes over it.
 
 A world is a grid of streets with irregular spacing: streets "along x" (their centre line is
-``y = c(x)``) and streets "along y" (``x = c(y)``), where ``c`` is a constant plus an optional
-gentle sinusoid (curved streets). Each street has 1-2 travel lanes per direction, an optional
+``y = c(x)``) and streets "along y" (``x = c(y)``), where ``c`` is a constant, a tilt shared by
+the streets of one direction (so they meet the others at angles other than 90 degrees) and an
+optional gentle sinusoid (curved streets). Each street has 1-2 travel lanes per direction, an optional
 median, optional parking lanes, a grass verge and sidewalks. Right-hand traffic.
 
 Everything here is analytic (a street is a handful of numbers), so the network can be large at
@@ -44,13 +45,20 @@ class Street:
     verge: float  # m of grass between road edge and sidewalk
     sidewalk: float  # m
     trees: bool  # street trees along the sidewalks
+    tilt: float = 0.0  # dp/du of the centre line: streets meet at angles other than 90 degrees
 
     def centre(self, u: np.ndarray | float) -> np.ndarray:
-        return self.base + self.amp * np.sin(2 * np.pi * np.asarray(u, dtype=np.float64) / self.wavelength + self.phase)
+        u = np.asarray(u, dtype=np.float64)
+        return self.base + self.tilt * u + self.amp * np.sin(2 * np.pi * u / self.wavelength + self.phase)
 
     def slope(self, u: np.ndarray | float) -> np.ndarray:
         k = 2 * np.pi / self.wavelength
-        return self.amp * k * np.cos(k * np.asarray(u, dtype=np.float64) + self.phase)
+        return self.tilt + self.amp * k * np.cos(k * np.asarray(u, dtype=np.float64) + self.phase)
+
+    def p_range(self, u_lo: float, u_hi: float) -> tuple[float, float]:
+        """Bounds of the centre line's p over u in [u_lo, u_hi]."""
+        a, b = self.base + self.tilt * u_lo, self.base + self.tilt * u_hi
+        return min(a, b) - self.amp, max(a, b) + self.amp
 
     @property
     def travel_half(self) -> float:
@@ -120,6 +128,9 @@ def make_network(rng: np.random.Generator, half_extent: float = 700.0) -> Networ
     """Draw a street grid covering [-half_extent, half_extent]^2 (the ego starts near the origin)."""
     streets: list[Street] = []
     for axis in (0, 1):
+        # streets of one direction share a tilt (so they never cross each other inside the
+        # network), up to ~9 degrees, different for the other direction: skewed intersections
+        tilt = float(rng.uniform(-0.16, 0.16)) if rng.random() < 0.7 else 0.0
         pos = [float(rng.uniform(-30.0, 30.0))]
         while pos[-1] < half_extent:
             pos.append(pos[-1] + float(rng.uniform(75.0, 140.0)))
@@ -146,6 +157,7 @@ def make_network(rng: np.random.Generator, half_extent: float = 700.0) -> Networ
                     verge=float(rng.choice([0.0, 0.0, 1.0, 1.8])),
                     sidewalk=float(rng.uniform(2.0, 4.0)),
                     trees=bool(rng.random() < 0.6),
+                    tilt=tilt + float(rng.uniform(-0.02, 0.02)) if tilt else 0.0,
                 )
             )
     crossings: dict[tuple[int, int], tuple[float, float]] = {}

@@ -293,7 +293,8 @@ def _spawn_scene(net: Network, rng: np.random.Generator, duration: float) -> _Sp
     for st in net.streets:
         # the u-range of this street inside the region (skip streets that miss it)
         p_lo, p_hi, u_lo, u_hi = (lo[1], hi[1], lo[0], hi[0]) if st.axis == 0 else (lo[0], hi[0], lo[1], hi[1])
-        if not (p_lo - st.amp - 20 < st.base < p_hi + st.amp + 20):
+        c_lo, c_hi = st.p_range(u_lo, u_hi)
+        if c_hi < p_lo - 20 or c_lo > p_hi + 20:
             continue
         _spawn_moving(net, rng, st, u_lo, u_hi, duration, ego_route.xy[0], sp)
         _spawn_parked(rng, net, st, u_lo, u_hi, sp)

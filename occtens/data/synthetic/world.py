@@ -212,10 +212,10 @@ class _Painter:
 
     # -------------------------------------------------------------- streets
     def street_band(self, st: Street):
-        """Slices of the band a street can touch, signed perpendicular distance there, and u."""
-        w = st.outer + st.amp + 1.0
+        """Slices of the band a street can touch, and the signed perpendicular distance there."""
         if st.axis == 0:
-            s = self.sl(self.X[0] - 1, self.X[-1] + 1, st.base - w, st.base + w)
+            p_lo, p_hi = st.p_range(float(self.X[0]), float(self.X[-1]))
+            s = self.sl(self.X[0] - 1, self.X[-1] + 1, p_lo - st.outer - 1.0, p_hi + st.outer + 1.0)
             if s is None:
                 return None
             u = self.X[s[0]]
@@ -223,7 +223,8 @@ class _Painter:
             k = 1 / np.sqrt(1 + st.slope(u) ** 2)
             sp = (self.Y[s[1]][None, :] - c[:, None]) * k[:, None]
         else:
-            s = self.sl(st.base - w, st.base + w, self.Y[0] - 1, self.Y[-1] + 1)
+            p_lo, p_hi = st.p_range(float(self.Y[0]), float(self.Y[-1]))
+            s = self.sl(p_lo - st.outer - 1.0, p_hi + st.outer + 1.0, self.Y[0] - 1, self.Y[-1] + 1)
             if s is None:
                 return None
             u = self.Y[s[1]]
@@ -342,16 +343,19 @@ def _paint_medians(P: _Painter, rng: np.random.Generator, bands: list) -> None:
 
 
 def _paint_blocks(P: _Painter, net: Network, rng: np.random.Generator, statics: list[StaticAgent]) -> None:
-    """Every block between consecutive streets that the window touches."""
+    """Every block between consecutive streets that the window touches: the largest axis-aligned
+    rectangle inside its four streets' sidewalks (from the crossing points, so skewed streets
+    leave a strip of grass beside the block, as a real skewed block's corner lots would)."""
     xs = sorted([s for s in net.streets if s.axis == 1], key=lambda s: s.base)
     ys = sorted([s for s in net.streets if s.axis == 0], key=lambda s: s.base)
     for a, b in zip(xs[:-1], xs[1:]):
-        xa, xb = a.base + a.outer - a.amp, b.base - b.outer + b.amp
-        if xb < P.X[0] - 5 or xa > P.X[-1] + 5:
-            continue
         for c, d in zip(ys[:-1], ys[1:]):
-            ya, yb = c.base + c.outer - c.amp, d.base - d.outer + d.amp
-            if yb < P.Y[0] - 5 or ya > P.Y[-1] + 5:
+            (xac, yac), (xad, yad), (xbc, ybc), (xbd, ybd) = (
+                net.crossings[net.key(v.sid, h.sid)] for v, h in ((a, c), (a, d), (b, c), (b, d))
+            )
+            xa, xb = max(xac, xad) + a.outer - a.amp, min(xbc, xbd) - b.outer + b.amp
+            ya, yb = max(yac, ybc) + c.outer - c.amp, min(yad, ybd) - d.outer + d.amp
+            if xb < P.X[0] - 5 or xa > P.X[-1] + 5 or yb < P.Y[0] - 5 or ya > P.Y[-1] + 5:
                 continue
             brng = np.random.default_rng([int(rng.integers(2**31)), a.sid, c.sid])
             _paint_block(P, brng, xa, xb, ya, yb, statics)
