@@ -38,7 +38,7 @@ SILENT_FACADE = 0.4  # chance that a facade voxel (0.4 m block x level) never re
 SILENT_CROWN = 0.35  # same for a tree crown voxel
 SILENT_GLASS = 0.5  # chance that an agent's cell above 55 % of its height (windows) never returns
 SILENT_BODY = 0.15  # same below (dark paint, wheels)
-GRAZING_SLOPE = 0.07  # beam slope (4 deg down) below which ground echoes fade (Scanner.sweep)
+GRAZING_SLOPE = 0.09  # beam slope (5 deg down) below which ground echoes fade (Scanner.sweep)
 _LEVELS = 64  # face levels of the beam table (25.6 m above the grid floor: above every beam in range)
 
 
@@ -126,7 +126,7 @@ class Scanner:
     ) -> None:
         """Cast one sweep from sensor (sx, sy, zs) (world) and record its first returns.
 
-        A ground return at a grazing beam comes back only with probability (slope / 0.07)^2 (the
+        A ground return at a grazing beam comes back only with probability (slope / 0.09)^2 (the
         laser's echo off asphalt fades with incidence), decided by a hash of (``seed``, return)."""
         w = self.world
         nx, ny = w.shape
