@@ -120,6 +120,19 @@ def test_cli_synth(tmp_path, capsys):
     assert not (tmp_path / "d" / "perception").exists()
 
 
+def test_cli_synth_styles(tmp_path):
+    """--style clean labels the whole world, the default lidar style only what the sweeps hit."""
+    occupied = {}
+    for style in ("lidar", "clean"):
+        root = tmp_path / style
+        args = ["synth", "--out", str(root), "--train-scenes", "1", "--val-scenes", "0", "--frames", "2", "--quiet"]
+        assert main(args + ["--style", style, "--lidar-sweeps", "2"]) == 0
+        ann = load_json(root / "annotations.json")
+        info = next(iter(next(iter(ann["scene_infos"].values())).values()))
+        occupied[style] = (load_labels(root, info)["semantics"] != 17).mean()
+    assert occupied["lidar"] < 0.6 * occupied["clean"], occupied
+
+
 @pytest.mark.parametrize(
     "args, msg",
     [
@@ -127,6 +140,7 @@ def test_cli_synth(tmp_path, capsys):
         (["--train-scenes", "-1"], "train_scenes"),
         (["--train-scenes", "0", "--val-scenes", "0"], "nothing to generate"),
         (["--compress-level", "12"], "compress_level"),
+        (["--lidar-sweeps", "0"], "lidar_sweeps"),
     ],
 )
 def test_cli_synth_bad_arguments(tmp_path, capsys, args, msg):
