@@ -1,6 +1,7 @@
 """The default synthetic world looks like Occ3D (issue 16): every row of ``occtens data stats``
 within the band spanned by the two real fixture frames (and, for the motion rows, the fixture
-pickle's 81 keyframes). Slow: it generates 4 default scenes."""
+pickle's 81 keyframes). Slow: it generates 12 default scenes (the ego's yaw-rate percentile varies
+from scene to scene: 4 scenes give anything from 9 to 20 deg/s)."""
 
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ def test_default_world_statistics_are_within_the_real_frames_band(tmp_path):
         pytest.skip(f"real fixtures not found at {FIX}")
     real = label_files_stats([FIX / f"occ3d_frame_{k}_labels.npz" for k in "ab"], OCC3D_NUSCENES)
     poses = index_stats(read_occworld_pkl(FIX / "nuscenes_mini_infos_val.pkl", tmp_path / "none"), "fixture")
-    generate_dataset(tmp_path / "s", SynthConfig(train_scenes=3, val_scenes=1, workers=2))
+    generate_dataset(tmp_path / "s", SynthConfig(train_scenes=10, val_scenes=2, workers=2))
     synth = index_stats(read_occ3d(tmp_path / "s"), "synth", max_frames=60)
     out = []
     for row, _ in FRAME_STATS:

@@ -25,7 +25,7 @@ __all__ = ["LANE_W", "PARK_W", "DS", "Street", "Network", "Route", "make_network
 LANE_W = 3.5  # m, travel lane width
 PARK_W = 2.4  # m, parking lane width
 DS = 0.5  # m, arc-length step of resampled routes
-A_LAT = 2.2  # m/s^2, comfortable lateral acceleration (speed limit in curves)
+A_LAT = 3.0  # m/s^2, comfortable lateral acceleration (speed limit in curves; urban turns take 2-4)
 
 
 @dataclass(frozen=True)

@@ -41,7 +41,7 @@ SIZES = {
 }
 
 EGO_GREEN = 0.9  # chance that the ego's light is green when it arrives (_green_wave)
-STANDING_PEDESTRIANS = 0.25
+STANDING_PEDESTRIANS = 1 / 3
 PARKED_BICYCLES = 0.8
 SUBSTEP = 0.25  # s (IDM is stable at this step for these accelerations)
 
@@ -260,7 +260,8 @@ def _spawn_walkers(
 ) -> None:
     """Pedestrians and cyclists on both sidewalks of ``s`` (they cross side streets on the
     crosswalks, where vehicles yield to them: walkers are obstacles in the IDM). As in nuScenes,
-    a quarter of the pedestrians stand still all along (waiting, talking; others pause) and most bicycles are parked."""
+    a third of the pedestrians stand still all along (waiting, talking; others pause) and most
+    bicycles are parked."""
     for side in (-1, 1):
         for u in _spawn_u(rng, ulo, uhi, 12.0, 60.0):
             ped = rng.random() < 0.85
