@@ -30,11 +30,13 @@ def _frames(root: Path):
 
 
 def test_agent_boxes_match_the_voxels(tiny_synth):
+    """Agents are labelled where the lidar hit them (Occ3D style): a box near the ego is labelled
+    over much of its footprint, far boxes less (the lidar is sparser there and others occlude
+    them), and no agent voxel lies outside a box of its class."""
     root, _ = tiny_synth
-    n_checked = 0
     covered_cols = 0
     total_cols = 0
-    per_box = []
+    near_cov, far_cov = [], []
     for scene, tok, info, boxes in _frames(root):
         sem = load_labels(root, info)["semantics"]
         pose = pose_xyyaw(info)
@@ -51,8 +53,8 @@ def test_agent_boxes_match_the_voxels(tiny_synth):
             if ii.min() == 0 or jj.min() == 0 or ii.max() == 199 or jj.max() == 199:
                 continue
             has = (sem[f] == b["label"]).any(-1)
-            per_box.append(has.mean())
-            n_checked += 1
+            d = float(np.hypot(b["center"][0] - pose[0], b["center"][1] - pose[1]))
+            (near_cov if d < 20.0 else far_cov).append(has.mean())
         # the converse: agent-class voxels lie inside (or one cell next to) a box of that class
         for cls in AGENT_CLASSES:
             cols = (sem == cls).any(-1)
@@ -68,9 +70,12 @@ def test_agent_boxes_match_the_voxels(tiny_synth):
                     grown |= np.roll(np.roll(near, di, 0), dj, 1)
             covered_cols += int((cols & grown).sum())
             total_cols += int(cols.sum())
-    assert n_checked >= 20, n_checked
-    per_box = np.asarray(per_box)
-    assert np.median(per_box) == 1.0 and per_box.mean() > 0.95, per_box.mean()
+    near_cov, far_cov = np.asarray(near_cov), np.asarray(far_cov)
+    assert len(near_cov) >= 10 and len(far_cov) >= 10, (len(near_cov), len(far_cov))
+    # a near box shows the faces turned to the sensor (and, over the scene, others): a good part of
+    # its footprint's columns, never just a stray voxel
+    assert (near_cov > 0).mean() >= 0.9 and np.median(near_cov) >= 0.3, near_cov
+    assert far_cov.mean() < near_cov.mean(), (far_cov.mean(), near_cov.mean())
     assert covered_cols / total_cols > 0.97, covered_cols / total_cols
 
 
@@ -165,8 +170,12 @@ def test_ego_motion_is_non_trivial():
     assert v.std() > 1.5 and v.max() > 8.0, (v.std(), v.max())
     assert (v < 0.3).mean() > 0.01 and stop_and_go >= 1
     assert yr.max() > 0.3, "some frames turn"
-    assert events["left"] + events["right"] >= 1 and events["lane_change"] >= 1, events
-    assert (yr < 0.02).mean() > 0.5, "and most frames drive straight, as in nuScenes"
+    assert events["left"] + events["right"] >= 5 and events["lane_change"] >= 1, events
+    # the fixture's 81 keyframes: |yaw rate| p50 1.1 deg/s (lane keeping is never exact), p90 21
+    # deg/s (turns), 51 % of steps under 0.02 rad/s
+    assert np.percentile(yr, 90) > np.radians(10.0), np.degrees(np.percentile(yr, 90))
+    assert np.radians(0.3) < np.median(yr) < np.radians(3.0), np.degrees(np.median(yr))
+    assert 0.35 < (yr < 0.02).mean() < 0.75, "about half the frames drive straight, as in nuScenes"
 
 
 def test_agents_move_on_their_own(tiny_synth):

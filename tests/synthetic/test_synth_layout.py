@@ -77,11 +77,12 @@ def test_perception_copy_is_noisy_but_close(tiny_synth):
     assert 0.002 < changed < 0.2, changed
     iou = (occ_gt & occ_n).sum() / (occ_gt | occ_n).sum()
     assert 0.4 < iou < 0.98, iou
-    # errors grow with range: near columns agree more than far ones
+    # errors grow with range: occupied voxels near the ego keep their label more often than far
+    # ones (over occupied voxels: far away most of the grid is unlabelled air, which agrees)
     r = np.hypot(*np.meshgrid(np.arange(200) - 99.5, np.arange(200) - 99.5, indexing="ij")) * 0.4
-    near, far = r < 15, (r > 30) & (r < 40)
-    acc = (gt == noisy).mean(-1)
-    assert acc[near].mean() > acc[far].mean()
+    near, far = (r < 15)[..., None] & occ_gt, ((r > 30) & (r < 40))[..., None] & occ_gt
+    assert near.sum() > 500 and far.sum() > 500, (near.sum(), far.sum())
+    assert (gt == noisy)[near].mean() > (gt == noisy)[far].mean() + 0.05
 
 
 def test_same_seed_is_byte_identical_and_workers_do_not_matter(tmp_path):
@@ -119,6 +120,19 @@ def test_cli_synth(tmp_path, capsys):
     assert not (tmp_path / "d" / "perception").exists()
 
 
+def test_cli_synth_styles(tmp_path):
+    """--style clean labels the whole world, the default lidar style only what the sweeps hit."""
+    occupied = {}
+    for style in ("lidar", "clean"):
+        root = tmp_path / style
+        args = ["synth", "--out", str(root), "--train-scenes", "1", "--val-scenes", "0", "--frames", "2", "--quiet"]
+        assert main(args + ["--style", style, "--lidar-sweeps", "2"]) == 0
+        ann = load_json(root / "annotations.json")
+        info = next(iter(next(iter(ann["scene_infos"].values())).values()))
+        occupied[style] = (load_labels(root, info)["semantics"] != 17).mean()
+    assert occupied["lidar"] < 0.6 * occupied["clean"], occupied
+
+
 @pytest.mark.parametrize(
     "args, msg",
     [
@@ -126,6 +140,7 @@ def test_cli_synth(tmp_path, capsys):
         (["--train-scenes", "-1"], "train_scenes"),
         (["--train-scenes", "0", "--val-scenes", "0"], "nothing to generate"),
         (["--compress-level", "12"], "compress_level"),
+        (["--lidar-sweeps", "0"], "lidar_sweeps"),
     ],
 )
 def test_cli_synth_bad_arguments(tmp_path, capsys, args, msg):

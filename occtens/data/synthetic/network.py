@@ -1,8 +1,9 @@
 """The road network of one synthetic world, and lane-following routes over it.
 
 A world is a grid of streets with irregular spacing: streets "along x" (their centre line is
-``y = c(x)``) and streets "along y" (``x = c(y)``), where ``c`` is a constant plus an optional
-gentle sinusoid (curved streets). Each street has 1-2 travel lanes per direction, an optional
+``y = c(x)``) and streets "along y" (``x = c(y)``), where ``c`` is a constant, a tilt shared by
+the streets of one direction (so they meet the others at angles other than 90 degrees) and an
+optional gentle sinusoid (curved streets). Each street has 1-2 travel lanes per direction, an optional
 median, optional parking lanes, a grass verge and sidewalks. Right-hand traffic.
 
 Everything here is analytic (a street is a handful of numbers), so the network can be large at
@@ -24,7 +25,7 @@ __all__ = ["LANE_W", "PARK_W", "DS", "Street", "Network", "Route", "make_network
 LANE_W = 3.5  # m, travel lane width
 PARK_W = 2.4  # m, parking lane width
 DS = 0.5  # m, arc-length step of resampled routes
-A_LAT = 2.2  # m/s^2, comfortable lateral acceleration (speed limit in curves)
+A_LAT = 3.0  # m/s^2, comfortable lateral acceleration (speed limit in curves; urban turns take 2-4)
 
 
 @dataclass(frozen=True)
@@ -44,13 +45,20 @@ class Street:
     verge: float  # m of grass between road edge and sidewalk
     sidewalk: float  # m
     trees: bool  # street trees along the sidewalks
+    tilt: float = 0.0  # dp/du of the centre line: streets meet at angles other than 90 degrees
 
     def centre(self, u: np.ndarray | float) -> np.ndarray:
-        return self.base + self.amp * np.sin(2 * np.pi * np.asarray(u, dtype=np.float64) / self.wavelength + self.phase)
+        u = np.asarray(u, dtype=np.float64)
+        return self.base + self.tilt * u + self.amp * np.sin(2 * np.pi * u / self.wavelength + self.phase)
 
     def slope(self, u: np.ndarray | float) -> np.ndarray:
         k = 2 * np.pi / self.wavelength
-        return self.amp * k * np.cos(k * np.asarray(u, dtype=np.float64) + self.phase)
+        return self.tilt + self.amp * k * np.cos(k * np.asarray(u, dtype=np.float64) + self.phase)
+
+    def p_range(self, u_lo: float, u_hi: float) -> tuple[float, float]:
+        """Bounds of the centre line's p over u in [u_lo, u_hi]."""
+        a, b = self.base + self.tilt * u_lo, self.base + self.tilt * u_hi
+        return min(a, b) - self.amp, max(a, b) + self.amp
 
     @property
     def travel_half(self) -> float:
@@ -70,10 +78,6 @@ class Street:
         """Signed p offset of lane ``lane`` (0 = next to the centre) for travel direction ``d``."""
         sgn = -d if self.axis == 0 else d  # right-hand traffic
         return sgn * (self.median / 2 + (lane + 0.5) * LANE_W)
-
-    def side_of(self, d: int) -> int:
-        """The p side (+1/-1) on which traffic of direction ``d`` drives."""
-        return -d if self.axis == 0 else d
 
     def to_world(self, u: np.ndarray, p: np.ndarray) -> np.ndarray:
         """(N,) u, p -> (N, 2) world x, y."""
@@ -124,6 +128,9 @@ def make_network(rng: np.random.Generator, half_extent: float = 700.0) -> Networ
     """Draw a street grid covering [-half_extent, half_extent]^2 (the ego starts near the origin)."""
     streets: list[Street] = []
     for axis in (0, 1):
+        # streets of one direction share a tilt (so they never cross each other inside the
+        # network), up to ~9 degrees, different for the other direction: skewed intersections
+        tilt = float(rng.uniform(-0.16, 0.16)) if rng.random() < 0.7 else 0.0
         pos = [float(rng.uniform(-30.0, 30.0))]
         while pos[-1] < half_extent:
             pos.append(pos[-1] + float(rng.uniform(75.0, 140.0)))
@@ -150,6 +157,7 @@ def make_network(rng: np.random.Generator, half_extent: float = 700.0) -> Networ
                     verge=float(rng.choice([0.0, 0.0, 1.0, 1.8])),
                     sidewalk=float(rng.uniform(2.0, 4.0)),
                     trees=bool(rng.random() < 0.6),
+                    tilt=tilt + float(rng.uniform(-0.02, 0.02)) if tilt else 0.0,
                 )
             )
     crossings: dict[tuple[int, int], tuple[float, float]] = {}
@@ -219,7 +227,8 @@ def _bezier(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray, n: int = 40) -> np.n
 
 
 def _finish(
-    pts: list[np.ndarray], stop_marks: list[tuple[int, tuple[int, int], int]], event_marks: list[tuple[str, int]] | None = None
+    pts: list[np.ndarray], stop_marks: list[tuple[int, tuple[int, int], int]], event_marks: list[tuple[str, int]] | None = None,
+    wobble: np.ndarray | None = None,
 ) -> Route:
     dense = np.concatenate(pts, 0)
     seg = np.hypot(*np.diff(dense, axis=0).T)
@@ -231,6 +240,8 @@ def _finish(
     xy = np.stack([np.interp(s, cum, dense[:, 0]), np.interp(s, cum, dense[:, 1])], -1)
     if len(xy) < 3:
         xy = np.concatenate([xy, xy[-1:] + [[DS, 0.0]], xy[-1:] + [[2 * DS, 0.0]]], 0)
+    if wobble is not None:
+        xy = xy + _lateral_wobble(xy, wobble)
     g = np.gradient(xy, axis=0)
     heading = np.arctan2(g[:, 1], g[:, 0])
     kappa = np.abs(np.gradient(np.unwrap(heading))) / DS
@@ -246,6 +257,17 @@ def _finish(
     return Route(xy=xy, heading=heading, vlimit=vlim_ahead, stops=stops, events=events)
 
 
+def _lateral_wobble(xy: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """(P, 2) offsets across the path: drivers never hold a lane exactly, they drift and correct
+    (two sinusoids, rows of ``w`` = (amplitude m, wavelength m, phase)), which gives the small
+    steady yaw rates of real driving between the turns."""
+    t = np.gradient(xy, axis=0)
+    t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
+    s = np.arange(len(xy)) * DS
+    off = sum(a * np.sin(2 * np.pi * s / lam + ph) for a, lam, ph in w)
+    return np.stack([-t[:, 1], t[:, 0]], -1) * off[:, None]
+
+
 def build_route(
     net: Network,
     rng: np.random.Generator,
@@ -257,13 +279,15 @@ def build_route(
     pull_radius: float = 130.0,
     lane_change_p: float = 0.3,
     turn_p: float = 0.45,
+    wobble: float = 0.25,
 ) -> Route:
     """A vehicle route from (street sid, direction d, lane, u0) of at least ``length`` metres.
 
     At every intersection the vehicle goes straight or turns (right turns end in the outer lane,
     left turns in the inner one); on 2-lane streets it changes lanes now and then (and before a
     turn when it is in the wrong lane). Beyond ``pull_radius`` from the origin, turns that head
-    back toward the origin are preferred, so routes stay inside the rasterized window.
+    back toward the origin are preferred, so routes stay inside the rasterized window. The driver
+    drifts across the lane by up to about ``wobble`` metres (:func:`_lateral_wobble`).
     """
     st = net.street(sid)
     pts: list[np.ndarray] = []
@@ -349,7 +373,8 @@ def build_route(
         npts += len(arc) - 1
         total += float(np.hypot(*np.diff(arc, axis=0).T).sum())
         st, d, lane, cur_u, off = other, nd, nlane, u_exit, n_off
-    return _finish(pts, marks, events)
+    w = np.stack([rng.uniform(0.4, 1.0, 2) * wobble / 2, rng.uniform(20.0, 50.0, 2), rng.uniform(0, 2 * np.pi, 2)], -1)
+    return _finish(pts, marks, events, w)
 
 
 def sidewalk_route(st: Street, side: int, frac: float, d: int, u0: float, length: float) -> Route:
