@@ -14,6 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from occtens.data.index import IndexError_, SceneIndex
 from occtens.data.labels import LabelError, label_header_problems, label_problems
@@ -99,7 +100,6 @@ def check_index(
 
     bar = None
     if progress and len(paths) >= 50:
-        from tqdm import tqdm
 
         bar = tqdm(total=len(paths), desc="check-data", unit="file", leave=False)
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:  # zlib releases the GIL

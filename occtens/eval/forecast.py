@@ -8,11 +8,13 @@ dict that ``occtens eval forecast`` writes as JSON.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any, Callable
 
 import torch
 from torch.utils.data import Dataset
 
+from occtens.data.forecast_file import save_forecast
 from occtens.eval.batch import pose_kind, predictor_view, window_sizes
 from occtens.eval.loop import EvalConfig, count_all, iterate_batches, report_header
 from occtens.eval.metrics import SemanticIoU
@@ -111,7 +113,6 @@ class ExampleSaver:
     """
 
     def __init__(self, folder: Any, limit: int, grid: GridSpec, predictor_name: str, step_seconds: float):
-        from pathlib import Path
 
         self.folder = Path(folder)
         self.limit = int(limit)
@@ -121,7 +122,6 @@ class ExampleSaver:
         self.saved: list[str] = []
 
     def __call__(self, batch: dict[str, Any], out: dict[str, torch.Tensor]) -> None:
-        from occtens.data.forecast_file import save_forecast
 
         H, _ = window_sizes(batch)
         for b in range(batch["labels"].shape[0]):

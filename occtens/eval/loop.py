@@ -13,7 +13,9 @@ from typing import Any, Callable, Iterator
 
 import torch
 from torch.utils.data import DataLoader, Dataset, Subset
+from tqdm import tqdm
 
+from occtens.data.windows import OccWindows, collate_windows
 from occtens.distributed import ShardSampler, all_reduce_sum, rank_world
 
 __all__ = [
@@ -65,7 +67,6 @@ class EvalConfig:
 
 def make_windows(index: Any, split: str | None, cfg: EvalConfig, load_masks: bool | None = None) -> Dataset:
     """The protocol's window set: every stride-1 window (occworld) or each scene's first (dome)."""
-    from occtens.data.windows import OccWindows
 
     cfg.validate()
     return OccWindows(
@@ -92,11 +93,10 @@ def iterate_batches(
 ) -> Iterator[dict[str, Any]]:
     """This rank's share of ``dataset`` in batches, with a tqdm bar on rank 0."""
     if collate_fn is None:
-        from occtens.data.windows import collate_windows as collate_fn
+        collate_fn = collate_windows
     rank, world = rank_world()
     shard = Subset(dataset, list(ShardSampler(len(dataset), world, rank)))
     loader = DataLoader(shard, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate_fn)
-    from tqdm import tqdm
 
     bar = tqdm(total=len(shard), desc=desc, unit="win", disable=not progress or rank != 0, dynamic_ncols=True)
     try:
@@ -144,7 +144,6 @@ class PoseWindows(Dataset):
     """
 
     def __init__(self, index: Any, split: str | None, cfg: EvalConfig):
-        from occtens.data.windows import OccWindows
 
         cfg.validate()
         self._w = OccWindows(index, split, history=cfg.history, future=cfg.future, stride=1,
@@ -160,6 +159,5 @@ class PoseWindows(Dataset):
 
 def collate_pose_windows(items: list[dict[str, Any]]) -> dict[str, Any]:
     """collate_windows for PoseWindows items: it stacks only the keys present (no labels here)."""
-    from occtens.data.windows import collate_windows
 
     return collate_windows(items)

@@ -15,8 +15,15 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch.utils.data import DataLoader, Subset
+from tqdm import tqdm
 
+from occtens.data.index import SceneIndex
+from occtens.data.windows import OccFrames, collate_frames
 from occtens.distributed import ShardSampler, init_distributed, rank_world, shutdown_distributed
+from occtens.eval.metrics import CodebookUsage, SemanticIoU
+from occtens.io import atomic_write_json, check_output
+from occtens.tokenizer.scene import load_tokenizer
 
 __all__ = ["register", "evaluate_recon", "cmd_recon"]
 
@@ -31,10 +38,7 @@ def evaluate_recon(model, frames, batch_size: int = 1, num_workers: int = 0, dev
     ``seconds``. ``camera_mask`` counts only voxels with ``mask_camera`` = 1 (the dataset must load
     masks). ``max_frames`` evaluates the first N frames (a quick look; the full split is the number).
     """
-    from torch.utils.data import DataLoader, Subset
 
-    from occtens.data.windows import collate_frames
-    from occtens.eval.metrics import CodebookUsage, SemanticIoU
 
     n = len(frames)
     if max_frames is not None:
@@ -52,7 +56,6 @@ def evaluate_recon(model, frames, batch_size: int = 1, num_workers: int = 0, dev
     t0 = time.perf_counter()
     it = loader
     if progress and rank == 0:
-        from tqdm import tqdm
 
         it = tqdm(loader, desc="recon", unit="batch")
     for batch in it:
@@ -101,10 +104,6 @@ def register(evalsub: argparse._SubParsersAction) -> None:
 
 
 def cmd_recon(args: argparse.Namespace) -> int:
-    from occtens.data.index import SceneIndex
-    from occtens.data.windows import OccFrames
-    from occtens.io import atomic_write_json, check_output
-    from occtens.tokenizer.scene import load_tokenizer
 
     out = Path(args.out)
     if out.suffix.lower() != ".json":

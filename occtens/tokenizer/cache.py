@@ -29,8 +29,12 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
 
 from occtens.config import to_dict
+from occtens.data.poses import relative_motions
+from occtens.data.windows import OccFrames, collate_frames
 from occtens.io import atomic_save_npz, atomic_write_json, read_json, safe_component
 
 __all__ = ["tokenize_split", "load_token_cache", "weights_sha256", "load_scene_tokens", "TokenCacheError", "FORMAT", "VERSION"]
@@ -57,10 +61,7 @@ def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_
                    batch_size: int = 4, num_workers: int = 0, device: str | torch.device = "cpu",
                    progress: bool = False, source: dict[str, Any] | None = None) -> dict[str, Any]:
     """Tokenize every frame of ``split`` of ``index`` with ``model`` into ``out_dir``; returns the manifest."""
-    from torch.utils.data import DataLoader
 
-    from occtens.data.poses import relative_motions
-    from occtens.data.windows import OccFrames, collate_frames
 
     out_dir = Path(out_dir)
     frames = OccFrames(index, split)
@@ -73,7 +74,6 @@ def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_
     loader = DataLoader(frames, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate_frames)
     it = loader
     if progress:
-        from tqdm import tqdm
 
         it = tqdm(loader, desc="tokenize", unit="batch")
     entries: list[dict[str, Any]] = []

@@ -1,16 +1,17 @@
-"""``occtens train STAGE ...``: one subcommand per training stage, all on the shared Trainer.
+"""``occtens train tokenizer|world ...``: one subcommand per training stage, all on the shared Trainer.
 
-Each stage is a module listed in :data:`STAGES` with an ``add_cli(stage_subparsers)`` function
-that adds its subcommand using :func:`add_common_args` and runs it through :func:`run_training`;
-adding the world-model stage is a new module plus one line here. The same command line works
-plain (one process) and under ``torchrun --nproc_per_node W -m occtens.cli train STAGE ...``.
+Each stage is a task module (:mod:`occtens.train.tokenizer_stage`, :mod:`occtens.train.world_stage`)
+that knows nothing of the command line; this module adds its subcommand with the shared options
+(:func:`add_common_args`) and runs it through :func:`run_training`. A stage module is imported
+when its command runs, so building the ``occtens`` parser does not load the trainer. The same
+command line works plain (one process) and under ``torchrun --nproc_per_node W -m occtens.cli
+train STAGE ...``.
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
-import importlib
 import json
 import sys
 from pathlib import Path
@@ -19,19 +20,32 @@ from typing import Any
 from occtens.config import to_dict
 from occtens.io import atomic_write_json, check_output
 
-__all__ = ["STAGES", "register", "add_common_args", "preset_overrides", "resolve_preset", "run_training"]
-
-# stage modules in --help order; each defines add_cli(stage_subparsers)
-STAGES = ("occtens.train.tokenizer_stage", "occtens.train.world_stage")
+__all__ = ["register", "add_common_args", "preset_overrides", "resolve_preset", "run_training"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``train`` and its stage subcommands to the ``occtens`` parser."""
-    p = sub.add_parser("train", help="train a stage (tokenizer, ...) on the shared DDP trainer",
+    p = sub.add_parser("train", help="train a stage (tokenizer, world) on the shared DDP trainer",
                        description=__doc__.splitlines()[0])
     stages = p.add_subparsers(dest="stage", metavar="STAGE")
-    for mod in STAGES:
-        importlib.import_module(mod).add_cli(stages)
+    pt = stages.add_parser(
+        "tokenizer",
+        help="train the scene tokenizer (and fit the motion tokenizer)",
+        description="Train the scene tokenizer on single frames of a scene index; the model lands in "
+        "RUN_DIR/config.json + model.safetensors, the motion tokenizer in RUN_DIR/motion_tokenizer.json.",
+    )
+    add_common_args(pt)
+    pt.set_defaults(func=run_tokenizer_stage)
+    pw = stages.add_parser(
+        "world",
+        help="train the TENSFormer world model on a trained tokenizer",
+        description="Tokenize the index's splits with a trained tokenizer (kept in RUN_DIR/tokens) and train "
+        "the TENSFormer on windows of them; the model lands in RUN_DIR/config.json + model.safetensors.",
+    )
+    add_common_args(pw)
+    pw.add_argument("--tokenizer", required=True, metavar="TOK_RUN",
+                    help="a trained tokenizer run (config.json, model.safetensors, motion_tokenizer.json)")
+    pw.set_defaults(func=run_world_stage)
 
     def no_stage(args: argparse.Namespace) -> int:
         p.print_help()
@@ -151,3 +165,38 @@ def run_training(task: Any, train_cfg: Any, args: argparse.Namespace, run_record
 def preset_record(preset: Any, args: argparse.Namespace) -> dict[str, Any]:
     return {"preset": preset.name, "config": to_dict(preset), "data": str(Path(args.data).resolve()),
             "train_split": args.train_split, "val_split": args.val_split or None}
+
+
+def run_tokenizer_stage(args: argparse.Namespace) -> int:
+    """``occtens train tokenizer``."""
+    from occtens.data.index import SceneIndex
+    from occtens.train.tokenizer_stage import TokenizerTask
+
+    preset = resolve_preset(args, "tokenizer_train")
+    index = SceneIndex.load(args.data)
+    task = TokenizerTask(
+        preset.tokenizer, index, recipe=preset.tokenizer_recipe, motion_cfg=preset.motion, index_path=args.data,
+        train_split=args.train_split, val_split=args.val_split or None, seed=preset.tokenizer_train.seed,
+    )
+    return run_training(task, preset.tokenizer_train, args, preset_record(preset, args))
+
+
+def run_world_stage(args: argparse.Namespace) -> int:
+    """``occtens train world``: rank 0 copies the tokenizer and tokenizes the splits, then every rank trains."""
+    from occtens.data.index import SceneIndex
+    from occtens.distributed import decide_on_main, init_distributed
+    from occtens.train.world_stage import WorldTask, prepare_world_run
+
+    preset = resolve_preset(args, "world_train")
+    check_output(args.out, (args.data, args.config, args.tokenizer), folder=True)
+    env = init_distributed(preset.world_train.device)
+    index = SceneIndex.load(args.data)
+    record = decide_on_main(lambda: prepare_world_run(args.tokenizer, index, args.data, args.out,
+                                                      [args.train_split, args.val_split or None],
+                                                      device=str(env.device), progress=not args.no_progress),
+                            env.is_main)
+    task = WorldTask(preset.world, preset.world_recipe, args.out, record, train_split=args.train_split,
+                     val_split=args.val_split or None)
+    run = preset_record(preset, args)
+    run["tokenizer"] = record
+    return run_training(task, preset.world_train, args, run)

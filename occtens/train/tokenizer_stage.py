@@ -34,18 +34,18 @@ import numpy as np
 import torch
 from torch import nn
 
+from occtens.config import from_dict, to_dict
 from occtens.data.check import check_split_headers
 from occtens.data.index import SceneIndex
 from occtens.data.windows import OccFrames, collate_frames
+from occtens.distributed import DistEnv
 from occtens.eval.metrics import CodebookUsage, SemanticIoU
-from occtens.config import from_dict, to_dict
 from occtens.io import atomic_write_json, read_json
 from occtens.pretrained import CheckpointError
 from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig, TokenizerRecipe
 from occtens.tokenizer.losses import TokenizerLoss, class_balanced_weights
 from occtens.tokenizer.motion import MotionTokenizer, MotionTokenizerError, split_motions
 from occtens.tokenizer.scene import SceneTokenizer, save_tokenizer
-from occtens.distributed import DistEnv
 from occtens.train.logging import MetricWindow
 from occtens.train.trainer import TrainTask
 
@@ -290,32 +290,3 @@ class TokenizerTask(TrainTask):
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         if self.model is not None and state.get("quantizer"):
             self.model.quantizer.load_tracking_state(state["quantizer"])
-
-
-# ---------------------------------------------------------------------- CLI: occtens train tokenizer
-
-
-def add_cli(stages: Any) -> None:
-    """``occtens train tokenizer --preset P --data INDEX.json --out RUN_DIR [...]``."""
-    from occtens.train.cli import add_common_args
-
-    p = stages.add_parser(
-        "tokenizer",
-        help="train the scene tokenizer (and fit the motion tokenizer)",
-        description="Train the scene tokenizer on single frames of a scene index; the model lands in "
-        "RUN_DIR/config.json + model.safetensors, the motion tokenizer in RUN_DIR/motion_tokenizer.json.",
-    )
-    add_common_args(p)
-    p.set_defaults(func=_run_cli)
-
-
-def _run_cli(args: Any) -> int:
-    from occtens.train.cli import preset_record, resolve_preset, run_training
-
-    preset = resolve_preset(args, "tokenizer_train")
-    index = SceneIndex.load(args.data)
-    task = TokenizerTask(
-        preset.tokenizer, index, recipe=preset.tokenizer_recipe, motion_cfg=preset.motion, index_path=args.data,
-        train_split=args.train_split, val_split=args.val_split or None, seed=preset.tokenizer_train.seed,
-    )
-    return run_training(task, preset.tokenizer_train, args, preset_record(preset, args))

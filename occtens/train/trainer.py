@@ -50,19 +50,10 @@ import numpy as np
 import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel as DDP
-from torch.utils.data import DataLoader, Dataset
-from torch.utils.data import default_collate
+from torch.utils.data import DataLoader, Dataset, default_collate
+from tqdm import tqdm
 
 from occtens.config import save_config, to_dict
-from occtens.pretrained import CheckpointError, save_pretrained
-from occtens.train.checkpoint import (
-    capture_rng_state,
-    latest_checkpoint,
-    load_checkpoint,
-    restore_rng_state,
-    save_checkpoint,
-)
-from occtens.train.config import TrainConfig
 from occtens.distributed import (
     DistEnv,
     ResumableDistributedSampler,
@@ -74,6 +65,15 @@ from occtens.distributed import (
     decide_on_main,
     init_distributed,
 )
+from occtens.pretrained import CheckpointError, save_pretrained
+from occtens.train.checkpoint import (
+    capture_rng_state,
+    latest_checkpoint,
+    load_checkpoint,
+    restore_rng_state,
+    save_checkpoint,
+)
+from occtens.train.config import TrainConfig
 from occtens.train.logging import CsvLog, MetricWindow, TensorBoardLog
 from occtens.train.schedule import build_scheduler
 
@@ -546,7 +546,6 @@ class Trainer:
     def _progress_bar(self) -> Any:
         if not self.progress:
             return None
-        from tqdm import tqdm
 
         return tqdm(total=self.cfg.max_steps, initial=self.step, desc=f"train {self.task.name}", dynamic_ncols=True,
                     file=sys.stderr)

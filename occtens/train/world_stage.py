@@ -30,12 +30,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from occtens.io import check_output
+from occtens.distributed import DistEnv
 from occtens.pretrained import CheckpointError, save_pretrained
 from occtens.tokenizer.cache import TokenCacheError, load_token_cache, tokenize_split, weights_sha256
 from occtens.tokenizer.motion import MotionTokenizer
 from occtens.tokenizer.scene import SceneTokenizer, load_frozen_tokenizer, load_tokenizer
-from occtens.distributed import DistEnv
 from occtens.train.logging import MetricWindow
 from occtens.train.trainer import TrainTask
 from occtens.world.config import WorldConfig, WorldRecipe
@@ -209,42 +208,3 @@ class WorldTask(TrainTask):
 
     def export(self, model: nn.Module, run_dir: Path) -> None:
         save_pretrained(run_dir, model, self.cfg, extra={"tokenizer": self.tokenizer_record})
-
-
-# ---------------------------------------------------------------------- CLI: occtens train world
-
-
-def add_cli(stages: Any) -> None:
-    """``occtens train world --preset P --data INDEX.json --tokenizer TOK_RUN --out RUN_DIR [...]``."""
-    from occtens.train.cli import add_common_args
-
-    p = stages.add_parser(
-        "world",
-        help="train the TENSFormer world model on a trained tokenizer",
-        description="Tokenize the index's splits with a trained tokenizer (kept in RUN_DIR/tokens) and train "
-        "the TENSFormer on windows of them; the model lands in RUN_DIR/config.json + model.safetensors.",
-    )
-    add_common_args(p)
-    p.add_argument("--tokenizer", required=True, metavar="TOK_RUN",
-                   help="a trained tokenizer run (config.json, model.safetensors, motion_tokenizer.json)")
-    p.set_defaults(func=_run_cli)
-
-
-def _run_cli(args: Any) -> int:
-    from occtens.data.index import SceneIndex
-    from occtens.train.cli import preset_record, resolve_preset, run_training
-    from occtens.distributed import decide_on_main, init_distributed
-
-    preset = resolve_preset(args, "world_train")
-    check_output(args.out, (args.data, args.config, args.tokenizer), folder=True)
-    env = init_distributed(preset.world_train.device)
-    index = SceneIndex.load(args.data)
-    record = decide_on_main(lambda: prepare_world_run(args.tokenizer, index, args.data, args.out,
-                                                      [args.train_split, args.val_split or None],
-                                                      device=str(env.device), progress=not args.no_progress),
-                            env.is_main)
-    task = WorldTask(preset.world, preset.world_recipe, args.out, record, train_split=args.train_split,
-                     val_split=args.val_split or None)
-    run = preset_record(preset, args)
-    run["tokenizer"] = record
-    return run_training(task, preset.world_train, args, run)

@@ -22,10 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
+from occtens.data.forecast_file import is_forecast_file, load_forecast
+from occtens.data.index import SceneIndex
 from occtens.data.labels import load_labels
 from occtens.grid import OCC3D_NUSCENES, OCC3D_WAYMO, GridSpec
 from occtens.viz.animate import save_animation, save_png
-from occtens.data.forecast_file import is_forecast_file, load_forecast
 from occtens.viz.panels import classes_present, compose_grid, forecast_frames, forecast_panel, render_view
 from occtens.viz.render import IsoCamera
 
@@ -100,7 +101,6 @@ def parse_frames(spec: str | None, n: int, where: str) -> range:
 
 def frames_from_index(index_path: str | Path, scene: str | None, frames: str | None) -> tuple[list[FrameItem], GridSpec]:
     """Frames of one scene of a scene index (``scene`` may be omitted when there is one)."""
-    from occtens.data.index import SceneIndex
 
     index_path = Path(index_path)
     idx = SceneIndex.load(index_path)

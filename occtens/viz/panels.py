@@ -11,6 +11,7 @@ from functools import lru_cache
 from typing import Sequence
 
 import numpy as np
+from PIL import Image, ImageDraw, ImageFont
 
 from occtens.grid import GridSpec
 from occtens.viz.render import IsoCamera, render_bev, render_iso
@@ -36,7 +37,6 @@ _TEXT = (20, 20, 20)
 
 @lru_cache(maxsize=8)
 def _font(size: int):
-    from PIL import ImageFont
 
     try:
         return ImageFont.load_default(size=size)
@@ -62,7 +62,6 @@ def classes_present(label_arrays: Sequence[np.ndarray], grid: GridSpec) -> list[
 
 def legend_image(grid: GridSpec, classes: Sequence[int] | None = None, width: int = 800, font_size: int = 13) -> np.ndarray:
     """A colour swatch and name per class, wrapped into rows ``width`` pixels wide."""
-    from PIL import Image, ImageDraw
 
     classes = list(grid.occupied_classes if classes is None else classes)
     sw = font_size
@@ -108,7 +107,6 @@ def compose_grid(
     ``None`` cells stay blank (e.g. no prediction under a history frame). Columns take the widest
     image in them and rows the tallest, so tiles of different views still line up.
     """
-    from PIL import Image, ImageDraw
 
     n_rows = len(cells)
     n_cols = max((len(r) for r in cells), default=0)

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+from PIL import Image, ImageDraw
 
 from occtens.grid import GridSpec
 
@@ -169,7 +170,6 @@ def render_bev(
 
 
 def _draw_bev_overlays(img, grid, scale, ego, trajectories) -> np.ndarray:
-    from PIL import Image, ImageDraw
 
     im = Image.fromarray(img)
     d = ImageDraw.Draw(im)

@@ -26,8 +26,9 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+from PIL import Image
 
-from occtens.io import atomic_write_text
+from occtens.io import atomic_write_bytes, atomic_write_text
 
 __all__ = ["Report", "Section", "table_html"]
 
@@ -91,7 +92,6 @@ def table_html(rows: Sequence[dict[str, Any]], caption: str | None = None, float
 
 
 def _png_bytes(img: np.ndarray) -> bytes:
-    from PIL import Image
 
     a = np.asarray(img)
     if a.ndim not in (2, 3) or a.dtype != np.uint8:
@@ -163,7 +163,6 @@ class Report:
             if im.embed:
                 src = "data:image/png;base64," + base64.b64encode(data).decode("ascii")
             else:
-                from occtens.io import atomic_write_bytes
 
                 name = im.name or f"img_{counter[0]:03d}.png"
                 atomic_write_bytes(out_dir / name, data)

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from occtens.grid import OCC3D_NUSCENES, GridSpec
 from occtens.io import atomic_write_bytes, atomic_write_json
@@ -239,7 +240,6 @@ def generate_dataset(out_dir: str | os.PathLike, cfg: SynthConfig | None = None,
     results: list[SceneResult] = []
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=len(jobs), desc="synth scenes", unit="scene")
     if cfg.workers > 1 and len(jobs) > 1:
