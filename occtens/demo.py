@@ -7,7 +7,8 @@ user sees here is exactly what they would type for their own data:
           -> eval forecast (baselines) -> eval planning -> report.html
 
 Everything lands under ``--out`` (default ``demo_out/``); ``report.html`` there is the page to
-open. ``--quick`` shrinks every stage (tiny preset, a few frames) for a smoke run in about a minute.
+open. ``--quick`` shrinks every stage (3 scenes of 12 frames, 4 tokenizer steps of the ``cpu``
+preset) for a smoke run.
 """
 
 from __future__ import annotations
@@ -230,7 +231,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the pipeline end to end on a synthetic driving world",
                        description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
-    p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of every stage")
+    p.add_argument("--quick", action="store_true", help="small sizes: a smoke run of every stage")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--train-minutes", type=float, default=None, help="wall-clock cap of tokenizer training")
     p.add_argument("--train-steps", type=int, default=None, help="tokenizer optimizer steps (default: the preset's)")

@@ -249,9 +249,6 @@ class TENSFormer(nn.Module):
         """Write the guidance of the previous frame (or the BOS) into stack 3's caches, positions [0, N)."""
         self.generation(ctx_BND, [ctx_BND.shape[1]], caches, pos=0)
 
-    def bos_context(self, batch: int) -> Tensor:
-        return self.bos.expand(batch, -1, -1)
-
     def generation_step(self, x_BMD: Tensor, caches: Sequence[KVCache], start: int) -> Tensor:
         """Stack 3 on one embedded generation block at generation positions [start, start + M):
         hidden states (B, M, D) that predict frame tokens [start, start + M)."""
