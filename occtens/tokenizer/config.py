@@ -58,7 +58,7 @@ class TokenizerLossConfig:
 
 @dataclass
 class TokenizerRecipe:
-    """How the scene tokenizer is trained (read by the tokenizer training task), not what it is.
+    """How the scene tokenizer is trained (read by the tokenizer training stage), not what it is.
 
     Saved with the run's training config (``RUN_DIR/tokenizer_recipe.json``, and the preset in
     ``run.json``); a resume must use the same recipe.

@@ -1,6 +1,6 @@
 """``occtens train tokenizer|world ...``: one subcommand per training stage, all on the shared Trainer.
 
-Each stage is a task module (:mod:`occtens.train.tokenizer_stage`, :mod:`occtens.train.world_stage`)
+Each stage is a stage module (:mod:`occtens.train.tokenizer_stage`, :mod:`occtens.train.world_stage`)
 that knows nothing of the command line; this module adds its subcommand with the shared options
 (:func:`add_common_args`) and runs it through :func:`run_training`. A stage module is imported
 when its command runs, so building the ``occtens`` parser does not load the trainer. The same
@@ -124,8 +124,8 @@ def resolve_preset(args: argparse.Namespace, train_section: str) -> Any:
     return get_preset(args.preset or "cpu", overrides, config_file=args.config)
 
 
-def run_training(task: Any, train_cfg: Any, args: argparse.Namespace, run_record: dict[str, Any]) -> int:
-    """Build the Trainer for ``task``, fit, print a summary on rank 0; map training failures to CLI errors."""
+def run_training(stage: Any, train_cfg: Any, args: argparse.Namespace, run_record: dict[str, Any]) -> int:
+    """Build the Trainer for ``stage``, fit, print a summary on rank 0; map training failures to CLI errors."""
     from occtens.cli import CLIError
     from occtens.distributed import barrier, init_distributed, shutdown_distributed
     from occtens.train.trainer import NonFiniteError, Trainer
@@ -135,7 +135,7 @@ def run_training(task: Any, train_cfg: Any, args: argparse.Namespace, run_record
     trainer = None
     try:
         out = Path(args.out)
-        trainer = Trainer(task, train_cfg, out, resume=args.resume or args.resume_from is not None,
+        trainer = Trainer(stage, train_cfg, out, resume=args.resume or args.resume_from is not None,
                           resume_from=args.resume_from, progress=not args.no_progress,
                           tensorboard=not args.no_tensorboard, env=env)
         if env.is_main:  # after the Trainer accepted the folder (it refuses to overwrite another run)
@@ -150,7 +150,7 @@ def run_training(task: Any, train_cfg: Any, args: argparse.Namespace, run_record
             extra = ""
             if "miou" in val:
                 extra = f"; val recon mIoU {val['miou']:.2f}, IoU {val['iou']:.2f}"
-            print(f"trained {task.name} to step {res.step} (stopped by {res.stopped_by}) in {out}{extra}")
+            print(f"trained {stage.name} to step {res.step} (stopped by {res.stopped_by}) in {out}{extra}")
         barrier()  # (a no-op in one process) no rank tears its group down while another still talks to it
         return 0
     finally:
@@ -170,22 +170,22 @@ def preset_record(preset: Any, args: argparse.Namespace) -> dict[str, Any]:
 def run_tokenizer_stage(args: argparse.Namespace) -> int:
     """``occtens train tokenizer``."""
     from occtens.data.index import SceneIndex
-    from occtens.train.tokenizer_stage import TokenizerTask
+    from occtens.train.tokenizer_stage import TokenizerStage
 
     preset = resolve_preset(args, "tokenizer_train")
     index = SceneIndex.load(args.data)
-    task = TokenizerTask(
+    stage = TokenizerStage(
         preset.tokenizer, index, recipe=preset.tokenizer_recipe, motion_cfg=preset.motion, index_path=args.data,
         train_split=args.train_split, val_split=args.val_split or None, seed=preset.tokenizer_train.seed,
     )
-    return run_training(task, preset.tokenizer_train, args, preset_record(preset, args))
+    return run_training(stage, preset.tokenizer_train, args, preset_record(preset, args))
 
 
 def run_world_stage(args: argparse.Namespace) -> int:
     """``occtens train world``: rank 0 copies the tokenizer and tokenizes the splits, then every rank trains."""
     from occtens.data.index import SceneIndex
     from occtens.distributed import decide_on_main, init_distributed
-    from occtens.train.world_stage import WorldTask, prepare_world_run
+    from occtens.train.world_stage import WorldStage, prepare_world_run
 
     preset = resolve_preset(args, "world_train")
     check_output(args.out, (args.data, args.config, args.tokenizer), folder=True)
@@ -195,8 +195,8 @@ def run_world_stage(args: argparse.Namespace) -> int:
                                                       [args.train_split, args.val_split or None],
                                                       device=str(env.device), progress=not args.no_progress),
                             env.is_main)
-    task = WorldTask(preset.world, preset.world_recipe, args.out, record, train_split=args.train_split,
+    stage = WorldStage(preset.world, preset.world_recipe, args.out, record, train_split=args.train_split,
                      val_split=args.val_split or None)
     run = preset_record(preset, args)
     run["tokenizer"] = record
-    return run_training(task, preset.world_train, args, run)
+    return run_training(stage, preset.world_train, args, run)

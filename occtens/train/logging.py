@@ -29,7 +29,7 @@ __all__ = ["MetricWindow", "CsvLog", "TensorBoardLog", "metric_sum_count"]
 
 
 def metric_sum_count(value: Any, default_count: float) -> tuple[torch.Tensor | float, float | torch.Tensor]:
-    """A task's metric value -> (sum, count).
+    """A stage's metric value -> (sum, count).
 
     A scalar (tensor or number) is a mean over the rank's batch, weighted by ``default_count``
     (the per-rank batch size); a ``(sum, count)`` pair is taken as is, for metrics whose natural

@@ -45,7 +45,7 @@ def build_scheduler(optimizer: torch.optim.Optimizer, cfg: TrainConfig,
                     step: int = 0) -> torch.optim.lr_scheduler.LambdaLR:
     """LambdaLR over every param group, positioned for the update after ``step`` completed updates.
 
-    Each group's rate is its ``initial_lr`` (the peak, ``cfg.lr`` unless the task's groups set
+    Each group's rate is its ``initial_lr`` (the peak, ``cfg.lr`` unless the stage's groups set
     their own) times :func:`lr_factor`, so the default group follows :func:`lr_at`. ``step > 0``
     (a resume) needs the optimizer's ``initial_lr`` entries, which its restored state_dict holds.
     """

@@ -1,6 +1,6 @@
 """Stage 1: train the scene tokenizer (and fit the motion tokenizer) on single occupancy frames.
 
-:class:`TokenizerTask` plugs the tokenizer area's pieces into the shared :class:`Trainer`:
+:class:`TokenizerStage` plugs the tokenizer area's pieces into the shared :class:`Trainer`:
 ``SceneTokenizer`` + ``TokenizerLoss`` on ``OccFrames`` (contracts 4, 7, 10). Per step it logs
 the loss terms, voxel accuracy (all voxels and occupied voxels only, as sums / counts) and the
 fraction of the codebook each scale uses. How it trains is the :class:`TokenizerRecipe` (loss
@@ -47,9 +47,9 @@ from occtens.tokenizer.losses import TokenizerLoss, class_balanced_weights
 from occtens.tokenizer.motion import MotionTokenizer, MotionTokenizerError, split_motions
 from occtens.tokenizer.scene import SceneTokenizer, save_tokenizer
 from occtens.train.logging import MetricWindow
-from occtens.train.trainer import TrainTask
+from occtens.train.trainer import TrainStage
 
-__all__ = ["TokenizerTask", "quantizer_warmup_mix", "random_bev_symmetry", "class_counts",
+__all__ = ["TokenizerStage", "quantizer_warmup_mix", "random_bev_symmetry", "class_counts",
            "MOTION_FILE", "MOTION_REPORT_FILE", "RECIPE_FILE", "load_recipe"]
 
 MOTION_FILE = "motion_tokenizer.json"
@@ -111,7 +111,7 @@ def quantizer_warmup_mix(step: int, warmup: int) -> float:
     return 1.0 if warmup <= 0 else min(1.0, (step + 1) / warmup)
 
 
-class TokenizerTask(TrainTask):
+class TokenizerStage(TrainStage):
     """Scene-tokenizer training on ``OccFrames`` of ``index``'s ``train_split`` (val on ``val_split``)."""
 
     name = "tokenizer"

@@ -1,6 +1,6 @@
-"""The one trainer both stages use: a task says *what* to learn, the Trainer says *how*.
+"""The one trainer both stages use: a stage says *what* to learn, the Trainer says *how*.
 
-A task (:class:`TrainTask`) builds the model and its datasets and turns a batch into
+A stage (:class:`TrainStage`) builds the model and its datasets and turns a batch into
 ``(loss, metrics)``; it knows nothing of devices, processes, precision or checkpoints. The
 :class:`Trainer` applies everything else from outside the model, in the habits of torchtitan /
 lerobot:
@@ -27,7 +27,7 @@ lerobot:
 - rank 0 logs to ``metrics.csv`` and TensorBoard (metrics reduced as sums / counts over ranks)
   and shows a tqdm bar.
 
-Adding a training stage is a new task module (see :mod:`occtens.train.tokenizer_stage`) plus a
+Adding a training stage is a new stage module (see :mod:`occtens.train.tokenizer_stage`) plus a
 CLI subcommand; the trainer does not change.
 """
 
@@ -77,7 +77,7 @@ from occtens.train.config import TrainConfig
 from occtens.train.logging import CsvLog, MetricWindow, TensorBoardLog
 from occtens.train.schedule import build_scheduler
 
-__all__ = ["TrainTask", "Trainer", "TrainResult", "NonFiniteError", "RESUME_MUTABLE_FIELDS", "seed_everything"]
+__all__ = ["TrainStage", "Trainer", "TrainResult", "NonFiniteError", "RESUME_MUTABLE_FIELDS", "seed_everything"]
 
 CKPT_DIR = "checkpoints"
 METRICS_CSV = "metrics.csv"
@@ -95,7 +95,7 @@ class NonFiniteError(FloatingPointError):
     """Training hit a NaN / inf loss or gradient; raised on every rank, before the poisoned update."""
 
 
-class TrainTask:
+class TrainStage:
     """What a training stage provides. Subclass it; override what the stage needs.
 
     Required: :meth:`build_model`, :meth:`train_dataset`, :meth:`training_step`.
@@ -108,7 +108,7 @@ class TrainTask:
     The hooks below receive the bare module.
     """
 
-    name: str = "task"
+    name: str = "stage"
     find_unused_parameters: bool = False  # DDP option, for models whose forward skips parameters
 
     def build_model(self) -> nn.Module:
@@ -164,7 +164,7 @@ class TrainTask:
         """Once, after the model is built (and restored on resume), before the first step."""
 
     def on_step_start(self, model: nn.Module, step: int, env: DistEnv) -> None:
-        """Before each optimizer step and its micro-batches (``step`` = updates done so far): the task's own schedules.
+        """Before each optimizer step and its micro-batches (``step`` = updates done so far): the stage's own schedules.
 
         A pure function of ``step`` keeps a resumed run exact without any saved state.
         """
@@ -180,7 +180,7 @@ class TrainTask:
             save_pretrained(run_dir, model, cfg)
 
     def state_dict(self) -> dict[str, Any]:
-        """This rank's task state that is not in the model's state_dict (saved per rank in checkpoints).
+        """This rank's stage state that is not in the model's state_dict (saved per rank in checkpoints).
 
         Plain containers, numbers and CPU tensors only (checkpoints load with weights_only).
         ``load_state_dict`` gets ``{}`` when a run resumes with another world size.
@@ -266,7 +266,7 @@ class _Loop:
 
 
 class Trainer:
-    """Train ``task`` under ``cfg`` into ``run_dir``. See the module docstring.
+    """Train ``stage`` under ``cfg`` into ``run_dir``. See the module docstring.
 
     ``resume=True`` continues from ``run_dir/checkpoints/latest`` (or ``resume_from``), and starts
     fresh if the run has no checkpoint yet (so a preemptible job can always pass it). Without it,
@@ -275,7 +275,7 @@ class Trainer:
 
     def __init__(
         self,
-        task: TrainTask,
+        stage: TrainStage,
         cfg: TrainConfig,
         run_dir: str | Path,
         *,
@@ -286,7 +286,7 @@ class Trainer:
         env: DistEnv | None = None,
     ) -> None:
         cfg.validate()
-        self.task, self.cfg = task, cfg
+        self.stage, self.cfg = stage, cfg
         self.run_dir = Path(run_dir)
         self.ckpt_root = self.run_dir / CKPT_DIR
         self.env = env or init_distributed(cfg.device)
@@ -310,7 +310,7 @@ class Trainer:
         self._build_data()
         self.model = self._parallel_model()
         self._open_logs(resuming=ckpt_path is not None or resume, tensorboard=tensorboard)
-        task.on_fit_start(self.raw_model, self.run_dir, self.env, resumed=ckpt is not None)
+        stage.on_fit_start(self.raw_model, self.run_dir, self.env, resumed=ckpt is not None)
         self._stop_signal = False
 
     # ------------------------------------------------------------------ set-up
@@ -350,35 +350,35 @@ class Trainer:
         return ckpt
 
     def _build_model(self) -> None:
-        """The task's model on the device, its AdamW and GradScaler; seeded identically on every rank."""
+        """The stage's model on the device, its AdamW and GradScaler; seeded identically on every rank."""
         seed_everything(self.cfg.seed)
-        raw = self.task.build_model()
+        raw = self.stage.build_model()
         if not isinstance(raw, nn.Module):
-            raise TypeError(f"{type(self.task).__name__}.build_model() must return an nn.Module, got {type(raw).__name__}")
+            raise TypeError(f"{type(self.stage).__name__}.build_model() must return an nn.Module, got {type(raw).__name__}")
         self.raw_model = raw.to(self.device)
         self._params = [p for p in self.raw_model.parameters() if p.requires_grad]
         cfg = self.cfg
         self.optimizer = torch.optim.AdamW(
-            self.task.param_groups(self.raw_model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps
+            self.stage.param_groups(self.raw_model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps
         )
         self.scaler = torch.amp.GradScaler("cuda", enabled=(cfg.precision == "fp16"))
 
     def _build_data(self) -> None:
         """The training set (at least one global batch), its resumable sampler, and the val set."""
-        self.train_data = self.task.train_dataset()
+        self.train_data = self.stage.train_dataset()
         n = len(self.train_data)  # type: ignore[arg-type]
         if n == 0:
-            raise ValueError(f"{self.task.data_description()} is empty: nothing to train on")
+            raise ValueError(f"{self.stage.data_description()} is empty: nothing to train on")
         if n < self.cfg.batch_size:
             raise ValueError(
-                f"{self.task.data_description()} has {n} sample(s), fewer than one global batch of "
+                f"{self.stage.data_description()} has {n} sample(s), fewer than one global batch of "
                 f"{self.cfg.batch_size}; lower batch_size or add data"
             )
         self.sampler = ResumableDistributedSampler(
             self.train_data, num_replicas=self.env.world_size, rank=self.env.rank, seed=self.cfg.seed, shuffle=True
         )
         self.batches_per_epoch = (n // self.env.world_size) // self.micro_batch  # micro-batches per rank
-        self.val_data = self.task.val_dataset()
+        self.val_data = self.stage.val_dataset()
 
     def _parallel_model(self) -> nn.Module:
         """The model the training step calls: DDP around the bare module in a multi-process run."""
@@ -387,7 +387,7 @@ class Trainer:
         return DDP(
             self.raw_model,
             device_ids=[self.device.index] if self.device.type == "cuda" else None,
-            find_unused_parameters=self.task.find_unused_parameters,
+            find_unused_parameters=self.stage.find_unused_parameters,
         )
 
     def _open_logs(self, resuming: bool, tensorboard: bool) -> None:
@@ -412,23 +412,24 @@ class Trainer:
         if diff:
             detail = ", ".join(f"{k}: {saved.get(k)!r} -> {now.get(k)!r}" for k in diff)
             raise CheckpointError(f"{path}: cannot resume under a different training config ({detail})")
-        mc = self.task.model_config()
+        mc = self.stage.model_config()
         if mc is not None and ckpt.get("model_config") is not None and ckpt["model_config"] != to_dict(mc):
             s, m = ckpt["model_config"], to_dict(mc)
             keys = sorted(k for k in set(s) | set(m) if s.get(k) != m.get(k))
             raise CheckpointError(f"{path}: the checkpoint's model config differs from this run's in {keys}")
-        if ckpt.get("task") != self.task.name:
-            raise CheckpointError(f"{path}: is a {ckpt.get('task')!r} checkpoint, not {self.task.name!r}")
+        saved = ckpt.get("stage", ckpt.get("task"))  # "task": checkpoints written before the rename
+        if saved != self.stage.name:
+            raise CheckpointError(f"{path}: is a {saved!r} checkpoint, not {self.stage.name!r}")
 
     def _state(self) -> dict[str, Any] | None:
         """The checkpoint dict on rank 0 (None elsewhere); every rank must call it (it gathers)."""
         per_rank = all_gather_objects({"rng": capture_rng_state(self.device), "window": self.window.state_dict(),
-                                       "task": self.task.state_dict()})
+                                       "stage": self.stage.state_dict()})
         if not self.env.is_main:
             return None
-        mc = self.task.model_config()
+        mc = self.stage.model_config()
         return {
-            "task": self.task.name,
+            "stage": self.stage.name,
             "world_size": self.env.world_size,
             "epoch": self.epoch,
             "batch_in_epoch": self.batch_in_epoch,
@@ -439,7 +440,7 @@ class Trainer:
             # for inspection: a resume rebuilds the schedule from the step and the config (lr_at)
             "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else None,
-            "ranks": per_rank,  # per rank: RNG states, open metric window, task state
+            "ranks": per_rank,  # per rank: RNG states, open metric window, stage state
         }
 
     def _restore(self, ckpt: Mapping[str, Any]) -> None:
@@ -457,12 +458,12 @@ class Trainer:
         self._restore_rank_state(ckpt)
 
     def _restore_rank_state(self, ckpt: Mapping[str, Any]) -> None:
-        """This rank's RNG streams, open metric window and task state, when the world size is the same."""
+        """This rank's RNG streams, open metric window and stage state, when the world size is the same."""
         if int(ckpt["world_size"]) == self.env.world_size:
             mine = ckpt["ranks"][self.env.rank]
             restore_rng_state(mine["rng"], self.device)
             self.window.load_state_dict(mine["window"], self.device)
-            self.task.load_state_dict(mine.get("task", {}))
+            self.stage.load_state_dict(mine.get("stage", mine.get("task", {})))
             return
         warnings.warn(
             f"resuming a {ckpt['world_size']}-process checkpoint with {self.env.world_size} processes: "
@@ -470,7 +471,7 @@ class Trainer:
             stacklevel=3,
         )
         seed_everything(self.cfg.seed + 1 + self.env.rank + 7919 * self.step)
-        self.task.load_state_dict({})  # per-rank task state does not map onto another world size
+        self.stage.load_state_dict({})  # per-rank stage state does not map onto another world size
 
     def save(self) -> Path | None:
         """Write a checkpoint of the current state (all ranks call; rank 0 writes)."""
@@ -494,7 +495,7 @@ class Trainer:
             sampler=sampler,
             drop_last=isinstance(sampler, ResumableDistributedSampler),
             num_workers=nw,
-            collate_fn=self.task.collate,
+            collate_fn=self.stage.collate,
             pin_memory=self.device.type == "cuda",
             worker_init_fn=_worker_init if nw > 0 else None,
             generator=g,  # worker seeds come from here, not from the global RNG (which resume restores)
@@ -517,7 +518,7 @@ class Trainer:
                 self.batch_in_epoch += 1
                 yield batch
             if not got and self.batch_in_epoch == 0:  # pragma: no cover - ruled out by the size check
-                raise ValueError(f"{self.task.data_description()} yields no full batch")
+                raise ValueError(f"{self.stage.data_description()} yields no full batch")
             self.epoch += 1
             self.batch_in_epoch = 0
 
@@ -547,7 +548,7 @@ class Trainer:
         if not self.progress:
             return None
 
-        return tqdm(total=self.cfg.max_steps, initial=self.step, desc=f"train {self.task.name}", dynamic_ncols=True,
+        return tqdm(total=self.cfg.max_steps, initial=self.step, desc=f"train {self.stage.name}", dynamic_ncols=True,
                     file=sys.stderr)
 
     def fit(self, stop_at_step: int | None = None) -> TrainResult:
@@ -591,14 +592,14 @@ class Trainer:
 
     def _train_step(self, batches: Iterator[Any], deadline: float | None) -> tuple[float, float, str | None]:
         """One optimizer update; returns the step's loss (mean over ranks), the lr it used, the agreed stop."""
-        self.task.on_step_start(self.raw_model, self.step, self.env)
+        self.stage.on_step_start(self.raw_model, self.step, self.env)
         loss = self._accumulate_gradients(batches)
         if self.scaler.is_enabled():
             self.scaler.unscale_(self.optimizer)
         gnorm = torch.nn.utils.clip_grad_norm_(self._params, self.cfg.grad_clip or math.inf)
         loss_mean, stop = self._agree(loss, gnorm, time_up=deadline is not None and time.monotonic() >= deadline)
         lr = self._update()
-        extra = self.task.on_step_end(self.raw_model, self.step, self.env)
+        extra = self.stage.on_step_end(self.raw_model, self.step, self.env)
         # per-step values count for the rank's whole share of the global batch, like the micro-batch means
         self.window.add({"grad_norm": gnorm.detach().float(), **(extra or {})},
                         default_count=self.micro_batch * self.cfg.grad_accum)
@@ -617,7 +618,7 @@ class Trainer:
             batch = _to_device(next(batches), self.device)
             with self._grad_sync(last=i == accum - 1):
                 with self._autocast():
-                    loss, metrics = self.task.training_step(self.model, batch)
+                    loss, metrics = self.stage.training_step(self.model, batch)
                 loss32 = self._scalar_loss(loss)
                 self._backward(loss32 / accum)
             self.window.add({**metrics, "loss": loss32.detach()}, default_count=self.micro_batch)
@@ -633,7 +634,7 @@ class Trainer:
 
     def _scalar_loss(self, loss: Any) -> torch.Tensor:
         if not isinstance(loss, torch.Tensor) or loss.numel() != 1:
-            raise TypeError(f"{type(self.task).__name__}.training_step must return a scalar loss tensor")
+            raise TypeError(f"{type(self.stage).__name__}.training_step must return a scalar loss tensor")
         return loss.float().reshape(())
 
     def _backward(self, loss: torch.Tensor) -> None:
@@ -724,7 +725,7 @@ class Trainer:
         else:
             ckpt = latest_checkpoint(self.ckpt_root) if self.env.is_main else None
         if self.env.is_main:
-            self.task.export(self.raw_model, self.run_dir)
+            self.stage.export(self.raw_model, self.run_dir)
         barrier()
         self.close()
         return TrainResult(step=self.step, stopped_by=loop.stopped_by, run_dir=self.run_dir, checkpoint=ckpt,
@@ -744,7 +745,7 @@ class Trainer:
             self.tb.log(self.step, split, metrics)
 
     def validate(self) -> dict[str, float]:
-        """Run the task's validation on the val split (each rank its shard, in micro-batches); log on rank 0."""
+        """Run the stage's validation on the val split (each rank its shard, in micro-batches); log on rank 0."""
         if self.val_data is None:
             return {}
         n = len(self.val_data)  # type: ignore[arg-type]
@@ -768,7 +769,7 @@ class Trainer:
         rng = capture_rng_state(self.device)
         try:
             with torch.no_grad(), self._autocast():
-                metrics = dict(self.task.validate(self.raw_model, batches(), self.env))
+                metrics = dict(self.stage.validate(self.raw_model, batches(), self.env))
         finally:
             restore_rng_state(rng, self.device)
             self.raw_model.train()

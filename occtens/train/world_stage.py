@@ -1,6 +1,6 @@
 """Stage 2: train the TENSFormer world model on token windows of a frozen tokenizer.
 
-:class:`WorldTask` plugs the world area into the shared :class:`Trainer`: ``TENSFormer`` on
+:class:`WorldStage` plugs the world area into the shared :class:`Trainer`: ``TENSFormer`` on
 :class:`~occtens.world.data.TokenWindows` of a token cache. Per step: the frozen scene tokenizer
 builds the next-scale inputs of every frame (float32, no gradient), the model gives the
 teacher-forced logits of the whole window in one pass, and the loss is
@@ -36,12 +36,12 @@ from occtens.tokenizer.cache import TokenCacheError, load_token_cache, tokenize_
 from occtens.tokenizer.motion import MotionTokenizer
 from occtens.tokenizer.scene import SceneTokenizer, load_frozen_tokenizer, load_tokenizer
 from occtens.train.logging import MetricWindow
-from occtens.train.trainer import TrainTask
+from occtens.train.trainer import TrainStage
 from occtens.world.config import WorldConfig, WorldRecipe
 from occtens.world.data import TokenWindows, collate_token_windows
 from occtens.world.model import TENSFormer, unflatten_scales
 
-__all__ = ["WorldTask", "world_loss", "progressive_scales", "prepare_world_run", "TOKENIZER_DIR", "MOTION_FILE"]
+__all__ = ["WorldStage", "world_loss", "progressive_scales", "prepare_world_run", "TOKENIZER_DIR", "MOTION_FILE"]
 
 TOKENIZER_DIR = "tokenizer"
 MOTION_FILE = "motion_tokenizer.json"
@@ -131,7 +131,7 @@ def prepare_world_run(tokenizer_dir: str | Path, index: Any, index_path: str | P
     return {"source": str(src.resolve()), "weights_sha256": sha, "motion_vocab_size": motion.vocab_size}
 
 
-class WorldTask(TrainTask):
+class WorldStage(TrainStage):
     """World-model training on the token caches of ``run_dir`` (made by :func:`prepare_world_run`)."""
 
     name = "world"

@@ -24,7 +24,7 @@ from safetensors.torch import load_file
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from train_toy_task import ToyTask  # noqa: E402
+from train_toy_stage import ToyStage  # noqa: E402
 
 from occtens.train.config import TrainConfig  # noqa: E402
 from occtens.train.trainer import Trainer, seed_everything  # noqa: E402
@@ -58,7 +58,7 @@ def _assert_follows_single_process(single_dir, ddp_dir, cfg):
     """Weights within 1e-6 of the single-process run (and moved far more), the same per-step train losses."""
     a, b = load_file(single_dir / "model.safetensors"), load_file(ddp_dir / "model.safetensors")
     seed_everything(cfg.seed)  # the trainer seeds this way before build_model: the initial weights
-    init = ToyTask().build_model().state_dict()
+    init = ToyStage().build_model().state_dict()
     assert set(a) == set(b) == set(init)
     moved = 0.0
     for k in a:
@@ -79,7 +79,7 @@ def single_process_run(tmp_path_factory):
     """The reference: one process, the global batch of 4 in one pass, 5 steps (one epoch of 20 samples)."""
     cfg = _cfg(5, 4)
     run_dir = tmp_path_factory.mktemp("single")
-    Trainer(ToyTask(n_train=20, n_val=7), cfg, run_dir, progress=False, tensorboard=False).fit()
+    Trainer(ToyStage(n_train=20, n_val=7), cfg, run_dir, progress=False, tensorboard=False).fit()
     return run_dir, cfg
 
 
@@ -126,9 +126,9 @@ def test_two_process_checkpoint_resumes_in_one_process(tmp_path):
     _torchrun(tmp_path / "mixed", steps, batch, "--stop-at", 3)
     cfg = _cfg(steps, batch)
     with pytest.warns(UserWarning, match="resuming a 2-process checkpoint with 1 processes"):
-        Trainer(ToyTask(n_train=20, n_val=7), cfg, tmp_path / "mixed", resume=True, progress=False,
+        Trainer(ToyStage(n_train=20, n_val=7), cfg, tmp_path / "mixed", resume=True, progress=False,
                 tensorboard=False).fit()
-    Trainer(ToyTask(n_train=20, n_val=7), cfg, tmp_path / "single", progress=False, tensorboard=False).fit()
+    Trainer(ToyStage(n_train=20, n_val=7), cfg, tmp_path / "single", progress=False, tensorboard=False).fit()
     a, b = load_file(tmp_path / "single" / "model.safetensors"), load_file(tmp_path / "mixed" / "model.safetensors")
     for k in a:
         torch.testing.assert_close(b[k], a[k], rtol=0, atol=1e-6)

@@ -27,7 +27,7 @@ from occtens.presets import tiny  # noqa: E402
 from occtens.tokenizer import load_tokenizer  # noqa: E402
 from occtens.tokenizer.motion import MotionTokenizer  # noqa: E402
 from occtens.train.checkpoint import latest_checkpoint, load_checkpoint  # noqa: E402
-from occtens.train.tokenizer_stage import TokenizerTask, load_recipe  # noqa: E402
+from occtens.train.tokenizer_stage import TokenizerStage, load_recipe  # noqa: E402
 from occtens.train.trainer import Trainer  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
@@ -78,17 +78,17 @@ def test_cli_trains_two_steps_and_exports(tiny_index, tmp_path, capsys):
 def _task(index_path, **recipe_kw):
     p = tiny()
     recipe = dataclasses.replace(p.tokenizer_recipe, **recipe_kw)
-    return TokenizerTask(p.tokenizer, SceneIndex.load(index_path), recipe=recipe, motion_cfg=p.motion,
+    return TokenizerStage(p.tokenizer, SceneIndex.load(index_path), recipe=recipe, motion_cfg=p.motion,
                          index_path=index_path), p
 
 
 def test_resume_is_bit_exact_with_dead_code_restarts(tiny_index, tmp_path):
     """restart_every=3, stop at 2: the restart at step 3 needs the usage counts and residual bank of
 
-    steps 1-2, which live outside the model's state_dict (task state, saved per rank)."""
-    task, p = _task(tiny_index, restart_every=3)
+    steps 1-2, which live outside the model's state_dict (stage state, saved per rank)."""
+    stage, p = _task(tiny_index, restart_every=3)
     cfg = dataclasses.replace(p.tokenizer_train, max_steps=4, ckpt_every=100, val_every=0, log_every=1)
-    Trainer(task, cfg, tmp_path / "full", progress=False, tensorboard=False).fit()
+    Trainer(stage, cfg, tmp_path / "full", progress=False, tensorboard=False).fit()
     t1, _ = _task(tiny_index, restart_every=3)
     Trainer(t1, cfg, tmp_path / "split", progress=False, tensorboard=False).fit(stop_at_step=2)
     t2, _ = _task(tiny_index, restart_every=3)
@@ -113,8 +113,8 @@ def test_quantizer_warmup_schedule_is_logged_and_resumes_exactly(tiny_index, tmp
     cfg = dataclasses.replace(p.tokenizer_train, max_steps=4, ckpt_every=100, val_every=0, log_every=1)
     runs = {}
     for name, warm in (("full", 3), ("plain", 0)):
-        task, _ = _task(tiny_index, quantizer_warmup=warm)
-        Trainer(task, cfg, tmp_path / name, progress=False, tensorboard=False).fit()
+        stage, _ = _task(tiny_index, quantizer_warmup=warm)
+        Trainer(stage, cfg, tmp_path / name, progress=False, tensorboard=False).fit()
         runs[name] = load_file(tmp_path / name / "model.safetensors")
     mix = [float(r["quantizer_mix"]) for r in _rows(tmp_path / "full") if r["split"] == "train"]
     np.testing.assert_allclose(mix, [1 / 3, 2 / 3, 1.0, 1.0])
@@ -147,9 +147,9 @@ def test_random_bev_symmetry_draws_all_eight_and_keeps_columns():
 
 
 def test_resume_is_bit_exact_with_augmentation(tiny_index, tmp_path):
-    task, p = _task(tiny_index, augment=True)
+    stage, p = _task(tiny_index, augment=True)
     cfg = dataclasses.replace(p.tokenizer_train, max_steps=4, ckpt_every=100, val_every=0, log_every=1)
-    Trainer(task, cfg, tmp_path / "full", progress=False, tensorboard=False).fit()
+    Trainer(stage, cfg, tmp_path / "full", progress=False, tensorboard=False).fit()
     Trainer(_task(tiny_index, augment=True)[0], cfg, tmp_path / "split", progress=False, tensorboard=False).fit(stop_at_step=2)
     Trainer(_task(tiny_index, augment=True)[0], cfg, tmp_path / "split", progress=False, tensorboard=False,
             resume=True).fit()
@@ -172,7 +172,7 @@ def test_grid_mismatch_is_a_clear_error(tmp_path):
                      splits={"train": [], "val": []})
     path = idx.save(tmp_path / "index.json")
     with pytest.raises(ValueError, match=r"index.json: data grid .* does not fit the tokenizer \(grid .*: shape \(200, 200, 16\)"):
-        TokenizerTask(tiny().tokenizer, SceneIndex.load(path), index_path=path)
+        TokenizerStage(tiny().tokenizer, SceneIndex.load(path), index_path=path)
 
 
 def test_empty_train_split_is_a_clear_cli_error(tmp_path, capsys):
@@ -258,12 +258,12 @@ def test_class_balance_fits_weights_from_the_train_split_into_the_saved_recipe(t
     p = tiny()
     loss = dataclasses.replace(p.tokenizer_recipe.loss, class_balance=0.5)
     recipe = dataclasses.replace(p.tokenizer_recipe, loss=loss)
-    task = TokenizerTask(p.tokenizer, index, recipe=recipe, motion_cfg=p.motion, index_path=tiny_index)
+    stage = TokenizerStage(p.tokenizer, index, recipe=recipe, motion_cfg=p.motion, index_path=tiny_index)
     expected = class_balanced_weights(class_counts(frames, 18), 0.5)
-    assert task.recipe.loss.class_weights == pytest.approx(expected)
+    assert stage.recipe.loss.class_weights == pytest.approx(expected)
     assert max(expected) > 1.0 > min(expected)  # rare classes up, free down
     tcfg = dataclasses.replace(p.tokenizer_train, max_steps=1, ckpt_every=100, val_every=0, log_every=1)
-    Trainer(task, tcfg, tmp_path / "run", progress=False, tensorboard=False).fit()
+    Trainer(stage, tcfg, tmp_path / "run", progress=False, tensorboard=False).fit()
     saved = load_recipe(tmp_path / "run")
-    assert saved.loss.class_weights == pytest.approx(expected) and saved == task.recipe
+    assert saved.loss.class_weights == pytest.approx(expected) and saved == stage.recipe
     assert load_tokenizer(tmp_path / "run").cfg == p.tokenizer

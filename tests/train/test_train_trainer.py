@@ -1,4 +1,4 @@
-"""The trainer on a toy task: bit-exact resume, NaN/inf guard, data errors, limits, export, validation."""
+"""The trainer on a toy stage: bit-exact resume, NaN/inf guard, data errors, limits, export, validation."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from train_toy_task import ToyConfig, ToyData, ToyNet, ToyTask  # noqa: E402
+from train_toy_stage import ToyConfig, ToyData, ToyNet, ToyStage  # noqa: E402
 
 from occtens.pretrained import CheckpointError, load_pretrained_state  # noqa: E402
 from occtens.train.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint  # noqa: E402
@@ -27,8 +27,8 @@ def _cfg(**kw) -> TrainConfig:
     return TrainConfig(**base)
 
 
-def _trainer(run_dir, cfg, task=None, **kw) -> Trainer:
-    return Trainer(task or ToyTask(cfg=ToyConfig(dropout=0.3)), cfg, run_dir, progress=False, tensorboard=False, **kw)
+def _trainer(run_dir, cfg, stage=None, **kw) -> Trainer:
+    return Trainer(stage or ToyStage(cfg=ToyConfig(dropout=0.3)), cfg, run_dir, progress=False, tensorboard=False, **kw)
 
 
 def _rows(run_dir):
@@ -49,8 +49,8 @@ def _assert_same_training_state(dir_a, dir_b):
     assert torch.equal(a["ranks"][0]["rng"]["torch"], b["ranks"][0]["rng"]["torch"])
 
 
-def _task20():
-    return ToyTask(n_train=20, cfg=ToyConfig(dropout=0.3))
+def _stage20():
+    return ToyStage(n_train=20, cfg=ToyConfig(dropout=0.3))
 
 
 @pytest.mark.parametrize("num_workers, stop_at, grad_accum", [(0, 3, 1), (0, 5, 1), (2, 3, 1), (0, 3, 2), (0, 5, 2)])
@@ -63,10 +63,10 @@ def test_stop_and_resume_is_bit_exact(tmp_path, num_workers, stop_at, grad_accum
     (10 per epoch) and every micro-batch draws its own dropout masks.
     """
     cfg = _cfg(num_workers=num_workers, val_every=4, grad_accum=grad_accum)
-    full = _trainer(tmp_path / "full", cfg, task=_task20()).fit()
-    first = _trainer(tmp_path / "split", cfg, task=_task20()).fit(stop_at_step=stop_at)
+    full = _trainer(tmp_path / "full", cfg, stage=_stage20()).fit()
+    first = _trainer(tmp_path / "split", cfg, stage=_stage20()).fit(stop_at_step=stop_at)
     assert first.step == stop_at and first.stopped_by == "stop_at" and first.checkpoint is not None
-    second = _trainer(tmp_path / "split", cfg, task=_task20(), resume=True).fit()
+    second = _trainer(tmp_path / "split", cfg, stage=_stage20(), resume=True).fit()
     assert full.step == second.step == 6
     _assert_same_training_state(tmp_path / "full", tmp_path / "split")
     ra, rb = _rows(tmp_path / "full"), _rows(tmp_path / "split")
@@ -94,9 +94,9 @@ def test_gradient_accumulation_equals_the_whole_batch(tmp_path):
     and so does validation, which runs in micro-batches too.
     """
     cfg = _cfg(max_steps=6, log_every=1)
-    whole, accum = ToyTask(n_train=20), ToyTask(n_train=20)
-    a = _trainer(tmp_path / "whole", cfg, task=whole).fit()
-    b = _trainer(tmp_path / "accum", dataclasses.replace(cfg, grad_accum=2), task=accum).fit()
+    whole, accum = ToyStage(n_train=20), ToyStage(n_train=20)
+    a = _trainer(tmp_path / "whole", cfg, stage=whole).fit()
+    b = _trainer(tmp_path / "accum", dataclasses.replace(cfg, grad_accum=2), stage=accum).fit()
     assert (whole.calls, accum.calls) == (6, 12)
     ta = load_checkpoint(latest_checkpoint(tmp_path / "whole" / "checkpoints"))
     tb = load_checkpoint(latest_checkpoint(tmp_path / "accum" / "checkpoints"))
@@ -129,9 +129,9 @@ def test_crash_and_resume_from_last_periodic_checkpoint(tmp_path):
     """A process that dies in step 5 (after the step-4 checkpoint) resumes to the uninterrupted result."""
     cfg = _cfg(ckpt_every=2)
     _trainer(tmp_path / "full", cfg).fit()
-    crashing = ToyTask(cfg=ToyConfig(dropout=0.3), crash_at_call=5)
+    crashing = ToyStage(cfg=ToyConfig(dropout=0.3), crash_at_call=5)
     with pytest.raises(RuntimeError, match="simulated crash"):
-        _trainer(tmp_path / "crash", cfg, task=crashing).fit()
+        _trainer(tmp_path / "crash", cfg, stage=crashing).fit()
     assert latest_checkpoint(tmp_path / "crash" / "checkpoints").name == "step_00000004"
     assert not (tmp_path / "crash" / "model.safetensors").exists()  # no export from a crashed run
     res = _trainer(tmp_path / "crash", cfg, resume=True).fit()
@@ -144,7 +144,7 @@ def test_crash_and_resume_from_last_periodic_checkpoint(tmp_path):
 def test_nan_loss_stops_naming_the_step_without_checkpoint(tmp_path):
     cfg = _cfg(ckpt_every=1)
     with pytest.raises(NonFiniteError, match=r"step 3: the loss is not finite.*last good checkpoint: .*step_00000002"):
-        _trainer(tmp_path, cfg, task=ToyTask(nan_at_call=3)).fit()
+        _trainer(tmp_path, cfg, stage=ToyStage(nan_at_call=3)).fit()
     assert [s for s, _ in list_checkpoints(tmp_path / "checkpoints")] == [1, 2]
     assert latest_checkpoint(tmp_path / "checkpoints").name == "step_00000002"
     assert not (tmp_path / "model.safetensors").exists()
@@ -155,7 +155,7 @@ def test_nan_loss_stops_naming_the_step_without_checkpoint(tmp_path):
 
 def test_inf_gradient_stops_naming_the_step(tmp_path):
     cfg = _cfg(ckpt_every=1)
-    tr = _trainer(tmp_path, cfg, task=ToyTask(inf_grad_at_call=2))
+    tr = _trainer(tmp_path, cfg, stage=ToyStage(inf_grad_at_call=2))
     before = {k: v.clone() for k, v in tr.raw_model.state_dict().items()}
     with pytest.raises(NonFiniteError, match=r"step 2: the gradient norm is not finite"):
         tr.fit()
@@ -167,9 +167,9 @@ def test_inf_gradient_stops_naming_the_step(tmp_path):
 
 def test_empty_and_too_small_datasets_are_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="the toy training set is empty"):
-        _trainer(tmp_path / "a", _cfg(), task=ToyTask(n_train=0))
+        _trainer(tmp_path / "a", _cfg(), stage=ToyStage(n_train=0))
     with pytest.raises(ValueError, match="has 3 sample.*fewer than one global batch of 4"):
-        _trainer(tmp_path / "b", _cfg(), task=ToyTask(n_train=3))
+        _trainer(tmp_path / "b", _cfg(), stage=ToyStage(n_train=3))
 
 
 def test_existing_run_needs_resume_and_same_config(tmp_path):
@@ -179,7 +179,7 @@ def test_existing_run_needs_resume_and_same_config(tmp_path):
     with pytest.raises(CheckpointError, match=r"different training config \(lr: 0.01 -> 0.02\)"):
         _trainer(tmp_path, _cfg(max_steps=2, warmup_steps=1, lr=2e-2), resume=True)
     with pytest.raises(CheckpointError, match="model config differs.*hidden"):
-        _trainer(tmp_path, _cfg(max_steps=2, warmup_steps=1), task=ToyTask(cfg=ToyConfig(hidden=8)), resume=True)
+        _trainer(tmp_path, _cfg(max_steps=2, warmup_steps=1), stage=ToyStage(cfg=ToyConfig(hidden=8)), resume=True)
     # extending max_steps is allowed: the run continues from step 2 to 4
     res = _trainer(tmp_path, _cfg(max_steps=4, warmup_steps=1), resume=True).fit()
     assert res.step == 4
@@ -220,10 +220,10 @@ def test_export_and_validation_sums(tmp_path):
     (batches of 4, 4, 2: a mean of batch means would weigh the last two samples double).
     """
     cfg = _cfg(max_steps=3, warmup_steps=1)
-    task = ToyTask(n_val=10)
-    res = _trainer(tmp_path, cfg, task=task).fit()
-    model = load_pretrained_state(tmp_path, ToyNet(task.cfg), task.cfg).eval()
-    val = ToyData(10, task.cfg.dim_in, seed=456)
+    stage = ToyStage(n_val=10)
+    res = _trainer(tmp_path, cfg, stage=stage).fit()
+    model = load_pretrained_state(tmp_path, ToyNet(stage.cfg), stage.cfg).eval()
+    val = ToyData(10, stage.cfg.dim_in, seed=456)
     with torch.no_grad():
         want = ((model(val.x) - val.y) ** 2).mean().item()
     assert res.last_val_metrics["mse"] == pytest.approx(want, rel=1e-6)
@@ -249,10 +249,27 @@ def test_tensorboard_has_no_duplicate_steps_after_resume(tmp_path):
 
     cfg = _cfg(log_every=1, ckpt_every=2)
     with pytest.raises(RuntimeError, match="simulated crash"):
-        Trainer(ToyTask(crash_at_call=6), cfg, tmp_path, progress=False).fit()
-    Trainer(ToyTask(), cfg, tmp_path, progress=False, resume=True).fit()
+        Trainer(ToyStage(crash_at_call=6), cfg, tmp_path, progress=False).fit()
+    Trainer(ToyStage(), cfg, tmp_path, progress=False, resume=True).fit()
     ea = event_accumulator.EventAccumulator(str(tmp_path / "tb"))
     ea.Reload()
     assert [e.step for e in ea.Scalars("train/loss")] == [1, 2, 3, 4, 5, 6]
     csv_steps = [r["step"] for r in _rows(tmp_path) if r["split"] == "train"]
     assert csv_steps == ["1", "2", "3", "4", "5", "6"]
+
+
+def test_checkpoint_naming_its_stage_task_resumes(tmp_path):
+    """Checkpoints written before "task" was renamed "stage" name their stage (and its per-rank
+    state) under the old key; they still resume, and another stage is still refused."""
+    cfg = _cfg(max_steps=2, warmup_steps=1)
+    _trainer(tmp_path, cfg).fit()
+    ckpt = load_checkpoint(latest_checkpoint(tmp_path / "checkpoints"))
+    ckpt["task"] = ckpt.pop("stage")
+    for r in ckpt["ranks"]:
+        r["task"] = r.pop("stage")
+    tr = _trainer(tmp_path, dataclasses.replace(cfg, max_steps=3), resume=True)
+    tr._check_resumable(ckpt, tmp_path / "old")  # no error
+    tr._restore_rank_state(ckpt)
+    ckpt["task"] = "tokenizer"
+    with pytest.raises(CheckpointError, match="is a 'tokenizer' checkpoint"):
+        tr._check_resumable(ckpt, tmp_path / "old")

@@ -1,4 +1,4 @@
-"""Run as a subprocess by test_train_kill.py: the toy task, slowed down so that it can be killed mid-run.
+"""Run as a subprocess by test_train_kill.py: the toy stage, slowed down so that it can be killed mid-run.
 
 Usage: python train_kill_worker.py RUN_DIR MAX_STEPS [--resume] [--grad-accum A]
 """
@@ -11,13 +11,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from train_toy_task import ToyConfig, ToyTask  # noqa: E402
+from train_toy_stage import ToyConfig, ToyStage  # noqa: E402
 
 from occtens.train.config import TrainConfig  # noqa: E402
 from occtens.train.trainer import Trainer  # noqa: E402
 
 
-class SlowToy(ToyTask):
+class SlowToy(ToyStage):
     def training_step(self, model, batch):
         time.sleep(0.01)  # wall time only: no effect on the numbers
         return super().training_step(model, batch)

@@ -1,4 +1,4 @@
-"""A toy training task for the trainer's tests: a small MLP regressing random tensors.
+"""A toy training stage for the trainer's tests: a small MLP regressing random tensors.
 
 Deterministic per index (the dataset is generated from a seed once), so data order is the only
 thing the sampler decides; optional dropout exercises the RNG state a resume must restore.
@@ -12,7 +12,7 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
-from occtens.train.trainer import TrainTask
+from occtens.train.trainer import TrainStage
 
 
 @dataclass
@@ -51,7 +51,7 @@ class ToyNet(nn.Module):
         return self.net(x_BD)
 
 
-class ToyTask(TrainTask):
+class ToyStage(TrainStage):
     name = "toy"
 
     def __init__(self, n_train: int = 40, n_val: int = 10, cfg: ToyConfig | None = None,
