@@ -27,19 +27,22 @@ sampling=..., poses=...) -> Predictor``: :func:`load_predictor` below calls it f
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import torch
 
 import occtens.world as world
+from occtens.config import from_dict, to_dict
 from occtens.eval.baselines import BASELINE_NAMES, BASELINES
 from occtens.eval.batch import POSE_KINDS, pose_kind
 from occtens.grid import GridSpec
+from occtens.world.config import SamplingConfig
 
 __all__ = ["Predictor", "ControllablePredictor", "SAMPLING_KEYS", "check_sampling", "make_baseline", "load_predictor"]
 
-SAMPLING_KEYS = ("temperature", "top_k", "top_p", "seed")
+SAMPLING_KEYS = tuple(f.name for f in dataclasses.fields(SamplingConfig))
 
 
 @runtime_checkable
@@ -55,22 +58,16 @@ class ControllablePredictor(Predictor, Protocol):
 
 
 def check_sampling(sampling: dict[str, Any] | None) -> dict[str, Any] | None:
-    """Validate a sampling dict ``{"temperature": float > 0, "top_k": int >= 1 | None,
-    "top_p": float in (0, 1] | None, "seed": int}``; None means greedy decoding."""
+    """Validate a sampling dict (exactly the fields of :class:`occtens.world.config.SamplingConfig`,
+    typed and ranged by it); None means greedy decoding, so a given temperature must be > 0."""
     if sampling is None:
         return None
     if set(sampling) != set(SAMPLING_KEYS):
         raise ValueError(f"sampling must have exactly the keys {SAMPLING_KEYS}, got {sorted(sampling)}")
-    t, k, p, seed = (sampling[key] for key in SAMPLING_KEYS)
-    if isinstance(t, bool) or not isinstance(t, (int, float)) or not t > 0:
-        raise ValueError(f"sampling temperature must be > 0, got {t!r}")
-    if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 1):
-        raise ValueError(f"sampling top_k must be an int >= 1 or None, got {k!r}")
-    if p is not None and (isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 < p <= 1):
-        raise ValueError(f"sampling top_p must be in (0, 1] or None, got {p!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise ValueError(f"sampling seed must be an int, got {seed!r}")
-    return {"temperature": float(t), "top_k": k, "top_p": None if p is None else float(p), "seed": seed}
+    cfg = from_dict(SamplingConfig, sampling)
+    if cfg.temperature == 0:
+        raise ValueError("sampling temperature must be > 0 (give no sampling options for greedy decoding)")
+    return to_dict(cfg)
 
 
 def make_baseline(name: str, grid: GridSpec) -> Predictor:

@@ -173,9 +173,3 @@ class SamplingConfig:
         if self.top_p is not None and not 0 < self.top_p <= 1:
             raise ValueError(f"sampling top_p must be in (0, 1] or None, got {self.top_p}")
 
-    @classmethod
-    def from_dict(cls, d: dict[str, Any] | None) -> "SamplingConfig":
-        s = cls(**(d or {}))
-        s.validate()
-        return s
-

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from occtens.config import from_dict
 from occtens.grid import GridSpec
 from occtens.io import read_json
 from occtens.pretrained import CheckpointError, load_pretrained_config, load_pretrained_state
@@ -168,7 +169,7 @@ def load_predictor(run_dir: str | Path, grid: GridSpec, *, device: str | torch.d
                    sampling: dict[str, Any] | SamplingConfig | None = None, poses: str = "predicted",
                    tokenizer_dir: str | Path | None = None) -> WorldPredictor:
     """``occtens eval --predictor RUN_DIR``: the world model of a run folder as a Predictor."""
-    s = sampling if isinstance(sampling, SamplingConfig) else SamplingConfig.from_dict(sampling)
+    s = sampling if isinstance(sampling, SamplingConfig) else from_dict(SamplingConfig, sampling or {})
     model, tok, motion = load_world(run_dir, device, tokenizer_dir)
     return WorldPredictor(model, tok, motion, grid, device=device, sampling=s, poses=poses,
                           name=f"tensformer:{Path(run_dir).name}")
