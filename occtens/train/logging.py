@@ -22,8 +22,8 @@ from typing import Any, Mapping
 
 import torch
 
-from occtens.io import atomic_write_text
 from occtens.distributed import all_gather_objects, all_reduce_sum
+from occtens.io import atomic_write_text
 
 __all__ = ["MetricWindow", "CsvLog", "TensorBoardLog", "metric_sum_count"]
 

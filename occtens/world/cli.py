@@ -24,18 +24,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
+from occtens.data.forecast_file import load_forecast, save_forecast
 from occtens.data.index import SceneIndex
-from occtens.data.labels import load_labels
-from occtens.data.poses import relative_motions
 from occtens.io import atomic_save_npz, atomic_write_json, check_output, safe_component
 from occtens.viz.animate import save_animation, save_png
-from occtens.data.forecast_file import load_forecast, save_forecast
 from occtens.viz.panels import forecast_frames, forecast_panel
 from occtens.world.predictor import load_predictor
 
-__all__ = ["register", "cmd_forecast", "read_trajectory", "forecast_scene"]
+__all__ = ["register", "cmd_forecast", "read_trajectory"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -83,33 +80,6 @@ def _yaw_quaternion(yaw: float) -> list[float]:
     return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
 
 
-def forecast_scene(predictor: Any, index: SceneIndex, scene_name: str, start: int, steps: int,
-                   motion_F3: np.ndarray | None = None) -> dict[str, Any]:
-    """History labels, GT future (what the scene has of it), and the forecast of one scene."""
-    scene = index.scene(scene_name)
-    H = predictor.model.cfg.history
-    T = len(scene.frames)
-    if start < 0 or start + H > T:
-        raise ValueError(f"scene {scene_name!r} has {T} frames: --start {start} leaves no {H} history frames")
-    frames = scene.frames[start:start + H + steps]
-    labels = [load_labels(index.label_file(f), index.label_format, index.grid, masks=False).semantics for f in frames]
-    hist = torch.from_numpy(np.stack(labels[:H]))[None]
-    poses = scene.ego2global_array()
-    rel = relative_motions(poses)[start:start + H]
-    valid = np.arange(start, start + H) > 0
-    occ, pose = predictor.encode_history(hist, torch.from_numpy(rel)[None], torch.from_numpy(valid)[None])
-    force = None if motion_F3 is None else predictor.motion_bins(torch.from_numpy(motion_F3)[None])
-    out = predictor.forecast(occ, pose, steps, force)
-    gt = np.stack(labels[H:]) if len(labels) > H else None
-    gt_traj = None
-    if gt is not None and len(labels) == H + steps:
-        T0 = np.linalg.inv(poses[start + H - 1])
-        gt_traj = np.einsum("ij,tjk->tik", T0, poses[start + H:start + H + steps])[:, :2, 3]
-    return {"history": hist[0].numpy(), "pred": out["occ"][0].numpy(), "traj": out["traj"][0].numpy(),
-            "motion": out["motion"][0].numpy(), "gt": gt if gt is not None and len(gt) == steps else None,
-            "gt_traj": gt_traj, "pose0": poses[start + H - 1], "frames": frames}
-
-
 def _write_occ3d(out: Path, scene_name: str, res: dict[str, Any], dt_us: int) -> None:
     """The forecast frames as an Occ3D-nuScenes release (annotations.json + gts/)."""
     infos: dict[str, Any] = {}
@@ -144,7 +114,10 @@ def cmd_forecast(args: argparse.Namespace) -> int:
     index = SceneIndex.load(args.data)
     sampling = {"temperature": args.temperature, "top_k": args.top_k, "top_p": args.top_p, "seed": args.seed}
     predictor = load_predictor(args.checkpoint, index.grid, device=args.device, sampling=sampling)
-    res = forecast_scene(predictor, index, args.scene, args.start, args.steps, motion)
+    res = predictor.forecast_scene(index, args.scene, args.start, args.steps, motion)
+    if "motion" not in res:
+        raise ValueError(f"{args.checkpoint}: this world model has no pose token; occtens forecast writes "
+                         "ego poses from the generated motion")
     frames = res["frames"]
     dt_us = int(np.median(np.diff([f.timestamp for f in frames]))) if len(frames) > 1 else 500_000
     _write_occ3d(out, args.scene, res, dt_us)

@@ -22,6 +22,8 @@ import numpy as np
 import torch
 
 from occtens.config import from_dict
+from occtens.data.labels import load_labels
+from occtens.data.poses import relative_motions
 from occtens.grid import GridSpec
 from occtens.io import read_json
 from occtens.pretrained import CheckpointError, load_pretrained_config, load_pretrained_state
@@ -163,6 +165,44 @@ class WorldPredictor:
         if tuple(m.shape) != (occ.shape[0], Fr, 3):
             raise ValueError(f"commanded motion of shape {tuple(m.shape)}, expected {(occ.shape[0], Fr, 3)}")
         return self.forecast(occ, pose, Fr, self.motion_bins(m))
+
+
+    @torch.no_grad()
+    def forecast_scene(self, index: Any, scene_name: str, start: int = 0, steps: int | None = None,
+                       motion_F3: Any | None = None) -> dict[str, Any]:
+        """Forecast ``steps`` frames (default: the model's ``future``) of one scene of a scene index
+        from its ``history`` frames starting at ``start``; with ``motion_F3`` (steps, 3) the pose
+        tokens follow that commanded motion. Returns numpy arrays: ``history`` (H, X, Y, Z), ``pred``
+        (F, X, Y, Z), ``traj`` / ``motion`` (planned positions / per-step motions; absent without a
+        pose token), ``gt`` / ``gt_traj`` (None where the scene ends first), ``pose0`` (the last
+        history frame's ego2global) and ``frames`` (the index frames used)."""
+        scene = index.scene(scene_name)
+        H = self.model.cfg.history
+        steps = self.model.cfg.future if steps is None else steps
+        T = len(scene.frames)
+        if start < 0 or start + H > T:
+            raise ValueError(f"scene {scene_name!r} has {T} frames: start {start} leaves no {H} history frames")
+        frames = scene.frames[start:start + H + steps]
+        labels = [load_labels(index.label_file(f), index.label_format, index.grid, masks=False).semantics
+                  for f in frames]
+        poses = scene.ego2global_array()
+        rel = relative_motions(poses)[start:start + H]
+        valid = np.arange(start, start + H) > 0
+        hist = torch.from_numpy(np.stack(labels[:H]))[None]
+        occ, pose = self.encode_history(hist, torch.from_numpy(rel)[None], torch.from_numpy(valid)[None])
+        force = None if motion_F3 is None else self.motion_bins(torch.as_tensor(motion_F3, dtype=torch.float64)[None])
+        out = self.forecast(occ, pose, steps, force)
+        full = len(labels) == H + steps
+        gt_traj = None
+        if full:
+            gt_traj = np.einsum("ij,tjk->tik", np.linalg.inv(poses[start + H - 1]),
+                                poses[start + H:start + H + steps])[:, :2, 3]
+        res = {"history": hist[0].numpy(), "pred": out["occ"][0].numpy(), "gt": np.stack(labels[H:]) if full else None,
+               "gt_traj": gt_traj, "pose0": poses[start + H - 1], "frames": frames}
+        for k in ("traj", "motion"):
+            if k in out:
+                res[k] = out[k][0].numpy()
+        return res
 
 
 def load_predictor(run_dir: str | Path, grid: GridSpec, *, device: str | torch.device = "cpu",

@@ -81,7 +81,7 @@ def test_causality_by_perturbation(variant_world, tiny_tokenizer, frame, pos):
     """Changing the token at position ``pos`` of frame t may change only frame t's predictions of
     positions in later blocks (later tokens for NTP) and predictions of later frames; never frame
     t's own block or earlier blocks, nor earlier frames."""
-    model, cfg = variant_world, variant_world.cfg
+    model = variant_world
     changed = _changed_outputs(model, tiny_tokenizer, frame, pos)
     ends = [e - model.N for e in model.generation_block_ends()[1:]]  # generation blocks in frame positions
     first_allowed = next(e for e in ends if pos < e)  # outputs from the block after pos's block on
