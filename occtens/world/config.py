@@ -31,6 +31,11 @@ class WorldConfig:
     token by token in raster order, its inputs the previous tokens' embeddings); ``"nondecomposed"``
     (one frame-wise causal stack of ``temporal_layers + spatial_layers`` layers instead of stacks
     1 + 2). ``pose_token=False`` drops the pose token (no pose aggregation: forecasting only).
+
+    ``guidance_residual`` (not in the paper; off in its preset) adds the previous frame's guidance
+    at frame position j to stack 3's input at position j, which predicts frame token j: the
+    "this place looked like that a moment ago" path then exists from the first step instead of
+    having to be learnt as position-matched attention, which matters when training is short.
     """
 
     width: int = 128
@@ -49,6 +54,7 @@ class WorldConfig:
     motion_bins: tuple[int, int, int] = (32, 16, 16)
     variant: Literal["tens", "ntp", "nondecomposed"] = "tens"
     pose_token: bool = True  # False: the no-pose-aggregation ablation (forecasting only)
+    guidance_residual: bool = False  # also add G_{t-1}[j] to generation input j (see below)
 
     def __post_init__(self) -> None:
         self.scales = tuple(int(s) for s in self.scales)

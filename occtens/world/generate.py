@@ -105,16 +105,16 @@ class _UncachedEngine:
         return self.model.generation(torch.cat(self.seq, dim=1), self.ends)[:, -M:]
 
 
-def _tens_frame(model: TENSFormer, tokenizer: object, eng: _CachedEngine | _UncachedEngine, B: int, t: int, f: int,
-                choose: Chooser) -> tuple[Tensor, Tensor | None]:
+def _tens_frame(model: TENSFormer, tokenizer: object, eng: _CachedEngine | _UncachedEngine, ctx: Tensor, t: int,
+                f: int, choose: Chooser) -> tuple[Tensor, Tensor | None]:
     """Stack 3 for one frame, block by block: (pose,) scale 1, ..., scale K. Returns (occ (B, L), bins)."""
-    cfg = model.cfg
+    cfg, B = model.cfg, ctx.shape[0]
     starts, dtype = cfg.scale_starts, model.start.dtype
-    h = eng.step(model.embed_generation_block(model.start_block(B), 0, t), 0)
+    h = eng.step(model.embed_generation_block(model.start_block(B), 0, t, ctx), 0)
     pose_bins = None
     if model.P:
         pose_bins = choose("pose", model.pose_logits(h[:, 0]), f, 0)
-        h = eng.step(model.embed_generation_block(model.embed_pose(pose_bins)[:, None], 1, t), 1)
+        h = eng.step(model.embed_generation_block(model.embed_pose(pose_bins)[:, None], 1, t, ctx), 1)
     f_hat = None
     scale_tokens = []
     for k, s in enumerate(cfg.scales):
@@ -124,14 +124,15 @@ def _tens_frame(model: TENSFormer, tokenizer: object, eng: _CachedEngine | _Unca
             break
         f_hat, nxt_BMC = tokenizer.next_scale_input(k, f_hat, idx_k.reshape(B, s, s))
         x = model.embed_next_scale(nxt_BMC.to(dtype))
-        h = eng.step(model.embed_generation_block(x, starts[k + 1], t), starts[k + 1])
+        h = eng.step(model.embed_generation_block(x, starts[k + 1], t, ctx), starts[k + 1])
     return torch.cat(scale_tokens, dim=1), pose_bins
 
 
-def _ntp_frame(model: TENSFormer, eng: _CachedEngine | _UncachedEngine, B: int, t: int, f: int,
+def _ntp_frame(model: TENSFormer, eng: _CachedEngine | _UncachedEngine, ctx: Tensor, t: int, f: int,
                choose: Chooser) -> tuple[Tensor, Tensor | None]:
     """Stack 3 for one frame, one token per step in raster order (the NTP ablation)."""
-    h = eng.step(model.embed_generation_block(model.start_block(B), 0, t), 0)
+    B = ctx.shape[0]
+    h = eng.step(model.embed_generation_block(model.start_block(B), 0, t, ctx), 0)
     pose_bins, tokens = None, []
     for j in range(model.N):
         if j < model.P:
@@ -143,7 +144,7 @@ def _ntp_frame(model: TENSFormer, eng: _CachedEngine | _UncachedEngine, B: int, 
             x = model.tok_emb(tok)
         if j == model.N - 1:
             break
-        h = eng.step(model.embed_generation_block(x, j + 1, t), j + 1)
+        h = eng.step(model.embed_generation_block(x, j + 1, t, ctx), j + 1)
     return torch.cat(tokens, dim=1), pose_bins
 
 
@@ -186,9 +187,9 @@ def run_generation(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, h
         t = n
         eng.begin(ctx)
         if cfg.variant == "ntp":
-            occ, pose_bins = _ntp_frame(model, eng, B, t, f, choose)
+            occ, pose_bins = _ntp_frame(model, eng, ctx, t, f, choose)
         else:
-            occ, pose_bins = _tens_frame(model, tokenizer, eng, B, t, f, choose)
+            occ, pose_bins = _tens_frame(model, tokenizer, eng, ctx, t, f, choose)
         out_occ.append(occ)
         occ_hist.append(occ)
         if pose_bins is not None:

@@ -183,11 +183,13 @@ class TENSFormer(nn.Module):
             parts.append(self.embed_next_scale(next_in_BTMC))
         return torch.cat(parts, dim=2) + self.frame_emb + self._time(t0, T)[None, :, None]
 
-    def embed_generation_block(self, x_BMD: Tensor, start: int, t: int) -> Tensor:
+    def embed_generation_block(self, x_BMD: Tensor, start: int, t: int, ctx_BND: Tensor) -> Tensor:
         """One generation block at inference: ``x_BMD`` (already embedded) for generation positions
-        [start, start + M) of frame time ``t``, plus their fixed embeddings."""
+        [start, start + M) of frame time ``t``, plus their fixed embeddings (and, with
+        ``guidance_residual``, the guidance ``ctx_BND`` at the same positions)."""
         M = x_BMD.shape[1]
-        return x_BMD + self.frame_emb[start:start + M] + self._time(t, 1)
+        x = x_BMD + self.frame_emb[start:start + M] + self._time(t, 1)
+        return x + ctx_BND[:, start:start + M] if self.cfg.guidance_residual else x
 
     # ------------------------------------------------------------------ heads
     def occ_logits(self, h_BLD: Tensor) -> Tensor:
@@ -216,6 +218,8 @@ class TENSFormer(nn.Module):
         G = self.guidance(h1)
         ctx = torch.cat([self.bos.expand(B, 1, N, D), G[:, :-1]], dim=1)
         gen = self.embed_generation(occ_idx_BTL, pose_bins_BT3, next_in_BTMC)
+        if self.cfg.guidance_residual:
+            gen = gen + ctx
         h3 = self.generation(torch.cat([ctx, gen], dim=2).reshape(B * T, 2 * N, D), self.generation_block_ends())
         h3 = h3[:, N:].reshape(B, T, N, D)
         return WorldLogits((self.occ_logits(h3[:, :, P:]), self.pose_logits(h3[:, :, 0]) if P else None))

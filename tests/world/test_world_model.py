@@ -41,8 +41,9 @@ def test_layout_sizes_paper():
     assert cfg.frame_block_ends == (1, 2, 27, 127, 352, 752, 1377)
 
 
-VARIANTS = [dict(), dict(variant="ntp"), dict(variant="nondecomposed"), dict(pose_token=False)]
-VARIANT_IDS = ["tens", "ntp", "nondecomposed", "no-pose"]
+VARIANTS = [dict(), dict(variant="ntp"), dict(variant="nondecomposed"), dict(pose_token=False),
+            dict(guidance_residual=True), dict(variant="ntp", guidance_residual=True)]
+VARIANT_IDS = ["tens", "ntp", "nondecomposed", "no-pose", "guidance-residual", "ntp-guidance-residual"]
 
 
 @pytest.fixture(scope="module", params=VARIANTS, ids=VARIANT_IDS)
