@@ -8,13 +8,14 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-# ../shared/fixtures/nuscenes beside the checkout (as in CI), or OCCTENS_FIXTURES to point elsewhere
-FIXTURES = Path(os.environ.get("OCCTENS_FIXTURES", REPO.parent / "shared" / "fixtures" / "nuscenes"))
+# the real fixtures vendored in tests/fixtures/nuscenes (MIT, licence and provenance beside them),
+# or OCCTENS_FIXTURES to point elsewhere
+FIXTURES = Path(os.environ.get("OCCTENS_FIXTURES", REPO / "tests" / "fixtures" / "nuscenes"))
 
 
 @pytest.fixture(scope="session")
 def nuscenes_fixtures() -> Path:
     """Folder of the real fixtures; tests that need it skip with a reason when it is absent."""
     if not (FIXTURES / "nuscenes_mini_infos_val.pkl").is_file():
-        pytest.skip(f"real fixtures not found at {FIXTURES} (expected ../shared/fixtures/nuscenes)")
+        pytest.skip(f"real fixtures not found at {FIXTURES} (expected tests/fixtures/nuscenes)")
     return FIXTURES

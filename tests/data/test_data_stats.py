@@ -17,7 +17,7 @@ from occtens.data.poses import pose_matrix
 from occtens.grid import OCC3D_NUSCENES as G
 
 FREE, CAR, TRUCK, ROAD, WALK, MANMADE, VEG = 17, 4, 10, 11, 13, 15, 16
-FIX = Path(__file__).resolve().parents[2] / ".." / "shared" / "fixtures" / "nuscenes"
+FIX = Path(__file__).resolve().parents[1] / "fixtures" / "nuscenes"
 
 
 def _empty() -> np.ndarray:

@@ -15,7 +15,7 @@ from occtens.data.stats import FRAME_STATS, index_stats, label_files_stats, refe
 from occtens.data.synthetic import SynthConfig, generate_dataset
 from occtens.grid import OCC3D_NUSCENES
 
-FIX = Path(__file__).resolve().parents[2] / ".." / "shared" / "fixtures" / "nuscenes"
+FIX = Path(__file__).resolve().parents[1] / "fixtures" / "nuscenes"
 MOTION_ROWS = ("ego_yaw_rate_p90_dps", "pedestrians_moving_pct")  # the motion rows
 
 
