@@ -36,6 +36,10 @@ class WorldConfig:
     at frame position j to stack 3's input at position j, which predicts frame token j: the
     "this place looked like that a moment ago" path then exists from the first step instead of
     having to be learnt as position-matched attention, which matters when training is short.
+    ``tie_embeddings`` (also not in the paper) makes the occupancy head's weight the token
+    embedding table, as language models do: a state close to a token's embedding then scores that
+    token highest from the start, so with the residual the model copies the previous frame before
+    it has learnt anything else.
     """
 
     width: int = 128
@@ -55,6 +59,7 @@ class WorldConfig:
     variant: Literal["tens", "ntp", "nondecomposed"] = "tens"
     pose_token: bool = True  # False: the no-pose-aggregation ablation (forecasting only)
     guidance_residual: bool = False  # also add G_{t-1}[j] to generation input j (see below)
+    tie_embeddings: bool = False  # the occupancy head's weight is the token embedding (see below)
 
     def __post_init__(self) -> None:
         self.scales = tuple(int(s) for s in self.scales)

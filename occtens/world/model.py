@@ -110,6 +110,8 @@ class TENSFormer(nn.Module):
             self.spatial = Stack(cfg.spatial_layers, D, cfg.heads, cfg.mlp_ratio)
         self.generation = Stack(cfg.generation_layers, D, cfg.heads, cfg.mlp_ratio)
         self.occ_head = nn.Linear(D, cfg.codebook_size)
+        if cfg.tie_embeddings:
+            self.occ_head.weight = self.tok_emb.weight  # one (V, D) table: embedding and head
         self.pose_heads = nn.ModuleList(nn.Linear(D, v) for v in cfg.motion_bins) if cfg.pose_token else None
         self.register_buffer("frame_emb", _frame_embedding(cfg), persistent=False)  # (N, D)
         self.register_buffer("time_emb", sincos_1d(torch.arange(cfg.context_frames), D), persistent=False)
@@ -120,7 +122,8 @@ class TENSFormer(nn.Module):
             if isinstance(m, nn.Linear):
                 nn.init.trunc_normal_(m.weight, std=0.02)
                 nn.init.zeros_(m.bias)
-            elif isinstance(m, nn.Embedding):
+        for m in self.modules():  # after the Linears: a tied head shares the embedding's table
+            if isinstance(m, nn.Embedding):
                 nn.init.normal_(m.weight, std=1.0)
         nn.init.normal_(self.start, std=1.0)
         nn.init.normal_(self.bos, std=1.0)

@@ -42,8 +42,8 @@ def test_layout_sizes_paper():
 
 
 VARIANTS = [dict(), dict(variant="ntp"), dict(variant="nondecomposed"), dict(pose_token=False),
-            dict(guidance_residual=True), dict(variant="ntp", guidance_residual=True)]
-VARIANT_IDS = ["tens", "ntp", "nondecomposed", "no-pose", "guidance-residual", "ntp-guidance-residual"]
+            dict(guidance_residual=True, tie_embeddings=True), dict(variant="ntp", guidance_residual=True)]
+VARIANT_IDS = ["tens", "ntp", "nondecomposed", "no-pose", "residual-tied", "ntp-residual"]
 
 
 @pytest.fixture(scope="module", params=VARIANTS, ids=VARIANT_IDS)
@@ -211,3 +211,19 @@ def test_block_prefix_attention_groups_small_blocks_exactly():
         start = e
     ref = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask)
     assert torch.allclose(block_prefix_attention(q, k, v, off, ends), ref, atol=1e-12)
+
+
+def test_tied_residual_model_copies_the_previous_frame_at_initialisation(tiny_tokenizer):
+    """With the guidance residual and a tied head, an untrained model already predicts many of the
+    previous frame's tokens at the same positions (the copy path the options are for); without
+    them it is at chance."""
+    torch.manual_seed(0)
+    cfg = tiny_world_config(tiny_tokenizer, guidance_residual=True, tie_embeddings=True, width=64)
+    model = TENSFormer(cfg).eval()
+    assert model.occ_head.weight is model.tok_emb.weight
+    occ, pose, nxt = random_window(tiny_tokenizer, model, 1, 3, seed=4)
+    pred = model(occ, pose, nxt).occ.argmax(-1)  # (1, 3, L)
+    copy_hits = (pred[:, 1:] == occ[:, :-1]).float().mean().item()
+    plain = TENSFormer(tiny_world_config(tiny_tokenizer, width=64)).eval()
+    plain_hits = (plain(occ, pose, nxt).occ.argmax(-1)[:, 1:] == occ[:, :-1]).float().mean().item()
+    assert copy_hits > 0.3 and plain_hits < 0.1
