@@ -32,6 +32,7 @@ from __future__ import annotations
 from typing import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from occtens.world.config import WorldConfig
@@ -196,6 +197,8 @@ class TENSFormer(nn.Module):
 
     # ------------------------------------------------------------------ heads
     def occ_logits(self, h_BLD: Tensor) -> Tensor:
+        if self.cfg.tie_embeddings:  # a tied table's rows are unit-variance vectors: scale like attention
+            return F.linear(h_BLD, self.occ_head.weight, self.occ_head.bias) * self.cfg.width ** -0.5
         return self.occ_head(h_BLD)
 
     def pose_logits(self, h_BD: Tensor) -> list[Tensor]:
