@@ -114,7 +114,9 @@ def cpu() -> Preset:
     of 6 frames (4 history + 2 future; stack 1's context is 6 frames and slides at inference), in
     float32: on two cores a step costs roughly as much as the attention over the window's tokens,
     whose CPU backward runs no faster in bf16 than in fp32, and both the step cost and the
-    number of steps three hours allow are in docs/experiments.md.
+    number of steps three hours allow are in docs/experiments.md. With so few steps it starts
+    from a copy of the previous frame (``guidance_residual`` + ``tie_embeddings``: 30 steps of a
+    probe gave 9 % finest-scale token accuracy against 0.2 % without them).
     """
     return Preset(
         name="cpu",
@@ -143,7 +145,7 @@ def cpu() -> Preset:
             num_workers=1,
         ),
         world=WorldConfig(width=128, heads=4, temporal_layers=2, spatial_layers=2, generation_layers=2, history=4,
-                          future=6, context_frames=6),
+                          future=6, context_frames=6, guidance_residual=True, tie_embeddings=True),
         world_recipe=WorldRecipe(window=6),
         world_train=TrainConfig(
             batch_size=1, lr=1e-3, min_lr_ratio=0.05, weight_decay=0.01, warmup_steps=100, max_steps=3000,
