@@ -242,8 +242,10 @@ class MotionTokenizerConfig:
 
     ``range_min`` / ``range_max`` fix the ranges; left ``None`` they are fitted from training
     motions by :meth:`MotionTokenizer.fit` as the ``fit_percentile`` / ``100 - fit_percentile``
-    percentiles (robust to a few bad poses), widened by ``fit_margin`` of the span on each side.
-    Either way the range is widened to contain zero and then to the narrowest bins with a centre
+    percentiles (robust to a few bad poses), widened by ``fit_margin`` of the span on each side:
+    a quarter, because a clamped motion costs its whole excess at every later step of a planned
+    trajectory, and a val split's fastest ego can be well beyond the train split's (on the default
+    synthetic set 7.0 against 6.0 m per step). Either way the range is widened to contain zero and then to the narrowest bins with a centre
     at exactly zero (see :mod:`occtens.tokenizer.motion`). ``dt`` is the time between frames
     (2 Hz keyframes), used for the planning-floor horizons.
     """
@@ -252,7 +254,7 @@ class MotionTokenizerConfig:
     range_min: tuple[float, float, float] | None = None
     range_max: tuple[float, float, float] | None = None
     fit_percentile: float = 0.5
-    fit_margin: float = 0.02
+    fit_margin: float = 0.25
     dt: float = 0.5
 
     @property

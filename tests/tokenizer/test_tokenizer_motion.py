@@ -151,7 +151,8 @@ def test_fit_uses_robust_percentiles_and_torch_io():
     m = np.stack([rng.uniform(0, 5, 1000), rng.normal(0, 0.1, 1000), rng.normal(0, 0.02, 1000)], 1)
     m[0] = [500.0, 50.0, 5.0]  # one bad pose must not stretch the range
     tok = MotionTokenizer(MotionTokenizerConfig(num_bins=(8, 8, 8))).fit(m)
-    assert tok.range_max[0] < 6.0 and tok.range_min[0] <= 0.0
+    # the 99.5th percentile (~5) plus the default margin of a quarter of the span: ~6.25, nowhere near 500
+    assert tok.range_max[0] < 7.0 and tok.range_min[0] <= 0.0
     x = torch.tensor(m[:5], dtype=torch.float32)
     t = tok.encode(x)
     assert isinstance(t, torch.Tensor) and t.dtype == torch.int64 and t.shape == (5,)

@@ -87,7 +87,10 @@ def test_forecast_cli_writes_occ3d_files_renders_and_follows_a_trajectory(tiny_r
     fc = SceneIndex.load(tmp_path / "fc.json")
     poses = fc.scene(scene).ego2global_array()
     yaw = [math.atan2(p[1, 0], p[0, 0]) for p in poses]
-    assert np.allclose(np.diff(yaw), 0.1, atol=0.02)  # the written poses turn as commanded (to the bin)
+    from occtens.tokenizer.motion import MotionTokenizer
+
+    half_bin = MotionTokenizer.load(tiny_world_run / "motion_tokenizer.json").bin_width[2] / 2
+    assert np.all(np.abs(np.diff(yaw) - 0.1) <= half_bin + 1e-6)  # the written poses turn as commanded (to the bin)
 
 
 @pytest.mark.parametrize("content,msg", [
