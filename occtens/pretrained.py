@@ -27,7 +27,7 @@ from safetensors.torch import save as st_save
 from occtens.config import ConfigError, from_dict, to_dict
 from occtens.io import atomic_write_bytes, atomic_write_json, is_safe_component, read_json
 
-__all__ = ["save_pretrained", "load_pretrained_config", "load_pretrained_state", "CheckpointError"]
+__all__ = ["save_pretrained", "load_pretrained_config", "load_pretrained_state", "CheckpointError", "load_pretrained_extra"]
 
 C = TypeVar("C")
 
@@ -86,6 +86,14 @@ def _read_meta(run_dir: Path, kind: str | None) -> dict[str, Any]:
         raise CheckpointError(f"{path}: config fields or weights entry were changed after saving "
                               "(checksum differs); the weights were trained with another config")
     return meta
+
+
+def load_pretrained_extra(run_dir: str | Path, kind: str) -> dict[str, Any]:
+    """The ``extra`` record saved beside the weights (e.g. the tokenizer a world model was trained on)."""
+    extra = _read_meta(Path(run_dir), kind).get("extra") or {}
+    if not isinstance(extra, dict):
+        raise CheckpointError(f"{Path(run_dir) / CONFIG_FILE}: 'extra' must be a mapping")
+    return extra
 
 
 def load_pretrained_config(run_dir: str | Path, cls: type[C], kind: str | None = None) -> C:

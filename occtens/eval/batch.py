@@ -19,9 +19,10 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["POSE_KINDS", "window_sizes", "hide_future", "pose_kind", "predictor_view"]
+from occtens.world.predictor import POSE_KINDS
 
-POSE_KINDS = ("predicted", "ground-truth")
+__all__ = ["window_sizes", "hide_future", "pose_kind", "predictor_view"]
+
 
 # per-frame tensors (B, T, ...) of a collated batch: always cut to the history
 _FRAME_TENSORS = ("labels", "mask_camera", "mask_lidar")

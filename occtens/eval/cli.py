@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from occtens.distributed import DistEnv, init_distributed, rank_world, shutdown_distributed
-from occtens.eval.batch import POSE_KINDS
+from occtens.world.predictor import POSE_KINDS
 
 from occtens.cli import int_at_least
 

@@ -36,9 +36,10 @@ import torch
 import occtens.world as world
 from occtens.config import from_dict, to_dict
 from occtens.eval.baselines import BASELINE_NAMES, BASELINES
-from occtens.eval.batch import POSE_KINDS, pose_kind
+from occtens.eval.batch import pose_kind
 from occtens.grid import GridSpec
 from occtens.world.config import SamplingConfig
+from occtens.world.predictor import POSE_KINDS
 
 __all__ = ["Predictor", "ControllablePredictor", "SAMPLING_KEYS", "check_sampling", "make_baseline", "load_predictor"]
 

@@ -36,15 +36,15 @@ from occtens.tokenizer.cache import TokenCacheError, load_token_cache, tokenize_
 from occtens.tokenizer.motion import MotionTokenizer
 from occtens.tokenizer.scene import SceneTokenizer, load_frozen_tokenizer, load_tokenizer
 from occtens.train.logging import MetricWindow
+from occtens.train.tokenizer_stage import MOTION_FILE as TOKENIZER_MOTION_FILE
 from occtens.train.trainer import TrainStage
 from occtens.world.config import WorldConfig, WorldRecipe
 from occtens.world.data import TokenWindows, collate_token_windows
 from occtens.world.model import TENSFormer, unflatten_scales
+from occtens.world.predictor import MOTION_FILE, TOKENIZER_DIR
 
-__all__ = ["WorldStage", "world_loss", "progressive_scales", "prepare_world_run", "TOKENIZER_DIR", "MOTION_FILE"]
+__all__ = ["WorldStage", "world_loss", "progressive_scales", "prepare_world_run"]
 
-TOKENIZER_DIR = "tokenizer"
-MOTION_FILE = "motion_tokenizer.json"
 TOKENS_DIR = "tokens"
 
 
@@ -99,7 +99,7 @@ def prepare_world_run(tokenizer_dir: str | Path, index: Any, index_path: str | P
     """
     src, out = Path(tokenizer_dir), Path(out_dir)
     tok = load_tokenizer(src)
-    motion_path = src / MOTION_FILE
+    motion_path = src / TOKENIZER_MOTION_FILE
     if not motion_path.is_file():
         raise CheckpointError(f"{motion_path}: not found; the world model needs the motion tokenizer the "
                               "tokenizer run fitted (occtens train tokenizer writes it)")

@@ -27,6 +27,7 @@ import numpy as np
 
 from occtens.data.forecast_file import load_forecast, save_forecast
 from occtens.data.index import SceneIndex
+from occtens.data.poses import motion_to_matrix, yaw_of
 from occtens.io import atomic_save_npz, atomic_write_json, check_output, safe_component
 from occtens.viz.animate import save_animation, save_png
 from occtens.viz.panels import forecast_frames, forecast_panel
@@ -88,17 +89,13 @@ def _write_occ3d(out: Path, scene_name: str, res: dict[str, Any], dt_us: int) ->
     safe = safe_component(scene_name)
     tokens = [f"{safe}-forecast-{k:02d}" for k in range(len(res["pred"]))]
     for k, (tok, sem) in enumerate(zip(tokens, res["pred"])):
-        dx, dy, dth = res["motion"][k]
-        step = np.eye(4)
-        step[:2, :2] = [[math.cos(dth), -math.sin(dth)], [math.sin(dth), math.cos(dth)]]
-        step[:2, 3] = (dx, dy)
-        pose = pose @ step
+        pose = pose @ motion_to_matrix(*res["motion"][k])
         rel = f"gts/{safe}/{tok}/labels.npz"
         ones = np.ones_like(sem)
         atomic_save_npz(out / rel, semantics=sem, mask_lidar=ones, mask_camera=ones)
         infos[tok] = {"timestamp": int(t0 + (k + 1) * dt_us),
                       "ego_pose": {"translation": pose[:3, 3].tolist(),
-                                   "rotation": _yaw_quaternion(math.atan2(pose[1, 0], pose[0, 0]))},
+                                   "rotation": _yaw_quaternion(yaw_of(pose))},
                       "gt_path": rel, "prev": tokens[k - 1] if k else "", "next": tokens[k + 1] if k + 1 < len(tokens) else "",
                       "camera_sensor": {}}
     atomic_write_json(out / "annotations.json", {"train_split": [], "val_split": [scene_name],

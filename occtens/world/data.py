@@ -46,8 +46,9 @@ class TokenWindows(Dataset):
         for entry in self.manifest["scenes"]:
             d = load_scene_tokens(self.cache_dir, entry, K)
             T = d["idx"][0].shape[0]
-            self._occ.append(np.concatenate([i.reshape(T, -1) for i in d["idx"]], axis=1).astype(np.int16 if
-                             self.manifest["codebook_size"] <= 32768 else np.int32))
+            # kept in the cache's own index dtype (int16 for up to 32768 codes), widened per window
+            self._occ.append(np.concatenate([i.reshape(T, -1) for i in d["idx"]], axis=1)
+                             .astype(self.manifest["index_dtype"]))
             self._pose.append(self.motion.split_tokens(d["motion_tokens"].astype(np.int64)))
             self._valid.append(d["motion_valid"].astype(bool))
             s = len(self._occ) - 1

@@ -52,8 +52,8 @@ def sample_logits(logits_BMV: Tensor, cfg: SamplingConfig, generator: torch.Gene
         logits = logits.masked_fill(logits < kth, float("-inf"))
     if cfg.top_p is not None and cfg.top_p < 1:
         sorted_l, order = torch.sort(logits, dim=-1, descending=True)
-        cum = torch.softmax(sorted_l, dim=-1).cumsum(-1)
-        drop_sorted = cum - torch.softmax(sorted_l, dim=-1) >= cfg.top_p  # keep the smallest set reaching top_p
+        p_sorted = torch.softmax(sorted_l, dim=-1)
+        drop_sorted = p_sorted.cumsum(-1) - p_sorted >= cfg.top_p  # keep the smallest set reaching top_p
         drop = torch.zeros_like(drop_sorted).scatter(-1, order, drop_sorted)
         logits = logits.masked_fill(drop, float("-inf"))
     probs = torch.softmax(logits, dim=-1).reshape(-1, V)

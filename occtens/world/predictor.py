@@ -23,10 +23,9 @@ import torch
 
 from occtens.config import from_dict
 from occtens.data.labels import load_labels
-from occtens.data.poses import relative_motions
+from occtens.data.poses import future_trajectory, relative_motions
 from occtens.grid import GridSpec
-from occtens.io import read_json
-from occtens.pretrained import CheckpointError, load_pretrained_config, load_pretrained_state
+from occtens.pretrained import CheckpointError, load_pretrained_config, load_pretrained_extra, load_pretrained_state
 from occtens.tokenizer.cache import weights_sha256
 from occtens.tokenizer.motion import MotionTokenizer, compose_trajectory
 from occtens.tokenizer.scene import SceneTokenizer, check_labels, load_frozen_tokenizer
@@ -34,11 +33,11 @@ from occtens.world.config import SamplingConfig, WorldConfig
 from occtens.world.generate import Generation, generate
 from occtens.world.model import TENSFormer, flatten_scales, unflatten_scales
 
-__all__ = ["WorldPredictor", "load_world", "load_predictor", "POSE_KINDS"]
+__all__ = ["WorldPredictor", "load_world", "load_predictor", "POSE_KINDS", "TOKENIZER_DIR", "MOTION_FILE"]
 
-POSE_KINDS = ("predicted", "ground-truth")
-TOKENIZER_DIR = "tokenizer"
-MOTION_FILE = "motion_tokenizer.json"
+POSE_KINDS = ("predicted", "ground-truth")  # what a predictor may be given of the future poses
+TOKENIZER_DIR = "tokenizer"  # a world run's copy of its tokenizer
+MOTION_FILE = "motion_tokenizer.json"  # a world run's motion tokenizer
 
 
 def load_world(run_dir: str | Path, map_location: str | torch.device = "cpu",
@@ -52,10 +51,9 @@ def load_world(run_dir: str | Path, map_location: str | torch.device = "cpu",
     cfg = load_pretrained_config(run_dir, WorldConfig)
     model = TENSFormer(cfg)
     load_pretrained_state(run_dir, model, cfg)
-    meta = read_json(run_dir / "config.json", "model config", CheckpointError)
-    record = (meta.get("extra") or {}).get("tokenizer") or {}
+    record = load_pretrained_extra(run_dir, "WorldConfig").get("tokenizer") or {}
     tok_dir = Path(tokenizer_dir) if tokenizer_dir is not None else run_dir / TOKENIZER_DIR
-    tok = load_frozen_tokenizer(tok_dir)
+    tok = load_frozen_tokenizer(tok_dir, map_location)
     sha = weights_sha256(tok)
     if record.get("weights_sha256") != sha:
         raise CheckpointError(f"{tok_dir}: this tokenizer (weights {sha[:12]}) is not the one "
@@ -68,7 +66,7 @@ def load_world(run_dir: str | Path, map_location: str | torch.device = "cpu",
         raise CheckpointError(f"{run_dir / MOTION_FILE}: {motion.cfg.num_bins} motion bins, the model has "
                               f"{cfg.motion_bins}")
     model.requires_grad_(False)
-    return model.to(map_location).eval(), tok.to(map_location).eval(), motion
+    return model.to(map_location).eval(), tok, motion
 
 
 class WorldPredictor:
@@ -193,10 +191,7 @@ class WorldPredictor:
         force = None if motion_F3 is None else self.motion_bins(torch.as_tensor(motion_F3, dtype=torch.float64)[None])
         out = self.forecast(occ, pose, steps, force)
         full = len(labels) == H + steps
-        gt_traj = None
-        if full:
-            gt_traj = np.einsum("ij,tjk->tik", np.linalg.inv(poses[start + H - 1]),
-                                poses[start + H:start + H + steps])[:, :2, 3]
+        gt_traj = future_trajectory(poses, start + H - 1, steps) if full else None
         res = {"history": hist[0].numpy(), "pred": out["occ"][0].numpy(), "gt": np.stack(labels[H:]) if full else None,
                "gt_traj": gt_traj, "pose0": poses[start + H - 1], "frames": frames}
         for k in ("traj", "motion"):
