@@ -27,7 +27,7 @@ from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 from occtens.eval.latency import time_stages
 from occtens.presets import PRESET_NAMES, get_preset
 from occtens.tokenizer.scene import SceneTokenizer
-from occtens.world.config import VARIANTS
+from occtens.world.config import VARIANTS, WorldConfig
 from occtens.world.generate import generate
 from occtens.world.model import TENSFormer, flatten_scales, unflatten_scales
 
@@ -70,12 +70,10 @@ def count_gflop(fn: Any, x: Any) -> tuple[Any, float]:
     return y, fc.get_total_flops() / 1e9
 
 
-def _build(preset: str, variant: str, pose_token: bool, device: torch.device) -> tuple[Any, SceneTokenizer, TENSFormer]:
-    p = get_preset(preset)
-    torch.manual_seed(0)
-    tok = SceneTokenizer(p.tokenizer).to(device).eval().requires_grad_(False)
-    cfg = dataclasses.replace(p.world, variant=variant, pose_token=pose_token)
-    return p, tok, TENSFormer(cfg).to(device).eval().requires_grad_(False)
+def _world(cfg: WorldConfig, variant: str, pose_token: bool, device: torch.device) -> TENSFormer:
+    """A randomly initialised world model of ``cfg``'s sizes in ``variant``, for timing."""
+    cfg = dataclasses.replace(cfg, variant=variant, pose_token=pose_token)
+    return TENSFormer(cfg).to(device).eval().requires_grad_(False)
 
 
 def _stages(tok: SceneTokenizer, model: TENSFormer, B: int, H: int, F: int, use_cache: bool = True):
@@ -103,12 +101,12 @@ def forecast_latency(preset: str = "paper", variant: str = "tens", pose_token: b
                      ntp_frames: int | None = None) -> dict[str, Any]:
     """Median seconds per stage of a ``future``-frame forecast (module docstring), as a dict."""
     dev = torch.device(device)
-    p, tok, model = _build(preset, variant, pose_token, dev)
+    p = get_preset(preset)
+    torch.manual_seed(0)
+    tok = SceneTokenizer(p.tokenizer).to(dev).eval().requires_grad_(False)
+    model = _world(p.world, variant, pose_token, dev)  # a forecast past its context slides, as at inference
     H = history or p.world.history
     F = future or p.world.future
-    if H + F > model.cfg.context_frames:
-        model_cfg = dataclasses.replace(model.cfg, context_frames=H + F)
-        model = TENSFormer(model_cfg).to(dev).eval().requires_grad_(False)
     grid = p.tokenizer.grid_spec()
     g = torch.Generator().manual_seed(1)
     labels = torch.randint(0, grid.num_classes, (batch, H, *grid.shape), generator=g, dtype=torch.uint8).to(dev)
@@ -134,7 +132,7 @@ def forecast_latency(preset: str = "paper", variant: str = "tens", pose_token: b
     }
     if compare:
         if variant != "ntp":
-            _, _, ntp = _build(preset, "ntp", pose_token, dev)
+            ntp = _world(p.world, "ntp", pose_token, dev)
             nf = min(F, ntp_frames or F)
             m = timed(ntp, nf, reps=max(1, min(repeats, 2)))
             scale = F / nf
