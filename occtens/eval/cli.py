@@ -113,20 +113,9 @@ def _in_process_group(cmd: Callable[[argparse.Namespace, DistEnv], int]) -> Call
     return run
 
 
-def _step_seconds(index: Any, override: float | None) -> float:
-    if override is not None:
-        return float(override)
-    import numpy as np
-
-    dts = [b.timestamp - a.timestamp for s in index.scenes for a, b in zip(s.frames, s.frames[1:])]
-    if not dts:
-        return 0.5
-    return round(float(np.median(dts)) / 1e6, 3)
-
-
 def _setup(args: argparse.Namespace, env: DistEnv):
     from occtens.data.index import SceneIndex
-    from occtens.eval.loop import EvalConfig
+    from occtens.eval.loop import EvalConfig, index_step_seconds
     from occtens.eval.predictors import load_predictor
     from occtens.io import check_output
 
@@ -149,7 +138,7 @@ def _setup(args: argparse.Namespace, env: DistEnv):
         camera_mask=bool(getattr(args, "camera_mask", False)),
         batch_size=args.batch_size,
         num_workers=args.num_workers,
-        step_seconds=_step_seconds(index, args.step_seconds),
+        step_seconds=index_step_seconds(index, args.step_seconds),
     ).validate()
     predictor = load_predictor(args.predictor, index.grid, device=str(env.device), sampling=_sampling(args),
                                poses=args.poses)

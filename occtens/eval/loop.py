@@ -27,6 +27,7 @@ __all__ = [
     "iterate_batches",
     "count_all",
     "headline_indices",
+    "index_step_seconds",
 ]
 
 PROTOCOLS = ("occworld", "dome")
@@ -120,6 +121,19 @@ def headline_indices(future: int, step_seconds: float, seconds: tuple[float, ...
         if 0 <= k < future and abs((k + 1) * step_seconds - s) < 1e-6:
             out[f"{s:g}s"] = k
     return out
+
+
+def index_step_seconds(index: Any, override: float | None = None) -> float:
+    """The keyframe interval an evaluation of ``index`` uses: ``override`` when given, else the
+    median interval of the index's timestamps (0.5 s for an index with no consecutive frames)."""
+    if override is not None:
+        return float(override)
+    import numpy as np
+
+    dts = [b.timestamp - a.timestamp for s in index.scenes for a, b in zip(s.frames, s.frames[1:])]
+    if not dts:
+        return 0.5
+    return round(float(np.median(dts)) / 1e6, 3)
 
 
 def report_header(cfg: EvalConfig, num_windows: int) -> dict[str, Any]:
