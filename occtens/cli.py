@@ -29,6 +29,7 @@ _AREAS = (
     "occtens.eval.cli",  # eval ...
     "occtens.bench",  # bench latency
     "occtens.demo",  # demo
+    "occtens.shipped",  # export-weights
 )
 
 
