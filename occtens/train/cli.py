@@ -124,6 +124,23 @@ def resolve_preset(args: argparse.Namespace, train_section: str) -> Any:
     return get_preset(args.preset or "cpu", overrides, config_file=args.config)
 
 
+def _write_run_record(path: Path, record: dict[str, Any], argv: list[str], world_size: int,
+                      resumed_from: Path | None) -> None:
+    """``run.json``: the run's record plus every invocation that trained it (a resumed run keeps the earlier ones,
+    so the commands that produced the weights, steps and schedule changes included, stay on file)."""
+    invocations: list[dict[str, Any]] = []
+    if resumed_from is not None and path.is_file():
+        try:
+            invocations = list(json.loads(path.read_text()).get("invocations", []))
+        except (OSError, ValueError):
+            invocations = []  # an unreadable old record: keep this invocation at least
+    invocations.append({"argv": list(argv), "world_size": world_size,
+                        "resumed_from": str(resumed_from) if resumed_from is not None else None})
+    atomic_write_json(path, {**record, "argv": list(argv), "world_size": world_size,
+                             "resumed_from": str(resumed_from) if resumed_from is not None else None,
+                             "invocations": invocations})
+
+
 def run_training(stage: Any, train_cfg: Any, args: argparse.Namespace, run_record: dict[str, Any]) -> int:
     """Build the Trainer for ``stage``, fit, print a summary on rank 0; map training failures to CLI errors."""
     from occtens.cli import CLIError
@@ -139,8 +156,8 @@ def run_training(stage: Any, train_cfg: Any, args: argparse.Namespace, run_recor
                           resume_from=args.resume_from, progress=not args.no_progress,
                           tensorboard=not args.no_tensorboard, env=env)
         if env.is_main:  # after the Trainer accepted the folder (it refuses to overwrite another run)
-            atomic_write_json(out / "run.json", {**run_record, "argv": sys.argv[1:], "world_size": env.world_size,
-                                                 "resumed_from": str(trainer.resumed_from or "") or None})
+            _write_run_record(out / "run.json", run_record, getattr(args, "argv", sys.argv[1:]), env.world_size,
+                              trainer.resumed_from)
         try:
             res = trainer.fit()
         except NonFiniteError as e:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -219,6 +220,11 @@ def test_cli_resume_reuses_the_runs_own_preset(tiny_index, tmp_path, capsys):
     ck = load_checkpoint(latest_checkpoint(tmp_path / "run" / "checkpoints"))
     assert ck["step"] == 3 and ck["train_config"]["lr"] == 0.002 and ck["model_config"] == to_dict(tiny().tokenizer)
     assert load_recipe(tmp_path / "run").restart_every == 1
+    # run.json keeps every invocation as typed (main's argv, not the test runner's), the resumed one last
+    record = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert [inv["argv"][-1] for inv in record["invocations"]] == ["2", "3"]
+    assert record["argv"] == common + ["--resume", "--max-steps", "3"]
+    assert record["invocations"][0]["resumed_from"] is None and record["invocations"][1]["resumed_from"]
     # naming a different setting on resume is refused with the differing field
     assert occtens_main(common + ["--resume", "--preset", "tiny", "--max-steps", "4"]) == 1
     assert "lr: 0.002 -> 0.001" in capsys.readouterr().err
