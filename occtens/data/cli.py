@@ -2,7 +2,7 @@
 
     occtens index --source occ3d --root ROOT [--annotations annotations.json] [--agents FILE] --out INDEX.json
     occtens index --source occworld-pkl --pkl INFOS.pkl --data-root DIR [--split val] [--no-agents] --out INDEX.json
-    occtens index --source waymo --root LABELS [--infos WAYMO_INFOS.pkl] [--split val] --out INDEX.json
+    occtens index --source waymo --root LABELS [--infos WAYMO_INFOS.pkl] [--split val] [--keyframe-stride 5] --out INDEX.json
     occtens check-data PATH   (an index JSON, or an Occ3D root with annotations.json)
     occtens data stats [INDEX ...] [--labels FILE.npz ...] [--max-frames N] [--json OUT]
 """
@@ -58,8 +58,11 @@ def cmd_index(args: argparse.Namespace) -> int:
         idx = read_waymo(args.root, infos=args.infos, split=args.split, suffix=args.suffix)
     else:  # pragma: no cover - argparse choices
         raise CLIError(f"unknown source {src!r}")
+    if args.keyframe_stride > 1:
+        idx = idx.keyframes(args.keyframe_stride)
     out = idx.save(args.out)
-    print(f"wrote {out}: {_summary(idx)}")
+    stride = f", keyframe stride {idx.keyframe_stride}" if idx.keyframe_stride > 1 else ""
+    print(f"wrote {out}: {_summary(idx)}{stride}")
     return 0
 
 
@@ -122,6 +125,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-agents", action="store_true", help="occworld-pkl: skip gt_boxes")
     p.add_argument("--infos", help="waymo: pose source, an mmdet3d/Occ3D-Waymo info pickle (else ROOT/<scene>/poses.json)")
     p.add_argument("--suffix", default="_04.npz", help="waymo: label file suffix")
+    p.add_argument("--keyframe-stride", type=int_at_least(1), default=1, metavar="N",
+                   help="keep every N-th frame of each scene, recorded in the index (Occ3D-Waymo labels every "
+                        "10 Hz frame: 5 gives the 2 Hz keyframes of the 4 -> 6 frame protocol; default 1)")
     p.add_argument("--out", required=True, help="index JSON to write (atomically)")
     p.set_defaults(func=cmd_index)
 

@@ -10,6 +10,7 @@ needs only a converter. Layout (``version`` 1)::
       "label_format": "occ3d" | "waymo",       # how label files are decoded (data/labels.py)
       "root": "/abs/path",                      # label paths are relative to this folder
       "source": {...},                          # free-form provenance (reader, arguments)
+      "keyframe_stride": 1,                     # optional, default 1: frames kept from the source
       "splits": {"train": [scene names], "val": [...]},
       "scenes": [
         {"name": "scene-0103",
@@ -22,6 +23,13 @@ needs only a converter. Layout (``version`` 1)::
          ]}
       ]
     }
+
+``keyframe_stride`` says which of the source's frames the index keeps: 1 = every labelled frame;
+N = every N-th frame of each scene, from its first (:meth:`SceneIndex.keyframes`). Occ3D-Waymo
+labels every 10 Hz frame, while the 4 -> 6 frame protocol is defined on 2 Hz keyframes, so a Waymo
+index for that protocol is written with ``occtens index --source waymo --keyframe-stride 5``;
+windows, relative motions, token caches and trajectories then all step by 0.5 s, and every
+evaluation report names the stride (``keyframe_stride``) beside its step (``frame_seconds``).
 
 Agent boxes are in the **global** frame: ``center`` metres, ``size`` = (length along the
 heading, width, height) metres, ``yaw`` radians about +z, ``label`` a class id of ``grid``.
@@ -172,6 +180,7 @@ class SceneIndex:
     scenes: list[Scene]
     splits: dict[str, list[str]] = field(default_factory=dict)
     source: dict[str, Any] = field(default_factory=dict)
+    keyframe_stride: int = 1  # the index keeps every N-th frame of the source (module docstring)
 
     # ------------------------------------------------------------------ access
     def scene(self, name: str) -> Scene:
@@ -202,6 +211,21 @@ class SceneIndex:
     def num_frames(self) -> int:
         return sum(len(s) for s in self.scenes)
 
+    def keyframes(self, stride: int) -> "SceneIndex":
+        """A new index keeping frames 0, stride, 2 * stride, ... of every scene (e.g. 10 Hz -> 2 Hz
+        with stride 5); the recorded ``keyframe_stride`` is multiplied, so strides compose."""
+        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+            raise ValueError(f"keyframe stride must be an integer >= 1, got {stride!r}")
+        return SceneIndex(
+            grid=self.grid,
+            label_format=self.label_format,
+            root=self.root,
+            scenes=[Scene(name=s.name, frames=s.frames[::stride]) for s in self.scenes],
+            splits={k: list(v) for k, v in self.splits.items()},
+            source=dict(self.source),
+            keyframe_stride=self.keyframe_stride * stride,
+        )
+
     # ------------------------------------------------------------------ validation
     def problems(self) -> list[str]:
         """Every structural problem of the index itself (not of the label files)."""
@@ -210,6 +234,8 @@ class SceneIndex:
             out.append(f"label_format {self.label_format!r} is not one of {LABEL_FORMATS}")
         if not self.scenes:
             out.append("index has no scenes")
+        if isinstance(self.keyframe_stride, bool) or not isinstance(self.keyframe_stride, int) or self.keyframe_stride < 1:
+            out.append(f"keyframe_stride {self.keyframe_stride!r} is not an integer >= 1")
         names = [s.name for s in self.scenes]
         dup_names = _repeated(names)
         if dup_names:
@@ -277,6 +303,7 @@ class SceneIndex:
             "label_format": self.label_format,
             "root": self.root,
             "source": self.source,
+            "keyframe_stride": self.keyframe_stride,
             "splits": {k: list(v) for k, v in self.splits.items()},
             "scenes": [{"name": s.name, "frames": [f.to_dict() for f in s.frames]} for s in self.scenes],
         }
@@ -298,6 +325,7 @@ class SceneIndex:
                 ],
                 splits={str(k): [str(x) for x in v] for k, v in d.get("splits", {}).items()},
                 source=dict(d.get("source", {})),
+                keyframe_stride=d.get("keyframe_stride", 1),
             )
         except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as e:
             raise IndexError_(f"{where}: malformed index entry ({type(e).__name__}: {e})") from None

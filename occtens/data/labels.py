@@ -11,8 +11,10 @@ Formats:
   ``mask_lidar``, ``mask_camera`` (0/1).
 - ``waymo`` (Occ3D-Waymo ``*_04.npz``): ``voxel_label`` (raw classes 0..14, free stored as
   ``grid.raw_free_index`` = 23, mapped here to ``grid.free_index``), ``origin_voxel_state`` (the
-  lidar visibility mask), ``final_voxel_state`` (the camera visibility mask). Masks are returned as
-  0/1 uint8 (any non-zero state counts as visible).
+  lidar visibility mask), ``final_voxel_state`` (the camera visibility mask) and ``infov`` (inside
+  the five cameras' fields of view). The camera mask returned is ``infov & final_voxel_state``,
+  the mask Occ3D evaluates Waymo under (``final_voxel_state`` alone also marks voxels outside every
+  camera's view). Masks are returned as 0/1 uint8 (any non-zero state counts as visible).
 
 Speed: an npz is a zip of ``.npy`` members and ``np.load`` is lazy, but each key access goes
 through several small reads. Here each requested member is decompressed in one call and wrapped
@@ -39,8 +41,8 @@ import numpy as np
 
 from occtens.grid import GridSpec
 
-__all__ = ["LabelError", "LabelFrame", "LABEL_KEYS", "load_labels", "read_npz_arrays", "npz_headers", "label_problems",
-           "label_header_problems"]
+__all__ = ["LabelError", "LabelFrame", "LABEL_KEYS", "CAMERA_FOV_KEYS", "CAMERA_MASK_RULE", "load_labels",
+           "read_npz_arrays", "npz_headers", "label_problems", "label_header_problems"]
 
 
 class LabelError(ValueError):
@@ -61,6 +63,19 @@ LABEL_KEYS: dict[str, tuple[str, str, str]] = {
     "occ3d": ("semantics", "mask_lidar", "mask_camera"),
     "waymo": ("voxel_label", "origin_voxel_state", "final_voxel_state"),
 }
+# format -> a field-of-view mask ANDed into the camera mask (Occ3D-Waymo's evaluation mask)
+CAMERA_FOV_KEYS: dict[str, str] = {"waymo": "infov"}
+# format -> what "the camera mask" is, as reports name it
+CAMERA_MASK_RULE: dict[str, str] = {"occ3d": "mask_camera", "waymo": "infov & final_voxel_state"}
+
+
+def _mask_keys(label_format: str, masks: bool) -> tuple[str, ...]:
+    """The npz members one frame needs: semantics, then (with ``masks``) every mask member."""
+    sem_key, lidar_key, cam_key = LABEL_KEYS[label_format]
+    if not masks:
+        return (sem_key,)
+    fov = CAMERA_FOV_KEYS.get(label_format)
+    return (sem_key, lidar_key, cam_key) + ((fov,) if fov else ())
 
 _SEM_DTYPES = (np.dtype(np.uint8),)
 _MASK_DTYPES = (np.dtype(np.uint8), np.dtype(np.bool_))
@@ -214,8 +229,7 @@ def load_labels(
     if label_format not in LABEL_KEYS:
         raise LabelError(f"{where}: unknown label format {label_format!r}; known: {sorted(LABEL_KEYS)}")
     sem_key, lidar_key, cam_key = LABEL_KEYS[label_format]
-    keys = (sem_key, lidar_key, cam_key) if masks else (sem_key,)
-    arrays = read_npz_arrays(path, keys, grid)
+    arrays = read_npz_arrays(path, _mask_keys(label_format, masks), grid)
 
     sem = arrays[sem_key]
     _check_dtype(sem.dtype, sem_key, _SEM_DTYPES, where)
@@ -239,6 +253,9 @@ def load_labels(
     if masks:
         frame.mask_lidar = _decode_mask(arrays[lidar_key], lidar_key, grid, where)
         frame.mask_camera = _decode_mask(arrays[cam_key], cam_key, grid, where)
+        fov = CAMERA_FOV_KEYS.get(label_format)
+        if fov is not None:
+            frame.mask_camera = frame.mask_camera & _decode_mask(arrays[fov], fov, grid, where)
     return frame
 
 
@@ -247,10 +264,9 @@ def label_header_problems(path: str | os.PathLike, label_format: str, grid: Grid
     """The problems a label file's sizes and headers show (missing, corrupt, wrong shape or dtype),
     without decompressing its voxels: fast enough to run over a whole split before training."""
     where = str(path)
-    sem_key, lidar_key, cam_key = LABEL_KEYS[label_format]
-    keys = (sem_key, lidar_key, cam_key) if masks else (sem_key,)
+    sem_key = LABEL_KEYS[label_format][0]
     try:
-        heads = npz_headers(path, keys, grid)
+        heads = npz_headers(path, _mask_keys(label_format, masks), grid)
         for key, (dtype, _) in heads.items():
             _check_dtype(dtype, key, _SEM_DTYPES if key == sem_key else _MASK_DTYPES, where)
     except LabelError as e:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import sys
 from pathlib import Path
 from typing import Any, Callable
 
@@ -150,7 +151,13 @@ def _setup(args: argparse.Namespace, env: DistEnv):
         batch_size=args.batch_size,
         num_workers=args.num_workers,
         step_seconds=_step_seconds(index, args.step_seconds),
+        keyframe_stride=index.keyframe_stride,
+        label_format=index.label_format,
     ).validate()
+    if not cfg.headline_ok() and rank_world()[0] == 0:
+        print(f"note: {args.data} steps {cfg.step_seconds:g} s per frame (keyframe stride {index.keyframe_stride}): "
+              f"no future step of {cfg.future} falls on 1 / 2 / 3 s. Occ3D-Waymo labels every 10 Hz frame; "
+              "the 2 Hz protocol is an index written with `occtens index --keyframe-stride 5`", file=sys.stderr)
     predictor = load_predictor(args.predictor, index.grid, device=str(env.device), sampling=_sampling(args),
                                poses=args.poses)
     return index, cfg, predictor, out
@@ -272,8 +279,10 @@ def cmd_table(args: argparse.Namespace) -> int:
     kinds = {"planning" if "l2_at" in r else "forecast" if "miou" in r else None for r in reps}
     if None in kinds or len(kinds) != 1:
         raise ValueError(f"{', '.join(args.reports)}: expected reports of one kind (all forecast or all planning)")
-    if len({(r.get("protocol"), r.get("history"), r.get("future"), r.get("num_windows")) for r in reps}) != 1:
-        raise ValueError("reports differ in protocol / history / future / number of windows: not one table")
+    if len({(r.get("protocol"), r.get("history"), r.get("future"), r.get("num_windows"), r.get("keyframe_stride", 1),
+              r.get("frame_seconds")) for r in reps}) != 1:
+        raise ValueError("reports differ in protocol / history / future / number of windows / keyframe stride / "
+                         "frame step: not one table")
     md = planning_markdown(reps) if kinds == {"planning"} else forecast_markdown(reps)
     atomic_write_text(args.out, md)
     print(f"wrote {args.out}")

@@ -32,7 +32,7 @@ from torch.utils.data import Dataset
 from occtens.eval.baselines import poses_from_motion
 from occtens.eval.batch import hide_future, window_sizes
 from occtens.eval.forecast import check_occ
-from occtens.eval.loop import EvalConfig, count_all, iterate_batches
+from occtens.eval.loop import EvalConfig, count_all, iterate_batches, report_header
 from occtens.eval.metrics import CountAccumulator, SemanticIoU
 from occtens.eval.warp import se2_from_motion, traj_from_se2, warp_labels
 from occtens.grid import GridSpec
@@ -146,10 +146,9 @@ def evaluate_controllability(
                 traj_acc.add(key, d.sum(0))
                 traj_n.add(key, torch.full((F,), B))
         n += B
-    report: dict[str, Any] = {"protocol": cfg.protocol_name, "history": cfg.history, "future": F,
-                              "num_windows": count_all(n), "predictor": name, "poses": "commanded",
-                              "step_seconds": [round((k + 1) * cfg.step_seconds, 6) for k in range(F)],
-                              "static_classes": [grid.class_names[c] for c in grid.static_classes], "commands": {}}
+    report: dict[str, Any] = report_header(cfg, count_all(n))
+    report.update({"predictor": name, "poses": "commanded",
+                   "static_classes": [grid.class_names[c] for c in grid.static_classes], "commands": {}})
     traj_acc.all_reduce()
     traj_n.all_reduce()
     for key, (sem, region) in accs.items():

@@ -15,6 +15,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Subset
 from tqdm import tqdm
 
+from occtens.data.labels import CAMERA_MASK_RULE
 from occtens.data.windows import OccWindows, collate_windows
 from occtens.distributed import ShardSampler, all_reduce_sum, rank_world
 
@@ -43,6 +44,8 @@ class EvalConfig:
     batch_size: int = 1
     num_workers: int = 0
     step_seconds: float = 0.5  # keyframe interval (nuScenes / Occ3D: 2 Hz)
+    keyframe_stride: int = 1  # the index's: which source frames it keeps (Occ3D-Waymo at 2 Hz: 5)
+    label_format: str = "occ3d"  # the index's: names what the camera mask is in reports
 
     def validate(self) -> "EvalConfig":
         if self.protocol not in PROTOCOLS:
@@ -57,7 +60,17 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.num_workers must be >= 0, got {self.num_workers}")
         if self.step_seconds <= 0:
             raise ValueError(f"EvalConfig.step_seconds must be > 0, got {self.step_seconds}")
+        if self.keyframe_stride < 1:
+            raise ValueError(f"EvalConfig.keyframe_stride must be >= 1, got {self.keyframe_stride}")
+        if self.label_format not in CAMERA_MASK_RULE:
+            raise ValueError(f"EvalConfig.label_format must be one of {sorted(CAMERA_MASK_RULE)}, "
+                             f"got {self.label_format!r}")
         return self
+
+    def headline_ok(self) -> bool:
+        """Whether any of the 1 / 2 / 3 s headline horizons falls on a future step (not at 10 Hz
+        with 6 future frames: a Waymo index written without a keyframe stride)."""
+        return bool(headline_indices(self.future, self.step_seconds))
 
     @property
     def protocol_name(self) -> str:
@@ -123,15 +136,22 @@ def headline_indices(future: int, step_seconds: float, seconds: tuple[float, ...
 
 
 def report_header(cfg: EvalConfig, num_windows: int) -> dict[str, Any]:
-    """The keys every evaluation report starts with: protocol, window sizes, step times, headlines."""
-    return {
+    """The keys every evaluation report starts with: protocol, window sizes, the data's frame step
+    (``frame_seconds``, and ``keyframe_stride``: which source frames the index kept), step times,
+    headlines, and with the camera mask which label members it is."""
+    out = {
         "protocol": cfg.protocol_name,
         "history": cfg.history,
         "future": cfg.future,
         "num_windows": int(num_windows),
+        "keyframe_stride": cfg.keyframe_stride,
+        "frame_seconds": cfg.step_seconds,
         "step_seconds": [round((k + 1) * cfg.step_seconds, 6) for k in range(cfg.future)],
         "headline_steps": headline_indices(cfg.future, cfg.step_seconds),
     }
+    if cfg.camera_mask:
+        out["camera_mask_rule"] = CAMERA_MASK_RULE[cfg.label_format]
+    return out
 
 
 class PoseWindows(Dataset):

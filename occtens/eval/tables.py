@@ -31,6 +31,17 @@ def _row(cells: Sequence[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+def _frames(rep: dict[str, Any]) -> str:
+    """The data's time step as a heading names it: ``, 0.5 s per frame, keyframe stride 5`` (the stride
+    only when the index kept every N-th source frame; a report written before these keys: empty)."""
+    out = f", {rep['frame_seconds']:g} s per frame" if rep.get("frame_seconds") is not None else ""
+    if rep.get("keyframe_stride", 1) != 1:
+        out += f", keyframe stride {rep['keyframe_stride']}"
+    if rep.get("camera_mask_rule"):
+        out += f", camera mask {rep['camera_mask_rule']}"
+    return out
+
+
 def _method(rep: dict[str, Any]) -> list[str]:
     """The first two cells of a method's row: its name and the kind of poses it was given."""
     return [str(rep.get("predictor", "?")), str(rep.get("poses", "?"))]
@@ -42,7 +53,7 @@ def forecast_markdown(reports: Sequence[dict[str, Any]] | dict[str, Any]) -> str
     heads = _heads(r0)
     lines = [
         f"## 4D occupancy forecasting ({r0['protocol']} protocol, history {r0['history']}, "
-        f"future {r0['future']}, {r0['num_windows']} windows)",
+        f"future {r0['future']}, {r0['num_windows']} windows{_frames(r0)})",
         "",
         _row(["Method", "Poses"] + [f"mIoU (%) {h}" for h in heads] + ["mIoU Avg."]
              + [f"IoU (%) {h}" for h in heads] + ["IoU Avg."]),
@@ -86,7 +97,7 @@ def planning_markdown(reports: Sequence[dict[str, Any]] | dict[str, Any]) -> str
     heads = _heads(r0)
     lines = [
         f"## Motion planning ({r0['protocol']} windows, history {r0['history']}, future {r0['future']}, "
-        f"{r0['num_windows']} windows)",
+        f"{r0['num_windows']} windows{_frames(r0)})",
         "",
     ]
     for conv, l2key, cbox, cpt in (
@@ -120,7 +131,7 @@ def control_markdown(rep: dict[str, Any]) -> str:
     steps = rep["step_seconds"]
     lines = [
         f"## Pose controllability ({rep['predictor']}, {rep.get('poses', '?')} poses, {rep['num_windows']} windows, "
-        f"history {rep['history']})",
+        f"history {rep['history']}{_frames(rep)})",
         "",
         "Static-class agreement between each generated frame and the previous frame warped by the commanded "
         f"motion (static classes: {', '.join(rep['static_classes'])}).",
@@ -141,7 +152,7 @@ def longterm_markdown(rep: dict[str, Any]) -> str:
     lines = [
         f"## Long-term rollout ({rep['predictor']}, {rep.get('poses', '?')} poses, {rep['num_windows']} windows, "
         f"history {rep['history']}, "
-        f"{rep['future']} frames in chunks of {rep['chunk']})",
+        f"{rep['future']} frames in chunks of {rep['chunk']}{_frames(rep)})",
         "",
         _row(["Step (s)", "mIoU (%)", "mIoU-present (%)", "IoU (%)", "consecutive IoU (%)", "GT consecutive IoU (%)",
               "identical to previous", "GT identical"]),

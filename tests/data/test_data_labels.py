@@ -172,3 +172,25 @@ def test_uncompressed_and_fortran_order_npz(tmp_path):
     np.savez(p2, semantics=np.array([{"a": 1}], dtype=object))
     with pytest.raises(LabelError, match="objects.npz.*Python objects"):
         load_labels(p2, "occ3d", g, masks=False)
+
+
+def test_waymo_camera_mask_is_infov_and_final_voxel_state(tmp_path):
+    """Occ3D evaluates Waymo under infov & final_voxel_state: a voxel visible to the ray cast but
+    outside every camera's field of view is not in the camera mask."""
+    g = OCC3D_WAYMO
+    rng = np.random.default_rng(0)
+    final = rng.integers(0, 2, g.shape, dtype=np.uint8)
+    infov = rng.random(g.shape) < 0.5
+    path = tmp_path / "000_04.npz"
+    atomic_save_npz(path, voxel_label=np.full(g.shape, 23, np.uint8), origin_voxel_state=final,
+                    final_voxel_state=final, infov=infov)
+    lf = load_labels(path, "waymo", g)
+    np.testing.assert_array_equal(lf.mask_camera, (final.astype(bool) & infov).astype(np.uint8))
+    assert lf.mask_camera.dtype == np.uint8 and 0 < lf.mask_camera.sum() < final.sum()
+    np.testing.assert_array_equal(lf.mask_lidar, final)  # the lidar mask is origin_voxel_state alone
+    # a file without infov cannot be evaluated the Occ3D way: named, not guessed
+    atomic_save_npz(path, voxel_label=np.full(g.shape, 23, np.uint8), origin_voxel_state=final,
+                    final_voxel_state=final)
+    with pytest.raises(LabelError, match=r"000_04\.npz: missing key 'infov'"):
+        load_labels(path, "waymo", g)
+    assert load_labels(path, "waymo", g, masks=False).mask_camera is None  # labels alone need no masks

@@ -245,7 +245,9 @@ TINY_WAYMO = GridSpec(
 )
 
 
-def _waymo_layout(root, n_scenes=2, n_frames=5, poses_json=True):
+def _waymo_layout(root, n_scenes=2, n_frames=5, poses_json=True, masks=None):
+    """Occ3D-Waymo-layout scenes at 10 Hz (frames 0.1 s apart). With a ``masks`` dict, ``infov`` is
+    random too and masks[(scene, k)] = (final_voxel_state, infov) of each frame."""
     rng = np.random.default_rng(1)
     truth = {}
     infos = []
@@ -254,12 +256,16 @@ def _waymo_layout(root, n_scenes=2, n_frames=5, poses_json=True):
         frames = {}
         for k in range(n_frames):
             raw = rng.choice(np.array([*range(15), 23], dtype=np.uint8), size=TINY_WAYMO.shape)
+            final = rng.integers(0, 2, TINY_WAYMO.shape, dtype=np.uint8)
+            infov = rng.random(TINY_WAYMO.shape) < 0.5 if masks is not None else np.ones(TINY_WAYMO.shape, dtype=bool)
+            if masks is not None:
+                masks[(scene, k)] = (final, infov)
             atomic_save_npz(
                 root / scene / f"{k:03d}_04.npz",
                 voxel_label=raw,
                 origin_voxel_state=rng.integers(0, 2, TINY_WAYMO.shape, dtype=np.uint8),
-                final_voxel_state=rng.integers(0, 2, TINY_WAYMO.shape, dtype=np.uint8),
-                infov=np.ones(TINY_WAYMO.shape, dtype=bool),
+                final_voxel_state=final,
+                infov=infov,
             )
             P = pose_matrix([10.0 * s + k, 2.0 * k, 0.0], [math.cos(0.05 * k), 0, 0, math.sin(0.05 * k)])
             ts = 1_600_000_000_000_000 + 100_000 * k
@@ -328,3 +334,100 @@ def test_waymo_index_cli(tmp_path, capsys):
     idx = SceneIndex.load(out)
     assert idx.label_format == "waymo" and idx.splits == {"val": ["000"]} and idx.num_frames == 3
     assert "1 scenes, 3 frames" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------- Waymo keyframe stride and mask
+def test_keyframes_keeps_every_nth_frame_and_records_the_stride(tmp_path):
+    root = tmp_path / "validation"
+    _waymo_layout(root, n_scenes=1, n_frames=12)
+    idx = read_waymo(root, grid=TINY_WAYMO)
+    assert idx.keyframe_stride == 1
+    kf = idx.keyframes(5)
+    assert [f.token for f in kf.scenes[0].frames] == ["000/000", "000/005", "000/010"]
+    assert np.all(np.diff([f.timestamp for f in kf.scenes[0].frames]) == 500_000)  # 10 Hz -> 2 Hz
+    assert kf.keyframe_stride == 5 and idx.num_frames == 12  # the source index is left alone
+    assert kf.keyframes(2).keyframe_stride == 10  # strides compose
+    assert [f.token for f in kf.keyframes(2).scenes[0].frames] == ["000/000", "000/010"]
+    out = kf.save(tmp_path / "kf.json")
+    assert SceneIndex.load(out).keyframe_stride == 5
+    for bad in (0, -5, 2.5, True):
+        with pytest.raises(ValueError, match="keyframe stride must be an integer >= 1"):
+            idx.keyframes(bad)
+
+
+def test_index_without_stride_reads_as_stride_1_and_a_bad_stride_is_refused(tmp_path):
+    root = tmp_path / "validation"
+    _waymo_layout(root, n_scenes=1, n_frames=3)
+    d = read_waymo(root, grid=TINY_WAYMO).to_dict()
+    del d["keyframe_stride"]  # an index written before the field existed
+    assert SceneIndex.from_dict(d).keyframe_stride == 1
+    d["keyframe_stride"] = 0
+    with pytest.raises(ValueError, match="keyframe_stride 0 is not an integer >= 1"):
+        SceneIndex.from_dict(d, "w.json")
+
+
+def test_waymo_stride_windows_step_half_a_second(tmp_path):
+    """With stride 5 a window's frames, relative motion and trajectory are the 2 Hz keyframes'."""
+    root = tmp_path / "validation"
+    truth, _ = _waymo_layout(root, n_scenes=1, n_frames=11)
+    w = OccWindows(read_waymo(root, grid=TINY_WAYMO).keyframes(5), "val", history=2, future=1)
+    item = w[0]
+    assert len(w) == 1 and item["tokens"] == ["000/000", "000/005", "000/010"]
+    P0, P5, P10 = (truth[("000", k)][1] for k in (0, 5, 10))
+    # the motion from keyframe 0 to keyframe 1 is frame 5 in frame 0's ego frame (not frame 1 in frame 0's)
+    d = np.linalg.inv(P0) @ P5
+    np.testing.assert_allclose(item["rel_motion"][1], [d[0, 3], d[1, 3], math.atan2(d[1, 0], d[0, 0])], atol=1e-5)
+    np.testing.assert_allclose(item["traj"][0], (np.linalg.inv(P5) @ P10)[:2, 3], atol=1e-5)
+    raw = truth[("000", 10)][0]
+    np.testing.assert_array_equal(item["labels"][2], np.where(raw == 23, 15, raw))
+
+
+def test_waymo_eval_names_the_stride_and_uses_infov_and_final_voxel_state(tmp_path, capsys):
+    """`occtens index --keyframe-stride 5` -> `occtens eval forecast --camera-mask`: the report names
+    the stride and the 0.5 s step, scores 1 s on future step 2, and counts exactly the voxels of
+    infov & final_voxel_state (final_voxel_state alone would count about twice as many)."""
+    from occtens.cli import main
+    from occtens.io import read_json
+
+    root = tmp_path / "validation"
+    masks: dict = {}
+    _, infos = _waymo_layout(root, n_scenes=2, n_frames=16, poses_json=False, masks=masks)
+    pk = tmp_path / "infos.pkl"
+    pk.write_bytes(pickle.dumps(infos))
+    index = tmp_path / "w.json"
+    assert main(["index", "--source", "waymo", "--root", str(root), "--infos", str(pk), "--keyframe-stride", "5",
+                 "--out", str(index)]) == 0
+    assert "keyframe stride 5" in capsys.readouterr().out
+    idx = SceneIndex.load(index)
+    assert idx.num_frames == 8 and idx.keyframe_stride == 5  # frames 0, 5, 10, 15 of each scene
+    idx.grid = TINY_WAYMO  # the CLI indexes for the real grid; these files are tiny
+    idx.save(index)
+    out = tmp_path / "f.json"
+    assert main(["eval", "forecast", "--data", str(index), "--predictor", "copy-last", "--history", "1",
+                 "--future", "2", "--camera-mask", "--no-progress", "--out", str(out)]) == 0
+    rep = read_json(out, "report", ValueError)
+    assert rep["keyframe_stride"] == 5 and rep["frame_seconds"] == 0.5 and rep["step_seconds"] == [0.5, 1.0]
+    assert rep["headline_steps"] == {"1s": 1}
+    assert rep["camera_mask_rule"] == "infov & final_voxel_state"
+    # windows start at keyframes 0, 1 (history 1 + future 2 of 4); future steps are keyframes start + 1, + 2
+    for step in (0, 1):
+        want = sum(int((masks[(sc, 5 * (start + 1 + step))][0] & masks[(sc, 5 * (start + 1 + step))][1]).sum())
+                   for sc in ("000", "001") for start in (0, 1))
+        final_only = sum(int(masks[(sc, 5 * (start + 1 + step))][0].sum()) for sc in ("000", "001") for start in (0, 1))
+        assert rep["voxels_counted"][step] == want < final_only
+    md = out.with_suffix(".md").read_text()
+    assert "0.5 s per frame, keyframe stride 5, camera mask infov & final_voxel_state" in md
+
+
+def test_waymo_eval_at_10hz_says_the_stride_is_missing(tmp_path, capsys):
+    from occtens.cli import main
+
+    root = tmp_path / "validation"
+    _waymo_layout(root, n_scenes=1, n_frames=8)
+    index = tmp_path / "w.json"
+    read_waymo(root, grid=TINY_WAYMO).save(index)
+    out = tmp_path / "f.json"
+    assert main(["eval", "forecast", "--data", str(index), "--predictor", "copy-last", "--history", "1",
+                 "--future", "6", "--no-progress", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "0.1 s per frame (keyframe stride 1)" in err and "--keyframe-stride 5" in err
