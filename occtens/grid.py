@@ -4,7 +4,7 @@ Every part of the project that needs to know "how big is a frame", "which class 
 "what colour is a car" asks a :class:`GridSpec` instead of hard-coding 200 / 16 / 17. A new
 dataset is a new spec plus a converter to the scene index, nothing else.
 
-Conventions (DESIGN 2.1): arrays are indexed ``[x, y, z]`` in the ego frame (x forward, y left,
+Conventions (docs/architecture.md: Conventions): arrays are indexed ``[x, y, z]`` in the ego frame (x forward, y left,
 z up) with the ego at the centre of the x-y plane. The centre of voxel ``i`` along an axis is
 ``range_min + (i + 0.5) * voxel_size``.
 """

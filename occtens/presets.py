@@ -1,4 +1,4 @@
-"""Presets (DESIGN 5): plain functions returning typed configs, with an override layer on top.
+"""Presets (docs/architecture.md: Presets): plain functions returning typed configs, with an override layer on top.
 
 - :func:`paper`: the paper's sizes (grid 200 x 200 x 16, down x8, V 4096, C 128, scales
   1, 5, 10, 15, 20, 25; TENSFormer width 128, 4 heads, 4 + 4 + 4 layers, H 4, F 6).
@@ -197,7 +197,8 @@ SCALE_LISTS: dict[int, tuple[int, ...]] = {
 
 
 def cpu_scales(n: int) -> Preset:
-    """The ``cpu`` preset with ``n`` tokenizer scales up to 25 (the scale-count ablation, DESIGN 3.5)."""
+    """The ``cpu`` preset with ``n`` tokenizer scales up to 25: the scale-count ablation
+    (docs/architecture.md: Baselines and ablations)."""
     p = cpu()
     p.tokenizer = dataclasses.replace(p.tokenizer, scales=SCALE_LISTS[n])
     p.name = f"cpu-scales{n}"

@@ -1,6 +1,6 @@
 """Ego poses, relative ego motion and planning trajectories, in float64 numpy.
 
-Conventions (DESIGN 2.3):
+Conventions (docs/architecture.md: Conventions):
 
 - A pose ``T`` is a (4, 4) rigid transform **ego -> global** (row-major, ``p_global = T @ p_ego``).
 - The relative motion of frame t is frame t's pose expressed in frame t-1's ego frame,

@@ -1,4 +1,4 @@
-"""occtens.eval: metrics, baselines and the evaluations (DESIGN 4), each a function over a Predictor.
+"""occtens.eval: metrics, baselines and the evaluations (docs/evaluation.md), each a function over a Predictor.
 
 - ``metrics``: streaming int64 accumulators (SemanticIoU per future step, CodebookUsage), all-reduced;
 - ``batch``: what a predictor sees of a window (the history; the future poses only when it declares

@@ -1,4 +1,6 @@
-"""Baseline predictors (DESIGN 3.5): what a world model must beat, behind the Predictor interface.
+"""Baseline predictors: what a world model must beat, behind the Predictor interface.
+
+(docs/architecture.md: Baselines and ablations)
 
 - ``CopyLast``: every future frame = the last history frame (a static world, a static ego).
 - ``EgoWarpGT``: the last history frame re-rendered from each GT future ego pose (the world is

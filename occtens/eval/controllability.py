@@ -1,4 +1,4 @@
-"""Pose controllability (DESIGN 4): does the generated scene move as the commanded ego motion says?
+"""Pose controllability (docs/evaluation.md): does the generated scene move as the commanded ego motion says?
 
 For each window and each command (the GT future motion, or a perturbation of it: a turn, a lane
 change) the predictor generates F frames under the commanded motions (``predict_controlled``).

@@ -1,4 +1,4 @@
-"""4D occupancy forecasting evaluation (DESIGN 4): the OccWorld protocol and its variants.
+"""4D occupancy forecasting evaluation (docs/evaluation.md): the OccWorld protocol and its variants.
 
 ``evaluate_forecast`` runs a predictor over a window set, accumulates one confusion matrix per
 future step over the whole split (this rank's share, then all-reduced) and returns the report

@@ -1,4 +1,4 @@
-"""Latency measurement (DESIGN 4): median over repeated runs after warm-up, per stage and in total.
+"""Latency measurement (docs/evaluation.md): median over repeated runs after warm-up, per stage and in total.
 
 The world model reports its 6-frame forecast at batch 1 split into encoding, generation and
 decoding. This module knows nothing of the model: it times a sequence of named stage callables,

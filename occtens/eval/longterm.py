@@ -1,4 +1,4 @@
-"""Long-term generation (DESIGN 4): per-step metrics over rollouts far beyond the training window.
+"""Long-term generation (docs/evaluation.md): per-step metrics over rollouts far beyond the training window.
 
 A rollout of ``horizon`` frames is generated in chunks of ``chunk`` frames: each chunk is one
 ``predictor.predict`` call on a sub-window whose history is the last H frames so far (GT history

@@ -1,4 +1,4 @@
-"""Planning metrics (DESIGN 4): L2 at t / mean up to t, and the ego-box collision rate.
+"""Planning metrics (docs/evaluation.md): L2 at t / mean up to t, and the ego-box collision rate.
 
 Conventions (all positions in the last history frame's ego frame, contract 4):
 

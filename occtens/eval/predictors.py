@@ -13,7 +13,7 @@ frame's ego frame, ``motion`` the predicted relative motions (dx, dy, dtheta) of
 composes a ``"predicted"`` predictor's history poses from its own ``motion`` (standing still
 without one).
 
-A predictor that can be steered (pose control, DESIGN 4) also has
+A predictor that can be steered (pose control, docs/evaluation.md) also has
 ``predict_controlled(batch, motion_BF3) -> same dict``, where ``motion_BF3`` are the commanded
 relative motions of future frames 1..F (the only future motion it is given).
 

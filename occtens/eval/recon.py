@@ -1,4 +1,4 @@
-"""Tokenizer reconstruction evaluation (DESIGN 4): mIoU / IoU of decode(encode(x)) and codebook usage.
+"""Tokenizer reconstruction evaluation (docs/evaluation.md): mIoU / IoU of decode(encode(x)) and codebook usage.
 
 :func:`evaluate_recon` streams a split's frames through encode -> indices_to_fhat -> decode_labels
 and accumulates integer confusion counts (:class:`occtens.eval.metrics.SemanticIoU`, one step)

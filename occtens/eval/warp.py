@@ -11,7 +11,7 @@ i.e. the 3x3 matrix ``M`` maps coordinates in frame t to coordinates in frame t-
 grid as seen from frame t out of a grid in frame s, every voxel centre p of frame t is mapped to
 q = T p with T = pose of frame t in frame s, and the source label at the voxel containing q is
 copied; centres that land outside the source grid become free. z is untouched (ego poses are
-planar, DESIGN 2.3), so dynamic classes simply move with the static world.
+planar, docs/architecture.md: Conventions), so dynamic classes simply move with the static world.
 """
 
 from __future__ import annotations

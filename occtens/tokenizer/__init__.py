@@ -1,4 +1,6 @@
-"""Scene tokenizer (multi-scale residual VQ autoencoder) and motion tokenizer (DESIGN 3.1, 3.2).
+"""Scene tokenizer (multi-scale residual VQ autoencoder) and motion tokenizer.
+
+(docs/architecture.md: The scene tokenizer, The motion tokenizer)
 
 Public API (contracts 7 and 10)::
 

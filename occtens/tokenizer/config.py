@@ -1,4 +1,6 @@
-"""Typed configs of the two tokenizers (DESIGN 3.1, 3.2) and of how the scene tokenizer is trained.
+"""Typed configs of the two tokenizers and of how the scene tokenizer is trained.
+
+(docs/architecture.md: The scene tokenizer, The motion tokenizer)
 
 One dataclass per component, validated on construction through :func:`occtens.config.from_dict`
 (and by calling :meth:`validate` directly). :class:`TokenizerConfig` holds every number that
@@ -19,7 +21,8 @@ __all__ = ["TokenizerLossConfig", "TokenizerRecipe", "TokenizerConfig", "MotionT
 
 @dataclass
 class TokenizerLossConfig:
-    """Weights of the reconstruction loss (DESIGN 3.1: 10 CE + 1 Lovasz + 0.3 geo + 0.5 sem + VQ)."""
+    """Weights of the reconstruction loss: 10 CE + 1 Lovasz + 0.3 geo + 0.5 sem + VQ
+    (docs/architecture.md: The scene tokenizer)."""
 
     ce: float = 10.0
     lovasz: float = 1.0
@@ -238,7 +241,8 @@ class TokenizerConfig:
 
 @dataclass
 class MotionTokenizerConfig:
-    """Uniform bins over (dx, dy, dtheta) of the relative ego motion, zero motion a bin centre (DESIGN 3.2).
+    """Uniform bins over (dx, dy, dtheta) of the relative ego motion, zero motion a bin centre
+    (docs/architecture.md: The motion tokenizer).
 
     ``range_min`` / ``range_max`` fix the ranges; left ``None`` they are fitted from training
     motions by :meth:`MotionTokenizer.fit` as the ``fit_percentile`` / ``100 - fit_percentile``

@@ -1,4 +1,4 @@
-"""Reconstruction losses of the scene tokenizer (DESIGN 3.1), apart from the network.
+"""Reconstruction losses of the scene tokenizer (docs/architecture.md: The scene tokenizer), apart from the network.
 
 total = w_ce CE + w_lovasz Lovasz-softmax + w_geo geo_scal + w_sem sem_scal + w_vq VQ, with the
 weights of :class:`TokenizerLossConfig` (10, 1, 0.3, 0.5, 1). The scene-completion terms follow

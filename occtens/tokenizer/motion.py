@@ -1,4 +1,4 @@
-"""Motion tokenizer: relative ego motion (dx, dy, dtheta) <-> one token (DESIGN 3.2).
+"""Motion tokenizer: relative ego motion (dx, dy, dtheta) <-> one token (docs/architecture.md: The motion tokenizer).
 
 Each component is cut into ``V`` uniform bins of width ``w`` placed so that zero motion is a bin
 centre exactly: bin ``b`` decodes to ``(b - z) * w`` with ``z`` the zero bin, so a stopped or

@@ -1,4 +1,6 @@
-"""Multi-scale residual vector quantizer (VAR-style, DESIGN 3.1), with methods named by use site.
+"""Multi-scale residual vector quantizer (VAR-style), with methods named by use site.
+
+(docs/architecture.md: The scene tokenizer)
 
 The latent F (B, C, S, S) is explained coarse-to-fine: at scale k the residual still unexplained,
 area-downsampled to s_k x s_k, is quantized against one shared codebook (L2 nearest code); the

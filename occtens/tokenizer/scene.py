@@ -1,4 +1,4 @@
-"""The scene tokenizer: occupancy labels <-> multi-scale token maps (DESIGN 3.1).
+"""The scene tokenizer: occupancy labels <-> multi-scale token maps (docs/architecture.md: The scene tokenizer).
 
 Labels (B, X, Y, Z) get a small class embedding per voxel; height is folded into channels
 (Z * e), so the whole network is 2D over the BEV plane (cheap, and heights of one column stay

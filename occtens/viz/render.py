@@ -3,7 +3,7 @@
 No display, OpenGL or matplotlib: pictures are made on headless training machines and in CI, so
 the renderer is plain vectorised numpy (plus Pillow for the few lines and labels drawn on top).
 
-Conventions (DESIGN 2.1): label grids are ``(X, Y, Z)`` uint8 indexed ``[x, y, z]`` in the ego
+Conventions (docs/architecture.md: Conventions): label grids are ``(X, Y, Z)`` uint8 indexed ``[x, y, z]`` in the ego
 frame, x forward, y left, z up, ego at the centre of the x-y plane; the ``GridSpec`` gives the
 metric extent, the free class and the palette.
 
@@ -41,7 +41,7 @@ __all__ = [
     "check_labels",
 ]
 
-# nuScenes ego box (length along x, width along y), the size the collision metric uses (DESIGN 4)
+# nuScenes ego box (length along x, width along y), the size the collision metric uses (docs/evaluation.md)
 EGO_SIZE = (4.084, 1.85, 1.6)
 EGO_COLOR = (225, 30, 45)
 EGO_NOSE_COLOR = (255, 235, 235)

@@ -1,4 +1,6 @@
-"""The TENSFormer world model (DESIGN 3.3-3.4): config, network, generation loop, data, predictor.
+"""The TENSFormer world model: config, network, generation loop, data, predictor.
+
+(docs/architecture.md: The TENSFormer, Generation)
 
 - :mod:`occtens.world.config`: ``WorldConfig`` (the network), ``WorldRecipe`` (its training), ``SamplingConfig``.
 - :mod:`occtens.world.model`: ``TENSFormer``, the three stacks (pure module).

@@ -20,7 +20,7 @@ VARIANTS = ("tens", "ntp", "nondecomposed")
 
 @dataclass
 class WorldConfig:
-    """The TENSFormer's shape (DESIGN 3.3) and its ablations (DESIGN 3.5).
+    """The TENSFormer's shape and its ablations (docs/architecture.md: The TENSFormer, Baselines and ablations).
 
     Sequence layout of one frame (``tokens_per_frame`` = N = 1 + sum_k s_k^2): position 0 is the
     pose token (scale 0), then every scale's token map flattened row-major, coarse to fine.

@@ -1,4 +1,4 @@
-"""One generation loop for forecasting, pose control and planning (DESIGN 3.4).
+"""One generation loop for forecasting, pose control and planning (docs/architecture.md: Generation).
 
 Per future frame: stack 3 runs block by block with a KV cache (pose token first, then scale 1,
 ..., scale K, each scale's next-scale input built by the frozen tokenizer from the tokens just

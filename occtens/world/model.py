@@ -1,4 +1,6 @@
-"""The TENSFormer (DESIGN 3.3): scene by scene in time, scale by scale in space, the pose token first.
+"""The TENSFormer: scene by scene in time, scale by scale in space, the pose token first.
+
+(docs/architecture.md: The TENSFormer)
 
 A frame is N = 1 + sum_k s_k^2 tokens: its pose token (the ego motion since the previous frame,
 "scale 0") and its K token maps, coarse to fine. Three stacks:
@@ -21,8 +23,8 @@ The module is pure: no tokenizer, no loss, no sampling. :meth:`forward` is the t
 (dx, dy, dtheta) bins: one embedding table and one head per component, so the motion vocabulary
 V_x * V_y * V_theta can be fine without a softmax over all of it.
 
-The ablations of DESIGN 3.5 are the same module with another layout (``WorldConfig.variant``,
-``pose_token``): NTP makes every generation position its own block with the previous token's
+The ablations (docs/architecture.md: Baselines and ablations) are the same module with another
+layout (``WorldConfig.variant``, ``pose_token``): NTP makes every generation position its own block with the previous token's
 embedding as input; the non-decomposed model has one frame-wise causal stack and no stack 2;
 without a pose token the start position predicts scale 1.
 """

@@ -1,4 +1,7 @@
-"""The tokenizer loss weights are pinned: the defaults (DESIGN 3.1) and what each preset trains with."""
+"""The tokenizer loss weights are pinned: the defaults and what each preset trains with.
+
+(docs/architecture.md: The scene tokenizer)
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,7 @@
-"""Every ablation (DESIGN 3.5) trains with `occtens train world` and generates through the predictor."""
+"""Every ablation trains with `occtens train world` and generates through the predictor.
+
+(docs/architecture.md: Baselines and ablations)
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Occ3D-nuScenes release layout -> SceneIndex (contract 1, DESIGN 2.2).
+"""Occ3D-nuScenes release layout -> SceneIndex (contract 1, docs/architecture.md: Data).
 
 Layout::
 

@@ -1,4 +1,4 @@
-"""OccWorld / VAD nuScenes info pickles -> SceneIndex (DESIGN 2.2).
+"""OccWorld / VAD nuScenes info pickles -> SceneIndex (docs/architecture.md: Data).
 
 Two variants, both read through :mod:`occtens.data.safe_pickle` (numpy + builtins only):
 

@@ -1,4 +1,4 @@
-"""Occ3D-Waymo label folders -> SceneIndex (DESIGN 2.1 / 2.2).
+"""Occ3D-Waymo label folders -> SceneIndex (docs/architecture.md: Conventions, Data).
 
 Labels: ``ROOT/<scene>/<frame>_04.npz`` (the 0.4 m release, e.g. ``voxel04/validation/000/012_04.npz``)
 with keys ``voxel_label``, ``origin_voxel_state`` (lidar mask), ``final_voxel_state`` (camera mask),

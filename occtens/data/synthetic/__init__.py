@@ -1,4 +1,4 @@
-"""The procedural driving world (DESIGN 2.5): Occ3D-nuScenes-layout datasets from a seed.
+"""The procedural driving world (docs/architecture.md: The synthetic world): Occ3D-nuScenes-layout datasets from a seed.
 
 ``generate_dataset(out_dir, SynthConfig(...)) -> SynthSummary`` is the API behind
 ``occtens synth``; the output is read by ``occtens index --source occ3d`` like the real release.

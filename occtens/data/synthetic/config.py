@@ -1,4 +1,4 @@
-"""Typed configuration of the synthetic driving world (DESIGN 2.5).
+"""Typed configuration of the synthetic driving world (docs/architecture.md: The synthetic world).
 
 One dataclass holds every knob the ``occtens synth`` command exposes, so the CLI, the Python API
 and the benchmark build the same thing from the same numbers.
