@@ -44,7 +44,15 @@ def save_pretrained(out_dir: str | Path, model: torch.nn.Module, config: Any, ki
                     extra: dict[str, Any] | None = None) -> Path:
     """Write the weights, then the config that vouches for them (so a crash between leaves no valid pair)."""
     out_dir = Path(out_dir)
-    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    state: dict[str, torch.Tensor] = {}
+    seen: set[tuple[int, torch.device]] = set()
+    for k, v in model.state_dict().items():
+        v = v.detach()
+        key = (v.untyped_storage().data_ptr(), v.device)
+        # safetensors refuses tensors that share memory (tied embeddings: the world model's occupancy head is
+        # its token embedding); the file stores each name's own copy and loading ties them again
+        state[k] = (v.clone() if key in seen else v).contiguous().cpu()
+        seen.add(key)
     blob = st_save(state)
     atomic_write_bytes(out_dir / WEIGHTS_FILE, blob)
     meta = {

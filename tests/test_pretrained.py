@@ -27,6 +27,27 @@ def test_round_trip(tmp_path):
     assert torch.equal(other.weight, net.weight)
 
 
+class _Tied(torch.nn.Module):
+    """An embedding whose transpose is the output head, as the world model's ``tie_embeddings``."""
+
+    def __init__(self, seed: int):
+        super().__init__()
+        torch.manual_seed(seed)
+        self.emb = torch.nn.Embedding(5, 3)
+        self.head = torch.nn.Linear(3, 5, bias=False)
+        self.head.weight = self.emb.weight
+
+
+def test_tied_weights_save_and_load_tied(tmp_path):
+    """safetensors refuses shared tensors; the saved folder holds one copy per name and loads tied again."""
+    net = _Tied(0)
+    save_pretrained(tmp_path, net, NetConfig())
+    other = _Tied(1)
+    assert not torch.equal(other.emb.weight, net.emb.weight)
+    load_pretrained_state(tmp_path, other)
+    assert torch.equal(other.emb.weight, net.emb.weight) and other.head.weight is other.emb.weight
+
+
 def test_refuses_mismatch_and_truncation(tmp_path):
     cfg = NetConfig()
     save_pretrained(tmp_path, _net(cfg), cfg)
