@@ -39,20 +39,28 @@ h1 { border-bottom: 2px solid #ddd; padding-bottom: 6px; }
 h2 { margin-top: 32px; border-bottom: 1px solid #eee; }
 table { border-collapse: collapse; margin: 8px 0 16px 0; font-size: 14px; }
 th, td { border: 1px solid #ccc; padding: 4px 10px; text-align: right; }
-th { background: #f3f3f3; } td.s, th.s { text-align: left; }
+th { background: #f3f3f3; } td.s, th.s { text-align: left; } td.s { white-space: pre-line; }
 caption { caption-side: top; text-align: left; font-weight: bold; padding: 4px 0; }
-figure { margin: 8px 0 20px 0; } figcaption { font-size: 14px; color: #555; }
+figure { margin: 8px 16px 20px 0; display: inline-block; vertical-align: top; } figcaption { font-size: 14px; color: #555; }
 img { max-width: 100%; border: 1px solid #ddd; } pre { background: #f7f7f7; padding: 8px; overflow-x: auto; }
 .meta { color: #777; font-size: 13px; }
 """
 
 
+_MAX_ITEMS = 8  # a list cell longer than this shows its first items and how many there are
+
+
 def _fmt(v: Any, floatfmt: str) -> tuple[str, bool]:
-    """Cell text and whether it is numeric (right-aligned)."""
+    """Cell text and whether it is numeric (right-aligned).
+
+    Every value reads as a person would write it: floats rounded by ``floatfmt``, lists as
+    ``a, b, c`` (long ones cut to their first items and a count), dicts as ``key: value; ...``
+    (never a raw JSON dump), None as an empty cell.
+    """
     if v is None:
         return "", False
     if isinstance(v, bool):
-        return str(v), False
+        return ("yes" if v else "no"), False
     if isinstance(v, (int, np.integer)):
         return str(int(v)), True
     if isinstance(v, (float, np.floating)):
@@ -60,6 +68,14 @@ def _fmt(v: Any, floatfmt: str) -> tuple[str, bool]:
         if math.isnan(f):
             return "nan", True
         return format(f, floatfmt), True
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if isinstance(v, (list, tuple)):
+        items = [_fmt(x, floatfmt)[0] or "-" for x in v[:_MAX_ITEMS]]
+        more = f", ... ({len(v)} values)" if len(v) > _MAX_ITEMS else ""
+        return ", ".join(items) + more, False
+    if isinstance(v, dict):
+        return "; ".join(f"{k}: {_fmt(x, floatfmt)[0] or '-'}" for k, x in v.items()), False
     return str(v), False
 
 

@@ -60,3 +60,14 @@ def test_embedded_file_and_errors(tmp_path):
         bad.save(tmp_path / "r.html")
     with pytest.raises(ValueError, match="dicts"):
         table_html([1, 2])
+
+
+def test_cells_are_formatted_for_a_person():
+    """Lists read as short text, dicts as key: value, never a raw JSON dump; long lists are cut."""
+    html = table_html([{"usage": [0.00048828, 0.0066, 0.34], "perplexity": {"coarse": 1.75, "fine": 1089.9},
+                        "long": list(range(12)), "ok": True, "nested": {"a": [1, 2]}}])
+    assert "0.00, 0.01, 0.34" in html
+    assert "coarse: 1.75; fine: 1089.90" in html
+    assert "0, 1, 2, 3, 4, 5, 6, 7, ... (12 values)" in html
+    assert ">yes<" in html and "a: 1, 2" in html
+    assert "[" not in html and "{" not in html
