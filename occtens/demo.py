@@ -21,8 +21,8 @@ interruption, or with only a later stage changed, starts where it matters.
 Which windows: the world model costs about 3.5 s per window and command on two cores, so by
 default every method is evaluated on the DOME protocol (one window per val scene, from its first
 frame: 4 windows of the default synthetic val split, 4 history + 6 future frames);
-``--protocol occworld`` evaluates every stride-1 window instead (124 windows, about 25 minutes
-more for the world model).
+``--protocol occworld`` evaluates every stride-1 window instead (124 windows: about 50 minutes
+more for the world model: one forecast, one planning and five controlled rollouts per window).
 """
 
 from __future__ import annotations

@@ -125,3 +125,14 @@ def test_report_tables_from_hand_made_reports():
                      "codebook_usage": {"usage": [0.0005, 0.34], "perplexity": [1.75, 1089.9]}})
     assert rec["codebook usage per scale (%)"] == pytest.approx([0.05, 34.0])
     assert rec["perplexity per scale"] == [2, 1090]
+
+
+def test_from_scratch_says_how_long_from_the_recipes(capsys):
+    """--from-scratch announces the recipes' own caps: configs/cpu_long.yaml (155 min) + preset cpu's world (175 min)."""
+    from occtens.demo import DemoSettings, training_minutes
+
+    assert training_minutes(DemoSettings(from_scratch=True)) == (155.0, 175.0)
+    s = DemoSettings(from_scratch=True)
+    assert s.trains and "--config" in s.tokenizer_args() and s.world_args() == ["--preset", "cpu"]
+    assert DemoSettings(quick=True).synth_args()[:2] == ["--train-scenes", "2"]
+    assert DemoSettings().synth_args() == ["--seed", "0"]  # the synth defaults: 40 + 4 scenes of 40 frames
