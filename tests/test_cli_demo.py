@@ -62,8 +62,13 @@ def test_quick_demo_end_to_end(quick_demo):
     ctl = json.loads((out / "eval" / "control_ego-warp-cv.json").read_text())
     assert set(ctl["commands"]) >= {"gt", "turn-left", "lane-change-left"}
     # the steered forecasts followed the commanded motion file they were given
-    traj = json.loads((out / "figures" / "steer_turn-left.json").read_text())["motion"]
-    assert np.asarray(traj).shape == (6, 3) and all(m[2] > 0.05 for m in traj)  # GT yaw + 0.1 rad a step
+    turn = np.asarray(json.loads((out / "figures" / "steer_turn-left.json").read_text())["motion"])
+    lane = np.asarray(json.loads((out / "figures" / "steer_lane-change-left.json").read_text())["motion"])
+    assert turn.shape == lane.shape == (6, 3)
+    # both are the GT motion plus their manoeuvre: the turn adds 0.1 rad of yaw a step, the lane
+    # change 3.5 m of lateral offset in all (and no yaw)
+    np.testing.assert_allclose(turn[:, 2] - lane[:, 2], 0.1, atol=1e-9)
+    np.testing.assert_allclose((lane[:, 1] - turn[:, 1]).sum(), 3.5, atol=1e-9)
     for gif in ("val_scene.gif", "steer_turn-left/forecast.gif", "steer_lane-change-left/forecast.gif"):
         with Image.open(out / "figures" / gif) as im:
             assert im.n_frames > 1
