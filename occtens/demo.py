@@ -56,10 +56,9 @@ WORLD_FILES = ("config.json", "model.safetensors", "motion_tokenizer.json", "tok
 QUICK_TOKENIZER = ("--preset", "cpu", "--max-steps", "4", "--set", "tokenizer.channels=[16,16]",
                    "--set", "tokenizer.codebook_size=64", "--set", "tokenizer_recipe.restart_bank_size=64",
                    "--set", "tokenizer_train.val_every=4", "--set", "tokenizer_train.val_batches=1")
-# tie_embeddings off: a tied head cannot be exported by save_pretrained today (safetensors refuses shared tensors)
 QUICK_WORLD = ("--preset", "cpu", "--max-steps", "2", "--set", "world.width=32", "--set", "world.heads=2",
                "--set", "world.temporal_layers=1", "--set", "world.spatial_layers=1",
-               "--set", "world.generation_layers=1", "--set", "world.tie_embeddings=false",
+               "--set", "world.generation_layers=1",
                "--set", "world_train.val_every=2", "--set", "world_train.val_batches=1")
 
 
