@@ -31,7 +31,7 @@ from occtens.world.config import VARIANTS, WorldConfig
 from occtens.world.generate import generate
 from occtens.world.model import TENSFormer, flatten_scales, unflatten_scales
 
-__all__ = ["register", "forecast_latency", "count_gflop", "cmd_latency"]
+__all__ = ["register", "ForecastSetup", "forecast_setup", "forecast_latency", "count_gflop", "cmd_latency"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -95,11 +95,31 @@ def _stages(tok: SceneTokenizer, model: TENSFormer, B: int, H: int, F: int, use_
     return [("encode", encode), ("generate", gen), ("decode", decode)]
 
 
-def forecast_latency(preset: str = "paper", variant: str = "tens", pose_token: bool = True, dtype: str = "fp32",
-                     device: str = "cpu", batch: int = 1, history: int | None = None, future: int | None = None,
-                     warmup: int = 2, repeats: int = 5, compare: bool = True,
-                     ntp_frames: int | None = None) -> dict[str, Any]:
-    """Median seconds per stage of a ``future``-frame forecast (module docstring), as a dict."""
+@dataclasses.dataclass
+class ForecastSetup:
+    """What a timed forecast needs: the tokenizer, the world model, its stages and their input."""
+
+    tok: SceneTokenizer
+    model: TENSFormer
+    stages: list
+    inputs: torch.Tensor  # (B, H, X, Y, Z) uint8 random labels
+    dtype: str
+    device: torch.device
+    batch: int
+    history: int
+    future: int
+
+    def autocast(self) -> contextlib.AbstractContextManager:
+        """bf16 autocast on the setup's device for ``dtype == "bf16"``, else nothing."""
+        if self.dtype == "bf16":
+            return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+
+def forecast_setup(preset: str = "paper", variant: str = "tens", pose_token: bool = True, dtype: str = "fp32",
+                   device: str = "cpu", batch: int = 1, history: int | None = None,
+                   future: int | None = None) -> ForecastSetup:
+    """Random-weight tokenizer + world model at ``preset``'s sizes and a batch of random label histories."""
     dev = torch.device(device)
     p = get_preset(preset)
     torch.manual_seed(0)
@@ -110,17 +130,27 @@ def forecast_latency(preset: str = "paper", variant: str = "tens", pose_token: b
     grid = p.tokenizer.grid_spec()
     g = torch.Generator().manual_seed(1)
     labels = torch.randint(0, grid.num_classes, (batch, H, *grid.shape), generator=g, dtype=torch.uint8).to(dev)
-    ac = (torch.autocast(device_type=dev.type, dtype=torch.bfloat16) if dtype == "bf16" else contextlib.nullcontext())
+    return ForecastSetup(tok, model, _stages(tok, model, batch, H, F), labels, dtype, dev, batch, H, F)
+
+
+def forecast_latency(preset: str = "paper", variant: str = "tens", pose_token: bool = True, dtype: str = "fp32",
+                     device: str = "cpu", batch: int = 1, history: int | None = None, future: int | None = None,
+                     warmup: int = 2, repeats: int = 5, compare: bool = True,
+                     ntp_frames: int | None = None) -> dict[str, Any]:
+    """Median seconds per stage of a ``future``-frame forecast (module docstring), as a dict."""
+    su = forecast_setup(preset, variant, pose_token, dtype, device, batch, history, future)
+    tok, model, labels, dev, H, F = su.tok, su.model, su.inputs, su.device, su.history, su.future
+    p = get_preset(preset)
 
     def timed(m: TENSFormer, frames: int, use_cache: bool = True, reps: int = repeats) -> dict[str, float]:
-        with ac:
+        with su.autocast():
             return time_stages(_stages(tok, m, batch, H, frames, use_cache), labels, warmup, reps, dev)["median_s"]
 
     med = timed(model, F)
     gflop: dict[str, float] = {}
-    with ac:
+    with su.autocast():
         x = labels
-        for name, fn in _stages(tok, model, batch, H, F):
+        for name, fn in su.stages:
             x, gflop[name] = count_gflop(fn, x)
     out: dict[str, Any] = {
         "preset": preset, "variant": variant + ("" if pose_token else "+no-pose"), "dtype": dtype,
