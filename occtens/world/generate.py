@@ -105,6 +105,15 @@ class _UncachedEngine:
         return self.model.generation(torch.cat(self.seq, dim=1), self.ends)[:, -M:]
 
 
+def _cache_dtype(model: TENSFormer, device: torch.device) -> torch.dtype:
+    """The dtype the attention's keys / values have: autocast's when it is on (bf16 projections
+    stored in a float32 cache would be cast back to bf16, the whole cached prefix at every step,
+    before each attention call), else the weights'."""
+    if torch.is_autocast_enabled(device.type):
+        return torch.get_autocast_dtype(device.type)
+    return next(model.parameters()).dtype
+
+
 def _tens_frame(model: TENSFormer, tokenizer: object, eng: _CachedEngine | _UncachedEngine, ctx: Tensor, t: int,
                 f: int, choose: Chooser) -> tuple[Tensor, Tensor | None]:
     """Stack 3 for one frame, block by block: (pose,) scale 1, ..., scale K. Returns (occ (B, L), bins)."""
@@ -168,7 +177,7 @@ def run_generation(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, h
     keep = cfg.history if keep is None else keep
     keep = max(1, min(keep, cfg.context_frames - 1))
     dev = hist_occ_BHL.device
-    eng = _CachedEngine(model, B, next(model.parameters()).dtype, dev) if use_cache else _UncachedEngine(model)
+    eng = _CachedEngine(model, B, _cache_dtype(model, dev), dev) if use_cache else _UncachedEngine(model)
     if not model.P:
         hist_pose_BH3 = None
 

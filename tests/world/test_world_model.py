@@ -149,6 +149,26 @@ def test_cached_generation_float32(tiny_world, tiny_tokenizer):
     assert max((g[:, H:] - r[:, H:]).abs().max() for g, r in zip(got_pose, ref.pose)) < 1e-5
 
 
+def test_cached_generation_bf16_autocast(variant_world, tiny_tokenizer):
+    """Under bf16 autocast (the bench's and the CLI's bf16 path) the cached loop, whose KV caches
+    are then bf16, stays within bf16 rounding of the teacher-forced pass under the same autocast;
+    a wrong cache position or mask would be off by the logits' own size."""
+    model, tok = variant_world, tiny_tokenizer
+    B, T, H = 1, 4, 2
+    occ, pose, nxt = random_window(tok, model, B, T, seed=7)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        ref = model(occ, pose, nxt)
+        got_occ = torch.zeros_like(ref.occ)
+        got_pose = [torch.zeros_like(p) for p in ref.pose] if model.P else []
+        gen = run_generation(model, tok, occ[:, :H], pose[:, :H], T - H,
+                             _forced_chooser(model, occ, pose, H, got_occ, got_pose))
+    assert ref.occ.dtype == torch.bfloat16 and torch.equal(gen.occ_idx, occ[:, H:])
+    scale = ref.occ[:, H:].float().abs().max()
+    assert (got_occ[:, H:].float() - ref.occ[:, H:].float()).abs().max() < 0.05 * scale
+    for g, r in zip(got_pose, ref.pose or []):
+        assert (g[:, H:].float() - r[:, H:].float()).abs().max() < 0.05 * r[:, H:].float().abs().max()
+
+
 def test_model_refuses_wrong_token_count(tiny_world, tiny_tokenizer):
     occ, pose, nxt = random_window(tiny_tokenizer, tiny_world, 1, 2)
     with pytest.raises(ValueError, match="tokens per frame"):
