@@ -37,6 +37,7 @@ __all__ = ["SceneTokenizer", "TokenizerOutput", "LabelRangeError", "load_tokeniz
            "save_tokenizer", "check_labels"]
 
 KIND = "TokenizerConfig"
+LABEL_CHUNK = 32768  # voxels per block in decode_labels: 32768 x 18 float logits = 2.3 MB
 
 
 class LabelRangeError(ValueError):
@@ -254,14 +255,21 @@ class SceneTokenizer(nn.Module):
             x = x.contiguous()
         return self.encoder(x)
 
+    def _voxel_features(self, f_hat_BCSS: Tensor) -> Tensor:
+        """f_hat -> the decoder's per-voxel features before the SiLU, (N, head_dim) in voxel order.
+
+        The decoder runs channels-last: oneDNN's convolutions then skip their NCHW <-> blocked
+        reorders (2.5x at the paper's sizes in fp32, 3x in bf16: docs/experiments.md), and its
+        output (B, X/p, Y/p, p*p*Z*head_dim) in memory, channel = ((i p + j) Z + z) head_dim + d,
+        is already the voxel-order feature matrix, a view rather than a copy.
+        """
+        h = self.decoder(f_hat_BCSS.contiguous(memory_format=torch.channels_last))
+        return h.permute(0, 2, 3, 1).reshape(-1, self.cfg.head_dim)
+
     def _voxel_logits(self, f_hat_BCSS: Tensor) -> Tensor:
-        """f_hat -> (N, num_classes) logits in voxel order (see :class:`TokenizerOutput`)."""
-        h = self.decoder(f_hat_BCSS)  # (B, p*p*Z*head_dim, X/p, Y/p), channel = ((i p + j) Z + z) head_dim + d
-        hd = self.cfg.head_dim
-        # SiLU on the contiguous conv output, then one channels-last copy to (voxels, head_dim) and
-        # one GEMM shared by every voxel, classes innermost
-        feats = F.silu(h).permute(0, 2, 3, 1).reshape(-1, hd)
-        return F.linear(feats, self.head.weight, self.head.bias)
+        """f_hat -> (N, num_classes) logits in voxel order (see :class:`TokenizerOutput`): one GEMM
+        shared by every voxel, classes innermost."""
+        return F.linear(F.silu(self._voxel_features(f_hat_BCSS)), self.head.weight, self.head.bias)
 
     def decode(self, f_hat_BCSS: Tensor) -> Tensor:
         """f_hat -> per-voxel class logits (B, num_classes, X, Y, Z)."""
@@ -269,8 +277,18 @@ class SceneTokenizer(nn.Module):
 
     @torch.no_grad()
     def decode_labels(self, f_hat_BCSS: Tensor) -> Tensor:
-        """f_hat -> most likely class per voxel, uint8 (B, X, Y, Z)."""
-        return self._output(self._voxel_logits(f_hat_BCSS)).predicted_labels()
+        """f_hat -> most likely class per voxel, uint8 (B, X, Y, Z).
+
+        SiLU, head and argmax run over blocks of ``LABEL_CHUNK`` voxels, so the (N, num_classes)
+        logits (276 MB per 6 paper frames in fp32) never exist at once: each block's features
+        and logits stay in cache. The same values as ``decode(f_hat).argmax(1)``.
+        """
+        feats = self._voxel_features(f_hat_BCSS)  # (N, head_dim)
+        out = torch.empty(feats.shape[0], dtype=torch.uint8, device=feats.device)
+        for i in range(0, feats.shape[0], LABEL_CHUNK):
+            logits = F.linear(F.silu(feats[i:i + LABEL_CHUNK]), self.head.weight, self.head.bias)
+            out[i:i + LABEL_CHUNK] = logits.argmax(dim=1)
+        return _from_voxel_order(out, f_hat_BCSS.shape[0], self.grid.shape, self.cfg.patch)
 
     def _output(self, logits_NK: Tensor, **kw) -> TokenizerOutput:
         empty = logits_NK.new_zeros(())

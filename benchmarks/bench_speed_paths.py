@@ -1,0 +1,97 @@
+"""Old path vs new path, in one run, for each speed change of the forecast (prints both and the ratio).
+
+At a preset's sizes with random weights, old and new run alternately, median of ``--repeats`` after one warm-up:
+
+- ``decode``: ``decode_labels`` of ``--frames`` frames: the NCHW decoder and full-logits argmax it
+  replaced (reference below) against the channels-last decoder with blocked SiLU / head / argmax;
+- ``generate``: the 6-frame generation loop under bf16 autocast with float32 KV caches (the old
+  choice: bf16 keys and values stored as float32, the cached prefix cast back at every step)
+  against bf16 caches; fp32 is timed too (no change there: the caches were already its dtype).
+
+    python benchmarks/bench_speed_paths.py --preset paper --threads 1 [--only decode,generate]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+from unittest import mock
+
+import torch
+import torch.nn.functional as F
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # run from a checkout without `pip install -e .`
+
+from occtens.bench import forecast_setup  # noqa: E402
+from occtens.tokenizer.scene import SceneTokenizer, _from_voxel_order  # noqa: E402
+from occtens.world import generate as gen_mod  # noqa: E402
+
+
+def _compare(old_fn, new_fn, repeats: int) -> tuple[float, float]:
+    """Median seconds of ``old_fn`` and ``new_fn``, run alternately after one warm-up each, so a
+    load that comes and goes on a shared machine falls on both alike."""
+    old_fn(), new_fn()
+    ts: dict[int, list[float]] = {0: [], 1: []}
+    for _ in range(repeats):
+        for i, fn in enumerate((old_fn, new_fn)):
+            t0 = time.perf_counter()
+            fn()
+            ts[i].append(time.perf_counter() - t0)
+    return statistics.median(ts[0]), statistics.median(ts[1])
+
+
+@torch.no_grad()
+def old_decode_labels(tok: SceneTokenizer, f_hat_BCSS: torch.Tensor) -> torch.Tensor:
+    """The replaced path: NCHW decoder, SiLU + permute copy, (N, classes) logits at once, argmax."""
+    h = tok.decoder(f_hat_BCSS)
+    feats = F.silu(h).permute(0, 2, 3, 1).reshape(-1, tok.cfg.head_dim)
+    pred = F.linear(feats, tok.head.weight, tok.head.bias).argmax(dim=1).to(torch.uint8)
+    return _from_voxel_order(pred, f_hat_BCSS.shape[0], tok.grid.shape, tok.cfg.patch)
+
+
+def _row(name: str, old: float, new: float) -> None:
+    print(f"{name:34s} old {old:8.3f} s  new {new:8.3f} s  old/new {old / new:5.2f}x")
+    sys.stdout.flush()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--frames", type=int, default=6, help="frames decoded at once (the forecast's)")
+    ap.add_argument("--only", default="decode,generate")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    only = set(args.only.split(","))
+    print(f"{args.preset}, {torch.get_num_threads()} thread(s), median of {args.repeats}")
+    for dtype in ("fp32", "bf16"):
+        su = forecast_setup(args.preset, dtype=dtype)
+        tok = su.tok
+        with su.autocast():
+            if "decode" in only:
+                g = torch.Generator().manual_seed(0)
+                idx = [torch.randint(0, tok.codebook_size, (args.frames, s, s), generator=g) for s in tok.scales]
+                f_hat = tok.indices_to_fhat(idx)
+                a, b = old_decode_labels(tok, f_hat), tok.decode_labels(f_hat)
+                agree = (a == b).float().mean().item()
+                _row(f"decode {args.frames} frames {dtype}",
+                     *_compare(lambda: old_decode_labels(tok, f_hat), lambda: tok.decode_labels(f_hat), args.repeats))
+                print(f"  labels equal on {100 * agree:.4f} % of voxels")
+            if "generate" in only and dtype == "bf16":
+                occ = su.stages[0][1](su.inputs)
+
+                def old_generate():
+                    with mock.patch.object(gen_mod, "_cache_dtype", lambda model, device: torch.float32):
+                        return su.stages[1][1](occ)
+
+                _row("generate, bf16 autocast", *_compare(old_generate, lambda: su.stages[1][1](occ), args.repeats))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
