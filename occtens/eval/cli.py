@@ -80,7 +80,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     pl.set_defaults(func=cmd_longterm, camera_mask=False)
 
     pt = evalsub.add_parser("table", help="one paper-style comparison table from several forecast / planning JSONs")
-    pt.add_argument("reports", nargs="+", help="FILE.json written by eval forecast or eval planning (same kind)")
+    pt.add_argument("reports", nargs="+", help="FILE.json written by eval forecast or eval planning (same kind); "
+                                               "with --ablation ROW=FILE.json")
+    pt.add_argument("--ablation", action="store_true",
+                    help="the ablation layout: every report is ROW=FILE, ROW one of tens, ntp, nondecomposed, "
+                         "no-pose, scales2, scales4, scales6, scales8, FILE a forecast report or a "
+                         "`bench latency --json` output (a row may have one of each)")
     pt.add_argument("--out", required=True, help="Markdown file to write")
     pt.set_defaults(func=cmd_table)
 
@@ -265,6 +270,8 @@ def cmd_table(args: argparse.Namespace) -> int:
     from occtens.eval.tables import forecast_markdown, planning_markdown
     from occtens.io import atomic_write_text, check_output, read_json
 
+    if args.ablation:
+        return _ablation_table(args)
     check_output(args.out, tuple(args.reports))
 
     reps = [read_json(path, "JSON report", ValueError, missing=FileNotFoundError, missing_msg="report not found")
@@ -276,6 +283,24 @@ def cmd_table(args: argparse.Namespace) -> int:
         raise ValueError("reports differ in protocol / history / future / number of windows: not one table")
     md = planning_markdown(reps) if kinds == {"planning"} else forecast_markdown(reps)
     atomic_write_text(args.out, md)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _ablation_table(args: argparse.Namespace) -> int:
+    from occtens.eval.tables import ablation_markdown, ablation_rows
+    from occtens.io import atomic_write_text, check_output, read_json
+
+    pairs = []
+    for spec in args.reports:
+        key, sep, path = spec.partition("=")
+        if not sep or not key or not path:
+            raise ValueError(f"--ablation: {spec!r} is not ROW=FILE.json")
+        pairs.append((key, path))
+    check_output(args.out, tuple(p for _, p in pairs))
+    entries = [(key, path, read_json(path, "JSON report", ValueError, missing=FileNotFoundError,
+                                     missing_msg="report not found")) for key, path in pairs]
+    atomic_write_text(args.out, ablation_markdown(ablation_rows(entries)))
     print(f"wrote {args.out}")
     return 0
 

@@ -2,13 +2,16 @@
 
 One row per method; a list of reports renders a comparison table. Every row says whether the
 method was given the ground-truth future poses (column "Poses": predicted / ground-truth).
+The ablation table (OccTENS's variants: rows by variant, forecast metrics and latency) joins
+each variant's forecast report with its ``occtens bench latency --json`` figure.
 """
 
 from __future__ import annotations
 
 from typing import Any, Sequence
 
-__all__ = ["forecast_markdown", "planning_markdown", "control_markdown", "longterm_markdown", "fmt"]
+__all__ = ["forecast_markdown", "planning_markdown", "control_markdown", "longterm_markdown", "fmt",
+           "ABLATION_ROWS", "ablation_rows", "ablation_markdown"]
 
 
 def fmt(v: Any, digits: int = 2) -> str:
@@ -151,4 +154,86 @@ def longterm_markdown(rep: dict[str, Any]) -> str:
         lines.append(_row([f"{s:g}", fmt(rep["miou"][k]), fmt(rep["miou_present"][k]), fmt(rep["iou"][k]),
                            fmt(rep["consecutive_iou"][k]), fmt(rep["gt_consecutive_iou"][k]),
                            fmt(rep["identical_fraction"][k], 3), fmt(rep["gt_identical_fraction"][k], 3)]))
+    return "\n".join(lines) + "\n"
+
+
+# row key -> (label, the latency JSON's "variant", the preset suffix its "preset" must end with or None)
+ABLATION_ROWS: dict[str, tuple[str, str, str | None]] = {
+    "tens": ("TENS (temporal next-scale)", "tens", None),
+    "ntp": ("NTP (next-token)", "ntp", None),
+    "nondecomposed": ("Non-decomposed", "nondecomposed", None),
+    "no-pose": ("No pose aggregation", "tens+no-pose", None),
+    **{f"scales{n}": (f"{n} scales", "tens", f"scales{n}") for n in (2, 4, 6, 8)},
+}
+
+
+def _is_latency(rep: dict[str, Any]) -> bool:
+    return "total_s" in rep and "variant" in rep
+
+
+def ablation_rows(entries: Sequence[tuple[str, str, dict[str, Any]]]) -> dict[str, dict[str, dict[str, Any]]]:
+    """(row key, file name, report) triples -> {row: {"forecast": rep, "latency": rep}} in the paper's row order.
+
+    A report with ``total_s`` is a latency figure (``occtens bench latency --json``), one with
+    ``miou`` a forecast report. Refused, naming the file: an unknown row, a second report of a
+    kind for one row, a report of neither kind, and a latency figure of another variant or preset
+    than its row (so a mislabelled file cannot land in the wrong row), and forecast reports that
+    differ in protocol / history / future / windows.
+    """
+    rows: dict[str, dict[str, dict[str, Any]]] = {}
+    for key, name, rep in entries:
+        if key not in ABLATION_ROWS:
+            raise ValueError(f"{name}: unknown ablation row {key!r} (rows: {', '.join(ABLATION_ROWS)})")
+        kind = "latency" if _is_latency(rep) else "forecast" if "miou" in rep else None
+        if kind is None:
+            raise ValueError(f"{name}: neither a forecast report (miou) nor a latency JSON (total_s, variant)")
+        if kind in rows.setdefault(key, {}):
+            raise ValueError(f"{name}: a second {kind} report for row {key!r}")
+        if kind == "latency":
+            _, variant, suffix = ABLATION_ROWS[key]
+            if rep["variant"] != variant or (suffix and not str(rep.get("preset", "")).endswith(suffix)):
+                raise ValueError(f"{name}: latency of variant {rep['variant']!r} at preset {rep.get('preset')!r} "
+                                 f"given for row {key!r} (expects variant {variant!r}"
+                                 + (f", preset *{suffix})" if suffix else ")"))
+        rows[key][kind] = rep
+    forecasts = [r["forecast"] for r in rows.values() if "forecast" in r]
+    if len({(r.get("protocol"), r.get("history"), r.get("future"), r.get("num_windows")) for r in forecasts}) > 1:
+        raise ValueError("forecast reports differ in protocol / history / future / number of windows: not one table")
+    return {k: rows[k] for k in ABLATION_ROWS if k in rows}
+
+
+def _latency_setting(lat: dict[str, Any]) -> str:
+    return (f"{lat.get('preset', '?')} {lat.get('dtype', '?')}, {lat.get('threads', '?')} threads, "
+            f"batch {lat.get('batch', 1)}, {lat.get('device', '?')}")
+
+
+def ablation_markdown(rows: dict[str, dict[str, dict[str, Any]]]) -> str:
+    """The paper's ablation layout from :func:`ablation_rows`: mIoU / IoU at each headline step and
+    their averages, then the 6-frame forecast latency (median total seconds) and its setting; a
+    variant with a latency figure but no forecast report reads "not trained"."""
+    forecasts = [r["forecast"] for r in rows.values() if "forecast" in r]
+    heads = _heads(forecasts[0]) if forecasts else ["1s", "2s", "3s"]
+    if forecasts:
+        f0 = forecasts[0]
+        title = (f"## Ablations ({f0['protocol']} protocol, history {f0['history']}, future {f0['future']}, "
+                 f"{f0['num_windows']} windows)")
+    else:
+        title = "## Ablations (latency only: no variant trained)"
+    n_metrics = 2 * (len(heads) + 1)
+    lines = [
+        title,
+        "",
+        _row(["Method"] + [f"mIoU (%) {h}" for h in heads] + ["mIoU Avg."] + [f"IoU (%) {h}" for h in heads]
+             + ["IoU Avg.", "Latency (s)", "Latency setting"]),
+        _row(["---"] * (3 + n_metrics)),
+    ]
+    for key, r in rows.items():
+        fc, lat = r.get("forecast"), r.get("latency")
+        if fc is None:
+            metrics = ["not trained"] + ["-"] * (n_metrics - 1)
+        else:
+            metrics = ([fmt(fc.get(f"miou_{h}")) for h in heads] + [fmt(fc.get("miou_avg"))]
+                       + [fmt(fc.get(f"iou_{h}")) for h in heads] + [fmt(fc.get("iou_avg"))])
+        latency = [fmt(lat["total_s"], 3), _latency_setting(lat)] if lat else ["-", "-"]
+        lines.append(_row([ABLATION_ROWS[key][0]] + metrics + latency))
     return "\n".join(lines) + "\n"
