@@ -1,0 +1,220 @@
+"""Every latency figure issue 15 asks for, in one go: JSONs and a Markdown summary in an output folder.
+
+Each figure is one ``occtens bench latency --json`` run in a subprocess of its own (so its peak
+RSS is its own), at ``--threads`` threads:
+
+- the headline: each of ``--presets`` (paper, cpu) in each of ``--dtypes`` (fp32, bf16) at batch
+  1, with the NTP and no-KV-cache comparisons (NTP timed on ``--ntp-frames`` frames and scaled
+  where a preset is listed there: the paper preset's NTP loop is 8262 steps a forecast);
+- scales: ``cpu-scalesN`` for N in ``--scales`` (2, 4, 6, 8) in ``--scaling-dtype``;
+- batch: each of ``--presets`` at every batch in ``--batches`` (1, 2, 4) in ``--scaling-dtype``;
+- variants: ``--variants`` (ntp, nondecomposed, no-pose) at ``--variant-preset`` (cpu), the
+  latency rows of the ablation table (``occtens eval table --ablation``).
+
+Before them the matmul peak of this machine at ``--threads`` is measured per dtype (the median
+of a few 2048^3 matmuls), so the summary can give each figure's achieved fraction of it. The
+summary (``summary.md``) lists every run, the issue's goals checked against the headline runs
+(total <= 1.0 s in the faster dtype, generation <= 0.3 s, >= 10x NTP, >= 3x no cache), and the
+scaling tables. ``--dry-run`` prints the planned commands and runs nothing.
+
+    python benchmarks/latency_suite.py --out /tmp/latency [--threads 2] [--dry-run]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # run from a checkout without `pip install -e .`
+
+CLI = "import sys; from occtens.cli import main; sys.exit(main(sys.argv[1:]))"
+GOALS = {"total_s": 1.0, "generate_s": 0.3, "ntp_ratio": 10.0, "nocache_ratio": 3.0}
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """One ``bench latency`` run: what it measures (``group``) and its command-line options."""
+
+    group: str  # headline | scales | batch | variant
+    preset: str
+    dtype: str
+    batch: int = 1
+    variant: str = "tens"
+    no_pose: bool = False
+    compare: bool = False
+    ntp_frames: int | None = None
+
+    @property
+    def name(self) -> str:
+        v = self.variant + ("-nopose" if self.no_pose else "")
+        return f"{self.group}_{self.preset}_{v}_{self.dtype}_b{self.batch}"
+
+    def argv(self, threads: int, repeats: int, warmup: int) -> list[str]:
+        a = ["bench", "latency", "--preset", self.preset, "--variant", self.variant, "--dtype", self.dtype,
+             "--batch", str(self.batch), "--threads", str(threads), "--repeats", str(repeats),
+             "--warmup", str(warmup), "--json"]
+        if self.no_pose:
+            a.append("--no-pose")
+        if not self.compare:
+            a.append("--no-compare")
+        elif self.ntp_frames is not None:
+            a += ["--ntp-frames", str(self.ntp_frames)]
+        return a
+
+
+def _csv(s: str) -> list[str]:
+    return [v for v in s.split(",") if v]
+
+
+def _ntp_frames(s: str) -> dict[str, int]:
+    """"paper=1,cpu=2" -> {"paper": 1, "cpu": 2}."""
+    out = {}
+    for item in _csv(s):
+        k, sep, v = item.partition("=")
+        if not sep or not v.isdigit() or int(v) < 1:
+            raise ValueError(f"--ntp-frames: {item!r} is not PRESET=FRAMES (FRAMES >= 1)")
+        out[k] = int(v)
+    return out
+
+
+def plan(args: argparse.Namespace) -> list[Job]:
+    """The jobs of a suite, in the order they run (module docstring)."""
+    ntp = _ntp_frames(args.ntp_frames)
+    jobs = [Job("headline", p, d, compare=True, ntp_frames=ntp.get(p)) for p in _csv(args.presets)
+            for d in _csv(args.dtypes)]
+    jobs += [Job("scales", f"cpu-scales{n}", args.scaling_dtype) for n in _csv(args.scales)]
+    jobs += [Job("batch", p, args.scaling_dtype, batch=int(b)) for p in _csv(args.presets) for b in _csv(args.batches)]
+    for v in _csv(args.variants):
+        if v == "no-pose":
+            jobs.append(Job("variant", args.variant_preset, args.scaling_dtype, no_pose=True))
+        else:
+            jobs.append(Job("variant", args.variant_preset, args.scaling_dtype, variant=v))
+    return jobs
+
+
+def matmul_peak_gflops(dtype: str, threads: int, n: int = 2048, repeats: int = 5) -> float:
+    """GFLOP/s of an n^3 matmul in ``dtype`` at ``threads`` threads (median of ``repeats`` after one)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    dt = torch.bfloat16 if dtype == "bf16" else torch.float32
+    a, b = torch.randn(n, n, dtype=dt), torch.randn(n, n, dtype=dt)
+    a @ b
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        ts.append(time.perf_counter() - t0)
+    return 2 * n ** 3 / statistics.median(ts) / 1e9
+
+
+def run_job(job: Job, args: argparse.Namespace, out: Path) -> dict[str, Any]:
+    """Run one job in a fresh interpreter; its JSON is written to ``out/<name>.json`` and returned."""
+    from occtens.io import atomic_write_json
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
+           "OMP_NUM_THREADS": str(args.threads), "MKL_NUM_THREADS": str(args.threads)}
+    cmd = [sys.executable, "-c", CLI, *job.argv(args.threads, args.repeats, args.warmup)]
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if p.returncode != 0:
+        raise RuntimeError(f"{job.name}: `occtens {' '.join(cmd[3:])}` failed ({p.returncode}):\n{p.stderr[-2000:]}")
+    rec = {**json.loads(p.stdout.strip().splitlines()[-1]), "group": job.group}
+    atomic_write_json(out / f"{job.name}.json", rec)
+    return rec
+
+
+def _f(v: Any, digits: int = 3) -> str:
+    return "-" if v is None else f"{float(v):.{digits}f}"
+
+
+def summary_markdown(results: list[dict[str, Any]], peaks: dict[str, float], threads: int) -> str:
+    """The suite's Markdown: every run, the goals against the headline runs, scaling by scales and batch."""
+    def frac(r: dict[str, Any]) -> str:
+        peak = peaks.get(r["dtype"])
+        return "-" if not peak else f"{100 * r['gflop'] / r['total_s'] / peak:.1f}"
+
+    lines = [f"# Forecast latency suite ({threads} threads)", "",
+             "Matmul peak measured here: " + ", ".join(f"{d} {v:.0f} GFLOP/s" for d, v in peaks.items()), "",
+             "| group | preset | variant | dtype | batch | encode (s) | generate (s) | decode (s) | total (s) | "
+             "tokens | GFLOP | % of matmul peak | NTP ratio | no-cache ratio | peak RSS (MiB) |",
+             "| --- " * 15 + "|"]
+    for r in results:
+        ntp = _f(r.get("ntp_ratio"), 1) + ("*" if r.get("ntp_frames_timed", r["future"]) != r["future"] else "")
+        lines.append(f"| {r['group']} | {r['preset']} | {r['variant']} | {r['dtype']} | {r['batch']} | "
+                     f"{_f(r['encode_s'])} | {_f(r['generate_s'])} | {_f(r['decode_s'])} | {_f(r['total_s'])} | "
+                     f"{r['tokens']} | {_f(r['gflop'], 1)} | {frac(r)} | {ntp if 'ntp_ratio' in r else '-'} | "
+                     f"{_f(r.get('nocache_ratio'), 1)} | {r['peak_rss_mib']:.0f} |")
+    if any(r.get("ntp_frames_timed", r["future"]) != r["future"] for r in results):
+        lines += ["", "`*` NTP timed on fewer frames and scaled to the forecast's (`--ntp-frames`)."]
+    heads = [r for r in results if r["group"] == "headline"]
+    for preset in dict.fromkeys(r["preset"] for r in heads):
+        rs = [r for r in heads if r["preset"] == preset]
+        best = min(rs, key=lambda r: r["total_s"])
+        checks = [f"total {best['total_s']:.3f} s <= {GOALS['total_s']} s: {best['total_s'] <= GOALS['total_s']}",
+                  f"generation {best['generate_s']:.3f} s <= {GOALS['generate_s']} s: "
+                  f"{best['generate_s'] <= GOALS['generate_s']}"]
+        for k, label in (("ntp_ratio", "NTP"), ("nocache_ratio", "no cache")):
+            if k in best:
+                checks.append(f"{label} {best[k]:.1f}x >= {GOALS[k]:g}x: {best[k] >= GOALS[k]}")
+        lines += ["", f"Goals, {preset} in its faster dtype ({best['dtype']}): " + "; ".join(checks) + "."]
+    for group, key, label in (("scales", "preset", "preset"), ("batch", "batch", "batch")):
+        rs = [r for r in results if r["group"] == group]
+        if rs:
+            lines += ["", f"## Latency against {group}", "", f"| {label} | dtype | total (s) | generate (s) | "
+                      "tokens | total per sample (s) |", "| --- " * 6 + "|"]
+            lines += [f"| {r[key]} | {r['dtype']} | {_f(r['total_s'])} | {_f(r['generate_s'])} | {r['tokens']} | "
+                      f"{_f(r['total_s'] / r['batch'])} |" for r in rs]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, help="folder for the JSONs and summary.md")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--presets", default="paper,cpu")
+    ap.add_argument("--dtypes", default="fp32,bf16")
+    ap.add_argument("--scales", default="2,4,6,8", help="cpu-scalesN presets ('' for none)")
+    ap.add_argument("--batches", default="1,2,4")
+    ap.add_argument("--variants", default="ntp,nondecomposed,no-pose")
+    ap.add_argument("--variant-preset", default="cpu")
+    ap.add_argument("--scaling-dtype", default="bf16", help="dtype of the scales / batch / variant runs")
+    ap.add_argument("--ntp-frames", default="paper=1", help="PRESET=FRAMES: time NTP on fewer frames and scale")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--dry-run", action="store_true", help="print the planned commands, run nothing")
+    args = ap.parse_args(argv)
+    if args.threads < 1 or args.repeats < 1 or args.warmup < 0:
+        raise SystemExit("--threads and --repeats must be >= 1, --warmup >= 0")
+    jobs = plan(args)
+    if args.dry_run:
+        for j in jobs:
+            print(f"{j.name}: occtens {' '.join(j.argv(args.threads, args.repeats, args.warmup))}")
+        return 0
+    from occtens.io import atomic_write_json, atomic_write_text
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    peaks = {d: matmul_peak_gflops(d, args.threads) for d in dict.fromkeys(_csv(args.dtypes) + [args.scaling_dtype])}
+    atomic_write_json(out / "matmul_peak.json", {"threads": args.threads, "gflops": peaks})
+    results = []
+    for i, j in enumerate(jobs):
+        t0 = time.perf_counter()
+        results.append(run_job(j, args, out))
+        print(f"[{i + 1}/{len(jobs)}] {j.name}: total {results[-1]['total_s']:.3f} s "
+              f"({time.perf_counter() - t0:.0f} s wall)", flush=True)
+    atomic_write_text(out / "summary.md", summary_markdown(results, peaks, args.threads))
+    print(f"wrote {out / 'summary.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

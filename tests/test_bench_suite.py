@@ -1,0 +1,58 @@
+"""benchmarks/latency_suite.py: the planned runs (dry run), and a real tiny run's JSONs and summary."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _suite():
+    spec = importlib.util.spec_from_file_location("latency_suite", REPO / "benchmarks" / "latency_suite.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["latency_suite"] = mod  # dataclasses look their module up while the class is built
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_dry_run_plans_every_figure_of_the_issue(tmp_path, capsys):
+    suite = _suite()
+    assert suite.main(["--out", str(tmp_path / "s"), "--dry-run"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    names = [ln.split(":")[0] for ln in lines]
+    # paper + cpu in fp32 and bf16 with comparisons, 4 scale counts, 2 presets x 3 batches, 3 variants
+    assert len(lines) == 4 + 4 + 6 + 3 and not (tmp_path / "s").exists()
+    assert names[:4] == ["headline_paper_tens_fp32_b1", "headline_paper_tens_bf16_b1", "headline_cpu_tens_fp32_b1",
+                         "headline_cpu_tens_bf16_b1"]
+    assert "--ntp-frames 1" in lines[0] and "--no-compare" not in lines[0] and "--ntp-frames" not in lines[2]
+    assert [n for n in names if n.startswith("scales_")] == [f"scales_cpu-scales{n}_tens_bf16_b1" for n in (2, 4, 6, 8)]
+    assert "batch_paper_tens_bf16_b4" in names and "batch_cpu_tens_bf16_b2" in names
+    assert lines[-1].endswith("--no-pose --no-compare") and "--threads 2 " in lines[-1]
+    with pytest.raises(ValueError, match="PRESET=FRAMES"):
+        suite.main(["--out", str(tmp_path), "--dry-run", "--ntp-frames", "paper"])
+
+
+@pytest.mark.slow  # two fresh interpreters running bench latency: ~10 s
+def test_tiny_suite_writes_jsons_and_summary(tmp_path, monkeypatch):
+    suite = _suite()
+    monkeypatch.setattr(suite, "matmul_peak_gflops", lambda dtype, threads: 100.0)  # no 2048^3 matmuls in a test
+    out = tmp_path / "suite"
+    assert suite.main(["--out", str(out), "--threads", "1", "--presets", "tiny", "--dtypes", "fp32", "--scales", "",
+                       "--batches", "2", "--variants", "", "--ntp-frames", "tiny=1", "--repeats", "1",
+                       "--warmup", "0"]) == 0
+    head = json.loads((out / "headline_tiny_tens_fp32_b1.json").read_text())
+    batch = json.loads((out / "batch_tiny_tens_bf16_b2.json").read_text())
+    assert head["group"] == "headline" and head["ntp_frames_timed"] == 1 and "nocache_ratio" in head
+    assert batch["batch"] == 2 and batch["dtype"] == "bf16" and "ntp_ratio" not in batch
+    md = (out / "summary.md").read_text()
+    pct = 100 * head["gflop"] / head["total_s"] / 100.0
+    assert (f"| headline | tiny | tens | fp32 | 1 | {head['encode_s']:.3f} | {head['generate_s']:.3f} | "
+            f"{head['decode_s']:.3f} | {head['total_s']:.3f} | {head['tokens']} | {head['gflop']:.1f} | {pct:.1f} | "
+            f"{head['ntp_ratio']:.1f}* |") in md
+    assert f"Goals, tiny in its faster dtype (fp32): total {head['total_s']:.3f} s" in md
+    assert f"| 2 | bf16 | {batch['total_s']:.3f} |" in md  # the batch table
