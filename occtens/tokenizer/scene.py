@@ -280,14 +280,19 @@ class SceneTokenizer(nn.Module):
         """f_hat -> most likely class per voxel, uint8 (B, X, Y, Z).
 
         SiLU, head and argmax run over blocks of ``LABEL_CHUNK`` voxels, so the (N, num_classes)
-        logits (276 MB per 6 paper frames in fp32) never exist at once: each block's features
-        and logits stay in cache. The same values as ``decode(f_hat).argmax(1)``.
+        logits (276 MB per 6 paper frames in fp32) never exist at once. The head (16 -> 18 per
+        voxel) is float32 under any autocast: cheap, and the argmax over bf16 logits was slower
+        and coarser. ``max(dim=1).indices`` (the first maximum, as argmax) ran 1.6x faster than
+        ``argmax(dim=1)`` over 18 classes here; reducing a classes-major (18, n) block along its
+        long axis was 3x slower. The same labels as ``decode(f_hat).argmax(1)``.
         """
         feats = self._voxel_features(f_hat_BCSS)  # (N, head_dim)
         out = torch.empty(feats.shape[0], dtype=torch.uint8, device=feats.device)
-        for i in range(0, feats.shape[0], LABEL_CHUNK):
-            logits = F.linear(F.silu(feats[i:i + LABEL_CHUNK]), self.head.weight, self.head.bias)
-            out[i:i + LABEL_CHUNK] = logits.argmax(dim=1)
+        W, b = self.head.weight.float(), self.head.bias.float()
+        with torch.autocast(device_type=feats.device.type, enabled=False):
+            for i in range(0, feats.shape[0], LABEL_CHUNK):
+                logits_nK = F.linear(F.silu(feats[i:i + LABEL_CHUNK].float()), W, b)
+                out[i:i + LABEL_CHUNK] = logits_nK.max(dim=1).indices
         return _from_voxel_order(out, f_hat_BCSS.shape[0], self.grid.shape, self.cfg.patch)
 
     def _output(self, logits_NK: Tensor, **kw) -> TokenizerOutput:
