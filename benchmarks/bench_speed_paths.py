@@ -1,6 +1,6 @@
 """Old path vs new path, in one run, for each speed change of the forecast (prints both and the ratio).
 
-At a preset's sizes with random weights, old and new run alternately, median of ``--repeats`` after one warm-up:
+At a preset's sizes with random weights, old and new run alternately, median wall and CPU time of ``--repeats`` after one warm-up:
 
 - ``decode``: ``decode_labels`` of ``--frames`` frames: the NCHW decoder and full-logits argmax it
   replaced (reference below) against the channels-last decoder with blocked SiLU / head / argmax;
@@ -31,17 +31,21 @@ from occtens.tokenizer.scene import SceneTokenizer, _from_voxel_order  # noqa: E
 from occtens.world import generate as gen_mod  # noqa: E402
 
 
-def _compare(old_fn, new_fn, repeats: int) -> tuple[float, float]:
-    """Median seconds of ``old_fn`` and ``new_fn``, run alternately after one warm-up each, so a
-    load that comes and goes on a shared machine falls on both alike."""
+def _compare(old_fn, new_fn, repeats: int) -> dict[str, tuple[float, float]]:
+    """Median wall and CPU seconds (``time.process_time``) of ``old_fn`` and ``new_fn``, run
+    alternately after one warm-up each: {"wall": (old, new), "cpu": (old, new)}. On a shared
+    machine both mislead a little: the wall clock also counts the time the scheduler gives to
+    other processes, CPU time misses what a virtual machine's host spends on this process (page
+    faults of fresh large buffers); alternating spreads the load over both paths alike."""
     old_fn(), new_fn()
-    ts: dict[int, list[float]] = {0: [], 1: []}
+    ts: dict[str, dict[int, list[float]]] = {"wall": {0: [], 1: []}, "cpu": {0: [], 1: []}}
     for _ in range(repeats):
         for i, fn in enumerate((old_fn, new_fn)):
-            t0 = time.perf_counter()
+            w, c = time.perf_counter(), time.process_time()
             fn()
-            ts[i].append(time.perf_counter() - t0)
-    return statistics.median(ts[0]), statistics.median(ts[1])
+            ts["wall"][i].append(time.perf_counter() - w)
+            ts["cpu"][i].append(time.process_time() - c)
+    return {k: (statistics.median(v[0]), statistics.median(v[1])) for k, v in ts.items()}
 
 
 @torch.no_grad()
@@ -53,8 +57,8 @@ def old_decode_labels(tok: SceneTokenizer, f_hat_BCSS: torch.Tensor) -> torch.Te
     return _from_voxel_order(pred, f_hat_BCSS.shape[0], tok.grid.shape, tok.cfg.patch)
 
 
-def _row(name: str, old: float, new: float) -> None:
-    print(f"{name:34s} old {old:8.3f} s  new {new:8.3f} s  old/new {old / new:5.2f}x")
+def _row(name: str, t: dict[str, tuple[float, float]]) -> None:
+    print(f"{name:26s} " + "  ".join(f"{k} old {o:7.3f} s new {n:7.3f} s = {o / n:4.2f}x" for k, (o, n) in t.items()))
     sys.stdout.flush()
 
 
@@ -80,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
                 a, b = old_decode_labels(tok, f_hat), tok.decode_labels(f_hat)
                 agree = (a == b).float().mean().item()
                 _row(f"decode {args.frames} frames {dtype}",
-                     *_compare(lambda: old_decode_labels(tok, f_hat), lambda: tok.decode_labels(f_hat), args.repeats))
+                     _compare(lambda: old_decode_labels(tok, f_hat), lambda: tok.decode_labels(f_hat), args.repeats))
                 print(f"  labels equal on {100 * agree:.4f} % of voxels")
             if "generate" in only and dtype == "bf16":
                 occ = su.stages[0][1](su.inputs)
@@ -89,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
                     with mock.patch.object(gen_mod, "_cache_dtype", lambda model, device: torch.float32):
                         return su.stages[1][1](occ)
 
-                _row("generate, bf16 autocast", *_compare(old_generate, lambda: su.stages[1][1](occ), args.repeats))
+                _row("generate, bf16 autocast", _compare(old_generate, lambda: su.stages[1][1](occ), args.repeats))
     return 0
 
 
