@@ -259,9 +259,10 @@ class SceneTokenizer(nn.Module):
         """f_hat -> the decoder's per-voxel features before the SiLU, (N, head_dim) in voxel order.
 
         The decoder runs channels-last: oneDNN's convolutions then skip their NCHW <-> blocked
-        reorders (2.5x at the paper's sizes in fp32, 3x in bf16: docs/experiments.md), and its
-        output (B, X/p, Y/p, p*p*Z*head_dim) in memory, channel = ((i p + j) Z + z) head_dim + d,
-        is already the voxel-order feature matrix, a view rather than a copy.
+        reorders, and its output (B, X/p, Y/p, p*p*Z*head_dim) in memory, channel =
+        ((i p + j) Z + z) head_dim + d, is already the voxel-order feature matrix, a view rather
+        than a copy (what it saves: docs/experiments.md, "Where the forecast time goes"). Training
+        runs the same path (:meth:`forward`).
         """
         h = self.decoder(f_hat_BCSS.contiguous(memory_format=torch.channels_last))
         return h.permute(0, 2, 3, 1).reshape(-1, self.cfg.head_dim)
