@@ -154,10 +154,13 @@ def check_fragment(span: str, where: str) -> None:
         path, p = command_path(args)
         assert path, f"{where}: `{span}` names no occtens subcommand"
         flags = {o: a for a in p._actions for o in a.option_strings}
+        value_of_previous = False
         for i, w in enumerate(args[len(path):], len(path)):
-            if not w.startswith("--"):
+            if value_of_previous or not w.startswith("--"):  # e.g. --synth-args "--seed 0": a value, not a flag
+                value_of_previous = False
                 continue
             name = w.split("=", 1)[0]
+            value_of_previous = "=" not in w and name in flags and flags[name].nargs != 0
             assert name in flags, f"{where}: `{span}`: occtens {' '.join(path)} has no flag {name}"
             value = w.split("=", 1)[1] if "=" in w else (args[i + 1] if i + 1 < len(args) else None)
             choices = flags[name].choices
