@@ -92,6 +92,18 @@ def legend_image(grid: GridSpec, classes: Sequence[int] | None = None, width: in
     return np.asarray(im)
 
 
+def _wrap(text: str, width: int, font_size: int) -> list[str]:
+    """Greedy word wrap of ``text`` into lines at most ``width`` pixels wide (a narrow panel keeps its whole
+    header instead of cutting it at the image edge); a single word wider than ``width`` gets a line of its own."""
+    lines: list[str] = []
+    for word in text.split(" "):
+        if lines and _text_size(lines[-1] + " " + word, font_size)[0] <= width:
+            lines[-1] += " " + word
+        else:
+            lines.append(word)
+    return [line.strip() for line in lines if line.strip()] or [text]
+
+
 def compose_grid(
     cells: Sequence[Sequence[np.ndarray | None]],
     titles: Sequence[Sequence[str | None]] | None = None,
@@ -123,8 +135,10 @@ def compose_grid(
     row_h = [h or 32 for h in row_h]
     title_h = _text_size("Hg", font_size)[1] if titles is not None else 0
     label_w = max((_text_size(s, font_size)[0] for s in row_labels), default=0) + pad if row_labels else 0
-    head_h = _text_size("Hg", font_size + 4)[1] + pad if header else 0
     W = label_w + pad + sum(w + pad for w in col_w)
+    head_lines = _wrap(header, W - 2 * pad, font_size + 4) if header else []
+    head_line_h = _text_size("Hg", font_size + 4)[1]
+    head_h = len(head_lines) * head_line_h + pad if header else 0
     H_body = head_h + pad + sum(h + title_h + pad for h in row_h)
     leg = None
     if legend is not None:
@@ -133,8 +147,8 @@ def compose_grid(
     H = H_body + (leg.shape[0] + pad if leg is not None else 0)
     im = Image.new("RGB", (W, H), _BG)
     d = ImageDraw.Draw(im)
-    if header:
-        d.text((pad, pad // 2), header, fill=_TEXT, font=_font(font_size + 4))
+    for k, line in enumerate(head_lines):
+        d.text((pad, pad // 2 + k * head_line_h), line, fill=_TEXT, font=_font(font_size + 4))
     y = head_h + pad
     for i, row in enumerate(cells):
         x = label_w + pad

@@ -273,6 +273,20 @@ def test_panel_and_legend_layout():
     assert not (leg == TINY.palette[1]).all(axis=2).any()
 
 
+def test_long_header_wraps_inside_a_narrow_panel():
+    """A header wider than the tiles is wrapped onto more lines, each drawn inside the image, not cut off."""
+    from occtens.viz.panels import _text_size, _wrap
+
+    words = "forecast model=tensformer:world scene=synth-s0-val-000 start=0 traj: GT green, pred blue"
+    lines = _wrap(words, 120, 18)
+    assert len(lines) > 1 and " ".join(lines) == words
+    assert all(_text_size(line, 18)[0] <= 120 for line in lines if " " in line)
+    a = np.zeros((30, 40, 3), np.uint8)
+    one = compose_grid([[a, a]], header="hdr")
+    many = compose_grid([[a, a]], header=words)
+    assert many.shape[1] == one.shape[1] and many.shape[0] > one.shape[0]  # same width, taller header
+
+
 @pytest.mark.parametrize("which", ["a", "b"])
 def test_ego_box_stands_on_the_measured_road(nuscenes_fixtures, which):
     # fixture b has its road higher in the grid than fixture a: the ego must not float or sink
