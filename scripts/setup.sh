@@ -33,8 +33,10 @@ if [ "${OCCTENS_BROWSER:-1}" != 0 ] && [ -z "${OCCTENS_CHROMIUM:-}" ]; then
      && ! command -v google-chrome >/dev/null 2>&1; then
     if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
       echo "setup: installing chromium (apt-get) for the report's browser test"
-      step apt-get update
-      step env DEBIAN_FRONTEND=noninteractive apt-get install -y chromium
+      # not fatal: without a browser only the report's browser test is skipped
+      if ! { apt-get update && env DEBIAN_FRONTEND=noninteractive apt-get install -y chromium; } >>"$log" 2>&1; then
+        echo "setup: apt-get could not install chromium (see $log): the report's browser test will be skipped" >&2
+      fi
     else
       echo "setup: no chromium found, and it can only be installed here with apt-get as root: the report's" \
            "browser test will be skipped (install chromium, or set OCCTENS_CHROMIUM=/path/to/chrome)" >&2
