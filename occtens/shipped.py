@@ -269,30 +269,39 @@ def _last_val(rows: list[dict[str, str]], keys: Sequence[str]) -> dict[str, Any]
     return {"step": int(last["step"]), **{k: float(last[k]) for k in keys if last.get(k)}}
 
 
-def run_provenance(run_dir: str | Path, stage: str, command: str | None = None,
+def _parse_train_command(used: Any, stage: str, where: str, hint: str = "") -> argparse.Namespace:
+    """``used`` (the words after "occtens") parsed as an ``occtens train STAGE`` command, or a clear error."""
+    from occtens.cli import build_parser
+
+    if not isinstance(used, list) or used[:2] != ["train", stage]:
+        raise ShippedWeightsError(f"{where}: {used!r} is not an `occtens train {stage}` command{hint}")
+    try:
+        return build_parser().parse_args(used)
+    except SystemExit:  # argparse has printed why
+        raise ShippedWeightsError(f"{shlex.join(used)}: not a valid `occtens train {stage}` command") from None
+
+
+def run_provenance(run_dir: str | Path, stage: str, command: str | Sequence[str] | None = None,
                    wall_minutes: float | None = None) -> dict[str, Any]:
     """How the run in ``run_dir`` was made, from its own records (run.json, train_config.json,
-    metrics.csv): the command (``command`` when given: run.json keeps only the last invocation's
-    argv), preset, overrides and config file, the resolved config sections of ``stage``, steps,
-    the training loop's time and, when given, the measured wall time."""
-    from occtens.cli import build_parser
+    metrics.csv): the command (``command`` when given, one string or every invocation in order
+    when the run was resumed under other settings: the first names the preset and config), preset,
+    overrides and config file, the resolved config sections of ``stage``, steps, the training loop's
+    time and, when given, the measured wall time."""
     from occtens.train.cli import preset_overrides
 
     run_dir = Path(run_dir)
     record = read_json(run_dir / "run.json", "run record", ShippedWeightsError,
                        missing_msg=f"not found (is {run_dir} a training run folder?)")
     argv = record.get("argv")
-    given = shlex.split(command)[1:] if command else None  # the words after "occtens"
-    used = given if given is not None else argv
-    if not isinstance(used, list) or used[:2] != ["train", stage]:
-        where = "the given command" if given is not None else str(run_dir / "run.json")
-        raise ShippedWeightsError(f"{where}: {used!r} is not an `occtens train {stage}` command"
-                                  + ("" if given is not None else f"; pass --{stage}-command"))
+    commands = [command] if isinstance(command, str) else list(command or [])
+    given = [shlex.split(c)[1:] for c in commands]  # the words after "occtens"
+    for words in given[1:]:
+        _parse_train_command(words, stage, "the given command")
+    used = given[0] if given else argv
+    args = _parse_train_command(used, stage, "the given command" if given else str(run_dir / "run.json"),
+                                "" if given else f"; pass --{stage}-command")
     section = f"{stage}_train"
-    try:
-        args = build_parser().parse_args(used)
-    except SystemExit:  # argparse has printed why
-        raise ShippedWeightsError(f"{shlex.join(used)}: not a valid `occtens train {stage}` command") from None
     config_file = None
     if args.config:
         path = next((p for p in (Path(args.config), REPO / args.config) if p.is_file()), None)
@@ -307,7 +316,9 @@ def run_provenance(run_dir: str | Path, stage: str, command: str | None = None,
     return {
         "run": str(run_dir.resolve()),
         "command": "occtens " + shlex.join(used),
-        "command_source": "given to occtens export-weights" if given is not None else "run.json argv",
+        "commands": ["occtens " + shlex.join(w) for w in given] if given else ["occtens " + shlex.join(used)],
+        "command_source": "given to occtens export-weights" if given else "run.json argv",
+        "invocations": record.get("invocations"),
         "recorded_argv": argv,
         "resumed_from": record.get("resumed_from"),
         "world_size": record.get("world_size"),
@@ -388,8 +399,8 @@ def _safetensors_dtypes(path: Path) -> list[str]:
 
 def export_weights(world_run: str | Path, out: str | Path, index_path: str | Path, *, split: str = "val",
                    tokenizer_run: str | Path | None = None, synth_args: str | None = None,
-                   eval_windows: Sequence[int | None] = (None,), world_command: str | None = None,
-                   tokenizer_command: str | None = None, world_wall_minutes: float | None = None,
+                   eval_windows: Sequence[int | None] = (None,), world_command: str | Sequence[str] | None = None,
+                   tokenizer_command: str | Sequence[str] | None = None, world_wall_minutes: float | None = None,
                    tokenizer_wall_minutes: float | None = None, force: bool = False, device: str = "cpu",
                    progress: bool = False, argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Copy what ``load_predictor`` needs of ``world_run`` into ``out``, measure the figures with
@@ -480,9 +491,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--eval-windows", nargs="+", default=["all", "16"], metavar="N|all",
                    help="one figure set per value: all windows / frames of the split, or N of each spread evenly "
                         "(the slow test re-measures the smallest set). Default: all 16")
-    p.add_argument("--world-command", default=None, help="the command that trained the world model, when run.json's "
-                                                         "argv (its last invocation) is not the whole story")
-    p.add_argument("--tokenizer-command", default=None, help="the same for the tokenizer")
+    p.add_argument("--world-command", action="append", default=None,
+                   help="the command that trained the world model, when run.json's argv (its last invocation) is "
+                        "not the whole story; repeat it for each invocation of a run resumed under other settings")
+    p.add_argument("--tokenizer-command", action="append", default=None, help="the same for the tokenizer")
     p.add_argument("--world-wall-minutes", type=float, default=None, help="measured wall time of the world training")
     p.add_argument("--tokenizer-wall-minutes", type=float, default=None, help="the same for the tokenizer")
     p.add_argument("--device", default="cpu", help="where the figures are measured (default: cpu)")
@@ -497,11 +509,13 @@ def _export_argv(args: argparse.Namespace, data: str) -> list[str]:
     argv = ["export-weights", "--world", str(args.world), "--out", str(args.out), "--data", str(data),
             "--split", args.split, "--eval-windows", *args.eval_windows, "--device", args.device]
     for flag, value in (("--tokenizer-run", args.tokenizer_run), ("--synth-args", args.synth_args),
-                        ("--world-command", args.world_command), ("--tokenizer-command", args.tokenizer_command),
                         ("--world-wall-minutes", args.world_wall_minutes),
                         ("--tokenizer-wall-minutes", args.tokenizer_wall_minutes), ("--threads", args.threads)):
         if value is not None:
             argv += [flag, str(value)]
+    for flag, commands in (("--world-command", args.world_command), ("--tokenizer-command", args.tokenizer_command)):
+        for c in commands or ():
+            argv += [flag, c]
     return argv
 
 

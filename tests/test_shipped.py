@@ -40,7 +40,9 @@ def tiny_export(tiny_runs, tiny_world_run, tmp_path_factory):
     assert main(["export-weights", "--world", str(tiny_world_run), "--out", str(root / "tiny"), "--data", str(index),
                  "--eval-windows", "all", "2", "--world-wall-minutes", "0.5", "--no-progress",
                  "--tokenizer-command", f"occtens train tokenizer {common} --out {tok}",
-                 "--world-command", f"occtens train world {common} --tokenizer {tok} --out {tiny_world_run}"]) == 0
+                 "--world-command", f"occtens train world {common} --tokenizer {tok} --out {tiny_world_run}",
+                 "--world-command", f"occtens train world --data {index} --tokenizer {tok} --out {tiny_world_run} "
+                                    "--resume --max-steps 2"]) == 0
     return root, root / "tiny"
 
 
@@ -65,6 +67,10 @@ def test_export_holds_what_load_predictor_needs_and_its_record(tiny_export, tiny
     assert m["world"]["recorded_argv"] == json.loads((tiny_world_run / "run.json").read_text())["argv"]
     assert m["world"]["command"].startswith("occtens train world --preset tiny")
     assert m["world"]["command_source"] == "given to occtens export-weights"
+    # a run resumed under other settings: every invocation in order, the first names the preset
+    assert len(m["world"]["commands"]) == 2 and m["world"]["commands"][0] == m["world"]["command"]
+    assert m["world"]["commands"][1].endswith("--resume --max-steps 2")
+    assert len(m["tokenizer"]["commands"]) == 1
     assert m["world"]["preset"] == "tiny" and m["world"]["wall_seconds"] == 30.0
     csv_steps = [int(line.split(",")[0]) for line in (tiny_world_run / "metrics.csv").read_text().splitlines()[1:]]
     assert m["world"]["steps"] == max(csv_steps) > 0
