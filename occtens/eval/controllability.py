@@ -13,7 +13,10 @@ what should be there).
 
 Scores per command and future step: ``static_miou`` (mean IoU over the grid's static classes that
 occur, in percent; classes absent from the reference are left out, not scored 100) and
-``static_iou`` (IoU of the static-class region, all static classes merged). A predictor that also
+``static_iou`` (IoU of the static-class region, all static classes merged), and
+``static_miou_wrong`` (the same frames against the previous frame warped by each *other* command,
+pooled: an obedient generator scores far lower there than under its own command, one that ignores
+the command about the same). A predictor that also
 returns a trajectory is scored on how far it is from the commanded one (``traj_l2``).
 
 The baselines bracket the metric: ``ego-warp-*`` under any command is a perfectly obedient,
@@ -90,10 +93,11 @@ def _static_binary(labels: torch.Tensor, grid: GridSpec) -> torch.Tensor:
 
 
 def static_consistency_update(
-    sem: SemanticIoU, region: SemanticIoU, last_BXYZ: torch.Tensor, occ_BF: torch.Tensor, motion_BF3: torch.Tensor,
-    grid: GridSpec,
+    sem: SemanticIoU, region: SemanticIoU | None, last_BXYZ: torch.Tensor, occ_BF: torch.Tensor,
+    motion_BF3: torch.Tensor, grid: GridSpec,
 ) -> None:
-    """Add one batch: generated frames vs the previous frame warped by the commanded step motion."""
+    """Add one batch: generated frames vs the previous frame warped by the step motion ``motion_BF3`` (the
+    commanded one, or another command's for the wrong-command reference; ``region=None``: semantic only)."""
     B, F = occ_BF.shape[:2]
     prev = torch.cat([last_BXYZ[:, None], occ_BF[:, :-1]], dim=1)  # (B, F, X, Y, Z)
     steps = se2_from_motion(torch.as_tensor(motion_BF3))  # (B, F, 3, 3)
@@ -101,7 +105,8 @@ def static_consistency_update(
     warped = warped.reshape(B, F, *grid.shape)
     valid = valid.reshape(B, F, *grid.shape[:2], 1).expand(-1, -1, -1, -1, grid.shape[2])
     sem.update_steps(occ_BF, warped, valid)
-    region.update_steps(_static_binary(occ_BF, grid), _static_binary(warped, grid), valid)
+    if region is not None:
+            region.update_steps(_static_binary(occ_BF, grid), _static_binary(warped, grid), valid)
 
 
 @torch.no_grad()
@@ -126,6 +131,9 @@ def evaluate_controllability(
     static_names = tuple(grid.class_names)
     accs = {k: (SemanticIoU(grid.num_classes, grid.free_index, F, static_names),
                 SemanticIoU(2, 0, F, ("other", "static"))) for k in commands}
+    # the same frames against every *other* command's warp: an obedient generator agrees with its own command
+    # much more than with a wrong one, a generator that ignores the command about equally
+    wrong = {k: SemanticIoU(grid.num_classes, grid.free_index, F, static_names) for k in commands}
     traj_acc = CountAccumulator({k: (F,) for k in commands}, dtype=torch.float64)
     traj_n = CountAccumulator({k: (F,) for k in commands})
     n = 0
@@ -135,11 +143,14 @@ def evaluate_controllability(
         hidden = hide_future(batch)
         last = torch.as_tensor(batch["labels"])[:, H - 1]
         B = last.shape[0]
-        for key, make in commands.items():
-            motion = make(batch)
+        motions = {key: make(batch) for key, make in commands.items()}
+        for key, motion in motions.items():
             out = predictor.predict_controlled(hidden, motion)
             occ = check_occ(out["occ"], B, F, grid, name).to("cpu")
             static_consistency_update(accs[key][0], accs[key][1], last, occ, motion, grid)
+            for other, other_motion in motions.items():
+                if other != key:
+                    static_consistency_update(wrong[key], None, last, occ, other_motion, grid)
             if "traj" in out:
                 want = traj_from_se2(poses_from_motion(motion)).double()
                 d = (torch.as_tensor(out["traj"]).to("cpu", torch.float64) - want).norm(dim=-1)
@@ -154,7 +165,9 @@ def evaluate_controllability(
     for key, (sem, region) in accs.items():
         sem.all_reduce()
         region.all_reduce()
+        wrong[key].all_reduce()
         rs = sem.compute(classes=grid.static_classes)
+        rw = wrong[key].compute(classes=grid.static_classes)
         tp, fp, fn = (x[:, 1] for x in region.tp_fp_fn())
         union = tp + fp + fn
         static_iou = [float("nan") if int(u) == 0 else 100.0 * int(t) / int(u) for t, u in zip(tp, union)]
@@ -164,6 +177,8 @@ def evaluate_controllability(
             "static_iou": static_iou,
             "static_miou_mean": float(np.nanmean(rs["miou_present"])),
             "static_iou_mean": float(np.nanmean(static_iou)),
+            "static_miou_wrong": rw["miou_present"],
+            "static_miou_wrong_mean": float(np.nanmean(rw["miou_present"])),
             "traj_l2": None if int(cnt.sum()) == 0 else (traj_acc[key] / cnt.clamp(min=1)).tolist(),
         }
         report["commands"][key] = entry

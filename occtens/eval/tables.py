@@ -137,15 +137,17 @@ def control_markdown(rep: dict[str, Any]) -> str:
         f"history {rep['history']}{_frames(rep)})",
         "",
         "Static-class agreement between each generated frame and the previous frame warped by the commanded "
-        f"motion (static classes: {', '.join(rep['static_classes'])}).",
+        f"motion (static classes: {', '.join(rep['static_classes'])}); \"wrong command\": the same frames against "
+        "the warp by every other command (an obedient generator scores far lower there).",
         "",
-        _row(["Command", "static mIoU (%) mean", "static IoU (%) mean"] + [f"static mIoU {s:g} s" for s in steps]
-             + ["traj L2 (m) last"]),
-        _row(["---"] * (4 + len(steps))),
+        _row(["Command", "static mIoU (%) mean", "wrong command: static mIoU (%) mean", "static IoU (%) mean"]
+             + [f"static mIoU {s:g} s" for s in steps] + ["traj L2 (m) last"]),
+        _row(["---"] * (5 + len(steps))),
     ]
     for key, e in rep["commands"].items():
         l2 = e.get("traj_l2")
-        lines.append(_row([key, fmt(e["static_miou_mean"]), fmt(e["static_iou_mean"])]
+        lines.append(_row([key, fmt(e["static_miou_mean"]), fmt(e.get("static_miou_wrong_mean")),
+                           fmt(e["static_iou_mean"])]
                           + [fmt(v) for v in e["static_miou"]] + [fmt(l2[-1] if l2 else None)]))
     return "\n".join(lines) + "\n"
 

@@ -57,6 +57,12 @@ def test_controllability_brackets(tiny_index):
     for key in COMMANDS:
         w, c = warp["commands"][key], copy["commands"][key]
         assert w["static_miou_mean"] > c["static_miou_mean"], key
+        # the obedient generator agrees with its own command far more than with the others' warps
+        assert w["static_miou_wrong_mean"] < w["static_miou_mean"] - 10.0, key
+    # ... and copy-last, which ignores every command, scores its own and the wrong commands alike (within 10 points)
+    for key in COMMANDS:
+        c = copy["commands"][key]
+        assert abs(c["static_miou_wrong_mean"] - c["static_miou_mean"]) < 10.0, key
     assert warp["num_windows"] == 13
 
 
