@@ -258,7 +258,7 @@ def _loop_seconds(rows: list[dict[str, str]], batch_size: int) -> float | None:
             total += (step - prev) * batch_size / float(r["samples_per_s"])
             seen = True
         prev = step
-    return round(total, 1) if seen else None
+    return round(total, 3) if seen else None  # ms: a tiny test run lasts well under 0.1 s
 
 
 def _last_val(rows: list[dict[str, str]], keys: Sequence[str]) -> dict[str, Any] | None:
