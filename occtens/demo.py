@@ -428,28 +428,22 @@ def method_label(rep: dict[str, Any]) -> str:
     return name + (" (GT poses)" if rep.get("poses") == "ground-truth" else "")
 
 
+def _headline_cells(rep: dict[str, Any], metrics: Sequence[tuple[str, str]]) -> dict[str, Any]:
+    """``{"LABEL H": rep["KEY_H"]}`` for each (KEY, LABEL) of ``metrics`` and each headline horizon H plus "avg"."""
+    horizons = list(rep.get("headline_steps", {})) + ["avg"]
+    return {f"{label} {h}": rep.get(f"{key}_{h}") for key, label in metrics for h in horizons}
+
+
 def forecast_rows(reports: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """The paper's Table 1 layout: mIoU and IoU (%) at each headline horizon and their average."""
-    rows = []
-    for r in reports:
-        row: dict[str, Any] = {"method": method_label(r), "poses": r.get("poses")}
-        for key, label in (("miou", "mIoU"), ("iou", "IoU")):
-            for h in list(r.get("headline_steps", {})) + ["avg"]:
-                row[f"{label} {h}"] = r.get(f"{key}_{h}")
-        rows.append(row)
-    return rows
+    return [{"method": method_label(r), "poses": r.get("poses"),
+             **_headline_cells(r, (("miou", "mIoU"), ("iou", "IoU")))} for r in reports]
 
 
 def planning_rows(reports: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """L2 (m) and box-collision rate (%) at each headline horizon (the UniAD / OccWorld "at t" convention)."""
-    rows = []
-    for r in reports:
-        row: dict[str, Any] = {"method": method_label(r)}
-        for key, label in (("l2_at", "L2 (m)"), ("collision_box", "collision (%)")):
-            for h in list(r.get("headline_steps", {})) + ["avg"]:
-                row[f"{label} {h}"] = r.get(f"{key}_{h}")
-        rows.append(row)
-    return rows
+    return [{"method": method_label(r), **_headline_cells(r, (("l2_at", "L2 (m)"), ("collision_box", "collision (%)")))}
+            for r in reports]
 
 
 def control_rows(reports: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
