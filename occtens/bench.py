@@ -30,6 +30,7 @@ from occtens.tokenizer.scene import SceneTokenizer
 from occtens.world.config import VARIANTS, WorldConfig
 from occtens.world.generate import generate
 from occtens.world.model import TENSFormer, flatten_scales, unflatten_scales
+from occtens.world.prior import WarpPrior
 
 __all__ = ["register", "ForecastSetup", "forecast_setup", "forecast_latency", "count_gflop", "cmd_latency"]
 
@@ -83,10 +84,15 @@ def _stages(tok: SceneTokenizer, model: TENSFormer, B: int, H: int, F: int, use_
     def encode(labels_BHXYZ: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         idx = tok.encode(labels_BHXYZ.flatten(0, 1))
         occ = flatten_scales(idx).reshape(B, H, -1)
-        return occ, torch.zeros(B, H, 3, dtype=torch.long, device=occ.device)
+        zero = (torch.tensor(cfg.motion_bins, device=occ.device) // 2).expand(B, H, 3)
+        return occ, zero.clone(), labels_BHXYZ[:, -1]
 
-    def gen(x: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
-        return generate(model, tok, x[0], x[1], F, use_cache=use_cache).occ_idx
+    def gen(x: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        prior_fn = None
+        if cfg.warp_prior:  # re-rendering and encoding the previous frame is part of such a model's generation
+            centre = torch.tensor(cfg.motion_bins) // 2
+            prior_fn = WarpPrior(tok, cfg.scales, x[2], lambda b: (b - centre.numpy()) * 0.05)
+        return generate(model, tok, x[0], x[1], F, use_cache=use_cache, prior_fn=prior_fn).occ_idx
 
     def decode(occ_BFL: torch.Tensor) -> torch.Tensor:
         idx = unflatten_scales(occ_BFL.flatten(0, 1), cfg.scales)

@@ -116,7 +116,11 @@ def cpu() -> Preset:
     whose CPU backward runs no faster in bf16 than in fp32, and both the step cost and the
     number of steps three hours allow are in docs/experiments.md. With so few steps it starts
     from a copy of the previous frame (``guidance_residual`` + ``tie_embeddings``: 30 steps of a
-    probe gave 9 % finest-scale token accuracy against 0.2 % without them).
+    probe gave 9 % finest-scale token accuracy against 0.2 % without them), and from the ego-motion
+    priors (``warp_prior`` + ``motion_prior``, :mod:`occtens.world.prior`): the previous frame
+    re-rendered from the new pose and re-encoded, and constant velocity for the pose, because a
+    residual tokenizer's fine codes change almost everywhere once the ego moves (the first cpu model,
+    trained without them, stayed below copy-last: docs/experiments.md).
     """
     return Preset(
         name="cpu",
@@ -145,7 +149,8 @@ def cpu() -> Preset:
             num_workers=1,
         ),
         world=WorldConfig(width=128, heads=4, temporal_layers=2, spatial_layers=2, generation_layers=2, history=4,
-                          future=6, context_frames=6, guidance_residual=True, tie_embeddings=True),
+                          future=6, context_frames=6, guidance_residual=True, tie_embeddings=True,
+                          warp_prior=True, motion_prior=True),
         world_recipe=WorldRecipe(window=6),
         world_train=TrainConfig(
             batch_size=1, lr=1e-3, min_lr_ratio=0.05, weight_decay=0.01, warmup_steps=100, max_steps=3000,

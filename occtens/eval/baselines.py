@@ -27,7 +27,7 @@ from typing import Any
 import torch
 
 from occtens.eval.batch import window_sizes
-from occtens.eval.warp import se2_from_motion, se2_from_poses, se2_power, traj_from_se2, warp_labels
+from occtens.data.warp import se2_from_motion, se2_from_poses, se2_power, traj_from_se2, warp_labels
 from occtens.grid import GridSpec
 
 __all__ = [

@@ -37,7 +37,7 @@ from occtens.eval.batch import hide_future, window_sizes
 from occtens.eval.forecast import check_occ
 from occtens.eval.loop import EvalConfig, count_all, iterate_batches, report_header
 from occtens.eval.metrics import CountAccumulator, SemanticIoU
-from occtens.eval.warp import se2_from_motion, traj_from_se2, warp_labels
+from occtens.data.warp import se2_from_motion, traj_from_se2, warp_labels
 from occtens.grid import GridSpec
 
 __all__ = [

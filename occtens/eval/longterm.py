@@ -31,7 +31,7 @@ from occtens.eval.batch import hide_future, pose_kind, window_sizes
 from occtens.eval.forecast import check_occ, forecast_report
 from occtens.eval.loop import EvalConfig, count_all, iterate_batches
 from occtens.eval.metrics import CountAccumulator, SemanticIoU
-from occtens.eval.warp import se2_from_poses, traj_from_se2
+from occtens.data.warp import se2_from_poses, traj_from_se2
 from occtens.grid import GridSpec
 
 __all__ = ["sub_window", "rollout", "evaluate_longterm"]

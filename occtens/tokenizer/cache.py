@@ -12,6 +12,10 @@ Layout of ``OUT``::
         motion_valid     (T,) bool (False at the scene's first frame)
         motion_tokens    (T,) int32 (the first frame's is the token of zero motion)
         frame_tokens     (T,) str sample tokens; timestamps (T,) int64 microseconds
+        prior_<k>        (T, s_k, s_k), only in a cache made with ``priors=True`` (manifest
+                         ``"priors": true``): the warp prior of each frame (occtens.world.prior),
+                         the previous frame re-rendered from this frame's quantised motion and
+                         encoded (the first frame's: an all-free grid's tokens)
 
 Every file is written atomically and the manifest last, so a crash leaves either no manifest or
 one that lists only complete scene files. :func:`load_token_cache` checks the manifest against
@@ -36,6 +40,7 @@ from occtens.config import to_dict
 from occtens.data.poses import relative_motions
 from occtens.data.windows import OccFrames, collate_frames
 from occtens.io import atomic_save_npz, atomic_write_json, read_json, safe_component
+from occtens.tokenizer.prior import empty_prior_tokens, warp_prior_tokens
 
 __all__ = ["tokenize_split", "load_token_cache", "weights_sha256", "load_scene_tokens", "TokenCacheError", "FORMAT", "VERSION"]
 
@@ -59,9 +64,12 @@ def weights_sha256(model) -> str:
 @torch.no_grad()
 def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_tokenizer,
                    batch_size: int = 4, num_workers: int = 0, device: str | torch.device = "cpu",
-                   progress: bool = False, source: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Tokenize every frame of ``split`` of ``index`` with ``model`` into ``out_dir``; returns the manifest."""
+                   progress: bool = False, source: dict[str, Any] | None = None, priors: bool = False) -> dict[str, Any]:
+    """Tokenize every frame of ``split`` of ``index`` with ``model`` into ``out_dir``; returns the manifest.
 
+    ``priors``: also store each frame's warp prior (module docstring), for a world model with
+    ``warp_prior``; it costs a second encode per frame.
+    """
 
     out_dir = Path(out_dir)
     frames = OccFrames(index, split)
@@ -78,7 +86,12 @@ def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_
         it = tqdm(loader, desc="tokenize", unit="batch")
     entries: list[dict[str, Any]] = []
     pending: dict[str, list] = {}  # scene -> per-scale lists of (n, s, s) arrays
+    pending_prior: dict[str, list] = {}
     order: list[str] = []
+    seen: dict[str, int] = {}  # frames of each scene tokenized so far
+    last_labels: dict[str, torch.Tensor] = {}
+    quantised: dict[str, np.ndarray] = {}  # per scene: relative motions at their bin centres
+    empty = [e.cpu().numpy() for e in empty_prior_tokens(model, 1, device)] if priors else None
 
     def flush(name: str) -> None:
         scene = scenes[name]
@@ -92,6 +105,9 @@ def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_
         valid[0] = False
         mtok = np.asarray(motion_tokenizer.encode(motion.astype(np.float64)), dtype=np.int32)
         arrays = {f"idx_{k}": a for k, a in enumerate(idx)}
+        if priors:
+            arrays.update({f"prior_{k}": np.concatenate(chunks, 0).astype(idx_dtype)
+                           for k, chunks in enumerate(pending_prior.pop(name))})
         arrays.update(
             motion=motion, motion_valid=valid, motion_tokens=mtok,
             frame_tokens=np.array([f.token for f in scene.frames]),
@@ -102,15 +118,22 @@ def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_
         entries.append({"name": name, "file": rel, "frames": T})
 
     for batch in it:
-        idx = model.encode(batch["labels"].to(device))
+        labels = batch["labels"].to(device)
+        idx = model.encode(labels)
+        if priors:
+            prior = _batch_priors(model, index.grid, labels, batch["scene"], scenes, seen, last_labels, quantised,
+                                  motion_tokenizer, empty)
         for b, name in enumerate(batch["scene"]):
             if name not in pending:
                 if order and order[-1] in pending:
                     flush(order[-1])
                 pending[name] = [[] for _ in idx]
+                pending_prior[name] = [[] for _ in idx]
                 order.append(name)
             for k, i in enumerate(idx):
                 pending[name][k].append(i[b:b + 1].cpu().numpy())
+                if priors:
+                    pending_prior[name][k].append(prior[k][b:b + 1])
     for name in list(pending):
         flush(name)
 
@@ -127,12 +150,37 @@ def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_
         "device": str(torch.device(device)),
         "motion_tokenizer": "motion_tokenizer.json",
         "motion_vocab_size": motion_tokenizer.vocab_size,
+        "priors": bool(priors),
         "num_frames": sum(e["frames"] for e in entries),
         "scenes": entries,
         "source": source or {},
     }
     atomic_write_json(out_dir / "manifest.json", manifest)
     return manifest
+
+
+def _batch_priors(model, grid, labels_BXYZ: torch.Tensor, names: list[str], scenes: dict, seen: dict[str, int],
+                  last_labels: dict[str, torch.Tensor], quantised: dict[str, np.ndarray], motion_tokenizer,
+                  empty: list[np.ndarray]) -> list[np.ndarray]:
+    """Warp priors [(B, s_k, s_k)] of a batch of frames in scene order (the previous frame may be
+    in the batch before); updates the per-scene counters."""
+    prev, motion, first = [], [], []
+    for b, name in enumerate(names):
+        i = seen.get(name, 0)
+        if name not in quantised:
+            rel = relative_motions(scenes[name].ego2global_array())
+            quantised[name] = motion_tokenizer.decode_bins(motion_tokenizer.bins(rel))
+        first.append(i == 0)
+        prev.append(last_labels[name] if i > 0 else labels_BXYZ[b])
+        motion.append(quantised[name][i])
+        last_labels[name] = labels_BXYZ[b]
+        seen[name] = i + 1
+    out = [t.cpu().numpy() for t in warp_prior_tokens(model, torch.stack(prev), torch.as_tensor(np.stack(motion)), grid)]
+    for b, f in enumerate(first):
+        if f:
+            for k in range(len(out)):
+                out[k][b] = empty[k][0]
+    return out
 
 
 def load_token_cache(cache_dir: str | Path, model=None) -> dict[str, Any]:
@@ -170,4 +218,6 @@ def load_scene_tokens(cache_dir: str | Path, entry: dict[str, Any], num_scales: 
     except KeyError as e:
         raise TokenCacheError(f"{path}: missing {e.args[0]}") from None
     d["idx"] = idx
+    if "prior_0" in d:
+        d["prior"] = [d.pop(f"prior_{k}").astype(np.int64) for k in range(num_scales)]
     return d

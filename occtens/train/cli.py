@@ -210,7 +210,8 @@ def run_world_stage(args: argparse.Namespace) -> int:
     index = SceneIndex.load(args.data)
     record = decide_on_main(lambda: prepare_world_run(args.tokenizer, index, args.data, args.out,
                                                       [args.train_split, args.val_split or None],
-                                                      device=str(env.device), progress=not args.no_progress),
+                                                      device=str(env.device), progress=not args.no_progress,
+                                                      priors=preset.world.warp_prior),
                             env.is_main)
     stage = WorldStage(preset.world, preset.world_recipe, args.out, record, train_split=args.train_split,
                      val_split=args.val_split or None)

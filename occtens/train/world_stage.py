@@ -90,11 +90,14 @@ def world_loss(logits: Any, batch: Mapping[str, torch.Tensor], cfg: WorldConfig,
 
 
 def prepare_world_run(tokenizer_dir: str | Path, index: Any, index_path: str | Path, out_dir: str | Path,
-                      splits: Iterable[str | None], device: str = "cpu", progress: bool = False) -> dict[str, Any]:
+                      splits: Iterable[str | None], device: str = "cpu", progress: bool = False,
+                      priors: bool = False) -> dict[str, Any]:
     """Rank 0, before training: copy the tokenizer and its motion tokenizer into ``out_dir`` and
     tokenize each split into ``out_dir/tokens/<split>`` (kept when already made by this tokenizer).
 
     Refuses an existing run folder whose tokenizer copy differs from ``tokenizer_dir``'s.
+    ``priors``: the caches also hold the warp priors (a ``warp_prior`` world model); a cache
+    without them is made again.
     Returns the tokenizer record saved with the world model.
     """
     src, out = Path(tokenizer_dir), Path(out_dir)
@@ -122,12 +125,12 @@ def prepare_world_run(tokenizer_dir: str | Path, index: Any, index_path: str | P
             continue
         cache = out / TOKENS_DIR / split
         try:
-            load_token_cache(cache, tok)
-            continue
+            if load_token_cache(cache, tok).get("priors", False) or not priors:
+                continue
         except TokenCacheError:
             pass
         tokenize_split(tok, index, split, cache, motion, device=device, progress=progress,
-                       source={"checkpoint": str(src), "data": str(index_path)})
+                       source={"checkpoint": str(src), "data": str(index_path)}, priors=priors)
     return {"source": str(src.resolve()), "weights_sha256": sha, "motion_vocab_size": motion.vocab_size}
 
 
@@ -159,8 +162,12 @@ class WorldStage(TrainStage):
         return self.cfg
 
     def _windows(self, split: str) -> TokenWindows:
-        return TokenWindows(self.run_dir / TOKENS_DIR / split, self.recipe.window, self.recipe.window_stride,
-                            tokenizer=self.tokenizer)
+        ds = TokenWindows(self.run_dir / TOKENS_DIR / split, self.recipe.window, self.recipe.window_stride,
+                          tokenizer=self.tokenizer)
+        if self.cfg.warp_prior and not ds.has_priors:
+            raise TokenCacheError(f"{ds.cache_dir}: this token cache has no warp priors, which world.warp_prior "
+                                  "needs (made by `occtens train world` for such a model)")
+        return ds
 
     def train_dataset(self) -> TokenWindows:
         return self._windows(self.train_split)
@@ -190,9 +197,12 @@ class WorldStage(TrainStage):
         nxt = self.tokenizer.teacher_forcing_inputs(unflatten_scales(occ_BTL.reshape(B * T, L), self.cfg.scales))
         return nxt.reshape(B, T, -1, self.cfg.code_dim)
 
+    def _logits(self, model: nn.Module, batch: Mapping[str, Any]) -> Any:
+        return model(batch["occ"], batch["pose"], self.next_scale_inputs(batch["occ"]), batch.get("prior"),
+                     batch["prev_pose"])
+
     def training_step(self, model: nn.Module, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, Any]]:
-        nxt = self.next_scale_inputs(batch["occ"])
-        logits = model(batch["occ"], batch["pose"], nxt)
+        logits = self._logits(model, batch)
         loss, metrics = world_loss(logits, batch, self.cfg, self.recipe, self.scales_in_loss)
         if self.recipe.progressive_steps:
             metrics["scales_in_loss"] = float(self.scales_in_loss)
@@ -201,7 +211,7 @@ class WorldStage(TrainStage):
     def validate(self, model: nn.Module, batches: Iterable[Any], env: DistEnv) -> dict[str, float]:
         window = MetricWindow()
         for batch in batches:
-            logits = model(batch["occ"], batch["pose"], self.next_scale_inputs(batch["occ"]))
+            logits = self._logits(model, batch)
             loss, metrics = world_loss(logits, batch, self.cfg, self.recipe)
             window.add({"loss": loss, **metrics}, default_count=batch["occ"].shape[0])
         return window.reduce(env.device)

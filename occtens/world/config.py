@@ -40,6 +40,13 @@ class WorldConfig:
     embedding table, as language models do: a state close to a token's embedding then scores that
     token highest from the start, so with the residual the model copies the previous frame before
     it has learnt anything else.
+
+    ``warp_prior`` / ``motion_prior`` (not in the paper; :mod:`occtens.world.prior`): stack 3's
+    input at frame position j also gets the embedding of token j of the previous frame warped by
+    this frame's pose and re-encoded, and the start position that predicts the pose gets the
+    embedding of the previous frame's pose bins (the pose heads are then tied to the pose
+    embeddings). With tied heads the model starts as "a static world seen from the new pose" and
+    "constant velocity", and learns what differs. Both need the pose token.
     """
 
     width: int = 128
@@ -60,6 +67,8 @@ class WorldConfig:
     pose_token: bool = True  # False: the no-pose-aggregation ablation (forecasting only)
     guidance_residual: bool = False  # also add G_{t-1}[j] to generation input j (see below)
     tie_embeddings: bool = False  # the occupancy head's weight is the token embedding (see below)
+    warp_prior: bool = False  # stack 3 input j += embedding of the warped previous frame's token j
+    motion_prior: bool = False  # stack 3's start += embedding of the previous pose; pose heads tied
 
     def __post_init__(self) -> None:
         self.scales = tuple(int(s) for s in self.scales)
@@ -126,6 +135,8 @@ class WorldConfig:
         if self.context_frames < self.history + 1:
             raise ValueError(f"world.context_frames ({self.context_frames}) must be >= history + 1 "
                              f"({self.history + 1}): the window must hold the history and one new frame")
+        if (self.warp_prior or self.motion_prior) and not self.pose_token:
+            raise ValueError("world.warp_prior / motion_prior need the pose token (pose_token=True)")
         if self.variant not in VARIANTS:
             raise ValueError(f"world.variant must be one of {VARIANTS}, got {self.variant!r}")
 

@@ -7,6 +7,9 @@ frames of one scene, starting every ``stride`` frames::
     occ         int64 (T, L)  scene tokens of each frame, scales flattened coarse to fine
     pose        int64 (T, 3)  motion bins (dx, dy, dtheta) of each frame's pose token
     pose_valid  bool  (T,)    False where the frame has no previous frame (a scene's first)
+    prev_pose   int64 (T, 3)  the previous frame's pose bins (the motion prior; a scene's first
+                              frame gets its own, zero-motion bins)
+    prior       int64 (T, L)  the warp prior's scene tokens (only from a cache made with priors)
 
 The pose bins of a scene's first frame are those of zero motion (what the cache stores for it),
 and ``pose_valid`` keeps them out of the pose loss.
@@ -42,6 +45,8 @@ class TokenWindows(Dataset):
         self._occ: list[np.ndarray] = []
         self._pose: list[np.ndarray] = []
         self._valid: list[np.ndarray] = []
+        self._prior: list[np.ndarray] = []
+        self.has_priors = bool(self.manifest.get("priors", False))
         self.windows: list[tuple[int, int]] = []
         for entry in self.manifest["scenes"]:
             d = load_scene_tokens(self.cache_dir, entry, K)
@@ -51,6 +56,9 @@ class TokenWindows(Dataset):
                              .astype(self.manifest["index_dtype"]))
             self._pose.append(self.motion.split_tokens(d["motion_tokens"].astype(np.int64)))
             self._valid.append(d["motion_valid"].astype(bool))
+            if self.has_priors:
+                self._prior.append(np.concatenate([i.reshape(T, -1) for i in d["prior"]], axis=1)
+                                   .astype(self.manifest["index_dtype"]))
             s = len(self._occ) - 1
             self.windows.extend((s, t0) for t0 in range(0, T - window + 1, stride))
 
@@ -60,11 +68,19 @@ class TokenWindows(Dataset):
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         s, t0 = self.windows[i]
         sl = slice(t0, t0 + self.window)
-        return {
+        pose = self._pose[s]
+        prev = pose[max(t0 - 1, 0):t0 + self.window - 1]
+        if t0 == 0:
+            prev = np.concatenate([pose[:1], prev], 0)
+        item = {
             "occ": torch.from_numpy(self._occ[s][sl].astype(np.int64)),
-            "pose": torch.from_numpy(self._pose[s][sl]),
+            "pose": torch.from_numpy(pose[sl]),
             "pose_valid": torch.from_numpy(self._valid[s][sl].copy()),
+            "prev_pose": torch.from_numpy(prev.copy()),
         }
+        if self.has_priors:
+            item["prior"] = torch.from_numpy(self._prior[s][sl].astype(np.int64))
+        return item
 
 
 def collate_token_windows(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:

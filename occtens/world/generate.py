@@ -27,9 +27,11 @@ from torch import Tensor
 from occtens.world.config import SamplingConfig
 from occtens.world.model import TENSFormer
 
-__all__ = ["Generation", "sample_logits", "generate", "run_generation", "Chooser"]
+__all__ = ["Generation", "sample_logits", "generate", "run_generation", "Chooser", "PriorFn"]
 
 Chooser = Callable[[str, "Tensor | list[Tensor]", int, int], Tensor]
+# prior(frame f, previous frame's scene tokens (B, L), frame f's pose bins (B, 3)) -> warp-prior tokens (B, L)
+PriorFn = Callable[[int, Tensor, Tensor], Tensor]
 
 
 @dataclass
@@ -114,16 +116,34 @@ def _cache_dtype(model: TENSFormer, device: torch.device) -> torch.dtype:
     return next(model.parameters()).dtype
 
 
+class _Priors:
+    """The ego-motion priors of the frame being generated (:mod:`occtens.world.prior`): the start
+    block's (the previous pose) and, once the frame's pose is drawn, every other block's."""
+
+    def __init__(self, model: TENSFormer, prior_fn: PriorFn | None, f: int, prev_occ_BL: Tensor,
+                 prev_pose_B3: Tensor | None) -> None:
+        self.model, self.prior_fn, self.f, self.prev_occ, self.prev_pose = model, prior_fn, f, prev_occ_BL, prev_pose_B3
+        if model.cfg.warp_prior and prior_fn is None:
+            raise ValueError("this world model has a warp prior: the generation loop needs a prior function")
+        self.emb = model.prior_embedding(None, prev_pose_B3)
+
+    def after_pose(self, pose_bins_B3: Tensor) -> None:
+        if self.model.cfg.warp_prior:
+            prior = self.prior_fn(self.f, self.prev_occ, pose_bins_B3)
+            self.emb = self.model.prior_embedding(prior.to(self.prev_occ.device).long(), self.prev_pose)
+
+
 def _tens_frame(model: TENSFormer, tokenizer: object, eng: _CachedEngine | _UncachedEngine, ctx: Tensor, t: int,
-                f: int, choose: Chooser) -> tuple[Tensor, Tensor | None]:
+                f: int, choose: Chooser, pri: _Priors) -> tuple[Tensor, Tensor | None]:
     """Stack 3 for one frame, block by block: (pose,) scale 1, ..., scale K. Returns (occ (B, L), bins)."""
     cfg, B = model.cfg, ctx.shape[0]
     starts, dtype = cfg.scale_starts, model.start.dtype
-    h = eng.step(model.embed_generation_block(model.start_block(B), 0, t, ctx), 0)
+    h = eng.step(model.embed_generation_block(model.start_block(B), 0, t, ctx, pri.emb), 0)
     pose_bins = None
     if model.P:
         pose_bins = choose("pose", model.pose_logits(h[:, 0]), f, 0)
-        h = eng.step(model.embed_generation_block(model.embed_pose(pose_bins)[:, None], 1, t, ctx), 1)
+        pri.after_pose(pose_bins)
+        h = eng.step(model.embed_generation_block(model.embed_pose(pose_bins)[:, None], 1, t, ctx, pri.emb), 1)
     f_hat = None
     scale_tokens = []
     for k, s in enumerate(cfg.scales):
@@ -133,19 +153,20 @@ def _tens_frame(model: TENSFormer, tokenizer: object, eng: _CachedEngine | _Unca
             break
         f_hat, nxt_BMC = tokenizer.next_scale_input(k, f_hat, idx_k.reshape(B, s, s))
         x = model.embed_next_scale(nxt_BMC.to(dtype))
-        h = eng.step(model.embed_generation_block(x, starts[k + 1], t, ctx), starts[k + 1])
+        h = eng.step(model.embed_generation_block(x, starts[k + 1], t, ctx, pri.emb), starts[k + 1])
     return torch.cat(scale_tokens, dim=1), pose_bins
 
 
 def _ntp_frame(model: TENSFormer, eng: _CachedEngine | _UncachedEngine, ctx: Tensor, t: int, f: int,
-               choose: Chooser) -> tuple[Tensor, Tensor | None]:
+               choose: Chooser, pri: _Priors) -> tuple[Tensor, Tensor | None]:
     """Stack 3 for one frame, one token per step in raster order (the NTP ablation)."""
     B = ctx.shape[0]
-    h = eng.step(model.embed_generation_block(model.start_block(B), 0, t, ctx), 0)
+    h = eng.step(model.embed_generation_block(model.start_block(B), 0, t, ctx, pri.emb), 0)
     pose_bins, tokens = None, []
     for j in range(model.N):
         if j < model.P:
             pose_bins = choose("pose", model.pose_logits(h[:, 0]), f, 0)
+            pri.after_pose(pose_bins)
             x = model.embed_pose(pose_bins)[:, None]
         else:
             tok = choose("occ", model.occ_logits(h), f, j)  # (B, 1)
@@ -153,13 +174,14 @@ def _ntp_frame(model: TENSFormer, eng: _CachedEngine | _UncachedEngine, ctx: Ten
             x = model.tok_emb(tok)
         if j == model.N - 1:
             break
-        h = eng.step(model.embed_generation_block(x, j + 1, t, ctx), j + 1)
+        h = eng.step(model.embed_generation_block(x, j + 1, t, ctx, pri.emb), j + 1)
     return torch.cat(tokens, dim=1), pose_bins
 
 
 @torch.no_grad()
 def run_generation(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, hist_pose_BH3: Tensor | None,
-                   steps: int, choose: Chooser, keep: int | None = None, use_cache: bool = True) -> Generation:
+                   steps: int, choose: Chooser, keep: int | None = None, use_cache: bool = True,
+                   prior_fn: PriorFn | None = None) -> Generation:
     """The loop itself (module docstring): ``steps`` frames after the given history.
 
     ``tokenizer`` supplies ``next_scale_input`` (the frozen scene tokenizer). ``keep``: frames
@@ -167,6 +189,8 @@ def run_generation(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, h
     frame position of the first token the logits predict (0 = the pose token).
     ``use_cache=False`` recomputes every step from scratch instead of reading KV caches: the same
     tokens and logits, much slower (the reference the latency benchmark compares against).
+    ``prior_fn`` gives a ``warp_prior`` model the warp prior of each frame once its pose is drawn
+    (:class:`occtens.world.predictor.WorldPredictor` warps and encodes the previous frame).
     """
     cfg = model.cfg
     B, H, L = hist_occ_BHL.shape
@@ -195,10 +219,11 @@ def run_generation(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, h
             n = keep
         t = n
         eng.begin(ctx)
+        pri = _Priors(model, prior_fn, f, occ_hist[-1], None if pose_hist is None else pose_hist[-1])
         if cfg.variant == "ntp":
-            occ, pose_bins = _ntp_frame(model, eng, ctx, t, f, choose)
+            occ, pose_bins = _ntp_frame(model, eng, ctx, t, f, choose, pri)
         else:
-            occ, pose_bins = _tens_frame(model, tokenizer, eng, ctx, t, f, choose)
+            occ, pose_bins = _tens_frame(model, tokenizer, eng, ctx, t, f, choose, pri)
         out_occ.append(occ)
         occ_hist.append(occ)
         if pose_bins is not None:
@@ -213,7 +238,7 @@ def run_generation(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, h
 
 def generate(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, hist_pose_BH3: Tensor, steps: int,
              sampling: SamplingConfig | None = None, force_pose_BF3: Tensor | None = None,
-             keep: int | None = None, use_cache: bool = True) -> Generation:
+             keep: int | None = None, use_cache: bool = True, prior_fn: PriorFn | None = None) -> Generation:
     """Forecast ``steps`` frames; with ``force_pose_BF3`` (motion bins) the pose tokens are the
     commanded ones (pose control), else they are drawn like every other token (planning reads them).
     """
@@ -234,4 +259,4 @@ def generate(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, hist_po
             return torch.stack([sample_logits(lg, sampling, gen) for lg in logits], dim=-1)
         return sample_logits(logits, sampling, gen)  # type: ignore[arg-type]
 
-    return run_generation(model, tokenizer, hist_occ_BHL, hist_pose_BH3, steps, choose, keep, use_cache)
+    return run_generation(model, tokenizer, hist_occ_BHL, hist_pose_BH3, steps, choose, keep, use_cache, prior_fn)

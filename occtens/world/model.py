@@ -116,6 +116,9 @@ class TENSFormer(nn.Module):
         if cfg.tie_embeddings:
             self.occ_head.weight = self.tok_emb.weight  # one (V, D) table: embedding and head
         self.pose_heads = nn.ModuleList(nn.Linear(D, v) for v in cfg.motion_bins) if cfg.pose_token else None
+        if cfg.motion_prior:  # the previous pose's embedding scores its own bins highest from the start
+            for head, emb in zip(self.pose_heads, self.pose_emb):
+                head.weight = emb.weight
         self.register_buffer("frame_emb", _frame_embedding(cfg), persistent=False)  # (N, D)
         self.register_buffer("time_emb", sincos_1d(torch.arange(cfg.context_frames), D), persistent=False)
         self._init_weights()
@@ -175,11 +178,28 @@ class TENSFormer(nn.Module):
         T = occ_idx_BTL.shape[1]
         return self._token_embeddings(occ_idx_BTL, pose_bins_BT3) + self.frame_emb + self._time(t0, T)[None, :, None]
 
+    def prior_embedding(self, prior_BL: Tensor | None, prev_pose_B3: Tensor | None) -> Tensor | None:
+        """(B, N, D) ego-motion priors of one frame's generation positions (:mod:`occtens.world.prior`):
+        the previous pose's embedding at position 0 (``motion_prior``), the embedding of warp-prior
+        token j - 1 at positions j >= 1 (``warp_prior``); zeros where a prior is not used or not
+        known yet (``prior_BL`` None: before the frame's pose is drawn). None for a model without priors."""
+        cfg = self.cfg
+        if not (cfg.warp_prior or cfg.motion_prior):
+            return None
+        if cfg.motion_prior and prev_pose_B3 is None:
+            raise ValueError("this world model has a motion prior: give the previous frame's pose bins")
+        B = (prev_pose_B3 if prev_pose_B3 is not None else prior_BL).shape[0]
+        zeros = self.start.new_zeros
+        first = self.embed_pose(prev_pose_B3)[:, None] if cfg.motion_prior else zeros(B, 1, cfg.width)
+        rest = (self.tok_emb(prior_BL) if cfg.warp_prior and prior_BL is not None
+                else zeros(B, cfg.occ_tokens_per_frame, cfg.width))
+        return torch.cat([first, rest], dim=1)
+
     def embed_generation(self, occ_idx_BTL: Tensor, pose_bins_BT3: Tensor | None, next_in_BTMC: Tensor | None,
-                         t0: int = 0) -> Tensor:
+                         t0: int = 0, prior_BTL: Tensor | None = None, prev_pose_BT3: Tensor | None = None) -> Tensor:
         """Stack 3's generation part (B, T, N, D) for teacher forcing: start, then what is known
         before each frame position (the pose, then the next-scale inputs; for NTP the previous
-        token's embedding)."""
+        token's embedding), plus the ego-motion priors when the model uses them."""
         B, T = occ_idx_BTL.shape[:2]
         start = self.start.expand(B, T, -1)[:, :, None]
         if self.cfg.variant == "ntp":
@@ -187,14 +207,23 @@ class TENSFormer(nn.Module):
         else:
             parts = [start] + ([self.embed_pose(pose_bins_BT3)[:, :, None]] if self.P else [])
             parts.append(self.embed_next_scale(next_in_BTMC))
-        return torch.cat(parts, dim=2) + self.frame_emb + self._time(t0, T)[None, :, None]
+        x = torch.cat(parts, dim=2) + self.frame_emb + self._time(t0, T)[None, :, None]
+        if self.cfg.warp_prior and prior_BTL is None:
+            raise ValueError("this world model has a warp prior: give the warp-prior tokens of every frame")
+        prior = self.prior_embedding(None if prior_BTL is None else prior_BTL.flatten(0, 1),
+                                     None if prev_pose_BT3 is None else prev_pose_BT3.flatten(0, 1))
+        return x if prior is None else x + prior.reshape(B, T, self.N, -1)
 
-    def embed_generation_block(self, x_BMD: Tensor, start: int, t: int, ctx_BND: Tensor) -> Tensor:
+    def embed_generation_block(self, x_BMD: Tensor, start: int, t: int, ctx_BND: Tensor,
+                               prior_BND: Tensor | None = None) -> Tensor:
         """One generation block at inference: ``x_BMD`` (already embedded) for generation positions
         [start, start + M) of frame time ``t``, plus their fixed embeddings (and, with
-        ``guidance_residual``, the guidance ``ctx_BND`` at the same positions)."""
+        ``guidance_residual``, the guidance ``ctx_BND`` at the same positions; with priors, the
+        frame's :meth:`prior_embedding` ``prior_BND`` at the same positions)."""
         M = x_BMD.shape[1]
         x = x_BMD + self.frame_emb[start:start + M] + self._time(t, 1)
+        if prior_BND is not None:
+            x = x + prior_BND[:, start:start + M]
         return x + ctx_BND[:, start:start + M] if self.cfg.guidance_residual else x
 
     # ------------------------------------------------------------------ heads
@@ -206,16 +235,21 @@ class TENSFormer(nn.Module):
     def pose_logits(self, h_BD: Tensor) -> list[Tensor]:
         if self.pose_heads is None:
             raise ValueError("this world model has no pose token (pose_token=False)")
+        if self.cfg.motion_prior:  # tied to the pose embeddings: scaled like the tied occupancy head
+            return [head(h_BD) * self.cfg.width ** -0.5 for head in self.pose_heads]
         return [head(h_BD) for head in self.pose_heads]
 
     # ------------------------------------------------------------------ training
-    def forward(self, occ_idx_BTL: Tensor, pose_bins_BT3: Tensor | None, next_in_BTMC: Tensor | None) -> WorldLogits:
+    def forward(self, occ_idx_BTL: Tensor, pose_bins_BT3: Tensor | None, next_in_BTMC: Tensor | None,
+                prior_BTL: Tensor | None = None, prev_pose_BT3: Tensor | None = None) -> WorldLogits:
         """Teacher-forced logits of every frame of the window in one pass.
 
         ``occ_idx_BTL``: scene tokens (:func:`flatten_scales` per frame); ``pose_bins_BT3``: motion
         bins of each frame's pose token (unused without one); ``next_in_BTMC``: the tokenizer's
         teacher-forcing inputs per frame (unused by NTP). Frame t is predicted from G_{t-1} (the BOS
-        for t = 0). Without a pose token the pose logits are None.
+        for t = 0). Without a pose token the pose logits are None. ``prior_BTL`` (warp-prior scene
+        tokens) and ``prev_pose_BT3`` (the previous frame's pose bins) are the ego-motion priors
+        of a model with ``warp_prior`` / ``motion_prior`` (:mod:`occtens.world.prior`).
         """
         B, T, L = occ_idx_BTL.shape
         N, D, P = self.N, self.cfg.width, self.P
@@ -225,7 +259,7 @@ class TENSFormer(nn.Module):
         h1 = self.temporal(x1.reshape(B, T * N, D), self.temporal_block_ends(T)).reshape(B, T, N, D)
         G = self.guidance(h1)
         ctx = torch.cat([self.bos.expand(B, 1, N, D), G[:, :-1]], dim=1)
-        gen = self.embed_generation(occ_idx_BTL, pose_bins_BT3, next_in_BTMC)
+        gen = self.embed_generation(occ_idx_BTL, pose_bins_BT3, next_in_BTMC, 0, prior_BTL, prev_pose_BT3)
         if self.cfg.guidance_residual:
             gen = gen + ctx
         h3 = self.generation(torch.cat([ctx, gen], dim=2).reshape(B * T, 2 * N, D), self.generation_block_ends())

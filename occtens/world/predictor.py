@@ -32,6 +32,7 @@ from occtens.tokenizer.scene import SceneTokenizer, check_labels, load_frozen_to
 from occtens.world.config import SamplingConfig, WorldConfig
 from occtens.world.generate import Generation, generate
 from occtens.world.model import TENSFormer, flatten_scales, unflatten_scales
+from occtens.world.prior import WarpPrior
 
 __all__ = ["WorldPredictor", "load_world", "load_predictor", "POSE_KINDS", "TOKENIZER_DIR", "MOTION_FILE"]
 
@@ -130,7 +131,7 @@ class WorldPredictor:
         return out
 
     # ------------------------------------------------------------------ the Predictor interface
-    def _history(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, int, int]:
+    def _history(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int, int]:
         if "history" not in batch or "future" not in batch:
             raise ValueError("batch must say its window sizes ('history', 'future'), as collate_windows does")
         H, Fr = int(batch["history"]), int(batch["future"])
@@ -139,30 +140,40 @@ class WorldPredictor:
             raise ValueError(f"batch labels must be (B, T, X, Y, Z), got shape {tuple(labels.shape)}")
         occ, pose = self.encode_history(labels[:, :H], torch.as_tensor(batch["rel_motion"])[:, :H],
                                         torch.as_tensor(batch["rel_motion_valid"])[:, :H])
-        return occ, pose, H, Fr
+        return occ, pose, labels[:, H - 1], H, Fr
 
     @torch.no_grad()
     def forecast(self, occ_BHL: torch.Tensor, pose_BH3: torch.Tensor, steps: int,
-                 force_pose_BF3: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        gen = generate(self.model, self.tokenizer, occ_BHL, pose_BH3, steps, self.sampling, force_pose_BF3)
+                 force_pose_BF3: torch.Tensor | None = None,
+                 last_labels_BXYZ: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Generate and decode ``steps`` frames; ``last_labels_BXYZ`` (the last history frame) is
+        what a ``warp_prior`` model warps for its first frame."""
+        prior_fn = None
+        if self.model.cfg.warp_prior:
+            if last_labels_BXYZ is None:
+                raise ValueError("this world model has a warp prior: forecast needs the last history frame's labels")
+            prior_fn = WarpPrior(self.tokenizer, self.model.cfg.scales, torch.as_tensor(last_labels_BXYZ),
+                                 self.motion.decode_bins)
+        gen = generate(self.model, self.tokenizer, occ_BHL, pose_BH3, steps, self.sampling, force_pose_BF3,
+                       prior_fn=prior_fn)
         return self.decode(gen)
 
     def predict(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
-        occ, pose, H, Fr = self._history(batch)
+        occ, pose, last, H, Fr = self._history(batch)
         force = None
         if self.poses == "ground-truth":
             rel = torch.as_tensor(batch["rel_motion"])
             if rel.shape[1] < H + Fr:
                 raise ValueError("poses='ground-truth' needs the batch's future ego motion, which was hidden")
             force = self.motion_bins(rel[:, H:H + Fr])
-        return self.forecast(occ, pose, Fr, force)
+        return self.forecast(occ, pose, Fr, force, last)
 
     def predict_controlled(self, batch: dict[str, Any], motion_BF3: torch.Tensor) -> dict[str, torch.Tensor]:
-        occ, pose, H, Fr = self._history(batch)
+        occ, pose, last, H, Fr = self._history(batch)
         m = torch.as_tensor(motion_BF3)
         if tuple(m.shape) != (occ.shape[0], Fr, 3):
             raise ValueError(f"commanded motion of shape {tuple(m.shape)}, expected {(occ.shape[0], Fr, 3)}")
-        return self.forecast(occ, pose, Fr, self.motion_bins(m))
+        return self.forecast(occ, pose, Fr, self.motion_bins(m), last)
 
 
     @torch.no_grad()
@@ -189,7 +200,7 @@ class WorldPredictor:
         hist = torch.from_numpy(np.stack(labels[:H]))[None]
         occ, pose = self.encode_history(hist, torch.from_numpy(rel)[None], torch.from_numpy(valid)[None])
         force = None if motion_F3 is None else self.motion_bins(torch.as_tensor(motion_F3, dtype=torch.float64)[None])
-        out = self.forecast(occ, pose, steps, force)
+        out = self.forecast(occ, pose, steps, force, hist[:, -1])
         full = len(labels) == H + steps
         gt_traj = future_trajectory(poses, start + H - 1, steps) if full else None
         res = {"history": hist[0].numpy(), "pred": out["occ"][0].numpy(), "gt": np.stack(labels[H:]) if full else None,

@@ -21,7 +21,7 @@ from occtens.eval.baselines import (
 )
 from occtens.eval.batch import hide_future, pose_kind, predictor_view, window_sizes
 from occtens.eval.predictors import load_predictor
-from occtens.eval.warp import se2_from_motion, warp_labels
+from occtens.data.warp import se2_from_motion, warp_labels
 
 
 def _random_grid(grid, seed=0):

@@ -49,6 +49,24 @@ def random_window(tok: SceneTokenizer, model: TENSFormer, B: int, T: int, seed: 
     return occ, pose, nxt
 
 
+def window_priors(model: TENSFormer, occ, pose, seed: int = 11) -> dict:
+    """The ego-motion priors of a window for a model that takes them (else {}): random warp-prior
+    tokens (B, T, L) and the previous frames' pose bins (frame 0: its own), as TokenWindows gives."""
+    cfg = model.cfg
+    if not (cfg.warp_prior or cfg.motion_prior):
+        return {}
+    g = torch.Generator().manual_seed(seed)
+    prior = torch.randint(0, cfg.codebook_size, occ.shape, generator=g)
+    return {"prior_BTL": prior, "prev_pose_BT3": torch.cat([pose[:, :1], pose[:, :-1]], dim=1)}
+
+
+def prior_fn_of(pri: dict, H: int):
+    """The generation loop's prior function replaying a window's warp priors (None without them)."""
+    if "prior_BTL" not in pri:
+        return None
+    return lambda f, prev_occ, pose_bins: pri["prior_BTL"][:, H + f]
+
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
 from train_tiny_data import make_tiny_index  # noqa: E402
 

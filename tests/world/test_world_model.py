@@ -9,7 +9,7 @@ from occtens.world.generate import run_generation
 from occtens.world.layers import block_prefix_attention
 from occtens.world.model import TENSFormer, flatten_scales, unflatten_scales
 
-from .conftest import random_window, tiny_world_config
+from .conftest import prior_fn_of, random_window, tiny_world_config, window_priors
 
 
 def test_block_prefix_attention_equals_dense_mask():
@@ -42,8 +42,10 @@ def test_layout_sizes_paper():
 
 
 VARIANTS = [dict(), dict(variant="ntp"), dict(variant="nondecomposed"), dict(pose_token=False),
-            dict(guidance_residual=True, tie_embeddings=True), dict(variant="ntp", guidance_residual=True)]
-VARIANT_IDS = ["tens", "ntp", "nondecomposed", "no-pose", "residual-tied", "ntp-residual"]
+            dict(guidance_residual=True, tie_embeddings=True), dict(variant="ntp", guidance_residual=True),
+            dict(guidance_residual=True, tie_embeddings=True, warp_prior=True, motion_prior=True),
+            dict(variant="ntp", warp_prior=True, motion_prior=True)]
+VARIANT_IDS = ["tens", "ntp", "nondecomposed", "no-pose", "residual-tied", "ntp-residual", "priors", "ntp-priors"]
 
 
 @pytest.fixture(scope="module", params=VARIANTS, ids=VARIANT_IDS)
@@ -57,11 +59,12 @@ def _changed_outputs(model, tok, frame: int, pos: int):
     when frame ``frame``'s token at frame position ``pos`` changes."""
     occ, pose, _ = random_window(tok, model, 1, 4, seed=3)
     cfg, P = model.cfg, model.P
+    pri = window_priors(model, occ, pose)  # fixed inputs: the priors do not follow the perturbed token
 
     def run(o, p):
         idx = unflatten_scales(o.reshape(4, -1), cfg.scales)
         nxt = tok.teacher_forcing_inputs(idx).reshape(1, 4, -1, cfg.code_dim)
-        return model(o, p, nxt)
+        return model(o, p, nxt, **pri)
 
     a = run(occ, pose)
     occ2, pose2 = occ.clone(), pose.clone()
@@ -118,11 +121,12 @@ def test_cached_generation_matches_teacher_forcing(variant_world, tiny_tokenizer
     try:
         B, T, H = 2, 5, 2
         occ, pose, nxt = random_window(tok, model, B, T, seed=5)
-        ref = model(occ, pose, nxt.double())
+        pri = window_priors(model, occ, pose)
+        ref = model(occ, pose, nxt.double(), **pri)
         got_occ = torch.zeros_like(ref.occ)
         got_pose = [torch.zeros_like(p) for p in ref.pose] if model.P else []
         gen = run_generation(model, tok, occ[:, :H], pose[:, :H], T - H,
-                             _forced_chooser(model, occ, pose, H, got_occ, got_pose))
+                             _forced_chooser(model, occ, pose, H, got_occ, got_pose), prior_fn=prior_fn_of(pri, H))
         assert torch.equal(gen.occ_idx, occ[:, H:])
         assert (got_occ[:, H:] - ref.occ[:, H:]).abs().max() < 1e-9
         if model.P:
@@ -156,12 +160,13 @@ def test_cached_generation_bf16_autocast(variant_world, tiny_tokenizer):
     model, tok = variant_world, tiny_tokenizer
     B, T, H = 1, 4, 2
     occ, pose, nxt = random_window(tok, model, B, T, seed=7)
+    pri = window_priors(model, occ, pose)
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        ref = model(occ, pose, nxt)
+        ref = model(occ, pose, nxt, **pri)
         got_occ = torch.zeros_like(ref.occ)
         got_pose = [torch.zeros_like(p) for p in ref.pose] if model.P else []
         gen = run_generation(model, tok, occ[:, :H], pose[:, :H], T - H,
-                             _forced_chooser(model, occ, pose, H, got_occ, got_pose))
+                             _forced_chooser(model, occ, pose, H, got_occ, got_pose), prior_fn=prior_fn_of(pri, H))
     assert ref.occ.dtype == torch.bfloat16 and torch.equal(gen.occ_idx, occ[:, H:])
     scale = ref.occ[:, H:].float().abs().max()
     assert (got_occ[:, H:].float() - ref.occ[:, H:].float()).abs().max() < 0.05 * scale
@@ -197,6 +202,7 @@ def test_uncached_loop_equals_cached_loop(variant_world, tiny_tokenizer):
     model = variant_world
     B, T, H = 1, 6, 2
     occ, pose, _ = random_window(tiny_tokenizer, model, B, T, seed=9)
+    pri = window_priors(model, occ, pose)
     logs = {True: [], False: []}
 
     def chooser(cache):
@@ -209,7 +215,8 @@ def test_uncached_loop_equals_cached_loop(variant_world, tiny_tokenizer):
         return choose
 
     for cache in (True, False):
-        run(model, tiny_tokenizer, occ[:, :H], pose[:, :H], T - H, chooser(cache), use_cache=cache)
+        run(model, tiny_tokenizer, occ[:, :H], pose[:, :H], T - H, chooser(cache), use_cache=cache,
+            prior_fn=prior_fn_of(pri, H))
     assert len(logs[True]) == len(logs[False])
     assert max((a - b).abs().max().item() for a, b in zip(logs[True], logs[False])) < 1e-4
 
@@ -247,3 +254,51 @@ def test_tied_residual_model_copies_the_previous_frame_at_initialisation(tiny_to
     plain = TENSFormer(tiny_world_config(tiny_tokenizer, width=64)).eval()
     plain_hits = (plain(occ, pose, nxt).occ.argmax(-1)[:, 1:] == occ[:, :-1]).float().mean().item()
     assert copy_hits > 0.3 and plain_hits < 0.1
+
+
+def test_priors_reach_only_their_own_frame(tiny_tokenizer):
+    """The warp prior of frame t changes frame t's scene-token predictions and nothing else (not
+    its pose, not other frames: stack 3 feeds no later frame); the motion prior (the previous
+    pose) changes frame t's pose prediction, and no other frame."""
+    torch.manual_seed(3)
+    model = TENSFormer(tiny_world_config(tiny_tokenizer, warp_prior=True, motion_prior=True)).eval()
+    occ, pose, nxt = random_window(tiny_tokenizer, model, 1, 4, seed=12)
+    pri = window_priors(model, occ, pose)
+    a = model(occ, pose, nxt, **pri)
+    p2 = {k: v.clone() for k, v in pri.items()}
+    p2["prior_BTL"][0, 2, 5] = (p2["prior_BTL"][0, 2, 5] + 1) % model.cfg.codebook_size
+    b = model(occ, pose, nxt, **p2)
+    occ_changed = (a.occ - b.occ).abs().amax(-1)[0] > 1e-6  # (T, L)
+    assert occ_changed[2].any() and not occ_changed[[0, 1, 3]].any()
+    assert all(torch.equal(x, y) for x, y in zip(a.pose, b.pose))
+    p3 = {k: v.clone() for k, v in pri.items()}
+    p3["prev_pose_BT3"][0, 1, 0] = (p3["prev_pose_BT3"][0, 1, 0] + 1) % model.cfg.motion_bins[0]
+    c = model(occ, pose, nxt, **p3)
+    pose_changed = (torch.cat(a.pose, -1) - torch.cat(c.pose, -1)).abs().amax(-1)[0] > 1e-6  # (T,)
+    assert pose_changed.tolist() == [False, True, False, False]
+
+
+def test_prior_model_follows_its_priors_at_initialisation(tiny_tokenizer):
+    """With tied heads an untrained prior model already predicts the warp prior's tokens and the
+    previous frame's pose bins (constant velocity): the starting point the options are for."""
+    torch.manual_seed(0)
+    cfg = tiny_world_config(tiny_tokenizer, tie_embeddings=True, warp_prior=True, motion_prior=True, width=64)
+    model = TENSFormer(cfg).eval()
+    assert all(h.weight is e.weight for h, e in zip(model.pose_heads, model.pose_emb))
+    occ, pose, nxt = random_window(tiny_tokenizer, model, 1, 4, seed=4)
+    pri = window_priors(model, occ, pose)
+    out = model(occ, pose, nxt, **pri)
+    prior_hits = (out.occ.argmax(-1) == pri["prior_BTL"]).float().mean().item()
+    cv_hits = torch.stack([lg.argmax(-1) for lg in out.pose], -1).eq(pri["prev_pose_BT3"]).float().mean().item()
+    assert prior_hits > 0.5 and cv_hits > 0.5
+
+
+def test_prior_model_refuses_missing_priors(tiny_tokenizer):
+    model = TENSFormer(tiny_world_config(tiny_tokenizer, warp_prior=True, motion_prior=True)).eval()
+    occ, pose, nxt = random_window(tiny_tokenizer, model, 1, 3)
+    with pytest.raises(ValueError, match="warp prior"):
+        model(occ, pose, nxt)
+    with pytest.raises(ValueError, match="prior function"):
+        run_generation(model, tiny_tokenizer, occ[:, :2], pose[:, :2], 1, lambda *a: None)
+    with pytest.raises(ValueError, match="pose token"):
+        tiny_world_config(tiny_tokenizer, warp_prior=True, pose_token=False).validate()

@@ -1,10 +1,11 @@
 """Batched rigid warps of occupancy grids in the BEV plane (torch, nearest neighbour).
 
-Why here and not in ``occtens.data.poses``: poses.py is the numpy reference for single poses
-(contract 3); the baselines and the controllability metric need the same SE(2) algebra on
-*batches* of tensors and a grid resampler, so this module holds only the batched tensor
-counterparts (``se2_from_motion`` builds what ``poses.motion_to_matrix`` builds, tested against
-it) plus the resampler.
+Why beside and not in ``occtens.data.poses``: poses.py is the numpy reference for single poses
+(contract 3); the baselines, the controllability metric and the world model's warp prior need the
+same SE(2) algebra on *batches* of tensors and a grid resampler, so this module holds only the
+batched tensor counterparts (``se2_from_motion`` builds what ``poses.motion_to_matrix`` builds,
+tested against it) plus the resampler. It sits in the data layer because the token cache (below
+the world model and the evaluation) warps frames too.
 
 Conventions: a motion (dx, dy, dtheta) is frame t's pose in frame t-1's ego frame (contract 3),
 i.e. the 3x3 matrix ``M`` maps coordinates in frame t to coordinates in frame t-1. To render the

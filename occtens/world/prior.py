@@ -1,0 +1,58 @@
+"""The ego-motion priors of a frame (``WorldConfig.warp_prior`` / ``motion_prior``; not in the paper).
+
+Why: on two cores the world model gets a few thousand teacher-forced steps, and the multi-scale
+residual codes of a frame change almost everywhere from one frame to the next once the ego moves
+(docs/experiments.md: copying the previous frame's codes matches 4.8 % of the finest-scale
+positions), so the model would have to learn a shift of codes by the ego motion from scratch.
+Both priors are inputs of stack 3 that a tied head reads as "this token" from the first step:
+
+- **warp prior** of frame t: the scene tokens of the previous frame's occupancy re-rendered from
+  frame t's pose (:func:`occtens.data.warp.warp_labels`, nearest neighbour) and encoded by the
+  frozen tokenizer: what a static world would look like after the ego's motion. The pose of frame
+  t is generated before its scene tokens, so the prior is known before any of them is drawn; when
+  the pose is forced (ground-truth poses, a commanded trajectory) the prior follows the force.
+  Training uses the GT previous frame and the GT motion as quantised by the motion tokenizer (the
+  token cache stores the priors); generation uses the previous frame it has (the last history
+  frame's labels, then the decoded generated frames).
+- **motion prior** of frame t: the pose bins of frame t-1 (constant velocity), added to the start
+  position that predicts frame t's pose.
+
+A scene's first frame has no previous frame: its warp prior is the tokens of an all-free grid.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from occtens.tokenizer.prior import empty_prior_tokens, warp_prior_tokens
+
+__all__ = ["WarpPrior", "warp_prior_tokens", "empty_prior_tokens"]
+
+
+class WarpPrior:
+    """The generation loop's prior function (:data:`occtens.world.generate.PriorFn`) at inference:
+    frame f's prior warps the previous frame, which is ``last_labels_BXYZ`` (the last history
+    frame) for f = 0 and the decoded generated frame f - 1 after that, by frame f's pose bins
+    (``decode_bins``: bins (B, 3) int64 -> motions (B, 3), the motion tokenizer's)."""
+
+    def __init__(self, tokenizer, scales: Sequence[int], last_labels_BXYZ: Tensor,
+                 decode_bins: Callable[[np.ndarray], np.ndarray]) -> None:
+        self.tokenizer, self.scales, self.last, self.decode_bins = tokenizer, tuple(scales), last_labels_BXYZ, decode_bins
+        self.grid = tokenizer.cfg.grid_spec()
+
+    @torch.no_grad()
+    def __call__(self, f: int, prev_occ_BL: Tensor, pose_bins_B3: Tensor) -> Tensor:
+        from occtens.world.model import flatten_scales, unflatten_scales
+
+        tok = self.tokenizer
+        with torch.autocast(device_type=prev_occ_BL.device.type, enabled=False):
+            if f == 0:
+                prev = self.last.to(prev_occ_BL.device)
+            else:
+                prev = tok.decode_labels(tok.indices_to_fhat(unflatten_scales(prev_occ_BL, self.scales)))
+            motion = torch.from_numpy(np.asarray(self.decode_bins(pose_bins_B3.cpu().numpy()), dtype=np.float64))
+            return flatten_scales(warp_prior_tokens(tok, prev, motion, self.grid))

@@ -1,0 +1,131 @@
+"""The ego-motion priors (occtens.world.prior): the warp prior against a hand-shifted grid, the
+token cache's priors against the function applied frame by frame, the windows' previous poses,
+the inference prior function, and a prior model trained and evaluated end to end."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from occtens.cli import main
+from occtens.data.index import SceneIndex
+from occtens.data.labels import load_labels
+from occtens.data.poses import relative_motions
+from occtens.tokenizer.cache import load_scene_tokens, load_token_cache, tokenize_split
+from occtens.tokenizer.motion import MotionTokenizer
+from occtens.tokenizer.scene import load_frozen_tokenizer
+from occtens.world import load_predictor
+from occtens.world.data import TokenWindows
+from occtens.world.model import flatten_scales
+from occtens.world.prior import WarpPrior, empty_prior_tokens, warp_prior_tokens
+
+
+def _labels(seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    lab = torch.full((2, 32, 32, 4), 17, dtype=torch.uint8)
+    lab[:, :, :, 0] = torch.randint(0, 17, (2, 32, 32), generator=g).to(torch.uint8)
+    return lab
+
+
+def test_zero_motion_prior_is_the_frame_itself(tiny_tokenizer):
+    lab = _labels()
+    got = warp_prior_tokens(tiny_tokenizer, lab, torch.zeros(2, 3), tiny_tokenizer.cfg.grid_spec())
+    assert all(torch.equal(a, b) for a, b in zip(got, tiny_tokenizer.encode(lab)))
+
+
+def test_one_voxel_forward_is_a_hand_shift(tiny_tokenizer):
+    """Driving one voxel (0.4 m) forward: voxel x of the new frame is voxel x + 1 of the old one,
+    the last row comes from outside the grid (free)."""
+    grid = tiny_tokenizer.cfg.grid_spec()
+    lab = _labels(1)
+    shifted = torch.full_like(lab, grid.free_index)
+    shifted[:, :-1] = lab[:, 1:]
+    motion = torch.tensor([[float(grid.voxel_size[0]), 0.0, 0.0]] * 2)
+    got = warp_prior_tokens(tiny_tokenizer, lab, motion, grid)
+    assert all(torch.equal(a, b) for a, b in zip(got, tiny_tokenizer.encode(shifted)))
+
+
+def test_token_cache_priors_are_the_warped_previous_frames(tiny_runs, tmp_path):
+    """Every frame's cached prior = warp_prior_tokens(previous frame's labels, its quantised motion),
+    the first frame's = the all-free grid's; batches of 3 cut across the 8-frame scenes."""
+    index_path, tok_dir = tiny_runs
+    index = SceneIndex.load(index_path)
+    tok = load_frozen_tokenizer(tok_dir)
+    motion = MotionTokenizer.load(tok_dir / "motion_tokenizer.json")
+    m = tokenize_split(tok, index, "train", tmp_path / "c", motion, batch_size=3, priors=True)
+    assert m["priors"] is True and load_token_cache(tmp_path / "c", tok)["priors"] is True
+    K = len(tok.cfg.scales)
+    empty = [e.numpy() for e in empty_prior_tokens(tok, 1)]
+    for entry, scene in zip(m["scenes"], index.split_scenes("train")):
+        d = load_scene_tokens(tmp_path / "c", entry, K)
+        labels = torch.stack([torch.from_numpy(load_labels(index.label_file(f), index.label_format, index.grid,
+                                                            masks=False).semantics) for f in scene.frames])
+        q = motion.decode_bins(motion.bins(relative_motions(scene.ego2global_array())))
+        want = warp_prior_tokens(tok, labels[:-1], torch.from_numpy(q[1:]), index.grid)
+        for k in range(K):
+            assert np.array_equal(d["prior"][k][1:], want[k].numpy())
+            assert np.array_equal(d["prior"][k][0], empty[k][0])
+    plain = tokenize_split(tok, index, "val", tmp_path / "p", motion)
+    assert plain["priors"] is False and "prior" not in load_scene_tokens(tmp_path / "p", plain["scenes"][0], K)
+
+
+def test_windows_give_the_previous_pose(tiny_world_run):
+    ds = TokenWindows(tiny_world_run / "tokens" / "train", window=4, tokenizer=None)
+    scene_pose = ds._pose[0]
+    first, later = ds[0], ds[2]  # windows starting at frames 0 and 2 of scene 0
+    assert torch.equal(first["prev_pose"][0], first["pose"][0])
+    assert torch.equal(first["prev_pose"][1:], first["pose"][:-1])
+    assert torch.equal(later["prev_pose"], torch.from_numpy(scene_pose[1:5]))
+    assert "prior" not in first  # a cache made without priors
+
+
+def test_inference_prior_warps_the_history_then_the_decoded_frames(tiny_tokenizer):
+    tok = tiny_tokenizer
+    grid, scales = tok.cfg.grid_spec(), tok.cfg.scales
+    last = _labels(2)
+    width = np.array([0.4, 0.2, 0.01])
+    prior = WarpPrior(tok, scales, last, lambda b: (b - 2) * width)
+    bins = torch.tensor([[3, 2, 2], [2, 3, 1]])
+    motion = torch.from_numpy((bins.numpy() - 2) * width)
+    gen_tokens = flatten_scales(tok.encode(_labels(3)))
+    got0 = prior(0, gen_tokens, bins)
+    assert torch.equal(got0, flatten_scales(warp_prior_tokens(tok, last, motion, grid)))
+    got1 = prior(1, gen_tokens, bins)
+    decoded = tok.decode_labels(tok.indices_to_fhat(tok.encode(_labels(3))))
+    assert torch.equal(got1, flatten_scales(warp_prior_tokens(tok, decoded, motion, grid)))
+
+
+PRIOR_SETS = ["--set", "world.warp_prior=true", "--set", "world.motion_prior=true",
+              "--set", "world.tie_embeddings=true", "--set", "world.guidance_residual=true"]
+
+
+@pytest.fixture(scope="module")
+def prior_run(tiny_runs, tmp_path_factory):
+    index, tok = tiny_runs
+    out = tmp_path_factory.mktemp("prior_run") / "world"
+    assert main(["train", "world", "--preset", "tiny", "--data", str(index), "--tokenizer", str(tok), "--out",
+                 str(out), "--no-progress", "--no-tensorboard", *PRIOR_SETS]) == 0
+    return out
+
+
+def test_prior_model_trains_on_a_cache_with_priors_and_forecasts(tiny_runs, prior_run, tmp_path):
+    index_path, _ = tiny_runs
+    assert load_token_cache(prior_run / "tokens" / "train")["priors"] is True
+    index = SceneIndex.load(index_path)
+    pred = load_predictor(prior_run, index.grid)
+    assert pred.model.cfg.warp_prior and pred.model.cfg.motion_prior
+    from occtens.data.windows import OccWindows, collate_windows
+    from occtens.eval.batch import hide_future
+
+    batch = hide_future(collate_windows([OccWindows(index, "val", history=2, future=2)[0]]))
+    out = pred.predict(batch)
+    assert out["occ"].shape == (1, 2, 32, 32, 4)
+    cmd = torch.zeros(1, 2, 3, dtype=torch.float64)
+    assert pred.predict_controlled(batch, cmd)["occ"].shape == (1, 2, 32, 32, 4)
+    with pytest.raises(ValueError, match="last history frame"):
+        pred.forecast(*pred.encode_history(batch["labels"][:, :2], batch["rel_motion"][:, :2],
+                                           batch["rel_motion_valid"][:, :2]), 2)
+    res = tmp_path / "f.json"
+    assert main(["eval", "forecast", "--data", str(index_path), "--predictor", str(prior_run), "--history", "2",
+                 "--future", "2", "--out", str(res), "--no-progress"]) == 0
