@@ -190,7 +190,7 @@ def run_generation(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, h
     ``use_cache=False`` recomputes every step from scratch instead of reading KV caches: the same
     tokens and logits, much slower (the reference the latency benchmark compares against).
     ``prior_fn`` gives a ``warp_prior`` model the warp prior of each frame once its pose is drawn
-    (:class:`occtens.world.predictor.WorldPredictor` warps and encodes the previous frame).
+    (:class:`occtens.world.prior.WarpPrior`: the last history frame re-rendered and encoded).
     """
     cfg = model.cfg
     B, H, L = hist_occ_BHL.shape

@@ -12,8 +12,8 @@ Both priors are inputs of stack 3 that a tied head reads as "this token" from th
   t is generated before its scene tokens, so the prior is known before any of them is drawn; when
   the pose is forced (ground-truth poses, a commanded trajectory) the prior follows the force.
   Training uses the GT previous frame and the GT motion as quantised by the motion tokenizer (the
-  token cache stores the priors); generation uses the previous frame it has (the last history
-  frame's labels, then the decoded generated frames).
+  token cache stores the priors); generation uses the last true frame it has, the last history
+  frame, re-rendered from the accumulated generated poses (:class:`WarpPrior`).
 - **motion prior** of frame t: the pose bins of frame t-1 (constant velocity), added to the start
   position that predicts frame t's pose.
 
@@ -28,31 +28,34 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from occtens.tokenizer.prior import empty_prior_tokens, warp_prior_tokens
+from occtens.data.warp import se2_from_motion
+from occtens.tokenizer.prior import empty_prior_tokens, warp_prior_tokens, warped_tokens
 
 __all__ = ["WarpPrior", "warp_prior_tokens", "empty_prior_tokens"]
 
 
 class WarpPrior:
     """The generation loop's prior function (:data:`occtens.world.generate.PriorFn`) at inference:
-    frame f's prior warps the previous frame, which is ``last_labels_BXYZ`` (the last history
-    frame) for f = 0 and the decoded generated frame f - 1 after that, by frame f's pose bins
-    (``decode_bins``: bins (B, 3) int64 -> motions (B, 3), the motion tokenizer's)."""
+    frame f's prior is the last observed frame ``last_labels_BXYZ`` re-rendered from frame f's pose
+    in it (the generated pose bins accumulated, ``decode_bins``: bins (B, 3) int64 -> motions
+    (B, 3), the motion tokenizer's) and encoded. Training's prior warps the true previous frame;
+    at inference the last true frame is the last history frame, and warping it over several steps
+    keeps real labels in the prior, where re-rendering each decoded generated frame would compound
+    the tokenizer's blur (docs/experiments.md measures both: this one is better at every horizon)."""
 
     def __init__(self, tokenizer, scales: Sequence[int], last_labels_BXYZ: Tensor,
                  decode_bins: Callable[[np.ndarray], np.ndarray]) -> None:
         self.tokenizer, self.scales, self.last, self.decode_bins = tokenizer, tuple(scales), last_labels_BXYZ, decode_bins
         self.grid = tokenizer.cfg.grid_spec()
+        self.pose_B33: Tensor | None = None  # frame f's pose in the last history frame
 
     @torch.no_grad()
     def __call__(self, f: int, prev_occ_BL: Tensor, pose_bins_B3: Tensor) -> Tensor:
-        from occtens.world.model import flatten_scales, unflatten_scales
+        from occtens.world.model import flatten_scales
 
-        tok = self.tokenizer
+        motion = torch.from_numpy(np.asarray(self.decode_bins(pose_bins_B3.cpu().numpy()), dtype=np.float64))
+        step = se2_from_motion(motion)
+        self.pose_B33 = step if f == 0 else self.pose_B33 @ step
         with torch.autocast(device_type=prev_occ_BL.device.type, enabled=False):
-            if f == 0:
-                prev = self.last.to(prev_occ_BL.device)
-            else:
-                prev = tok.decode_labels(tok.indices_to_fhat(unflatten_scales(prev_occ_BL, self.scales)))
-            motion = torch.from_numpy(np.asarray(self.decode_bins(pose_bins_B3.cpu().numpy()), dtype=np.float64))
-            return flatten_scales(warp_prior_tokens(tok, prev, motion, self.grid))
+            return flatten_scales(warped_tokens(self.tokenizer, self.last.to(prev_occ_BL.device), self.pose_B33,
+                                                self.grid))

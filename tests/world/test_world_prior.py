@@ -80,20 +80,27 @@ def test_windows_give_the_previous_pose(tiny_world_run):
     assert "prior" not in first  # a cache made without priors
 
 
-def test_inference_prior_warps_the_history_then_the_decoded_frames(tiny_tokenizer):
+def test_inference_prior_warps_the_last_history_frame_by_the_accumulated_pose(tiny_tokenizer):
+    """Frame 0's prior is the history frame seen from frame 0's pose; frame 1's the same history
+    frame seen from the two motions composed (not the generated frame 0, which it ignores)."""
+    from occtens.data.warp import se2_from_motion
+    from occtens.tokenizer.prior import warped_tokens
+
     tok = tiny_tokenizer
     grid, scales = tok.cfg.grid_spec(), tok.cfg.scales
     last = _labels(2)
     width = np.array([0.4, 0.2, 0.01])
     prior = WarpPrior(tok, scales, last, lambda b: (b - 2) * width)
-    bins = torch.tensor([[3, 2, 2], [2, 3, 1]])
-    motion = torch.from_numpy((bins.numpy() - 2) * width)
+    bins0, bins1 = torch.tensor([[3, 2, 2], [2, 3, 1]]), torch.tensor([[4, 2, 3], [3, 3, 2]])
+    m0, m1 = (torch.from_numpy((b.numpy() - 2) * width) for b in (bins0, bins1))
     gen_tokens = flatten_scales(tok.encode(_labels(3)))
-    got0 = prior(0, gen_tokens, bins)
-    assert torch.equal(got0, flatten_scales(warp_prior_tokens(tok, last, motion, grid)))
-    got1 = prior(1, gen_tokens, bins)
-    decoded = tok.decode_labels(tok.indices_to_fhat(tok.encode(_labels(3))))
-    assert torch.equal(got1, flatten_scales(warp_prior_tokens(tok, decoded, motion, grid)))
+    assert torch.equal(prior(0, gen_tokens, bins0), flatten_scales(warp_prior_tokens(tok, last, m0, grid)))
+    got1 = prior(1, gen_tokens, bins1)
+    want1 = flatten_scales(warped_tokens(tok, last, se2_from_motion(m0) @ se2_from_motion(m1), grid))
+    assert torch.equal(got1, want1)
+    again = WarpPrior(tok, scales, last, lambda b: (b - 2) * width)  # the generated frame is not read
+    again(0, torch.zeros_like(gen_tokens), bins0)
+    assert torch.equal(again(1, torch.zeros_like(gen_tokens), bins1), want1)
 
 
 PRIOR_SETS = ["--set", "world.warp_prior=true", "--set", "world.motion_prior=true",
