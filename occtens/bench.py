@@ -80,18 +80,17 @@ def _world(cfg: WorldConfig, variant: str, pose_token: bool, device: torch.devic
 def _stages(tok: SceneTokenizer, model: TENSFormer, B: int, H: int, F: int, use_cache: bool = True):
     """(encode, generate, decode) callables chained by time_stages."""
     cfg = model.cfg
+    centre_bins = torch.tensor(cfg.motion_bins) // 2  # the history's pose bins; the prior reads them as motion 0
 
     def encode(labels_BHXYZ: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         idx = tok.encode(labels_BHXYZ.flatten(0, 1))
         occ = flatten_scales(idx).reshape(B, H, -1)
-        zero = (torch.tensor(cfg.motion_bins, device=occ.device) // 2).expand(B, H, 3)
-        return occ, zero.clone(), labels_BHXYZ[:, -1]
+        return occ, centre_bins.to(occ.device).expand(B, H, 3).clone(), labels_BHXYZ[:, -1]
 
     def gen(x: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> torch.Tensor:
         prior_fn = None
         if cfg.warp_prior:  # re-rendering and encoding the previous frame is part of such a model's generation
-            centre = torch.tensor(cfg.motion_bins) // 2
-            prior_fn = WarpPrior(tok, cfg.scales, x[2], lambda b: (b - centre.numpy()) * 0.05)
+            prior_fn = WarpPrior(tok, x[2], lambda b: (b - centre_bins.numpy()) * 0.05)
         return generate(model, tok, x[0], x[1], F, use_cache=use_cache, prior_fn=prior_fn).occ_idx
 
     def decode(occ_BFL: torch.Tensor) -> torch.Tensor:

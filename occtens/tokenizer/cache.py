@@ -113,6 +113,8 @@ def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_
             frame_tokens=np.array([f.token for f in scene.frames]),
             timestamps=np.array([f.timestamp for f in scene.frames], dtype=np.int64),
         )
+        for state in (seen, last_labels, quantised):  # the prior state of a finished scene
+            state.pop(name, None)
         rel = f"scenes/{safe_component(name)}.npz"
         atomic_save_npz(out_dir / rel, **arrays)
         entries.append({"name": name, "file": rel, "frames": T})

@@ -30,8 +30,8 @@ from occtens.world.model import TENSFormer
 __all__ = ["Generation", "sample_logits", "generate", "run_generation", "Chooser", "PriorFn"]
 
 Chooser = Callable[[str, "Tensor | list[Tensor]", int, int], Tensor]
-# prior(frame f, previous frame's scene tokens (B, L), frame f's pose bins (B, 3)) -> warp-prior tokens (B, L)
-PriorFn = Callable[[int, Tensor, Tensor], Tensor]
+# prior(frame f, frame f's pose bins (B, 3)) -> warp-prior scene tokens (B, L)
+PriorFn = Callable[[int, Tensor], Tensor]
 
 
 @dataclass
@@ -120,17 +120,16 @@ class _Priors:
     """The ego-motion priors of the frame being generated (:mod:`occtens.world.prior`): the start
     block's (the previous pose) and, once the frame's pose is drawn, every other block's."""
 
-    def __init__(self, model: TENSFormer, prior_fn: PriorFn | None, f: int, prev_occ_BL: Tensor,
-                 prev_pose_B3: Tensor | None) -> None:
-        self.model, self.prior_fn, self.f, self.prev_occ, self.prev_pose = model, prior_fn, f, prev_occ_BL, prev_pose_B3
+    def __init__(self, model: TENSFormer, prior_fn: PriorFn | None, f: int, prev_pose_B3: Tensor | None) -> None:
+        self.model, self.prior_fn, self.f, self.prev_pose = model, prior_fn, f, prev_pose_B3
         if model.cfg.warp_prior and prior_fn is None:
             raise ValueError("this world model has a warp prior: the generation loop needs a prior function")
         self.emb = model.prior_embedding(None, prev_pose_B3)
 
     def after_pose(self, pose_bins_B3: Tensor) -> None:
         if self.model.cfg.warp_prior:
-            prior = self.prior_fn(self.f, self.prev_occ, pose_bins_B3)
-            self.emb = self.model.prior_embedding(prior.to(self.prev_occ.device).long(), self.prev_pose)
+            prior = self.prior_fn(self.f, pose_bins_B3)
+            self.emb = self.model.prior_embedding(prior.to(pose_bins_B3.device).long(), self.prev_pose)
 
 
 def _tens_frame(model: TENSFormer, tokenizer: object, eng: _CachedEngine | _UncachedEngine, ctx: Tensor, t: int,
@@ -219,7 +218,7 @@ def run_generation(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, h
             n = keep
         t = n
         eng.begin(ctx)
-        pri = _Priors(model, prior_fn, f, occ_hist[-1], None if pose_hist is None else pose_hist[-1])
+        pri = _Priors(model, prior_fn, f, None if pose_hist is None else pose_hist[-1])
         if cfg.variant == "ntp":
             occ, pose_bins = _ntp_frame(model, eng, ctx, t, f, choose, pri)
         else:

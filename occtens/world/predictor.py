@@ -152,8 +152,7 @@ class WorldPredictor:
         if self.model.cfg.warp_prior:
             if last_labels_BXYZ is None:
                 raise ValueError("this world model has a warp prior: forecast needs the last history frame's labels")
-            prior_fn = WarpPrior(self.tokenizer, self.model.cfg.scales, torch.as_tensor(last_labels_BXYZ),
-                                 self.motion.decode_bins)
+            prior_fn = WarpPrior(self.tokenizer, torch.as_tensor(last_labels_BXYZ), self.motion.decode_bins)
         gen = generate(self.model, self.tokenizer, occ_BHL, pose_BH3, steps, self.sampling, force_pose_BF3,
                        prior_fn=prior_fn)
         return self.decode(gen)

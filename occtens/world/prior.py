@@ -18,20 +18,23 @@ Both priors are inputs of stack 3 that a tied head reads as "this token" from th
   position that predicts frame t's pose.
 
 A scene's first frame has no previous frame: its warp prior is the tokens of an all-free grid.
+The token-level functions (:mod:`occtens.tokenizer.prior`) sit below the world model, with the
+token cache that stores their output.
 """
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from typing import Callable
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from occtens.data.warp import se2_from_motion
-from occtens.tokenizer.prior import empty_prior_tokens, warp_prior_tokens, warped_tokens
+from occtens.tokenizer.prior import warped_tokens
+from occtens.world.model import flatten_scales
 
-__all__ = ["WarpPrior", "warp_prior_tokens", "empty_prior_tokens"]
+__all__ = ["WarpPrior"]
 
 
 class WarpPrior:
@@ -43,19 +46,16 @@ class WarpPrior:
     keeps real labels in the prior, where re-rendering each decoded generated frame would compound
     the tokenizer's blur (docs/experiments.md measures both: this one is better at every horizon)."""
 
-    def __init__(self, tokenizer, scales: Sequence[int], last_labels_BXYZ: Tensor,
-                 decode_bins: Callable[[np.ndarray], np.ndarray]) -> None:
-        self.tokenizer, self.scales, self.last, self.decode_bins = tokenizer, tuple(scales), last_labels_BXYZ, decode_bins
+    def __init__(self, tokenizer, last_labels_BXYZ: Tensor, decode_bins: Callable[[np.ndarray], np.ndarray]) -> None:
+        self.tokenizer, self.last, self.decode_bins = tokenizer, last_labels_BXYZ, decode_bins
         self.grid = tokenizer.cfg.grid_spec()
         self.pose_B33: Tensor | None = None  # frame f's pose in the last history frame
 
     @torch.no_grad()
-    def __call__(self, f: int, prev_occ_BL: Tensor, pose_bins_B3: Tensor) -> Tensor:
-        from occtens.world.model import flatten_scales
-
+    def __call__(self, f: int, pose_bins_B3: Tensor) -> Tensor:
         motion = torch.from_numpy(np.asarray(self.decode_bins(pose_bins_B3.cpu().numpy()), dtype=np.float64))
         step = se2_from_motion(motion)
         self.pose_B33 = step if f == 0 else self.pose_B33 @ step
-        with torch.autocast(device_type=prev_occ_BL.device.type, enabled=False):
-            return flatten_scales(warped_tokens(self.tokenizer, self.last.to(prev_occ_BL.device), self.pose_B33,
+        with torch.autocast(device_type=pose_bins_B3.device.type, enabled=False):
+            return flatten_scales(warped_tokens(self.tokenizer, self.last.to(pose_bins_B3.device), self.pose_B33,
                                                 self.grid))

@@ -64,7 +64,7 @@ def prior_fn_of(pri: dict, H: int):
     """The generation loop's prior function replaying a window's warp priors (None without them)."""
     if "prior_BTL" not in pri:
         return None
-    return lambda f, prev_occ, pose_bins: pri["prior_BTL"][:, H + f]
+    return lambda f, pose_bins: pri["prior_BTL"][:, H + f]
 
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))

@@ -14,11 +14,12 @@ from occtens.data.labels import load_labels
 from occtens.data.poses import relative_motions
 from occtens.tokenizer.cache import load_scene_tokens, load_token_cache, tokenize_split
 from occtens.tokenizer.motion import MotionTokenizer
+from occtens.tokenizer.prior import empty_prior_tokens, warp_prior_tokens, warped_tokens
 from occtens.tokenizer.scene import load_frozen_tokenizer
 from occtens.world import load_predictor
 from occtens.world.data import TokenWindows
 from occtens.world.model import flatten_scales
-from occtens.world.prior import WarpPrior, empty_prior_tokens, warp_prior_tokens
+from occtens.world.prior import WarpPrior
 
 
 def _labels(seed: int = 0) -> torch.Tensor:
@@ -82,25 +83,19 @@ def test_windows_give_the_previous_pose(tiny_world_run):
 
 def test_inference_prior_warps_the_last_history_frame_by_the_accumulated_pose(tiny_tokenizer):
     """Frame 0's prior is the history frame seen from frame 0's pose; frame 1's the same history
-    frame seen from the two motions composed (not the generated frame 0, which it ignores)."""
+    frame seen from the two motions composed."""
     from occtens.data.warp import se2_from_motion
-    from occtens.tokenizer.prior import warped_tokens
 
     tok = tiny_tokenizer
-    grid, scales = tok.cfg.grid_spec(), tok.cfg.scales
+    grid = tok.cfg.grid_spec()
     last = _labels(2)
     width = np.array([0.4, 0.2, 0.01])
-    prior = WarpPrior(tok, scales, last, lambda b: (b - 2) * width)
+    prior = WarpPrior(tok, last, lambda b: (b - 2) * width)
     bins0, bins1 = torch.tensor([[3, 2, 2], [2, 3, 1]]), torch.tensor([[4, 2, 3], [3, 3, 2]])
     m0, m1 = (torch.from_numpy((b.numpy() - 2) * width) for b in (bins0, bins1))
-    gen_tokens = flatten_scales(tok.encode(_labels(3)))
-    assert torch.equal(prior(0, gen_tokens, bins0), flatten_scales(warp_prior_tokens(tok, last, m0, grid)))
-    got1 = prior(1, gen_tokens, bins1)
+    assert torch.equal(prior(0, bins0), flatten_scales(warp_prior_tokens(tok, last, m0, grid)))
     want1 = flatten_scales(warped_tokens(tok, last, se2_from_motion(m0) @ se2_from_motion(m1), grid))
-    assert torch.equal(got1, want1)
-    again = WarpPrior(tok, scales, last, lambda b: (b - 2) * width)  # the generated frame is not read
-    again(0, torch.zeros_like(gen_tokens), bins0)
-    assert torch.equal(again(1, torch.zeros_like(gen_tokens), bins1), want1)
+    assert torch.equal(prior(1, bins1), want1)
 
 
 PRIOR_SETS = ["--set", "world.warp_prior=true", "--set", "world.motion_prior=true",
