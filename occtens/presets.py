@@ -120,7 +120,10 @@ def cpu() -> Preset:
     priors (``warp_prior`` + ``motion_prior``, :mod:`occtens.world.prior`): the previous frame
     re-rendered from the new pose and re-encoded, and constant velocity for the pose, because a
     residual tokenizer's fine codes change almost everywhere once the ego moves (the first cpu model,
-    trained without them, stayed below copy-last: docs/experiments.md).
+    trained without them, stayed below copy-last: docs/experiments.md). Its pose head is ordinal
+    (``pose_head="gaussian"``, :mod:`occtens.world.pose`): the 40 training scenes do not cover every
+    speed of the val scenes (one drives 7 m per step, the fastest train scene 6), and a categorical
+    head cannot predict a bin it never saw.
     """
     return Preset(
         name="cpu",
@@ -150,7 +153,7 @@ def cpu() -> Preset:
         ),
         world=WorldConfig(width=128, heads=4, temporal_layers=2, spatial_layers=2, generation_layers=2, history=4,
                           future=6, context_frames=6, guidance_residual=True, tie_embeddings=True,
-                          warp_prior=True, motion_prior=True),
+                          warp_prior=True, motion_prior=True, pose_head="gaussian"),
         world_recipe=WorldRecipe(window=6),
         world_train=TrainConfig(
             batch_size=1, lr=1e-3, min_lr_ratio=0.05, weight_decay=0.01, warmup_steps=100, max_steps=3000,

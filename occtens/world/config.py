@@ -13,9 +13,10 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
-__all__ = ["WorldConfig", "WorldRecipe", "SamplingConfig", "VARIANTS"]
+__all__ = ["WorldConfig", "WorldRecipe", "SamplingConfig", "VARIANTS", "POSE_HEADS"]
 
 VARIANTS = ("tens", "ntp", "nondecomposed")
+POSE_HEADS = ("categorical", "gaussian")
 
 
 @dataclass
@@ -47,6 +48,12 @@ class WorldConfig:
     embedding of the previous frame's pose bins (the pose heads are then tied to the pose
     embeddings). With tied heads the model starts as "a static world seen from the new pose" and
     "constant velocity", and learns what differs. Both need the pose token.
+
+    ``pose_head`` (:mod:`occtens.world.pose`): ``"categorical"`` is the paper's (an embedding row
+    and a logit per bin); ``"gaussian"`` (not in the paper) treats each motion component's bins as
+    ordered: a smooth embedding over the bins and a discretised-Gaussian head whose mean is the
+    previous frame's bin (with ``motion_prior``) plus a predicted offset, so speeds and turn rates
+    never seen in training can still be embedded and predicted.
     """
 
     width: int = 128
@@ -69,6 +76,7 @@ class WorldConfig:
     tie_embeddings: bool = False  # the occupancy head's weight is the token embedding (see below)
     warp_prior: bool = False  # stack 3 input j += embedding of the warped previous frame's token j
     motion_prior: bool = False  # stack 3's start += embedding of the previous pose; pose heads tied
+    pose_head: Literal["categorical", "gaussian"] = "categorical"  # see below
 
     def __post_init__(self) -> None:
         self.scales = tuple(int(s) for s in self.scales)
@@ -137,6 +145,8 @@ class WorldConfig:
                              f"({self.history + 1}): the window must hold the history and one new frame")
         if (self.warp_prior or self.motion_prior) and not self.pose_token:
             raise ValueError("world.warp_prior / motion_prior need the pose token (pose_token=True)")
+        if self.pose_head not in POSE_HEADS:
+            raise ValueError(f"world.pose_head must be one of {POSE_HEADS}, got {self.pose_head!r}")
         if self.variant not in VARIANTS:
             raise ValueError(f"world.variant must be one of {VARIANTS}, got {self.variant!r}")
 

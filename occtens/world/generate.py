@@ -140,7 +140,7 @@ def _tens_frame(model: TENSFormer, tokenizer: object, eng: _CachedEngine | _Unca
     h = eng.step(model.embed_generation_block(model.start_block(B), 0, t, ctx, pri.emb), 0)
     pose_bins = None
     if model.P:
-        pose_bins = choose("pose", model.pose_logits(h[:, 0]), f, 0)
+        pose_bins = choose("pose", model.pose_logits(h[:, 0], pri.prev_pose), f, 0)
         pri.after_pose(pose_bins)
         h = eng.step(model.embed_generation_block(model.embed_pose(pose_bins)[:, None], 1, t, ctx, pri.emb), 1)
     f_hat = None
@@ -164,7 +164,7 @@ def _ntp_frame(model: TENSFormer, eng: _CachedEngine | _UncachedEngine, ctx: Ten
     pose_bins, tokens = None, []
     for j in range(model.N):
         if j < model.P:
-            pose_bins = choose("pose", model.pose_logits(h[:, 0]), f, 0)
+            pose_bins = choose("pose", model.pose_logits(h[:, 0], pri.prev_pose), f, 0)
             pri.after_pose(pose_bins)
             x = model.embed_pose(pose_bins)[:, None]
         else:

@@ -21,7 +21,8 @@ The module is pure: no tokenizer, no loss, no sampling. :meth:`forward` is the t
 (training); the ``temporal_*`` / ``generation_*`` methods are the inference steps that
 :mod:`occtens.world.generate` drives with KV caches. Pose tokens are factorised into their
 (dx, dy, dtheta) bins: one embedding table and one head per component, so the motion vocabulary
-V_x * V_y * V_theta can be fine without a softmax over all of it.
+V_x * V_y * V_theta can be fine without a softmax over all of it; ``pose_head="gaussian"`` makes
+the tables and heads ordinal (:mod:`occtens.world.pose`).
 
 The ablations (docs/architecture.md: Baselines and ablations) are the same module with another
 layout (``WorldConfig.variant``, ``pose_token``): NTP makes every generation position its own block with the previous token's
@@ -39,6 +40,7 @@ from torch import Tensor, nn
 
 from occtens.world.config import WorldConfig
 from occtens.world.layers import KVCache, Stack, sincos_1d
+from occtens.world.pose import GaussianBinHead, OrdinalEmbedding
 
 __all__ = ["TENSFormer", "WorldLogits", "flatten_scales", "unflatten_scales"]
 
@@ -101,7 +103,9 @@ class TENSFormer(nn.Module):
         self.N = N
         self.P = cfg.pose_slots
         self.tok_emb = nn.Embedding(cfg.codebook_size, D)
-        self.pose_emb = nn.ModuleList(nn.Embedding(v, D) for v in cfg.motion_bins) if cfg.pose_token else None
+        gaussian = cfg.pose_head == "gaussian"
+        pose_emb = (lambda v: OrdinalEmbedding(v, D)) if gaussian else (lambda v: nn.Embedding(v, D))
+        self.pose_emb = nn.ModuleList(pose_emb(v) for v in cfg.motion_bins) if cfg.pose_token else None
         self.next_in = nn.Linear(cfg.code_dim, D) if cfg.variant != "ntp" else None
         self.start = nn.Parameter(torch.zeros(1, 1, D))
         self.bos = nn.Parameter(torch.zeros(1, N, D))
@@ -115,8 +119,9 @@ class TENSFormer(nn.Module):
         self.occ_head = nn.Linear(D, cfg.codebook_size)
         if cfg.tie_embeddings:
             self.occ_head.weight = self.tok_emb.weight  # one (V, D) table: embedding and head
-        self.pose_heads = nn.ModuleList(nn.Linear(D, v) for v in cfg.motion_bins) if cfg.pose_token else None
-        if cfg.motion_prior:  # the previous pose's embedding scores its own bins highest from the start
+        pose_head = (lambda v: GaussianBinHead(D, v)) if gaussian else (lambda v: nn.Linear(D, v))
+        self.pose_heads = nn.ModuleList(pose_head(v) for v in cfg.motion_bins) if cfg.pose_token else None
+        if cfg.motion_prior and not gaussian:  # the previous pose's embedding scores its own bins highest from the start
             for head, emb in zip(self.pose_heads, self.pose_emb):
                 head.weight = emb.weight
         self.register_buffer("frame_emb", _frame_embedding(cfg), persistent=False)  # (N, D)
@@ -127,10 +132,14 @@ class TENSFormer(nn.Module):
         for m in self.modules():
             if isinstance(m, nn.Linear):
                 nn.init.trunc_normal_(m.weight, std=0.02)
-                nn.init.zeros_(m.bias)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
         for m in self.modules():  # after the Linears: a tied head shares the embedding's table
             if isinstance(m, nn.Embedding):
                 nn.init.normal_(m.weight, std=1.0)
+        for m in self.modules():  # after both: an ordinal embedding's table starts at zero
+            if isinstance(m, OrdinalEmbedding):
+                m.reset_parameters()
         nn.init.normal_(self.start, std=1.0)
         nn.init.normal_(self.bos, std=1.0)
 
@@ -232,9 +241,17 @@ class TENSFormer(nn.Module):
             return F.linear(h_BLD, self.occ_head.weight, self.occ_head.bias) * self.cfg.width ** -0.5
         return self.occ_head(h_BLD)
 
-    def pose_logits(self, h_BD: Tensor) -> list[Tensor]:
+    def pose_logits(self, h_BD: Tensor, prev_pose_B3: Tensor | None = None) -> list[Tensor]:
+        """Logits [(..., V_x), (..., V_y), (..., V_theta)] of the pose bins from the start position's
+        hidden state; a Gaussian head with ``motion_prior`` centres them on the previous pose bins
+        ``prev_pose_B3`` (..., 3)."""
         if self.pose_heads is None:
             raise ValueError("this world model has no pose token (pose_token=False)")
+        if self.cfg.pose_head == "gaussian":
+            if self.cfg.motion_prior and prev_pose_B3 is None:
+                raise ValueError("this world model has a motion prior: give the previous frame's pose bins")
+            centre = (lambda i: prev_pose_B3[..., i]) if self.cfg.motion_prior else (lambda i: None)
+            return [head(h_BD, centre(i)) for i, head in enumerate(self.pose_heads)]
         if self.cfg.motion_prior:  # tied to the pose embeddings: scaled like the tied occupancy head
             return [head(h_BD) * self.cfg.width ** -0.5 for head in self.pose_heads]
         return [head(h_BD) for head in self.pose_heads]
@@ -264,7 +281,7 @@ class TENSFormer(nn.Module):
             gen = gen + ctx
         h3 = self.generation(torch.cat([ctx, gen], dim=2).reshape(B * T, 2 * N, D), self.generation_block_ends())
         h3 = h3[:, N:].reshape(B, T, N, D)
-        return WorldLogits((self.occ_logits(h3[:, :, P:]), self.pose_logits(h3[:, :, 0]) if P else None))
+        return WorldLogits((self.occ_logits(h3[:, :, P:]), self.pose_logits(h3[:, :, 0], prev_pose_BT3) if P else None))
 
     # ------------------------------------------------------------------ inference steps
     def new_temporal_caches(self, batch: int, dtype: torch.dtype, device: torch.device | str) -> list[KVCache]:

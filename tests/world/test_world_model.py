@@ -44,8 +44,10 @@ def test_layout_sizes_paper():
 VARIANTS = [dict(), dict(variant="ntp"), dict(variant="nondecomposed"), dict(pose_token=False),
             dict(guidance_residual=True, tie_embeddings=True), dict(variant="ntp", guidance_residual=True),
             dict(guidance_residual=True, tie_embeddings=True, warp_prior=True, motion_prior=True),
-            dict(variant="ntp", warp_prior=True, motion_prior=True)]
-VARIANT_IDS = ["tens", "ntp", "nondecomposed", "no-pose", "residual-tied", "ntp-residual", "priors", "ntp-priors"]
+            dict(variant="ntp", warp_prior=True, motion_prior=True), dict(pose_head="gaussian"),
+            dict(guidance_residual=True, tie_embeddings=True, warp_prior=True, motion_prior=True, pose_head="gaussian")]
+VARIANT_IDS = ["tens", "ntp", "nondecomposed", "no-pose", "residual-tied", "ntp-residual", "priors", "ntp-priors",
+               "gaussian", "gaussian-priors"]
 
 
 @pytest.fixture(scope="module", params=VARIANTS, ids=VARIANT_IDS)

@@ -1,0 +1,86 @@
+"""The pose token's embeddings and heads over ordered motion bins (``WorldConfig.pose_head``).
+
+The paper's pose token is a categorical over the motion vocabulary: an embedding row and a logit
+per bin, independent of each other (``"categorical"``). The bins of one motion component are
+*ordered* (bin b means (b - z) * w metres or radians), and a categorical ignores that: a bin never
+seen in training keeps a random embedding and is pushed down as a negative of every softmax, so a
+model trained on speeds up to 6 m per step can never say 7 (the first cpu model drove a 7 m/step
+val scene at 4.5, docs/experiments.md). ``"gaussian"`` (not in the paper) uses the order:
+
+- :class:`OrdinalEmbedding`: a bin's embedding is a learned linear map of its fixed sine-cosine
+  code (so neighbouring bins start close and every bin, seen or not, lies on one smooth curve)
+  plus a per-bin table that starts at zero (a row gets gradient only when its bin is an input,
+  so an unseen bin keeps the smooth part, not a random vector);
+- :class:`GaussianBinHead`: the logits of the V bins are a discretised Gaussian,
+  -(b - mu)^2 / (2 sigma^2), with mu = the previous frame's bin (with ``motion_prior``; else the
+  middle bin) + a predicted offset and sigma predicted, both in bins. Constant velocity is "offset
+  0", whatever the speed, and the cross-entropy on the pose tokens (the paper's loss) trains mu and
+  sigma; greedy decoding picks the bin nearest to mu.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from occtens.world.layers import sincos_1d
+
+__all__ = ["OrdinalEmbedding", "GaussianBinHead"]
+
+
+class OrdinalEmbedding(nn.Module):
+    """(...,) bins of one ordered component -> (..., D): ``proj(sincos(b)) + table[b]``."""
+
+    def __init__(self, num_bins: int, dim: int) -> None:
+        super().__init__()
+        self.num_embeddings = num_bins
+        # base 4 V: the slowest frequency's period is 8 pi V bins, so the features vary smoothly over the vocabulary
+        self.register_buffer("code", sincos_1d(torch.arange(num_bins), dim, base=4.0 * num_bins), persistent=False)
+        self.proj = nn.Linear(dim, dim, bias=False)
+        self.table = nn.Embedding(num_bins, dim)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """proj: entries of variance 1 / D (outputs of variance ~1/2, like the other embeddings' scale);
+        table: zeros (see the module docstring)."""
+        nn.init.normal_(self.proj.weight, std=self.proj.in_features ** -0.5)
+        nn.init.zeros_(self.table.weight)
+
+    def forward(self, bins: Tensor) -> Tensor:
+        smooth = self.proj(self.code.to(self.proj.weight.dtype))  # (V, D): V rows, cheaper than per input
+        return F.embedding(bins, smooth) + self.table(bins)
+
+
+class GaussianBinHead(nn.Module):
+    """(..., D) hidden states -> (..., V) float32 (or float64) logits of a discretised Gaussian over V ordered bins.
+
+    ``centre`` (..., ) is the bin the offset is measured from (the previous frame's bin, or None
+    for the middle bin). mu and the logits are float32 whatever the autocast dtype: bf16 holds only
+    8 bits of mantissa, so a mean of bin ~100 would be off by up to half a bin.
+    """
+
+    SIGMA_INIT = 2.0  # bins: an untrained head spreads over a few bins around the centre
+    SIGMA_MIN = 0.1  # bins: neighbouring logits then differ by >= 50, one-hot in practice
+
+    def __init__(self, dim: int, num_bins: int) -> None:
+        super().__init__()
+        self.num_bins = num_bins
+        self.proj = nn.Linear(dim, 2)  # (offset in bins, raw width)
+        # softplus(raw + s0) + SIGMA_MIN = SIGMA_INIT at raw = 0
+        self.s0 = math.log(math.expm1(self.SIGMA_INIT - self.SIGMA_MIN))
+
+    def mean_sigma(self, h: Tensor, centre: Tensor | None) -> tuple[Tensor, Tensor]:
+        """mu, sigma (...,) in bins, float32 (float64 for a float64 model)."""
+        dt = torch.promote_types(self.proj.weight.dtype, torch.float32)
+        with torch.autocast(h.device.type, enabled=False):
+            out = F.linear(h.to(dt), self.proj.weight.to(dt), self.proj.bias.to(dt))
+        base = (self.num_bins - 1) / 2.0 if centre is None else centre.to(dt)
+        return base + out[..., 0], F.softplus(out[..., 1] + self.s0) + self.SIGMA_MIN
+
+    def forward(self, h: Tensor, centre: Tensor | None) -> Tensor:
+        mu, sigma = self.mean_sigma(h, centre)
+        b = torch.arange(self.num_bins, device=h.device, dtype=mu.dtype)
+        return -0.5 * ((b - mu[..., None]) / sigma[..., None]) ** 2
