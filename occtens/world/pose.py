@@ -11,11 +11,16 @@ val scene at 4.5, docs/experiments.md). ``"gaussian"`` (not in the paper) uses t
   code (so neighbouring bins start close and every bin, seen or not, lies on one smooth curve)
   plus a per-bin table that starts at zero (a row gets gradient only when its bin is an input,
   so an unseen bin keeps the smooth part, not a random vector);
-- :class:`GaussianBinHead`: the logits of the V bins are a discretised Gaussian,
-  -(b - mu)^2 / (2 sigma^2), with mu = the previous frame's bin (with ``motion_prior``; else the
-  middle bin) + a predicted offset and sigma predicted, both in bins. Constant velocity is "offset
-  0", whatever the speed, and the cross-entropy on the pose tokens (the paper's loss) trains mu and
-  sigma; greedy decoding picks the bin nearest to mu.
+- :class:`GaussianBinHead`: the distribution over the V bins is a discretised Gaussian,
+  softmax(-(b - mu)^2 / (2 sigma^2)), with mu = the previous frame's bin (with ``motion_prior``;
+  else the middle bin) + a predicted offset and sigma predicted, both in bins, mixed with a
+  uniform floor of weight ``FLOOR``. Constant velocity is "offset 0", whatever the speed, and the
+  cross-entropy on the pose tokens (the paper's loss) trains mu and sigma; greedy decoding picks
+  the bin nearest to mu. The floor bounds the loss of a motion far from mu (a scene's second
+  frame, whose previous pose is the first frame's placeholder; the onset of a turn) at
+  log(V / FLOOR) nats: a bare Gaussian's loss grows with the squared distance, and its
+  gradients swamped the occupancy's under the global clip (a probe's grad-norm was 30 times the
+  categorical head's).
 """
 
 from __future__ import annotations
@@ -55,7 +60,8 @@ class OrdinalEmbedding(nn.Module):
 
 
 class GaussianBinHead(nn.Module):
-    """(..., D) hidden states -> (..., V) float32 (or float64) logits of a discretised Gaussian over V ordered bins.
+    """(..., D) hidden states -> (..., V) float32 (or float64) log-probabilities of a discretised
+    Gaussian over V ordered bins, mixed with a uniform floor.
 
     ``centre`` (..., ) is the bin the offset is measured from (the previous frame's bin, or None
     for the middle bin). mu and the logits are float32 whatever the autocast dtype: bf16 holds only
@@ -64,6 +70,7 @@ class GaussianBinHead(nn.Module):
 
     SIGMA_INIT = 2.0  # bins: an untrained head spreads over a few bins around the centre
     SIGMA_MIN = 0.1  # bins: neighbouring logits then differ by >= 50, one-hot in practice
+    FLOOR = 0.02  # the uniform component's weight
 
     def __init__(self, dim: int, num_bins: int) -> None:
         super().__init__()
@@ -81,6 +88,8 @@ class GaussianBinHead(nn.Module):
         return base + out[..., 0], F.softplus(out[..., 1] + self.s0) + self.SIGMA_MIN
 
     def forward(self, h: Tensor, centre: Tensor | None) -> Tensor:
+        """Log-probabilities (..., V) (normalised logits): log((1 - FLOOR) N(b) + FLOOR / V)."""
         mu, sigma = self.mean_sigma(h, centre)
         b = torch.arange(self.num_bins, device=h.device, dtype=mu.dtype)
-        return -0.5 * ((b - mu[..., None]) / sigma[..., None]) ** 2
+        gauss = torch.log_softmax(-0.5 * ((b - mu[..., None]) / sigma[..., None]) ** 2, dim=-1)
+        return torch.logaddexp(gauss + math.log1p(-self.FLOOR), gauss.new_tensor(math.log(self.FLOOR / self.num_bins)))

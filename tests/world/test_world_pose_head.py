@@ -24,13 +24,27 @@ def test_gaussian_logits_equal_the_hand_formula():
         head.proj.bias.copy_(torch.tensor([0.5, 0.0]))  # offset 0.5 bins, width at its initial value
     h = torch.randn(2, 4)
     logits = head(h, torch.tensor([2, 6]))
-    sigma = GaussianBinHead.SIGMA_INIT
+    sigma, eps = GaussianBinHead.SIGMA_INIT, GaussianBinHead.FLOOR
+
+    def hand(mu):
+        g = [math.exp(-0.5 * ((b - mu) / sigma) ** 2) for b in range(7)]
+        return [math.log((1 - eps) * x / sum(g) + eps / 7) for x in g]
+
     for row, mu in enumerate((2.5, 6.5)):
-        want = [-0.5 * ((b - mu) / sigma) ** 2 for b in range(7)]
-        assert logits[row].tolist() == pytest.approx(want, abs=1e-6)
+        assert logits[row].tolist() == pytest.approx(hand(mu), abs=1e-6)
+    assert logits.exp().sum(-1).tolist() == pytest.approx([1.0, 1.0])
     middle = head(h, None)[0]  # no centre: the middle bin, (7 - 1) / 2 = 3
-    assert middle.tolist() == pytest.approx([-0.5 * ((b - 3.5) / sigma) ** 2 for b in range(7)], abs=1e-6)
+    assert middle.tolist() == pytest.approx(hand(3.5), abs=1e-6)
     assert logits.argmax(-1).tolist() == [2, 6]  # ties of b = 2 / 3 resolve to the first; 6.5 is past the edge
+
+
+def test_gaussian_loss_is_bounded_by_the_floor():
+    """A target 80 bins from mu costs at most log(V / FLOOR) nats, where a bare Gaussian of width
+    2 would cost 80^2 / 8 = 800."""
+    head = GaussianBinHead(4, 128)
+    logits = head(torch.zeros(1, 4), torch.tensor([10]))
+    loss = torch.nn.functional.cross_entropy(logits, torch.tensor([90])).item()
+    assert loss == pytest.approx(math.log(128 / GaussianBinHead.FLOOR), rel=1e-3)
 
 
 def test_gaussian_head_is_float32_under_bf16_autocast():
