@@ -229,6 +229,8 @@ def run_generation(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, h
             pose_bins = pose_bins.to(dev)
             out_pose.append(pose_bins)
             pose_hist.append(pose_bins)
+        if f == steps - 1:  # nothing follows the last frame: its stack-1 pass and guidance would go unread
+            break
         x = model.embed_frames(occ[:, None], None if pose_bins is None else pose_bins[:, None], t)
         ctx = model.guidance(eng.frames(x, t))[:, 0]
         n += 1
