@@ -187,6 +187,13 @@ class TENSFormer(nn.Module):
         T = occ_idx_BTL.shape[1]
         return self._token_embeddings(occ_idx_BTL, pose_bins_BT3) + self.frame_emb + self._time(t0, T)[None, :, None]
 
+    @staticmethod
+    def _prev_pose(prev_pose_B3: Tensor | None) -> Tensor:
+        """The previous frame's pose bins a motion-prior model needs, or a clear error without them."""
+        if prev_pose_B3 is None:
+            raise ValueError("this world model has a motion prior: give the previous frame's pose bins")
+        return prev_pose_B3
+
     def prior_embedding(self, prior_BL: Tensor | None, prev_pose_B3: Tensor | None) -> Tensor | None:
         """(B, N, D) ego-motion priors of one frame's generation positions (:mod:`occtens.world.prior`):
         the previous pose's embedding at position 0 (``motion_prior``), the embedding of warp-prior
@@ -195,8 +202,8 @@ class TENSFormer(nn.Module):
         cfg = self.cfg
         if not (cfg.warp_prior or cfg.motion_prior):
             return None
-        if cfg.motion_prior and prev_pose_B3 is None:
-            raise ValueError("this world model has a motion prior: give the previous frame's pose bins")
+        if cfg.motion_prior:
+            self._prev_pose(prev_pose_B3)
         B = (prev_pose_B3 if prev_pose_B3 is not None else prior_BL).shape[0]
         zeros = self.start.new_zeros
         first = self.embed_pose(prev_pose_B3)[:, None] if cfg.motion_prior else zeros(B, 1, cfg.width)
@@ -248,10 +255,8 @@ class TENSFormer(nn.Module):
         if self.pose_heads is None:
             raise ValueError("this world model has no pose token (pose_token=False)")
         if self.cfg.pose_head == "gaussian":
-            if self.cfg.motion_prior and prev_pose_B3 is None:
-                raise ValueError("this world model has a motion prior: give the previous frame's pose bins")
-            centre = (lambda i: prev_pose_B3[..., i]) if self.cfg.motion_prior else (lambda i: None)
-            return [head(h_BD, centre(i)) for i, head in enumerate(self.pose_heads)]
+            centres = self._prev_pose(prev_pose_B3).unbind(-1) if self.cfg.motion_prior else (None,) * 3
+            return [head(h_BD, c) for head, c in zip(self.pose_heads, centres)]
         if self.cfg.motion_prior:  # tied to the pose embeddings: scaled like the tied occupancy head
             return [head(h_BD) * self.cfg.width ** -0.5 for head in self.pose_heads]
         return [head(h_BD) for head in self.pose_heads]

@@ -41,7 +41,6 @@ class OrdinalEmbedding(nn.Module):
 
     def __init__(self, num_bins: int, dim: int) -> None:
         super().__init__()
-        self.num_embeddings = num_bins
         # base 4 V: the slowest frequency's period is 8 pi V bins, so the features vary smoothly over the vocabulary
         self.register_buffer("code", sincos_1d(torch.arange(num_bins), dim, base=4.0 * num_bins), persistent=False)
         self.proj = nn.Linear(dim, dim, bias=False)
