@@ -123,7 +123,10 @@ def cpu() -> Preset:
     trained without them, stayed below copy-last: docs/experiments.md). Its pose head is ordinal
     (``pose_head="gaussian"``, :mod:`occtens.world.pose`): the 40 training scenes do not cover every
     speed of the val scenes (one drives 7 m per step, the fastest train scene 6), and a categorical
-    head cannot predict a bin it never saw.
+    head cannot predict a bin it never saw. The head's centre is an order-2 autoregression on the
+    previous two frames' poses (``motion_prior_order=2``), fitted to the training motions before
+    the first step: on the synthetic world it predicts the next motion about twice as well as
+    constant velocity, and the offsets the head learnt in 1200 steps did not get there.
     """
     return Preset(
         name="cpu",
@@ -153,7 +156,8 @@ def cpu() -> Preset:
         ),
         world=WorldConfig(width=128, heads=4, temporal_layers=2, spatial_layers=2, generation_layers=2, history=4,
                           future=6, context_frames=6, guidance_residual=True, tie_embeddings=True,
-                          warp_prior=True, motion_prior=True, pose_head="gaussian"),
+                          warp_prior=True, motion_prior=True, pose_head="gaussian",
+                          motion_prior_order=2),
         world_recipe=WorldRecipe(window=6),
         world_train=TrainConfig(
             batch_size=1, lr=1e-3, min_lr_ratio=0.05, weight_decay=0.01, warmup_steps=100, max_steps=3000,

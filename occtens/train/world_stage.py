@@ -42,6 +42,7 @@ from occtens.world.config import WorldConfig, WorldRecipe
 from occtens.world.data import TokenWindows, collate_token_windows
 from occtens.world.model import TENSFormer, unflatten_scales
 from occtens.world.predictor import MOTION_FILE, TOKENIZER_DIR
+from occtens.world.prior import fit_pose_autoregression
 
 __all__ = ["WorldStage", "world_loss", "progressive_scales", "prepare_world_run"]
 
@@ -163,7 +164,7 @@ class WorldStage(TrainStage):
 
     def _windows(self, split: str) -> TokenWindows:
         ds = TokenWindows(self.run_dir / TOKENS_DIR / split, self.recipe.window, self.recipe.window_stride,
-                          tokenizer=self.tokenizer)
+                          tokenizer=self.tokenizer, lags=self.cfg.motion_prior_order)
         if self.cfg.warp_prior and not ds.has_priors:
             raise TokenCacheError(f"{ds.cache_dir}: this token cache has no warp priors, which world.warp_prior "
                                   "needs (made by `occtens train world` for such a model)")
@@ -183,6 +184,14 @@ class WorldStage(TrainStage):
 
     def on_fit_start(self, model: nn.Module, run_dir: Path, env: DistEnv, resumed: bool) -> None:
         self.tokenizer.to(env.device)
+        if self.cfg.motion_prior_order > 1 and not resumed:  # a resumed run restores the fitted prior
+            ds = self._windows(self.train_split)
+            ar, report = fit_pose_autoregression(ds.scene_motions(), self.cfg.motion_prior_order)
+            model.pose_ar.copy_(torch.from_numpy(ar))
+            if env.is_main:
+                print(f"[world] pose prior: order-{self.cfg.motion_prior_order} autoregression fitted on "
+                      f"{report['rows']} train frames; mean |error| in bins (dx, dy, dtheta) "
+                      f"{report['mae']} against constant velocity's {report['mae_cv']}", flush=True)
 
     def on_step_start(self, model: nn.Module, step: int, env: DistEnv) -> None:
         self.scales_in_loss = progressive_scales(step, self.cfg.num_scales, self.recipe.progressive_steps)
@@ -199,7 +208,7 @@ class WorldStage(TrainStage):
 
     def _logits(self, model: nn.Module, batch: Mapping[str, Any]) -> Any:
         return model(batch["occ"], batch["pose"], self.next_scale_inputs(batch["occ"]), batch.get("prior"),
-                     batch["prev_pose"])
+                     batch["prev_pose"], batch.get("pose_lags"))
 
     def training_step(self, model: nn.Module, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, Any]]:
         logits = self._logits(model, batch)

@@ -16,6 +16,7 @@ from typing import Any, Literal
 __all__ = ["WorldConfig", "WorldRecipe", "SamplingConfig", "VARIANTS", "POSE_HEADS"]
 
 VARIANTS = ("tens", "ntp", "nondecomposed")
+MAX_PRIOR_ORDER = 4  # previous frames a pose autoregression may read
 POSE_HEADS = ("categorical", "gaussian")
 
 
@@ -54,6 +55,13 @@ class WorldConfig:
     ordered: a smooth embedding over the bins and a discretised-Gaussian head whose mean is the
     previous frame's bin (with ``motion_prior``) plus a predicted offset, so speeds and turn rates
     never seen in training can still be embedded and predicted.
+
+    ``motion_prior_order`` K (not in the paper; Gaussian head with ``motion_prior``): the head's
+    centre is a linear autoregression on the previous K frames' pose bins (all three components
+    and a constant) instead of the previous frame's bins alone. K = 1 is constant velocity; K > 1
+    is fitted by least squares to the training split's motions before the first step, stored in
+    the weights and frozen (:func:`occtens.world.prior.fit_pose_autoregression`): a turn that
+    eases, a speed that falls, become the starting point the predicted offset corrects.
     """
 
     width: int = 128
@@ -77,6 +85,7 @@ class WorldConfig:
     warp_prior: bool = False  # stack 3 input j += embedding of the warped previous frame's token j
     motion_prior: bool = False  # stack 3's start += embedding of the previous pose; pose heads tied
     pose_head: Literal["categorical", "gaussian"] = "categorical"  # see below
+    motion_prior_order: int = 1  # K previous frames the Gaussian head's centre regresses on (see below)
 
     def __post_init__(self) -> None:
         self.scales = tuple(int(s) for s in self.scales)
@@ -149,6 +158,14 @@ class WorldConfig:
             raise ValueError(f"world.pose_head must be one of {POSE_HEADS}, got {self.pose_head!r}")
         if self.variant not in VARIANTS:
             raise ValueError(f"world.variant must be one of {VARIANTS}, got {self.variant!r}")
+        if not 1 <= self.motion_prior_order <= MAX_PRIOR_ORDER:
+            raise ValueError(f"world.motion_prior_order must be 1..{MAX_PRIOR_ORDER}, got {self.motion_prior_order}")
+        if self.motion_prior_order > 1 and not (self.motion_prior and self.pose_head == "gaussian"):
+            raise ValueError("world.motion_prior_order > 1 needs motion_prior=True and pose_head='gaussian' "
+                             "(it is the Gaussian head's centre)")
+        if self.motion_prior_order > self.context_frames - 1:
+            raise ValueError(f"world.motion_prior_order ({self.motion_prior_order}) must be below context_frames "
+                             f"({self.context_frames})")
 
     def for_tokenizers(self, tokenizer_cfg: Any, motion_bins: tuple[int, int, int]) -> "WorldConfig":
         """This config with the vocabulary of a scene tokenizer config and a motion tokenizer's bins."""

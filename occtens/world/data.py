@@ -10,6 +10,9 @@ frames of one scene, starting every ``stride`` frames::
     prev_pose   int64 (T, 3)  the previous frame's pose bins (the motion prior; a scene's first
                               frame gets its own, zero-motion bins)
     prior       int64 (T, L)  the warp prior's scene tokens (only from a cache made with priors)
+    pose_lags   int64 (T, K, 3) the previous K frames' pose bins, lag 1 first (only for ``lags`` K > 1:
+                              a ``motion_prior_order`` K model); before a scene's start, its first
+                              frame's zero-motion bins
 
 The pose bins of a scene's first frame are those of zero motion (what the cache stores for it),
 and ``pose_valid`` keeps them out of the pose loss.
@@ -33,9 +36,11 @@ __all__ = ["TokenWindows", "collate_token_windows"]
 class TokenWindows(Dataset):
     """Windows of ``window`` frames over the scenes of the token cache in ``cache_dir``."""
 
-    def __init__(self, cache_dir: str | Path, window: int, stride: int = 1, tokenizer: Any | None = None) -> None:
-        if window < 1 or stride < 1:
-            raise ValueError(f"TokenWindows: window and stride must be >= 1, got {window}, {stride}")
+    def __init__(self, cache_dir: str | Path, window: int, stride: int = 1, tokenizer: Any | None = None,
+                 lags: int = 1) -> None:
+        if window < 1 or stride < 1 or lags < 1:
+            raise ValueError(f"TokenWindows: window, stride and lags must be >= 1, got {window}, {stride}, {lags}")
+        self.lags = int(lags)
         self.cache_dir = Path(cache_dir)
         self.manifest = load_token_cache(self.cache_dir, tokenizer)
         self.motion = MotionTokenizer.load(self.cache_dir / self.manifest["motion_tokenizer"])
@@ -80,7 +85,14 @@ class TokenWindows(Dataset):
         }
         if self.has_priors:
             item["prior"] = torch.from_numpy(self._prior[s][sl].astype(np.int64))
+        if self.lags > 1:
+            t = np.arange(t0, t0 + self.window)[:, None] - np.arange(1, self.lags + 1)[None, :]  # (T, K)
+            item["pose_lags"] = torch.from_numpy(pose[np.maximum(t, 0)])
         return item
+
+    def scene_motions(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Every scene's (pose bins (T, 3) int64, motion valid (T,) bool): what a pose prior is fitted on."""
+        return list(zip(self._pose, self._valid))
 
 
 def collate_token_windows(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:

@@ -120,11 +120,16 @@ class _Priors:
     """The ego-motion priors of the frame being generated (:mod:`occtens.world.prior`): the start
     block's (the previous pose) and, once the frame's pose is drawn, every other block's."""
 
-    def __init__(self, model: TENSFormer, prior_fn: PriorFn | None, f: int, prev_pose_B3: Tensor | None) -> None:
-        self.model, self.prior_fn, self.f, self.prev_pose = model, prior_fn, f, prev_pose_B3
+    def __init__(self, model: TENSFormer, prior_fn: PriorFn | None, f: int, pose_hist: list[Tensor] | None) -> None:
+        K = model.cfg.motion_prior_order
+        self.model, self.prior_fn, self.f = model, prior_fn, f
+        self.prev_pose = None if pose_hist is None else pose_hist[-1]
+        # the previous K frames' bins (lag 1 first; a history shorter than K repeats its first frame)
+        self.lags = (None if pose_hist is None or K == 1
+                     else torch.stack([pose_hist[max(len(pose_hist) - j, 0)] for j in range(1, K + 1)], dim=1))
         if model.cfg.warp_prior and prior_fn is None:
             raise ValueError("this world model has a warp prior: the generation loop needs a prior function")
-        self.emb = model.prior_embedding(None, prev_pose_B3)
+        self.emb = model.prior_embedding(None, self.prev_pose)
 
     def after_pose(self, pose_bins_B3: Tensor) -> None:
         if self.model.cfg.warp_prior:
@@ -140,7 +145,7 @@ def _tens_frame(model: TENSFormer, tokenizer: object, eng: _CachedEngine | _Unca
     h = eng.step(model.embed_generation_block(model.start_block(B), 0, t, ctx, pri.emb), 0)
     pose_bins = None
     if model.P:
-        pose_bins = choose("pose", model.pose_logits(h[:, 0], pri.prev_pose), f, 0)
+        pose_bins = choose("pose", model.pose_logits(h[:, 0], pri.prev_pose, pri.lags), f, 0)
         pri.after_pose(pose_bins)
         h = eng.step(model.embed_generation_block(model.embed_pose(pose_bins)[:, None], 1, t, ctx, pri.emb), 1)
     f_hat = None
@@ -164,7 +169,7 @@ def _ntp_frame(model: TENSFormer, eng: _CachedEngine | _UncachedEngine, ctx: Ten
     pose_bins, tokens = None, []
     for j in range(model.N):
         if j < model.P:
-            pose_bins = choose("pose", model.pose_logits(h[:, 0], pri.prev_pose), f, 0)
+            pose_bins = choose("pose", model.pose_logits(h[:, 0], pri.prev_pose, pri.lags), f, 0)
             pri.after_pose(pose_bins)
             x = model.embed_pose(pose_bins)[:, None]
         else:
@@ -218,7 +223,7 @@ def run_generation(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, h
             n = keep
         t = n
         eng.begin(ctx)
-        pri = _Priors(model, prior_fn, f, None if pose_hist is None else pose_hist[-1])
+        pri = _Priors(model, prior_fn, f, pose_hist)
         if cfg.variant == "ntp":
             occ, pose_bins = _ntp_frame(model, eng, ctx, t, f, choose, pri)
         else:

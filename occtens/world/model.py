@@ -124,6 +124,10 @@ class TENSFormer(nn.Module):
         if cfg.motion_prior and not gaussian:  # the previous pose's embedding scores its own bins highest from the start
             for head, emb in zip(self.pose_heads, self.pose_emb):
                 head.weight = emb.weight
+        if cfg.motion_prior_order > 1:  # (3 K + 1, 3): lags 1..K (dx, dy, dtheta each), then a constant
+            ar = torch.zeros(3 * cfg.motion_prior_order + 1, 3)
+            ar[:3] = torch.eye(3)  # until fitted: constant velocity, as order 1
+            self.register_buffer("pose_ar", ar)  # persistent: fitted once, saved with the weights
         self.register_buffer("frame_emb", _frame_embedding(cfg), persistent=False)  # (N, D)
         self.register_buffer("time_emb", sincos_1d(torch.arange(cfg.context_frames), D), persistent=False)
         self._init_weights()
@@ -248,14 +252,35 @@ class TENSFormer(nn.Module):
             return F.linear(h_BLD, self.occ_head.weight, self.occ_head.bias) * self.cfg.width ** -0.5
         return self.occ_head(h_BLD)
 
-    def pose_logits(self, h_BD: Tensor, prev_pose_B3: Tensor | None = None) -> list[Tensor]:
+    def pose_centre(self, pose_lags_BK3: Tensor | None) -> Tensor:
+        """(..., K, 3) pose bins of the previous K frames (lag 1 first) -> (..., 3) float centres in
+        bins: the fitted autoregression ``pose_ar`` (``motion_prior_order`` K > 1), in float32 (or
+        float64) outside any autocast, like the Gaussian head it feeds."""
+        K = self.cfg.motion_prior_order
+        if pose_lags_BK3 is None or pose_lags_BK3.shape[-2:] != (K, 3):
+            got = None if pose_lags_BK3 is None else tuple(pose_lags_BK3.shape)
+            raise ValueError(f"this world model's pose prior reads the previous {K} frames' pose bins: "
+                             f"give pose_lags of shape (..., {K}, 3), got {got}")
+        dt = torch.promote_types(self.pose_ar.dtype, torch.float32)
+        with torch.autocast(pose_lags_BK3.device.type, enabled=False):
+            x = pose_lags_BK3.flatten(-2).to(dt)
+            return x @ self.pose_ar[:-1].to(dt) + self.pose_ar[-1].to(dt)
+
+    def pose_logits(self, h_BD: Tensor, prev_pose_B3: Tensor | None = None,
+                    pose_lags_BK3: Tensor | None = None) -> list[Tensor]:
         """Logits [(..., V_x), (..., V_y), (..., V_theta)] of the pose bins from the start position's
         hidden state; a Gaussian head with ``motion_prior`` centres them on the previous pose bins
-        ``prev_pose_B3`` (..., 3)."""
+        ``prev_pose_B3`` (..., 3), or with ``motion_prior_order`` K > 1 on :meth:`pose_centre` of
+        the previous K frames' bins ``pose_lags_BK3`` (..., K, 3)."""
         if self.pose_heads is None:
             raise ValueError("this world model has no pose token (pose_token=False)")
         if self.cfg.pose_head == "gaussian":
-            centres = self._prev_pose(prev_pose_B3).unbind(-1) if self.cfg.motion_prior else (None,) * 3
+            if self.cfg.motion_prior_order > 1:
+                centres = self.pose_centre(pose_lags_BK3).unbind(-1)
+            elif self.cfg.motion_prior:
+                centres = self._prev_pose(prev_pose_B3).unbind(-1)
+            else:
+                centres = (None,) * 3
             return [head(h_BD, c) for head, c in zip(self.pose_heads, centres)]
         if self.cfg.motion_prior:  # tied to the pose embeddings: scaled like the tied occupancy head
             return [head(h_BD) * self.cfg.width ** -0.5 for head in self.pose_heads]
@@ -263,7 +288,8 @@ class TENSFormer(nn.Module):
 
     # ------------------------------------------------------------------ training
     def forward(self, occ_idx_BTL: Tensor, pose_bins_BT3: Tensor | None, next_in_BTMC: Tensor | None,
-                prior_BTL: Tensor | None = None, prev_pose_BT3: Tensor | None = None) -> WorldLogits:
+                prior_BTL: Tensor | None = None, prev_pose_BT3: Tensor | None = None,
+                pose_lags_BTK3: Tensor | None = None) -> WorldLogits:
         """Teacher-forced logits of every frame of the window in one pass.
 
         ``occ_idx_BTL``: scene tokens (:func:`flatten_scales` per frame); ``pose_bins_BT3``: motion
@@ -271,7 +297,8 @@ class TENSFormer(nn.Module):
         teacher-forcing inputs per frame (unused by NTP). Frame t is predicted from G_{t-1} (the BOS
         for t = 0). Without a pose token the pose logits are None. ``prior_BTL`` (warp-prior scene
         tokens) and ``prev_pose_BT3`` (the previous frame's pose bins) are the ego-motion priors
-        of a model with ``warp_prior`` / ``motion_prior`` (:mod:`occtens.world.prior`).
+        of a model with ``warp_prior`` / ``motion_prior`` (:mod:`occtens.world.prior`);
+        ``pose_lags_BTK3`` the previous K frames' pose bins of a ``motion_prior_order`` K > 1 model.
         """
         B, T, L = occ_idx_BTL.shape
         N, D, P = self.N, self.cfg.width, self.P
@@ -286,7 +313,8 @@ class TENSFormer(nn.Module):
             gen = gen + ctx
         h3 = self.generation(torch.cat([ctx, gen], dim=2).reshape(B * T, 2 * N, D), self.generation_block_ends())
         h3 = h3[:, N:].reshape(B, T, N, D)
-        return WorldLogits((self.occ_logits(h3[:, :, P:]), self.pose_logits(h3[:, :, 0], prev_pose_BT3) if P else None))
+        return WorldLogits((self.occ_logits(h3[:, :, P:]), self.pose_logits(h3[:, :, 0], prev_pose_BT3, pose_lags_BTK3)
+                                                       if P else None))
 
     # ------------------------------------------------------------------ inference steps
     def new_temporal_caches(self, batch: int, dtype: torch.dtype, device: torch.device | str) -> list[KVCache]:

@@ -15,7 +15,10 @@ Both priors are inputs of stack 3 that a tied head reads as "this token" from th
   token cache stores the priors); generation uses the last true frame it has, the last history
   frame, re-rendered from the accumulated generated poses (:class:`WarpPrior`).
 - **motion prior** of frame t: the pose bins of frame t-1 (constant velocity), added to the start
-  position that predicts frame t's pose.
+  position that predicts frame t's pose. With ``motion_prior_order`` K > 1 the Gaussian pose
+  head's centre is a linear autoregression on frames t-1 .. t-K (:func:`fit_pose_autoregression`):
+  on the synthetic world an order-2 fit predicts the next motion about twice as well as constant
+  velocity, which 1200 batch-1 steps did not teach the head's offset (docs/experiments.md).
 
 A scene's first frame has no previous frame: its warp prior is the tokens of an all-free grid.
 The token-level functions (:mod:`occtens.tokenizer.prior`) sit below the world model, with the
@@ -34,7 +37,7 @@ from occtens.data.warp import se2_from_motion
 from occtens.tokenizer.prior import warped_tokens
 from occtens.world.model import flatten_scales
 
-__all__ = ["WarpPrior"]
+__all__ = ["WarpPrior", "fit_pose_autoregression"]
 
 
 class WarpPrior:
@@ -59,3 +62,36 @@ class WarpPrior:
         with torch.autocast(device_type=pose_bins_B3.device.type, enabled=False):
             return flatten_scales(warped_tokens(self.tokenizer, self.last.to(pose_bins_B3.device), self.pose_B33,
                                                 self.grid))
+
+
+def fit_pose_autoregression(scenes: list[tuple[np.ndarray, np.ndarray]], order: int,
+                            ridge: float = 1.0) -> tuple[np.ndarray, dict]:
+    """Least-squares AR(``order``) of the pose bins: bins_t ~ sum_j bins_{t-j} A_j + c.
+
+    ``scenes``: per scene (pose bins (T, 3), motion valid (T,)), as
+    :meth:`occtens.world.data.TokenWindows.scene_motions` gives. Fitted on every frame whose own
+    and ``order`` previous motions are real (a scene's first frame has none), in float64, with a
+    ridge of weight ``ridge`` (in squared bins) pulling the coefficients towards constant velocity:
+    a handful of frames, or motions that never vary, then give constant velocity rather than a
+    singular fit. Uniform bins make this a linear predictor of the motions themselves. Returns
+    (coefficients (3 order + 1, 3): lag 1's three rows first, the constant last, the layout of
+    ``TENSFormer.pose_ar``; a report with the rows used and the mean absolute one-step error in
+    bins of the fit and of constant velocity).
+    """
+    if order < 1 or ridge < 0:
+        raise ValueError(f"fit_pose_autoregression: order must be >= 1 and ridge >= 0, got {order}, {ridge}")
+    n_coef = 3 * order + 1
+    X, Y = [np.zeros((0, n_coef))], [np.zeros((0, 3))]
+    for pose, valid in scenes:
+        pose = np.asarray(pose, dtype=np.float64)
+        valid = np.asarray(valid, dtype=bool)
+        for t in range(order, len(pose)):
+            if valid[t - order:t + 1].all():
+                X.append(np.concatenate([pose[t - j] for j in range(1, order + 1)] + [np.ones(1)])[None])
+                Y.append(pose[t][None])
+    Xa, Ya = np.concatenate(X), np.concatenate(Y)
+    cv = np.zeros((n_coef, 3))
+    cv[:3] = np.eye(3)
+    coef = np.linalg.solve(Xa.T @ Xa + ridge * np.eye(n_coef), Xa.T @ Ya + ridge * cv)
+    mae = lambda pred: np.abs(pred - Ya).mean(0).round(3).tolist() if len(Ya) else [0.0] * 3  # noqa: E731
+    return coef, {"rows": len(Xa), "mae": mae(Xa @ coef), "mae_cv": mae(Xa @ cv)}

@@ -57,7 +57,12 @@ def window_priors(model: TENSFormer, occ, pose, seed: int = 11) -> dict:
         return {}
     g = torch.Generator().manual_seed(seed)
     prior = torch.randint(0, cfg.codebook_size, occ.shape, generator=g)
-    return {"prior_BTL": prior, "prev_pose_BT3": torch.cat([pose[:, :1], pose[:, :-1]], dim=1)}
+    out = {"prior_BTL": prior, "prev_pose_BT3": torch.cat([pose[:, :1], pose[:, :-1]], dim=1)}
+    K = cfg.motion_prior_order
+    if K > 1:  # lag j of frame t: frame max(t - j, 0), as TokenWindows and the generation loop take them
+        t = torch.arange(pose.shape[1])[:, None] - torch.arange(1, K + 1)[None, :]
+        out["pose_lags_BTK3"] = pose[:, t.clamp(min=0)]
+    return out
 
 
 def prior_fn_of(pri: dict, H: int):

@@ -45,15 +45,20 @@ VARIANTS = [dict(), dict(variant="ntp"), dict(variant="nondecomposed"), dict(pos
             dict(guidance_residual=True, tie_embeddings=True), dict(variant="ntp", guidance_residual=True),
             dict(guidance_residual=True, tie_embeddings=True, warp_prior=True, motion_prior=True),
             dict(variant="ntp", warp_prior=True, motion_prior=True), dict(pose_head="gaussian"),
-            dict(guidance_residual=True, tie_embeddings=True, warp_prior=True, motion_prior=True, pose_head="gaussian")]
+            dict(guidance_residual=True, tie_embeddings=True, warp_prior=True, motion_prior=True, pose_head="gaussian"),
+            dict(guidance_residual=True, tie_embeddings=True, warp_prior=True, motion_prior=True, pose_head="gaussian",
+                 motion_prior_order=2)]
 VARIANT_IDS = ["tens", "ntp", "nondecomposed", "no-pose", "residual-tied", "ntp-residual", "priors", "ntp-priors",
-               "gaussian", "gaussian-priors"]
+               "gaussian", "gaussian-priors", "gaussian-ar2"]
 
 
 @pytest.fixture(scope="module", params=VARIANTS, ids=VARIANT_IDS)
 def variant_world(request, tiny_tokenizer):
     torch.manual_seed(2)
-    return TENSFormer(tiny_world_config(tiny_tokenizer, **request.param)).eval()
+    model = TENSFormer(tiny_world_config(tiny_tokenizer, **request.param)).eval()
+    if model.cfg.motion_prior_order > 1:  # a fitted-looking autoregression, not the identity it starts as
+        model.pose_ar.copy_(torch.randn(model.pose_ar.shape, generator=torch.Generator().manual_seed(4)))
+    return model
 
 
 def _changed_outputs(model, tok, frame: int, pos: int):
