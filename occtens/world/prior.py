@@ -71,7 +71,7 @@ def fit_pose_autoregression(scenes: list[tuple[np.ndarray, np.ndarray]], order: 
     ``scenes``: per scene (pose bins (T, 3), motion valid (T,)), as
     :meth:`occtens.world.data.TokenWindows.scene_motions` gives. Fitted on every frame whose own
     and ``order`` previous motions are real (a scene's first frame has none), in float64, with a
-    ridge of weight ``ridge`` (in squared bins) pulling the coefficients towards constant velocity:
+    ridge of weight ``ridge`` pulling the lag coefficients towards constant velocity:
     a handful of frames, or motions that never vary, then give constant velocity rather than a
     singular fit. Uniform bins make this a linear predictor of the motions themselves. Returns
     (coefficients (3 order + 1, 3): lag 1's three rows first, the constant last, the layout of
@@ -92,6 +92,9 @@ def fit_pose_autoregression(scenes: list[tuple[np.ndarray, np.ndarray]], order: 
     Xa, Ya = np.concatenate(X), np.concatenate(Y)
     cv = np.zeros((n_coef, 3))
     cv[:3] = np.eye(3)
-    coef = np.linalg.solve(Xa.T @ Xa + ridge * np.eye(n_coef), Xa.T @ Ya + ridge * cv)
+    # the constant is barely penalised (a motion's mean is not a deviation from constant velocity);
+    # its 1e-6 keeps the system solvable with no rows at all
+    penalty = np.diag(np.r_[np.full(n_coef - 1, ridge), 1e-6])
+    coef = np.linalg.solve(Xa.T @ Xa + penalty, Xa.T @ Ya + penalty @ cv)
     mae = lambda pred: np.abs(pred - Ya).mean(0).round(3).tolist() if len(Ya) else [0.0] * 3  # noqa: E731
     return coef, {"rows": len(Xa), "mae": mae(Xa @ coef), "mae_cv": mae(Xa @ cv)}

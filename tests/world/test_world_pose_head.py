@@ -1,18 +1,22 @@
 """The ordinal pose head (``WorldConfig.pose_head="gaussian"``, occtens.world.pose): logits against
 the hand formula, float32 under bf16 autocast, an embedding whose unseen bins keep the smooth part,
 a head that extrapolates a learnt offset to bins it never saw, and an untrained prior model that
-predicts constant velocity at any bin, the vocabulary's edge included."""
+predicts constant velocity at any bin, the vocabulary's edge included; the fitted pose
+autoregression (``motion_prior_order``) against a known process, its fallback, and the head
+following it."""
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from occtens.world.config import WorldConfig
 from occtens.world.model import TENSFormer
 from occtens.world.pose import GaussianBinHead, OrdinalEmbedding
+from occtens.world.prior import fit_pose_autoregression
 
 from .conftest import random_window, tiny_world_config, window_priors
 
@@ -127,3 +131,88 @@ def test_pose_head_is_validated(tiny_tokenizer):
     with pytest.raises(ValueError, match="previous frame's pose bins"):
         model.pose_logits(torch.zeros(1, model.cfg.width))
     assert not math.isnan(model.pose_logits(torch.zeros(1, model.cfg.width), torch.zeros(1, 3).long())[0].sum().item())
+
+
+# ---------------------------------------------------------------- the fitted pose autoregression (motion_prior_order)
+
+def _ar2_scene(T: int, seed: int, noise: float = 2.0):
+    """Pose bins of an AR(2) process with cross-component terms (floats; the fit does not need ints)."""
+    g = np.random.default_rng(seed)
+    A1 = np.array([[1.6, 0.0, 0.1], [0.0, 0.5, 0.2], [0.0, 0.3, 0.9]])
+    A2 = np.array([[-0.65, 0.0, 0.0], [0.0, 0.1, 0.0], [0.0, 0.0, -0.2]])
+    c = np.array([2.0, 14.0, 20.0])
+    x = [np.array([60.0, 32.0, 64.0]), np.array([61.0, 31.0, 63.0])]
+    for _ in range(T - 2):
+        x.append(x[-1] @ A1 + x[-2] @ A2 + c + noise * g.standard_normal(3))
+    return np.stack(x), np.vstack([A1, A2, c[None]])
+
+
+def test_pose_autoregression_recovers_a_known_process():
+    scenes, truth = [], None
+    for s in range(16):
+        pose, truth = _ar2_scene(120, s)
+        scenes.append((pose, np.r_[False, np.ones(119, bool)]))
+    coef, rep = fit_pose_autoregression(scenes, 2)
+    assert coef.shape == (7, 3) and rep["rows"] == 16 * 117  # frames 3..119: frame 0 has no real motion
+    assert np.abs(coef[:6] - truth[:6]).max() < 0.1
+    assert all(m < 1.7 and m < cv for m, cv in zip(rep["mae"], rep["mae_cv"]))  # noise 2: E|e| = 1.6
+    # without the ridge: ordinary least squares on the same rows, by an independent solver
+    X = np.concatenate([np.c_[p[2:-1], p[1:-2], np.ones(len(p) - 3)] for p, _ in scenes])
+    Y = np.concatenate([p[3:] for p, _ in scenes])
+    ols, _ = fit_pose_autoregression(scenes, 2, ridge=0.0)
+    assert np.allclose(ols, np.linalg.lstsq(X, Y, rcond=None)[0], atol=1e-8)
+    assert np.abs(coef - ols).max() < 0.01  # the default ridge is negligible beside 1872 rows
+
+
+def test_pose_autoregression_skips_frames_without_real_history_and_falls_back_to_constant_velocity():
+    pose, _ = _ar2_scene(40, 1)
+    valid = np.ones(40, bool)
+    valid[0] = False
+    bad, bad_valid = pose.copy(), valid.copy()
+    bad[20] = 1e4  # a frame without a real motion (a placeholder), its value must not matter ...
+    bad_valid[20] = False  # ... neither as a target nor as a lag of frames 21 and 22
+    b, rep = fit_pose_autoregression([(bad, bad_valid)], 2)
+    # the same rows as two scenes cut at the placeholder (frames 3..19 and 23..39)
+    a, rep_a = fit_pose_autoregression([(pose[:20], valid[:20]), (bad[20:], bad_valid[20:])], 2)
+    assert rep["rows"] == rep_a["rows"] == 37 - 3 and np.allclose(a, b, atol=1e-9)
+    cv, rep0 = fit_pose_autoregression([(pose[:2], valid[:2])], 2)  # no frame with two previous motions
+    assert rep0["rows"] == 0 and np.array_equal(cv[:3], np.eye(3)) and not cv[3:].any()
+
+
+def test_pose_centre_is_the_autoregression_and_the_untrained_head_follows_it():
+    """With the head's own offset zeroed, greedy pose bins are the autoregression's prediction:
+    here constant acceleration in dx (2 lag1 - lag2), lag 1 for dy, dtheta from dy's lag."""
+    torch.manual_seed(0)
+    cfg = WorldConfig(width=32, heads=2, temporal_layers=1, spatial_layers=1, generation_layers=1, scales=(1, 2),
+                      codebook_size=16, code_dim=4, motion_bins=(128, 64, 128), history=2, future=1, context_frames=3,
+                      motion_prior=True, pose_head="gaussian", motion_prior_order=2)
+    model = TENSFormer(cfg).eval()
+    ar = torch.zeros(7, 3)
+    ar[0, 0], ar[3, 0] = 2.0, -1.0  # dx_t = 2 dx_{t-1} - dx_{t-2}
+    ar[1, 1] = 1.0
+    ar[1, 2], ar[6, 2] = 1.0, 10.0  # dtheta_t = dy_{t-1} + 10
+    with torch.no_grad():
+        model.pose_ar.copy_(ar)
+        for head in model.pose_heads:
+            head.proj.weight.zero_()
+            head.proj.bias.zero_()
+    lags = torch.tensor([[[50, 20, 7], [47, 3, 100]], [[90, 40, 0], [100, 1, 1]]])  # (B, K=2, 3), lag 1 first
+    want = torch.tensor([[53.0, 20.0, 30.0], [80.0, 40.0, 50.0]])
+    assert torch.equal(model.pose_centre(lags), want)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert model.pose_centre(lags).dtype == torch.float32
+        logits = model.pose_logits(torch.randn(2, 32), lags[:, 0], lags)
+    assert torch.stack([lg.argmax(-1) for lg in logits], -1).tolist() == want.long().tolist()
+    with pytest.raises(ValueError, match="previous 2 frames"):
+        model.pose_logits(torch.randn(2, 32), lags[:, 0], lags[:, :1])
+
+
+def test_motion_prior_order_is_validated():
+    base = dict(motion_prior=True, pose_head="gaussian")
+    with pytest.raises(ValueError, match="motion_prior_order must be 1"):
+        WorldConfig(motion_prior_order=0, **base).validate()
+    with pytest.raises(ValueError, match="needs motion_prior=True and pose_head='gaussian'"):
+        WorldConfig(motion_prior_order=2, motion_prior=True).validate()
+    with pytest.raises(ValueError, match="below context_frames"):
+        WorldConfig(motion_prior_order=3, context_frames=3, history=2, **base).validate()
+    WorldConfig(motion_prior_order=2, **base).validate()
