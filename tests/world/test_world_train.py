@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -21,7 +22,9 @@ from occtens.presets import get_preset
 from occtens.train.world_stage import progressive_scales, world_loss
 from occtens.world import load_world
 from occtens.world.config import WorldRecipe
+from occtens.world.data import TokenWindows
 from occtens.world.model import WorldLogits
+from occtens.world.prior import fit_pose_autoregression
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -151,3 +154,32 @@ def test_world_loss_hand_computed():
     assert float(n) == 1 and math.isclose(float(s), math.log(60), rel_tol=1e-5)
     assert math.isclose(float(loss), math.log(V) + math.log(60) / 2, rel_tol=1e-5)  # pose: mean over all 2 frames
     assert float(m["acc_s1"]) == 0.5 and float(m["acc_pose"][0]) == 1.0
+
+
+def test_pose_autoregression_is_fitted_once_and_kept_by_resume(tiny_runs, tmp_path):
+    """A ``motion_prior_order`` 2 run fits its pose prior to the train cache's motions before the
+    first step (what ``fit_pose_autoregression`` gives on them, not the constant-velocity start),
+    saves it with the weights, and a resumed run keeps it (same weights as an uninterrupted run)."""
+    index, tok = tiny_runs
+    ar = ["--set", "world.motion_prior=true", "--set", "world.pose_head=gaussian", "--set", "world.motion_prior_order=2",
+          "--max-steps", "4"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    base = ["train", "world", "--preset", "tiny", "--data", str(index), "--tokenizer", str(tok), "--no-progress",
+            "--no-tensorboard"]
+    assert main([*base, "--out", str(a), *ar]) == 0
+    model, _, _ = load_world(a)
+    ds = TokenWindows(a / "tokens" / "train", window=4, lags=2)
+    want, rep = fit_pose_autoregression(ds.scene_motions(), 2)
+    assert rep["rows"] > 0 and not np.allclose(want[:3], np.eye(3))
+    assert torch.allclose(model.pose_ar, torch.from_numpy(want).float(), atol=1e-5)
+    item = ds[1]  # lag j of frame t is frame t - j of the scene, the scene's first frame before its start
+    pose, _ = ds.scene_motions()[ds.windows[1][0]]
+    t0 = ds.windows[1][1]
+    for t in range(4):
+        for j in (1, 2):
+            assert item["pose_lags"][t, j - 1].tolist() == pose[max(t0 + t - j, 0)].tolist()
+    assert main([*base, "--out", str(b), *ar, "--max-minutes", "0.000001"]) == 0
+    assert main(["train", "world", "--data", str(index), "--tokenizer", str(tok), "--out", str(b), "--resume",
+                 "--max-minutes", "60", "--no-progress", "--no-tensorboard"]) == 0
+    wa, wb = load_file(a / "model.safetensors"), load_file(b / "model.safetensors")
+    assert "pose_ar" in wa and all(torch.equal(wa[k], wb[k]) for k in wa)
