@@ -155,6 +155,7 @@ class WorldStage(TrainStage):
         self.tokenizer_record = tokenizer_record
         self.train_split, self.val_split = train_split, val_split
         self.scales_in_loss = self.cfg.num_scales
+        self._train_windows: TokenWindows | None = None
 
     def build_model(self) -> nn.Module:
         return TENSFormer(self.cfg)
@@ -171,7 +172,10 @@ class WorldStage(TrainStage):
         return ds
 
     def train_dataset(self) -> TokenWindows:
-        return self._windows(self.train_split)
+        """Loaded once: the trainer's data and the pose prior's fit (:meth:`on_fit_start`) share it."""
+        if self._train_windows is None:
+            self._train_windows = self._windows(self.train_split)
+        return self._train_windows
 
     def val_dataset(self) -> TokenWindows | None:
         return None if self.val_split is None else self._windows(self.val_split)
@@ -185,8 +189,7 @@ class WorldStage(TrainStage):
     def on_fit_start(self, model: nn.Module, run_dir: Path, env: DistEnv, resumed: bool) -> None:
         self.tokenizer.to(env.device)
         if self.cfg.motion_prior_order > 1 and not resumed:  # a resumed run restores the fitted prior
-            ds = self._windows(self.train_split)
-            ar, report = fit_pose_autoregression(ds.scene_motions(), self.cfg.motion_prior_order)
+            ar, report = fit_pose_autoregression(self.train_dataset().scene_motions(), self.cfg.motion_prior_order)
             model.pose_ar.copy_(torch.from_numpy(ar))
             if env.is_main:
                 print(f"[world] pose prior: order-{self.cfg.motion_prior_order} autoregression fitted on "

@@ -40,7 +40,7 @@ from torch import Tensor, nn
 
 from occtens.world.config import WorldConfig
 from occtens.world.layers import KVCache, Stack, sincos_1d
-from occtens.world.pose import GaussianBinHead, OrdinalEmbedding
+from occtens.world.pose import GaussianBinHead, OrdinalEmbedding, constant_velocity_autoregression
 
 __all__ = ["TENSFormer", "WorldLogits", "flatten_scales", "unflatten_scales"]
 
@@ -125,9 +125,9 @@ class TENSFormer(nn.Module):
             for head, emb in zip(self.pose_heads, self.pose_emb):
                 head.weight = emb.weight
         if cfg.motion_prior_order > 1:  # (3 K + 1, 3): lags 1..K (dx, dy, dtheta each), then a constant
-            ar = torch.zeros(3 * cfg.motion_prior_order + 1, 3)
-            ar[:3] = torch.eye(3)  # until fitted: constant velocity, as order 1
-            self.register_buffer("pose_ar", ar)  # persistent: fitted once, saved with the weights
+            # until fitted: constant velocity, as order 1; persistent: fitted once, saved with the weights
+            ar = constant_velocity_autoregression(cfg.motion_prior_order)
+            self.register_buffer("pose_ar", torch.from_numpy(ar).float())
         self.register_buffer("frame_emb", _frame_embedding(cfg), persistent=False)  # (N, D)
         self.register_buffer("time_emb", sincos_1d(torch.arange(cfg.context_frames), D), persistent=False)
         self._init_weights()

@@ -27,13 +27,23 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from occtens.world.layers import sincos_1d
 
-__all__ = ["OrdinalEmbedding", "GaussianBinHead"]
+__all__ = ["OrdinalEmbedding", "GaussianBinHead", "constant_velocity_autoregression"]
+
+
+def constant_velocity_autoregression(order: int) -> np.ndarray:
+    """(3 order + 1, 3) float64 coefficients of a pose autoregression (``TENSFormer.pose_ar``'s
+    layout: lag 1's rows for dx, dy, dtheta first, then lags 2..order, the constant last) that
+    predicts the previous frame's bins: constant velocity."""
+    coef = np.zeros((3 * order + 1, 3))
+    coef[:3] = np.eye(3)
+    return coef
 
 
 class OrdinalEmbedding(nn.Module):

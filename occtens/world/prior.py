@@ -36,6 +36,7 @@ from torch import Tensor
 from occtens.data.warp import se2_from_motion
 from occtens.tokenizer.prior import warped_tokens
 from occtens.world.model import flatten_scales
+from occtens.world.pose import constant_velocity_autoregression
 
 __all__ = ["WarpPrior", "fit_pose_autoregression"]
 
@@ -90,8 +91,7 @@ def fit_pose_autoregression(scenes: list[tuple[np.ndarray, np.ndarray]], order: 
                 X.append(np.concatenate([pose[t - j] for j in range(1, order + 1)] + [np.ones(1)])[None])
                 Y.append(pose[t][None])
     Xa, Ya = np.concatenate(X), np.concatenate(Y)
-    cv = np.zeros((n_coef, 3))
-    cv[:3] = np.eye(3)
+    cv = constant_velocity_autoregression(order)
     # the constant is barely penalised (a motion's mean is not a deviation from constant velocity);
     # its 1e-6 keeps the system solvable with no rows at all
     penalty = np.diag(np.r_[np.full(n_coef - 1, ridge), 1e-6])
