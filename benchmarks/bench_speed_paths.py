@@ -4,11 +4,14 @@ At a preset's sizes with random weights, old and new run alternately, median wal
 
 - ``decode``: ``decode_labels`` of ``--frames`` frames: the NCHW decoder and full-logits argmax it
   replaced (reference below) against the channels-last decoder with blocked SiLU / head / argmax;
+- ``encode``: ``encode`` of 4 history frames (float32 under any autocast, so timed once): the
+  NCHW encoder it replaced at ``patch = 1`` (the embedded input copied to NCHW before the first
+  conv; reference below) against the channels-last encoder; also prints how many codes agree;
 - ``generate``: the 6-frame generation loop under bf16 autocast with float32 KV caches (the old
   choice: bf16 keys and values stored as float32, the cached prefix cast back at every step)
   against bf16 caches; fp32 is timed too (no change there: the caches were already its dtype).
 
-    python benchmarks/bench_speed_paths.py --preset paper --threads 1 [--only decode,generate]
+    python benchmarks/bench_speed_paths.py --preset paper --threads 1 [--only encode,decode,generate]
 """
 
 from __future__ import annotations
@@ -57,6 +60,16 @@ def old_decode_labels(tok: SceneTokenizer, f_hat_BCSS: torch.Tensor) -> torch.Te
     return _from_voxel_order(pred, f_hat_BCSS.shape[0], tok.grid.shape, tok.cfg.patch)
 
 
+@torch.no_grad()
+def old_encode(tok: SceneTokenizer, labels_BXYZ: torch.Tensor) -> list[torch.Tensor]:
+    """The replaced path (``patch = 1``): the embedded labels copied to a contiguous NCHW tensor, so
+    every conv of the encoder ran NCHW with oneDNN's reorders around it."""
+    B, X, Y, Z = labels_BXYZ.shape
+    x = tok.class_embed(labels_BXYZ.long()).reshape(B, X, Y, -1).permute(0, 3, 1, 2).contiguous()
+    with torch.autocast(device_type=x.device.type, enabled=False):
+        return tok.quantizer.encode(tok.encoder(x))
+
+
 def _row(name: str, t: dict[str, tuple[float, float]]) -> None:
     print(f"{name:26s} " + "  ".join(f"{k} old {o:7.3f} s new {n:7.3f} s = {o / n:4.2f}x" for k, (o, n) in t.items()))
     sys.stdout.flush()
@@ -68,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--frames", type=int, default=6, help="frames decoded at once (the forecast's)")
-    ap.add_argument("--only", default="decode,generate")
+    ap.add_argument("--only", default="encode,decode,generate")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     only = set(args.only.split(","))
@@ -76,6 +89,16 @@ def main(argv: list[str] | None = None) -> int:
     for dtype in ("fp32", "bf16"):
         su = forecast_setup(args.preset, dtype=dtype)
         tok = su.tok
+        if "encode" in only and dtype == "fp32":
+            if tok.cfg.patch != 1:
+                print("encode: the preset folds patches (its encoder was channels-last before): nothing to compare")
+            else:
+                labels = su.inputs[0]  # (H, X, Y, Z): the history frames (random labels)
+                a, b = old_encode(tok, labels), tok.encode(labels)
+                same = sum(int((x == y).sum()) for x, y in zip(a, b)) / sum(x.numel() for x in a)
+                _row(f"encode {labels.shape[0]} frames", _compare(lambda: old_encode(tok, labels),
+                                                                  lambda: tok.encode(labels), args.repeats))
+                print(f"  codes equal: {100 * same:.4f} %")
         with su.autocast():
             if "decode" in only:
                 g = torch.Generator().manual_seed(0)

@@ -365,3 +365,23 @@ def test_decoder_out_hidden_layer_is_on_the_path():
         assert torch.equal(m.decode(f1), m.decode(f2))
     with pytest.raises(ValueError, match="out_hidden"):
         small_cfg(out_hidden=-1)
+
+
+@pytest.mark.parametrize("patch", [1, 2])
+def test_encoder_runs_channels_last_and_equals_the_nchw_reference(patch):
+    """encode_latent feeds the embedding's channels-last view straight to the convs (no NCHW copy):
+    the latent equals the same encoder run on a contiguous NCHW input, built here by hand from the
+    embedding, to float32 rounding (the convs' summation order is all that differs)."""
+    torch.manual_seed(0)
+    cfg = small_cfg(patch=2, channels=(16, 16, 16), stem_kernel=1) if patch == 2 else small_cfg()
+    m = SceneTokenizer(cfg).eval()
+    x = labels()
+    B, X, Y, Z = x.shape
+    p, e = cfg.patch, cfg.embed_dim
+    with torch.no_grad():
+        f = m.encode_latent(x)
+        cols = x.reshape(B, X // p, p, Y // p, p, Z).permute(0, 1, 3, 2, 4, 5)  # (B, X/p, Y/p, i, j, Z)
+        nchw = m.class_embed(cols.long()).reshape(B, X // p, Y // p, -1).permute(0, 3, 1, 2).contiguous()
+        ref = m.encoder(nchw)
+    assert f.is_contiguous(memory_format=torch.channels_last) and ref.is_contiguous()
+    torch.testing.assert_close(f, ref, rtol=1e-5, atol=1e-5)
