@@ -57,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     index = SceneIndex.load(args.data)
     tok = load_tokenizer(args.tokenizer).eval()
     t = time.time()
-    for pred in (BASELINES[args.baseline](index.grid), ThroughTokenizer(BASELINES[args.baseline](index.grid), tok)):
+    base = BASELINES[args.baseline](index.grid)
+    for pred in (base, ThroughTokenizer(base, tok)):
         rep = evaluate(pred, index, ("forecast",))["forecast"]
         print(f"{pred.name:28s} mIoU per step " + " / ".join(f"{x:.2f}" for x in rep["miou"])
               + "   IoU per step " + " / ".join(f"{x:.2f}" for x in rep["iou"]))

@@ -248,8 +248,8 @@ class SceneTokenizer(nn.Module):
         p, e = self.cfg.patch, self.cfg.embed_dim
         # reorder the (cheap) labels so the embedded voxels of a patch sit together: the embedding's
         # output is then already the folded, channels-last conv input (no copy of the wide tensor),
-        # and the whole encoder runs channels-last (oneDNN's native layout: 2x faster than NCHW at
-        # the paper preset, docs/experiments.md "Where the forecast time goes")
+        # and the whole encoder runs channels-last (oneDNN's native layout: the paper preset's 4-frame
+        # encode 1.26x faster than NCHW, docs/experiments.md "Where the forecast time goes")
         lab = _to_voxel_order(labels_BXYZ, p)
         e_ = self.class_embed(lab.long())  # (B, X/p, Y/p[, p, p], Z, e)
         x = e_.reshape(B, X // p, Y // p, p * p * Z * e).permute(0, 3, 1, 2)  # channel = ((i p + j) Z + z) e + k

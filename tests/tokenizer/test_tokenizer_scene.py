@@ -377,7 +377,7 @@ def test_encoder_runs_channels_last_and_equals_the_nchw_reference(patch):
     m = SceneTokenizer(cfg).eval()
     x = labels()
     B, X, Y, Z = x.shape
-    p, e = cfg.patch, cfg.embed_dim
+    p = cfg.patch
     with torch.no_grad():
         f = m.encode_latent(x)
         cols = x.reshape(B, X // p, p, Y // p, p, Z).permute(0, 1, 3, 2, 4, 5)  # (B, X/p, Y/p, i, j, Z)
