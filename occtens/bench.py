@@ -72,8 +72,9 @@ def count_gflop(fn: Any, x: Any) -> tuple[Any, float]:
 
 
 def _world(cfg: WorldConfig, variant: str, pose_token: bool, device: torch.device) -> TENSFormer:
-    """A randomly initialised world model of ``cfg``'s sizes in ``variant``, for timing."""
-    cfg = dataclasses.replace(cfg, variant=variant, pose_token=pose_token)
+    """A randomly initialised world model of ``cfg``'s sizes in ``variant``, for timing (without the pose
+    token: :meth:`WorldConfig.without_pose`, so a preset with ego-motion priors loses them too)."""
+    cfg = dataclasses.replace(cfg if pose_token else cfg.without_pose(), variant=variant)
     return TENSFormer(cfg).to(device).eval().requires_grad_(False)
 
 

@@ -153,7 +153,9 @@ class WorldConfig:
             raise ValueError(f"world.context_frames ({self.context_frames}) must be >= history + 1 "
                              f"({self.history + 1}): the window must hold the history and one new frame")
         if (self.warp_prior or self.motion_prior) and not self.pose_token:
-            raise ValueError("world.warp_prior / motion_prior need the pose token (pose_token=True)")
+            raise ValueError("world.warp_prior / motion_prior need the pose token (pose_token=True); the no-pose "
+                             "ablation of a preset with them also sets world.warp_prior=false, "
+                             "world.motion_prior=false, world.motion_prior_order=1 (WorldConfig.without_pose)")
         if self.pose_head not in POSE_HEADS:
             raise ValueError(f"world.pose_head must be one of {POSE_HEADS}, got {self.pose_head!r}")
         if self.variant not in VARIANTS:
@@ -166,6 +168,14 @@ class WorldConfig:
         if self.motion_prior_order > self.context_frames - 1:
             raise ValueError(f"world.motion_prior_order ({self.motion_prior_order}) must be below context_frames "
                              f"({self.context_frames})")
+
+    def without_pose(self) -> "WorldConfig":
+        """The no-pose-aggregation ablation of this config: no pose token, and so none of what reads
+        it (the warp and motion priors; the pose head's options back to their defaults). Training
+        it from a preset with priors is ``--set world.pose_token=false --set world.warp_prior=false
+        --set world.motion_prior=false --set world.pose_head=categorical --set world.motion_prior_order=1``."""
+        return dataclasses.replace(self, pose_token=False, warp_prior=False, motion_prior=False,
+                                   pose_head="categorical", motion_prior_order=1)
 
     def for_tokenizers(self, tokenizer_cfg: Any, motion_bins: tuple[int, int, int]) -> "WorldConfig":
         """This config with the vocabulary of a scene tokenizer config and a motion tokenizer's bins."""

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
+import torch
+
+from occtens.bench import _world
 from occtens.cli import main
+from occtens.presets import get_preset
 
 KEYS = {"preset", "variant", "dtype", "threads", "device", "encode_s", "generate_s", "decode_s", "total_s",
         "ntp_total_s", "nocache_total_s", "ntp_ratio", "nocache_ratio", "tokens", "gflop", "peak_rss_mib"}
@@ -29,3 +34,16 @@ def test_latency_text_for_a_variant(capsys):
                  "--warmup", "0", "--no-compare", "--dtype", "bf16"]) == 0
     out = capsys.readouterr().out
     assert "tiny nondecomposed+no-pose bf16" in out and "NTP" not in out
+
+
+def test_no_pose_timing_model_of_a_preset_with_priors():
+    """The cpu preset has the ego-motion priors, which read the pose token: its no-pose timing model drops
+    them with it (building it used to fail validation), and keeps every other size."""
+    cfg = dataclasses.replace(get_preset("tiny").world, warp_prior=True, motion_prior=True, pose_head="gaussian",
+                              motion_prior_order=2)
+    m = _world(cfg, "tens", False, torch.device("cpu"))
+    assert not (m.cfg.pose_token or m.cfg.warp_prior or m.cfg.motion_prior)
+    assert m.cfg.tokens_per_frame == cfg.tokens_per_frame - 1
+    assert dataclasses.replace(m.cfg, pose_token=True, warp_prior=True, motion_prior=True, pose_head="gaussian",
+                               motion_prior_order=2) == cfg
+    assert _world(cfg, "nondecomposed", True, torch.device("cpu")).cfg.warp_prior
