@@ -29,19 +29,23 @@ import torch
 from occtens.presets import get_preset
 from occtens.tokenizer.scene import SceneTokenizer
 from occtens.world.config import VARIANTS, WorldConfig, WorldRecipe
-from occtens.world.model import TENSFormer, unflatten_scales
-from occtens.train.world_stage import world_loss
+from occtens.world.model import TENSFormer
+from occtens.train.world_stage import teacher_forced_logits, world_loss
 
 
 def _ints(s: str) -> list[int]:
     return [int(v) for v in s.split(",") if v]
 
 
+def _scale_override(scales: list[int] | None) -> list[str]:
+    return [f"tokenizer.scales={scales}"] if scales else []
+
+
 def world_config(preset: str, scales: list[int] | None = None, window: int = 6, layers: int | None = None,
                  variant: str = "tens", overrides: list[str] | None = None) -> WorldConfig:
     """The world config a timed step trains: ``preset`` (with ``overrides``, ``key=value``) at
     ``scales`` / ``layers`` per stack, in ``variant`` (an ablation name, ``no-pose`` included)."""
-    cfg = get_preset(preset, ([f"tokenizer.scales={scales}"] if scales else []) + list(overrides or [])).world
+    cfg = get_preset(preset, _scale_override(scales) + list(overrides or [])).world
     if layers is not None:
         cfg = dataclasses.replace(cfg, temporal_layers=layers, spatial_layers=layers, generation_layers=layers)
     if variant == "no-pose":
@@ -76,18 +80,13 @@ def time_step(cfg: WorldConfig, tok: SceneTokenizer, window: int, dtype: str, st
     model = TENSFormer(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     batch = random_batch(cfg, window)
-    idx = unflatten_scales(batch["occ"][0], cfg.scales)
     recipe = WorldRecipe(window=window)
     ac = torch.autocast("cpu", dtype=torch.bfloat16) if dtype == "bf16" else contextlib.nullcontext()
     times = []
     for i in range(warmup + steps):
         t0 = time.perf_counter()
-        with torch.no_grad():
-            nxt = None if cfg.variant == "ntp" else tok.teacher_forcing_inputs(idx).reshape(1, window, -1, cfg.code_dim)
         with ac:
-            logits = model(batch["occ"], batch["pose"] if cfg.pose_token else None, nxt, batch.get("prior"),
-                           batch["prev_pose"], batch.get("pose_lags"))
-            loss, _ = world_loss(logits, batch, cfg, recipe)
+            loss, _ = world_loss(teacher_forced_logits(model, tok, cfg, batch), batch, cfg, recipe)
         loss.backward()
         opt.step()
         opt.zero_grad(set_to_none=True)
@@ -112,7 +111,7 @@ def main() -> None:
         torch.set_num_threads(a.threads)
     scales = _ints(a.scales) if a.scales else None
     layers = _ints(a.layers) or [None]
-    tok = SceneTokenizer(get_preset(a.preset, [f"tokenizer.scales={scales}"] if scales else None).tokenizer).eval()
+    tok = SceneTokenizer(get_preset(a.preset, _scale_override(scales)).tokenizer).eval()
     print(f"preset {a.preset}, threads {torch.get_num_threads()}, batch 1, median of {a.steps} steps after {a.warmup}")
     for w, L, v, dt in itertools.product(_ints(a.window), layers, a.variants.split(","), a.dtype.split(",")):
         cfg = world_config(a.preset, scales, w, L, v)
@@ -120,6 +119,7 @@ def main() -> None:
         N = cfg.tokens_per_frame
         print(f"scales {scales or 'preset'} N={N} window {w} layers {L or 'preset'} {v} {dt}: {s:.3f} s/step "
               f"({w * N / s:.0f} tokens/s)", flush=True)
+
 
 if __name__ == "__main__":
     main()

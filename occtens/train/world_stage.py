@@ -44,7 +44,7 @@ from occtens.world.model import TENSFormer, unflatten_scales
 from occtens.world.predictor import MOTION_FILE, TOKENIZER_DIR
 from occtens.world.prior import fit_pose_autoregression
 
-__all__ = ["WorldStage", "world_loss", "progressive_scales", "prepare_world_run"]
+__all__ = ["WorldStage", "world_loss", "progressive_scales", "prepare_world_run", "teacher_forced_logits"]
 
 TOKENS_DIR = "tokens"
 
@@ -88,6 +88,25 @@ def world_loss(logits: Any, batch: Mapping[str, torch.Tensor], cfg: WorldConfig,
             for i, name in enumerate(("dx", "dy", "dtheta")):
                 metrics[f"acc_pose_{name}"] = ((comp[..., i].float() * v).sum(), v.sum())
     return loss, metrics
+
+
+@torch.no_grad()
+def next_scale_inputs(tokenizer: SceneTokenizer, cfg: WorldConfig, occ_BTL: torch.Tensor) -> torch.Tensor | None:
+    """(B, T, L) scene tokens -> (B, T, M, C) teacher-forcing inputs from the frozen tokenizer,
+    float32 (None for NTP, whose inputs are the tokens themselves)."""
+    if cfg.variant == "ntp":
+        return None
+    B, T, L = occ_BTL.shape
+    nxt = tokenizer.teacher_forcing_inputs(unflatten_scales(occ_BTL.reshape(B * T, L), cfg.scales))
+    return nxt.reshape(B, T, -1, cfg.code_dim)
+
+
+def teacher_forced_logits(model: nn.Module, tokenizer: SceneTokenizer, cfg: WorldConfig,
+                          batch: Mapping[str, Any]) -> Any:
+    """The teacher-forced pass of one batch of token windows (:mod:`occtens.world.data`): the
+    next-scale inputs from the frozen ``tokenizer``, then ``model`` on every input it reads."""
+    return model(batch["occ"], batch["pose"], next_scale_inputs(tokenizer, cfg, batch["occ"]), batch.get("prior"),
+                 batch["prev_pose"], batch.get("pose_lags"))
 
 
 def prepare_world_run(tokenizer_dir: str | Path, index: Any, index_path: str | Path, out_dir: str | Path,
@@ -199,19 +218,8 @@ class WorldStage(TrainStage):
     def on_step_start(self, model: nn.Module, step: int, env: DistEnv) -> None:
         self.scales_in_loss = progressive_scales(step, self.cfg.num_scales, self.recipe.progressive_steps)
 
-    @torch.no_grad()
-    def next_scale_inputs(self, occ_BTL: torch.Tensor) -> torch.Tensor | None:
-        """(B, T, L) scene tokens -> (B, T, M, C) teacher-forcing inputs from the frozen tokenizer,
-        float32 (None for NTP, whose inputs are the tokens themselves)."""
-        if self.cfg.variant == "ntp":
-            return None
-        B, T, L = occ_BTL.shape
-        nxt = self.tokenizer.teacher_forcing_inputs(unflatten_scales(occ_BTL.reshape(B * T, L), self.cfg.scales))
-        return nxt.reshape(B, T, -1, self.cfg.code_dim)
-
     def _logits(self, model: nn.Module, batch: Mapping[str, Any]) -> Any:
-        return model(batch["occ"], batch["pose"], self.next_scale_inputs(batch["occ"]), batch.get("prior"),
-                     batch["prev_pose"], batch.get("pose_lags"))
+        return teacher_forced_logits(model, self.tokenizer, self.cfg, batch)
 
     def training_step(self, model: nn.Module, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, Any]]:
         logits = self._logits(model, batch)
