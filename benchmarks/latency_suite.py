@@ -15,7 +15,8 @@ Before them the matmul peak of this machine at ``--threads`` is measured per dty
 of a few 2048^3 matmuls), so the summary can give each figure's achieved fraction of it. The
 summary (``summary.md``) lists every run, the issue's goals checked against the headline runs
 (total <= 1.0 s in the faster dtype, generation <= 0.3 s, >= 10x NTP, >= 3x no cache), and the
-scaling tables. ``--dry-run`` prints the planned commands and runs nothing.
+scaling tables. ``--dry-run`` prints the planned commands and runs nothing; ``--summary-only``
+rewrites ``summary.md`` from the JSONs an earlier run left in ``--out``.
 
     python benchmarks/latency_suite.py --out /tmp/latency [--threads 2] [--dry-run]
 """
@@ -132,26 +133,47 @@ def run_job(job: Job, args: argparse.Namespace, out: Path) -> dict[str, Any]:
     return rec
 
 
+def load_results(out: Path, jobs: list[Job]) -> tuple[dict[str, float], list[dict[str, Any]]]:
+    """The matmul peaks and the planned jobs' records that an earlier run wrote to ``out``."""
+    def read(path: Path) -> dict[str, Any]:
+        try:
+            return json.loads(path.read_text())
+        except FileNotFoundError:
+            raise SystemExit(f"{path}: missing (was the suite run into {out} with the same options?)") from None
+        except json.JSONDecodeError as e:
+            raise SystemExit(f"{path}: not valid JSON ({e})") from None
+
+    peaks = read(out / "matmul_peak.json")["gflops"]
+    return peaks, [read(out / f"{j.name}.json") for j in jobs]
+
+
 def _f(v: Any, digits: int = 3) -> str:
     return "-" if v is None else f"{float(v):.{digits}f}"
 
 
 def summary_markdown(results: list[dict[str, Any]], peaks: dict[str, float], threads: int) -> str:
     """The suite's Markdown: every run, the goals against the headline runs, scaling by scales and batch."""
-    def frac(r: dict[str, Any]) -> str:
+    def frac(r: dict[str, Any], stage: str | None = None) -> str:
+        """Achieved share (%) of the matmul peak: all counted FLOPs over the total time, or one stage's."""
         peak = peaks.get(r["dtype"])
-        return "-" if not peak else f"{100 * r['gflop'] / r['total_s'] / peak:.1f}"
+        if stage is None:
+            flop, seconds = r["gflop"], r["total_s"]
+        else:
+            flop, seconds = r.get("gflop_per_stage", {}).get(stage), r[f"{stage}_s"]
+        return "-" if not peak or flop is None else f"{100 * flop / seconds / peak:.1f}"
 
     lines = [f"# Forecast latency suite ({threads} threads)", "",
              "Matmul peak measured here: " + ", ".join(f"{d} {v:.0f} GFLOP/s" for d, v in peaks.items()), "",
              "| group | preset | variant | dtype | batch | encode (s) | generate (s) | decode (s) | total (s) | "
-             "tokens | GFLOP | % of matmul peak | NTP ratio | no-cache ratio | peak RSS (MiB) |",
-             "| --- " * 15 + "|"]
+             "tokens | GFLOP | % of matmul peak | generation % of peak | NTP ratio | no-cache ratio | "
+             "peak RSS (MiB) |",
+             "| --- " * 16 + "|"]
     for r in results:
         ntp = _f(r.get("ntp_ratio"), 1) + ("*" if r.get("ntp_frames_timed", r["future"]) != r["future"] else "")
         lines.append(f"| {r['group']} | {r['preset']} | {r['variant']} | {r['dtype']} | {r['batch']} | "
                      f"{_f(r['encode_s'])} | {_f(r['generate_s'])} | {_f(r['decode_s'])} | {_f(r['total_s'])} | "
-                     f"{r['tokens']} | {_f(r['gflop'], 1)} | {frac(r)} | {ntp if 'ntp_ratio' in r else '-'} | "
+                     f"{r['tokens']} | {_f(r['gflop'], 1)} | {frac(r)} | {frac(r, 'generate')} | "
+                     f"{ntp if 'ntp_ratio' in r else '-'} | "
                      f"{_f(r.get('nocache_ratio'), 1)} | {r['peak_rss_mib']:.0f} |")
     if any(r.get("ntp_frames_timed", r["future"]) != r["future"] for r in results):
         lines += ["", "`*` NTP timed on fewer frames and scaled to the forecast's (`--ntp-frames`)."]
@@ -191,6 +213,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--dry-run", action="store_true", help="print the planned commands, run nothing")
+    ap.add_argument("--summary-only", action="store_true",
+                    help="run nothing: rewrite --out's summary.md from the JSONs a run with the same options left there")
     args = ap.parse_args(argv)
     if args.threads < 1 or args.repeats < 1 or args.warmup < 0:
         raise SystemExit("--threads and --repeats must be >= 1, --warmup >= 0")
@@ -202,6 +226,11 @@ def main(argv: list[str] | None = None) -> int:
     from occtens.io import atomic_write_json, atomic_write_text
 
     out = Path(args.out)
+    if args.summary_only:
+        peaks, results = load_results(out, jobs)
+        atomic_write_text(out / "summary.md", summary_markdown(results, peaks, args.threads))
+        print(f"wrote {out / 'summary.md'} from {len(results)} JSONs")
+        return 0
     out.mkdir(parents=True, exist_ok=True)
     peaks = {d: matmul_peak_gflops(d, args.threads) for d in dict.fromkeys(_csv(args.dtypes) + [args.scaling_dtype])}
     atomic_write_json(out / "matmul_peak.json", {"threads": args.threads, "gflops": peaks})

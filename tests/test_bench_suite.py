@@ -50,9 +50,18 @@ def test_tiny_suite_writes_jsons_and_summary(tmp_path, monkeypatch):
     assert head["group"] == "headline" and head["ntp_frames_timed"] == 1 and "nocache_ratio" in head
     assert batch["batch"] == 2 and batch["dtype"] == "bf16" and "ntp_ratio" not in batch
     md = (out / "summary.md").read_text()
-    pct = 100 * head["gflop"] / head["total_s"] / 100.0
+    pct = 100 * head["gflop"] / head["total_s"] / 100.0  # the mocked peak: 100 GFLOP/s
+    gen_pct = 100 * head["gflop_per_stage"]["generate"] / head["generate_s"] / 100.0
     assert (f"| headline | tiny | tens | fp32 | 1 | {head['encode_s']:.3f} | {head['generate_s']:.3f} | "
             f"{head['decode_s']:.3f} | {head['total_s']:.3f} | {head['tokens']} | {head['gflop']:.1f} | {pct:.1f} | "
-            f"{head['ntp_ratio']:.1f}* |") in md
+            f"{gen_pct:.1f} | {head['ntp_ratio']:.1f}* |") in md
     assert f"Goals, tiny in its faster dtype (fp32): total {head['total_s']:.3f} s" in md
     assert f"| 2 | bf16 | {batch['total_s']:.3f} |" in md  # the batch table
+    # the summary again from the JSONs alone: the same text; a missing JSON is named
+    (out / "summary.md").unlink()
+    args = ["--out", str(out), "--threads", "1", "--presets", "tiny", "--dtypes", "fp32", "--scales", "", "--batches", "2",
+            "--variants", "", "--ntp-frames", "tiny=1", "--summary-only"]
+    assert suite.main(args) == 0 and (out / "summary.md").read_text() == md
+    (out / "batch_tiny_tens_bf16_b2.json").unlink()
+    with pytest.raises(SystemExit, match="batch_tiny_tens_bf16_b2.json: missing"):
+        suite.main(args)
