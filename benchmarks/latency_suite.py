@@ -135,13 +135,11 @@ def run_job(job: Job, args: argparse.Namespace, out: Path) -> dict[str, Any]:
 
 def load_results(out: Path, jobs: list[Job]) -> tuple[dict[str, float], list[dict[str, Any]]]:
     """The matmul peaks and the planned jobs' records that an earlier run wrote to ``out``."""
+    from occtens.io import read_json
+
     def read(path: Path) -> dict[str, Any]:
-        try:
-            return json.loads(path.read_text())
-        except FileNotFoundError:
-            raise SystemExit(f"{path}: missing (was the suite run into {out} with the same options?)") from None
-        except json.JSONDecodeError as e:
-            raise SystemExit(f"{path}: not valid JSON ({e})") from None
+        return read_json(path, "latency suite record", error=SystemExit,
+                         missing_msg=f"missing (was the suite run into {out} with the same options?)")
 
     peaks = read(out / "matmul_peak.json")["gflops"]
     return peaks, [read(out / f"{j.name}.json") for j in jobs]
