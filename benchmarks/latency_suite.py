@@ -18,6 +18,12 @@ summary (``summary.md``) lists every run, the issue's goals checked against the 
 scaling tables. ``--dry-run`` prints the planned commands and runs nothing; ``--summary-only``
 rewrites ``summary.md`` from the JSONs an earlier run left in ``--out``.
 
+On a CPU without native bf16 (:func:`occtens.precision.cpu_bf16_native`: AVX2 without AVX-512,
+for one) the bf16 runs are left out, with a note, and the scaling runs use fp32: there bf16 falls
+back to loops tens of times slower than float32 (the paper preset's bf16 forecast would take many
+minutes per repeat). ``--allow-slow-bf16`` runs them anyway. The CPU's capability is recorded in
+``matmul_peak.json`` and the summary's heading.
+
     python benchmarks/latency_suite.py --out /tmp/latency [--threads 2] [--dry-run]
 """
 
@@ -102,6 +108,30 @@ def plan(args: argparse.Namespace) -> list[Job]:
     return jobs
 
 
+def bf16_native() -> bool:
+    """Whether this CPU runs bf16 natively (a function of its own, so that a test can pretend either way)."""
+    from occtens.precision import cpu_bf16_native
+
+    return cpu_bf16_native()
+
+
+def drop_slow_bf16(args: argparse.Namespace, native: bool) -> list[str]:
+    """Without native bf16 (and no ``--allow-slow-bf16``): bf16 out of ``--dtypes``, fp32 for the scaling
+    runs. Changes ``args`` in place; returns a note per change (module docstring)."""
+    if native or args.allow_slow_bf16:
+        return []
+    notes = []
+    dtypes = _csv(args.dtypes)
+    if "bf16" in dtypes:
+        kept = [d for d in dtypes if d != "bf16"] or ["fp32"]
+        args.dtypes = ",".join(kept)
+        notes.append(f"--dtypes: bf16 left out (this CPU has no native bf16), measuring {args.dtypes}")
+    if args.scaling_dtype == "bf16":
+        args.scaling_dtype = "fp32"
+        notes.append("--scaling-dtype: fp32 instead of bf16 (this CPU has no native bf16)")
+    return notes
+
+
 def matmul_peak_gflops(dtype: str, threads: int, n: int = 2048, repeats: int = 5) -> float:
     """GFLOP/s of an n^3 matmul in ``dtype`` at ``threads`` threads (median of ``repeats`` after one)."""
     import torch
@@ -133,24 +163,23 @@ def run_job(job: Job, args: argparse.Namespace, out: Path) -> dict[str, Any]:
     return rec
 
 
-def load_results(out: Path, jobs: list[Job]) -> tuple[dict[str, float], list[dict[str, Any]]]:
-    """The matmul peaks and the planned jobs' records that an earlier run wrote to ``out``."""
+def read_record(path: Path, out: Path) -> dict[str, Any]:
+    """One JSON an earlier run wrote to ``out``; a missing or unreadable one is named."""
     from occtens.io import read_json
 
-    def read(path: Path) -> dict[str, Any]:
-        return read_json(path, "latency suite record", error=SystemExit,
-                         missing_msg=f"missing (was the suite run into {out} with the same options?)")
-
-    peaks = read(out / "matmul_peak.json")["gflops"]
-    return peaks, [read(out / f"{j.name}.json") for j in jobs]
+    return read_json(path, "latency suite record", error=SystemExit,
+                     missing_msg=f"missing (was the suite run into {out} with the same options?)")
 
 
 def _f(v: Any, digits: int = 3) -> str:
     return "-" if v is None else f"{float(v):.{digits}f}"
 
 
-def summary_markdown(results: list[dict[str, Any]], peaks: dict[str, float], threads: int) -> str:
-    """The suite's Markdown: every run, the goals against the headline runs, scaling by scales and batch."""
+def summary_markdown(results: list[dict[str, Any]], peaks: dict[str, float], threads: int,
+                     cpu: dict[str, Any] | None = None, notes: list[str] | None = None) -> str:
+    """The suite's Markdown: every run, the goals against the headline runs, scaling by scales and batch.
+    ``cpu``: :func:`occtens.precision.cpu_info` of the machine, named in the heading; ``notes``: what
+    :func:`drop_slow_bf16` changed."""
     def frac(r: dict[str, Any], stage: str | None = None) -> str:
         """Achieved share (%) of the matmul peak: all counted FLOPs over the total time, or one stage's."""
         peak = peaks.get(r["dtype"])
@@ -160,8 +189,11 @@ def summary_markdown(results: list[dict[str, Any]], peaks: dict[str, float], thr
             flop, seconds = r.get("gflop_per_stage", {}).get(stage), r[f"{stage}_s"]
         return "-" if not peak or flop is None else f"{100 * flop / seconds / peak:.1f}"
 
-    lines = [f"# Forecast latency suite ({threads} threads)", "",
-             "Matmul peak measured here: " + ", ".join(f"{d} {v:.0f} GFLOP/s" for d, v in peaks.items()), "",
+    where = (f", CPU {cpu['cpu_capability']}, native bf16 {'yes' if cpu['cpu_bf16_native'] else 'no'}"
+             if cpu and "cpu_capability" in cpu else "")
+    lines = [f"# Forecast latency suite ({threads} threads{where})", ""]
+    lines += [f"Note: {n}." for n in notes or []] + ([""] if notes else [])
+    lines += ["Matmul peak measured here: " + ", ".join(f"{d} {v:.0f} GFLOP/s" for d, v in peaks.items()), "",
              "| group | preset | variant | dtype | batch | encode (s) | generate (s) | decode (s) | total (s) | "
              "tokens | GFLOP | % of matmul peak | generation % of peak | NTP ratio | no-cache ratio | "
              "peak RSS (MiB) |",
@@ -210,35 +242,48 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ntp-frames", default="paper=1", help="PRESET=FRAMES: time NTP on fewer frames and scale")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--allow-slow-bf16", action="store_true",
+                    help="run the bf16 figures on a CPU without native bf16 too (tens of times slower than fp32)")
     ap.add_argument("--dry-run", action="store_true", help="print the planned commands, run nothing")
     ap.add_argument("--summary-only", action="store_true",
                     help="run nothing: rewrite --out's summary.md from the JSONs a run with the same options left there")
     args = ap.parse_args(argv)
     if args.threads < 1 or args.repeats < 1 or args.warmup < 0:
         raise SystemExit("--threads and --repeats must be >= 1, --warmup >= 0")
+    out = Path(args.out)
+    if args.summary_only:  # the dtypes the run measured (recorded beside its matmul peaks) replace the options'
+        rec = read_record(out / "matmul_peak.json", out)
+        args.dtypes, args.scaling_dtype = rec.get("dtypes", args.dtypes), rec.get("scaling_dtype", args.scaling_dtype)
+        notes = rec.get("notes", [])
+    else:
+        notes = drop_slow_bf16(args, bf16_native())
+        for n in notes:
+            print(f"note: {n}", file=sys.stderr)
     jobs = plan(args)
     if args.dry_run:
         for j in jobs:
             print(f"{j.name}: occtens {' '.join(j.argv(args.threads, args.repeats, args.warmup))}")
         return 0
     from occtens.io import atomic_write_json, atomic_write_text
+    from occtens.precision import cpu_info
 
-    out = Path(args.out)
     if args.summary_only:
-        peaks, results = load_results(out, jobs)
-        atomic_write_text(out / "summary.md", summary_markdown(results, peaks, args.threads))
+        results = [read_record(out / f"{j.name}.json", out) for j in jobs]
+        atomic_write_text(out / "summary.md", summary_markdown(results, rec["gflops"], args.threads, rec, notes))
         print(f"wrote {out / 'summary.md'} from {len(results)} JSONs")
         return 0
     out.mkdir(parents=True, exist_ok=True)
     peaks = {d: matmul_peak_gflops(d, args.threads) for d in dict.fromkeys(_csv(args.dtypes) + [args.scaling_dtype])}
-    atomic_write_json(out / "matmul_peak.json", {"threads": args.threads, "gflops": peaks})
+    rec = {"threads": args.threads, "gflops": peaks, **cpu_info(), "dtypes": args.dtypes,
+           "scaling_dtype": args.scaling_dtype, "notes": notes}
+    atomic_write_json(out / "matmul_peak.json", rec)
     results = []
     for i, j in enumerate(jobs):
         t0 = time.perf_counter()
         results.append(run_job(j, args, out))
         print(f"[{i + 1}/{len(jobs)}] {j.name}: total {results[-1]['total_s']:.3f} s "
               f"({time.perf_counter() - t0:.0f} s wall)", flush=True)
-    atomic_write_text(out / "summary.md", summary_markdown(results, peaks, args.threads))
+    atomic_write_text(out / "summary.md", summary_markdown(results, peaks, args.threads, rec, notes))
     print(f"wrote {out / 'summary.md'}")
     return 0
 

@@ -25,6 +25,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from occtens.eval.latency import time_stages
+from occtens.precision import bf16_slow_warning, cpu_info
 from occtens.presets import PRESET_NAMES, get_preset
 from occtens.tokenizer.scene import SceneTokenizer
 from occtens.world.config import VARIANTS, WorldConfig
@@ -164,7 +165,7 @@ def forecast_latency(preset: str = "paper", variant: str = "tens", pose_token: b
         "encode_s": med["encode"], "generate_s": med["generate"], "decode_s": med["decode"], "total_s": med["total"],
         "tokens": F * model.cfg.tokens_per_frame * batch, "gflop": sum(gflop.values()),
         "gflop_per_stage": gflop,
-        "repeats": repeats, "warmup": warmup,
+        "repeats": repeats, "warmup": warmup, **cpu_info(),
     }
     if compare:
         if variant != "ntp":
@@ -189,13 +190,17 @@ def cmd_latency(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     if args.batch < 1 or args.repeats < 1 or args.warmup < 0:
         raise ValueError("--batch and --repeats must be >= 1, --warmup >= 0")
+    slow = bf16_slow_warning(args.device, "--dtype bf16") if args.dtype == "bf16" else None
+    if slow:
+        print(f"warning: {slow}; the figures below measure that fallback", file=sys.stderr, flush=True)
     r = forecast_latency(args.preset, args.variant, not args.no_pose, args.dtype, args.device, args.batch,
                          args.history, args.future, args.warmup, args.repeats, not args.no_compare, args.ntp_frames)
     if args.json:
         print(json.dumps(r))
         return 0
     print(f"{r['preset']} {r['variant']} {r['dtype']} on {r['device']} ({r['threads']} threads), batch {r['batch']}: "
-          f"{r['future']}-frame forecast from {r['history']} frames, median of {r['repeats']} after {r['warmup']}")
+          f"{r['future']}-frame forecast from {r['history']} frames, median of {r['repeats']} after {r['warmup']}; "
+          f"CPU {r['cpu_capability']}, native bf16 {'yes' if r['cpu_bf16_native'] else 'no'}")
     print(f"  encode {r['encode_s']:.3f} s  generate {r['generate_s']:.3f} s  decode {r['decode_s']:.3f} s  "
           f"total {r['total_s']:.3f} s  ({r['tokens']} tokens, {r['gflop']:.1f} GFLOP, "
           f"{r['gflop'] / r['total_s']:.1f} GFLOP/s, peak RSS {r['peak_rss_mib']:.0f} MiB)")

@@ -8,6 +8,9 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
+
+from occtens.precision import cpu_bf16_native
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -22,6 +25,7 @@ def _suite():
 
 def test_dry_run_plans_every_figure_of_the_issue(tmp_path, capsys):
     suite = _suite()
+    suite.bf16_native = lambda: True  # a CPU with bf16 instructions (the development machine's)
     assert suite.main(["--out", str(tmp_path / "s"), "--dry-run"]) == 0
     lines = capsys.readouterr().out.splitlines()
     names = [ln.split(":")[0] for ln in lines]
@@ -37,10 +41,28 @@ def test_dry_run_plans_every_figure_of_the_issue(tmp_path, capsys):
         suite.main(["--out", str(tmp_path), "--dry-run", "--ntp-frames", "paper"])
 
 
+def test_a_cpu_without_native_bf16_runs_fp32_only(tmp_path, capsys):
+    """There bf16 is tens of times slower than fp32: left out, with a note, unless --allow-slow-bf16."""
+    suite = _suite()
+    suite.bf16_native = lambda: False
+    assert suite.main(["--out", str(tmp_path / "s"), "--dry-run"]) == 0
+    cap = capsys.readouterr()
+    names = [ln.split(":")[0] for ln in cap.out.splitlines()]
+    assert names[:2] == ["headline_paper_tens_fp32_b1", "headline_cpu_tens_fp32_b1"] and len(names) == 2 + 4 + 6 + 3
+    assert not any("bf16" in n for n in names) and "scales_cpu-scales2_tens_fp32_b1" in names
+    assert "bf16 left out" in cap.err and "--scaling-dtype: fp32" in cap.err
+    assert suite.main(["--out", str(tmp_path / "s"), "--dry-run", "--dtypes", "bf16"]) == 0  # nothing left: fp32
+    assert capsys.readouterr().out.splitlines()[0].startswith("headline_paper_tens_fp32_b1")
+    assert suite.main(["--out", str(tmp_path / "s"), "--dry-run", "--allow-slow-bf16"]) == 0
+    cap = capsys.readouterr()
+    assert "headline_paper_tens_bf16_b1" in cap.out and not cap.err
+
+
 @pytest.mark.slow  # two fresh interpreters running bench latency: ~10 s
 def test_tiny_suite_writes_jsons_and_summary(tmp_path, monkeypatch):
     suite = _suite()
     monkeypatch.setattr(suite, "matmul_peak_gflops", lambda dtype, threads: 100.0)  # no 2048^3 matmuls in a test
+    monkeypatch.setattr(suite, "bf16_native", lambda: True)  # the batch run in bf16 on any CPU (tiny: fast anyway)
     out = tmp_path / "suite"
     assert suite.main(["--out", str(out), "--threads", "1", "--presets", "tiny", "--dtypes", "fp32", "--scales", "",
                        "--batches", "2", "--variants", "", "--ntp-frames", "tiny=1", "--repeats", "1",
@@ -50,6 +72,8 @@ def test_tiny_suite_writes_jsons_and_summary(tmp_path, monkeypatch):
     assert head["group"] == "headline" and head["ntp_frames_timed"] == 1 and "nocache_ratio" in head
     assert batch["batch"] == 2 and batch["dtype"] == "bf16" and "ntp_ratio" not in batch
     md = (out / "summary.md").read_text()
+    cpu = f"CPU {torch.backends.cpu.get_cpu_capability()}, native bf16 {'yes' if cpu_bf16_native() else 'no'}"
+    assert md.startswith(f"# Forecast latency suite (1 threads, {cpu})")
     pct = 100 * head["gflop"] / head["total_s"] / 100.0  # the mocked peak: 100 GFLOP/s
     gen_pct = 100 * head["gflop_per_stage"]["generate"] / head["generate_s"] / 100.0
     assert (f"| headline | tiny | tens | fp32 | 1 | {head['encode_s']:.3f} | {head['generate_s']:.3f} | "
@@ -59,7 +83,8 @@ def test_tiny_suite_writes_jsons_and_summary(tmp_path, monkeypatch):
     assert f"| 2 | bf16 | {batch['total_s']:.3f} |" in md  # the batch table
     # the summary again from the JSONs alone: the same text; a missing JSON is named
     (out / "summary.md").unlink()
-    args = ["--out", str(out), "--threads", "1", "--presets", "tiny", "--dtypes", "fp32", "--scales", "", "--batches", "2",
+    # (without --dtypes: the dtypes the run measured are recorded beside its matmul peaks)
+    args = ["--out", str(out), "--threads", "1", "--presets", "tiny", "--scales", "", "--batches", "2",
             "--variants", "", "--ntp-frames", "tiny=1", "--summary-only"]
     assert suite.main(args) == 0 and (out / "summary.md").read_text() == md
     (out / "batch_tiny_tens_bf16_b2.json").unlink()

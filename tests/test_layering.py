@@ -1,7 +1,7 @@
 """The package's layers are strict: importing an area (every module of it, in a fresh interpreter)
 loads only the areas below it.
 
-    grid, config, io, distributed, pretrained        (bottom)
+    grid, config, io, distributed, pretrained, precision   (bottom)
     data            on the bottom
     tokenizer       on data
     world           on tokenizer and data

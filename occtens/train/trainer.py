@@ -65,6 +65,7 @@ from occtens.distributed import (
     decide_on_main,
     init_distributed,
 )
+from occtens.precision import bf16_slow_warning
 from occtens.pretrained import CheckpointError, save_pretrained
 from occtens.train.checkpoint import (
     capture_rng_state,
@@ -318,6 +319,9 @@ class Trainer:
     def _configure_device(self) -> None:
         if self.cfg.precision == "fp16" and self.device.type != "cuda":
             raise ValueError("precision 'fp16' needs CUDA (GradScaler); use 'bf16' or 'fp32' on CPU")
+        slow = bf16_slow_warning(self.device, "precision 'bf16'") if self.cfg.precision == "bf16" else None
+        if slow and self.env.is_main:
+            warnings.warn(f"{slow} (`occtens train ... --precision fp32`)", RuntimeWarning, stacklevel=3)
         if self.device.type == "cuda":
             # fixed input shapes: let cuDNN pick the fastest kernels, unless bit-exact resume on GPU is asked
             torch.backends.cudnn.benchmark = not self.cfg.deterministic

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -14,6 +15,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from train_toy_stage import ToyConfig, ToyData, ToyNet, ToyStage  # noqa: E402
 
+from occtens import precision  # noqa: E402
 from occtens.pretrained import CheckpointError, load_pretrained_state  # noqa: E402
 from occtens.train.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint  # noqa: E402
 from occtens.train.config import TrainConfig  # noqa: E402
@@ -231,9 +233,23 @@ def test_export_and_validation_sums(tmp_path):
     assert rows[-1]["split"] == "val" and float(rows[-1]["mse"]) == pytest.approx(want, rel=1e-6)
 
 
+@pytest.mark.filterwarnings("ignore:precision 'bf16'")  # on a CPU without bf16 instructions (tested below)
 def test_bf16_autocast_trains_on_cpu(tmp_path):
     res = _trainer(tmp_path, _cfg(precision="bf16", max_steps=2, warmup_steps=1)).fit()
     assert res.step == 2 and all(torch.isfinite(torch.tensor(v)) for v in res.last_train_metrics.values())
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_bf16_on_a_cpu_without_it_is_warned_about(tmp_path, monkeypatch, native):
+    """bf16 on a CPU without bf16 instructions runs tens of times slower than fp32: the trainer says so, once."""
+    monkeypatch.setattr(precision, "cpu_bf16_native", lambda: native)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        _trainer(tmp_path / "bf16", _cfg(precision="bf16", max_steps=1, warmup_steps=1))
+        _trainer(tmp_path / "fp32", _cfg(precision="fp32", max_steps=1, warmup_steps=1))
+    slow = [str(w.message) for w in caught if "no native bf16" in str(w.message)]
+    assert len(slow) == (0 if native else 1)
+    assert native or ("precision 'bf16'" in slow[0] and "--precision fp32" in slow[0])
 
 
 def test_fp16_needs_cuda(tmp_path):

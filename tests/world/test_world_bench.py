@@ -6,14 +6,18 @@ import dataclasses
 import json
 import math
 
+import pytest
 import torch
 
+from occtens import precision
 from occtens.bench import _world
+from occtens.precision import cpu_bf16_native
 from occtens.cli import main
 from occtens.presets import get_preset
 
 KEYS = {"preset", "variant", "dtype", "threads", "device", "encode_s", "generate_s", "decode_s", "total_s",
-        "ntp_total_s", "nocache_total_s", "ntp_ratio", "nocache_ratio", "tokens", "gflop", "peak_rss_mib"}
+        "ntp_total_s", "nocache_total_s", "ntp_ratio", "nocache_ratio", "tokens", "gflop", "peak_rss_mib",
+        "cpu_capability", "cpu_bf16_native"}
 
 
 def test_latency_json(capsys):
@@ -25,15 +29,21 @@ def test_latency_json(capsys):
     assert math.isclose(r["ntp_ratio"], r["ntp_total_s"] / r["total_s"])
     assert math.isclose(r["nocache_ratio"], r["nocache_total_s"] / r["total_s"])
     assert r["tokens"] == 2 * (1 + 1 + 4 + 16) and r["gflop"] > 0 and r["peak_rss_mib"] > 0
+    assert r["cpu_capability"] == torch.backends.cpu.get_cpu_capability() and r["cpu_bf16_native"] == cpu_bf16_native()
     for k in ("encode_s", "generate_s", "decode_s"):
         assert 0 < r[k] <= r["total_s"]
 
 
-def test_latency_text_for_a_variant(capsys):
+@pytest.mark.parametrize("native", [True, False])
+def test_latency_text_for_a_variant(capsys, monkeypatch, native):
+    """The text names the CPU; bf16 on a CPU without native bf16 is warned about on stderr, not refused."""
+    monkeypatch.setattr(precision, "cpu_bf16_native", lambda: native)
     assert main(["bench", "latency", "--preset", "tiny", "--variant", "nondecomposed", "--no-pose", "--repeats", "1",
                  "--warmup", "0", "--no-compare", "--dtype", "bf16"]) == 0
-    out = capsys.readouterr().out
-    assert "tiny nondecomposed+no-pose bf16" in out and "NTP" not in out
+    cap = capsys.readouterr()
+    assert "tiny nondecomposed+no-pose bf16" in cap.out and "NTP" not in cap.out
+    assert f"native bf16 {'yes' if native else 'no'}" in cap.out
+    assert ("no native bf16" in cap.err) == (not native)
 
 
 def test_no_pose_timing_model_of_a_preset_with_priors():
