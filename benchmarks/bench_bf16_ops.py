@@ -22,7 +22,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without `pip install -e .`
 
-from occtens.precision import cpu_info  # noqa: E402
+from occtens.precision import cpu_info, cpu_label  # noqa: E402
 
 
 def median_s(fn: Callable[[], object], repeats: int) -> float:
@@ -74,9 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads < 1 or args.repeats < 1:
         raise SystemExit("--threads and --repeats must be >= 1")
     torch.set_num_threads(args.threads)
-    info = cpu_info()
-    print(f"CPU {info['cpu_capability']}, native bf16 {'yes' if info['cpu_bf16_native'] else 'no'}, "
-          f"{args.threads} threads, median of {args.repeats}")
+    print(f"{cpu_label(cpu_info())}, {args.threads} threads, median of {args.repeats}")
     print(f"{'operator':40s} {'fp32 ms':>9s} {'GFLOP/s':>8s} {'bf16 ms':>9s} {'GFLOP/s':>8s} {'bf16/fp32':>9s}")
     for name, (gflop, make) in cases().items():
         t32, t16 = median_s(make(False), args.repeats), median_s(make(True), args.repeats)

@@ -108,13 +108,6 @@ def plan(args: argparse.Namespace) -> list[Job]:
     return jobs
 
 
-def bf16_native() -> bool:
-    """Whether this CPU runs bf16 natively (a function of its own, so that a test can pretend either way)."""
-    from occtens.precision import cpu_bf16_native
-
-    return cpu_bf16_native()
-
-
 def drop_slow_bf16(args: argparse.Namespace, native: bool) -> list[str]:
     """Without native bf16 (and no ``--allow-slow-bf16``): bf16 out of ``--dtypes``, fp32 for the scaling
     runs. Changes ``args`` in place; returns a note per change (module docstring)."""
@@ -189,8 +182,9 @@ def summary_markdown(results: list[dict[str, Any]], peaks: dict[str, float], thr
             flop, seconds = r.get("gflop_per_stage", {}).get(stage), r[f"{stage}_s"]
         return "-" if not peak or flop is None else f"{100 * flop / seconds / peak:.1f}"
 
-    where = (f", CPU {cpu['cpu_capability']}, native bf16 {'yes' if cpu['cpu_bf16_native'] else 'no'}"
-             if cpu and "cpu_capability" in cpu else "")
+    from occtens.precision import cpu_label
+
+    where = f", {cpu_label(cpu)}" if cpu and "cpu_capability" in cpu else ""
     lines = [f"# Forecast latency suite ({threads} threads{where})", ""]
     lines += [f"Note: {n}." for n in notes or []] + ([""] if notes else [])
     lines += ["Matmul peak measured here: " + ", ".join(f"{d} {v:.0f} GFLOP/s" for d, v in peaks.items()), "",
@@ -256,7 +250,9 @@ def main(argv: list[str] | None = None) -> int:
         args.dtypes, args.scaling_dtype = rec.get("dtypes", args.dtypes), rec.get("scaling_dtype", args.scaling_dtype)
         notes = rec.get("notes", [])
     else:
-        notes = drop_slow_bf16(args, bf16_native())
+        from occtens.precision import cpu_bf16_native
+
+        notes = drop_slow_bf16(args, cpu_bf16_native())
         for n in notes:
             print(f"note: {n}", file=sys.stderr)
     jobs = plan(args)

@@ -25,7 +25,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from occtens.eval.latency import time_stages
-from occtens.precision import bf16_slow_warning, cpu_info
+from occtens.precision import bf16_slow_warning, cpu_info, cpu_label
 from occtens.presets import PRESET_NAMES, get_preset
 from occtens.tokenizer.scene import SceneTokenizer
 from occtens.world.config import VARIANTS, WorldConfig
@@ -200,7 +200,7 @@ def cmd_latency(args: argparse.Namespace) -> int:
         return 0
     print(f"{r['preset']} {r['variant']} {r['dtype']} on {r['device']} ({r['threads']} threads), batch {r['batch']}: "
           f"{r['future']}-frame forecast from {r['history']} frames, median of {r['repeats']} after {r['warmup']}; "
-          f"CPU {r['cpu_capability']}, native bf16 {'yes' if r['cpu_bf16_native'] else 'no'}")
+          f"{cpu_label(r)}")
     print(f"  encode {r['encode_s']:.3f} s  generate {r['generate_s']:.3f} s  decode {r['decode_s']:.3f} s  "
           f"total {r['total_s']:.3f} s  ({r['tokens']} tokens, {r['gflop']:.1f} GFLOP, "
           f"{r['gflop'] / r['total_s']:.1f} GFLOP/s, peak RSS {r['peak_rss_mib']:.0f} MiB)")

@@ -3,9 +3,9 @@
 bf16 autocast on a CPU pays only where the CPU has bf16 instructions: AVX512-BF16 or AMX on x86
 (the development machine's: there bf16 matmuls ran 4-8x faster than float32), the bf16 extension
 on Arm. AVX-512 without them emulates bf16 at a few times float32's cost; AVX2 falls back to
-reference loops: on a two-core AMD EPYC (AVX2, torch 2.13) a 512^3 bf16 matmul ran at 1.3 GFLOP/s
-against 82 in float32, a bf16-autocast linear 8.5x and a 3x3 convolution 63x slower than float32. The trainer and
-``occtens bench latency`` say so before such a run (and the JSON records it) instead of leaving
+reference loops: on a two-core AMD EPYC (AVX2, torch 2.13) a 512^3 bf16 matmul ran at 1.2 GFLOP/s
+against 80 in float32, a bf16-autocast linear 13x and a 3x3 convolution 78x slower than float32
+(``benchmarks/bench_bf16_ops.py``). The trainer and ``occtens bench latency`` say so before such a run (and the JSON records it) instead of leaving
 the user with a run that is hours slower for no visible reason. CUDA is not checked here: every
 GPU the paper preset targets has bf16.
 """
@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["cpu_bf16_native", "cpu_info", "bf16_slow_warning"]
+__all__ = ["cpu_bf16_native", "cpu_info", "cpu_label", "bf16_slow_warning"]
 
 
 def cpu_bf16_native() -> bool:
@@ -36,6 +36,11 @@ def cpu_bf16_native() -> bool:
 def cpu_info() -> dict[str, Any]:
     """The CPU facts a latency figure depends on: PyTorch's vector capability and native bf16."""
     return {"cpu_capability": torch.backends.cpu.get_cpu_capability(), "cpu_bf16_native": cpu_bf16_native()}
+
+
+def cpu_label(info: dict[str, Any]) -> str:
+    """":func:`cpu_info`'s facts as benchmarks print them: "CPU AVX2, native bf16 no"."""
+    return f"CPU {info['cpu_capability']}, native bf16 {'yes' if info['cpu_bf16_native'] else 'no'}"
 
 
 def bf16_slow_warning(device: torch.device | str, what: str) -> str | None:

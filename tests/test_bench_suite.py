@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from occtens.precision import cpu_bf16_native
+from occtens import precision
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -23,9 +23,9 @@ def _suite():
     return mod
 
 
-def test_dry_run_plans_every_figure_of_the_issue(tmp_path, capsys):
+def test_dry_run_plans_every_figure_of_the_issue(tmp_path, capsys, monkeypatch):
     suite = _suite()
-    suite.bf16_native = lambda: True  # a CPU with bf16 instructions (the development machine's)
+    monkeypatch.setattr(precision, "cpu_bf16_native", lambda: True)  # a CPU with bf16 instructions (the dev machine's)
     assert suite.main(["--out", str(tmp_path / "s"), "--dry-run"]) == 0
     lines = capsys.readouterr().out.splitlines()
     names = [ln.split(":")[0] for ln in lines]
@@ -41,10 +41,10 @@ def test_dry_run_plans_every_figure_of_the_issue(tmp_path, capsys):
         suite.main(["--out", str(tmp_path), "--dry-run", "--ntp-frames", "paper"])
 
 
-def test_a_cpu_without_native_bf16_runs_fp32_only(tmp_path, capsys):
+def test_a_cpu_without_native_bf16_runs_fp32_only(tmp_path, capsys, monkeypatch):
     """There bf16 is tens of times slower than fp32: left out, with a note, unless --allow-slow-bf16."""
     suite = _suite()
-    suite.bf16_native = lambda: False
+    monkeypatch.setattr(precision, "cpu_bf16_native", lambda: False)
     assert suite.main(["--out", str(tmp_path / "s"), "--dry-run"]) == 0
     cap = capsys.readouterr()
     names = [ln.split(":")[0] for ln in cap.out.splitlines()]
@@ -62,7 +62,7 @@ def test_a_cpu_without_native_bf16_runs_fp32_only(tmp_path, capsys):
 def test_tiny_suite_writes_jsons_and_summary(tmp_path, monkeypatch):
     suite = _suite()
     monkeypatch.setattr(suite, "matmul_peak_gflops", lambda dtype, threads: 100.0)  # no 2048^3 matmuls in a test
-    monkeypatch.setattr(suite, "bf16_native", lambda: True)  # the batch run in bf16 on any CPU (tiny: fast anyway)
+    monkeypatch.setattr(precision, "cpu_bf16_native", lambda: True)  # the batch run in bf16 on any CPU (tiny: fast)
     out = tmp_path / "suite"
     assert suite.main(["--out", str(out), "--threads", "1", "--presets", "tiny", "--dtypes", "fp32", "--scales", "",
                        "--batches", "2", "--variants", "", "--ntp-frames", "tiny=1", "--repeats", "1",
@@ -72,7 +72,7 @@ def test_tiny_suite_writes_jsons_and_summary(tmp_path, monkeypatch):
     assert head["group"] == "headline" and head["ntp_frames_timed"] == 1 and "nocache_ratio" in head
     assert batch["batch"] == 2 and batch["dtype"] == "bf16" and "ntp_ratio" not in batch
     md = (out / "summary.md").read_text()
-    cpu = f"CPU {torch.backends.cpu.get_cpu_capability()}, native bf16 {'yes' if cpu_bf16_native() else 'no'}"
+    cpu = f"CPU {torch.backends.cpu.get_cpu_capability()}, native bf16 yes"  # what the (pretended) check said
     assert md.startswith(f"# Forecast latency suite (1 threads, {cpu})")
     pct = 100 * head["gflop"] / head["total_s"] / 100.0  # the mocked peak: 100 GFLOP/s
     gen_pct = 100 * head["gflop_per_stage"]["generate"] / head["generate_s"] / 100.0

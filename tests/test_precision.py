@@ -41,7 +41,8 @@ def test_the_bf16_ops_benchmark_prints_every_operator(capsys):
     assert mod.main(["--threads", "1", "--repeats", "1"]) == 0
     lines = capsys.readouterr().out.splitlines()
     info = precision.cpu_info()
-    assert lines[0].startswith(f"CPU {info['cpu_capability']}, native bf16 {'yes' if info['cpu_bf16_native'] else 'no'}")
+    native = "yes" if info["cpu_bf16_native"] else "no"
+    assert lines[0].startswith(f"CPU {info['cpu_capability']}, native bf16 {native}, 1 threads")
     rows = lines[2:]
     assert [r.split("  ")[0] for r in rows] == list(mod.cases())
     for r in rows:  # fp32 ms, GFLOP/s, bf16 ms, GFLOP/s, ratio: the ratio is the two times' quotient
