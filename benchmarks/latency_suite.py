@@ -168,6 +168,18 @@ def _f(v: Any, digits: int = 3) -> str:
     return "-" if v is None else f"{float(v):.{digits}f}"
 
 
+def _bound(r: dict[str, Any], peak: float | None) -> str:
+    """What the counted FLOPs alone take at the matmul peak (no kernel does better), against the goals;
+    with the generation's attention share where the record has it."""
+    gen = r.get("gflop_per_stage", {}).get("generate")
+    if not peak or gen is None:
+        return ""
+    att = r.get("attention_gflop", {}).get("generate")
+    share = "" if att is None else f" ({att:.0f} of its {gen:.0f} GFLOP attention)"
+    return (f"Bound at the {r['dtype']} matmul peak ({peak:.0f} GFLOP/s): the counted FLOPs alone take "
+            f"{r['gflop'] / peak:.2f} s in all, {gen / peak:.2f} s for the generation{share}.")
+
+
 def summary_markdown(results: list[dict[str, Any]], peaks: dict[str, float], threads: int,
                      cpu: dict[str, Any] | None = None, notes: list[str] | None = None) -> str:
     """The suite's Markdown: every run, the goals against the headline runs, scaling by scales and batch.
@@ -212,6 +224,7 @@ def summary_markdown(results: list[dict[str, Any]], peaks: dict[str, float], thr
             if k in best:
                 checks.append(f"{label} {best[k]:.1f}x >= {GOALS[k]:g}x: {best[k] >= GOALS[k]}")
         lines += ["", f"Goals, {preset} in its faster dtype ({best['dtype']}): " + "; ".join(checks) + "."]
+        lines += [line for line in [_bound(best, peaks.get(best["dtype"]))] if line]
     for group, key, label in (("scales", "preset", "preset"), ("batch", "batch", "batch")):
         rs = [r for r in results if r["group"] == group]
         if rs:

@@ -33,7 +33,8 @@ from occtens.world.generate import generate
 from occtens.world.model import TENSFormer, flatten_scales, unflatten_scales
 from occtens.world.prior import WarpPrior
 
-__all__ = ["register", "ForecastSetup", "forecast_setup", "forecast_latency", "count_gflop", "cmd_latency"]
+__all__ = ["register", "ForecastSetup", "forecast_setup", "forecast_latency", "count_gflop", "attention_gflop",
+           "cmd_latency"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -64,12 +65,26 @@ def _cpu_sdpa_flops(query_shape, key_shape, value_shape, *args, out_shape=None, 
     return sdpa_flop_count(query_shape, key_shape, value_shape)
 
 
-def count_gflop(fn: Any, x: Any) -> tuple[Any, float]:
-    """Run ``fn(x)`` under torch's FLOP counter (with the CPU attention kernel mapped); (result, GFLOP)."""
+def count_gflop(fn: Any, x: Any, by_op: dict[str, float] | None = None) -> tuple[Any, float]:
+    """Run ``fn(x)`` under torch's FLOP counter (with the CPU attention kernel mapped); (result, GFLOP).
+
+    ``by_op``, when given, receives the GFLOP of each operator (``"aten.addmm"``, ``"aten.convolution"``, the
+    attention kernel's name, ...): where a stage's work is, e.g. how much of a generation is attention, which
+    does not shrink with the parameter count.
+    """
     mapping = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa_flops}
     with FlopCounterMode(display=False, custom_mapping=mapping) as fc:
         y = fn(x)
+    if by_op is not None:
+        for op, flops in fc.get_flop_counts().get("Global", {}).items():
+            by_op[str(op)] = by_op.get(str(op), 0.0) + flops / 1e9
     return y, fc.get_total_flops() / 1e9
+
+
+def attention_gflop(by_op: dict[str, float]) -> float:
+    """The attention operators' share of a :func:`count_gflop` ``by_op`` (any SDPA kernel: CPU flash, CUDA
+    flash / efficient / cuDNN)."""
+    return sum(v for k, v in by_op.items() if "scaled_dot_product" in k)
 
 
 def _world(cfg: WorldConfig, variant: str, pose_token: bool, device: torch.device) -> TENSFormer:
@@ -155,16 +170,18 @@ def forecast_latency(preset: str = "paper", variant: str = "tens", pose_token: b
 
     med = timed(model, F)
     gflop: dict[str, float] = {}
+    by_op: dict[str, dict[str, float]] = {}
     with su.autocast():
         x = labels
         for name, fn in su.stages:
-            x, gflop[name] = count_gflop(fn, x)
+            x, gflop[name] = count_gflop(fn, x, by_op.setdefault(name, {}))
     out: dict[str, Any] = {
         "preset": preset, "variant": variant + ("" if pose_token else "+no-pose"), "dtype": dtype,
         "threads": torch.get_num_threads(), "device": str(dev), "batch": batch, "history": H, "future": F,
         "encode_s": med["encode"], "generate_s": med["generate"], "decode_s": med["decode"], "total_s": med["total"],
         "tokens": F * model.cfg.tokens_per_frame * batch, "gflop": sum(gflop.values()),
-        "gflop_per_stage": gflop,
+        "gflop_per_stage": gflop, "gflop_by_op": by_op,
+        "attention_gflop": {name: attention_gflop(ops) for name, ops in by_op.items()},
         "repeats": repeats, "warmup": warmup, **cpu_info(),
     }
     if compare:
@@ -204,6 +221,8 @@ def cmd_latency(args: argparse.Namespace) -> int:
     print(f"  encode {r['encode_s']:.3f} s  generate {r['generate_s']:.3f} s  decode {r['decode_s']:.3f} s  "
           f"total {r['total_s']:.3f} s  ({r['tokens']} tokens, {r['gflop']:.1f} GFLOP, "
           f"{r['gflop'] / r['total_s']:.1f} GFLOP/s, peak RSS {r['peak_rss_mib']:.0f} MiB)")
+    gen, att = r["gflop_per_stage"]["generate"], r["attention_gflop"]["generate"]
+    print(f"  generation {gen:.1f} GFLOP, of which attention {att:.1f} ({100 * att / max(gen, 1e-12):.0f} %)")
     if "ntp_total_s" in r:
         scaled = "" if r["ntp_frames_timed"] == r["future"] else f" (timed on {r['ntp_frames_timed']} frames, scaled)"
         print(f"  NTP {r['ntp_total_s']:.3f} s = {r['ntp_ratio']:.1f}x{scaled}")

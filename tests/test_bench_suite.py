@@ -80,6 +80,9 @@ def test_tiny_suite_writes_jsons_and_summary(tmp_path, monkeypatch):
             f"{head['decode_s']:.3f} | {head['total_s']:.3f} | {head['tokens']} | {head['gflop']:.1f} | {pct:.1f} | "
             f"{gen_pct:.1f} | {head['ntp_ratio']:.1f}* |") in md
     assert f"Goals, tiny in its faster dtype (fp32): total {head['total_s']:.3f} s" in md
+    gen, att = head["gflop_per_stage"]["generate"], head["attention_gflop"]["generate"]
+    assert (f"the counted FLOPs alone take {head['gflop'] / 100:.2f} s in all, {gen / 100:.2f} s for the generation "
+            f"({att:.0f} of its {gen:.0f} GFLOP attention).") in md
     assert f"| 2 | bf16 | {batch['total_s']:.3f} |" in md  # the batch table
     # the summary again from the JSONs alone: the same text; a missing JSON is named
     (out / "summary.md").unlink()
@@ -90,3 +93,14 @@ def test_tiny_suite_writes_jsons_and_summary(tmp_path, monkeypatch):
     (out / "batch_tiny_tens_bf16_b2.json").unlink()
     with pytest.raises(SystemExit, match="batch_tiny_tens_bf16_b2.json: missing"):
         suite.main(args)
+
+
+def test_the_bound_at_the_matmul_peak_by_hand():
+    """The paper preset's AVX2 record: 732 GFLOP at 164 GFLOP/s is 4.46 s, its generation's 321 are 1.96 s."""
+    suite = _suite()
+    r = {"dtype": "fp32", "gflop": 732.0, "gflop_per_stage": {"generate": 321.0}, "attention_gflop": {"generate": 248.0}}
+    assert suite._bound(r, 164.0) == ("Bound at the fp32 matmul peak (164 GFLOP/s): the counted FLOPs alone take "
+                                      "4.46 s in all, 1.96 s for the generation (248 of its 321 GFLOP attention).")
+    del r["attention_gflop"]  # a record written before the split: the bound without it
+    assert suite._bound(r, 164.0).endswith("1.96 s for the generation.")
+    assert suite._bound(r, None) == "" and suite._bound({"dtype": "fp32", "gflop": 1.0}, 164.0) == ""

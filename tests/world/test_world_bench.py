@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from occtens import precision
-from occtens.bench import _world
+from occtens.bench import _world, attention_gflop, count_gflop
 from occtens.precision import cpu_bf16_native
 from occtens.cli import main
 from occtens.presets import get_preset
@@ -32,6 +32,27 @@ def test_latency_json(capsys):
     assert r["cpu_capability"] == torch.backends.cpu.get_cpu_capability() and r["cpu_bf16_native"] == cpu_bf16_native()
     for k in ("encode_s", "generate_s", "decode_s"):
         assert 0 < r[k] <= r["total_s"]
+    for stage, ops in r["gflop_by_op"].items():  # the per-operator split adds up to each stage's count
+        assert math.isclose(sum(ops.values()), r["gflop_per_stage"][stage], rel_tol=1e-9)
+    assert 0 < r["attention_gflop"]["generate"] < r["gflop_per_stage"]["generate"]
+    assert r["attention_gflop"]["encode"] == 0 == r["attention_gflop"]["decode"]  # convolutions, codebook mm
+
+
+def test_count_gflop_by_op_against_the_formulas():
+    """One attention call and one linear layer, counted: 4 B h L S d for QK^T and PV, 2 M K N for the linear."""
+    B, h, L, S, d, K, N = 2, 3, 5, 7, 8, 24, 40
+    q, k, v = torch.randn(B, h, L, d), torch.randn(B, h, S, d), torch.randn(B, h, S, d)
+    lin = torch.nn.Linear(K, N)
+
+    def f(x):
+        return torch.nn.functional.scaled_dot_product_attention(q, k, v), lin(x)
+
+    by_op: dict[str, float] = {}
+    with torch.no_grad():
+        _, total = count_gflop(f, torch.randn(L, K), by_op)
+    assert math.isclose(attention_gflop(by_op), 4 * B * h * L * S * d / 1e9)
+    assert math.isclose(by_op["aten.addmm"], 2 * L * K * N / 1e9)
+    assert math.isclose(total, sum(by_op.values()))
 
 
 @pytest.mark.parametrize("native", [True, False])
@@ -41,7 +62,7 @@ def test_latency_text_for_a_variant(capsys, monkeypatch, native):
     assert main(["bench", "latency", "--preset", "tiny", "--variant", "nondecomposed", "--no-pose", "--repeats", "1",
                  "--warmup", "0", "--no-compare", "--dtype", "bf16"]) == 0
     cap = capsys.readouterr()
-    assert "tiny nondecomposed+no-pose bf16" in cap.out and "NTP" not in cap.out
+    assert "tiny nondecomposed+no-pose bf16" in cap.out and "NTP" not in cap.out and "of which attention" in cap.out
     assert f"native bf16 {'yes' if native else 'no'}" in cap.out
     assert ("no native bf16" in cap.err) == (not native)
 
