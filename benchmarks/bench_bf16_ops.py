@@ -1,8 +1,10 @@
 """Does bf16 pay on this CPU? fp32 against bf16 for the operators a forecast spends its time in.
 
 A matmul, a linear under autocast (the world model's projections at the paper's width), SDPA
-(stack 1's finest-scale block against ten frames of keys) and a 3x3 convolution (the tokenizer's);
-median seconds after a warm-up, and the bf16 / fp32 time ratio. Where the CPU has no bf16
+(stack 1's finest-scale block against ten frames of keys), the same attention as two matmuls and a
+softmax (:func:`explicit_attention`: whether a hand-made attention could beat SDPA's CPU kernel, e.g.
+through the bf16 matmul) and a 3x3 convolution (the tokenizer's); median seconds after a warm-up, and
+the bf16 / fp32 time ratio. Where the CPU has no bf16
 instructions (``occtens.precision.cpu_bf16_native``) the ratios are the cost of the fallback.
 
     python benchmarks/bench_bf16_ops.py [--threads 2] [--repeats 5]
@@ -35,6 +37,12 @@ def median_s(fn: Callable[[], object], repeats: int) -> float:
     return statistics.median(ts)
 
 
+def explicit_attention(q_BhLd: torch.Tensor, k_BhSd: torch.Tensor, v_BhSd: torch.Tensor) -> torch.Tensor:
+    """softmax(q k^T / sqrt(d)) v as two matmuls and a softmax: SDPA's result without its fused kernel."""
+    scores_BhLS = (q_BhLd * q_BhLd.shape[-1] ** -0.5) @ k_BhSd.transpose(-1, -2)
+    return torch.softmax(scores_BhLS, dim=-1) @ v_BhSd
+
+
 def cases() -> dict[str, tuple[float, Callable[[bool], Callable[[], object]]]]:
     """name -> (GFLOP of one call, a function of ``bf16`` that returns the timed call)."""
     g = torch.Generator().manual_seed(0)
@@ -57,10 +65,15 @@ def cases() -> dict[str, tuple[float, Callable[[bool], Callable[[], object]]]]:
         q2, kv2 = (q.bfloat16(), kv.bfloat16()) if bf16 else (q, kv)
         return lambda: F.scaled_dot_product_attention(q2, kv2, kv2)
 
+    def explicit(bf16: bool) -> Callable[[], object]:
+        q2, kv2 = (q.bfloat16(), kv.bfloat16()) if bf16 else (q, kv)
+        return lambda: explicit_attention(q2, kv2, kv2)
+
     return {
         "matmul 512^3": (2 * 512 ** 3 / 1e9, mm),
         "linear 1377x128->512 (autocast)": (2 * 1377 * 128 * 512 / 1e9, lambda bf16: autocast(bf16, lambda: lin(x))),
         "SDPA 625 x 13770, 4 heads of 32": (4 * 4 * 625 * 13770 * 32 / 1e9, sdpa),
+        "the same attention as matmuls": (4 * 4 * 625 * 13770 * 32 / 1e9, explicit),
         "conv 3x3 64->64 at 100x100 (autocast)": (2 * 64 * 64 * 9 * 100 * 100 / 1e9,
                                                    lambda bf16: autocast(bf16, lambda: conv(img))),
     }

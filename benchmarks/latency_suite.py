@@ -12,7 +12,11 @@ RSS is its own), at ``--threads`` threads:
   latency rows of the ablation table (``occtens eval table --ablation``).
 
 Before them the matmul peak of this machine at ``--threads`` is measured per dtype (the median
-of a few 2048^3 matmuls), so the summary can give each figure's achieved fraction of it. The
+of a few 2048^3 matmuls), so the summary can give each figure's achieved fraction of it, and the
+rate of the attention kernel at the paper preset's largest call (SDPA, stack 1's finest-scale block
+of 625 queries against ten frames of 1377 keys, 4 heads of 32): three quarters of the paper
+preset's generation FLOPs are attention, which runs far below the matmul peak on a CPU, so the
+summary bounds the generation by both. The
 summary (``summary.md``) lists every run, the issue's goals checked against the headline runs
 (total <= 1.0 s in the faster dtype, generation <= 0.3 s, >= 10x NTP, >= 3x no cache), and the
 scaling tables. ``--dry-run`` prints the planned commands and runs nothing; ``--summary-only``
@@ -141,6 +145,28 @@ def matmul_peak_gflops(dtype: str, threads: int, n: int = 2048, repeats: int = 5
     return 2 * n ** 3 / statistics.median(ts) / 1e9
 
 
+ATTENTION_SHAPE = (4, 625, 13770, 32)  # heads, queries, keys, head dim: stack 1's largest call at the paper preset
+
+
+def attention_gflops(dtype: str, threads: int, repeats: int = 5) -> float:
+    """GFLOP/s of SDPA at :data:`ATTENTION_SHAPE` in ``dtype`` (4 h L S d FLOPs a call; median of
+    ``repeats`` after one)."""
+    import torch
+    import torch.nn.functional as F
+
+    torch.set_num_threads(threads)
+    h, L, S, d = ATTENTION_SHAPE
+    dt = torch.bfloat16 if dtype == "bf16" else torch.float32
+    q, kv = torch.randn(1, h, L, d, dtype=dt), torch.randn(1, h, S, d, dtype=dt)
+    F.scaled_dot_product_attention(q, kv, kv)
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        F.scaled_dot_product_attention(q, kv, kv)
+        ts.append(time.perf_counter() - t0)
+    return 4 * h * L * S * d / statistics.median(ts) / 1e9
+
+
 def run_job(job: Job, args: argparse.Namespace, out: Path) -> dict[str, Any]:
     """Run one job in a fresh interpreter; its JSON is written to ``out/<name>.json`` and returned."""
     from occtens.io import atomic_write_json
@@ -168,23 +194,31 @@ def _f(v: Any, digits: int = 3) -> str:
     return "-" if v is None else f"{float(v):.{digits}f}"
 
 
-def _bound(r: dict[str, Any], peak: float | None) -> str:
+def _bound(r: dict[str, Any], peak: float | None, attention_rate: float | None = None) -> str:
     """What the counted FLOPs alone take at the matmul peak (no kernel does better), against the goals;
-    with the generation's attention share where the record has it."""
+    with the generation's attention share where the record has it, and what that attention alone takes
+    at the attention kernel's measured rate (``attention_rate`` GFLOP/s) where the suite measured it."""
     gen = r.get("gflop_per_stage", {}).get("generate")
     if not peak or gen is None:
         return ""
     att = r.get("attention_gflop", {}).get("generate")
     share = "" if att is None else f" ({att:.0f} of its {gen:.0f} GFLOP attention)"
-    return (f"Bound at the {r['dtype']} matmul peak ({peak:.0f} GFLOP/s): the counted FLOPs alone take "
+    line = (f"Bound at the {r['dtype']} matmul peak ({peak:.0f} GFLOP/s): the counted FLOPs alone take "
             f"{r['gflop'] / peak:.2f} s in all, {gen / peak:.2f} s for the generation{share}.")
+    if att is not None and attention_rate:
+        line += (f" At the {r['dtype']} attention kernel's {attention_rate:.0f} GFLOP/s measured here, that "
+                 f"attention alone takes {att / attention_rate:.2f} s.")
+    return line
 
 
 def summary_markdown(results: list[dict[str, Any]], peaks: dict[str, float], threads: int,
-                     cpu: dict[str, Any] | None = None, notes: list[str] | None = None) -> str:
+                     cpu: dict[str, Any] | None = None, notes: list[str] | None = None,
+                     attention: dict[str, float] | None = None) -> str:
     """The suite's Markdown: every run, the goals against the headline runs, scaling by scales and batch.
     ``cpu``: :func:`occtens.precision.cpu_info` of the machine, named in the heading; ``notes``: what
-    :func:`drop_slow_bf16` changed."""
+    :func:`drop_slow_bf16` changed; ``attention``: :func:`attention_gflops` per dtype (None: a run
+    recorded before the suite measured it)."""
+    attention = attention or {}
     def frac(r: dict[str, Any], stage: str | None = None) -> str:
         """Achieved share (%) of the matmul peak: all counted FLOPs over the total time, or one stage's."""
         peak = peaks.get(r["dtype"])
@@ -199,7 +233,12 @@ def summary_markdown(results: list[dict[str, Any]], peaks: dict[str, float], thr
     where = f", {cpu_label(cpu)}" if cpu and "cpu_capability" in cpu else ""
     lines = [f"# Forecast latency suite ({threads} threads{where})", ""]
     lines += [f"Note: {n}." for n in notes or []] + ([""] if notes else [])
-    lines += ["Matmul peak measured here: " + ", ".join(f"{d} {v:.0f} GFLOP/s" for d, v in peaks.items()), "",
+    lines += ["Matmul peak measured here: " + ", ".join(f"{d} {v:.0f} GFLOP/s" for d, v in peaks.items())]
+    if attention:
+        h, L, S, d = ATTENTION_SHAPE
+        lines += [f"Attention kernel (SDPA, {L} queries x {S} keys, {h} heads of {d}): "
+                  + ", ".join(f"{k} {v:.0f} GFLOP/s" for k, v in attention.items())]
+    lines += ["",
              "| group | preset | variant | dtype | batch | encode (s) | generate (s) | decode (s) | total (s) | "
              "tokens | GFLOP | % of matmul peak | generation % of peak | NTP ratio | no-cache ratio | "
              "peak RSS (MiB) |",
@@ -224,7 +263,7 @@ def summary_markdown(results: list[dict[str, Any]], peaks: dict[str, float], thr
             if k in best:
                 checks.append(f"{label} {best[k]:.1f}x >= {GOALS[k]:g}x: {best[k] >= GOALS[k]}")
         lines += ["", f"Goals, {preset} in its faster dtype ({best['dtype']}): " + "; ".join(checks) + "."]
-        lines += [line for line in [_bound(best, peaks.get(best["dtype"]))] if line]
+        lines += [line for line in [_bound(best, peaks.get(best["dtype"]), attention.get(best["dtype"]))] if line]
     for group, key, label in (("scales", "preset", "preset"), ("batch", "batch", "batch")):
         rs = [r for r in results if r["group"] == group]
         if rs:
@@ -278,12 +317,14 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.summary_only:
         results = [read_record(out / f"{j.name}.json", out) for j in jobs]
-        atomic_write_text(out / "summary.md", summary_markdown(results, rec["gflops"], args.threads, rec, notes))
+        atomic_write_text(out / "summary.md", summary_markdown(results, rec["gflops"], args.threads, rec, notes,
+                                                               rec.get("attention_gflops")))
         print(f"wrote {out / 'summary.md'} from {len(results)} JSONs")
         return 0
     out.mkdir(parents=True, exist_ok=True)
     peaks = {d: matmul_peak_gflops(d, args.threads) for d in dict.fromkeys(_csv(args.dtypes) + [args.scaling_dtype])}
-    rec = {"threads": args.threads, "gflops": peaks, **cpu_info(), "dtypes": args.dtypes,
+    attention = {d: attention_gflops(d, args.threads) for d in peaks}
+    rec = {"threads": args.threads, "gflops": peaks, "attention_gflops": attention, **cpu_info(), "dtypes": args.dtypes,
            "scaling_dtype": args.scaling_dtype, "notes": notes}
     atomic_write_json(out / "matmul_peak.json", rec)
     results = []
@@ -292,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
         results.append(run_job(j, args, out))
         print(f"[{i + 1}/{len(jobs)}] {j.name}: total {results[-1]['total_s']:.3f} s "
               f"({time.perf_counter() - t0:.0f} s wall)", flush=True)
-    atomic_write_text(out / "summary.md", summary_markdown(results, peaks, args.threads, rec, notes))
+    atomic_write_text(out / "summary.md", summary_markdown(results, peaks, args.threads, rec, notes, attention))
     print(f"wrote {out / 'summary.md'}")
     return 0
 

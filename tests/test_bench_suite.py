@@ -62,6 +62,7 @@ def test_a_cpu_without_native_bf16_runs_fp32_only(tmp_path, capsys, monkeypatch)
 def test_tiny_suite_writes_jsons_and_summary(tmp_path, monkeypatch):
     suite = _suite()
     monkeypatch.setattr(suite, "matmul_peak_gflops", lambda dtype, threads: 100.0)  # no 2048^3 matmuls in a test
+    monkeypatch.setattr(suite, "attention_gflops", lambda dtype, threads: 40.0)
     monkeypatch.setattr(precision, "cpu_bf16_native", lambda: True)  # the batch run in bf16 on any CPU (tiny: fast)
     out = tmp_path / "suite"
     assert suite.main(["--out", str(out), "--threads", "1", "--presets", "tiny", "--dtypes", "fp32", "--scales", "",
@@ -82,7 +83,9 @@ def test_tiny_suite_writes_jsons_and_summary(tmp_path, monkeypatch):
     assert f"Goals, tiny in its faster dtype (fp32): total {head['total_s']:.3f} s" in md
     gen, att = head["gflop_per_stage"]["generate"], head["attention_gflop"]["generate"]
     assert (f"the counted FLOPs alone take {head['gflop'] / 100:.2f} s in all, {gen / 100:.2f} s for the generation "
-            f"({att:.0f} of its {gen:.0f} GFLOP attention).") in md
+            f"({att:.0f} of its {gen:.0f} GFLOP attention). At the fp32 attention kernel's 40 GFLOP/s measured here, "
+            f"that attention alone takes {att / 40:.2f} s.") in md
+    assert "Attention kernel (SDPA, 625 queries x 13770 keys, 4 heads of 32): fp32 40 GFLOP/s, bf16 40 GFLOP/s" in md
     assert f"| 2 | bf16 | {batch['total_s']:.3f} |" in md  # the batch table
     # the summary again from the JSONs alone: the same text; a missing JSON is named
     (out / "summary.md").unlink()
@@ -104,3 +107,19 @@ def test_the_bound_at_the_matmul_peak_by_hand():
     del r["attention_gflop"]  # a record written before the split: the bound without it
     assert suite._bound(r, 164.0).endswith("1.96 s for the generation.")
     assert suite._bound(r, None) == "" and suite._bound({"dtype": "fp32", "gflop": 1.0}, 164.0) == ""
+    r["attention_gflop"] = {"generate": 248.0}  # with the attention kernel's rate: 248 GFLOP at 66 GFLOP/s is 3.76 s
+    assert suite._bound(r, 164.0, 66.0).endswith(
+        "(248 of its 321 GFLOP attention). At the fp32 attention kernel's 66 GFLOP/s measured here, that attention "
+        "alone takes 3.76 s.")
+
+
+def test_the_attention_rate_is_sdpa_at_the_paper_presets_largest_call():
+    """The shape is stack 1's finest scale (25^2 queries) against a full 10-frame window of the paper preset's
+    1377-token frames; the rate is a positive number of GFLOP/s."""
+    from occtens.presets import get_preset
+
+    suite = _suite()
+    w = get_preset("paper").world
+    assert suite.ATTENTION_SHAPE == (w.heads, w.scales[-1] ** 2, w.context_frames * w.tokens_per_frame,
+                                     w.width // w.heads)
+    assert suite.attention_gflops("fp32", 1, repeats=1) > 0

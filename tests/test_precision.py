@@ -48,3 +48,7 @@ def test_the_bf16_ops_benchmark_prints_every_operator(capsys):
     for r in rows:  # fp32 ms, GFLOP/s, bf16 ms, GFLOP/s, ratio: the ratio is the two times' quotient
         t32, _, t16, _, ratio = r.split()[-5:]
         assert float(ratio.rstrip("x")) == pytest.approx(float(t16) / float(t32), rel=0.05, abs=0.06)
+    g = torch.Generator().manual_seed(1)  # the hand-made attention it times is SDPA's, to float32 rounding
+    q, k, v = (torch.randn(2, 3, n, 8, generator=g) for n in (5, 7, 7))
+    sdpa = torch.nn.functional.scaled_dot_product_attention(q, k, v)
+    torch.testing.assert_close(mod.explicit_attention(q, k, v), sdpa)

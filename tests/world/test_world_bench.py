@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from occtens import precision
-from occtens.bench import _world, attention_gflop, count_gflop
+from occtens.bench import _world, attention_gflop, count_gflop, forecast_setup
 from occtens.precision import cpu_bf16_native
 from occtens.cli import main
 from occtens.presets import get_preset
@@ -78,3 +78,56 @@ def test_no_pose_timing_model_of_a_preset_with_priors():
     assert dataclasses.replace(m.cfg, pose_token=True, warp_prior=True, motion_prior=True, pose_head="gaussian",
                                motion_prior_order=2) == cfg
     assert _world(cfg, "nondecomposed", True, torch.device("cpu")).cfg.warp_prior
+
+
+def _attention_gflop_by_formula(cfg, H: int, F: int, B: int = 1) -> float:
+    """The attention FLOPs of a cached TENS forecast, counted from the layout alone (docs/architecture.md:
+    Generation): 4 x width FLOPs per (query, key) pair and layer, a query seeing the keys up to its block's
+    end; a run of consecutive blocks shorter than 64 is one call over the run's keys (layers.SMALL_BLOCK)."""
+    N, ends, C = cfg.tokens_per_frame, list(cfg.frame_block_ends), cfg.context_frames
+
+    def pairs(block_ends, q_offset):
+        runs = []  # [first query, last end, small]
+        start = 0
+        for e in block_ends:
+            small = e - start < 64
+            if small and runs and runs[-1][2]:
+                runs[-1][1] = e
+            else:
+                runs.append([start, e, small])
+            start = e
+        return sum((e - s) * (q_offset + e) for s, e, _ in runs)
+
+    def frames(T):  # block ends of T consecutive frames in stack 1
+        return [t * N + e for t in range(T) for e in ends]
+
+    stack1 = pairs(frames(H), 0)  # the history, prefilled
+    stack2 = N * N  # the last history frame's guidance
+    gen_frame = N * N + sum((e - s) * (N + e) for s, e in zip([0] + ends[:-1], ends))  # guidance prefill + blocks
+    stack3, n, keep = 0, H, cfg.history
+    for f in range(F):
+        if n == C:  # the window slides: the last `keep` frames are prefilled again
+            stack1 += pairs(frames(keep), 0)
+            n = keep
+        stack3 += gen_frame
+        if f == F - 1:
+            break
+        stack1 += pairs(ends, n * N)
+        stack2 += N * N
+        n += 1
+    layers = (cfg.temporal_layers * stack1 + cfg.spatial_layers * stack2 + cfg.generation_layers * stack3)
+    return 4 * cfg.width * B * layers / 1e9
+
+
+@pytest.mark.parametrize("preset", ["tiny", "cpu"])
+def test_the_generations_attention_gflop_is_the_block_prefix_count(preset):
+    """What FlopCounterMode counts in a forecast's attention equals what the block-prefix layout allows (a
+    hand count from the config): the KV caches are read up to their filled prefix, never in full, and the
+    sliding window (the `cpu` preset's 6-frame context holds 4 + 6 frames only by sliding) re-prefills."""
+    su = forecast_setup(preset, batch=1)
+    with torch.no_grad():
+        x, _ = count_gflop(su.stages[0][1], su.inputs)
+        by_op: dict[str, float] = {}
+        count_gflop(su.stages[1][1], x, by_op)
+    expected = _attention_gflop_by_formula(su.model.cfg, su.history, su.future)
+    assert math.isclose(attention_gflop(by_op), expected, rel_tol=1e-9), (attention_gflop(by_op), expected)
