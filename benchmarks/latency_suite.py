@@ -261,7 +261,9 @@ def summary_markdown(results: list[dict[str, Any]], peaks: dict[str, float], thr
                   f"{best['generate_s'] <= GOALS['generate_s']}"]
         for k, label in (("ntp_ratio", "NTP"), ("nocache_ratio", "no cache")):
             if k in best:
-                checks.append(f"{label} {best[k]:.1f}x >= {GOALS[k]:g}x: {best[k] >= GOALS[k]}")
+                gen_k = k.replace("_ratio", "_generate_ratio")  # absent from records written before it
+                alone = f" (generation alone {best[gen_k]:.1f}x)" if gen_k in best else ""
+                checks.append(f"{label} {best[k]:.1f}x{alone} >= {GOALS[k]:g}x: {best[k] >= GOALS[k]}")
         lines += ["", f"Goals, {preset} in its faster dtype ({best['dtype']}): " + "; ".join(checks) + "."]
         lines += [line for line in [_bound(best, peaks.get(best["dtype"]), attention.get(best["dtype"]))] if line]
     for group, key, label in (("scales", "preset", "preset"), ("batch", "batch", "batch")):

@@ -6,7 +6,8 @@ tokenizer, the world model generates ``--future`` frames, the tokenizer decodes 
 is the median over ``--repeats`` runs after ``--warmup`` (CUDA-synchronised on a GPU, see
 :func:`occtens.eval.latency.time_stages`). In the same run it times the NTP variant (same sizes,
 one token per step) and the generation loop without KV caches, and reports both as ratios to the
-measured model. NTP is slow on a CPU: ``--ntp-frames N`` times N generated frames and scales
+measured model: of the whole forecast (``ntp_ratio``, ``nocache_ratio``) and of the generation
+alone (``*_generate_ratio``: the encoding and decoding are the same work in all three). NTP is slow on a CPU: ``--ntp-frames N`` times N generated frames and scales
 the figure to ``--future`` frames (the output says so). GFLOP are counted by
 ``torch.utils.flop_counter`` over one forecast (matmuls, attention, convolutions), not guessed.
 """
@@ -193,9 +194,13 @@ def forecast_latency(preset: str = "paper", variant: str = "tens", pose_token: b
             out["ntp_total_s"] = m["encode"] + scale * m["generate"] + scale * m["decode"]
             out["ntp_frames_timed"] = nf
             out["ntp_ratio"] = out["ntp_total_s"] / out["total_s"]
+            out["ntp_generate_s"] = scale * m["generate"]  # the generation loops alone, without the shared tokenizer
+            out["ntp_generate_ratio"] = out["ntp_generate_s"] / out["generate_s"]
         m = timed(model, F, use_cache=False, reps=max(1, min(repeats, 3)))
         out["nocache_total_s"] = m["total"]
         out["nocache_ratio"] = m["total"] / out["total_s"]
+        out["nocache_generate_s"] = m["generate"]
+        out["nocache_generate_ratio"] = m["generate"] / out["generate_s"]
     out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out
 
@@ -225,8 +230,10 @@ def cmd_latency(args: argparse.Namespace) -> int:
     print(f"  generation {gen:.1f} GFLOP, of which attention {att:.1f} ({100 * att / max(gen, 1e-12):.0f} %)")
     if "ntp_total_s" in r:
         scaled = "" if r["ntp_frames_timed"] == r["future"] else f" (timed on {r['ntp_frames_timed']} frames, scaled)"
-        print(f"  NTP {r['ntp_total_s']:.3f} s = {r['ntp_ratio']:.1f}x{scaled}")
+        print(f"  NTP {r['ntp_total_s']:.3f} s = {r['ntp_ratio']:.1f}x{scaled}; "
+              f"its generation {r['ntp_generate_s']:.3f} s = {r['ntp_generate_ratio']:.1f}x")
     if "nocache_total_s" in r:
-        print(f"  without KV cache {r['nocache_total_s']:.3f} s = {r['nocache_ratio']:.1f}x")
+        print(f"  without KV cache {r['nocache_total_s']:.3f} s = {r['nocache_ratio']:.1f}x; "
+              f"its generation {r['nocache_generate_s']:.3f} s = {r['nocache_generate_ratio']:.1f}x")
     sys.stdout.flush()
     return 0

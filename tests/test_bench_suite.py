@@ -81,6 +81,8 @@ def test_tiny_suite_writes_jsons_and_summary(tmp_path, monkeypatch):
             f"{head['decode_s']:.3f} | {head['total_s']:.3f} | {head['tokens']} | {head['gflop']:.1f} | {pct:.1f} | "
             f"{gen_pct:.1f} | {head['ntp_ratio']:.1f}* |") in md
     assert f"Goals, tiny in its faster dtype (fp32): total {head['total_s']:.3f} s" in md
+    assert (f"NTP {head['ntp_ratio']:.1f}x (generation alone {head['ntp_generate_ratio']:.1f}x) >= 10x: "
+            f"{head['ntp_ratio'] >= 10}") in md
     gen, att = head["gflop_per_stage"]["generate"], head["attention_gflop"]["generate"]
     assert (f"the counted FLOPs alone take {head['gflop'] / 100:.2f} s in all, {gen / 100:.2f} s for the generation "
             f"({att:.0f} of its {gen:.0f} GFLOP attention). At the fp32 attention kernel's 40 GFLOP/s measured here, "

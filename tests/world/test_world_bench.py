@@ -28,6 +28,9 @@ def test_latency_json(capsys):
     assert r["preset"] == "tiny" and r["variant"] == "tens" and r["threads"] == 1 and r["ntp_frames_timed"] == 1
     assert math.isclose(r["ntp_ratio"], r["ntp_total_s"] / r["total_s"])
     assert math.isclose(r["nocache_ratio"], r["nocache_total_s"] / r["total_s"])
+    assert math.isclose(r["ntp_generate_ratio"], r["ntp_generate_s"] / r["generate_s"])
+    assert math.isclose(r["nocache_generate_ratio"], r["nocache_generate_s"] / r["generate_s"])
+    assert r["ntp_generate_s"] < r["ntp_total_s"] and r["nocache_generate_s"] < r["nocache_total_s"]
     assert r["tokens"] == 2 * (1 + 1 + 4 + 16) and r["gflop"] > 0 and r["peak_rss_mib"] > 0
     assert r["cpu_capability"] == torch.backends.cpu.get_cpu_capability() and r["cpu_bf16_native"] == cpu_bf16_native()
     for k in ("encode_s", "generate_s", "decode_s"):
@@ -36,6 +39,17 @@ def test_latency_json(capsys):
         assert math.isclose(sum(ops.values()), r["gflop_per_stage"][stage], rel_tol=1e-9)
     assert 0 < r["attention_gflop"]["generate"] < r["gflop_per_stage"]["generate"]
     assert r["attention_gflop"]["encode"] == 0 == r["attention_gflop"]["decode"]  # convolutions, codebook mm
+
+
+def test_latency_text_with_the_comparisons(capsys):
+    """The NTP and no-cache comparisons as ratios of the whole forecast and of the generation alone."""
+    assert main(["bench", "latency", "--preset", "tiny", "--repeats", "1", "--warmup", "0", "--threads", "1",
+                 "--ntp-frames", "1"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    ntp = next(ln for ln in lines if ln.startswith("  NTP "))
+    nocache = next(ln for ln in lines if ln.startswith("  without KV cache "))
+    assert "x (timed on 1 frames, scaled); its generation " in ntp and ntp.endswith("x")
+    assert "x; its generation " in nocache and nocache.endswith("x")
 
 
 def test_count_gflop_by_op_against_the_formulas():
