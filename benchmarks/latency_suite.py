@@ -195,9 +195,14 @@ def _f(v: Any, digits: int = 3) -> str:
 
 
 def _bound(r: dict[str, Any], peak: float | None, attention_rate: float | None = None) -> str:
-    """What the counted FLOPs alone take at the matmul peak (no kernel does better), against the goals;
-    with the generation's attention share where the record has it, and what that attention alone takes
-    at the attention kernel's measured rate (``attention_rate`` GFLOP/s) where the suite measured it."""
+    """What the counted FLOPs alone take at the measured matmul peak, against the goals; with the
+    generation's attention share where the record has it, and what that attention alone takes at the
+    attention kernel's measured rate (``attention_rate`` GFLOP/s) where the suite measured it.
+
+    The matmul figure is the library's 2048^3 matmul, not the hardware's peak: on an AVX-512 EPYC the
+    paper preset's encoder convolutions (oneDNN) ran at 213 GFLOP/s against a 184 GFLOP/s matmul. The
+    attention figure is the firmer bound: no other attention kernel is faster on a CPU here
+    (``benchmarks/bench_bf16_ops.py`` times attention as matmuls beside SDPA)."""
     gen = r.get("gflop_per_stage", {}).get("generate")
     if not peak or gen is None:
         return ""

@@ -7,9 +7,11 @@ is the median over ``--repeats`` runs after ``--warmup`` (CUDA-synchronised on a
 :func:`occtens.eval.latency.time_stages`). In the same run it times the NTP variant (same sizes,
 one token per step) and the generation loop without KV caches, and reports both as ratios to the
 measured model: of the whole forecast (``ntp_ratio``, ``nocache_ratio``) and of the generation
-alone (``*_generate_ratio``: the encoding and decoding are the same work in all three). NTP is slow on a CPU: ``--ntp-frames N`` times N generated frames and scales
-the figure to ``--future`` frames (the output says so). GFLOP are counted by
-``torch.utils.flop_counter`` over one forecast (matmuls, attention, convolutions), not guessed.
+alone (``*_generate_ratio``: the encoding and decoding are the same work in all three). NTP is
+slow on a CPU: ``--ntp-frames N`` times N generated frames and scales the figure to ``--future``
+frames (the output says so). GFLOP are counted by ``torch.utils.flop_counter`` over one forecast
+(matmuls, attention, convolutions), not guessed, per stage and per operator, and for the uncached
+generation loop too (``nocache_gflop_generate``: the no-cache ratio at equal rates).
 """
 
 from __future__ import annotations
@@ -201,6 +203,12 @@ def forecast_latency(preset: str = "paper", variant: str = "tens", pose_token: b
         out["nocache_ratio"] = m["total"] / out["total_s"]
         out["nocache_generate_s"] = m["generate"]
         out["nocache_generate_ratio"] = m["generate"] / out["generate_s"]
+        with su.autocast():  # the uncached loop's work: what the no-cache ratio could be at equal rates
+            x = su.stages[0][1](labels)
+            nocache_ops: dict[str, float] = {}
+            uncached_gen = _stages(tok, model, batch, H, F, use_cache=False)[1][1]
+            _, out["nocache_gflop_generate"] = count_gflop(uncached_gen, x, nocache_ops)
+        out["nocache_attention_gflop_generate"] = attention_gflop(nocache_ops)
     out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out
 
@@ -234,6 +242,7 @@ def cmd_latency(args: argparse.Namespace) -> int:
               f"its generation {r['ntp_generate_s']:.3f} s = {r['ntp_generate_ratio']:.1f}x")
     if "nocache_total_s" in r:
         print(f"  without KV cache {r['nocache_total_s']:.3f} s = {r['nocache_ratio']:.1f}x; "
-              f"its generation {r['nocache_generate_s']:.3f} s = {r['nocache_generate_ratio']:.1f}x")
+              f"its generation {r['nocache_generate_s']:.3f} s = {r['nocache_generate_ratio']:.1f}x "
+              f"({r['nocache_gflop_generate']:.4g} GFLOP against {r['gflop_per_stage']['generate']:.4g})")
     sys.stdout.flush()
     return 0

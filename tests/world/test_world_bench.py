@@ -31,6 +31,9 @@ def test_latency_json(capsys):
     assert math.isclose(r["ntp_generate_ratio"], r["ntp_generate_s"] / r["generate_s"])
     assert math.isclose(r["nocache_generate_ratio"], r["nocache_generate_s"] / r["generate_s"])
     assert r["ntp_generate_s"] < r["ntp_total_s"] and r["nocache_generate_s"] < r["nocache_total_s"]
+    # recomputing every step from scratch is more work, attention and the rest
+    assert r["nocache_gflop_generate"] > r["gflop_per_stage"]["generate"]
+    assert r["nocache_attention_gflop_generate"] > r["attention_gflop"]["generate"]
     assert r["tokens"] == 2 * (1 + 1 + 4 + 16) and r["gflop"] > 0 and r["peak_rss_mib"] > 0
     assert r["cpu_capability"] == torch.backends.cpu.get_cpu_capability() and r["cpu_bf16_native"] == cpu_bf16_native()
     for k in ("encode_s", "generate_s", "decode_s"):
@@ -49,7 +52,9 @@ def test_latency_text_with_the_comparisons(capsys):
     ntp = next(ln for ln in lines if ln.startswith("  NTP "))
     nocache = next(ln for ln in lines if ln.startswith("  without KV cache "))
     assert "x (timed on 1 frames, scaled); its generation " in ntp and ntp.endswith("x")
-    assert "x; its generation " in nocache and nocache.endswith("x")
+    assert "x; its generation " in nocache
+    uncached, cached = nocache.split("(")[-1].rstrip(")").split(" GFLOP against ")
+    assert float(uncached) > float(cached) > 0
 
 
 def test_count_gflop_by_op_against_the_formulas():
