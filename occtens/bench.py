@@ -178,6 +178,8 @@ def forecast_latency(preset: str = "paper", variant: str = "tens", pose_token: b
         x = labels
         for name, fn in su.stages:
             x, gflop[name] = count_gflop(fn, x, by_op.setdefault(name, {}))
+            if name == "encode":
+                encoded = x  # the generation's input, counted again below without the KV caches
     out: dict[str, Any] = {
         "preset": preset, "variant": variant + ("" if pose_token else "+no-pose"), "dtype": dtype,
         "threads": torch.get_num_threads(), "device": str(dev), "batch": batch, "history": H, "future": F,
@@ -204,10 +206,9 @@ def forecast_latency(preset: str = "paper", variant: str = "tens", pose_token: b
         out["nocache_generate_s"] = m["generate"]
         out["nocache_generate_ratio"] = m["generate"] / out["generate_s"]
         with su.autocast():  # the uncached loop's work: what the no-cache ratio could be at equal rates
-            x = su.stages[0][1](labels)
             nocache_ops: dict[str, float] = {}
             uncached_gen = _stages(tok, model, batch, H, F, use_cache=False)[1][1]
-            _, out["nocache_gflop_generate"] = count_gflop(uncached_gen, x, nocache_ops)
+            _, out["nocache_gflop_generate"] = count_gflop(uncached_gen, encoded, nocache_ops)
         out["nocache_attention_gflop_generate"] = attention_gflop(nocache_ops)
     out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out
