@@ -37,12 +37,11 @@ import argparse
 import dataclasses
 import json
 import os
-import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # run from a checkout without `pip install -e .`
@@ -129,6 +128,15 @@ def drop_slow_bf16(args: argparse.Namespace, native: bool) -> list[str]:
     return notes
 
 
+def _gflops(fn: Callable[[], object], flop: float, repeats: int) -> float:
+    """GFLOP/s of ``fn`` (``flop`` FLOPs a call): the median of ``repeats`` calls after one warm-up
+    (:func:`occtens.eval.latency.time_stages` with one stage)."""
+    from occtens.eval.latency import time_stages
+
+    med = time_stages([("call", lambda _: fn())], None, warmup=1, repeats=repeats)["median_s"]["call"]
+    return flop / med / 1e9
+
+
 def matmul_peak_gflops(dtype: str, threads: int, n: int = 2048, repeats: int = 5) -> float:
     """GFLOP/s of an n^3 matmul in ``dtype`` at ``threads`` threads (median of ``repeats`` after one)."""
     import torch
@@ -136,13 +144,7 @@ def matmul_peak_gflops(dtype: str, threads: int, n: int = 2048, repeats: int = 5
     torch.set_num_threads(threads)
     dt = torch.bfloat16 if dtype == "bf16" else torch.float32
     a, b = torch.randn(n, n, dtype=dt), torch.randn(n, n, dtype=dt)
-    a @ b
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        a @ b
-        ts.append(time.perf_counter() - t0)
-    return 2 * n ** 3 / statistics.median(ts) / 1e9
+    return _gflops(lambda: a @ b, 2 * n ** 3, repeats)
 
 
 ATTENTION_SHAPE = (4, 625, 13770, 32)  # heads, queries, keys, head dim: stack 1's largest call at the paper preset
@@ -158,13 +160,7 @@ def attention_gflops(dtype: str, threads: int, repeats: int = 5) -> float:
     h, L, S, d = ATTENTION_SHAPE
     dt = torch.bfloat16 if dtype == "bf16" else torch.float32
     q, kv = torch.randn(1, h, L, d, dtype=dt), torch.randn(1, h, S, d, dtype=dt)
-    F.scaled_dot_product_attention(q, kv, kv)
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        F.scaled_dot_product_attention(q, kv, kv)
-        ts.append(time.perf_counter() - t0)
-    return 4 * h * L * S * d / statistics.median(ts) / 1e9
+    return _gflops(lambda: F.scaled_dot_product_attention(q, kv, kv), 4 * h * L * S * d, repeats)
 
 
 def run_job(job: Job, args: argparse.Namespace, out: Path) -> dict[str, Any]:
