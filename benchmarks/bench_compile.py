@@ -2,7 +2,7 @@
 
 At a preset's sizes with random weights (``occtens.bench.forecast_setup``), float32, each stage is
 compiled with the default inductor backend and timed against its eager self, alternately (median wall
-and CPU seconds of ``--repeats`` after one warm-up each, ``bench_speed_paths._compare``):
+and CPU seconds of ``--repeats`` after one warm-up each, :func:`occtens.eval.latency.compare_calls`):
 
 - ``encode``: ``SceneTokenizer.encode`` of the 4 history frames (static shapes);
 - ``decode``: ``SceneTokenizer.decode_labels`` of the 6 generated frames (static shapes);
@@ -23,17 +23,12 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # run from a checkout without `pip install -e .`
-
-from bench_speed_paths import _compare  # noqa: E402  (this folder is the script's first sys.path entry)
-
-from occtens.bench import forecast_setup  # noqa: E402
-from occtens.world.model import unflatten_scales  # noqa: E402
+from occtens.bench import forecast_setup
+from occtens.eval.latency import compare_calls
+from occtens.world.model import unflatten_scales
 
 
 def _report(name: str, compile_s: float, t: dict[str, tuple[float, float]], same: bool) -> None:
@@ -77,13 +72,13 @@ def main(argv: list[str] | None = None) -> int:
         ref = eager_fn(labels)
         out, first = _timed_first(lambda: compiled_fn(labels))
         same = all(torch.equal(a, b) for a, b in zip(ref, out))
-        _report("encode", first, _compare(lambda: eager_fn(labels), lambda: compiled_fn(labels), args.repeats), same)
+        _report("encode", first, compare_calls(lambda: eager_fn(labels), lambda: compiled_fn(labels), args.repeats), same)
     if "decode" in only:
         eager_fn, compiled_fn = tok.decode_labels, torch.compile(tok.decode_labels)
         f_hat = tok.indices_to_fhat(unflatten_scales(occ.flatten(0, 1), model.cfg.scales))  # as the decode stage
         ref = eager_fn(f_hat)
         out, first = _timed_first(lambda: compiled_fn(f_hat))
-        _report("decode", first, _compare(lambda: eager_fn(f_hat), lambda: compiled_fn(f_hat), args.repeats),
+        _report("decode", first, compare_calls(lambda: eager_fn(f_hat), lambda: compiled_fn(f_hat), args.repeats),
                 bool(torch.equal(ref, out)))
     if "generate" in only:
         blocks = [b for st in (model.temporal, model.spatial, model.generation) if st is not None for b in st.blocks]
@@ -100,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
 
         out, first = _timed_first(lambda: run(compiled_fwd))
         same = bool(torch.equal(out, occ))
-        t = _compare(lambda: run(eager_fwd), lambda: run(compiled_fwd), args.repeats)
+        t = compare_calls(lambda: run(eager_fwd), lambda: run(compiled_fwd), args.repeats)
         use(eager_fwd)
         _report("generate", first, t, same)
     return 0

@@ -1,4 +1,4 @@
-"""The data-layer figures of the foundation issue in one command.
+"""The data layer's throughput figures in one command: synthetic generation and the loader.
 
 1. synthetic world: frames/s of generation + write (``occtens synth`` at its default per-scene
    settings, fewer scenes), into a temporary folder;
@@ -7,7 +7,7 @@
 
     python benchmarks/bench_data.py [--scenes 4] [--frames 40] [--workers 2] [--masks]
 
-Targets on two cores (issue 2): synth >= 25 frames/s, loader >= 150 frames/s. Prints figures,
+Targets on two cores: synth >= 25 frames/s, loader >= 150 frames/s. Prints figures,
 asserts nothing; on a shared machine compare runs made back to back.
 """
 
@@ -19,14 +19,10 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # a checkout without `pip install -e .`
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from bench_loader import bench  # noqa: E402
-
-from occtens.data.readers.occ3d import read_occ3d  # noqa: E402
-from occtens.data.synthetic import SynthConfig, generate_dataset  # noqa: E402
-from occtens.data.windows import OccWindows  # noqa: E402
+from occtens.bench.loader import loader_throughput
+from occtens.data.readers.occ3d import read_occ3d
+from occtens.data.synthetic import SynthConfig, generate_dataset
+from occtens.data.windows import OccWindows
 
 
 def main() -> int:
@@ -51,7 +47,9 @@ def main() -> int:
             print(f"synth:  {n / dt:8.1f} frames/s  ({n} frames, generation + write, {workers} process(es))")
         ds = OccWindows(read_occ3d(root), None, history=4, future=6, load_masks=args.masks)
         for w in (0, args.workers):
-            fps, n = bench(ds, w, 2, args.max_windows)
+            fps, n, cpu_fps = loader_throughput(ds, w, 2, args.max_windows)
+            if cpu_fps is not None:
+                print(f"loader: {cpu_fps:8.1f} frames per CPU-second (one process)")
             print(f"loader: {fps:8.1f} frames/s  ({n} windows of 10 frames, masks {'on' if args.masks else 'off'}, "
                   f"num_workers={w})")
     return 0

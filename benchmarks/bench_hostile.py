@@ -1,4 +1,4 @@
-"""Peak memory of ``check-data`` and ``index`` on hostile files (issue 19), in one command.
+"""Peak memory of ``check-data`` and ``index`` on hostile files, in one command.
 
 Writes into a temporary folder an Occ3D root (real grid, 12 frames copied from the fixture
 frame) in which one label file is a 1 MB npz holding a 1 GiB member and another has an npz
@@ -7,9 +7,12 @@ header of shape (1e23, 2), and three tiny pickle bombs (``bytearray(2.2e9)`` in 
 ``/usr/bin/time -v`` and prints its exit status and peak resident memory, next to the same
 figure for ``occtens --version`` (the interpreter and imports alone).
 
-    python benchmarks/bench_hostile.py [--fixtures ../shared/fixtures/nuscenes]
+    python benchmarks/bench_hostile.py [--fixtures tests/fixtures/nuscenes]
 
-Target (issue 19): every command under 300 MB. Needs ``/usr/bin/time`` (Debian package ``time``).
+The fixture frame and pickle come from ``--fixtures`` (default :func:`occtens.bench.fixtures.fixtures_dir`:
+``tests/fixtures/nuscenes`` or ``$OCCTENS_FIXTURES``); a missing one is an error naming the path.
+
+Target: every command under 300 MB. Needs ``/usr/bin/time`` (Debian package ``time``).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import tempfile
 import zipfile
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from occtens.bench.fixtures import fixture, fixtures_dir
 
 
 def _npy_header(shape_text: str) -> bytes:
@@ -46,18 +49,19 @@ def _bomb(path: Path, header: bytes, payload: int, masks: dict[str, bytes]) -> N
 
 
 def write_hostile(out: Path, fixtures: Path) -> dict[str, Path]:
+    frame = fixture("occ3d_frame_a_labels.npz", fixtures)
     root = out / "bomb"
     infos = {}
     for t in range(12):
         tok = f"tok{t:02d}"
         gt = f"gts/scene-0001/{tok}/labels.npz"
         (root / gt).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(fixtures / "occ3d_frame_a_labels.npz", root / gt)
+        shutil.copy(frame, root / gt)
         infos[tok] = {"timestamp": 1_000_000 + 500_000 * t, "gt_path": gt,
                       "ego_pose": {"translation": [2.0 * t, 0, 0], "rotation": [1, 0, 0, 0]}}
     (root / "annotations.json").write_text(json.dumps({"train_split": ["scene-0001"], "val_split": [],
                                                        "scene_infos": {"scene-0001": infos}}))
-    with zipfile.ZipFile(fixtures / "occ3d_frame_a_labels.npz") as src:
+    with zipfile.ZipFile(frame) as src:
         masks = {n: src.read(n) for n in ("mask_lidar.npy", "mask_camera.npy")}
     _bomb(root / "gts/scene-0001/tok03/labels.npz", _npy_header("(1073741824,)"), 1 << 30, masks)
     _bomb(root / "gts/scene-0001/tok07/labels.npz", _npy_header("(100000000000000000000000, 2)"), 0, masks)
@@ -76,15 +80,16 @@ def write_hostile(out: Path, fixtures: Path) -> dict[str, Path]:
 def peak_kb(argv: list[str]) -> tuple[int, int]:
     """(exit status, peak resident kB) of ``occtens argv`` under /usr/bin/time -v."""
     cmd = ["/usr/bin/time", "-v", sys.executable, "-m", "occtens.cli", *argv]
-    res = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
+    res = subprocess.run(cmd, capture_output=True, text=True)
     line = next(ln for ln in res.stderr.splitlines() if "Maximum resident set size" in ln)
     return res.returncode, int(line.split()[-1])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--fixtures", type=Path, default=REPO.parent / "shared" / "fixtures" / "nuscenes")
+    ap.add_argument("--fixtures", type=Path, default=fixtures_dir(), help="folder of the real fixtures")
     args = ap.parse_args()
+    pkl = fixture("nuscenes_mini_infos_val.pkl", args.fixtures)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         p = write_hostile(tmp, args.fixtures)
@@ -99,7 +104,7 @@ def main() -> None:
                                                              "--data-root", str(tmp), "--out", str(tmp / f"{k}.json")]
                for k in ("bytearray", "set-range", "reconstruct")},
             "index --source occworld-pkl (the real fixture pickle)": [
-                "index", "--source", "occworld-pkl", "--pkl", str(args.fixtures / "nuscenes_mini_infos_val.pkl"),
+                "index", "--source", "occworld-pkl", "--pkl", str(pkl),
                 "--data-root", str(tmp), "--out", str(tmp / "fixture.json")],
         }
         for what, argv in runs.items():
@@ -108,4 +113,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except FileNotFoundError as e:  # a missing fixture: one line that names where it looked
+        sys.exit(f"bench_hostile: error: {e}")

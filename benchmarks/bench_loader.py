@@ -5,12 +5,15 @@
     python benchmarks/bench_loader.py --workers 2 --masks
 
 Without ``--path`` it writes an Occ3D layout of plausible frames: the real fixture frames
-(``../shared/fixtures/nuscenes/occ3d_frame_{a,b}_labels.npz``) shifted by a different offset per
-frame (same compressibility as real labels, distinct files), or, without the fixtures, a
-procedural street (road, sidewalks, blocks of buildings, trees, free space above).
+(``occ3d_frame_{a,b}_labels.npz`` of :mod:`occtens.bench.fixtures`: ``tests/fixtures/nuscenes`` or
+``$OCCTENS_FIXTURES``; a missing one is an error) shifted by a different offset per frame (same
+compressibility as real labels, distinct files), or with ``--procedural`` a procedural street
+(road, sidewalks, blocks of buildings, trees, free space above).
 
-With workers, timing starts at the first batch (worker start-up excluded). A "frame" is one decoded label frame delivered inside a window (a window of H + F frames counts
-H + F), the unit the >= 150 frames/s target on two cores is stated in.
+The figures are :func:`occtens.bench.loader.loader_throughput`'s: with workers, timing starts at the
+first batch (worker start-up excluded). A "frame" is one decoded label frame delivered inside a
+window (a window of H + F frames counts H + F), the unit the >= 150 frames/s target on two cores is
+stated in.
 """
 
 from __future__ import annotations
@@ -20,20 +23,16 @@ import json
 import math
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from occtens.data.check import load_index_unvalidated  # noqa: E402
-from occtens.data.readers import read_occ3d  # noqa: E402
-from occtens.data.windows import OccWindows, collate_windows  # noqa: E402
-from occtens.io import atomic_save_npz  # noqa: E402
-
-FIXTURES = REPO.parent / "shared" / "fixtures" / "nuscenes"
+from occtens.bench.fixtures import fixture
+from occtens.bench.loader import loader_throughput
+from occtens.data.check import load_index_unvalidated
+from occtens.data.readers import read_occ3d
+from occtens.data.windows import OccWindows
+from occtens.io import atomic_save_npz
 
 
 def _procedural(rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -57,14 +56,12 @@ def _procedural(rng: np.random.Generator) -> dict[str, np.ndarray]:
     return {"semantics": sem, "mask_lidar": vis, "mask_camera": np.maximum(vis, sem[..., :] != 17).astype(np.uint8)}
 
 
-def generate(root: Path, scenes: int, frames: int, seed: int = 0) -> None:
+def generate(root: Path, scenes: int, frames: int, procedural: bool = False, seed: int = 0) -> None:
     rng = np.random.default_rng(seed)
     bases = []
-    for n in "ab":
-        p = FIXTURES / f"occ3d_frame_{n}_labels.npz"
-        if p.is_file():
-            with np.load(p) as d:
-                bases.append({k: d[k].copy() for k in ("semantics", "mask_lidar", "mask_camera")})
+    for n in ([] if procedural else ["a", "b"]):
+        with np.load(fixture(f"occ3d_frame_{n}_labels.npz")) as d:
+            bases.append({k: d[k].copy() for k in ("semantics", "mask_lidar", "mask_camera")})
     source = "real fixture frames, shifted" if bases else "procedural street"
     infos: dict = {}
     for s in range(scenes):
@@ -92,34 +89,6 @@ def generate(root: Path, scenes: int, frames: int, seed: int = 0) -> None:
     print(f"generated {scenes} scenes x {frames} frames in {root} ({source})")
 
 
-def bench(ds: OccWindows, workers: int, batch: int, max_windows: int) -> tuple[float, int]:
-    import torch
-    from torch.utils.data import DataLoader, Subset
-
-    n = min(len(ds), max_windows)
-    sub = Subset(ds, list(range(n)))
-    T = ds.history + ds.future
-    if workers == 0:
-        t0, c0 = time.perf_counter(), time.process_time()
-        for i in range(n):
-            sub[i]
-        dt = time.perf_counter() - t0
-        # CPU seconds of this process: the figure that does not depend on other load on the machine
-        print(f"loader: {n * T / (time.process_time() - c0):8.1f} frames per CPU-second (one process)")
-    else:
-        dl = DataLoader(sub, batch_size=batch, num_workers=workers, collate_fn=collate_windows, persistent_workers=False)
-        it = iter(dl)
-        first = next(it)  # worker start-up (fork, imports) is not loader throughput: time from here
-        t0 = time.perf_counter()
-        done = 0
-        for b in it:
-            assert b["labels"].dtype == torch.uint8
-            done += len(b["scene"])
-        dt = time.perf_counter() - t0
-        return done * T / dt, done + len(first["scene"])
-    return n * T / dt, n
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--path", help="an index JSON or an Occ3D root (default: generate a set in a temp dir)")
@@ -131,6 +100,7 @@ def main() -> int:
     ap.add_argument("--batch", type=int, default=2)
     ap.add_argument("--max-windows", type=int, default=60)
     ap.add_argument("--masks", action="store_true", help="also decode mask_camera / mask_lidar")
+    ap.add_argument("--procedural", action="store_true", help="generate a procedural street, not the fixture frames")
     args = ap.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="occtens-bench-") as tmp:
@@ -139,16 +109,21 @@ def main() -> int:
             idx = read_occ3d(p) if p.is_dir() else load_index_unvalidated(p)
         else:
             root = Path(tmp) / "occ3d"
-            generate(root, args.scenes, args.frames)
+            generate(root, args.scenes, args.frames, args.procedural)
             idx = read_occ3d(root)
         ds = OccWindows(idx, None, history=args.history, future=args.future, load_masks=args.masks)
         print(f"{len(ds)} windows of {args.history}+{args.future} frames; masks={'on' if args.masks else 'off'}")
         for w in args.workers:
             ds._src._cache = None  # never cached: every frame is decoded
-            fps, n = bench(ds, w, args.batch, args.max_windows)
+            fps, n, cpu_fps = loader_throughput(ds, w, args.batch, args.max_windows)
+            if cpu_fps is not None:  # CPU seconds of this process: the figure other load on the machine does not move
+                print(f"loader: {cpu_fps:8.1f} frames per CPU-second (one process)")
             print(f"loader: {fps:8.1f} frames/s  ({n} windows, num_workers={w})")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except FileNotFoundError as e:  # a missing fixture: one line that names where it looked
+        sys.exit(f"bench_loader: error: {e}")

@@ -1,6 +1,7 @@
 """Old path vs new path, in one run, for each speed change of the forecast (prints both and the ratio).
 
-At a preset's sizes with random weights, old and new run alternately, median wall and CPU time of ``--repeats`` after one warm-up:
+At a preset's sizes with random weights, old and new run alternately, median wall and CPU time of ``--repeats``
+after one warm-up (:func:`occtens.eval.latency.compare_calls`):
 
 - ``decode``: ``decode_labels`` of ``--frames`` frames: the NCHW decoder and full-logits argmax it
   replaced (reference below) against the channels-last decoder with blocked SiLU / head / argmax;
@@ -17,38 +18,16 @@ At a preset's sizes with random weights, old and new run alternately, median wal
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
-from pathlib import Path
 from unittest import mock
 
 import torch
 import torch.nn.functional as F
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # run from a checkout without `pip install -e .`
-
-from occtens.bench import forecast_setup  # noqa: E402
-from occtens.tokenizer.scene import SceneTokenizer, _from_voxel_order  # noqa: E402
-from occtens.world import generate as gen_mod  # noqa: E402
-
-
-def _compare(old_fn, new_fn, repeats: int) -> dict[str, tuple[float, float]]:
-    """Median wall and CPU seconds (``time.process_time``) of ``old_fn`` and ``new_fn``, run
-    alternately after one warm-up each: {"wall": (old, new), "cpu": (old, new)}. On a shared
-    machine both mislead a little: the wall clock also counts the time the scheduler gives to
-    other processes, CPU time misses what a virtual machine's host spends on this process (page
-    faults of fresh large buffers); alternating spreads the load over both paths alike."""
-    old_fn(), new_fn()
-    ts: dict[str, dict[int, list[float]]] = {"wall": {0: [], 1: []}, "cpu": {0: [], 1: []}}
-    for _ in range(repeats):
-        for i, fn in enumerate((old_fn, new_fn)):
-            w, c = time.perf_counter(), time.process_time()
-            fn()
-            ts["wall"][i].append(time.perf_counter() - w)
-            ts["cpu"][i].append(time.process_time() - c)
-    return {k: (statistics.median(v[0]), statistics.median(v[1])) for k, v in ts.items()}
+from occtens.bench import forecast_setup
+from occtens.eval.latency import compare_calls
+from occtens.tokenizer.scene import SceneTokenizer, _from_voxel_order
+from occtens.world import generate as gen_mod
 
 
 @torch.no_grad()
@@ -96,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
                 labels = su.inputs[0]  # (H, X, Y, Z): the history frames (random labels)
                 a, b = old_encode(tok, labels), tok.encode(labels)
                 same = sum(int((x == y).sum()) for x, y in zip(a, b)) / sum(x.numel() for x in a)
-                _row(f"encode {labels.shape[0]} frames", _compare(lambda: old_encode(tok, labels),
+                _row(f"encode {labels.shape[0]} frames", compare_calls(lambda: old_encode(tok, labels),
                                                                   lambda: tok.encode(labels), args.repeats))
                 print(f"  codes equal: {100 * same:.4f} %")
         with su.autocast():
@@ -107,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
                 a, b = old_decode_labels(tok, f_hat), tok.decode_labels(f_hat)
                 agree = (a == b).float().mean().item()
                 _row(f"decode {args.frames} frames {dtype}",
-                     _compare(lambda: old_decode_labels(tok, f_hat), lambda: tok.decode_labels(f_hat), args.repeats))
+                     compare_calls(lambda: old_decode_labels(tok, f_hat), lambda: tok.decode_labels(f_hat), args.repeats))
                 print(f"  labels equal on {100 * agree:.4f} % of voxels")
             if "generate" in only and dtype == "bf16":
                 occ = su.stages[0][1](su.inputs)
@@ -116,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
                     with mock.patch.object(gen_mod, "_cache_dtype", lambda model, device: torch.float32):
                         return su.stages[1][1](occ)
 
-                _row("generate, bf16 autocast", _compare(old_generate, lambda: su.stages[1][1](occ), args.repeats))
+                _row("generate, bf16 autocast", compare_calls(old_generate, lambda: su.stages[1][1](occ), args.repeats))
     return 0
 
 

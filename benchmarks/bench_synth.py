@@ -12,24 +12,21 @@ from __future__ import annotations
 
 import argparse
 import resource
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without `pip install -e .`
-
-from occtens.data.synthetic import SynthConfig, generate_dataset  # noqa: E402
-from occtens.data.synthetic.frames import FrameRenderer  # noqa: E402
-from occtens.data.synthetic.generate import WINDOW_MARGIN, npz_bytes  # noqa: E402
-from occtens.data.synthetic.lidar import Scanner, scan_scene  # noqa: E402
-from occtens.data.synthetic.network import make_network  # noqa: E402
-from occtens.data.synthetic.traffic import simulate_world  # noqa: E402
-from occtens.data.synthetic.world import paint_world  # noqa: E402
-from occtens.grid import OCC3D_NUSCENES  # noqa: E402
-from occtens.io import atomic_write_bytes  # noqa: E402
+from occtens.data.synthetic import SynthConfig, generate_dataset
+from occtens.data.synthetic.frames import FrameRenderer
+from occtens.data.synthetic.generate import WINDOW_MARGIN, npz_bytes
+from occtens.data.synthetic.lidar import Scanner, scan_scene
+from occtens.data.synthetic.network import make_network
+from occtens.data.synthetic.traffic import simulate_world
+from occtens.data.synthetic.world import paint_world
+from occtens.grid import OCC3D_NUSCENES
+from occtens.io import atomic_write_bytes
 
 
 def _cpu_seconds() -> float:

@@ -18,15 +18,10 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
-import statistics
-import sys
-import time
-from pathlib import Path
 
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # run from a checkout without `pip install -e .`
+from occtens.eval.latency import time_call
 
 
 def _status_kib(field: str) -> int:
@@ -37,14 +32,9 @@ def _status_kib(field: str) -> int:
     return -1
 
 
-def _median_ms(fn, repeats: int) -> float:
-    fn()  # warm-up
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return 1000.0 * statistics.median(ts)
+def _median_ms(fn, repeats: int, grad: bool = False) -> float:
+    """Median milliseconds of ``fn()`` after one warm-up (:func:`occtens.eval.latency.time_call`)."""
+    return 1000.0 * time_call(fn, repeats, warmup=1, grad=grad)
 
 
 def _labels(cfg, batch: int, seed: int = 0) -> torch.Tensor:
@@ -61,7 +51,6 @@ def _labels(cfg, batch: int, seed: int = 0) -> torch.Tensor:
 
 
 def _train_step_worker(preset: str, threads: int, repeats: int, batch: int, precision: str, q) -> None:
-    sys.path.insert(0, str(REPO))
     torch.set_num_threads(threads)
     from occtens.presets import get_preset
     from occtens.tokenizer import SceneTokenizer, TokenizerLoss
@@ -83,7 +72,7 @@ def _train_step_worker(preset: str, threads: int, repeats: int, batch: int, prec
         loss.backward()
         opt.step()
 
-    ms = _median_ms(step, repeats)
+    ms = _median_ms(step, repeats, grad=True)
     q.put({"ms": ms, "peak_mib": _status_kib("VmHWM") / 1024, "rss_before_mib": rss0 / 1024})
 
 
@@ -158,7 +147,7 @@ def _bench_loss(cfg, w, labels, repeats: int) -> None:
         total, _ = fused_recon_loss(z.view(-1, K), y.reshape(-1), w, cfg.free_index)
         total.backward()
 
-    ref_ms, fused_ms = _median_ms(reference, repeats), _median_ms(fused, repeats)
+    ref_ms, fused_ms = _median_ms(reference, repeats, grad=True), _median_ms(fused, repeats, grad=True)
     print(f"  loss fwd + bwd on {B} x {X * Y * Z} voxels x {K} classes (lovasz_voxels {w.lovasz_voxels}): "
           f"reference autograd {ref_ms:.1f} ms, fused {fused_ms:.1f} ms ({ref_ms / fused_ms:.2f}x)")
 

@@ -19,11 +19,8 @@ from pathlib import Path
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # run from a checkout without `pip install -e .`
-
-from occtens.bench import forecast_setup  # noqa: E402
-from occtens.io import atomic_write_text  # noqa: E402
+from occtens.bench import forecast_setup
+from occtens.io import atomic_write_text
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 
+from occtens.bench.fixtures import fixtures_dir
+
 REPO = Path(__file__).resolve().parents[1]
 # the real fixtures vendored in tests/fixtures/nuscenes (MIT, licence and provenance beside them),
-# or OCCTENS_FIXTURES to point elsewhere
-FIXTURES = Path(os.environ.get("OCCTENS_FIXTURES", REPO / "tests" / "fixtures" / "nuscenes"))
+# or OCCTENS_FIXTURES to point elsewhere: the one path the benchmarks read too
+FIXTURES = fixtures_dir()
 
 
 @pytest.fixture(scope="session")

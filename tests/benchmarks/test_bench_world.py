@@ -1,19 +1,14 @@
-"""benchmarks/bench_world.py: every variant's timed step runs the inputs its model reads (the cpu preset's
-priors included)."""
+"""The training step ``benchmarks/bench_world.py`` times (:mod:`occtens.bench.train_step`): every variant's
+step runs the inputs its model reads (the cpu preset's priors included)."""
 
 from __future__ import annotations
-
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
-import bench_world  # noqa: E402
-
-from occtens.presets import get_preset  # noqa: E402
-from occtens.tokenizer.scene import SceneTokenizer  # noqa: E402
+from occtens.bench import train_step as bench_world
+from occtens.presets import get_preset
+from occtens.tokenizer.scene import SceneTokenizer
 
 PRIORS = ["world.warp_prior=true", "world.motion_prior=true", "world.pose_head=gaussian", "world.motion_prior_order=2"]
 
@@ -35,3 +30,19 @@ def test_every_variant_times_a_step_with_the_priors(variant):
 def test_unknown_variant_is_refused():
     with pytest.raises(ValueError, match="unknown variant 'nope'"):
         bench_world.world_config("tiny", variant="nope")
+
+
+def test_the_timed_step_trains_the_model(monkeypatch):
+    """The step is timed with autograd on: each timed call (warm-up included) changes the weights."""
+    cfg = bench_world.world_config("tiny", window=4)
+    tok = SceneTokenizer(get_preset("tiny").tokenizer).eval()
+    seen = []
+    real = torch.optim.AdamW.step
+
+    def step(self, *a, **k):
+        seen.append(sum(float(p.grad.abs().sum()) for g in self.param_groups for p in g["params"] if p.grad is not None))
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", step)
+    assert bench_world.time_step(cfg, tok, 4, "fp32", steps=2, warmup=1) > 0
+    assert len(seen) == 3 and all(s > 0 for s in seen)  # 1 warm-up + 2 timed steps, each with gradients

@@ -36,14 +36,12 @@ from occtens.world.generate import generate
 from occtens.world.model import TENSFormer, flatten_scales, unflatten_scales
 from occtens.world.prior import WarpPrior
 
-__all__ = ["register", "ForecastSetup", "forecast_setup", "forecast_latency", "count_gflop", "attention_gflop",
+__all__ = ["add_parser", "ForecastSetup", "forecast_setup", "forecast_latency", "count_gflop", "attention_gflop",
            "cmd_latency"]
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    b = sub.add_parser("bench", help="benchmarks that print figures (latency)")
-    bsub = b.add_subparsers(dest="bench_command", metavar="BENCH")
-    b.set_defaults(func=lambda args: (b.print_help(), 2)[1])
+def add_parser(bsub: argparse._SubParsersAction) -> None:
+    """``occtens bench latency`` (registered by :func:`occtens.bench.register`)."""
     p = bsub.add_parser("latency", help="6-frame forecast latency: encode / generate / decode, vs NTP and no KV cache",
                         description=__doc__.splitlines()[0])
     p.add_argument("--preset", choices=PRESET_NAMES, default="paper")

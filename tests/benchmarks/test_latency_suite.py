@@ -1,32 +1,24 @@
-"""benchmarks/latency_suite.py: the planned runs (dry run), and a real tiny run's JSONs and summary."""
+"""``occtens bench suite``: the planned runs (dry run), and a real tiny run's JSONs and summary."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 
 from occtens import precision
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _suite():
-    spec = importlib.util.spec_from_file_location("latency_suite", REPO / "benchmarks" / "latency_suite.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["latency_suite"] = mod  # dataclasses look their module up while the class is built
-    spec.loader.exec_module(mod)
-    return mod
+from occtens.bench import suite
+from occtens.cli import main
 
 
-def test_dry_run_plans_every_figure_of_the_issue(tmp_path, capsys, monkeypatch):
-    suite = _suite()
+def _suite(argv: list[str]) -> int:
+    return main(["bench", "suite", *argv])
+
+
+def test_dry_run_plans_every_latency_figure(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(precision, "cpu_bf16_native", lambda: True)  # a CPU with bf16 instructions (the dev machine's)
-    assert suite.main(["--out", str(tmp_path / "s"), "--dry-run"]) == 0
+    assert _suite(["--out", str(tmp_path / "s"), "--dry-run"]) == 0
     lines = capsys.readouterr().out.splitlines()
     names = [ln.split(":")[0] for ln in lines]
     # paper + cpu in fp32 and bf16 with comparisons, 4 scale counts, 2 presets x 3 batches, 3 variants
@@ -37,35 +29,33 @@ def test_dry_run_plans_every_figure_of_the_issue(tmp_path, capsys, monkeypatch):
     assert [n for n in names if n.startswith("scales_")] == [f"scales_cpu-scales{n}_tens_bf16_b1" for n in (2, 4, 6, 8)]
     assert "batch_paper_tens_bf16_b4" in names and "batch_cpu_tens_bf16_b2" in names
     assert lines[-1].endswith("--no-pose --no-compare") and "--threads 2 " in lines[-1]
-    with pytest.raises(ValueError, match="PRESET=FRAMES"):
-        suite.main(["--out", str(tmp_path), "--dry-run", "--ntp-frames", "paper"])
+    assert _suite(["--out", str(tmp_path), "--dry-run", "--ntp-frames", "paper"]) == 1
+    assert "--ntp-frames: 'paper' is not PRESET=FRAMES" in capsys.readouterr().err  # one line, no traceback
 
 
 def test_a_cpu_without_native_bf16_runs_fp32_only(tmp_path, capsys, monkeypatch):
     """There bf16 is tens of times slower than fp32: left out, with a note, unless --allow-slow-bf16."""
-    suite = _suite()
     monkeypatch.setattr(precision, "cpu_bf16_native", lambda: False)
-    assert suite.main(["--out", str(tmp_path / "s"), "--dry-run"]) == 0
+    assert _suite(["--out", str(tmp_path / "s"), "--dry-run"]) == 0
     cap = capsys.readouterr()
     names = [ln.split(":")[0] for ln in cap.out.splitlines()]
     assert names[:2] == ["headline_paper_tens_fp32_b1", "headline_cpu_tens_fp32_b1"] and len(names) == 2 + 4 + 6 + 3
     assert not any("bf16" in n for n in names) and "scales_cpu-scales2_tens_fp32_b1" in names
     assert "bf16 left out" in cap.err and "--scaling-dtype: fp32" in cap.err
-    assert suite.main(["--out", str(tmp_path / "s"), "--dry-run", "--dtypes", "bf16"]) == 0  # nothing left: fp32
+    assert _suite(["--out", str(tmp_path / "s"), "--dry-run", "--dtypes", "bf16"]) == 0  # nothing left: fp32
     assert capsys.readouterr().out.splitlines()[0].startswith("headline_paper_tens_fp32_b1")
-    assert suite.main(["--out", str(tmp_path / "s"), "--dry-run", "--allow-slow-bf16"]) == 0
+    assert _suite(["--out", str(tmp_path / "s"), "--dry-run", "--allow-slow-bf16"]) == 0
     cap = capsys.readouterr()
     assert "headline_paper_tens_bf16_b1" in cap.out and not cap.err
 
 
 @pytest.mark.slow  # two fresh interpreters running bench latency: ~10 s
-def test_tiny_suite_writes_jsons_and_summary(tmp_path, monkeypatch):
-    suite = _suite()
+def test_tiny_suite_writes_jsons_and_summary(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(suite, "matmul_peak_gflops", lambda dtype, threads: 100.0)  # no 2048^3 matmuls in a test
     monkeypatch.setattr(suite, "attention_gflops", lambda dtype, threads: 40.0)
     monkeypatch.setattr(precision, "cpu_bf16_native", lambda: True)  # the batch run in bf16 on any CPU (tiny: fast)
     out = tmp_path / "suite"
-    assert suite.main(["--out", str(out), "--threads", "1", "--presets", "tiny", "--dtypes", "fp32", "--scales", "",
+    assert _suite(["--out", str(out), "--threads", "1", "--presets", "tiny", "--dtypes", "fp32", "--scales", "",
                        "--batches", "2", "--variants", "", "--ntp-frames", "tiny=1", "--repeats", "1",
                        "--warmup", "0"]) == 0
     head = json.loads((out / "headline_tiny_tens_fp32_b1.json").read_text())
@@ -94,15 +84,15 @@ def test_tiny_suite_writes_jsons_and_summary(tmp_path, monkeypatch):
     # (without --dtypes: the dtypes the run measured are recorded beside its matmul peaks)
     args = ["--out", str(out), "--threads", "1", "--presets", "tiny", "--scales", "", "--batches", "2",
             "--variants", "", "--ntp-frames", "tiny=1", "--summary-only"]
-    assert suite.main(args) == 0 and (out / "summary.md").read_text() == md
+    assert _suite(args) == 0 and (out / "summary.md").read_text() == md
     (out / "batch_tiny_tens_bf16_b2.json").unlink()
-    with pytest.raises(SystemExit, match="batch_tiny_tens_bf16_b2.json: missing"):
-        suite.main(args)
+    capsys.readouterr()
+    assert _suite(args) == 1
+    assert "batch_tiny_tens_bf16_b2.json: missing (was the suite run into" in capsys.readouterr().err
 
 
 def test_the_bound_at_the_matmul_peak_by_hand():
     """The paper preset's AVX2 record: 732 GFLOP at 164 GFLOP/s is 4.46 s, its generation's 321 are 1.96 s."""
-    suite = _suite()
     r = {"dtype": "fp32", "gflop": 732.0, "gflop_per_stage": {"generate": 321.0}, "attention_gflop": {"generate": 248.0}}
     assert suite._bound(r, 164.0) == ("Bound at the fp32 matmul peak (164 GFLOP/s): the counted FLOPs alone take "
                                       "4.46 s in all, 1.96 s for the generation (248 of its 321 GFLOP attention).")
@@ -120,7 +110,6 @@ def test_the_attention_rate_is_sdpa_at_the_paper_presets_largest_call():
     1377-token frames; the rate is a positive number of GFLOP/s."""
     from occtens.presets import get_preset
 
-    suite = _suite()
     w = get_preset("paper").world
     assert suite.ATTENTION_SHAPE == (w.heads, w.scales[-1] ** 2, w.context_frames * w.tokens_per_frame,
                                      w.width // w.heads)

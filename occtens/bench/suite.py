@@ -1,4 +1,4 @@
-"""Every latency figure issue 15 asks for, in one go: JSONs and a Markdown summary in an output folder.
+"""``occtens bench suite``: every latency figure of the forecast in one go, JSONs and a Markdown summary.
 
 Each figure is one ``occtens bench latency --json`` run in a subprocess of its own (so its peak
 RSS is its own), at ``--threads`` threads:
@@ -17,7 +17,7 @@ rate of the attention kernel at the paper preset's largest call (SDPA, stack 1's
 of 625 queries against ten frames of 1377 keys, 4 heads of 32): three quarters of the paper
 preset's generation FLOPs are attention, which runs far below the matmul peak on a CPU, so the
 summary bounds the generation by both. The
-summary (``summary.md``) lists every run, the issue's goals checked against the headline runs
+summary (``summary.md``) lists every run, the latency goals checked against the headline runs
 (total <= 1.0 s in the faster dtype, generation <= 0.3 s, >= 10x NTP, >= 3x no cache), and the
 scaling tables. ``--dry-run`` prints the planned commands and runs nothing; ``--summary-only``
 rewrites ``summary.md`` from the JSONs an earlier run left in ``--out``.
@@ -28,7 +28,7 @@ back to loops tens of times slower than float32 (the paper preset's bf16 forecas
 minutes per repeat). ``--allow-slow-bf16`` runs them anyway. The CPU's capability is recorded in
 ``matmul_peak.json`` and the summary's heading.
 
-    python benchmarks/latency_suite.py --out /tmp/latency [--threads 2] [--dry-run]
+    occtens bench suite --out /tmp/latency [--threads 2] [--dry-run]
 """
 
 from __future__ import annotations
@@ -43,10 +43,9 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # run from a checkout without `pip install -e .`
+__all__ = ["add_parser", "cmd_suite", "Job", "plan", "drop_slow_bf16", "matmul_peak_gflops", "attention_gflops",
+           "ATTENTION_SHAPE", "GOALS", "summary_markdown"]
 
-CLI = "import sys; from occtens.cli import main; sys.exit(main(sys.argv[1:]))"
 GOALS = {"total_s": 1.0, "generate_s": 0.3, "ntp_ratio": 10.0, "nocache_ratio": 3.0}
 
 
@@ -130,11 +129,10 @@ def drop_slow_bf16(args: argparse.Namespace, native: bool) -> list[str]:
 
 def _gflops(fn: Callable[[], object], flop: float, repeats: int) -> float:
     """GFLOP/s of ``fn`` (``flop`` FLOPs a call): the median of ``repeats`` calls after one warm-up
-    (:func:`occtens.eval.latency.time_stages` with one stage)."""
-    from occtens.eval.latency import time_stages
+    (:func:`occtens.eval.latency.time_call`)."""
+    from occtens.eval.latency import time_call
 
-    med = time_stages([("call", lambda _: fn())], None, warmup=1, repeats=repeats)["median_s"]["call"]
-    return flop / med / 1e9
+    return flop / time_call(fn, repeats, warmup=1) / 1e9
 
 
 def matmul_peak_gflops(dtype: str, threads: int, n: int = 2048, repeats: int = 5) -> float:
@@ -164,15 +162,15 @@ def attention_gflops(dtype: str, threads: int, repeats: int = 5) -> float:
 
 
 def run_job(job: Job, args: argparse.Namespace, out: Path) -> dict[str, Any]:
-    """Run one job in a fresh interpreter; its JSON is written to ``out/<name>.json`` and returned."""
+    """Run one job in a fresh interpreter (``python -m occtens.cli``: the installed package, e.g.
+    ``pip install -e .``); its JSON is written to ``out/<name>.json`` and returned."""
     from occtens.io import atomic_write_json
 
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
-           "OMP_NUM_THREADS": str(args.threads), "MKL_NUM_THREADS": str(args.threads)}
-    cmd = [sys.executable, "-c", CLI, *job.argv(args.threads, args.repeats, args.warmup)]
-    p = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "MKL_NUM_THREADS": str(args.threads)}
+    argv = job.argv(args.threads, args.repeats, args.warmup)
+    p = subprocess.run([sys.executable, "-m", "occtens.cli", *argv], capture_output=True, text=True, env=env)
     if p.returncode != 0:
-        raise RuntimeError(f"{job.name}: `occtens {' '.join(cmd[3:])}` failed ({p.returncode}):\n{p.stderr[-2000:]}")
+        raise RuntimeError(f"{job.name}: `occtens {' '.join(argv)}` failed ({p.returncode}):\n{p.stderr[-2000:]}")
     rec = {**json.loads(p.stdout.strip().splitlines()[-1]), "group": job.group}
     atomic_write_json(out / f"{job.name}.json", rec)
     return rec
@@ -182,7 +180,7 @@ def read_record(path: Path, out: Path) -> dict[str, Any]:
     """One JSON an earlier run wrote to ``out``; a missing or unreadable one is named."""
     from occtens.io import read_json
 
-    return read_json(path, "latency suite record", error=SystemExit,
+    return read_json(path, "latency suite record",
                      missing_msg=f"missing (was the suite run into {out} with the same options?)")
 
 
@@ -210,6 +208,25 @@ def _bound(r: dict[str, Any], peak: float | None, attention_rate: float | None =
         line += (f" At the {r['dtype']} attention kernel's {attention_rate:.0f} GFLOP/s measured here, that "
                  f"attention alone takes {att / attention_rate:.2f} s.")
     return line
+
+
+def _goal_lines(heads: list[dict[str, Any]], peaks: dict[str, float], attention: dict[str, float]) -> list[str]:
+    """Per preset of the headline runs: :data:`GOALS` checked against its faster dtype, and its bound."""
+    lines: list[str] = []
+    for preset in dict.fromkeys(r["preset"] for r in heads):
+        rs = [r for r in heads if r["preset"] == preset]
+        best = min(rs, key=lambda r: r["total_s"])
+        checks = [f"total {best['total_s']:.3f} s <= {GOALS['total_s']} s: {best['total_s'] <= GOALS['total_s']}",
+                  f"generation {best['generate_s']:.3f} s <= {GOALS['generate_s']} s: "
+                  f"{best['generate_s'] <= GOALS['generate_s']}"]
+        for k, label in (("ntp_ratio", "NTP"), ("nocache_ratio", "no cache")):
+            if k in best:
+                gen_k = k.replace("_ratio", "_generate_ratio")  # absent from records written before it
+                alone = f" (generation alone {best[gen_k]:.1f}x)" if gen_k in best else ""
+                checks.append(f"{label} {best[k]:.1f}x{alone} >= {GOALS[k]:g}x: {best[k] >= GOALS[k]}")
+        lines += ["", f"Goals, {preset} in its faster dtype ({best['dtype']}): " + "; ".join(checks) + "."]
+        lines += [line for line in [_bound(best, peaks.get(best["dtype"]), attention.get(best["dtype"]))] if line]
+    return lines
 
 
 def summary_markdown(results: list[dict[str, Any]], peaks: dict[str, float], threads: int,
@@ -253,20 +270,7 @@ def summary_markdown(results: list[dict[str, Any]], peaks: dict[str, float], thr
                      f"{_f(r.get('nocache_ratio'), 1)} | {r['peak_rss_mib']:.0f} |")
     if any(r.get("ntp_frames_timed", r["future"]) != r["future"] for r in results):
         lines += ["", "`*` NTP timed on fewer frames and scaled to the forecast's (`--ntp-frames`)."]
-    heads = [r for r in results if r["group"] == "headline"]
-    for preset in dict.fromkeys(r["preset"] for r in heads):
-        rs = [r for r in heads if r["preset"] == preset]
-        best = min(rs, key=lambda r: r["total_s"])
-        checks = [f"total {best['total_s']:.3f} s <= {GOALS['total_s']} s: {best['total_s'] <= GOALS['total_s']}",
-                  f"generation {best['generate_s']:.3f} s <= {GOALS['generate_s']} s: "
-                  f"{best['generate_s'] <= GOALS['generate_s']}"]
-        for k, label in (("ntp_ratio", "NTP"), ("nocache_ratio", "no cache")):
-            if k in best:
-                gen_k = k.replace("_ratio", "_generate_ratio")  # absent from records written before it
-                alone = f" (generation alone {best[gen_k]:.1f}x)" if gen_k in best else ""
-                checks.append(f"{label} {best[k]:.1f}x{alone} >= {GOALS[k]:g}x: {best[k] >= GOALS[k]}")
-        lines += ["", f"Goals, {preset} in its faster dtype ({best['dtype']}): " + "; ".join(checks) + "."]
-        lines += [line for line in [_bound(best, peaks.get(best["dtype"]), attention.get(best["dtype"]))] if line]
+    lines += _goal_lines([r for r in results if r["group"] == "headline"], peaks, attention)
     for group, key, label in (("scales", "preset", "preset"), ("batch", "batch", "batch")):
         rs = [r for r in results if r["group"] == group]
         if rs:
@@ -277,8 +281,10 @@ def summary_markdown(results: list[dict[str, Any]], peaks: dict[str, float], thr
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_parser(bsub: argparse._SubParsersAction) -> None:
+    """``occtens bench suite`` (registered by :func:`occtens.bench.register`)."""
+    ap = bsub.add_parser("suite", help="every latency figure (bench latency runs): JSONs and summary.md in --out",
+                         description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="folder for the JSONs and summary.md")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--presets", default="paper,cpu")
@@ -296,9 +302,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dry-run", action="store_true", help="print the planned commands, run nothing")
     ap.add_argument("--summary-only", action="store_true",
                     help="run nothing: rewrite --out's summary.md from the JSONs a run with the same options left there")
-    args = ap.parse_args(argv)
+    ap.set_defaults(func=cmd_suite)
+
+
+def cmd_suite(args: argparse.Namespace) -> int:
+    """Plan, run (or print, or summarise) the suite of ``args`` (module docstring)."""
     if args.threads < 1 or args.repeats < 1 or args.warmup < 0:
-        raise SystemExit("--threads and --repeats must be >= 1, --warmup >= 0")
+        raise ValueError("--threads and --repeats must be >= 1, --warmup >= 0")
     out = Path(args.out)
     if args.summary_only:  # the dtypes the run measured (recorded beside its matmul peaks) replace the options'
         rec = read_record(out / "matmul_peak.json", out)
@@ -340,6 +350,3 @@ def main(argv: list[str] | None = None) -> int:
     print(f"wrote {out / 'summary.md'}")
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())
