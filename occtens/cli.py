@@ -62,6 +62,22 @@ def float_above(low: float) -> Callable[[str], float]:
     return _bounded(float, low, strict=True)
 
 
+def float_between(low: float, high: float, unit: str = "") -> Callable[[str], float]:
+    """argparse ``type=``: a finite float within [``low``, ``high``] (``inf``, ``nan`` and 1e-300 are
+    refused at the command line, not met later as empty figures or an internal message)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not (math.isfinite(value) and low <= value <= high):
+            raise argparse.ArgumentTypeError(f"{value:g} must be a finite number within [{low:g}, {high:g}]{unit}")
+        return value
+
+    return parse
+
+
 def _error_line(e: BaseException) -> str:
     """The one line printed for a user-facing error."""
     if isinstance(e, KeyError) and e.args:
@@ -99,7 +115,10 @@ def main(argv: list[str] | None = None) -> int:
         if debug:
             raise
         # user-facing errors: the readers and configs raise these with the file and the problem
-        print(f"occtens {args.command}: error: {_error_line(e)}", file=sys.stderr)
+        from occtens.io import printable
+
+        # one line, whatever names from data the message holds (control characters escaped)
+        print(f"occtens {args.command}: error: {printable(_error_line(e))}", file=sys.stderr)
         return 1
     return int(rc or 0)
 

@@ -235,27 +235,26 @@ def weights_fingerprint(run_dir: Path) -> str:
     return h.hexdigest()
 
 
-def check_weights(run_dir: Path) -> None:
-    """Refuse a weights folder that is not a world-model run export, naming what is missing."""
+def check_weights(run_dir: Path) -> dict[str, Any] | None:
+    """Refuse a weights folder that is not a world-model run export (naming what is missing) or
+    that fails the checks of every weights load (:func:`occtens.world.predictor.load_world`: its
+    MANIFEST.json file by file, the config checksums, finite tensors, tensor shapes), before any
+    stage runs; returns the verified MANIFEST.json (recorded figures and provenance the report
+    shows), or None when the folder has none."""
+    from occtens.pretrained import MANIFEST_FILE, CheckpointError, read_manifest
+    from occtens.world.predictor import load_world
+
     if not run_dir.is_dir():
         raise DemoError(f"--weights {run_dir}: folder not found (the shipped weights live in the repository's "
                         f"weights/cpu; --from-scratch trains the models instead)")
     missing = [rel for rel in WORLD_FILES if not (run_dir / rel).is_file()]
     if missing:
         raise DemoError(f"--weights {run_dir}: not a world-model run export, missing {', '.join(missing)}")
-
-
-def read_manifest(run_dir: Path) -> dict[str, Any] | None:
-    """The weights' MANIFEST.json (recorded figures and provenance), or None when there is none."""
-    from occtens.io import read_json
-
-    path = run_dir / "MANIFEST.json"
-    if not path.is_file():
-        return None
-    man = read_json(path, "weights manifest", DemoError)
-    if not isinstance(man, dict):
-        raise DemoError(f"{path}: expected a JSON object")
-    return man
+    try:
+        load_world(run_dir)  # verifies the manifest (when there is one) before reading any weights
+        return read_manifest(run_dir) if (run_dir / MANIFEST_FILE).exists() else None
+    except CheckpointError as e:  # names the file and what is wrong with it
+        raise DemoError(f"--weights: {e}") from None
 
 
 def steering_commands(index_path: Path, scene: str, protocol_history: int = 4,
@@ -386,9 +385,7 @@ def run_demo(out: str | Path, settings: DemoSettings = DemoSettings()) -> Path:
               f"{(tok_min + world_min) / 60:.1f} h on two cores (resumable: re-run the same command)", flush=True)
     elif s.quick:
         print("demo --quick: a smoke run (3 small scenes, tiny models trained for a few steps)", flush=True)
-    else:
-        check_weights(world_dir)
-    manifest = None if s.trains else read_manifest(world_dir)
+    manifest = None if s.trains else check_weights(world_dir)
 
     # the scene stages need the val split's names: plan the rest once the index stage has run
     head = _plan(out, s, world_dir, None)

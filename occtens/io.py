@@ -7,9 +7,17 @@ through the ``atomic_*`` helpers.
 Names that come from data (scene names, tokens, label paths in an index) go through
 :func:`safe_component` (one file name, never a path) or :func:`safe_relpath` (a path that stays
 inside its root), so a crafted index cannot make a command write or read outside the folders the
-user gave. Outputs go through :func:`check_output` / :func:`prepare_output_folder` before any long
+user gave. Outputs go through :func:`check_output` / :func:`check_output_folder` before any long
 work starts, so a command never replaces one of its own inputs and a read-only folder is found
 at once, not after an hour of evaluation.
+
+What the user owns is never an output: besides the input files themselves, the folders a command
+reads (:class:`InputFolder`: the data root an index points to, the folders of its label files)
+may not be an output, hold one or contain one. The one exception is a folder that the same
+command wrote before, which carries the marker file :data:`OUTPUT_MARKER` naming the command.
+A command that writes a folder writes it through :func:`replace_folder`: under a temporary name
+beside it, renamed into place when complete, so a crash or a full disk leaves the old folder or
+the new one, never a mix.
 """
 
 from __future__ import annotations
@@ -21,8 +29,11 @@ import os
 import re
 import shutil
 import tempfile
+import unicodedata
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -44,6 +55,15 @@ __all__ = [
     "safe_relpath",
     "check_output",
     "prepare_output_folder",
+    "printable",
+    "OUTPUT_MARKER",
+    "InputFolder",
+    "output_marker",
+    "write_output_marker",
+    "holds_only",
+    "is_earlier_output",
+    "check_output_folder",
+    "replace_folder",
 ]
 
 # characters kept in a file name built from data; everything else becomes "_"
@@ -137,15 +157,60 @@ def _probe_writable(folder: Path, what: str) -> None:
         raise OutputError(f"{what} {folder}: cannot write there ({e.strerror or e})") from None
 
 
-def check_output(out: str | os.PathLike, inputs: tuple[str | os.PathLike | None, ...] = (),
-                 what: str = "--out", folder: bool = False) -> Path:
-    """Refuse an output that is one of ``inputs``, or that cannot be written; returns ``out`` as a
-    Path. Call it before the work that produces the output.
+OUTPUT_MARKER = ".occtens-output.json"  # in a folder an occtens command wrote: {"command": ...}
+_MARKER_FORMAT = "occtens-output"
 
-    Inputs are compared as files (``os.path.samefile``), so ``./x.json``, an absolute spelling
-    and a hard link all count as the same file.
-    """
-    out = Path(out)
+
+@dataclass(frozen=True)
+class InputFolder:
+    """A folder a command reads whose files the user owns (a dataset root, the folder of label
+    files an index names): no output may be it, lie inside it or hold it. ``what`` says what it
+    is, for the message ("the data root of in/index.json")."""
+
+    path: Path
+    what: str
+
+
+def output_marker(folder: str | os.PathLike) -> str | None:
+    """The command named by ``folder``'s :data:`OUTPUT_MARKER`, or None (no marker, or not ours)."""
+    try:
+        d = json.loads((Path(folder) / OUTPUT_MARKER).read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    if not isinstance(d, dict) or d.get("format") != _MARKER_FORMAT or not isinstance(d.get("command"), str):
+        return None
+    return d["command"]
+
+
+def write_output_marker(folder: str | os.PathLike, command: str) -> Path:
+    """Mark ``folder`` as written by ``occtens <command>`` (what lets the command replace it later)."""
+    return atomic_write_json(Path(folder) / OUTPUT_MARKER, {"format": _MARKER_FORMAT, "version": 1,
+                                                           "command": command})
+
+
+def holds_only(folder: str | os.PathLike, required: frozenset[str], allowed: frozenset[str]) -> bool:
+    """True when ``folder`` holds every name of ``required`` and nothing but ``allowed`` ones (the
+    marker aside): how an output written before the marker existed is recognised."""
+    names = {p.name for p in Path(folder).iterdir()}
+    return required <= names and names <= (allowed | required | {OUTPUT_MARKER})
+
+
+def is_earlier_output(folder: str | os.PathLike, command: str,
+                      legacy: Callable[[Path], bool] | None = None) -> bool:
+    """True when ``folder`` was written by ``occtens <command>``: it carries the marker naming the
+    command, or ``legacy(folder)`` recognises an output written before markers existed (see
+    :func:`holds_only`). A folder with anything else in it is the user's: never replaced."""
+    folder = Path(folder)
+    if not folder.is_dir() or folder.is_symlink():
+        return False
+    if output_marker(folder) == command:
+        return True
+    return legacy is not None and legacy(folder)
+
+
+def _check_inputs(out: Path, inputs: tuple[str | os.PathLike | None, ...], what: str) -> None:
+    """Refuse ``out`` when it is one of ``inputs`` (compared as files: ``./x.json``, an absolute
+    spelling and a hard link all count as the same file)."""
     for given in inputs:
         if given is None:
             continue
@@ -154,6 +219,30 @@ def check_output(out: str | os.PathLike, inputs: tuple[str | os.PathLike | None,
             continue
         if _same_file(out, inp):
             raise OutputError(f"{what} {out}: is the input {inp}; write the output elsewhere")
+
+
+def _check_folders(out: Path, folders: Iterable[InputFolder], what: str, folder: bool) -> None:
+    """Refuse ``out`` when it is, lies inside or (a folder output) holds one of ``folders``."""
+    o = out.resolve()
+    for f in folders:
+        r = f.path.resolve()
+        if o == r:
+            raise OutputError(f"{what} {out}: is {f.what} ({f.path}); write the output elsewhere")
+        if r in o.parents:
+            raise OutputError(f"{what} {out}: lies inside {f.what} ({f.path}); write the output outside it")
+        if folder and o in r.parents:
+            raise OutputError(f"{what} {out}: holds {f.what} ({f.path}); write the output elsewhere")
+
+
+def check_output(out: str | os.PathLike, inputs: tuple[str | os.PathLike | None, ...] = (),
+                 what: str = "--out", folder: bool = False, folders: Iterable[InputFolder] = ()) -> Path:
+    """Refuse an output that is one of ``inputs``, that is, lies inside or holds one of the input
+    ``folders``, or that cannot be written; returns ``out`` as a Path. Call it before the work
+    that produces the output.
+    """
+    out = Path(out)
+    _check_inputs(out, inputs, what)
+    _check_folders(out, folders, what, folder)
     if out.is_dir() and not folder:
         raise OutputError(f"{what} {out}: is a folder, expected a file name")
     if out.exists() and folder and not out.is_dir():
@@ -170,22 +259,110 @@ def _inside(path: Path, folder: Path) -> bool:
     return True
 
 
+def _refuse_holding(out: Path, inputs: tuple[str | os.PathLike | None, ...], what: str) -> None:
+    """A folder about to be replaced whole must not hold the working directory or an input."""
+    for keep in (Path.cwd(), *(Path(p) for p in inputs if p is not None)):
+        if _inside(keep, out):
+            raise OutputError(f"{what} {out}: holds {keep}; refusing to remove it")
+
+
 def prepare_output_folder(out: str | os.PathLike, force: bool, what: str = "--out",
-                          inputs: tuple[str | os.PathLike | None, ...] = ()) -> Path:
+                          inputs: tuple[str | os.PathLike | None, ...] = (),
+                          folders: Iterable[InputFolder] = ()) -> Path:
     """An output folder that is new or empty; a non-empty one only with ``force``, which removes it
     whole (so no file of an earlier output is left beside the new one).
 
     Refuses to remove a folder that holds the current working directory or one of ``inputs``.
+    Commands that write the folder in one go use :func:`check_output_folder` and
+    :func:`replace_folder` instead, which remove only an earlier output of their own.
     """
-    out = check_output(out, inputs, what, folder=True)
+    out = check_output(out, inputs, what, folder=True, folders=folders)
     if out.is_dir() and any(out.iterdir()):
         if not force:
             raise OutputError(f"{what} {out}: folder is not empty; pass --force to replace it whole")
-        for keep in (Path.cwd(), *(Path(p) for p in inputs if p is not None)):
-            if _inside(keep, out):
-                raise OutputError(f"{what} {out}: holds {keep}; refusing to remove it")
+        _refuse_holding(out, inputs, what)
         shutil.rmtree(out)
     return out
+
+
+def check_output_folder(out: str | os.PathLike, command: str, *, force: bool | None = None,
+                        inputs: tuple[str | os.PathLike | None, ...] = (), folders: Iterable[InputFolder] = (),
+                        legacy: Callable[[Path], bool] | None = None, what: str = "--out") -> Path:
+    """The checks for a folder that ``occtens <command>`` will write whole with :func:`replace_folder`.
+
+    ``out`` may be new, empty, or an earlier output of the same command (:func:`is_earlier_output`);
+    an earlier output needs ``force`` for a command that has ``--force`` (``force`` not None),
+    and is replaced without asking by one that has not. Any other non-empty folder is the user's
+    and is refused with or without ``force``. The input checks are :func:`check_output`'s, except
+    that an earlier output of the command may overlap the input ``folders`` (an index made from
+    it, say): its files are the command's own. Nothing is written or removed here.
+    """
+    out = Path(out)
+    own = is_earlier_output(out, command, legacy)
+    _check_inputs(out, inputs, what)
+    if not own:
+        _check_folders(out, folders, what, folder=True)
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"{what} {out}: is a file, not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not own:
+            first = sorted(p.name for p in out.iterdir())[0]
+            raise OutputError(f"{what} {out}: folder is not empty (it holds {first!r}) and is not an earlier "
+                              f"`occtens {command}` output (no {OUTPUT_MARKER}); write to a new or empty folder")
+        if force is False:
+            raise OutputError(f"{what} {out}: folder is not empty; pass --force to replace it whole")
+    if out.is_dir():
+        _refuse_holding(out, inputs, what)
+    _probe_writable(out.parent if out.parent != out else out, what)
+    return out
+
+
+@contextmanager
+def replace_folder(out: str | os.PathLike, command: str) -> Iterator[Path]:
+    """Write a folder output whole: yields a new temporary folder beside ``out``
+    (``.<name>.partial-<pid>``); when the block completes, marks it as ``command``'s output and
+    renames it to ``out`` (an earlier ``out`` is moved aside first and removed after), so a crash
+    leaves the old folder or the new one, never a mix. When the block fails the temporary folder
+    is removed and ``out`` is as it was; an OSError from the file system (a full disk, say) is
+    raised again naming ``out``. Check ``out`` first with :func:`check_output_folder`.
+    """
+    out = Path(os.path.abspath(out))  # "." and "dir/.." name a folder whose parent is not Path.parent
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if tmp.exists():  # left by a killed run whose process id this one reuses
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        yield tmp
+        write_output_marker(tmp, command)
+    except OSError as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if e.strerror:
+            state = "the folder is as it was" if out.exists() else "nothing was created"
+            raise OSError(e.errno, f"{e.strerror} (writing the {command} output beside it as {tmp.name}; "
+                                   f"that was removed, {state})", str(out)) from e
+        raise
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    try:
+        if out.exists() or out.is_symlink():
+            old = out.parent / f".{out.name}.old-{os.getpid()}"
+            os.rename(out, old)
+        os.rename(tmp, out)
+    except OSError as e:
+        if old is not None and not out.exists():
+            os.rename(old, out)  # put the earlier folder back
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise OSError(e.errno, f"{e.strerror} (renaming the new {command} output into place; the folder is "
+                               "as it was)", str(out)) from e
+    fsync_dir(out.parent)
+    if old is not None:
+        if old.is_dir() and not old.is_symlink():
+            shutil.rmtree(old)
+        else:
+            old.unlink()
 
 
 def fsync_dir(path: str | os.PathLike) -> None:
@@ -265,3 +442,21 @@ def read_json(path: str | os.PathLike, what: str, error: type[Exception] = Value
         raise (missing or error)(f"{path}: {missing_msg or what + ' not found'}") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise error(f"{path}: not a readable {what} ({e})") from None
+
+
+# what printable() escapes besides the C0 / C1 control characters: the bidirectional overrides and
+# isolates (they reorder what the terminal shows after them) and the Unicode line separators
+_DISPLAY_CONTROLS = frozenset("\u202a\u202b\u202c\u202d\u202e\u2066\u2067\u2068\u2069\u2028\u2029")
+
+
+def printable(text: object) -> str:
+    """``text`` for a terminal: its control characters escaped as ``repr`` writes them (``\\x1b``,
+    ``\\n``, ``\\u202e``), everything else (non-ASCII letters included) as it is.
+
+    Names come from data (scene names, tokens, paths in an index): printed raw, an escape sequence
+    in one could move the cursor, recolour or clear the terminal, or hide the rest of a message.
+    """
+    s = str(text)
+    if s.isprintable():
+        return s
+    return "".join(repr(c)[1:-1] if unicodedata.category(c) == "Cc" or c in _DISPLAY_CONTROLS else c for c in s)

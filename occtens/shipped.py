@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import hashlib
 import os
 import platform
 import shlex
@@ -47,13 +46,15 @@ import torch
 import yaml
 from torch.utils.data import Subset
 
-from occtens.data.index import SceneIndex
+from occtens.data.index import SceneIndex, input_folders
 from occtens.data.readers import read_occ3d
 from occtens.data.windows import OccFrames
 from occtens.eval.api import evaluate, spread_positions
 from occtens.eval.recon import evaluate_recon
-from occtens.io import atomic_write_bytes, atomic_write_json, prepare_output_folder, read_json
-from occtens.pretrained import CheckpointError, load_pretrained_extra
+from occtens.io import atomic_write_bytes, atomic_write_json, is_safe_component, prepare_output_folder, read_json
+from occtens.pretrained import MANIFEST_FILE, MANIFEST_FORMAT as FORMAT, MANIFEST_VERSION as VERSION
+from occtens.pretrained import ShippedWeightsError, load_pretrained_extra, verify_manifest
+from occtens.pretrained import sha256_file as _sha256_file
 from occtens.tokenizer.cache import weights_sha256
 from occtens.tokenizer.scene import load_tokenizer
 from occtens.train.trainer import METRICS_CSV, TRAIN_CONFIG_FILE
@@ -68,13 +69,10 @@ __all__ = [
 REPO = Path(__file__).resolve().parents[1]
 WEIGHTS_ENV = "OCCTENS_WEIGHTS"  # a folder of shipped weights other than the repository's weights/
 SHIPPED_ROOT = REPO / "weights"
-MANIFEST_FILE = "MANIFEST.json"
-FORMAT = "occtens-shipped-weights"
-VERSION = 1
 # what load_predictor reads, plus the world run's own record; nothing else is exported
 EXPORT_FILES = ("config.json", "model.safetensors", MOTION_FILE, "run.json",
                 f"{TOKENIZER_DIR}/config.json", f"{TOKENIZER_DIR}/model.safetensors")
-MAX_TOTAL_BYTES = 60_000_000  # issue 17: at most about 60 MB of weights in the repository
+MAX_TOTAL_BYTES = 60_000_000  # at most about 60 MB of weights in the repository
 # |re-measured - recorded| allowed per figure (mIoU / IoU in percentage points, L2 in metres).
 # On one machine the figures repeat exactly (float32, greedy decoding, the sampling generator
 # seeded per call); another CPU or thread count can sum in another order and flip a near-tie
@@ -89,61 +87,19 @@ _INFO = {"forecast": ("miou_avg", "iou_avg", "miou_present_avg"),
          "planning": ("l2_at_avg", "collision_box_1s", "collision_box_2s", "collision_box_3s")}
 
 
-class ShippedWeightsError(CheckpointError):
-    """A shipped-weights folder that is missing, incomplete or not what its MANIFEST.json records."""
-
-
 # ---------------------------------------------------------------------------------------- files
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def file_records(folder: str | Path, names: Sequence[str] = EXPORT_FILES) -> dict[str, dict[str, Any]]:
     """{relative name: {"sha256", "bytes"}} of ``names`` under ``folder``."""
     folder = Path(folder)
     return {n: {"sha256": _sha256_file(folder / n), "bytes": (folder / n).stat().st_size} for n in names}
 
 
-def _read_manifest(folder: Path) -> dict[str, Any]:
-    path = folder / MANIFEST_FILE
-    m = read_json(path, "shipped-weights manifest", ShippedWeightsError,
-                  missing_msg=f"not found (is {folder} a shipped-weights folder? `occtens export-weights` writes it)")
-    if not isinstance(m, dict) or m.get("format") != FORMAT or not isinstance(m.get("files"), dict):
-        raise ShippedWeightsError(f"{path}: not an occtens shipped-weights manifest (format {FORMAT!r} with 'files')")
-    if m.get("version") != VERSION:
-        raise ShippedWeightsError(f"{path}: manifest version {m.get('version')!r}, this occtens reads {VERSION}")
-    return m
-
-
 def verify_shipped(folder: str | Path) -> dict[str, Any]:
     """The manifest of ``folder`` after checking every file it lists (present, same size, same
     SHA-256) and that the folder holds no other file; ShippedWeightsError names the first file
-    that fails."""
-    folder = Path(folder)
-    m = _read_manifest(folder)
-    for name, rec in m["files"].items():
-        path = folder / name
-        if not path.is_file():
-            raise ShippedWeightsError(f"{path}: missing (listed in {folder / MANIFEST_FILE})")
-        size = path.stat().st_size
-        if size != rec.get("bytes"):
-            raise ShippedWeightsError(f"{path}: {size} bytes, {folder / MANIFEST_FILE} records {rec.get('bytes')} "
-                                      "(truncated or replaced)")
-        sha = _sha256_file(path)
-        if sha != rec.get("sha256"):
-            raise ShippedWeightsError(f"{path}: SHA-256 {sha[:12]}..., {folder / MANIFEST_FILE} records "
-                                      f"{str(rec.get('sha256'))[:12]}... (the file was changed)")
-    listed = set(m["files"]) | {MANIFEST_FILE}
-    extra = sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file()
-                   and str(p.relative_to(folder)) not in listed)
-    if extra:
-        raise ShippedWeightsError(f"{folder / extra[0]}: not listed in {folder / MANIFEST_FILE} "
-                                  f"({len(extra)} unlisted file(s)); the folder holds exactly what it records")
-    return m
+    that fails. The check itself is :func:`occtens.pretrained.verify_manifest`, which every weights
+    load runs on a folder with a manifest (the CLI's included)."""
+    return verify_manifest(folder)
 
 
 def load_shipped(name: str = "cpu", verify: bool = True, root: str | Path | None = None) -> Path:
@@ -151,7 +107,14 @@ def load_shipped(name: str = "cpu", verify: bool = True, root: str | Path | None
     repository's ``weights/``), its checksums verified first unless ``verify=False``. Pass it to
     :func:`occtens.world.load_predictor` like a run folder."""
     base = Path(root if root is not None else os.environ.get(WEIGHTS_ENV) or SHIPPED_ROOT)
+    # a name, not a path: "../x", "/abs" or "a/b" would load weights from elsewhere under the
+    # shipped label, and so would a folder here that is a link out of ``base``
+    if not isinstance(name, str) or not is_safe_component(name):
+        raise ShippedWeightsError(f"load_shipped({name!r}): not the name of a folder in {base} "
+                                  "(a plain folder name such as 'cpu'; load_predictor takes any path)")
     folder = base / name
+    if folder.exists() and folder.resolve().parent != base.resolve():
+        raise ShippedWeightsError(f"{folder}: links to {folder.resolve()}, outside {base}: not shipped weights")
     if not (folder / MANIFEST_FILE).is_file():
         have = sorted(p.name for p in base.iterdir() if (p / MANIFEST_FILE).is_file()) if base.is_dir() else []
         raise ShippedWeightsError(f"{folder / MANIFEST_FILE}: not found; shipped weights in {base}: "
@@ -430,7 +393,7 @@ def export_weights(world_run: str | Path, out: str | Path, index_path: str | Pat
                   "world": run_provenance(world_run, "world", world_command, world_wall_minutes)}
     index = SceneIndex.load(index_path)
     data = synth_provenance(index, index_path, synth_args)
-    out = prepare_output_folder(out, force, inputs=(world_run, tok_run, index_path))
+    out = prepare_output_folder(out, force, inputs=(world_run, tok_run, index_path), folders=input_folders(index_path))
     for name in EXPORT_FILES:
         atomic_write_bytes(out / name, (world_run / name).read_bytes())
     files = file_records(out)

@@ -225,7 +225,7 @@ def _refused_global(module: str, name: str) -> Case:
                        Raises(UnsafePickleError, rf"global {re.escape(module)}\.{re.escape(name)} "))
 
 CASES: dict[str, Case] = {
-    # ---- issue 1: names built from data, label paths outside the root
+    # ---- names built from data, label paths outside the root
     "scene name escapes the output folder": lambda ws: (
         ws.eval_forecast(ws.index(lambda d: d["scenes"][0].update(name="../../somewhere/evil")), "--save-examples", "2"),
         Raises(IndexError_, r"would name files outside an output folder.*\.\./\.\./somewhere/evil")),
@@ -239,7 +239,7 @@ CASES: dict[str, Case] = {
         ws.check(ws.index(lambda d: _frames(d)[0].update(label_path="/etc/passwd"))),
         Lists(r"point outside root .*'/etc/passwd'")),
     "occ3d gt_path outside the root": lambda ws: (_occ3d_gt_path_outside(ws), Raises(IndexError_, r"point outside root")),
-    # ---- issue 2: poses that are not rigid
+    # ---- poses that are not rigid
     "rotation scaled by 3": lambda ws: (
         ws.eval_forecast(ws.index(lambda d: _scale_rotation(d, 3 * np.eye(3)))),
         Raises(IndexError_, r"s1 frame 3 .*not a rotation .*det R = 27")),
@@ -253,7 +253,7 @@ CASES: dict[str, Case] = {
         ws.check(ws.index(lambda d: _frames(d)[2].update(ego2global=np.eye(3).tolist()))),
         Lists(r"s1 frame 2 .*not a finite 4x4 matrix \(shape \(3, 3\)\)")),
     "3x3 pose in a waymo poses.json": lambda ws: (_waymo_3x3(ws), Raises(WaymoError, r"poses\.json: frame 000: .*\(3, 3\)")),
-    # ---- issue 7: what check-data and every other command must refuse alike
+    # ---- what check-data and every other command must refuse alike
     "index version 2": lambda ws: (ws.check(ws.index(lambda d: d.update(version=2))),
                                    Raises(IndexError_, r"index version 2, this code reads 1")),
     "index with no scenes": lambda ws: (
@@ -271,7 +271,7 @@ CASES: dict[str, Case] = {
         ws.eval_forecast(ws.index(lambda d: _frames(d)[1].update(timestamp=_frames(d)[1]["timestamp"] + 0.5))),
         Raises(IndexError_, r"timestamp 1000500000\.5 is not a whole number")),
     "not JSON": lambda ws: (_not_json(ws), Raises(IndexError_, r"x\.json: not a readable JSON index")),
-    # ---- issue 3: outputs that are inputs, not writable, or not empty
+    # ---- outputs that are inputs, not writable, or not empty
     "index --out is the annotations it reads": lambda ws: (
         ["index", "--source", "occ3d", "--root", str(ws.layout()), "--out", str(ws.inp / "ds" / "annotations.json")],
         Raises(OutputError, r"annotations\.json: is the input")),
@@ -289,12 +289,13 @@ CASES: dict[str, Case] = {
         Raises(OutputError, r"is a file, not a folder")),
     "check-data --json where nothing can be written": lambda ws: (
         ws.check(ws.index(), "--json", "/proc/occtens-test/problems.json"), Raises(OutputError, r"cannot write there")),
-    "synth into a non-empty folder": lambda ws: (_synth_into_non_empty(ws),
-                                                 Raises(OutputError, r"folder is not empty; pass --force")),
+    "synth into a non-empty folder": lambda ws: (
+        _synth_into_non_empty(ws),
+        Raises(OutputError, r"folder is not empty \(it holds 'old\.txt'\) and is not an earlier `occtens synth` output")),
     "render --out is its input": lambda ws: (
         (lambda p: ["render", str(p), "--out", str(p)])(next((ws.layout() / "gts" / "s1").glob("*/labels.npz"))),
         Raises(OutputError, r"labels\.npz: is the input")),
-    # ---- issue 4: pickles that run code or take gigabytes
+    # ---- pickles that run code or take gigabytes
     **{f"pickle naming {m}.{n}": _refused_global(m, n) for m, n in DANGEROUS_GLOBALS},
     "36-byte pickle asking for a 2.2 GB bytearray": lambda ws: (
         ws.pickle_file(_call("builtins", "bytearray", b"(I2200000000\nt")), Raises(UnsafePickleError, r"builtins\.bytearray")),
@@ -307,7 +308,7 @@ CASES: dict[str, Case] = {
         Raises(UnsafePickleError, r"_reconstruct of ndarray with shape \(100000000000,\)")),
     "_codecs.encode with another codec": lambda ws: (
         ws.pickle_file(_call("_codecs", "encode", b"(S'x'\nS'rot13'\nt")), Raises(UnsafePickleError, r"encoding 'rot13'")),
-    # ---- issue 4: label files that would take gigabytes, or crash the listing
+    # ---- label files that would take gigabytes, or crash the listing
     "npz member that inflates far beyond the grid": lambda ws: _label_case(
         ws, _npy("(8388608,)", data=bytes(8 << 20)), r"member 'semantics' would inflate to \d+ bytes, more than"),
     "npz header shape (1e23, 2)": lambda ws: _label_case(
@@ -315,7 +316,7 @@ CASES: dict[str, Case] = {
     "npz header 2 GB long": lambda ws: _label_case(
         ws, _npy("(8, 6, 2)", version=2, hlen=1 << 31), r"member 'semantics' has a 2147483648-byte \.npy header"),
     "npz of Python objects": lambda ws: _label_case(ws, _npy("(8, 6, 2)", descr="|O"), r"member 'semantics' holds Python objects"),
-    # ---- issue 6: a saved config tied to its weights
+    # ---- a saved config tied to its weights
     "config.json edited after saving": lambda ws: (
         _pretrained_case(ws, lambda m: m["config"].update(beta=0.9)), Raises(CheckpointError, r"checksum differs")),
     "weights file outside the run folder": lambda ws: (
@@ -324,10 +325,10 @@ CASES: dict[str, Case] = {
     "weights entry is not a mapping": lambda ws: (
         _pretrained_case(ws, lambda m: m.update(weights="model.safetensors")),
         Raises(CheckpointError, r"'weights' a mapping")),
-    # ---- issue 8: training meets a bad label file at start-up
+    # ---- training meets a bad label file at start-up
     "truncated label file in the train split": lambda ws: (
         _truncated_train_label(ws), Raises(LabelError, r"1 of 12 label files of split 'train' are unusable: .*s1-tok004")),
-    # ---- issue 7: meaningless arguments
+    # ---- meaningless arguments
     "check-data --workers -4": lambda ws: (ws.check(ws.inp, "--workers", "-4"), Usage(r"--workers: -4 must be >= 1")),
     "check-data --min-frames -1": lambda ws: (ws.check(ws.inp, "--min-frames", "-1"), Usage(r"--min-frames: -1 must be >= 1")),
     "check-data --gap-factor -1": lambda ws: (ws.check(ws.inp, "--gap-factor", "-1"), Usage(r"--gap-factor: -1\.0 must be > 1")),
@@ -466,20 +467,24 @@ class _Stop(Exception):
 
 
 def test_synth_force_replaces_the_folder_whole(tmp_path, monkeypatch):
+    """An earlier synth output is replaced whole: the new set is written into an empty folder (no
+    old file beside it); a run that fails leaves the old output as it was (tests/test_bad_outputs.py)."""
     import occtens.data.synthetic.generate as gen
+    from occtens.io import write_output_marker
 
     out = tmp_path / "ds"
     (out / "gts").mkdir(parents=True)
     (out / "gts" / "old_labels.npz").write_bytes(b"old")
+    write_output_marker(out, "synth")
 
     def generate(path, cfg, progress):
-        assert not Path(path).exists() or not any(Path(path).iterdir()), "the old files are still there"
+        assert not any(Path(path).iterdir()), "the old files are still there"
         raise _Stop
 
     monkeypatch.setattr(gen, "generate_dataset", generate)
     with pytest.raises(_Stop):
         main(["synth", "--out", str(out), "--force", "--quiet"])
-    assert not (out / "gts" / "old_labels.npz").exists()
+    assert (out / "gts" / "old_labels.npz").read_bytes() == b"old"
 
 
 def test_outputs_that_are_new_files_are_written(tmp_path):

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from occtens.demo import (DemoError, Stage, StageRunner, check_weights, control_rows, forecast_rows,
+from occtens.demo import (DEFAULT_WEIGHTS, DemoError, Stage, StageRunner, check_weights, control_rows, forecast_rows,
                           method_label, per_class_rows, recon_row, weights_fingerprint)
 
 
@@ -87,10 +87,19 @@ def test_weights_folder_checks_and_fingerprint(tmp_path):
     with pytest.raises(DemoError, match="missing tokenizer/model.safetensors"):
         check_weights(w)
     (w / "tokenizer" / "model.safetensors").write_text("x")
-    check_weights(w)
+    # present but not weights: the loader every command uses refuses them before any stage runs
+    with pytest.raises(DemoError, match=r"^--weights: .*config\.json: not an occtens model config"):
+        check_weights(w)
     fp = weights_fingerprint(w)
     (w / "config.json").write_text('{"weights": {"sha256": "other"}}')
     assert weights_fingerprint(w) != fp
+
+
+def test_shipped_weights_pass_the_check_and_give_their_verified_manifest():
+    if not (DEFAULT_WEIGHTS / "MANIFEST.json").is_file():
+        pytest.skip(f"no shipped weights at {DEFAULT_WEIGHTS}")
+    man = check_weights(DEFAULT_WEIGHTS)
+    assert man == json.loads((DEFAULT_WEIGHTS / "MANIFEST.json").read_text())
 
 
 def _forecast(name, poses, miou, present=(True, True, True)):

@@ -1,4 +1,4 @@
-"""Every command the README and docs/ show is one the code accepts, so a renamed flag fails here.
+"""Every command README.md, benchmarks/README.md and docs/ show is one the code accepts, so a renamed flag fails here.
 
 Each line of a ```bash block (continuations joined, comments dropped) is checked by what it runs:
 
@@ -32,7 +32,7 @@ import pytest
 from occtens.cli import build_parser
 
 REPO = Path(__file__).resolve().parents[1]
-DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+DOCS = [REPO / "README.md", REPO / "benchmarks" / "README.md", *sorted((REPO / "docs").glob("*.md"))]
 
 # (file name, line prefix) -> why the line is not checked here
 ALLOWED: dict[tuple[str, str], str] = {
@@ -179,7 +179,7 @@ def test_every_shell_command_parses(doc):
             continue
         check_shell_line(cmd, f"{doc.name}:{lineno}", previous)
         checked += 1
-    if doc.name == "README.md":
+    if doc == REPO / "README.md":
         assert checked >= 20, f"README.md: only {checked} shell commands found; did the block syntax change?"
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from occtens.data.index import IndexError_, SceneIndex
+from occtens.data.index import MAX_EGO_SPEED, IndexError_, SceneIndex, pose_sanity_problems
 from occtens.data.labels import LabelError, label_header_problems, label_problems
 from occtens.data.readers.occ3d import read_occ3d
 from occtens.io import UnsafePathError, read_json
@@ -31,24 +31,14 @@ def load_index_unvalidated(path: str | Path) -> SceneIndex:
 
 
 def _time_problems(
-    idx: SceneIndex, where: str, gap_factor: float, min_frames: int, max_speed: float = 70.0
+    idx: SceneIndex, where: str, gap_factor: float, min_frames: int, max_speed: float = MAX_EGO_SPEED
 ) -> list[str]:
-    out: list[str] = []
+    # ego jumps: the step part of the pose check eval runs too (the per-pose part is in idx.problems())
+    out = [f"{where}: {p}" for p in pose_sanity_problems(idx, poses=False, max_speed=max_speed)]
     steps = [b.timestamp - a.timestamp for s in idx.scenes for a, b in zip(s.frames, s.frames[1:])]
     pos = [d for d in steps if d > 0]
     median = float(np.median(pos)) if pos else 0.0
     for s in idx.scenes:
-        for i, (a, b) in enumerate(zip(s.frames, s.frames[1:])):
-            pa, pb = np.asarray(a.ego2global), np.asarray(b.ego2global)
-            if pa.shape != (4, 4) or pb.shape != (4, 4):
-                continue  # reported by idx.problems()
-            dt = (b.timestamp - a.timestamp) / 1e6
-            dist = float(np.linalg.norm(pb[:2, 3] - pa[:2, 3]))
-            if dt > 0 and dist / dt > max_speed:
-                out.append(
-                    f"{where}: scene {s.name} frame {i + 1} ({b.token}): ego jumps {dist:.1f} m in {dt:.2f} s "
-                    f"(> {max_speed:g} m/s; a broken pose or two scenes joined)"
-                )
         if len(s) < min_frames:
             out.append(f"{where}: scene {s.name}: too short ({len(s)} frames, a window needs {min_frames})")
         if median > 0:

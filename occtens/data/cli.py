@@ -3,14 +3,16 @@
     occtens index --source occ3d --root ROOT [--annotations annotations.json] [--agents FILE] --out INDEX.json
     occtens index --source occworld-pkl --pkl INFOS.pkl --data-root DIR [--split val] [--no-agents] --out INDEX.json
     occtens index --source waymo --root LABELS [--infos WAYMO_INFOS.pkl] [--split val] [--keyframe-stride 5] --out INDEX.json
+    occtens index --source predicted --root PRED_DIR --reference GT_INDEX.json --out PRED_INDEX.json
     occtens check-data PATH   (an index JSON, or an Occ3D root with annotations.json)
-    occtens data stats [INDEX ...] [--labels FILE.npz ...] [--max-frames N] [--json OUT]
+    occtens data stats [INDEX ...] [--labels FILE.npz ...] [--seeds N [--seed-start S]] [--check] [--max-frames N] [--json OUT]
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 from occtens.cli import float_above, int_at_least
@@ -29,7 +31,26 @@ def _index_inputs(args: argparse.Namespace) -> tuple[Path | None, ...]:
     root = Path(args.root) if args.root else None
     ann = None if root is None else root / args.annotations
     agents = Path(args.agents) if args.agents else (None if root is None else root / "agents.json")
-    return (ann, agents, *(Path(p) if p else None for p in (args.pkl, args.infos)))
+    return (ann, agents, *(Path(p) if p else None for p in (args.pkl, args.infos, getattr(args, "reference", None))))
+
+
+def _check_index_out(args: argparse.Namespace) -> None:
+    """An index may be written inside the dataset folder it reads (``--root`` / ``--data-root``),
+    as a new file or over an earlier occtens index, but never over another file of the dataset."""
+    from occtens.data.index import INDEX_FORMAT
+    from occtens.io import OutputError
+
+    out, root = Path(args.out), args.root or getattr(args, "data_root", None)
+    if root is None or not out.is_file() or Path(root).resolve() not in out.resolve().parents:
+        return
+    try:
+        with open(out, "rb") as f:
+            head = f.read(256)
+    except OSError:
+        head = b""
+    if f'"{INDEX_FORMAT}"'.encode() not in head:
+        raise OutputError(f"--out {out}: is a file of the dataset folder {root}, not an earlier occtens index; "
+                          "write the index elsewhere")
 
 
 def cmd_index(args: argparse.Namespace) -> int:
@@ -37,6 +58,7 @@ def cmd_index(args: argparse.Namespace) -> int:
     from occtens.io import check_output
 
     check_output(args.out, _index_inputs(args))
+    _check_index_out(args)
     src = args.source
     if src == "occ3d":
         if not args.root:
@@ -56,6 +78,22 @@ def cmd_index(args: argparse.Namespace) -> int:
         from occtens.data.readers import read_waymo
 
         idx = read_waymo(args.root, infos=args.infos, split=args.split, suffix=args.suffix)
+    elif src == "predicted":
+        if not args.root or not args.reference:
+            raise CLIError("--source predicted needs --root PRED_DIR (<scene>/<token>/labels.npz or <token>.npz files) "
+                           "and --reference GT_INDEX.json (the index whose frames they predict)")
+        if args.keyframe_stride > 1:
+            raise CLIError("--source predicted keeps the frames of --reference: index the reference with "
+                           "--keyframe-stride instead")
+        from occtens.data.index import SceneIndex
+        from occtens.data.readers.predicted import read_predicted
+
+        idx = read_predicted(args.root, SceneIndex.load(args.reference), str(args.reference))
+        src_info = idx.source
+        print(f"{args.root}: {src_info['frames_found']} of {src_info['frames_reference']} frames of "
+              f"{args.reference} have a predicted file (layout {', '.join(src_info['layouts'])}); masks: "
+              + ("present" if src_info["masks"] else "absent (no mask_camera / mask_lidar in the files; "
+                 "`eval --input-data` reads only semantics, masks come from --data)"))
     else:  # pragma: no cover - argparse choices
         raise CLIError(f"unknown source {src!r}")
     if args.keyframe_stride > 1:
@@ -71,7 +109,10 @@ def cmd_check_data(args: argparse.Namespace) -> int:
     from occtens.io import check_output
 
     if args.json:
-        check_output(args.json, (args.path, Path(args.path) / args.annotations), what="--json")
+        from occtens.data.index import input_folders
+
+        check_output(args.json, (args.path, Path(args.path) / args.annotations), what="--json",
+                     folders=input_folders(args.path))
     idx, problems = check_path(
         args.path,
         annotations=args.annotations,
@@ -87,9 +128,11 @@ def cmd_check_data(args: argparse.Namespace) -> int:
         atomic_write_json(args.json, {"path": str(args.path), "problems": problems})
     what = _summary(idx) if idx is not None else str(args.path)
     if problems:
+        from occtens.io import printable
+
         for p in problems:
-            print(p)
-        print(f"check-data: {len(problems)} problem(s) in {args.path} ({what})", file=sys.stderr)
+            print(printable(p))  # scene names and tokens come from data: no control character reaches the terminal
+        print(f"check-data: {len(problems)} problem(s) in {printable(args.path)} ({what})", file=sys.stderr)
         return 1
     print(f"check-data: OK: {what}; every label file decodes")
     return 0
@@ -98,25 +141,59 @@ def cmd_check_data(args: argparse.Namespace) -> int:
 def cmd_data_stats(args: argparse.Namespace) -> int:
     from occtens.cli import CLIError
     from occtens.data.index import SceneIndex
-    from occtens.data.stats import format_table, index_stats, label_files_stats
+    from occtens.data.stats import (
+        REAL_BAND, band_misses, format_spread, format_table, format_worlds, index_stats, label_files_stats, world_stats,
+    )
     from occtens.grid import get_grid
     from occtens.io import atomic_write_json
 
-    if not args.index and not args.labels:
-        raise CLIError("data stats needs an INDEX or --labels FILE.npz (nothing to measure)")
+    if not args.index and not args.labels and not args.seeds:
+        raise CLIError("data stats needs an INDEX, --labels FILE.npz or --seeds N (nothing to measure)")
     reports = [index_stats(SceneIndex.load(p), Path(p).name, args.max_frames) for p in args.index]
     reports += label_files_stats(args.labels or [], get_grid(args.grid))
-    print(format_table(reports, ranges=args.ranges))
+    if reports:
+        print(format_table(reports, ranges=args.ranges))
+    for rep in reports:
+        if rep.scenes > 1:
+            print(f"\n{format_spread(rep)}")
+    worlds = []
+    for seed in range(args.seed_start, args.seed_start + (args.seeds or 0)):
+        t0 = time.perf_counter()
+        worlds.append(world_stats(seed, args.max_frames))
+        print(f"seed {seed}: world generated and measured in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    if worlds:
+        print(f"\n{format_worlds(worlds)}")
+    # only means are held to the real range: a single scene may leave it
+    misses = [(r.name, *m) for r in reports + worlds for m in band_misses(r.value)]
     if args.json:
-        atomic_write_json(args.json, {"reports": [r.to_dict() for r in reports]})
+        atomic_write_json(args.json, {
+            "reports": [r.to_dict() for r in reports], "worlds": [r.to_dict() for r in worlds],
+            "real_band": {k: list(v) for k, v in REAL_BAND.items()},
+            "out_of_range": [{"report": n, "stat": k, "value": v, "band": [lo, hi]} for n, k, v, lo, hi in misses],
+        })
+    if not args.check:
+        return 0
+    print()
+    for name, key, v, lo, hi in misses:
+        print(f"check: {name}: {key} {v:.2f} outside the real range {lo:.2f} .. {hi:.2f}")
+    n = len(reports) + len(worlds)
+    if misses:
+        bad = len({m[0] for m in misses})
+        print(f"check: {len(misses)} mean(s) outside the real range, in {bad} of {n} report(s)", file=sys.stderr)
+        return 1
+    print(f"check: OK: every measured mean of {n} report(s) inside the real range")
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this area's subcommands to the ``occtens`` parser."""
     p = sub.add_parser("index", help="convert a dataset layout to the project's JSON scene index")
-    p.add_argument("--source", required=True, choices=("occ3d", "occworld-pkl", "waymo"))
-    p.add_argument("--root", help="occ3d: folder with annotations.json + gts/; waymo: folder of <scene>/ label folders")
+    p.add_argument("--source", required=True, choices=("occ3d", "occworld-pkl", "waymo", "predicted"))
+    p.add_argument("--root", help="occ3d: folder with annotations.json + gts/; waymo: folder of <scene>/ label folders; "
+                                  "predicted: folder of another model's <scene>/<token>/labels.npz or <token>.npz")
+    p.add_argument("--reference", metavar="GT_INDEX.json",
+                   help="predicted: the ground-truth index whose frames the files predict (its scenes, tokens, "
+                        "poses; frames without a file are left out and counted)")
     p.add_argument("--annotations", default="annotations.json", help="occ3d: annotations file (relative to --root)")
     p.add_argument("--agents", help="occ3d: agent boxes file (default ROOT/agents.json when present)")
     p.add_argument("--pkl", help="occworld-pkl: the info pickle (read through the restricted unpickler)")
@@ -153,5 +230,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     ds.add_argument("--max-frames", type=int, help="measure this many label frames per index, spread evenly")
     ds.add_argument("--ranges", action="store_true", help="also print the per-frame min-max")
     ds.add_argument("--json", help="also write the figures to this JSON file")
+    ds.add_argument("--seeds", type=int_at_least(1), metavar="N",
+                    help="also generate N small synthetic worlds (1 train + 1 val scene of 12 frames each, in a "
+                         "temporary folder, removed after) and report the spread of their means")
+    ds.add_argument("--seed-start", type=int_at_least(0), default=0, metavar="S", help="first seed of --seeds (default 0)")
+    ds.add_argument("--check", action="store_true",
+                    help="list every mean (of an index, a label file, each --seeds world) outside the real range "
+                         "(occtens.data.stats.REAL_BAND) and exit 1 if any; per-scene values are shown, not checked")
     ds.set_defaults(func=cmd_data_stats)
 

@@ -38,13 +38,17 @@ Frames are in time order within a scene (validated on load and on save).
 Validation (:meth:`SceneIndex.problems`, run by every command that loads an index, and listed by
 ``check-data``) also refuses what would make a later step silently wrong: a pose whose rotation
 is not a rotation (``|R R^T - I| > POSE_TOLERANCE`` or ``|det R - 1| > POSE_TOLERANCE``: the warps
-invert poses as R^T), fractional timestamps, a frame token used twice, negative box sizes, an
-index without scenes, scene names that would name files outside an output folder and
-label paths that leave ``root`` (unless ``OCCTENS_ALLOW_OUTSIDE_ROOT=1``, see occtens.io).
+invert poses as R^T) or whose translation is beyond ``MAX_POSE_TRANSLATION`` (finite but absurd,
+e.g. 1e300 m), fractional timestamps, a scene listed in two splits (evaluated on what it was
+trained on), a frame token used twice, negative box sizes, an index without scenes, scene names
+that would name files outside an output folder and label paths that leave ``root`` (unless
+``OCCTENS_ALLOW_OUTSIDE_ROOT=1``, see occtens.io). ``eval`` also refuses ego jumps
+(:func:`check_pose_sanity`), which ``check-data`` lists.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from collections import Counter
@@ -55,10 +59,12 @@ from typing import Any, Iterator
 import numpy as np
 
 from occtens.grid import GridSpec
-from occtens.io import ALLOW_OUTSIDE_ROOT_ENV, atomic_write_json, escapes_root, name_escapes, read_json, safe_relpath
+from occtens.io import (ALLOW_OUTSIDE_ROOT_ENV, InputFolder, atomic_write_json, escapes_root, name_escapes, read_json,
+                        safe_relpath)
 
 __all__ = ["INDEX_FORMAT", "INDEX_VERSION", "POSE_TOLERANCE", "AgentBox", "Frame", "Scene", "SceneIndex",
-           "IndexError_", "parse_timestamp", "pose_problems"]
+           "IndexError_", "parse_timestamp", "pose_problems", "input_folders",
+           "MAX_POSE_TRANSLATION", "MAX_EGO_SPEED", "pose_sanity_problems", "check_pose_sanity"]
 
 INDEX_FORMAT = "occtens-scene-index"
 INDEX_VERSION = 1
@@ -66,6 +72,13 @@ LABEL_FORMATS = ("occ3d", "waymo")
 # max |R R^T - I| and |det R - 1| of a pose: float64 poses from quaternions are exact to 1e-15, and
 # 1e-5 moves a point 50 m away by 0.5 mm (a voxel is 400 mm), while a scaled or sheared R fails
 POSE_TOLERANCE = 1e-5
+# max |translation| of a pose, metres: 1e8 m (100,000 km) is beyond every Earth coordinate frame (ECEF,
+# UTM northings reach 1e7 m), so a larger one is a broken pose or the wrong units; below it float64
+# still resolves 15 nm, so the relative motions computed from two such poses stay exact
+MAX_POSE_TRANSLATION = 1e8
+# max ego speed between consecutive frames, m/s (252 km/h): a faster step is a broken pose or two
+# scenes joined, and every window across it gets a meaningless motion
+MAX_EGO_SPEED = 70.0
 
 
 def parse_timestamp(value: Any) -> int:
@@ -78,7 +91,8 @@ def parse_timestamp(value: Any) -> int:
 
 
 def pose_problems(poses: list[np.ndarray]) -> list[str | None]:
-    """For each pose, why it is not a rigid ego->global transform, or None when it is one
+    """For each pose, why it is not a rigid ego->global transform with a plausible translation
+    (finite, last row [0 0 0 1], R a rotation, |t| <= MAX_POSE_TRANSLATION), or None when it is one
     (vectorised: an index of 34k frames is checked in a fraction of a second)."""
     out: list[str | None] = [f"ego2global is not a finite 4x4 matrix (shape {m.shape})" for m in poses]
     square = [i for i, m in enumerate(poses) if m.shape == (4, 4)]
@@ -91,6 +105,7 @@ def pose_problems(poses: list[np.ndarray]) -> list[str | None]:
     R = P[:, :3, :3]
     ortho = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2))
     det = np.linalg.det(R)
+    far = np.abs(P[:, :3, 3]).max(axis=1)
     for j, i in enumerate(square):
         if not finite[j]:
             continue
@@ -99,6 +114,10 @@ def pose_problems(poses: list[np.ndarray]) -> list[str | None]:
         elif ortho[j] > POSE_TOLERANCE or abs(det[j] - 1.0) > POSE_TOLERANCE:
             out[i] = (f"ego2global rotation is not a rotation (|R R^T - I| = {ortho[j]:.3g}, det R = {det[j]:.6g}; "
                       f"tolerance {POSE_TOLERANCE:g}): scaled, sheared or mirrored")
+        elif far[j] > MAX_POSE_TRANSLATION:
+            t = ", ".join(f"{v:.6g}" for v in P[j, :3, 3])
+            out[i] = (f"ego2global translation [{t}] m is more than {MAX_POSE_TRANSLATION:g} m "
+                      "from the origin (no Earth coordinate frame reaches that far): a broken pose or wrong units")
         else:
             out[i] = None
     return out
@@ -251,19 +270,21 @@ class SceneIndex:
             missing = [m for m in members if m not in known]
             if missing:
                 out.append(f"split {split!r} names scenes not in the index: {missing[:5]}")
+        shared = _in_several_splits(self.splits)
+        if shared:
+            out.append(f"{len(shared)} scene(s) listed in more than one split (a scene evaluated on what it was "
+                       "trained on): " + ", ".join(f"{n} in {' and '.join(repr(k) for k in ks)}"
+                                                   for n, ks in list(shared.items())[:5]))
         outside = [f.label_path for s in self.scenes for f in s.frames if escapes_root(f.label_path)]
         if outside and os.environ.get(ALLOW_OUTSIDE_ROOT_ENV, "") != "1":
             out.append(f"{len(outside)} label path(s) point outside root {self.root}, e.g. {outside[0]!r} "
                        f"(set {ALLOW_OUTSIDE_ROOT_ENV}=1 to allow)")
-        poses = iter(pose_problems([np.asarray(f.ego2global) for s in self.scenes for f in s.frames]))
         for s in self.scenes:
             if not s.frames:
                 out.append(f"scene {s.name}: has no frames")
             for i, f in enumerate(s.frames):
-                pose = next(poses)
-                if pose:
-                    out.append(f"scene {s.name} frame {i} ({f.token}): {pose}")
                 out.extend(f"scene {s.name} frame {i} ({f.token}): {p}" for p in self._frame_problems(s, i, f))
+        out.extend(pose_sanity_problems(self, max_speed=None))
         return out
 
     def _frame_problems(self, s: Scene, i: int, f: Frame) -> list[str]:
@@ -341,6 +362,91 @@ class SceneIndex:
         return cls.from_dict(data, str(path), validate)
 
 
+def pose_sanity_problems(index: SceneIndex, poses: bool = True, max_speed: float | None = MAX_EGO_SPEED) -> list[str]:
+    """The pose sanity check every command shares, as ``scene S frame i (token): why`` lines.
+
+    ``poses``: each pose is rigid, finite and within :data:`MAX_POSE_TRANSLATION` of the origin
+    (:func:`pose_problems`); ``max_speed`` (m/s, None: skipped): no step between two consecutive
+    (sane) poses is faster. :meth:`SceneIndex.problems` runs the per-pose part on every load,
+    ``check-data`` lists both parts and every ``eval`` command refuses either
+    (:func:`check_pose_sanity`) before it builds a window: a pose that is finite but absurd would
+    otherwise give motions and trajectories of inf or noise, and figures of 0 with exit code 0.
+    """
+    out: list[str] = []
+    why = iter(pose_problems([np.asarray(f.ego2global) for s in index.scenes for f in s.frames]))
+    for s in index.scenes:
+        bad = [next(why) for _ in s.frames]
+        if poses:
+            out.extend(f"scene {s.name} frame {i} ({f.token}): {w}" for i, (f, w) in enumerate(zip(s.frames, bad)) if w)
+        if max_speed is None:
+            continue
+        for i, (a, b) in enumerate(zip(s.frames, s.frames[1:])):
+            dt = (b.timestamp - a.timestamp) / 1e6
+            if bad[i] or bad[i + 1] or dt <= 0:
+                continue  # a broken pose is reported by itself, time order by SceneIndex.problems
+            dist = float(np.hypot(*(np.asarray(b.ego2global)[:2, 3] - np.asarray(a.ego2global)[:2, 3])))
+            if dist / dt > max_speed:
+                out.append(f"scene {s.name} frame {i + 1} ({b.token}): ego jumps {dist:.1f} m in {dt:.2f} s "
+                           f"(> {max_speed:g} m/s; a broken pose or two scenes joined)")
+    return out
+
+
+def check_pose_sanity(index: SceneIndex, where: str = "index", shown: int = 5) -> SceneIndex:
+    """:func:`pose_sanity_problems` as one IndexError_ naming ``where``, the first ``shown`` problems
+    and how many there are (``check-data`` lists them all); returns ``index`` when there are none."""
+    probs = pose_sanity_problems(index)
+    if probs:
+        more = f"; ... ({len(probs)} in all; `occtens check-data` lists them)" if len(probs) > shown else ""
+        raise IndexError_(f"{where}: {len(probs)} pose problem(s): " + "; ".join(probs[:shown]) + more)
+    return index
+
+
+def _in_several_splits(splits: dict[str, list[str]]) -> dict[str, list[str]]:
+    """{scene: [its splits]} for every scene listed in more than one split, in first-listed order."""
+    where: dict[str, list[str]] = {}
+    for split, members in splits.items():
+        for name in dict.fromkeys(members):
+            where.setdefault(name, []).append(split)
+    return {name: ks for name, ks in where.items() if len(ks) > 1}
+
+
 def _repeated(items: list[str]) -> list[str]:
     """The items that occur more than once, sorted."""
     return sorted(x for x, n in Counter(items).items() if n > 1)
+
+
+def input_folders(path: str | os.PathLike | None) -> list[InputFolder]:
+    """The folders a command given ``path`` reads, which its outputs must stay out of (occtens.io).
+
+    A folder is itself the input (an Occ3D root given to ``check-data``); an index JSON points to
+    its ``root`` and, for label paths outside the root (``OCCTENS_ALLOW_OUTSIDE_ROOT=1``), to the
+    folder of each such label file. Anything else (a label file, a missing or unreadable file)
+    gives none: the command's own load says what is wrong with it. Read without validation, so
+    that the check runs before any long work and on an index that will then be refused.
+    """
+    if path is None:
+        return []
+    path = Path(path)
+    if path.is_dir():
+        return [InputFolder(path, "the input folder")]
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return []
+    if not isinstance(d, dict) or d.get("format") != INDEX_FORMAT or not isinstance(d.get("root"), str):
+        return []
+    root = d["root"]
+    out = [InputFolder(Path(root), f"the data root of {path}")]
+    seen: set[Path] = set()
+    try:
+        for s in d.get("scenes") or []:
+            for f in s.get("frames") or []:
+                rel = f.get("label_path")
+                if isinstance(rel, str) and escapes_root(rel):
+                    folder = safe_relpath(root, rel, allow_outside=True).parent
+                    if folder not in seen:
+                        seen.add(folder)
+                        out.append(InputFolder(folder, f"a label folder of {path}"))
+    except (AttributeError, TypeError, ValueError):
+        pass  # a malformed index: the root is what is known; its load refuses the rest
+    return out

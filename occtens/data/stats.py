@@ -1,4 +1,4 @@
-"""Dataset statistics that tell a realistic occupancy world from a tidy one (issue 16's table).
+"""Dataset statistics that tell a realistic occupancy world from a tidy one (docs/datasets.md's table).
 
 Every statistic is a pure function of one frame's arrays (``frame_*``) or of an index's poses and
 agent boxes (``motion_*``), so real and synthetic data are measured by the same code and the
@@ -29,12 +29,20 @@ Definitions (classes by name through the grid, so a grid with other ids works):
   a scene, deg/s; ``ego_speed_median_mps`` and ``ego_stopped_pct`` (speed < 0.3 m/s) likewise.
 - ``pedestrians_moving_pct``: pedestrian boxes whose nearest pedestrian box of the next frame
   (within 3 m; boxes carry no track ids) is more than 0.3 m/s away, % of the matched ones.
+
+The spread: a pooled mean hides how much one scene or one world differs from the
+next, so an index's report also holds every statistic's min / median / max over its scenes (a
+scene's value: the mean over its measured frames, its own motion rows), and ``world_stats``
+measures freshly generated small synthetic worlds, one seed each, whose means ``spread`` summarises.
+``REAL_BAND`` is the real range a look-alike dataset's *mean* must fall in (``band_misses``;
+``occtens data stats --check``); a single scene may leave it (a parking lot is not a boulevard).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+import tempfile
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -48,6 +56,8 @@ from .labels import load_labels
 __all__ = [
     "FRAME_STATS", "MOTION_STATS", "StatRow", "StatsReport", "frame_stats", "motion_stats", "index_stats",
     "label_files_stats", "format_table", "components", "reference_band",
+    "REAL_REFERENCE", "REAL_BAND", "WORLD_SIZE", "spread", "band_misses", "world_stats", "format_spread",
+    "format_worlds",
 ]
 
 GROUND = ("driveable_surface", "other_flat", "sidewalk", "terrain")
@@ -284,7 +294,8 @@ def motion_stats(index: SceneIndex) -> dict[str, float]:
 
 @dataclass
 class StatsReport:
-    """Per statistic: the mean over frames where it is defined, and the per-frame min / max."""
+    """Per statistic: the mean over frames where it is defined, and the per-frame min / max;
+    for an index also the min / median / max of the per-scene values over ``scenes`` scenes."""
 
     name: str
     frames: int  # label frames measured
@@ -292,15 +303,23 @@ class StatsReport:
     lo: dict[str, float] = field(default_factory=dict)
     hi: dict[str, float] = field(default_factory=dict)
     note: str = ""
+    scenes: int = 0  # scenes behind the spread below (0: a bare label file, no spread)
+    scene_lo: dict[str, float] = field(default_factory=dict)
+    scene_median: dict[str, float] = field(default_factory=dict)
+    scene_hi: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         rows = [r for r, _ in FRAME_STATS] + list(MOTION_STATS)
+        nan = math.nan
         return {
-            "name": self.name, "frames": self.frames, "note": self.note,
+            "name": self.name, "frames": self.frames, "scenes": self.scenes, "note": self.note,
             "stats": {
-                r.key: {"title": r.title, "unit": r.unit, **({"value": _json(self.value.get(r.key, math.nan)),
-                                                             "min": _json(self.lo.get(r.key, math.nan)),
-                                                             "max": _json(self.hi.get(r.key, math.nan))})}
+                r.key: {"title": r.title, "unit": r.unit, **({"value": _json(self.value.get(r.key, nan)),
+                                                             "min": _json(self.lo.get(r.key, nan)),
+                                                             "max": _json(self.hi.get(r.key, nan)),
+                                                             "scene_min": _json(self.scene_lo.get(r.key, nan)),
+                                                             "scene_median": _json(self.scene_median.get(r.key, nan)),
+                                                             "scene_max": _json(self.scene_hi.get(r.key, nan))})}
                 for r in rows
             },
         }
@@ -340,13 +359,35 @@ def index_stats(index: SceneIndex, name: str, max_frames: int | None = None) -> 
     exists = [index.label_file(f).is_file() for _, f in frames]
     note = ""
     per_frame: list[dict[str, float]] = []
+    by_scene: dict[int, list[dict[str, float]]] = {}  # id(scene) -> its measured frames
     if frames and not any(exists):
         note = f"no label files under {index.root}: motion rows only"
     else:
         for i in _sample(len(frames), max_frames):
             lab = load_labels(index.label_file(frames[i][1]), index.label_format, index.grid)
             per_frame.append(frame_stats(lab.semantics, lab.mask_lidar, lab.mask_camera, index.grid))
-    return _report(name, per_frame, motion_stats(index), note)
+            by_scene.setdefault(id(frames[i][0]), []).append(per_frame[-1])
+    rep = _report(name, per_frame, motion_stats(index), note)
+    _scene_spread(rep, index, by_scene)
+    return rep
+
+
+def _scene_spread(rep: StatsReport, index: SceneIndex, by_scene: dict[int, list[dict[str, float]]]) -> None:
+    """Fill ``rep``'s per-scene min / median / max: a frame row's scene value is the mean over the
+    scene's measured frames (a scene none of whose frames was sampled has none), a motion row's is
+    the row of the scene alone."""
+    per_scene: list[dict[str, float]] = []
+    for s in index.scenes:
+        vals: dict[str, float] = {}
+        measured = by_scene.get(id(s), [])
+        for row, _ in FRAME_STATS:
+            v = [f[row.key] for f in measured if math.isfinite(f[row.key])]
+            vals[row.key] = float(np.mean(v)) if v else math.nan
+        vals.update(motion_stats(replace(index, scenes=[s], splits={})))
+        per_scene.append(vals)
+    rep.scenes = len(per_scene)
+    for key in rep.value:
+        rep.scene_lo[key], rep.scene_median[key], rep.scene_hi[key] = spread([p[key] for p in per_scene])
 
 
 def label_files_stats(paths: Sequence[str | Path], grid: GridSpec, label_format: str = "occ3d") -> list[StatsReport]:
@@ -362,10 +403,72 @@ def label_files_stats(paths: Sequence[str | Path], grid: GridSpec, label_format:
 def reference_band(values: Sequence[float]) -> tuple[float, float]:
     """The range a statistic of a look-alike dataset should fall in, given reference values
     (e.g. the real frames): their span widened on each side by half its width or a quarter of
-    its midpoint, whichever is wider (issue 16; 4.9 and 6.1 % occupied give 3.5-7.5 %)."""
+    its midpoint, whichever is wider (4.9 and 6.1 % occupied give 3.5-7.5 %)."""
     lo, hi = float(min(values)), float(max(values))
     pad = max((hi - lo) / 2, abs(lo + hi) / 8)
     return lo - pad, hi + pad
+
+
+# The real values behind the README's statistics table, as this module measures them: the frame
+# rows of the two real Occ3D-nuScenes fixture frames (tests/fixtures/nuscenes/occ3d_frame_{a,b}_
+# labels.npz), the motion rows of the fixture pickle's 81 keyframes (nuscenes_mini_infos_val.pkl).
+# Constants, so that ``--check`` works where the fixtures are not (a wheel); a test recomputes
+# them from the fixtures. ``ego_stopped_pct`` is 0 on the fixture and not in the table: no band.
+REAL_REFERENCE: dict[str, tuple[float, ...]] = {
+    "occupied_pct": (6.1081, 4.8605),
+    "empty_columns_pct": (61.0325, 55.6325),
+    "ground_columns_pct": (28.5625, 35.2325),
+    "isolated_pct": (0.2200, 0.5272),
+    "lonely_class_pct": (0.5858, 1.8742),
+    "manmade_top_diff_pct": (46.1282, 44.5889),
+    "vegetation_top_diff_pct": (68.5648, 57.9952),
+    "vehicle_small_pct": (42.8571, 71.7949),
+    "car_height_m": (2.6, 1.6),
+    "lidar_visible_pct": (92.3718, 97.3479),
+    "camera_visible_pct": (58.4877, 74.4302),
+    "road_levels": (1.0, 6.0),
+    "ego_yaw_rate_p90_dps": (21.1286,),
+    "ego_speed_median_mps": (4.8860,),
+    "pedestrians_moving_pct": (70.9629,),
+}
+# The real range of each statistic (the real span widened, ``reference_band``).
+REAL_BAND: dict[str, tuple[float, float]] = {k: reference_band(v) for k, v in REAL_REFERENCE.items()}
+
+# One small synthetic world of ``world_stats`` (what a user's first ``occtens synth``
+# with other sizes gives; the spread between such worlds is what a default-set mean hides).
+WORLD_SIZE: dict[str, int] = {"train_scenes": 1, "val_scenes": 1, "frames": 12}
+
+
+def spread(values: Sequence[float]) -> tuple[float, float, float]:
+    """(min, median, max) of the finite ``values`` (NaN, NaN, NaN when none is)."""
+    v = np.asarray([x for x in values if math.isfinite(x)], np.float64)
+    if not len(v):
+        return math.nan, math.nan, math.nan
+    return float(v.min()), float(np.median(v)), float(v.max())
+
+
+def band_misses(values: dict[str, float], band: dict[str, tuple[float, float]] | None = None) -> list[tuple[str, float, float, float]]:
+    """(key, value, lo, hi) of every statistic whose value lies outside its band (REAL_BAND by
+    default). A NaN value (nothing to measure: no car, no poses) is not a miss; the tables show it
+    as "-"."""
+    band = REAL_BAND if band is None else band
+    out = []
+    for row in [r for r, _ in FRAME_STATS] + list(MOTION_STATS):
+        v = values.get(row.key, math.nan)
+        if row.key in band and math.isfinite(v) and not band[row.key][0] <= v <= band[row.key][1]:
+            out.append((row.key, v, *band[row.key]))
+    return out
+
+
+def world_stats(seed: int, max_frames: int | None = None, size: dict[str, int] | None = None) -> StatsReport:
+    """The report of one freshly generated synthetic world (``WORLD_SIZE`` unless ``size``),
+    named ``seed N``; it is written to a temporary folder that is removed afterwards."""
+    from occtens.data.readers.occ3d import read_occ3d
+    from occtens.data.synthetic import SynthConfig, generate_dataset
+
+    with tempfile.TemporaryDirectory(prefix="occtens-stats-") as d:
+        generate_dataset(d, SynthConfig(seed=seed, workers=1, **(size or WORLD_SIZE)))
+        return index_stats(read_occ3d(d), f"seed {seed}", max_frames)
 
 
 def _fmt(v: float, unit: str) -> str:
@@ -389,4 +492,39 @@ def format_table(reports: Sequence[StatsReport], ranges: bool = False) -> str:
         lines.append(f"| {row.title} ({row.unit}) | " + " | ".join(cells) + " |")
     notes = [f"{r.name}: {r.note}" for r in reports if r.note]
     return "\n".join(lines + notes)
+
+
+def _band_cell(key: str, unit: str) -> str:
+    if key not in REAL_BAND:
+        return "-"
+    lo, hi = REAL_BAND[key]
+    return f"{_fmt(lo, unit)} .. {_fmt(hi, unit)}"
+
+
+def format_spread(rep: StatsReport) -> str:
+    """One index's statistics across its scenes: the pooled mean, the per-scene min / median /
+    max and the real range (``OUT`` marks a mean outside it; a scene may leave it)."""
+    lines = [f"{rep.name}: spread over {rep.scenes} scenes",
+             "| statistic | mean | scene min | scene median | scene max | real range |", "|---|---|---|---|---|---|"]
+    for row in [r for r, _ in FRAME_STATS] + list(MOTION_STATS):
+        v = rep.value.get(row.key, math.nan)
+        out = " OUT" if band_misses({row.key: v}) else ""
+        cells = [_fmt(v, row.unit) + out] + [_fmt(d.get(row.key, math.nan), row.unit)
+                                              for d in (rep.scene_lo, rep.scene_median, rep.scene_hi)]
+        lines.append(f"| {row.title} ({row.unit}) | " + " | ".join(cells) + f" | {_band_cell(row.key, row.unit)} |")
+    return "\n".join(lines)
+
+
+def format_worlds(reports: Sequence[StatsReport]) -> str:
+    """The means of several worlds (one report each): their min / median / max, the real range
+    and the worlds whose mean leaves it, with the value."""
+    lines = [f"{len(reports)} worlds: spread of the world means",
+             "| statistic | world min | world median | world max | real range | out of range |", "|---|---|---|---|---|---|"]
+    for row in [r for r, _ in FRAME_STATS] + list(MOTION_STATS):
+        vals = [r.value.get(row.key, math.nan) for r in reports]
+        outs = [f"{r.name}: {_fmt(v, row.unit)}" for r, v in zip(reports, vals) if band_misses({row.key: v})]
+        cells = [_fmt(x, row.unit) for x in spread(vals)]
+        lines.append(f"| {row.title} ({row.unit}) | " + " | ".join(cells)
+                     + f" | {_band_cell(row.key, row.unit)} | {', '.join(outs) or '-'} |")
+    return "\n".join(lines)
 

@@ -26,6 +26,14 @@ per label file (``cache=True``: unbounded; ``cache=N``: at most N files, least r
 evicted). It is per process: each DataLoader worker fills its own, and the cache is dropped when
 the dataset is pickled to a spawned worker, so workers never share mutable state (memory is
 therefore up to ``num_workers`` x the cache size).
+
+Predicted input (the papers' "-F" rows): with ``history_index`` (an index of occupancy predicted
+by another model, e.g. from cameras), the ``labels`` of the H history frames are read from it,
+matched to the window's frames by scene name and frame token, while the future labels, every mask,
+pose and agent box stay the ground truth of ``index``. Every history frame a window needs is
+matched at construction (:class:`InputUnmatchedError` names the first one that is not), so an
+evaluation never starts on a partial predicted source; ``history_matched`` counts the distinct
+frames matched.
 """
 
 from __future__ import annotations
@@ -41,7 +49,11 @@ from occtens.data.index import Scene, SceneIndex
 from occtens.data.labels import LabelFrame, load_labels
 from occtens.data.poses import future_trajectory, invert_pose, relative_motions
 
-__all__ = ["OccWindows", "OccFrames", "collate_windows", "collate_frames", "agents_in_frame"]
+__all__ = ["OccWindows", "OccFrames", "collate_windows", "collate_frames", "agents_in_frame", "InputUnmatchedError"]
+
+
+class InputUnmatchedError(ValueError):
+    """A history frame of a window that the predicted-input index has no frame for (or a grid mismatch)."""
 
 
 def agents_in_frame(frame_agents: list, T_ref_global2ego: np.ndarray) -> np.ndarray:
@@ -128,6 +140,8 @@ class OccWindows(Dataset):
         starts: str = "all",
         load_masks: bool = False,
         cache: bool | int = False,
+        history_index: SceneIndex | None = None,
+        history_where: str = "predicted-input index",
     ) -> None:
         if history < 1:
             raise ValueError(f"OccWindows: history must be >= 1, got {history}")
@@ -155,6 +169,33 @@ class OccWindows(Dataset):
                 self.windows.append((si, 0))
             else:
                 self.windows.extend((si, s) for s in range(0, len(scene) - T + 1, self.stride))
+        self._hist_src: _LabelSource | None = None
+        self._hist_frames: list[dict[int, Any]] = []
+        self.history_matched = 0
+        if history_index is not None:
+            self._match_history(history_index, history_where, cache)
+
+    def _match_history(self, pred: SceneIndex, where: str, cache: bool | int) -> None:
+        """Map every history frame of every window to its frame in ``pred`` (same scene, same token)."""
+        if pred.grid.to_dict() != self.index.grid.to_dict():
+            raise InputUnmatchedError(f"{where}: grid {pred.grid.name!r} {tuple(pred.grid.shape)} differs from the "
+                                      f"evaluated index's {self.index.grid.name!r} {tuple(self.index.grid.shape)}")
+        by_key = {(s.name, f.token): f for s in pred.scenes for f in s.frames}
+        self._hist_frames = [{} for _ in self.scenes]
+        for si, start in self.windows:
+            scene, found = self.scenes[si], self._hist_frames[si]
+            for t in range(start, start + self.history):
+                if t in found:
+                    continue
+                frame = by_key.get((scene.name, scene.frames[t].token))
+                if frame is None:
+                    raise InputUnmatchedError(
+                        f"{where}: no predicted frame for scene {scene.name} frame {t} (token "
+                        f"{scene.frames[t].token}), a history frame of the window starting at frame {start}; "
+                        f"{sum(map(len, self._hist_frames))} history frame(s) matched before it")
+                found[t] = frame
+        self.history_matched = sum(map(len, self._hist_frames))
+        self._hist_src = _LabelSource(pred, False, cache)
 
     @property
     def index(self) -> SceneIndex:
@@ -213,6 +254,9 @@ class OccWindows(Dataset):
         labels = np.empty((len(frames), *self.index.grid.shape), dtype=np.uint8)
         for t, lf in enumerate(decoded):
             labels[t] = lf.semantics
+        if self._hist_src is not None:  # the history as the other model predicted it; masks stay the GT's
+            for t in range(self.history):
+                labels[t] = self._hist_src.load(self._hist_frames[si][start + t]).semantics
         out: dict[str, Any] = {"labels": labels}
         if self.load_masks:
             out["mask_camera"] = np.stack([lf.mask_camera for lf in decoded])

@@ -24,6 +24,7 @@ from typing import Any, Sequence
 import torch
 from torch.utils.data import Dataset, Subset
 
+from occtens.data.index import check_pose_sanity
 from occtens.eval.batch import pose_kind
 from occtens.eval.forecast import evaluate_forecast
 from occtens.eval.loop import EvalConfig, PoseWindows, collate_pose_windows, index_step_seconds, make_windows
@@ -122,6 +123,7 @@ def evaluate(predictor: Any, index: Any, tasks: Sequence[str] = ("forecast",), *
     if not tasks or set(tasks) - set(TASKS) or len(set(tasks)) != len(tasks):
         raise ValueError(f"tasks must be distinct names from {TASKS}, got {tasks}")
     H, F = _window_sizes(predictor, history, future)
+    check_pose_sanity(index)  # as `occtens eval`: no figure from finite but absurd poses or ego jumps
     cfg = EvalConfig(protocol=protocol, history=H, future=F, camera_mask=camera_mask, batch_size=batch_size,
                      step_seconds=index_step_seconds(index, step_seconds)).validate()
     reports: dict[str, dict[str, Any]] = {}

@@ -3,7 +3,9 @@
 Under ``torchrun`` each rank evaluates its share of the windows (gloo with ``--device cpu``,
 NCCL with ``--device cuda``: each rank on cuda:LOCAL_RANK) and rank 0 writes FILE.json and FILE.md
 atomically. Every report says whether the predictor was given the ground-truth future poses
-(``"poses"``: "predicted", "ground-truth", or "commanded" for pose control).
+(``"poses"``: "predicted", "ground-truth", or "commanded" for pose control), and where its history
+frames came from (``"input"``: "ground truth", or "predicted occupancy (PRED_INDEX)" with
+``--input-data``, the papers' "-F" rows, and ``"input_frames_matched"``).
 """
 
 from __future__ import annotations
@@ -17,14 +19,27 @@ from typing import Any, Callable
 from occtens.distributed import DistEnv, init_distributed, rank_world, shutdown_distributed
 from occtens.world.predictor import POSE_KINDS
 
-from occtens.cli import int_at_least
+from occtens.cli import float_between, int_at_least
 
-__all__ = ["register", "cmd_forecast", "cmd_planning", "cmd_control", "cmd_longterm", "cmd_table", "json_safe"]
+__all__ = ["register", "cmd_forecast", "cmd_planning", "cmd_control", "cmd_longterm", "cmd_table", "cmd_compare",
+           "json_safe"]
+
+
+def _step_seconds(text: str) -> float:
+    """argparse ``type=`` of ``--step-seconds``: the range EvalConfig accepts (torch is loaded only
+    when the option is given)."""
+    from occtens.eval.loop import MAX_STEP_SECONDS, MIN_STEP_SECONDS
+
+    return float_between(MIN_STEP_SECONDS, MAX_STEP_SECONDS, " s")(text)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="scene index JSON (the output of `occtens index`)")
     p.add_argument("--split", default="val", help="split of the index to evaluate (default: val)")
+    p.add_argument("--input-data", default=None, metavar="PRED_INDEX.json",
+                   help="read the history frames from this index of predicted occupancy (another model's, e.g. "
+                        "from cameras: the papers' \"-F\" rows), matched to --data by scene and frame token; "
+                        "targets, masks, poses and boxes always come from --data (default: the ground truth)")
     p.add_argument("--predictor", required=True,
                    help="a baseline name (copy-last, ego-warp-gt, ego-warp-cv, cv-planner, gt-traj) or a run folder")
     p.add_argument("--protocol", default="occworld", choices=("occworld", "dome"),
@@ -33,8 +48,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--future", type=int, default=6)
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--num-workers", type=int, default=0)
-    p.add_argument("--step-seconds", type=float, default=None,
-                   help="keyframe interval (default: the median interval of the index's timestamps)")
+    p.add_argument("--step-seconds", type=_step_seconds, default=None,
+                   help="keyframe interval in seconds, 0.001..60 (default: the median interval of the index's "
+                        "timestamps)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -51,6 +67,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     samp.add_argument("--top-k", type=int, default=None, help="sample from the k most likely tokens")
     samp.add_argument("--top-p", type=float, default=None, help="nucleus sampling: the smallest set of mass >= p")
     samp.add_argument("--seed", type=int, default=None, help="sampling seed (default 0 once sampling)")
+    p.add_argument("--tokenizer", default=None, metavar="DIR",
+                   help="for --predictor tokenized:BASELINE (e.g. tokenized:ego-warp-cv = decode(encode(ego-warp-cv))): "
+                        "a tokenizer folder, or a world-model run (then the model's own tokenizer)")
     p.add_argument("--out", required=True, help="FILE.json (a Markdown table is written beside it as FILE.md)")
 
 
@@ -65,11 +84,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     pf.add_argument("--camera-mask", action="store_true", help="count only voxels with mask_camera = 1")
     pf.add_argument("--save-examples", type=int_at_least(0), default=0, metavar="N",
                     help="also write the first N windows as forecast files (FILE_examples/, for occtens render)")
+    _ci_options(pf)
     pf.set_defaults(func=cmd_forecast)
 
     pp = evalsub.add_parser("planning", help="planning L2 and collision rate")
     _common(pp)
+    _ci_options(pp)
     pp.set_defaults(func=cmd_planning, camera_mask=False)
+
+    pcmp = evalsub.add_parser("compare", help="paired difference A - B of two forecast (or planning) reports, "
+                                              "with its scene-bootstrap 95 % CI")
+    pcmp.add_argument("a", metavar="A.json", help="report A (eval forecast or eval planning)")
+    pcmp.add_argument("b", metavar="B.json", help="report B: same kind, protocol and scene set as A")
+    _ci_options(pcmp)
+    pcmp.add_argument("--out", default=None, help="also write the comparison as FILE.json (a table as FILE.md)")
+    pcmp.set_defaults(func=cmd_compare)
 
     pc = evalsub.add_parser("control", help="pose controllability under GT / turn / lane-change commands")
     _common(pc)
@@ -93,6 +122,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     from occtens.eval import recon
 
     recon.register(evalsub)
+
+
+def _ci_options(p: argparse.ArgumentParser) -> None:
+    """The scene-bootstrap options (occtens.eval.bootstrap)."""
+    from occtens.eval.bootstrap import DEFAULT_RESAMPLES
+
+    p.add_argument("--resamples", type=int_at_least(0), default=DEFAULT_RESAMPLES, metavar="N",
+                   help=f"scene-bootstrap resamples of the 95 %% CIs (default {DEFAULT_RESAMPLES}; 0: no CI)")
+    p.add_argument("--ci-seed", type=int_at_least(0), default=0, metavar="SEED",
+                   help="seed of the resamples (default 0): reports of one scene set and seed share them, "
+                        "which is what makes `eval compare` paired")
 
 
 def _sampling(args: argparse.Namespace) -> dict[str, Any] | None:
@@ -120,7 +160,7 @@ def _in_process_group(cmd: Callable[[argparse.Namespace, DistEnv], int]) -> Call
 
 
 def _setup(args: argparse.Namespace, env: DistEnv):
-    from occtens.data.index import SceneIndex
+    from occtens.data.index import SceneIndex, check_pose_sanity, input_folders
     from occtens.eval.loop import EvalConfig, index_step_seconds
     from occtens.eval.predictors import load_predictor
     from occtens.io import check_output
@@ -134,9 +174,15 @@ def _setup(args: argparse.Namespace, env: DistEnv):
         torch.set_num_threads(args.threads)
     if out.suffix.lower() != ".json":
         raise ValueError(f"--out {out}: expected a .json file name (the table goes beside it as .md)")
+    # the data the index points to is the user's: no report is written inside it
+    data_folders = input_folders(args.data) + input_folders(getattr(args, "input_data", None))
     for target in (out, out.with_suffix(".md")):
-        check_output(target, (args.data, args.predictor))
-    index = SceneIndex.load(args.data)
+        check_output(target, (args.data, args.predictor, getattr(args, "input_data", None)), folders=data_folders)
+    if getattr(args, "save_examples", 0) > 0:
+        check_output(out.with_name(out.stem + "_examples"), (args.data, args.predictor), what="--save-examples folder",
+                     folder=True, folders=data_folders)
+    # the pose check check-data runs: finite but absurd poses or ego jumps make every figure meaningless
+    index = check_pose_sanity(SceneIndex.load(args.data), str(args.data))
     cfg = EvalConfig(
         protocol=args.protocol,
         history=args.history,
@@ -153,8 +199,17 @@ def _setup(args: argparse.Namespace, env: DistEnv):
               f"no future step of {cfg.future} falls on 1 / 2 / 3 s. Occ3D-Waymo labels every 10 Hz frame; "
               "the 2 Hz protocol is an index written with `occtens index --keyframe-stride 5`", file=sys.stderr)
     predictor = load_predictor(args.predictor, index.grid, device=str(env.device), sampling=_sampling(args),
-                               poses=args.poses)
+                               poses=args.poses, tokenizer=args.tokenizer)
     return index, cfg, predictor, out
+
+
+def _input_index(args: argparse.Namespace):
+    """The ``--input-data`` index (validated on load), or None: the history is the ground truth."""
+    if getattr(args, "input_data", None) is None:
+        return None
+    from occtens.data.index import SceneIndex
+
+    return SceneIndex.load(args.input_data)
 
 
 def json_safe(x: Any) -> Any:
@@ -188,6 +243,9 @@ def _run_eval(args: argparse.Namespace, cfg: Any, ds: Any, evaluate: Any, markdo
         raise ValueError(f"{args.data}: split {args.split!r} has no window of {cfg.history}+{cfg.future} frames")
     rep = evaluate()
     rep.update({"data": str(args.data), "split": args.split})
+    from occtens.eval.loop import input_report
+
+    rep.update(input_report(getattr(args, "input_data", None), ds))
     _write(Path(args.out), rep, markdown(rep))
     if summary:
         _print_summary(rep, summary)
@@ -207,12 +265,13 @@ def cmd_forecast(args: argparse.Namespace, env: DistEnv) -> int:
         if args.save_examples > 0 and env.is_main:
             saver = ExampleSaver(out.with_name(out.stem + "_examples"), args.save_examples, index.grid,
                                  predictor.name, cfg.step_seconds)
-        rep = evaluate_forecast(predictor, ds, index.grid, cfg, progress=not args.no_progress, on_batch=saver)
+        rep = evaluate_forecast(predictor, ds, index.grid, cfg, progress=not args.no_progress, on_batch=saver,
+                                resamples=args.resamples, ci_seed=args.ci_seed)
         if saver is not None:
             rep["examples"] = saver.saved
         return rep
 
-    ds = make_windows(index, args.split, cfg)
+    ds = make_windows(index, args.split, cfg, input_index=_input_index(args), input_where=str(args.input_data))
     return _run_eval(args, cfg, ds, evaluate, forecast_markdown, ("miou", "iou"))
 
 
@@ -224,12 +283,14 @@ def cmd_planning(args: argparse.Namespace, env: DistEnv) -> int:
 
     index, cfg, predictor, out = _setup(args, env)
     collate = None
+    inp, where = _input_index(args), str(args.input_data)
     if getattr(predictor, "needs_occupancy", True):
-        ds = make_windows(index, args.split, cfg, load_masks=False)
+        ds = make_windows(index, args.split, cfg, load_masks=False, input_index=inp, input_where=where)
     else:  # pose-only planners: no label file is read
-        ds, collate = PoseWindows(index, args.split, cfg), collate_pose_windows
+        ds, collate = PoseWindows(index, args.split, cfg, input_index=inp, input_where=where), collate_pose_windows
     return _run_eval(args, cfg, ds,
-                     lambda: evaluate_planning(predictor, ds, cfg, collate_fn=collate, progress=not args.no_progress),
+                     lambda: evaluate_planning(predictor, ds, cfg, collate_fn=collate, progress=not args.no_progress,
+                                               resamples=args.resamples, ci_seed=args.ci_seed),
                      planning_markdown, ("l2_at", "collision_box"))
 
 
@@ -242,7 +303,8 @@ def cmd_control(args: argparse.Namespace, env: DistEnv) -> int:
     if args.poses == "ground-truth":
         raise ValueError("--poses ground-truth: pose control gives the predictor only the commanded motion")
     index, cfg, predictor, out = _setup(args, env)
-    ds = make_windows(index, args.split, cfg, load_masks=False)
+    ds = make_windows(index, args.split, cfg, load_masks=False, input_index=_input_index(args),
+                      input_where=str(args.input_data))
     return _run_eval(args, cfg, ds,
                      lambda: evaluate_controllability(predictor, ds, index.grid, cfg, progress=not args.no_progress),
                      control_markdown)
@@ -255,11 +317,39 @@ def cmd_longterm(args: argparse.Namespace, env: DistEnv) -> int:
     from occtens.eval.tables import longterm_markdown
 
     index, cfg, predictor, out = _setup(args, env)
-    ds = make_windows(index, args.split, cfg, load_masks=False)
+    ds = make_windows(index, args.split, cfg, load_masks=False, input_index=_input_index(args),
+                      input_where=str(args.input_data))
     return _run_eval(args, cfg, ds,
                      lambda: evaluate_longterm(predictor, ds, index.grid, cfg, chunk=args.chunk,
                                                progress=not args.no_progress),
                      longterm_markdown, ("miou", "iou"))
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    """``occtens eval compare A.json B.json``: the paired A - B per figure and headline step with its
+    scene-bootstrap CI on the same resamples (occtens.eval.bootstrap.compare_reports)."""
+    from occtens.eval.bootstrap import compare_reports
+    from occtens.eval.tables import compare_markdown
+    from occtens.io import atomic_write_json, atomic_write_text, check_output, read_json
+
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        if out.suffix.lower() != ".json":
+            raise ValueError(f"--out {out}: expected a .json file name (the table goes beside it as .md)")
+        for target in (out, out.with_suffix(".md")):
+            check_output(target, (args.a, args.b))
+    reps = [read_json(path, "JSON report", ValueError, missing=FileNotFoundError, missing_msg="report not found")
+            for path in (args.a, args.b)]
+    if args.resamples < 1:
+        raise ValueError("--resamples must be >= 1 for a comparison")
+    cmp = compare_reports(reps[0], reps[1], args.resamples, args.ci_seed, names=(str(args.a), str(args.b)))
+    md = compare_markdown(cmp)
+    print(md, end="")
+    if out is not None:
+        atomic_write_json(out, json_safe(cmp))
+        atomic_write_text(out.with_suffix(".md"), md)
+        print(f"wrote {out} and {out.with_suffix('.md')}")
+    return 0
 
 
 def cmd_table(args: argparse.Namespace) -> int:
@@ -312,5 +402,6 @@ def _print_summary(rep: dict[str, Any], keys: tuple[str, ...]) -> None:
     parts = []
     for k in keys:
         parts.append(f"{k}: " + " ".join(f"{h}={fmt(rep.get(f'{k}_{h}'))}" for h in heads) + f" avg={fmt(rep.get(f'{k}_avg'))}")
-    print(f"{rep.get('predictor')} [{rep['protocol']}, {rep.get('poses')} poses, {rep['num_windows']} windows] "
+    inp = f", input {rep['input']}" if rep.get("input_data") else ""
+    print(f"{rep.get('predictor')} [{rep['protocol']}, {rep.get('poses')} poses{inp}, {rep['num_windows']} windows] "
           + "; ".join(parts))

@@ -4,7 +4,10 @@ For each window and each command (the GT future motion, or a perturbation of it:
 change) the predictor generates F frames under the commanded motions (``predict_controlled``).
 The command is the only future motion it is given: its view of the batch is the history only
 (:func:`occtens.eval.batch.hide_future`), whatever pose kind it declares, and the report says
-``"poses": "commanded"``.
+``"poses": "commanded"``. A world model can follow only the motions its motion tokenizer holds: the
+commanded values outside that range (its ``predict_controlled`` returns them as ``"clipped"``) are
+counted per command and component (``clipped_values``, ``clipped_commands`` in all) and the report
+then says ``"poses": "commanded (clipped)"``.
 Frame f is compared with frame f-1 (the last history frame for f = 0) *warped by the commanded
 motion of step f*: if the generator obeys the command, the static world (road, buildings,
 vegetation, ...) of frame f is the previous static world seen from the new pose. Only BEV cells
@@ -136,6 +139,7 @@ def evaluate_controllability(
     wrong = {k: SemanticIoU(grid.num_classes, grid.free_index, F, static_names) for k in commands}
     traj_acc = CountAccumulator({k: (F,) for k in commands}, dtype=torch.float64)
     traj_n = CountAccumulator({k: (F,) for k in commands})
+    clip_n = CountAccumulator({k: (3,) for k in commands})  # commanded values the predictor could not follow
     n = 0
     name = getattr(predictor, "name", type(predictor).__name__)
     for batch in iterate_batches(dataset, cfg.batch_size, cfg.num_workers, collate_fn, progress, "control"):
@@ -147,6 +151,8 @@ def evaluate_controllability(
         for key, motion in motions.items():
             out = predictor.predict_controlled(hidden, motion)
             occ = check_occ(out["occ"], B, F, grid, name).to("cpu")
+            if "clipped" in out:
+                clip_n.add(key, torch.as_tensor(out["clipped"]).reshape(-1, 3).sum(0))
             static_consistency_update(accs[key][0], accs[key][1], last, occ, motion, grid)
             for other, other_motion in motions.items():
                 if other != key:
@@ -158,7 +164,10 @@ def evaluate_controllability(
                 traj_n.add(key, torch.full((F,), B))
         n += B
     report: dict[str, Any] = report_header(cfg, count_all(n))
-    report.update({"predictor": name, "poses": "commanded",
+    clip_n.all_reduce()
+    clipped = sum(int(clip_n[k].sum()) for k in commands)
+    report.update({"predictor": name, "poses": "commanded (clipped)" if clipped else "commanded",
+                   "clipped_commands": clipped,
                    "static_classes": [grid.class_names[c] for c in grid.static_classes], "commands": {}})
     traj_acc.all_reduce()
     traj_n.all_reduce()
@@ -180,6 +189,7 @@ def evaluate_controllability(
             "static_miou_wrong": rw["miou_present"],
             "static_miou_wrong_mean": float(np.nanmean(rw["miou_present"])),
             "traj_l2": None if int(cnt.sum()) == 0 else (traj_acc[key] / cnt.clamp(min=1)).tolist(),
+            "clipped_values": dict(zip(("dx", "dy", "dtheta"), clip_n[key].tolist())),
         }
         report["commands"][key] = entry
     return report

@@ -15,14 +15,17 @@ import torch
 from torch.utils.data import Dataset
 
 from occtens.data.forecast_file import save_forecast
+from occtens.distributed import all_reduce_sum
 from occtens.eval.batch import pose_kind, predictor_view, window_sizes
-from occtens.eval.loop import EvalConfig, count_all, iterate_batches, report_header
+from occtens.eval.bootstrap import DEFAULT_RESAMPLES, bootstrap_ci
+from occtens.eval.loop import EvalConfig, all_scene_names, count_all, iterate_batches, report_header, scene_groups
 from occtens.eval.metrics import SemanticIoU
 from occtens.eval.predictors import Predictor
 from occtens.grid import GridSpec
 from occtens.io import safe_component
 
-__all__ = ["EMPTY_CLASS_RULE", "evaluate_forecast", "forecast_report", "check_occ", "ExampleSaver"]
+__all__ = ["EMPTY_CLASS_RULE", "evaluate_forecast", "forecast_report", "check_occ", "ExampleSaver",
+           "scene_statistics"]
 
 EMPTY_CLASS_RULE = (
     "occworld: a class with no ground-truth voxels at a step scores IoU 100 in 'miou' (as OccWorld's "
@@ -44,8 +47,38 @@ def _mean(vals: list[float]) -> float | None:
     return float(sum(vals) / len(vals)) if vals else None
 
 
-def forecast_report(acc: SemanticIoU, cfg: EvalConfig, num_windows: int, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The JSON report: per-step lists, the 1/2/3 s headline values and their averages."""
+def scene_statistics(names: list[str], windows: torch.Tensor, conf_SFCC: torch.Tensor, free_index: int,
+                     class_names: tuple[str, ...]) -> dict[str, Any]:
+    """The report's ``"per_scene"`` block (occtens.eval.bootstrap): per scene, future step and
+    averaged class the intersection (TP), union (TP + FP + FN) and GT (TP + FN) voxel counts, and
+    the same for occupied vs free, from each scene's (F, C, C) confusion matrices."""
+    conf = conf_SFCC.to(torch.int64)
+    C = conf.shape[-1]
+    classes = [c for c in range(C) if c != free_index]
+    tp = torch.diagonal(conf, dim1=-2, dim2=-1)
+    gt, pred = conf.sum(-1), conf.sum(-2)  # rows = ground truth, columns = prediction
+    occ = torch.ones(C, dtype=torch.bool)
+    occ[free_index] = False
+    o_tp = conf[:, :, occ][:, :, :, occ].sum((-2, -1))
+    o_gt, o_pred = conf[:, :, occ].sum((-2, -1)), conf[:, :, :, occ].sum((-2, -1))
+    return {
+        "scenes": list(names),
+        "windows": [int(v) for v in windows.tolist()],
+        "classes": [class_names[c] for c in classes],
+        "intersection": tp[..., classes].tolist(),
+        "union": (gt + pred - tp)[..., classes].tolist(),
+        "gt": gt[..., classes].tolist(),
+        "occ_intersection": o_tp.tolist(),
+        "occ_union": (o_gt + o_pred - o_tp).tolist(),
+        "occ_gt": o_gt.tolist(),
+    }
+
+
+def forecast_report(acc: SemanticIoU, cfg: EvalConfig, num_windows: int, extra: dict[str, Any] | None = None,
+                    per_scene: dict[str, Any] | None = None, resamples: int = DEFAULT_RESAMPLES,
+                    ci_seed: int = 0) -> dict[str, Any]:
+    """The JSON report: per-step lists, the 1/2/3 s headline values and their averages; with
+    ``per_scene`` counts also those and (``resamples`` > 0) the scene-bootstrap intervals ``"ci"``."""
     res = acc.compute()
     out = report_header(cfg, num_windows)
     heads = out["headline_steps"]
@@ -61,6 +94,10 @@ def forecast_report(acc: SemanticIoU, cfg: EvalConfig, num_windows: int, extra: 
     out["absent_class_fp"] = res["absent_class_fp"]
     out["voxels_counted"] = res["voxels"]
     out["empty_class_rule"] = EMPTY_CLASS_RULE
+    if per_scene is not None:
+        if resamples > 0:
+            out["ci"] = bootstrap_ci(per_scene, heads, resamples, ci_seed)
+        out["per_scene"] = per_scene
     if extra:
         out.update(extra)
     return out
@@ -75,14 +112,25 @@ def evaluate_forecast(
     collate_fn: Callable[[list], dict] | None = None,
     progress: bool = True,
     on_batch: Callable[[dict[str, Any], dict[str, torch.Tensor]], None] | None = None,
+    resamples: int = DEFAULT_RESAMPLES,
+    ci_seed: int = 0,
 ) -> dict[str, Any]:
     """Forecast every window of ``dataset`` (this rank's share) and score it; see module docstring.
 
     ``on_batch(batch, prediction)`` is called after each batch (e.g. to save example forecasts).
+    Counts are kept per scene (the report's ``per_scene``), so ``resamples`` scene-bootstrap
+    resamples drawn from ``ci_seed`` give every headline figure its 95 % interval (0: none).
     """
     cfg.validate()
     H, F = cfg.history, cfg.future
-    acc = SemanticIoU(grid.num_classes, grid.free_index, steps=F, class_names=grid.class_names)
+
+    def new_acc() -> SemanticIoU:
+        return SemanticIoU(grid.num_classes, grid.free_index, steps=F, class_names=grid.class_names)
+
+    acc = new_acc()
+    scene_acc: dict[str, SemanticIoU] = {}
+    scene_n: dict[str, int] = {}
+    named = True  # every batch names its windows' scenes
     n = 0
     for batch in iterate_batches(dataset, cfg.batch_size, cfg.num_workers, collate_fn, progress, "forecast"):
         labels = batch["labels"]
@@ -96,13 +144,39 @@ def evaluate_forecast(
             if "mask_camera" not in batch:
                 raise ValueError("camera-mask evaluation needs windows loaded with load_masks=True")
             mask = batch["mask_camera"][:, H:]
-        acc.update_steps(occ, labels[:, H:], mask)
+        groups = scene_groups(batch) if named else None
+        if groups is None:
+            named = False
+            acc.update_steps(occ, labels[:, H:], mask)
+        else:
+            for name, rows in groups:
+                sel = slice(None) if len(rows) == B else torch.as_tensor(rows)
+                scene_acc.setdefault(name, new_acc()).update_steps(occ[sel], labels[sel][:, H:],
+                                                                    None if mask is None else mask[sel])
+                scene_n[name] = scene_n.get(name, 0) + len(rows)
         if on_batch is not None:
             on_batch(batch, out)
         n += B
-    acc.all_reduce()
+    per_scene = None
+    if named:  # stack the per-scene counts in one order on every rank, sum them over ranks
+        names = all_scene_names(scene_acc)
+        conf = torch.zeros(len(names), *acc.confusion.shape, dtype=torch.int64)
+        wins = torch.zeros(len(names), dtype=torch.int64)
+        for i, name in enumerate(names):
+            if name in scene_acc:
+                conf[i], wins[i] = scene_acc[name].confusion, scene_n[name]
+        all_reduce_sum(conf)
+        all_reduce_sum(wins)
+        acc.confusion += conf.sum(0)
+        if names:
+            per_scene = scene_statistics(names, wins, conf, grid.free_index, grid.class_names)
+    else:
+        for a in scene_acc.values():
+            acc.merge_(a)
+        acc.all_reduce()
     return forecast_report(acc, cfg, count_all(n), {"predictor": getattr(predictor, "name", type(predictor).__name__),
-                                                    "poses": pose_kind(predictor)})
+                                                    "poses": pose_kind(predictor)},
+                           per_scene=per_scene, resamples=resamples, ci_seed=ci_seed)
 
 
 class ExampleSaver:

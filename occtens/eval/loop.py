@@ -8,6 +8,7 @@ Accumulators are all-reduced afterwards, so the result is the single-process res
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator
 
@@ -17,7 +18,7 @@ from tqdm import tqdm
 
 from occtens.data.labels import CAMERA_MASK_RULE
 from occtens.data.windows import OccWindows, collate_windows
-from occtens.distributed import ShardSampler, all_reduce_sum, rank_world
+from occtens.distributed import ShardSampler, all_gather_objects, all_reduce_sum, rank_world
 
 __all__ = [
     "PROTOCOLS",
@@ -29,9 +30,17 @@ __all__ = [
     "count_all",
     "headline_indices",
     "index_step_seconds",
+    "scene_groups",
+    "all_scene_names",
+    "input_report",
 ]
 
 PROTOCOLS = ("occworld", "dome")
+# the keyframe interval an evaluation accepts, seconds: the index's own is measured to the
+# millisecond (index_step_seconds), and no occupancy dataset labels fewer than one frame a minute;
+# outside it (inf, 1e-300) no step falls on 1 / 2 / 3 s and every figure of the report is empty
+MIN_STEP_SECONDS = 0.001
+MAX_STEP_SECONDS = 60.0
 
 
 @dataclass
@@ -59,8 +68,9 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.batch_size must be >= 1, got {self.batch_size}")
         if self.num_workers < 0:
             raise ValueError(f"EvalConfig.num_workers must be >= 0, got {self.num_workers}")
-        if self.step_seconds <= 0:
-            raise ValueError(f"EvalConfig.step_seconds must be > 0, got {self.step_seconds}")
+        if not (math.isfinite(self.step_seconds) and MIN_STEP_SECONDS <= self.step_seconds <= MAX_STEP_SECONDS):
+            raise ValueError(f"EvalConfig.step_seconds must be a finite number of seconds within "
+                             f"[{MIN_STEP_SECONDS:g}, {MAX_STEP_SECONDS:g}], got {self.step_seconds}")
         if self.keyframe_stride < 1:
             raise ValueError(f"EvalConfig.keyframe_stride must be >= 1, got {self.keyframe_stride}")
         if self.label_format not in CAMERA_MASK_RULE:
@@ -79,8 +89,12 @@ class EvalConfig:
         return self.protocol + ("+camera-mask" if self.camera_mask else "")
 
 
-def make_windows(index: Any, split: str | None, cfg: EvalConfig, load_masks: bool | None = None) -> Dataset:
-    """The protocol's window set: every stride-1 window (occworld) or each scene's first (dome)."""
+def make_windows(index: Any, split: str | None, cfg: EvalConfig, load_masks: bool | None = None,
+                 input_index: Any = None, input_where: str = "--input-data") -> Dataset:
+    """The protocol's window set: every stride-1 window (occworld) or each scene's first (dome).
+
+    ``input_index``: the history frames' labels come from this index (occupancy predicted by another
+    model, matched by scene and token; the "-F" rows), targets and masks from ``index``."""
 
     cfg.validate()
     return OccWindows(
@@ -94,6 +108,8 @@ def make_windows(index: Any, split: str | None, cfg: EvalConfig, load_masks: boo
         # stride-1 windows share H + F - 1 frames with their neighbour: a small LRU of decoded
         # frames (per loader worker) decodes each label file about once instead of H + F times
         cache=max(32, 3 * (cfg.history + cfg.future)),
+        history_index=input_index,
+        history_where=input_where,
     )
 
 
@@ -149,6 +165,16 @@ def index_step_seconds(index: Any, override: float | None = None) -> float:
     return round(float(np.median(dts)) / 1e6, 3)
 
 
+def input_report(input_data: Any, dataset: Any) -> dict[str, Any]:
+    """The report keys that say where the history frames came from: ``input`` (``ground truth`` or
+    ``predicted occupancy (PATH)``), ``input_data`` (PATH or None) and, for a predicted source,
+    ``input_frames_matched`` (distinct history frames of the split's windows matched: the same on every rank)."""
+    if input_data is None:
+        return {"input": "ground truth", "input_data": None}
+    return {"input": f"predicted occupancy ({input_data})", "input_data": str(input_data),
+            "input_frames_matched": int(getattr(dataset, "history_matched", 0))}
+
+
 def report_header(cfg: EvalConfig, num_windows: int) -> dict[str, Any]:
     """The keys every evaluation report starts with: protocol, window sizes, the data's frame step
     (``frame_seconds``, and ``keyframe_stride``: which source frames the index kept), step times,
@@ -177,12 +203,16 @@ class PoseWindows(Dataset):
     the same data-layer functions, and the window list is OccWindows' own.
     """
 
-    def __init__(self, index: Any, split: str | None, cfg: EvalConfig):
+    def __init__(self, index: Any, split: str | None, cfg: EvalConfig, input_index: Any = None,
+                 input_where: str = "--input-data"):
 
         cfg.validate()
+        # a predicted-input index is matched (so a report counts its frames) though no label is read
         self._w = OccWindows(index, split, history=cfg.history, future=cfg.future, stride=1,
-                             starts="all" if cfg.protocol == "occworld" else "first")
+                             starts="all" if cfg.protocol == "occworld" else "first",
+                             history_index=input_index, history_where=input_where)
         self.index = index
+        self.history_matched = self._w.history_matched
 
     def __len__(self) -> int:
         return len(self._w)
@@ -195,3 +225,21 @@ def collate_pose_windows(items: list[dict[str, Any]]) -> dict[str, Any]:
     """collate_windows for PoseWindows items: it stacks only the keys present (no labels here)."""
 
     return collate_windows(items)
+
+
+def scene_groups(batch: dict[str, Any]) -> list[tuple[str, list[int]]] | None:
+    """[(scene, batch rows of that scene), ...] in first-seen order, or None for a batch that does not
+    name its windows' scenes (then no per-scene statistics, and no bootstrap interval, are kept)."""
+    names = batch.get("scene")
+    if names is None:
+        return None
+    groups: dict[str, list[int]] = {}
+    for b, name in enumerate(names):
+        groups.setdefault(str(name), []).append(b)
+    return list(groups.items())
+
+
+def all_scene_names(local: Any) -> list[str]:
+    """The sorted union over ranks of the scene names each rank evaluated: the one order every
+    rank stacks its per-scene counts in before they are all-reduced (and the bootstrap's order)."""
+    return sorted({str(n) for names in all_gather_objects(sorted(local)) for n in names})

@@ -30,7 +30,8 @@ import torch
 
 from occtens.distributed import all_reduce_sum
 from occtens.eval.batch import pose_kind, predictor_view
-from occtens.eval.loop import count_all, iterate_batches, report_header
+from occtens.eval.bootstrap import DEFAULT_RESAMPLES, bootstrap_ci
+from occtens.eval.loop import all_scene_names, count_all, iterate_batches, report_header, scene_groups
 from occtens.eval.metrics import CountAccumulator
 
 __all__ = [
@@ -226,6 +227,17 @@ class PlanningAccumulator:
         self.counts.add("box_coll", (box_p & eb).sum(0))
         self.counts.add("point_coll", (pt_p & ep).sum(0))
 
+    def merge_(self, other: "PlanningAccumulator") -> "PlanningAccumulator":
+        """Add another accumulator's sums (one scene's into the split's)."""
+        if other.steps != self.steps:
+            raise ValueError("PlanningAccumulator.merge_: accumulators of different steps")
+        self.l2.values["l2_sum"] += other.l2["l2_sum"]
+        for k, v in other.counts.values.items():
+            self.counts.values[k] += v
+        self.windows += other.windows
+        self.windows_without_agents += other.windows_without_agents
+        return self
+
     def all_reduce(self) -> "PlanningAccumulator":
         self.l2.all_reduce()
         self.counts.all_reduce()
@@ -266,8 +278,34 @@ def _head(values: list, heads: dict[str, int], prefix: str, out: dict[str, Any])
     out[f"{prefix}_avg"] = float(np.mean(sel)) if sel else None
 
 
-def planning_report(acc: PlanningAccumulator, cfg: Any, num_windows: int, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The JSON report of ``occtens eval planning``: per-step lists, 1/2/3 s values, averages."""
+SCENE_KEYS = ("l2_n", "box_coll", "box_elig", "point_coll", "point_elig")
+
+
+def scene_sums(names: list[str], accs: dict[str, PlanningAccumulator], steps: int) -> dict[str, Any]:
+    """The report's ``"per_scene"`` block (occtens.eval.bootstrap), summed over ranks: per scene and
+    future step the L2 sum and count of valid steps, and the collisions / eligible steps."""
+    S = len(names)
+    l2 = torch.zeros(S, steps, dtype=torch.float64)
+    cnt = torch.zeros(len(SCENE_KEYS), S, steps, dtype=torch.int64)
+    wins = torch.zeros(S, dtype=torch.int64)
+    for i, name in enumerate(names):
+        a = accs.get(name)
+        if a is not None:
+            l2[i] = a.l2["l2_sum"]
+            cnt[:, i] = torch.stack([a.counts[k] for k in SCENE_KEYS])
+            wins[i] = a.windows
+    for t in (l2, cnt, wins):
+        all_reduce_sum(t)
+    out: dict[str, Any] = {"scenes": list(names), "windows": wins.tolist(), "l2_sum": l2.tolist()}
+    out.update({k: cnt[j].tolist() for j, k in enumerate(SCENE_KEYS)})
+    return out
+
+
+def planning_report(acc: PlanningAccumulator, cfg: Any, num_windows: int, extra: dict[str, Any] | None = None,
+                    per_scene: dict[str, Any] | None = None, resamples: int = DEFAULT_RESAMPLES,
+                    ci_seed: int = 0) -> dict[str, Any]:
+    """The JSON report of ``occtens eval planning``: per-step lists, 1/2/3 s values, averages; with
+    ``per_scene`` sums also those and (``resamples`` > 0) the scene-bootstrap intervals ``"ci"``."""
     res = acc.compute()
     out = report_header(cfg, num_windows)
     heads = out["headline_steps"]
@@ -280,6 +318,10 @@ def planning_report(acc: PlanningAccumulator, cfg: Any, num_windows: int, extra:
     for key in ("gt_collisions_excluded_box", "gt_collisions_excluded_point", "collision_steps",
                 "windows_without_agents"):
         out[key] = res[key]
+    if per_scene is not None:
+        if resamples > 0:
+            out["ci"] = bootstrap_ci(per_scene, heads, resamples, ci_seed)
+        out["per_scene"] = per_scene
     if extra:
         out.update(extra)
     return out
@@ -287,11 +329,16 @@ def planning_report(acc: PlanningAccumulator, cfg: Any, num_windows: int, extra:
 
 @torch.no_grad()
 def evaluate_planning(predictor: Any, dataset: Any, cfg: Any, collate_fn: Any = None, progress: bool = True,
-                      bev: BEVSpec = BEVSpec()) -> dict[str, Any]:
-    """Plan every window of ``dataset`` (this rank's share) with ``predictor`` and score the trajectories."""
+                      bev: BEVSpec = BEVSpec(), resamples: int = DEFAULT_RESAMPLES, ci_seed: int = 0) -> dict[str, Any]:
+    """Plan every window of ``dataset`` (this rank's share) with ``predictor`` and score the trajectories.
+
+    Sums are kept per scene (the report's ``per_scene``), so ``resamples`` scene-bootstrap
+    resamples drawn from ``ci_seed`` give every headline figure its 95 % interval (0: none)."""
     cfg.validate()
     F = cfg.future
     acc = PlanningAccumulator(F, bev)
+    scene_acc: dict[str, PlanningAccumulator] = {}
+    named = True
     name = getattr(predictor, "name", type(predictor).__name__)
     n = 0
     for batch in iterate_batches(dataset, cfg.batch_size, cfg.num_workers, collate_fn, progress, "planning"):
@@ -302,7 +349,24 @@ def evaluate_planning(predictor: Any, dataset: Any, cfg: Any, collate_fn: Any = 
         B = batch["traj"].shape[0]
         if tuple(traj.shape) != (B, F, 2):
             raise ValueError(f"predictor {name!r} returned traj of shape {tuple(traj.shape)}, expected {(B, F, 2)}")
-        acc.update(traj, batch["traj"], batch["traj_valid"], batch["agents"])
+        groups = scene_groups(batch) if named else None
+        if groups is None:
+            named = False
+            acc.update(traj, batch["traj"], batch["traj_valid"], batch["agents"])
+        else:
+            for scene, rows in groups:
+                sel = slice(None) if len(rows) == B else torch.as_tensor(rows)
+                agents = batch["agents"]
+                scene_acc.setdefault(scene, PlanningAccumulator(F, bev)).update(
+                    traj[sel], batch["traj"][sel], batch["traj_valid"][sel],
+                    agents if len(rows) == B or agents is None else [agents[b] for b in rows])
         n += B
+    per_scene = None
+    if named:  # every rank stacks its scenes in one order; summed over ranks there
+        names = all_scene_names(scene_acc)
+        per_scene = scene_sums(names, scene_acc, F) if names else None
+    for a in scene_acc.values():
+        acc.merge_(a)
     acc.all_reduce()
-    return planning_report(acc, cfg, count_all(n), {"predictor": name, "poses": pose_kind(predictor)})
+    return planning_report(acc, cfg, count_all(n), {"predictor": name, "poses": pose_kind(predictor)},
+                           per_scene=per_scene, resamples=resamples, ci_seed=ci_seed)

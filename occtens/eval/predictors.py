@@ -15,7 +15,9 @@ without one).
 
 A predictor that can be steered (pose control, docs/evaluation.md) also has
 ``predict_controlled(batch, motion_BF3) -> same dict``, where ``motion_BF3`` are the commanded
-relative motions of future frames 1..F (the only future motion it is given).
+relative motions of future frames 1..F (the only future motion it is given); one that can follow
+only some motions (a world model: its motion tokenizer's range) adds ``"clipped"``, a (B, F, 3)
+bool of the commanded values it could not follow as given, which the controllability report counts.
 
 A predictor with ``needs_occupancy = False`` (the pose-only planners) is evaluated for planning
 on pose-only windows (:class:`occtens.eval.loop.PoseWindows`: no label file is read); every other
@@ -37,6 +39,7 @@ import occtens.world as world
 from occtens.config import from_dict, to_dict
 from occtens.eval.baselines import BASELINE_NAMES, BASELINES
 from occtens.eval.batch import pose_kind
+from occtens.eval.tokenized import is_tokenized, make_tokenized
 from occtens.grid import GridSpec
 from occtens.world.config import SamplingConfig
 from occtens.world.predictor import POSE_KINDS
@@ -78,8 +81,10 @@ def make_baseline(name: str, grid: GridSpec) -> Predictor:
 
 
 def load_predictor(name_or_path: str, grid: GridSpec, *, device: str = "cpu", sampling: dict[str, Any] | None = None,
-                   poses: str | None = None) -> Predictor:
-    """A baseline by name, or a trained world model from its run folder.
+                   poses: str | None = None, tokenizer: str | None = None) -> Predictor:
+    """A baseline by name, ``tokenized:BASELINE`` (decode(encode()) of its frames through the
+    tokenizer at ``tokenizer``, a tokenizer folder or a world-model run: occtens.eval.tokenized),
+    or a trained world model from its run folder.
 
     ``poses``: "predicted" or "ground-truth" (given the GT future poses); None = the predictor's
     own kind (a baseline's declared one, "predicted" for a world model). A baseline runs on the
@@ -90,8 +95,11 @@ def load_predictor(name_or_path: str, grid: GridSpec, *, device: str = "cpu", sa
     if poses is not None and poses not in POSE_KINDS:
         raise ValueError(f"poses must be one of {POSE_KINDS}, got {poses!r}")
     sampling = check_sampling(sampling)
-    if name_or_path in BASELINES:
-        predictor = make_baseline(name_or_path, grid)
+    if tokenizer is not None and not is_tokenized(name_or_path):
+        raise ValueError(f"--tokenizer applies to a tokenized:BASELINE predictor, not {name_or_path!r}")
+    if name_or_path in BASELINES or is_tokenized(name_or_path):
+        predictor = (make_tokenized(name_or_path, grid, tokenizer, device) if is_tokenized(name_or_path)
+                     else make_baseline(name_or_path, grid))
         if poses is not None and poses != pose_kind(predictor):
             raise ValueError(f"baseline {name_or_path!r} uses {pose_kind(predictor)} poses by definition, "
                              f"not {poses}")
@@ -102,6 +110,6 @@ def load_predictor(name_or_path: str, grid: GridSpec, *, device: str = "cpu", sa
     if not path.is_dir():
         raise ValueError(
             f"--predictor {name_or_path!r} is neither a baseline name nor a checkpoint folder; "
-            f"baselines: {', '.join(BASELINE_NAMES)}"
+            f"baselines: {', '.join(BASELINE_NAMES)} (each also as tokenized:NAME with --tokenizer)"
         )
     return world.load_predictor(path, grid, device=device, sampling=sampling, poses=poses or "predicted")

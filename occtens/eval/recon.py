@@ -18,7 +18,7 @@ import torch
 from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
-from occtens.data.index import SceneIndex
+from occtens.data.index import SceneIndex, check_pose_sanity, input_folders
 from occtens.data.windows import OccFrames, collate_frames
 from occtens.distributed import ShardSampler, init_distributed, rank_world, shutdown_distributed
 from occtens.eval.metrics import CodebookUsage, SemanticIoU
@@ -108,11 +108,11 @@ def cmd_recon(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.suffix.lower() != ".json":
         raise ValueError(f"--out {out}: expected a .json file name")
-    check_output(out, (args.data, args.checkpoint))
+    check_output(out, (args.data, args.checkpoint), folders=input_folders(args.data))
     if args.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
     model = load_tokenizer(args.checkpoint)
-    index = SceneIndex.load(args.data)
+    index = check_pose_sanity(SceneIndex.load(args.data), str(args.data))  # as every eval command
     model.cfg.grid_spec().check_fits(index.grid, str(args.data), "the tokenizer")
     frames = OccFrames(index, args.split, load_masks=args.camera_mask)
     if len(frames) == 0:

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 from typing import Any, Sequence
 
-__all__ = ["forecast_markdown", "planning_markdown", "control_markdown", "longterm_markdown", "fmt",
+__all__ = ["forecast_markdown", "planning_markdown", "control_markdown", "longterm_markdown", "fmt", "cell",
+           "compare_markdown",
            "ABLATION_ROWS", "ablation_rows", "ablation_markdown"]
 
 
@@ -24,6 +25,26 @@ def fmt(v: Any, digits: int = 2) -> str:
     if f != f:  # nan
         return "-"
     return f"{f:.{digits}f}"
+
+
+def cell(rep: dict[str, Any], key: str, digits: int = 2) -> str:
+    """``rep[key]`` with its scene-bootstrap 95 % CI where the report has one: ``21.12 [19.80, 22.41]``
+    (a percentile interval is not symmetric, so both ends are printed rather than a ``±``)."""
+    v = fmt(rep.get(key), digits)
+    ci = (rep.get("ci") or {}).get(key)
+    if v == "-" or not ci or ci[0] is None or ci[1] is None:
+        return v
+    return f"{v} [{fmt(ci[0], digits)}, {fmt(ci[1], digits)}]"
+
+
+def _ci_note(reports: Sequence[dict[str, Any]]) -> list[str]:
+    """The line that says what the bracketed intervals are (none when no report has a CI)."""
+    cis = [r["ci"] for r in reports if r.get("ci")]
+    if not cis:
+        return []
+    draws = sorted({(c.get("resamples"), c.get("seed"), c.get("scenes")) for c in cis})
+    how = "; ".join(f"{n} resamples of {s} scenes, seed {seed}" for n, seed, s in draws)
+    return ["", f"[lo, hi]: 95 % confidence interval, scenes resampled with replacement ({how})."]
 
 
 def _heads(rep: dict[str, Any]) -> list[str]:
@@ -46,8 +67,28 @@ def _frames(rep: dict[str, Any]) -> str:
 
 
 def _method(rep: dict[str, Any]) -> list[str]:
-    """The first two cells of a method's row: its name and the kind of poses it was given."""
-    return [str(rep.get("predictor", "?")), str(rep.get("poses", "?"))]
+    """The first two cells of a method's row: its name (``NAME -F`` when its history was predicted
+    occupancy, the papers' naming) and the kind of poses it was given."""
+    name = str(rep.get("predictor", "?")) + (" -F" if rep.get("input_data") else "")
+    return [name, str(rep.get("poses", "?"))]
+
+
+def _input_text(rep: dict[str, Any]) -> str:
+    """``input: ground truth`` or ``input: predicted occupancy (PRED), N history frames matched``."""
+    out = f"input: {rep['input']}"
+    if rep.get("input_frames_matched") is not None:
+        out += f", {rep['input_frames_matched']} history frames matched"
+    return out
+
+
+def _input_note(reports: Sequence[dict[str, Any]]) -> list[str]:
+    """Where each row's history frames came from (nothing for reports written before the key)."""
+    with_key = [r for r in reports if r.get("input")]
+    if not with_key:
+        return []
+    if len(reports) == 1:
+        return ["", _input_text(reports[0]) + "."]
+    return [""] + [f"- {_method(r)[0]} ({r.get('poses', '?')} poses): {_input_text(r)}" for r in with_key]
 
 
 def forecast_markdown(reports: Sequence[dict[str, Any]] | dict[str, Any]) -> str:
@@ -63,8 +104,10 @@ def forecast_markdown(reports: Sequence[dict[str, Any]] | dict[str, Any]) -> str
         _row(["---"] * (4 + 2 * len(heads))),
     ]
     for r in reports:
-        lines.append(_row(_method(r) + [fmt(r.get(f"miou_{h}")) for h in heads]
-                          + [fmt(r.get("miou_avg"))] + [fmt(r.get(f"iou_{h}")) for h in heads] + [fmt(r.get("iou_avg"))]))
+        lines.append(_row(_method(r) + [cell(r, f"miou_{h}") for h in heads]
+                          + [cell(r, "miou_avg")] + [cell(r, f"iou_{h}") for h in heads] + [cell(r, "iou_avg")]))
+    lines += _ci_note(reports)
+    lines += _input_note(reports)
     lines += [
         "",
         "mIoU over the classes present only (classes with no GT voxels at a step left out):",
@@ -118,10 +161,13 @@ def planning_markdown(reports: Sequence[dict[str, Any]] | dict[str, Any]) -> str
         for r in reports:
             lines.append(_row(
                 _method(r)
-                + [fmt(r.get(f"{l2key}_{h}")) for h in heads] + [fmt(r.get(f"{l2key}_avg"))]
-                + [fmt(r.get(f"{cbox}_{h}")) for h in heads] + [fmt(r.get(f"{cbox}_avg"))]
-                + [fmt(r.get(f"{cpt}_{h}")) for h in heads] + [fmt(r.get(f"{cpt}_avg"))]
+                + [cell(r, f"{l2key}_{h}") for h in heads] + [cell(r, f"{l2key}_avg")]
+                + [cell(r, f"{cbox}_{h}") for h in heads] + [cell(r, f"{cbox}_avg")]
+                + [cell(r, f"{cpt}_{h}") for h in heads] + [cell(r, f"{cpt}_avg")]
             ))
+        if l2key == "l2_at":
+            lines += _ci_note(reports)
+            lines += _input_note(reports)
         lines.append("")
     for r in reports:
         if r.get("windows_without_agents"):
@@ -135,6 +181,7 @@ def control_markdown(rep: dict[str, Any]) -> str:
     lines = [
         f"## Pose controllability ({rep['predictor']}, {rep.get('poses', '?')} poses, {rep['num_windows']} windows, "
         f"history {rep['history']}{_frames(rep)})",
+        *_input_note([rep]),
         "",
         "Static-class agreement between each generated frame and the previous frame warped by the commanded "
         f"motion (static classes: {', '.join(rep['static_classes'])}); \"wrong command\": the same frames against "
@@ -158,6 +205,7 @@ def longterm_markdown(rep: dict[str, Any]) -> str:
         f"## Long-term rollout ({rep['predictor']}, {rep.get('poses', '?')} poses, {rep['num_windows']} windows, "
         f"history {rep['history']}, "
         f"{rep['future']} frames in chunks of {rep['chunk']}{_frames(rep)})",
+        *_input_note([rep]),
         "",
         _row(["Step (s)", "mIoU (%)", "mIoU-present (%)", "IoU (%)", "consecutive IoU (%)", "GT consecutive IoU (%)",
               "identical to previous", "GT identical"]),
@@ -252,4 +300,26 @@ def ablation_markdown(rows: dict[str, dict[str, dict[str, Any]]]) -> str:
                        + [fmt(fc.get(f"iou_{h}")) for h in heads] + [fmt(fc.get("iou_avg"))])
         latency = [fmt(lat["total_s"], 3), _latency_setting(lat)] if lat else ["-", "-"]
         lines.append(_row([ABLATION_ROWS[key][0]] + metrics + latency))
+    return "\n".join(lines) + "\n"
+
+
+def compare_markdown(cmp: dict[str, Any]) -> str:
+    """The table of ``occtens eval compare``: per figure and headline step A, B, A - B with its paired
+    95 % CI, and "A above B" / "A below B" only where the CI excludes zero."""
+    a, b = cmp["a"], cmp["b"]
+    lines = [
+        f"## Paired difference A - B ({cmp.get('protocol')} protocol, history {cmp.get('history')}, future "
+        f"{cmp.get('future')}, {cmp.get('num_windows')} windows in {cmp['scenes']} scenes)",
+        "",
+        f"A = {a.get('predictor')} ({a.get('poses')} poses, {a['file']}); "
+        f"B = {b.get('predictor')} ({b.get('poses')} poses, {b['file']})",
+        "",
+        _row(["Figure", "A", "B", "A - B", "95 % CI of A - B", "Verdict"]),
+        _row(["---"] * 6),
+    ]
+    for key, f in cmp["figures"].items():
+        lo, hi = f["ci"]
+        lines.append(_row([key, fmt(f["a"]), fmt(f["b"]), fmt(f["diff"]), f"[{fmt(lo)}, {fmt(hi)}]", f["verdict"]]))
+    lines += ["", f"{cmp['resamples']} paired resamples of the {cmp['scenes']} scenes (seed {cmp['seed']}): both "
+                  "reports recomputed on the same draws. For L2 and collisions, above = worse."]
     return "\n".join(lines) + "\n"

@@ -4,7 +4,10 @@ Layout of ``OUT``::
 
     OUT/manifest.json            format, version, tokenizer config + weights checksum, scales,
                                  the precision (float32) and device the tokens were made with,
-                                 the motion tokenizer file, and per scene {name, file, frames}
+                                 the motion tokenizer file, per scene {name, file, frames}, and
+                                 the checksums of the data tokenized (``data_sha256``: the
+                                 split's frames and label files, ``index_sha256``: the whole
+                                 index; occtens.data.fingerprint)
     OUT/motion_tokenizer.json    the motion tokenizer used (fitted here or copied from --motion)
     OUT/scenes/<scene>.npz       per scene, frames in time order:
         idx_<k>          (T, s_k, s_k) int16 (int32 when V > 32767): scene tokens of scale k (0-based)
@@ -19,7 +22,9 @@ Layout of ``OUT``::
 
 Every file is written atomically and the manifest last, so a crash leaves either no manifest or
 one that lists only complete scene files. :func:`load_token_cache` checks the manifest against
-the tokenizer that will consume it. The tokens are the float32 choices of
+the tokenizer that will consume it and, given the data's checksum, against the data (a cache of
+other data, or one made before caches recorded their data, raises :class:`StaleTokenCacheError`).
+The tokens are the float32 choices of
 :meth:`SceneTokenizer.encode` (autocast off); the device is recorded because float32 results can
 differ between devices (CUDA convolutions use TF32 by default), which flips rare near-ties
 between two codes.
@@ -37,12 +42,14 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from occtens.config import to_dict
+from occtens.data.fingerprint import index_sha256, split_sha256
 from occtens.data.poses import relative_motions
 from occtens.data.windows import OccFrames, collate_frames
 from occtens.io import atomic_save_npz, atomic_write_json, read_json, safe_component
 from occtens.tokenizer.prior import empty_prior_tokens, warp_prior_tokens
 
-__all__ = ["tokenize_split", "load_token_cache", "weights_sha256", "load_scene_tokens", "TokenCacheError", "FORMAT", "VERSION"]
+__all__ = ["tokenize_split", "load_token_cache", "weights_sha256", "load_scene_tokens", "TokenCacheError",
+           "StaleTokenCacheError", "FORMAT", "VERSION"]
 
 FORMAT = "occtens-token-cache"
 VERSION = 2  # 1: no precision / device recorded (tokens possibly made under autocast)
@@ -50,6 +57,14 @@ VERSION = 2  # 1: no precision / device recorded (tokens possibly made under aut
 
 class TokenCacheError(ValueError):
     """A token cache folder that is incomplete or was made by another tokenizer."""
+
+
+class StaleTokenCacheError(TokenCacheError):
+    """A complete token cache made from other data than the caller's (or of unknown data)."""
+
+    def __init__(self, message: str, have: str | None, want: str) -> None:
+        super().__init__(message)
+        self.have, self.want = have, want
 
 
 def weights_sha256(model) -> str:
@@ -155,6 +170,8 @@ def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_
         "priors": bool(priors),
         "num_frames": sum(e["frames"] for e in entries),
         "scenes": entries,
+        "data_sha256": split_sha256(index, split),
+        "index_sha256": index_sha256(index),
         "source": source or {},
     }
     atomic_write_json(out_dir / "manifest.json", manifest)
@@ -185,8 +202,10 @@ def _batch_priors(model, grid, labels_BXYZ: torch.Tensor, names: list[str], scen
     return out
 
 
-def load_token_cache(cache_dir: str | Path, model=None) -> dict[str, Any]:
-    """The manifest of a token cache; with ``model`` given, refuses tokens made by another tokenizer."""
+def load_token_cache(cache_dir: str | Path, model=None, data_sha256: str | None = None) -> dict[str, Any]:
+    """The manifest of a token cache; with ``model`` given, refuses tokens made by another tokenizer;
+    with ``data_sha256`` (:func:`occtens.data.fingerprint.split_sha256` of the data the caller means)
+    refuses tokens of other data, or of unrecorded data, with :class:`StaleTokenCacheError`."""
     cache_dir = Path(cache_dir)
     path = cache_dir / "manifest.json"
     m = read_json(path, "token cache manifest", TokenCacheError,
@@ -204,6 +223,12 @@ def load_token_cache(cache_dir: str | Path, model=None) -> dict[str, Any]:
     for e in m["scenes"]:
         if not (cache_dir / e["file"]).is_file():
             raise TokenCacheError(f"{path}: scene file {e['file']} is missing")
+    if data_sha256 is not None and m.get("data_sha256") != data_sha256:
+        have = m.get("data_sha256")
+        what = (f"made from other data (data checksum {have[:12]}, the data now has {data_sha256[:12]})"
+                if isinstance(have, str) else "made before token caches recorded their data (no data checksum)")
+        raise StaleTokenCacheError(f"{path}: tokens were {what}", have if isinstance(have, str) else None,
+                                   data_sha256)
     return m
 
 

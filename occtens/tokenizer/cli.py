@@ -64,7 +64,7 @@ def _parse_bins(text: str) -> tuple[int, int, int]:
 
 
 def cmd_tokenize(args: argparse.Namespace) -> int:
-    from occtens.data.index import SceneIndex
+    from occtens.data.index import SceneIndex, input_folders
     from occtens.io import check_output
     from occtens.tokenizer.cache import tokenize_split
     from occtens.tokenizer.motion import split_motions
@@ -72,7 +72,7 @@ def cmd_tokenize(args: argparse.Namespace) -> int:
 
     if args.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
-    check_output(args.out, (args.data, args.checkpoint), folder=True)
+    check_output(args.out, (args.data, args.checkpoint), folder=True, folders=input_folders(args.data))
     model = load_tokenizer(args.checkpoint)
     index = SceneIndex.load(args.data)
     model.cfg.grid_spec().check_fits(index.grid, str(args.data), "the tokenizer")

@@ -18,7 +18,9 @@ zero a centre for any range, including asymmetric ones (dx is almost never negat
 
 Motions outside the covered range are clamped into the edge bins and counted, since a world
 model can only ever say what its vocabulary holds: :meth:`MotionTokenizer.round_trip_error`
-reports what that costs, per step and as the planning L2 floor at 1 / 2 / 3 s.
+reports what that costs, per step and as the planning L2 floor at 1 / 2 / 3 s. A *commanded*
+motion is the user's, not data: :meth:`MotionTokenizer.check_commands` refuses one outside the
+range (naming the step, the component and the range) or, asked to, clips it and says by how much.
 
 Saved as one JSON file (config + bin widths and zero bins), written atomically; loading refuses a
 file of another format, version or config.
@@ -38,10 +40,13 @@ from occtens.data.poses import relative_motions
 from occtens.io import atomic_write_json, read_json
 from occtens.tokenizer.config import MotionTokenizerConfig
 
-__all__ = ["MotionTokenizer", "MotionTokenizerError", "compose_trajectory", "zero_centred_bins", "split_motions"]
+__all__ = ["MotionTokenizer", "MotionTokenizerError", "compose_trajectory", "zero_centred_bins", "split_motions",
+           "COMPONENTS", "UNITS"]
 
 FORMAT = "occtens-motion-tokenizer"
 VERSION = 2  # 1: bins from range_min, without a centre at zero
+COMPONENTS = ("dx", "dy", "dtheta")  # the three motion components, in order
+UNITS = ("m", "m", "rad")
 
 
 class MotionTokenizerError(ValueError):
@@ -187,11 +192,46 @@ class MotionTokenizer:
             raise ValueError("motions contain NaN or inf")
         V = np.asarray(self.num_bins)
         u = m / self.bin_width + self.zero_bin  # in bin units; bin b covers [b - 0.5, b + 0.5)
-        # a motion on the covered range's outer edge (up to float rounding) is inside, not clamped
-        clamped = (u < -0.5 - 1e-9) | (u > V - 0.5 + 1e-9)
+        clamped = self.outside(m)
         self.num_clamped += clamped.reshape(-1, 3).sum(0)
         self.num_encoded += int(np.prod(m.shape[:-1]))
         return np.clip(np.floor(u + 0.5).astype(np.int64), 0, V - 1)
+
+    def outside(self, motions) -> np.ndarray:
+        """(..., 3) bool: the values outside [range_min, range_max], which :meth:`bins` clamps into an
+        edge bin (a value on the outer edge, up to float rounding, is inside; NaN is not outside)."""
+        self._need_bins()
+        m = _as_numpy(motions).astype(np.float64)
+        tol = 1e-9 * self.bin_width  # in metres / radians, so a huge value cannot overflow
+        return (m < self.range_min - tol) | (m > self.range_max + tol)
+
+    def check_commands(self, motions_F3, where: str, clip: bool = False,
+                       hint: str = "pass --clip-commands to clip") -> tuple[np.ndarray, list[dict[str, Any]]]:
+        """Commanded motions (F, 3) that this tokenizer can say exactly as asked, or refused.
+
+        A value outside the range would be clamped into an edge bin without a word (a 1e9 m step
+        becomes the largest dx bin), so it is a ValueError naming ``where``, the first such step
+        (1-based) and component, the allowed range and ``hint``. With ``clip=True`` the values are
+        clipped to the range instead; returns (the motions, one record per clipped value:
+        ``{"step", "component", "commanded", "clipped_to", "by"}``), the records empty when nothing
+        was outside.
+        """
+        m = np.array(_as_numpy(motions_F3), dtype=np.float64)
+        if m.ndim != 2 or m.shape[1] != 3:
+            raise ValueError(f"{where}: commanded motions must be (steps, 3), got shape {m.shape}")
+        bad = np.argwhere(self.outside(m))
+        if bad.size == 0:
+            return m, []
+        lo, hi = self.range_min, self.range_max
+        if not clip:
+            t, c = (int(x) for x in bad[0])
+            more = f" ({len(bad) - 1} more value(s) outside)" if len(bad) > 1 else ""
+            raise ValueError(f"{where}: step {t + 1} {COMPONENTS[c]} = {m[t, c]:g} {UNITS[c]} is outside the motion "
+                             f"tokenizer's range [{lo[c]:.3g}, {hi[c]:.3g}] {UNITS[c]}{more}; {hint}")
+        out = np.clip(m, lo, hi)
+        records = [{"step": int(t) + 1, "component": COMPONENTS[c], "commanded": float(m[t, c]),
+                    "clipped_to": float(out[t, c]), "by": float(m[t, c] - out[t, c])} for t, c in bad]
+        return out, records
 
     def join_bins(self, bins):
         """(..., 3) component bins -> (...) tokens ``ix + iy * V_x + itheta * V_x * V_y`` (numpy or torch, int64)."""

@@ -6,6 +6,11 @@ that knows nothing of the command line; this module adds its subcommand with the
 when its command runs, so building the ``occtens`` parser does not load the trainer. The same
 command line works plain (one process) and under ``torchrun --nproc_per_node W -m occtens.cli
 train STAGE ...``.
+
+Every stage command holds the run folder's lock (:mod:`occtens.train.lock`) before it writes
+anything, and checks ``--data`` against the checksums the run recorded
+(:mod:`occtens.train.inputs`): a resume on other data needs ``--allow-new-data`` (tokenizer) or
+``--retokenize`` (world).
 """
 
 from __future__ import annotations
@@ -35,6 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "RUN_DIR/config.json + model.safetensors, the motion tokenizer in RUN_DIR/motion_tokenizer.json.",
     )
     add_common_args(pt)
+    pt.add_argument("--allow-new-data", action="store_true",
+                    help="with --resume: continue the run on --data even though it is not the data the run "
+                    "trained on (refused otherwise; the change is printed and recorded in run.json)")
     pt.set_defaults(func=run_tokenizer_stage)
     pw = stages.add_parser(
         "world",
@@ -45,6 +53,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_common_args(pw)
     pw.add_argument("--tokenizer", required=True, metavar="TOK_RUN",
                     help="a trained tokenizer run (config.json, model.safetensors, motion_tokenizer.json)")
+    pw.add_argument("--retokenize", action="store_true",
+                    help="with --resume: tokenize --data again when it is not the data the run trained on and "
+                    "continue on the new tokens (refused otherwise; the change is printed and recorded in run.json)")
     pw.set_defaults(func=run_world_stage)
 
     def no_stage(args: argparse.Namespace) -> int:
@@ -135,22 +146,61 @@ def _write_run_record(path: Path, record: dict[str, Any], argv: list[str], world
         except (OSError, ValueError):
             invocations = []  # an unreadable old record: keep this invocation at least
     invocations.append({"argv": list(argv), "world_size": world_size,
-                        "resumed_from": str(resumed_from) if resumed_from is not None else None})
+                        "resumed_from": str(resumed_from) if resumed_from is not None else None,
+                        "data_sha256": (record.get("inputs") or {}).get("data_sha256")})
     atomic_write_json(path, {**record, "argv": list(argv), "world_size": world_size,
                              "resumed_from": str(resumed_from) if resumed_from is not None else None,
                              "invocations": invocations})
 
 
-def run_training(stage: Any, train_cfg: Any, args: argparse.Namespace, run_record: dict[str, Any]) -> int:
-    """Build the Trainer for ``stage``, fit, print a summary on rank 0; map training failures to CLI errors."""
+def _check_inputs(args: argparse.Namespace, index: Any, env: Any) -> tuple[dict[str, Any], bool]:
+    """Rank 0, under the run lock and before anything is written: the checksums of ``--data``'s
+    splits, checked against the run's record (:func:`occtens.train.inputs.check_run_inputs`).
+
+    Returns (the checksums for ``run.json``, whether the folder has trained state); refuses other
+    data on resume unless the stage's flag (``--allow-new-data`` / ``--retokenize``) allows it.
+    """
+    from occtens.data.fingerprint import input_checksums
+    from occtens.distributed import decide_on_main
+    from occtens.train.inputs import check_run_inputs
+
+    flag, allow = (("--retokenize", args.retokenize) if args.stage == "world"
+                   else ("--allow-new-data", args.allow_new_data))
+
+    def decide() -> tuple[dict[str, Any], bool]:
+        now = input_checksums(index, [args.train_split, args.val_split or None])
+        trained, note = check_run_inputs(args.out, now, args.data, resuming=args.resume or args.resume_from is not None,
+                                         resume_from=args.resume_from, allow=allow, flag=flag)
+        if note:
+            print(f"[{args.stage}] {note}", flush=True)
+        return now, trained
+
+    return decide_on_main(decide, env.is_main)
+
+
+def run_training(stage: Any, train_cfg: Any, args: argparse.Namespace, run_record: dict[str, Any],
+                 index: Any = None) -> int:
+    """Build the Trainer for ``stage``, fit, print a summary on rank 0; map training failures to CLI errors.
+
+    Holds the run folder's lock (:mod:`occtens.train.lock`) throughout; with ``index`` (and no
+    ``inputs`` in ``run_record`` yet) first checks ``--data`` against the run (:func:`_check_inputs`).
+    """
+    import contextlib
+
     from occtens.cli import CLIError
+    from occtens.data.index import input_folders
     from occtens.distributed import barrier, init_distributed, shutdown_distributed
+    from occtens.train.lock import hold_run_lock
     from occtens.train.trainer import NonFiniteError, Trainer
 
-    check_output(args.out, (args.data, args.config), folder=True)
+    check_output(args.out, (args.data, args.config), folder=True, folders=input_folders(args.data))
     env = init_distributed(train_cfg.device)
     trainer = None
+    lock = contextlib.ExitStack()
     try:
+        lock.enter_context(hold_run_lock(args.out, env.is_main))  # before anything is written
+        if index is not None and "inputs" not in run_record:
+            run_record = {**run_record, "inputs": _check_inputs(args, index, env)[0]}
         out = Path(args.out)
         trainer = Trainer(stage, train_cfg, out, resume=args.resume or args.resume_from is not None,
                           resume_from=args.resume_from, progress=not args.no_progress,
@@ -177,6 +227,7 @@ def run_training(stage: Any, train_cfg: Any, args: argparse.Namespace, run_recor
         trainer = None
         gc.collect()
         shutdown_distributed()
+        lock.close()
 
 
 def preset_record(preset: Any, args: argparse.Namespace) -> dict[str, Any]:
@@ -195,26 +246,32 @@ def run_tokenizer_stage(args: argparse.Namespace) -> int:
         preset.tokenizer, index, recipe=preset.tokenizer_recipe, motion_cfg=preset.motion, index_path=args.data,
         train_split=args.train_split, val_split=args.val_split or None, seed=preset.tokenizer_train.seed,
     )
-    return run_training(stage, preset.tokenizer_train, args, preset_record(preset, args))
+    return run_training(stage, preset.tokenizer_train, args, preset_record(preset, args), index=index)
 
 
 def run_world_stage(args: argparse.Namespace) -> int:
     """``occtens train world``: rank 0 copies the tokenizer and tokenizes the splits, then every rank trains."""
-    from occtens.data.index import SceneIndex
+    from occtens.data.index import SceneIndex, input_folders
     from occtens.distributed import decide_on_main, init_distributed
+    from occtens.train.lock import hold_run_lock
     from occtens.train.world_stage import WorldStage, prepare_world_run
 
     preset = resolve_preset(args, "world_train")
-    check_output(args.out, (args.data, args.config, args.tokenizer), folder=True)
+    check_output(args.out, (args.data, args.config, args.tokenizer), folder=True, folders=input_folders(args.data))
     env = init_distributed(preset.world_train.device)
     index = SceneIndex.load(args.data)
-    record = decide_on_main(lambda: prepare_world_run(args.tokenizer, index, args.data, args.out,
-                                                      [args.train_split, args.val_split or None],
-                                                      device=str(env.device), progress=not args.no_progress,
-                                                      priors=preset.world.warp_prior),
-                            env.is_main)
-    stage = WorldStage(preset.world, preset.world_recipe, args.out, record, train_split=args.train_split,
-                     val_split=args.val_split or None)
-    run = preset_record(preset, args)
-    run["tokenizer"] = record
-    return run_training(stage, preset.world_train, args, run)
+    with hold_run_lock(args.out, env.is_main):  # before the tokenizer copy and the token caches are written
+        inputs, trained = _check_inputs(args, index, env)
+        # a cache of other data is made again with --retokenize, or in a folder that has not trained on it
+        record = decide_on_main(lambda: prepare_world_run(args.tokenizer, index, args.data, args.out,
+                                                          [args.train_split, args.val_split or None],
+                                                          device=str(env.device), progress=not args.no_progress,
+                                                          priors=preset.world.warp_prior,
+                                                          retokenize=args.retokenize or not trained),
+                                env.is_main)
+        stage = WorldStage(preset.world, preset.world_recipe, args.out, record, train_split=args.train_split,
+                           val_split=args.val_split or None)
+        run = preset_record(preset, args)
+        run["tokenizer"] = record
+        run["inputs"] = inputs
+        return run_training(stage, preset.world_train, args, run)

@@ -19,8 +19,10 @@ Run folder (what ``occtens train tokenizer --out RUN_DIR`` leaves)::
     RUN_DIR/tokenizer_recipe.json             the TokenizerRecipe it was trained with (fitted class weights included)
     RUN_DIR/motion_tokenizer.json             MotionTokenizer fitted on the train split's relative motions
     RUN_DIR/motion_tokenizer_report.json      its round-trip error and planning-L2 floor on the train split
-    RUN_DIR/run.json                          the full preset + data arguments this run was started with
+    RUN_DIR/run.json                          the full preset + data arguments this run was started with,
+                                              the data's checksums (occtens.train.inputs)
     RUN_DIR/train_config.json, metrics.csv, tb/, checkpoints/   (the trainer's)
+    RUN_DIR/train.lock                        held while a trainer runs (occtens.train.lock)
 """
 
 from __future__ import annotations
@@ -153,7 +155,6 @@ class TokenizerStage(TrainStage):
         self.recipe = recipe
         self.loss_fn = TokenizerLoss(recipe.loss, cfg.free_index)
         self.model: SceneTokenizer | None = None
-        self.quantizer_mix = 1.0  # set per step by on_step_start (the quantizer warm-up)
 
     # ------------------------------------------------------------------ what the trainer asks
     def build_model(self) -> nn.Module:
@@ -186,15 +187,17 @@ class TokenizerStage(TrainStage):
         return collate_frames(items)
 
     # ------------------------------------------------------------------ steps
-    def training_step(self, model: nn.Module, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, Any]]:
+    def training_step(self, model: nn.Module, batch: Mapping[str, Any],
+                      step: int) -> tuple[torch.Tensor, dict[str, Any]]:
         labels_BXYZ = batch["labels"]
         if self.recipe.augment:
             labels_BXYZ = random_bev_symmetry(labels_BXYZ)
-        out = model(labels_BXYZ, quantizer_mix=self.quantizer_mix)
+        mix = quantizer_warmup_mix(step, self.recipe.quantizer_warmup)
+        out = model(labels_BXYZ, quantizer_mix=mix)
         loss, parts = self.loss_fn(out, labels_BXYZ)
         metrics: dict[str, Any] = dict(parts)
         if self.recipe.quantizer_warmup:
-            metrics["quantizer_mix"] = self.quantizer_mix
+            metrics["quantizer_mix"] = mix
         with torch.no_grad():
             gt = out.flat_labels(labels_BXYZ)
             hit = out.logits_flat.argmax(1).eq(gt)
@@ -204,9 +207,6 @@ class TokenizerStage(TrainStage):
             for k, u in enumerate(out.usage):
                 metrics[f"usage_s{k}"] = (u > 0).float().mean()  # fraction of codes this rank's batch used
         return loss, metrics
-
-    def on_step_start(self, model: nn.Module, step: int, env: DistEnv) -> None:
-        self.quantizer_mix = quantizer_warmup_mix(step, self.recipe.quantizer_warmup)
 
     def on_step_end(self, model: nn.Module, step: int, env: DistEnv) -> Mapping[str, Any] | None:
         every = self.recipe.restart_every

@@ -78,7 +78,8 @@ from occtens.train.config import TrainConfig
 from occtens.train.logging import CsvLog, MetricWindow, TensorBoardLog
 from occtens.train.schedule import build_scheduler
 
-__all__ = ["TrainStage", "Trainer", "TrainResult", "NonFiniteError", "RESUME_MUTABLE_FIELDS", "seed_everything"]
+__all__ = ["TrainStage", "Trainer", "TrainResult", "NonFiniteError", "RESUME_MUTABLE_FIELDS", "seed_everything",
+           "holds_training_run", "check_fresh_run_dir"]
 
 CKPT_DIR = "checkpoints"
 METRICS_CSV = "metrics.csv"
@@ -92,21 +93,36 @@ RESUME_MUTABLE_FIELDS = frozenset(
 )
 
 
+def holds_training_run(run_dir: str | Path) -> bool:
+    """True when ``run_dir`` has trained already (a checkpoint or a metrics log): a fresh start would
+    overwrite it, a resume continues it."""
+    run_dir = Path(run_dir)
+    return latest_checkpoint(run_dir / CKPT_DIR) is not None or (run_dir / METRICS_CSV).exists()
+
+
+def check_fresh_run_dir(run_dir: str | Path) -> None:
+    """Refuse to start a fresh run in a folder that already holds one (ValueError naming the folder)."""
+    if holds_training_run(run_dir):
+        raise ValueError(f"{run_dir}: already holds a training run; pass --resume to continue it "
+                         "or choose a new --out")
+
+
 class NonFiniteError(FloatingPointError):
     """Training hit a NaN / inf loss or gradient; raised on every rank, before the poisoned update."""
 
 
 class TrainStage:
-    """What a training stage provides. Subclass it; override what the stage needs.
+    """What a training stage provides (subclass it): only what the two stages, tokenizer and world, differ in.
 
     Required: :meth:`build_model`, :meth:`train_dataset`, :meth:`training_step`.
     ``training_step`` receives the model *as wrapped by the trainer* (DDP in a multi-process run:
-    call it, so gradients synchronise) and one micro-batch (``grad_accum`` of them per optimizer
-    step), and returns ``(loss, metrics)``: ``loss`` a scalar mean over the micro-batch (all
-    micro-batches have equal size, so the trainer's scaling makes the update the mean gradient of
-    the global batch), ``metrics`` a dict of scalars (means over the micro-batch) or
-    ``(sum, count)`` pairs.
-    The hooks below receive the bare module.
+    call it, so gradients synchronise), one micro-batch (``grad_accum`` of them per optimizer
+    step) and ``step``, the updates done so far (the stage's own schedules are pure functions of
+    it, so a resumed run is exact without saved state). It returns ``(loss, metrics)``: ``loss`` a
+    scalar mean over the micro-batch (all micro-batches have equal size, so the trainer's scaling
+    makes the update the mean gradient of the global batch), ``metrics`` a dict of scalars (means
+    over the micro-batch) or ``(sum, count)`` pairs.
+    The other hooks receive the bare module.
     """
 
     name: str = "stage"
@@ -132,43 +148,17 @@ class TrainStage:
     def collate(self, items: list[Any]) -> Any:
         return default_collate(items)
 
-    def training_step(self, model: nn.Module, batch: Any) -> tuple[torch.Tensor, Mapping[str, Any]]:
+    def training_step(self, model: nn.Module, batch: Any, step: int) -> tuple[torch.Tensor, Mapping[str, Any]]:
         raise NotImplementedError
 
-    def validation_step(self, model: nn.Module, batch: Any) -> Mapping[str, Any]:
-        """Metrics of one validation batch (scalars or (sum, count)); used by the default :meth:`validate`."""
-        return {}
-
     def validate(self, model: nn.Module, batches: Iterable[Any], env: DistEnv) -> dict[str, float]:
-        """Validation over this rank's shard; must return metrics reduced over all ranks.
-
-        The default sums :meth:`validation_step`'s metrics as sums / counts across ranks. Runs
-        under ``torch.no_grad()``, autocast and ``model.eval()`` (set by the trainer).
-        """
-        window = MetricWindow()
-        for batch in batches:
-            window.add(self.validation_step(model, batch), default_count=_batch_len(batch))
-        return window.reduce(env.device)
-
-    def param_groups(self, model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
-        """AdamW groups: weight decay on matrices / kernels (ndim >= 2) only, not on biases, norms, scalars."""
-        decay, no_decay = [], []
-        for _, p in model.named_parameters():
-            if p.requires_grad:
-                (decay if p.ndim >= 2 else no_decay).append(p)
-        groups = [{"params": decay, "weight_decay": weight_decay}]
-        if no_decay:
-            groups.append({"params": no_decay, "weight_decay": 0.0})
-        return groups
+        """Validation over this rank's shard; must return metrics reduced over all ranks (e.g. with
+        :meth:`MetricWindow.reduce`). Runs under ``torch.no_grad()``, autocast and ``model.eval()``
+        (set by the trainer). Default: no validation."""
+        return {}
 
     def on_fit_start(self, model: nn.Module, run_dir: Path, env: DistEnv, resumed: bool) -> None:
         """Once, after the model is built (and restored on resume), before the first step."""
-
-    def on_step_start(self, model: nn.Module, step: int, env: DistEnv) -> None:
-        """Before each optimizer step and its micro-batches (``step`` = updates done so far): the stage's own schedules.
-
-        A pure function of ``step`` keeps a resumed run exact without any saved state.
-        """
 
     def on_step_end(self, model: nn.Module, step: int, env: DistEnv) -> Mapping[str, Any] | None:
         """After each optimizer update (``step`` = updates done). May return extra metrics to log."""
@@ -215,16 +205,16 @@ def _worker_init(worker_id: int) -> None:
     random.seed(s)
 
 
-def _batch_len(batch: Any) -> int:
-    if isinstance(batch, torch.Tensor):
-        return int(batch.shape[0])
-    if isinstance(batch, Mapping):
-        for v in batch.values():
-            if isinstance(v, torch.Tensor) and v.ndim > 0:
-                return int(v.shape[0])
-    if isinstance(batch, (list, tuple)) and batch:
-        return _batch_len(batch[0])
-    return 1
+def _adamw_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
+    """AdamW groups: weight decay on matrices / kernels (ndim >= 2) only, not on biases, norms, scalars."""
+    decay, no_decay = [], []
+    for _, p in model.named_parameters():
+        if p.requires_grad:
+            (decay if p.ndim >= 2 else no_decay).append(p)
+    groups = [{"params": decay, "weight_decay": weight_decay}]
+    if no_decay:
+        groups.append({"params": no_decay, "weight_decay": 0.0})
+    return groups
 
 
 def _to_device(x: Any, device: torch.device) -> Any:
@@ -242,7 +232,7 @@ def _to_device(x: Any, device: torch.device) -> Any:
 def _stop_reason(time_up: bool, signalled: bool) -> str | None:
     """Why the loop ends after this step, short of its target; None: it goes on.
 
-    Both are requests that some rank saw (agreed in :meth:`Trainer._agree`); the budget names the
+    Both are requests that some rank saw (agreed in :meth:`Trainer.train_step`); the budget names the
     stop when both arrive in the same step.
     """
     if time_up:
@@ -336,10 +326,8 @@ class Trainer:
                 path = Path(resume_from)
             elif resume:
                 path = latest_checkpoint(self.ckpt_root)
-            elif latest_checkpoint(self.ckpt_root) is not None or (self.run_dir / METRICS_CSV).exists():
-                raise ValueError(f"{self.run_dir}: already holds a training run; pass --resume to continue it "
-                                 "or choose a new --out")
             else:
+                check_fresh_run_dir(self.run_dir)
                 path = None
             self.run_dir.mkdir(parents=True, exist_ok=True)
             return path
@@ -363,7 +351,7 @@ class Trainer:
         self._params = [p for p in self.raw_model.parameters() if p.requires_grad]
         cfg = self.cfg
         self.optimizer = torch.optim.AdamW(
-            self.stage.param_groups(self.raw_model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps
+            _adamw_groups(self.raw_model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps
         )
         self.scaler = torch.amp.GradScaler("cuda", enabled=(cfg.precision == "fp16"))
 
@@ -421,7 +409,7 @@ class Trainer:
             s, m = ckpt["model_config"], to_dict(mc)
             keys = sorted(k for k in set(s) | set(m) if s.get(k) != m.get(k))
             raise CheckpointError(f"{path}: the checkpoint's model config differs from this run's in {keys}")
-        saved = ckpt.get("stage", ckpt.get("task"))  # "task": checkpoints written before the rename
+        saved = ckpt.get("stage")
         if saved != self.stage.name:
             raise CheckpointError(f"{path}: is a {saved!r} checkpoint, not {self.stage.name!r}")
 
@@ -467,7 +455,7 @@ class Trainer:
             mine = ckpt["ranks"][self.env.rank]
             restore_rng_state(mine["rng"], self.device)
             self.window.load_state_dict(mine["window"], self.device)
-            self.stage.load_state_dict(mine.get("stage", mine.get("task", {})))
+            self.stage.load_state_dict(mine["stage"])
             return
         warnings.warn(
             f"resuming a {ckpt['world_size']}-process checkpoint with {self.env.world_size} processes: "
@@ -556,7 +544,12 @@ class Trainer:
                     file=sys.stderr)
 
     def fit(self, stop_at_step: int | None = None) -> TrainResult:
-        """Train until ``max_steps`` (or an earlier stop); write the final checkpoint and the export."""
+        """Train until ``max_steps`` (or an earlier stop); write the final checkpoint and the export.
+
+        Between steps: a train log line every ``log_every`` steps, validation every ``val_every``,
+        a checkpoint every ``ckpt_every``. The last step of a fit (its target or a stop request)
+        logs here; its validation and checkpoint are the end's (:meth:`_finish`), written once.
+        """
         cfg = self.cfg
         target = cfg.max_steps if stop_at_step is None else min(cfg.max_steps, stop_at_step)
         loop = _Loop(target=target,
@@ -570,7 +563,23 @@ class Trainer:
         self.model.train()
         try:
             with anomaly:
-                self._run(loop, batches, pbar)
+                while self.step < loop.target:
+                    loss, lr, stop = self.train_step(batches, loop.deadline)
+                    loop.window_steps += 1
+                    if pbar is not None:
+                        pbar.set_postfix(loss=f"{loss:.4g}", lr=f"{lr:.3g}", refresh=False)
+                        pbar.update(1)
+                    at_end = stop is not None or self.step == loop.target
+                    if self.step % cfg.log_every == 0 or at_end:
+                        self._log_train(loop, lr)
+                    if at_end:
+                        loop.stopped_by = stop or loop.stopped_by
+                        break
+                    if cfg.val_every and self.step % cfg.val_every == 0:
+                        loop.last_val = self.validate()
+                    if self.step % cfg.ckpt_every == 0:
+                        self.save()
+                        loop.last_saved_step = self.step
         except BaseException:
             self.close()
             raise
@@ -582,102 +591,50 @@ class Trainer:
                 pbar.close()
         return self._finish(loop)
 
-    def _run(self, loop: _Loop, batches: Iterator[Any], pbar: Any) -> None:
-        while self.step < loop.target:
-            loss, lr, stop = self._train_step(batches, loop.deadline)
-            loop.window_steps += 1
-            if pbar is not None:
-                pbar.set_postfix(loss=f"{loss:.4g}", lr=f"{lr:.3g}", refresh=False)
-                pbar.update(1)
-            self._after_step(loop, lr, stopping=stop is not None)
-            if stop is not None:
-                loop.stopped_by = stop
-                return
+    def train_step(self, batches: Iterator[Any], deadline: float | None = None) -> tuple[float, float, str | None]:
+        """One optimizer update over ``grad_accum`` micro-batches taken from ``batches``.
 
-    def _train_step(self, batches: Iterator[Any], deadline: float | None) -> tuple[float, float, str | None]:
-        """One optimizer update; returns the step's loss (mean over ranks), the lr it used, the agreed stop."""
-        self.stage.on_step_start(self.raw_model, self.step, self.env)
-        loss = self._accumulate_gradients(batches)
-        if self.scaler.is_enabled():
-            self.scaler.unscale_(self.optimizer)
-        gnorm = torch.nn.utils.clip_grad_norm_(self._params, self.cfg.grad_clip or math.inf)
-        loss_mean, stop = self._agree(loss, gnorm, time_up=deadline is not None and time.monotonic() >= deadline)
-        lr = self._update()
-        extra = self.stage.on_step_end(self.raw_model, self.step, self.env)
-        # per-step values count for the rank's whole share of the global batch, like the micro-batch means
-        self.window.add({"grad_norm": gnorm.detach().float(), **(extra or {})},
-                        default_count=self.micro_batch * self.cfg.grad_accum)
-        return loss_mean, lr, stop
-
-    def _accumulate_gradients(self, batches: Iterator[Any]) -> torch.Tensor:
-        """Forward and backward over ``grad_accum`` micro-batches; returns their mean loss, detached.
-
+        Returns the step's loss (its mean over micro-batches and ranks), the learning rate the
+        update used and the stop every rank agreed on (:func:`_stop_reason`; None: go on).
         Each micro-batch loss is a mean over its samples: divided by ``grad_accum``, the summed
-        gradients are the mean over the rank's share of the global batch, and DDP's average over
-        ranks the mean over all of it. DDP all-reduces once, in the last micro-batch's backward.
+        gradients are the mean over this rank's share of the global batch, and DDP's average over
+        ranks the mean over all of it (DDP all-reduces once, in the last micro-batch's backward).
         """
-        accum = self.cfg.grad_accum
-        total: torch.Tensor | None = None
+        accum, fp16 = self.cfg.grad_accum, self.scaler.is_enabled()
+        loss_sum = torch.zeros((), device=self.device)
         for i in range(accum):
             batch = _to_device(next(batches), self.device)
-            with self._grad_sync(last=i == accum - 1):
-                with self._autocast():
-                    loss, metrics = self.stage.training_step(self.model, batch)
-                loss32 = self._scalar_loss(loss)
-                self._backward(loss32 / accum)
-            self.window.add({**metrics, "loss": loss32.detach()}, default_count=self.micro_batch)
-            total = loss32.detach() if total is None else total + loss32.detach()
-        assert total is not None
-        return total / accum
+            no_sync = isinstance(self.model, DDP) and i < accum - 1
+            with self.model.no_sync() if no_sync else contextlib.nullcontext():
+                with self._autocast():  # forward and loss
+                    loss, metrics = self.stage.training_step(self.model, batch, self.step)
+                if not isinstance(loss, torch.Tensor) or loss.numel() != 1:
+                    raise TypeError(f"{type(self.stage).__name__}.training_step must return a scalar loss tensor")
+                loss = loss.float().reshape(())
+                (self.scaler.scale(loss / accum) if fp16 else loss / accum).backward()
+            self.window.add({**metrics, "loss": loss.detach()}, default_count=self.micro_batch)
+            loss_sum = loss_sum + loss.detach()
+        if fp16:
+            self.scaler.unscale_(self.optimizer)
+        gnorm = torch.nn.utils.clip_grad_norm_(self._params, self.cfg.grad_clip or math.inf)
 
-    def _grad_sync(self, last: bool) -> contextlib.AbstractContextManager:
-        """DDP's gradient all-reduce only in the last micro-batch's backward (``no_sync`` before it)."""
-        if last or not isinstance(self.model, DDP):
-            return contextlib.nullcontext()
-        return self.model.no_sync()
+        # one collective: every rank's loss, non-finite flags and stop requests, so that every rank
+        # takes the same decision (a rank that stopped alone would hang the others)
+        loss_mean = loss_sum / accum
+        time_up = deadline is not None and time.monotonic() >= deadline
+        flags = torch.stack([loss_mean, (~torch.isfinite(loss_mean)).float(),
+                             (~torch.isfinite(gnorm.detach().float())).float(),
+                             torch.tensor(float(time_up), device=self.device),
+                             torch.tensor(float(self._stop_signal), device=self.device)])
+        loss_ranks, bad_loss, bad_grad, any_time_up, any_signal = all_reduce_sum(flags).tolist()
+        if bad_loss or (bad_grad and not fp16):  # fp16: the scaler skips overflowing steps itself
+            what = (f"the loss is not finite (NaN/inf) on {int(bad_loss)} rank(s)" if bad_loss
+                    else "the gradient norm is not finite (NaN/inf)")
+            raise NonFiniteError(f"step {self.step + 1}: {what}; stopped before the update, no checkpoint "
+                                 "written from this state" + self._last_ckpt_note())
 
-    def _scalar_loss(self, loss: Any) -> torch.Tensor:
-        if not isinstance(loss, torch.Tensor) or loss.numel() != 1:
-            raise TypeError(f"{type(self.stage).__name__}.training_step must return a scalar loss tensor")
-        return loss.float().reshape(())
-
-    def _backward(self, loss: torch.Tensor) -> None:
-        (self.scaler.scale(loss) if self.scaler.is_enabled() else loss).backward()
-
-    def _agree(self, loss: torch.Tensor, gnorm: torch.Tensor, time_up: bool) -> tuple[float, str | None]:
-        """One collective per step: the mean loss, non-finite flags and stop requests of every rank.
-
-        Every rank takes the same decision (a rank that stopped alone would hang the others): a
-        non-finite loss or gradient raises :class:`NonFiniteError` everywhere, before the update.
-        Returns the loss averaged over ranks and the stop reason (:func:`_stop_reason`).
-        """
-        flags = torch.stack([
-            loss,
-            (~torch.isfinite(loss)).float(),
-            (~torch.isfinite(gnorm.detach().float())).float(),
-            torch.tensor(float(time_up), device=self.device),
-            torch.tensor(float(self._stop_signal), device=self.device),
-        ])
-        loss_sum, bad_loss, bad_grad, any_time_up, any_signal = all_reduce_sum(flags).tolist()
-        self._check_finite(bad_loss, bad_grad)
-        return loss_sum / self.env.world_size, _stop_reason(any_time_up > 0, any_signal > 0)
-
-    def _check_finite(self, bad_loss_ranks: float, bad_grad_ranks: float) -> None:
-        if bad_loss_ranks:
-            raise NonFiniteError(
-                f"step {self.step + 1}: the loss is not finite (NaN/inf) on {int(bad_loss_ranks)} rank(s); "
-                f"stopped before the update, no checkpoint written from this state" + self._last_ckpt_note()
-            )
-        if bad_grad_ranks and not self.scaler.is_enabled():  # fp16: the scaler skips overflowing steps itself
-            raise NonFiniteError(
-                f"step {self.step + 1}: the gradient norm is not finite (NaN/inf); stopped before the "
-                f"update, no checkpoint written from this state" + self._last_ckpt_note()
-            )
-
-    def _update(self) -> float:
-        """The optimizer step, the schedule's step, zeroed gradients; returns the lr the update used."""
-        lr = self.optimizer.param_groups[0]["lr"]
-        if self.scaler.is_enabled():  # fp16: overflowing grads make the scaler skip the step
+        lr = self.optimizer.param_groups[0]["lr"]  # the rate this update uses
+        if fp16:  # overflowing gradients make the scaler skip the step
             self.scaler.step(self.optimizer)
             self.scaler.update()
         else:
@@ -685,24 +642,10 @@ class Trainer:
         self.scheduler.step()
         self.optimizer.zero_grad(set_to_none=True)
         self.step += 1
-        return lr
-
-    def _after_step(self, loop: _Loop, lr: float, stopping: bool) -> None:
-        """The periodic actions after an update: a train log line, validation, a checkpoint.
-
-        The last step of a fit (its target or a stop request) logs here; its validation and
-        checkpoint are the end's (:meth:`_finish`), written once.
-        """
-        at_end = stopping or self.step == loop.target
-        if self.step % self.cfg.log_every == 0 or at_end:
-            self._log_train(loop, lr)
-        if at_end:
-            return
-        if self.cfg.val_every and self.step % self.cfg.val_every == 0:
-            loop.last_val = self.validate()
-        if self.step % self.cfg.ckpt_every == 0:
-            self.save()
-            loop.last_saved_step = self.step
+        extra = self.stage.on_step_end(self.raw_model, self.step, self.env)
+        # per-step values count for the rank's whole share of the global batch, like the micro-batch means
+        self.window.add({"grad_norm": gnorm.detach().float(), **(extra or {})}, default_count=self.micro_batch * accum)
+        return loss_ranks / self.env.world_size, lr, _stop_reason(any_time_up > 0, any_signal > 0)
 
     def _log_train(self, loop: _Loop, lr: float) -> None:
         """Reduce the metric window into one train log line.

@@ -15,8 +15,10 @@ Run folder (``occtens train world --tokenizer TOK_RUN --out RUN_DIR``)::
                                               the tokenizer (its source path and weights checksum)
     RUN_DIR/tokenizer/                        a copy of that tokenizer (config.json + weights)
     RUN_DIR/motion_tokenizer.json             the motion tokenizer the pose tokens come from
-    RUN_DIR/tokens/{train,val}/               the token caches the run trained on
+    RUN_DIR/tokens/{train,val}/               the token caches the run trained on (each records the
+                                              checksum of the data it was made from)
     RUN_DIR/run.json, train_config.json, metrics.csv, tb/, checkpoints/
+    RUN_DIR/train.lock                        held while a trainer runs (occtens.train.lock)
 """
 
 from __future__ import annotations
@@ -30,9 +32,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from occtens.data.fingerprint import split_sha256
 from occtens.distributed import DistEnv
 from occtens.pretrained import CheckpointError, save_pretrained
-from occtens.tokenizer.cache import TokenCacheError, load_token_cache, tokenize_split, weights_sha256
+from occtens.tokenizer.cache import (
+    StaleTokenCacheError,
+    TokenCacheError,
+    load_token_cache,
+    tokenize_split,
+    weights_sha256,
+)
 from occtens.tokenizer.motion import MotionTokenizer
 from occtens.tokenizer.scene import SceneTokenizer, load_frozen_tokenizer, load_tokenizer
 from occtens.train.logging import MetricWindow
@@ -111,11 +120,14 @@ def teacher_forced_logits(model: nn.Module, tokenizer: SceneTokenizer, cfg: Worl
 
 def prepare_world_run(tokenizer_dir: str | Path, index: Any, index_path: str | Path, out_dir: str | Path,
                       splits: Iterable[str | None], device: str = "cpu", progress: bool = False,
-                      priors: bool = False) -> dict[str, Any]:
+                      priors: bool = False, retokenize: bool = False) -> dict[str, Any]:
     """Rank 0, before training: copy the tokenizer and its motion tokenizer into ``out_dir`` and
-    tokenize each split into ``out_dir/tokens/<split>`` (kept when already made by this tokenizer).
+    tokenize each split into ``out_dir/tokens/<split>`` (kept when already made by this tokenizer
+    from this data: the cache's ``data_sha256`` equals the split's :func:`split_sha256`).
 
-    Refuses an existing run folder whose tokenizer copy differs from ``tokenizer_dir``'s.
+    Refuses an existing run folder whose tokenizer copy differs from ``tokenizer_dir``'s, and a
+    cache made from other data (or before caches recorded their data) unless ``retokenize``
+    (``--retokenize``, or a run folder that has not trained yet), which makes it again and says so.
     ``priors``: the caches also hold the warp priors (a ``warp_prior`` world model); a cache
     without them is made again.
     Returns the tokenizer record saved with the world model.
@@ -145,8 +157,13 @@ def prepare_world_run(tokenizer_dir: str | Path, index: Any, index_path: str | P
             continue
         cache = out / TOKENS_DIR / split
         try:
-            if load_token_cache(cache, tok).get("priors", False) or not priors:
+            if load_token_cache(cache, tok, data_sha256=split_sha256(index, split)).get("priors", False) or not priors:
                 continue
+        except StaleTokenCacheError as e:
+            if not retokenize:
+                raise TokenCacheError(f"{e}; pass --retokenize to tokenize {index_path} again (the run then "
+                                      "continues on the new tokens)") from None
+            print(f"[world] {e}: re-tokenizing split {split!r} of {index_path}", flush=True)
         except TokenCacheError:
             pass
         tokenize_split(tok, index, split, cache, motion, device=device, progress=progress,
@@ -173,7 +190,6 @@ class WorldStage(TrainStage):
         self.recipe = recipe
         self.tokenizer_record = tokenizer_record
         self.train_split, self.val_split = train_split, val_split
-        self.scales_in_loss = self.cfg.num_scales
         self._train_windows: TokenWindows | None = None
 
     def build_model(self) -> nn.Module:
@@ -215,17 +231,16 @@ class WorldStage(TrainStage):
                       f"{report['rows']} train frames; mean |error| in bins (dx, dy, dtheta) "
                       f"{report['mae']} against constant velocity's {report['mae_cv']}", flush=True)
 
-    def on_step_start(self, model: nn.Module, step: int, env: DistEnv) -> None:
-        self.scales_in_loss = progressive_scales(step, self.cfg.num_scales, self.recipe.progressive_steps)
-
     def _logits(self, model: nn.Module, batch: Mapping[str, Any]) -> Any:
         return teacher_forced_logits(model, self.tokenizer, self.cfg, batch)
 
-    def training_step(self, model: nn.Module, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, Any]]:
+    def training_step(self, model: nn.Module, batch: Mapping[str, Any],
+                      step: int) -> tuple[torch.Tensor, dict[str, Any]]:
+        scales_in_loss = progressive_scales(step, self.cfg.num_scales, self.recipe.progressive_steps)
         logits = self._logits(model, batch)
-        loss, metrics = world_loss(logits, batch, self.cfg, self.recipe, self.scales_in_loss)
+        loss, metrics = world_loss(logits, batch, self.cfg, self.recipe, scales_in_loss)
         if self.recipe.progressive_steps:
-            metrics["scales_in_loss"] = float(self.scales_in_loss)
+            metrics["scales_in_loss"] = float(scales_in_loss)
         return loss, metrics
 
     def validate(self, model: nn.Module, batches: Iterable[Any], env: DistEnv) -> dict[str, float]:

@@ -48,8 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_render(args: argparse.Namespace) -> int:
     from occtens.cli import CLIError
+    from occtens.data.index import input_folders
 
-    check_output(args.out, (args.path,))
+    check_output(args.out, (args.path,), folders=input_folders(args.path))
     cam = IsoCamera(width=args.size[0], height=args.size[1], azimuth=args.azimuth, elevation=args.elevation)
     t0 = time.perf_counter()
     try:

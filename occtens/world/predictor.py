@@ -34,9 +34,15 @@ from occtens.world.generate import Generation, generate
 from occtens.world.model import TENSFormer, flatten_scales, unflatten_scales
 from occtens.world.prior import WarpPrior
 
-__all__ = ["WorldPredictor", "load_world", "load_predictor", "POSE_KINDS", "TOKENIZER_DIR", "MOTION_FILE"]
+__all__ = ["WorldPredictor", "load_world", "load_predictor", "POSE_KINDS", "TOKENIZER_DIR", "MOTION_FILE",
+           "MAX_ROLLOUT_CONTEXTS"]
 
 POSE_KINDS = ("predicted", "ground-truth")  # what a predictor may be given of the future poses
+# the longest forecast, in multiples of the model's context (stack 1's sliding window): past
+# context_frames - history steps the window holds generated frames only, and every generated frame
+# is decoded in one batch and held in memory (labels, files, animation), so memory grows with the
+# steps while what the model still knows of the scene does not
+MAX_ROLLOUT_CONTEXTS = 10
 TOKENIZER_DIR = "tokenizer"  # a world run's copy of its tokenizer
 MOTION_FILE = "motion_tokenizer.json"  # a world run's motion tokenizer
 
@@ -90,6 +96,21 @@ class WorldPredictor:
         self.sampling.validate()
         self.poses = poses
         self.name = name if poses == "predicted" else f"{name}+gt-poses"
+
+    @property
+    def max_steps(self) -> int:
+        """The most frames one forecast generates: MAX_ROLLOUT_CONTEXTS x the model's context."""
+        return MAX_ROLLOUT_CONTEXTS * self.model.cfg.context_frames
+
+    def check_steps(self, steps: int, what: str = "steps") -> int:
+        """``steps`` when 1 <= steps <= :attr:`max_steps`, else a ValueError that says why the bound."""
+        cfg = self.model.cfg
+        if not 1 <= steps <= self.max_steps:
+            raise ValueError(
+                f"{what} {steps}: this model forecasts 1..{self.max_steps} frames ({MAX_ROLLOUT_CONTEXTS} x its "
+                f"{cfg.context_frames}-frame context): past {cfg.context_frames - cfg.history} steps its sliding "
+                "window holds generated frames only, and every generated frame is decoded and held in memory at once")
+        return steps
 
     # ------------------------------------------------------------------ tokens
     @torch.no_grad()
@@ -168,11 +189,16 @@ class WorldPredictor:
         return self.forecast(occ, pose, Fr, force, last)
 
     def predict_controlled(self, batch: dict[str, Any], motion_BF3: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Forecast under commanded motions; ``"clipped"`` (B, F, 3) bool says which commanded values
+        were outside the motion tokenizer's range and so followed as its edge bin (eval control
+        counts them in its report)."""
         occ, pose, last, H, Fr = self._history(batch)
         m = torch.as_tensor(motion_BF3)
         if tuple(m.shape) != (occ.shape[0], Fr, 3):
             raise ValueError(f"commanded motion of shape {tuple(m.shape)}, expected {(occ.shape[0], Fr, 3)}")
-        return self.forecast(occ, pose, Fr, self.motion_bins(m), last)
+        out = self.forecast(occ, pose, Fr, self.motion_bins(m), last)
+        out["clipped"] = torch.from_numpy(self.motion.outside(m.detach().cpu().double().numpy()))
+        return out
 
 
     @torch.no_grad()
@@ -183,10 +209,15 @@ class WorldPredictor:
         tokens follow that commanded motion. Returns numpy arrays: ``history`` (H, X, Y, Z), ``pred``
         (F, X, Y, Z), ``traj`` / ``motion`` (planned positions / per-step motions; absent without a
         pose token), ``gt`` / ``gt_traj`` (None where the scene ends first), ``pose0`` (the last
-        history frame's ego2global) and ``frames`` (the index frames used)."""
+        history frame's ego2global) and ``frames`` (the index frames used). A commanded motion
+        outside the motion tokenizer's range is refused (``MotionTokenizer.check_commands`` clips
+        one on request), never clamped silently; ``steps`` is at most :attr:`max_steps`."""
         scene = index.scene(scene_name)
         H = self.model.cfg.history
-        steps = self.model.cfg.future if steps is None else steps
+        steps = self.check_steps(self.model.cfg.future if steps is None else steps)
+        if motion_F3 is not None:
+            motion_F3, _ = self.motion.check_commands(motion_F3, "commanded motion",
+                                                      hint="clip it first (MotionTokenizer.check_commands, clip=True)")
         T = len(scene.frames)
         if start < 0 or start + H > T:
             raise ValueError(f"scene {scene_name!r} has {T} frames: start {start} leaves no {H} history frames")

@@ -162,7 +162,7 @@ def _require_fixtures() -> None:
 
 
 def test_real_frames_through_the_command(tmp_path, capsys):
-    """The two real frames give the figures of issue 16's table (computed once, by hand-checked code)."""
+    """The two real frames give the figures of docs/datasets.md's table (computed once, by hand-checked code)."""
     _require_fixtures()
     out = tmp_path / "s.json"
     files = [str(FIX / f"occ3d_frame_{k}_labels.npz") for k in "ab"]

@@ -146,6 +146,9 @@ def test_torchrun_two_processes_equal_single_process(tiny_index, tmp_path):
         np.testing.assert_allclose(dist_plan.pop(key), plan.pop(key), rtol=1e-12)
         for h in ("1s", "2s", "avg"):
             assert dist_plan.pop(f"{key}_{h}") == pytest.approx(plan.pop(f"{key}_{h}"), rel=1e-12)
+    np.testing.assert_allclose(dist_plan["per_scene"].pop("l2_sum"), plan["per_scene"].pop("l2_sum"), rtol=1e-12)
+    for key in [k for k in plan["ci"] if k.startswith("l2_at")]:  # the bootstrap of those sums: equal to rounding
+        np.testing.assert_allclose(dist_plan["ci"].pop(key), plan["ci"].pop(key), rtol=1e-12)
     assert dist_plan == plan  # every count and rate exactly
     assert plan["collision_steps"] == [13] * 4 and plan["windows_without_agents"] == 0
 

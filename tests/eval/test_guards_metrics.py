@@ -1,4 +1,4 @@
-"""SemanticIoU with the free class *not* last (issue 35: tests relying on default values).
+"""SemanticIoU with the free class *not* last (not only the default layout).
 
 Every other metric test puts the free class at the last index (as Occ3D's 17 of 18 does), so code
 that took "the last class" for "the free class" would pass them all. Here free is class 0.

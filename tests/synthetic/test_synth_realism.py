@@ -1,4 +1,4 @@
-"""The default synthetic world looks like Occ3D (issue 16): every row of ``occtens data stats``
+"""The default synthetic world looks like Occ3D: every row of ``occtens data stats``
 within the band spanned by the two real fixture frames (and, for the motion rows, the fixture
 pickle's 81 keyframes). Slow: it generates 12 default scenes (the ego's yaw-rate percentile varies
 from scene to scene: 4 scenes give anything from 9 to 20 deg/s)."""

@@ -1,4 +1,4 @@
-"""Zero-centred motion bins for ranges that do not contain zero, by hand (issue 35, item 7).
+"""Zero-centred motion bins for ranges that do not contain zero, by hand.
 
 With a zero bin centre, bins over a range that lies on one side of zero reach zero anyway, so
 for a non-empty range not widening it to contain zero gives the same bins; the widening is seen

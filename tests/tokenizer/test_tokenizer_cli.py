@@ -55,7 +55,7 @@ def setup(tmp_path):
     model = SceneTokenizer(cfg)
     run = tmp_path / "run"
     save_tokenizer(run, model)
-    data = make_dataset(tmp_path, cfg.grid_spec())
+    data = make_dataset(tmp_path / "data", cfg.grid_spec())  # outputs go beside the data, never inside it
     return tmp_path, run, data, model.eval()
 
 

@@ -18,7 +18,7 @@ from occtens.tokenizer.motion import (
     zero_centred_bins,
 )
 
-GOALS = {"1s": 0.05, "2s": 0.10, "3s": 0.20}  # planning-floor goals (issue 14, item 3)
+GOALS = {"1s": 0.05, "2s": 0.10, "3s": 0.20}  # planning-floor goals
 
 
 def configured(bins=(4, 3, 5)):

@@ -1,4 +1,4 @@
-"""The world-model loss and the training pass against hand-computed references (issue 35, items 8-10).
+"""The world-model loss and the training pass against hand-computed references.
 
 The hand test of :func:`world_loss` uses uniform logits and the default weights 1 and 1: its
 cross-entropy is log V whatever tokens are counted and beta_1 = beta_2 hides which weight goes

@@ -178,7 +178,7 @@ def test_grid_mismatch_is_a_clear_error(tmp_path):
 
 def test_empty_train_split_is_a_clear_cli_error(tmp_path, capsys):
     grid = tiny().tokenizer.grid_spec()
-    path = SceneIndex(grid=grid, label_format="occ3d", root=str(tmp_path), scenes=[_one()],
+    path = SceneIndex(grid=grid, label_format="occ3d", root=str(tmp_path / "data"), scenes=[_one()],
                       splits={"train": [], "val": []}).save(tmp_path / "index.json")
     rc = occtens_main(["train", "tokenizer", "--preset", "tiny", "--data", str(path), "--out", str(tmp_path / "r"),
                        "--no-progress", "--no-tensorboard"])

@@ -274,18 +274,35 @@ def test_tensorboard_has_no_duplicate_steps_after_resume(tmp_path):
     assert csv_steps == ["1", "2", "3", "4", "5", "6"]
 
 
-def test_checkpoint_naming_its_stage_task_resumes(tmp_path):
-    """Checkpoints written before "task" was renamed "stage" name their stage (and its per-rank
-    state) under the old key; they still resume, and another stage is still refused."""
+def test_checkpoint_of_another_stage_is_refused(tmp_path):
+    """A checkpoint resumes only into the stage that wrote it (its "stage" key names it)."""
     cfg = _cfg(max_steps=2, warmup_steps=1)
     _trainer(tmp_path, cfg).fit()
     ckpt = load_checkpoint(latest_checkpoint(tmp_path / "checkpoints"))
-    ckpt["task"] = ckpt.pop("stage")
-    for r in ckpt["ranks"]:
-        r["task"] = r.pop("stage")
     tr = _trainer(tmp_path, dataclasses.replace(cfg, max_steps=3), resume=True)
-    tr._check_resumable(ckpt, tmp_path / "old")  # no error
-    tr._restore_rank_state(ckpt)
-    ckpt["task"] = "tokenizer"
-    with pytest.raises(CheckpointError, match="is a 'tokenizer' checkpoint"):
-        tr._check_resumable(ckpt, tmp_path / "old")
+    tr._check_resumable(ckpt, tmp_path / "own")  # no error
+    ckpt["stage"] = "tokenizer"
+    with pytest.raises(CheckpointError, match="is a 'tokenizer' checkpoint, not 'toy'"):
+        tr._check_resumable(ckpt, tmp_path / "other")
+
+
+class _StepRecordingToy(ToyStage):
+    def __init__(self) -> None:
+        super().__init__()
+        self.steps: list[int] = []
+
+    def training_step(self, model, batch, step):
+        self.steps.append(step)
+        return super().training_step(model, batch, step)
+
+
+def test_training_step_gets_the_updates_done_also_after_resume(tmp_path):
+    """Each micro-batch of a step is told the updates done before it (the stages' schedules, e.g.
+    the quantizer warm-up, are functions of it); a resumed run continues the count."""
+    cfg = _cfg(max_steps=3, grad_accum=2, ckpt_every=2)
+    first = _StepRecordingToy()
+    _trainer(tmp_path, cfg, stage=first).fit(stop_at_step=2)
+    assert first.steps == [0, 0, 1, 1]
+    resumed = _StepRecordingToy()
+    _trainer(tmp_path, cfg, stage=resumed, resume=True).fit()
+    assert resumed.steps == [2, 2]

@@ -18,9 +18,9 @@ from occtens.train.trainer import Trainer  # noqa: E402
 
 
 class SlowToy(ToyStage):
-    def training_step(self, model, batch):
+    def training_step(self, model, batch, step):
         time.sleep(0.01)  # wall time only: no effect on the numbers
-        return super().training_step(model, batch)
+        return super().training_step(model, batch, step)
 
 
 def main() -> None:

@@ -12,6 +12,7 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
+from occtens.train.logging import MetricWindow
 from occtens.train.trainer import TrainStage
 
 
@@ -77,7 +78,7 @@ class ToyStage(TrainStage):
     def data_description(self) -> str:
         return "the toy training set"
 
-    def training_step(self, model, batch):
+    def training_step(self, model, batch, step):
         self.calls += 1
         if self.crash_at_call is not None and self.calls == self.crash_at_call:
             raise RuntimeError("simulated crash")
@@ -92,6 +93,9 @@ class ToyStage(TrainStage):
         # a (sum, count) metric: count = elements, here equal to the batch
         return loss, {"mse_sum": (err.sum(), err.numel()), "abs_err": (pred - batch["y"]).abs().mean()}
 
-    def validation_step(self, model, batch):
-        err = (model(batch["x"]) - batch["y"]) ** 2
-        return {"mse": (err.sum(), err.numel())}
+    def validate(self, model, batches, env):
+        window = MetricWindow()
+        for batch in batches:
+            err = (model(batch["x"]) - batch["y"]) ** 2
+            window.add({"mse": (err.sum(), err.numel())}, default_count=len(err))
+        return window.reduce(env.device)

@@ -131,7 +131,8 @@ def test_bad_input_is_one_clear_line(tmp_path, nuscenes_fixtures, capsys):
     junk.write_bytes(b"garbage")
     assert main(["render", str(junk), "--out", str(tmp_path / "o.png")]) == 1
     assert "junk.npz" in capsys.readouterr().err
-    assert main(["render", str(tmp_path), "--out", str(tmp_path / "o.gif")]) == 1
+    (tmp_path / "empty").mkdir()  # (an output inside the input folder is refused before it is read)
+    assert main(["render", str(tmp_path / "empty"), "--out", str(tmp_path / "o.gif")]) == 1
     assert "not an Occ3D scene folder" in capsys.readouterr().err
     with pytest.raises(ValueError, match="selects no frame"):
         parse_frames("5:9", 3, "x")

@@ -1,4 +1,4 @@
-"""The TENSFormer's fixed embeddings pinned to hand-built references (issue 35, items 2-5).
+"""The TENSFormer's fixed embeddings pinned to hand-built references.
 
 The cached-vs-teacher-forced and causality tests compare two paths that read the same
 ``frame_emb`` / ``time_emb`` buffers, so a wrong scale id, a row/column mix-up, a missing

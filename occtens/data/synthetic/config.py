@@ -36,6 +36,11 @@ class SynthConfig:
     ``compress_level``: zlib level of the npz files (1 is ~3x faster than numpy's 6, files
     ~1.6x larger). ``workers``: processes generating scenes in parallel (output is identical
     for any value).
+    ``unseen``: write val scenes only, drawn from the "unseen" branch of the seed tree
+    (``SeedSequence([seed, 3, scene])``, named ``synth-s<seed>-unseen-<i>``), which no train split of
+    any seed ever uses: training draws ``[seed, 1, scene]`` and the ordinary val split ``[seed, 2,
+    scene]`` (generate.SPLITS), so no training set can hold one of these worlds. The standard
+    "unseen-worlds" benchmark is ``occtens synth --unseen --val-scenes 12`` (configs/unseen_worlds.yaml).
     """
 
     train_scenes: int = 40
@@ -48,6 +53,7 @@ class SynthConfig:
     perception_noise: bool = False
     compress_level: int = 1
     workers: int = 1
+    unseen: bool = False
 
     def validate(self) -> "SynthConfig":
         for name in ("train_scenes", "val_scenes"):
@@ -76,6 +82,11 @@ class SynthConfig:
             raise ValueError(f"SynthConfig.style must be one of {STYLES}, got {self.style!r}")
         if not isinstance(self.lidar_sweeps, int) or not 1 <= self.lidar_sweeps <= 10:
             raise ValueError(f"SynthConfig.lidar_sweeps must be an int in [1, 10], got {self.lidar_sweeps!r}")
+        if not isinstance(self.unseen, bool):
+            raise ValueError(f"SynthConfig.unseen must be a bool, got {self.unseen!r}")
+        if self.unseen and self.train_scenes:
+            raise ValueError(f"SynthConfig.unseen writes val scenes only (worlds no training set holds), "
+                             f"got train_scenes={self.train_scenes}")
         if not isinstance(self.perception_noise, bool):
             raise ValueError(f"SynthConfig.perception_noise must be a bool, got {self.perception_noise!r}")
         return self

@@ -47,7 +47,10 @@ __all__ = [
     "SynthSummary", "SceneResult", "generate_dataset", "generate_scene", "scene_name", "scene_rngs", "frame_token", "npz_bytes",
 ]
 
-SPLITS = {"train": 1, "val": 2}
+# the seed-tree branch of each kind of scene: SeedSequence([seed, SPLITS[kind], scene]). "unseen" (val
+# scenes of `occtens synth --unseen`) is a branch no train split of any seed draws from
+SPLITS = {"train": 1, "val": 2, "unseen": 3}
+TRAIN_BRANCHES = ("train",)  # the branches a training split is ever drawn from
 AGENT_RADIUS = 75.0  # m: boxes listed per frame (the collision raster spans +-50 m)
 # m around the ego path that is rasterized: the grid's half-diagonal (56.6 m) and the lidar's range
 WINDOW_MARGIN = float(LIDAR["max_range"]) + 2.0
@@ -236,7 +239,8 @@ def generate_dataset(out_dir: str | os.PathLike, cfg: SynthConfig | None = None,
         raise ValueError(f"{out}: output path exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    jobs = [("train", i) for i in range(cfg.train_scenes)] + [("val", i) for i in range(cfg.val_scenes)]
+    val_kind = "unseen" if cfg.unseen else "val"
+    jobs = [("train", i) for i in range(cfg.train_scenes)] + [(val_kind, i) for i in range(cfg.val_scenes)]
     results: list[SceneResult] = []
     bar = None
     if progress:
@@ -258,7 +262,7 @@ def generate_dataset(out_dir: str | os.PathLike, cfg: SynthConfig | None = None,
         bar.close()
     splits = {
         "train_split": [r.name for r in results if r.split == "train"],
-        "val_split": [r.name for r in results if r.split == "val"],
+        "val_split": [r.name for r in results if r.split == val_kind],
     }
     ann = {**splits, "scene_infos": {r.name: r.infos for r in results}}
     agents = {"format": "occtens-agents", "version": 1, "frame": "global", "scenes": {r.name: r.agents for r in results}}

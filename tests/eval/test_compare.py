@@ -1,0 +1,140 @@
+"""Per-scene counts in the reports, their bootstrap CIs, the tables' CI cells and ``occtens eval compare``."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from occtens.cli import main as cli_main
+from occtens.data.index import SceneIndex
+from occtens.eval import bootstrap as B
+from occtens.eval.baselines import EgoWarpCV
+from occtens.eval.forecast import evaluate_forecast
+from occtens.eval.loop import EvalConfig, make_windows
+
+SCENES = ("a-straight", "b-turn", "c-straight", "d-turn")
+
+
+def _scenes(b):
+    return {n: (b["straight_poses"](9, step_voxels=1 + i) if "straight" in n else b["turning_poses"](10))
+            for i, n in enumerate(SCENES)}
+
+
+@pytest.fixture()
+def four_scenes(tmp_path, tiny_builders):
+    return tiny_builders["build_index"](tmp_path / "four", _scenes(tiny_builders), agents=True)
+
+
+CFG = EvalConfig(history=2, future=4, batch_size=3)  # batches of 3 mix scenes
+
+
+def test_per_scene_counts_re_sum_to_the_report_and_equal_each_scene_alone(four_scenes, tmp_path, tiny_builders):
+    index = SceneIndex.load(four_scenes)
+    rep = evaluate_forecast(EgoWarpCV(index.grid), make_windows(index, "val", CFG), index.grid, CFG,
+                            progress=False, resamples=50, ci_seed=1)
+    ps = rep["per_scene"]
+    assert ps["scenes"] == sorted(SCENES) and sum(ps["windows"]) == rep["num_windows"]
+    full = np.ones((1, len(SCENES)))
+    got = B.figure_samples(ps, full)
+    np.testing.assert_allclose(got["miou"][0], rep["miou"], rtol=1e-12)
+    np.testing.assert_allclose(got["iou"][0], rep["iou"], rtol=1e-12)
+    for i, name in enumerate(ps["scenes"]):  # each scene evaluated on its own, in an index of its own
+        one = tiny_builders["build_index"](tmp_path / name, _scenes(tiny_builders), agents=True, val=[name])
+        idx1 = SceneIndex.load(one)
+        r1 = evaluate_forecast(EgoWarpCV(idx1.grid), make_windows(idx1, "val", CFG), idx1.grid, CFG, progress=False,
+                               resamples=0)
+        assert "ci" not in r1 and r1["per_scene"]["scenes"] == [name]
+        for key in ("intersection", "union", "gt", "occ_intersection", "occ_union", "occ_gt"):
+            assert r1["per_scene"][key][0] == ps[key][i], (name, key)
+    ci = rep["ci"]
+    assert ci["resamples"] == 50 and ci["seed"] == 1 and ci["scenes"] == 4 and ci["unit"] == "scene"
+    for key in ("miou_1s", "miou_2s", "miou_avg", "iou_1s", "iou_2s", "iou_avg"):
+        lo, hi = ci[key]
+        assert lo <= hi
+    again = evaluate_forecast(EgoWarpCV(index.grid), make_windows(index, "val", CFG), index.grid, CFG,
+                              progress=False, resamples=50, ci_seed=1)
+    assert again["ci"] == ci  # seeded
+
+
+def _forecast(index, predictor, out, *extra):
+    assert cli_main(["eval", "forecast", "--data", str(index), "--predictor", predictor, "--history", "2",
+                     "--future", "4", "--no-progress", "--resamples", "200", *extra, "--out", str(out)]) == 0
+    return json.loads(out.read_text())
+
+
+def test_cli_forecast_table_prints_ci_cells(four_scenes, tmp_path):
+    rep = _forecast(four_scenes, "ego-warp-cv", tmp_path / "cv.json", "--ci-seed", "3")
+    assert rep["ci"]["resamples"] == 200 and rep["ci"]["seed"] == 3
+    md = (tmp_path / "cv.md").read_text()
+    lo, hi = rep["ci"]["miou_1s"]
+    assert f"{rep['miou_1s']:.2f} [{lo:.2f}, {hi:.2f}]" in md
+    assert "200 resamples of 4 scenes, seed 3" in md
+    no = _forecast(four_scenes, "ego-warp-cv", tmp_path / "no.json", "--resamples", "0")
+    assert "ci" not in no and "per_scene" in no
+    assert not re.search(r"\d \[\d", (tmp_path / "no.md").read_text())
+
+
+def test_cli_compare_paired_difference(four_scenes, tmp_path, capsys):
+    gt = tmp_path / "gt.json"
+    last = tmp_path / "last.json"
+    _forecast(four_scenes, "ego-warp-gt", gt)
+    _forecast(four_scenes, "copy-last", last)
+    capsys.readouterr()
+    assert cli_main(["eval", "compare", str(gt), str(gt), "--out", str(tmp_path / "self.json")]) == 0
+    self_cmp = json.loads((tmp_path / "self.json").read_text())
+    for f in self_cmp["figures"].values():
+        assert f["diff"] == 0 and f["ci"] == [0, 0] and f["verdict"] == "not resolved"
+    capsys.readouterr()
+    assert cli_main(["eval", "compare", str(gt), str(last), "--out", str(tmp_path / "cmp.json")]) == 0
+    printed = capsys.readouterr().out
+    cmp = json.loads((tmp_path / "cmp.json").read_text())
+    rg, rl = json.loads(gt.read_text()), json.loads(last.read_text())
+    f = cmp["figures"]["miou_1s"]
+    assert f["a"] == pytest.approx(rg["miou_1s"]) and f["b"] == pytest.approx(rl["miou_1s"])
+    assert f["diff"] == pytest.approx(rg["miou_1s"] - rl["miou_1s"])
+    # the same resamples as the reports' own (same seed and scene set): the paired difference per
+    # resample is the difference of the two reports' resampled figures
+    w = B.resample_weights(B.resample_indices(4, 1000, 0), 4)
+    d = B.figure_samples(rg["per_scene"], w)["miou"][:, 1] - B.figure_samples(rl["per_scene"], w)["miou"][:, 1]
+    assert f["ci"] == pytest.approx(list(np.percentile(d, [2.5, 97.5])), rel=1e-12)
+    assert f["verdict"] == ("A above B" if f["ci"][0] > 0 else "A below B" if f["ci"][1] < 0 else "not resolved")
+    assert "| miou_1s |" in printed and f["verdict"] in printed
+
+
+def test_cli_compare_refuses_other_scene_sets_and_protocols(four_scenes, tmp_path, tiny_builders, capsys):
+    three = tiny_builders["build_index"](tmp_path / "three", _scenes(tiny_builders), agents=True, val=list(SCENES[:3]))
+    a = tmp_path / "a.json"
+    _forecast(four_scenes, "ego-warp-cv", a)
+    b = tmp_path / "b.json"
+    _forecast(three, "ego-warp-cv", b)
+    capsys.readouterr()
+    assert cli_main(["eval", "compare", str(a), str(b)]) == 1
+    assert "different scene sets" in capsys.readouterr().err
+    dome = tmp_path / "dome.json"
+    _forecast(four_scenes, "ego-warp-cv", dome, "--protocol", "dome")
+    capsys.readouterr()
+    assert cli_main(["eval", "compare", str(a), str(dome)]) == 1
+    assert "differ in protocol" in capsys.readouterr().err
+
+
+def test_cli_planning_reports_ci_and_compares(four_scenes, tmp_path, capsys):
+    outs = []
+    for name in ("cv-planner", "ego-warp-cv"):
+        out = tmp_path / f"{name}.json"
+        assert cli_main(["eval", "planning", "--data", str(four_scenes), "--predictor", name, "--history", "2",
+                         "--future", "4", "--no-progress", "--out", str(out)]) == 0
+        outs.append(out)
+    rep = json.loads(outs[0].read_text())
+    assert rep["ci"]["resamples"] == 1000 and sum(rep["per_scene"]["windows"]) == rep["num_windows"]
+    full = B.figure_samples(rep["per_scene"], np.ones((1, 4)))
+    np.testing.assert_allclose(full["l2_at"][0], rep["l2_at"], rtol=1e-12)
+    lo, hi = rep["ci"]["l2_at_1s"]
+    assert lo <= rep["l2_at_1s"] <= hi or lo == hi
+    assert f"{rep['l2_at_1s']:.2f} [{lo:.2f}, {hi:.2f}]" in (tmp_path / "cv-planner.md").read_text()
+    capsys.readouterr()
+    # both predict the same constant-velocity trajectory: A - B = 0 on every resample
+    assert cli_main(["eval", "compare", str(outs[0]), str(outs[1])]) == 0
+    assert "| l2_at_1s | " in capsys.readouterr().out
