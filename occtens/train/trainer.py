@@ -66,7 +66,7 @@ from occtens.distributed import (
     init_distributed,
 )
 from occtens.precision import bf16_slow_warning
-from occtens.pretrained import CheckpointError, save_pretrained
+from occtens.pretrained import CheckpointError, check_finite, save_pretrained, state_mismatch
 from occtens.train.checkpoint import (
     capture_rng_state,
     latest_checkpoint,
@@ -296,7 +296,7 @@ class Trainer:
         # per-rank training randomness (dropout, ...) differs between ranks but is reproducible
         seed_everything(cfg.seed + 1 + self.env.rank)
         if ckpt is not None:
-            self._restore(ckpt)
+            self._restore(ckpt, ckpt_path)
         self.scheduler = build_scheduler(self.optimizer, cfg, self.step)
         self._build_data()
         self.model = self._parallel_model()
@@ -435,12 +435,17 @@ class Trainer:
             "ranks": per_rank,  # per rank: RNG states, open metric window, stage state
         }
 
-    def _restore(self, ckpt: Mapping[str, Any]) -> None:
-        """Weights, optimizer (with each group's ``initial_lr``, the schedule's peak), scaler, position, rank state."""
-        try:
-            self.raw_model.load_state_dict(ckpt["model"], strict=True)
-        except RuntimeError as e:
-            raise CheckpointError(f"checkpoint weights do not fit the model: {e}") from None
+    def _restore(self, ckpt: Mapping[str, Any], path: Path) -> None:
+        """Weights, optimizer (with each group's ``initial_lr``, the schedule's peak), scaler, position, rank state.
+
+        The weights are checked as every other load checks them (occtens.pretrained): they fit the
+        model (a one-line summary when not) and are finite (a NaN saved by a diverged run would
+        otherwise train on, every loss NaN, until the first step's finite check)."""
+        mismatch = state_mismatch(ckpt["model"], self.raw_model)
+        if mismatch is not None:
+            raise CheckpointError(f"{path}: the checkpoint's weights do not fit the model: {mismatch}")
+        check_finite(ckpt["model"], path, self.raw_model)
+        self.raw_model.load_state_dict(ckpt["model"], strict=True)
         self.optimizer.load_state_dict(ckpt["optimizer"])
         if ckpt.get("scaler") is not None and self.scaler.is_enabled():
             self.scaler.load_state_dict(ckpt["scaler"])

@@ -306,3 +306,19 @@ def test_training_step_gets_the_updates_done_also_after_resume(tmp_path):
     resumed = _StepRecordingToy()
     _trainer(tmp_path, cfg, stage=resumed, resume=True).fit()
     assert resumed.steps == [2, 2]
+
+
+def test_resume_refuses_a_checkpoint_with_non_finite_weights(tmp_path):
+    """A checkpoint whose weights hold a NaN (saved by a run that diverged, or damaged and then
+    re-saved with a valid manifest) is refused on resume naming the tensor, before any step."""
+    from occtens.train.checkpoint import save_checkpoint
+
+    cfg = _cfg()
+    _trainer(tmp_path, cfg).fit(stop_at_step=2)
+    ckpt = load_checkpoint(latest_checkpoint(tmp_path / "checkpoints"))
+    name = next(k for k, v in ckpt["model"].items() if v.is_floating_point())
+    ckpt["model"][name].view(-1)[0] = float("nan")
+    ckpt["step"] = 3
+    save_checkpoint(tmp_path / "checkpoints", 3, ckpt, keep=5)
+    with pytest.raises(CheckpointError, match=rf"step_00000003: parameter {name} holds 1 non-finite value"):
+        _trainer(tmp_path, cfg, resume=True)
