@@ -16,12 +16,18 @@ caught on its own (a failure is recorded with its error and the next section sti
 - ``projection``: from the batch-(global / 8) step times, the wall time of the preset's recipe on 8
   GPUs (steps x seconds per step; label decoding, the all-reduce and validation not included).
 
-``--dry-run`` runs every section on the CPU at the ``tiny`` preset (the CUDA tests then skip), so
-the script is exercised by the slow tests and cannot rot. Without ``--dry-run`` and without CUDA it
-stops at once with exit code 2 and says so.
+- ``latency_compiled``: the same forecast with ``torch.compile`` (regional: the tokenizer's encoder
+  and decoder and every transformer block of the world model, ``dynamic=True``, so the generation
+  loop's step methods run compiled code whatever position they write their KV caches at), fp32 and
+  bf16 at batch 1 and 8, CUDA-synchronised per stage like the eager rows; ``compile_s`` is the
+  first (compiling) forecast's wall time, the timed forecasts come after it. Last, because
+  compiling is the slowest and least predictable part; a setting that fails records its error.
 
-``torch.compile`` is not measured: the generation loop calls the model's step methods, which a
-compiled module's ``forward`` does not cover.
+``--dry-run`` runs every section on the CPU at the ``tiny`` preset (the CUDA tests then skip; the
+compiled rows, at batch 1 only, use dynamo's ``eager`` backend, which traces and checks every
+graph without generating kernels, so the rehearsal stays within two minutes), so the script is exercised by the
+slow tests and cannot rot. Without ``--dry-run`` and without CUDA it stops at once with exit code 2
+and says so. A section's rows are written to the JSON as each one ends.
 """
 
 from __future__ import annotations
@@ -115,11 +121,13 @@ def cuda_tests(out_dir: Path, budget: Budget) -> dict[str, Any]:
 
 
 def latency(preset: str, device: torch.device, dtypes: list[str], batches: list[int], warmup: int, repeats: int,
-            budget: Budget) -> list[dict[str, Any]]:
-    """forecast_latency per (dtype, batch); the NTP / no-cache comparisons at the first batch only."""
+            budget: Budget, rows: list[dict[str, Any]] | None = None,
+            on_row: Callable[[], None] | None = None) -> list[dict[str, Any]]:
+    """forecast_latency per (dtype, batch); the NTP / no-cache comparisons at the first batch only.
+    Rows are appended to ``rows`` (a new list by default) and ``on_row`` is called after each."""
     from occtens.bench.latency import forecast_latency
 
-    rows: list[dict[str, Any]] = []
+    rows = [] if rows is None else rows
     for dtype in dtypes:
         for b in batches:
             if budget.left() < 30:
@@ -133,6 +141,75 @@ def latency(preset: str, device: torch.device, dtypes: list[str], batches: list[
             except Exception as e:  # noqa: BLE001 - a failed setting is recorded, the next one still runs
                 rows.append({"dtype": dtype, "batch": b, "error": f"{type(e).__name__}: {e}"})
             _empty_cache(device)
+            if on_row is not None:
+                on_row()
+    return rows
+
+
+def compile_regions(tok: torch.nn.Module, model: torch.nn.Module, backend: str) -> int:
+    """``torch.compile`` in place (``Module.compile``) the tokenizer's encoder and decoder and every
+    transformer block of ``model``; returns how many modules were compiled. Regional compilation:
+    the blocks are what the generation loop's step methods call, with caches and positions that
+    change every step (``dynamic=True`` keeps one graph for all of them instead of one per position)."""
+    n = 0
+    for m in (getattr(tok, "encoder", None), getattr(tok, "decoder", None)):
+        if m is not None:
+            m.compile(backend=backend, dynamic=True)
+            n += 1
+    for stack in (getattr(model, name, None) for name in ("temporal", "spatial", "generation")):
+        for blk in getattr(stack, "blocks", []) if stack is not None else []:
+            blk.compile(backend=backend, dynamic=True)
+            n += 1
+    return n
+
+
+def compiled_latency(preset: str, device: torch.device, dtype: str, batch: int, repeats: int,
+                     backend: str = "inductor") -> dict[str, Any]:
+    """The forecast of :func:`occtens.bench.latency.forecast_latency` (same setup, stages and timer)
+    with :func:`compile_regions` applied: ``compile_s`` (the first, compiling, forecast), then the
+    median of ``repeats`` forecasts per stage, CUDA-synchronised around every stage."""
+    from occtens.bench.latency import forecast_setup
+    from occtens.eval.latency import time_stages
+
+    torch._dynamo.reset()  # each setting compiles its own modules from scratch
+    su = forecast_setup(preset, dtype=dtype, device=str(device), batch=batch)
+    n = compile_regions(su.tok, su.model, backend)
+    with su.autocast():
+        t0 = time.perf_counter()
+        time_stages(su.stages, su.inputs, 0, 1, su.device)  # compiles (and runs once)
+        compile_s = time.perf_counter() - t0
+        med = time_stages(su.stages, su.inputs, 1, repeats, su.device)["median_s"]
+    return {"preset": preset, "dtype": dtype, "device": str(su.device), "batch": batch, "history": su.history,
+            "future": su.future, "compile": f"torch.compile(backend={backend!r}, dynamic=True), {n} modules",
+            "compile_s": compile_s, "encode_s": med["encode"], "generate_s": med["generate"],
+            "decode_s": med["decode"], "total_s": med["total"], "repeats": repeats, "warmup": 1}
+
+
+def latency_compiled(preset: str, device: torch.device, dtypes: list[str], batches: list[int], repeats: int,
+                     budget: Budget, backend: str = "inductor", rows: list[dict[str, Any]] | None = None,
+                     on_row: Callable[[], None] | None = None,
+                     eager: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """:func:`compiled_latency` per (dtype, batch), each with ``speedup_vs_eager`` when the eager
+    row of the same setting (``eager``: the latency section's rows) was measured."""
+    rows = [] if rows is None else rows
+    for dtype in dtypes:
+        for b in batches:
+            if budget.left() < 60:
+                rows.append({"dtype": dtype, "batch": b, "skipped": "time budget spent"})
+            else:
+                try:
+                    r = compiled_latency(preset, device, dtype, b, repeats, backend)
+                    ref = next((e for e in eager or [] if e.get("dtype") == dtype and e.get("batch") == b
+                                and "total_s" in e), None)
+                    if ref is not None:
+                        r["speedup_vs_eager"] = ref["total_s"] / r["total_s"]
+                    rows.append(r)
+                except Exception as e:  # noqa: BLE001 - a failed setting is recorded, the next one still runs
+                    rows.append({"dtype": dtype, "batch": b, "error": f"{type(e).__name__}: {str(e)[:2000]}"})
+                _empty_cache(device)
+            if on_row is not None:
+                on_row()
+    torch._dynamo.reset()
     return rows
 
 
@@ -294,6 +371,14 @@ def summary_text(res: dict[str, Any]) -> str:
                          f"{r['generate_s']:.3f} s, decode {r['decode_s']:.3f} s, total {r['total_s']:.3f} s{extra}")
         else:
             lines.append(f"latency {r.get('dtype')} batch {r.get('batch')}: {r.get('error') or r.get('skipped')}")
+    for r in res.get("sections", {}).get("latency_compiled", []) or []:
+        if "total_s" in r:
+            extra = f", {r['speedup_vs_eager']:.2f}x eager" if "speedup_vs_eager" in r else ""
+            lines.append(f"latency compiled {r['dtype']} batch {r['batch']}: total {r['total_s']:.3f} s "
+                         f"(compile {r['compile_s']:.0f} s){extra}")
+        else:
+            lines.append(f"latency compiled {r.get('dtype')} batch {r.get('batch')}: "
+                         f"{r.get('error') or r.get('skipped')}")
     for stage, rows in (res.get("sections", {}).get("train_steps") or {}).items():
         for r in rows:
             if "seconds_per_step" in r:
@@ -350,12 +435,22 @@ def main(argv: list[str] | None = None) -> int:
     plan: list[tuple[str, Callable[[], Any]]] = []
     if not args.skip_tests:
         plan.append(("cuda_tests", lambda: cuda_tests(out_dir, budget)))
+    batches = [1, 2] if dry else [1, 8]
+
+    def rows_of(name: str) -> list[dict[str, Any]]:
+        """The section's row list, in the results already: each row is written as it ends."""
+        return res["sections"].setdefault(name, [])
+
     plan += [
-        ("latency", lambda: latency(preset, device, ["fp32", "bf16"], [1, 2] if dry else [1, 8],
-                                    0 if dry else 1, 1 if dry else 3, budget)),
+        ("latency", lambda: latency(preset, device, ["fp32", "bf16"], batches, 0 if dry else 1, 1 if dry else 3,
+                                    budget, rows=rows_of("latency"), on_row=lambda: _write(out_dir, res))),
         ("train_steps", lambda: train_steps(preset, device, [1, 2] if dry else [1, 2, 4, 8], 1 if dry else 3, budget,
                                             precision="fp32" if dry else None)),
         ("projection", lambda: projection(preset, res["sections"].get("train_steps") or {})),
+        ("latency_compiled", lambda: latency_compiled(
+            preset, device, ["fp32", "bf16"], [1] if dry else batches, 1 if dry else 3, budget,
+            backend="eager" if dry else "inductor", rows=rows_of("latency_compiled"),
+            on_row=lambda: _write(out_dir, res), eager=res["sections"].get("latency"))),
     ]
     for name, fn in plan:
         s0 = time.monotonic()

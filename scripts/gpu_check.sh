@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The GPU check, one command: CUDA tests, CUDA-synchronised forecast latency (fp32 / bf16, batch 1 / 8)
+# The GPU check, one command: CUDA tests, CUDA-synchronised forecast latency (fp32 / bf16, batch 1 / 8,
+# eager and torch.compile)
 # and one paper-preset training step of each stage at batch 1 / 2 / 4 / 8 with peak memory, written as
 # gpu_check.json + summary.txt under --out DIR (default $OUT, else ./gpu_check_out). At most 10 minutes
 # on one H100 (the measurements stop at --budget-s 540; the whole run is killed at 600 s).

@@ -81,6 +81,20 @@ def test_measurements_run_on_the_cpu_at_the_tiny_preset():
     assert lat[0]["total_s"] > 0 and "ntp_ratio" in lat[0] and "gflop_by_op" not in lat[0]
     # a spent budget skips, and says so, instead of running past the limit
     assert gc.latency("tiny", cpu, ["fp32"], [1], 0, 1, gc.Budget(0))[0]["skipped"] == "time budget spent"
+    assert gc.latency_compiled("tiny", cpu, ["fp32"], [1], 1, gc.Budget(0))[0]["skipped"] == "time budget spent"
+
+
+def test_compile_regions_covers_the_blocks_the_generation_steps_call():
+    """Regional torch.compile: the tokenizer's encoder and decoder and every block of the three stacks
+    (a compiled model ``forward`` would miss the step methods the generation loop calls)."""
+    from occtens.bench.latency import forecast_setup
+
+    gc = _module()
+    su = forecast_setup("tiny", batch=1)
+    blocks = sum(len(getattr(su.model, n).blocks) for n in ("temporal", "spatial", "generation")
+                 if getattr(su.model, n) is not None)
+    assert gc.compile_regions(su.tok, su.model, "eager") == 2 + blocks
+    assert all(b._compiled_call_impl is not None for b in su.model.generation.blocks)
 
 
 @pytest.mark.slow
@@ -92,11 +106,19 @@ def test_dry_run_runs_every_section_in_under_two_minutes(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     res = json.loads((tmp_path / "gpu_check.json").read_text())
     assert res["errors"] == {} and res["preset"] == "tiny"
-    assert set(res["sections"]) == {"cuda_tests", "latency", "train_steps", "projection"}
-    assert res["sections"]["cuda_tests"]["failed"] == 0 and res["sections"]["cuda_tests"]["skipped"] >= 6
-    assert {(r["dtype"], r["batch"]) for r in res["sections"]["latency"]} == {("fp32", 1), ("fp32", 2), ("bf16", 1),
-                                                                               ("bf16", 2)}
-    assert all("total_s" in r for r in res["sections"]["latency"])
+    assert set(res["sections"]) == {"cuda_tests", "latency", "train_steps", "projection", "latency_compiled"}
+    # every CUDA test is collected (and skips here): tokenizer, world model, bf16, cached generation,
+    # NCCL, token cache, and the tokenizer loss's host-sync test
+    assert res["sections"]["cuda_tests"]["failed"] == 0 and res["sections"]["cuda_tests"]["skipped"] >= 7
+    # eager at each dtype and batch; torch.compile at each dtype (batch 1 only in the rehearsal: compiling is
+    # the slow part on a CPU; the GPU run compiles at batch 1 and 8 like the eager rows)
+    for name, settings in (("latency", {("fp32", 1), ("fp32", 2), ("bf16", 1), ("bf16", 2)}),
+                           ("latency_compiled", {("fp32", 1), ("bf16", 1)})):
+        assert {(r["dtype"], r["batch"]) for r in res["sections"][name]} == settings, name
+        assert all("total_s" in r for r in res["sections"][name]), res["sections"][name]
+    compiled = res["sections"]["latency_compiled"]
+    assert all(r["compile_s"] > 0 and "speedup_vs_eager" in r and "backend='eager'" in r["compile"] for r in compiled)
     assert res["environment"]["cpu"] and res["environment"]["device"] == "cpu"
-    assert "occtens GPU check" in (tmp_path / "summary.txt").read_text()
+    text = (tmp_path / "summary.txt").read_text()
+    assert "occtens GPU check" in text and "latency compiled bf16 batch 1: total" in text
     assert took < 120

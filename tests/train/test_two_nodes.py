@@ -122,15 +122,31 @@ def _weights(run: Path) -> dict[str, torch.Tensor]:
     return load_file(run / "model.safetensors")
 
 
+# the tokenizer's batch-level loss terms (Lovasz, geo / sem scal) are computed per rank, as in every
+# public DDP implementation of them, so only a run without them is one process's run at the same
+# global batch; the per-voxel cross-entropy and the VQ term average over ranks exactly. And AdamW's
+# first steps are m / sqrt(v) = +-1 whatever a gradient's size: the convolution biases in front of a
+# one-channel-per-group GroupNorm have a true gradient of zero, so their float round-off (which a
+# 2-way all-reduce changes) would move them by a full learning rate either way; a larger eps keeps
+# such round-off a round-off (1e-5 is far below every real gradient here)
+PER_SAMPLE_LOSS = ["--set", "tokenizer_recipe.loss.lovasz=0", "--set", "tokenizer_recipe.loss.geo_scal=0",
+                   "--set", "tokenizer_recipe.loss.sem_scal=0", "--set", "tokenizer_train.eps=0.00001"]
+
+
 @pytest.mark.slow
-def test_two_nodes_train_the_tokenizer_as_one_node_of_two_processes(tiny_data, tmp_path):
+def test_two_nodes_train_the_tokenizer_as_one_node_of_two_processes_and_as_one_process(tiny_data, tmp_path):
     index, _ = tiny_data
-    train = ["train", "tokenizer", "--preset", "tiny", "--data", str(index), "--max-steps", "2", "--batch-size", "2"]
+    train = ["train", "tokenizer", "--preset", "tiny", "--data", str(index), "--max-steps", "2", "--batch-size", "2",
+             *PER_SAMPLE_LOSS]
     _two_nodes(_occtens(*train, "--out", str(tmp_path / "nodes")))
     _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
           *_occtens(*train, "--out", str(tmp_path / "procs"))])
-    a, b = _weights(tmp_path / "nodes"), _weights(tmp_path / "procs")
-    assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a)
+    _run([sys.executable, *_occtens(*train, "--out", str(tmp_path / "one"))])
+    a, b, one = _weights(tmp_path / "nodes"), _weights(tmp_path / "procs"), _weights(tmp_path / "one")
+    assert set(a) == set(b) == set(one) and all(torch.equal(a[k], b[k]) for k in a)
+    # one process at the same global batch: the same weights to the round-off of a 2-way all-reduce
+    for k in a:
+        torch.testing.assert_close(a[k], one[k], atol=1e-5, rtol=1e-4)
     from occtens.train.checkpoint import latest_checkpoint, load_checkpoint
 
     ck = load_checkpoint(latest_checkpoint(tmp_path / "nodes" / "checkpoints"))

@@ -138,3 +138,35 @@ def test_nccl_process_group_of_one_rank_reduces():
         assert t.tolist() == [0.0, 1.0, 2.0, 3.0] and dist.get_backend() == "nccl"
     finally:
         dist.destroy_process_group()
+
+
+def test_token_cache_made_on_cuda_equals_the_cpu_one(tiny_runs, tmp_path):
+    """``occtens tokenize --device cuda`` (tokenize_split): the tokens and warp priors made on CUDA are
+    the CPU's (TF32 off; a near-tie between two codes may flip, so at most 1 in 1000 tokens may
+    differ), the manifest records the CUDA device, and the cache loads for the same tokenizer."""
+    from occtens.data.index import SceneIndex
+    from occtens.tokenizer.cache import load_scene_tokens, load_token_cache, tokenize_split
+    from occtens.tokenizer.motion import MotionTokenizer
+    from occtens.tokenizer.scene import load_frozen_tokenizer
+
+    index_path, tok_dir = tiny_runs
+    index = SceneIndex.load(index_path)
+    motion = MotionTokenizer.load(tok_dir / "motion_tokenizer.json")
+    tok = load_frozen_tokenizer(tok_dir)
+    cpu = tokenize_split(tok, index, "train", tmp_path / "cpu", motion, batch_size=3, device="cpu", priors=True)
+    gpu = tokenize_split(tok, index, "train", tmp_path / "cuda", motion, batch_size=3, device=CUDA, priors=True)
+    assert gpu["device"].startswith("cuda") and cpu["device"] == "cpu"
+    assert load_token_cache(tmp_path / "cuda", tok.cpu())["device"] == gpu["device"]
+    K = len(tok.cfg.scales)
+    differ = total = 0
+    for a, b in zip(cpu["scenes"], gpu["scenes"]):
+        assert a["name"] == b["name"] and a["frames"] == b["frames"]
+        da, db = load_scene_tokens(tmp_path / "cpu", a, K), load_scene_tokens(tmp_path / "cuda", b, K)
+        assert list(da["frame_tokens"]) == list(db["frame_tokens"])
+        assert (da["motion_tokens"] == db["motion_tokens"]).all()
+        for key in ("idx", "prior"):
+            for x, y in zip(da[key], db[key]):
+                assert x.shape == y.shape
+                differ += int((x != y).sum())
+                total += x.size
+    assert total and differ <= total / 1000, f"{differ} of {total} cached tokens differ between CPU and CUDA"

@@ -9,7 +9,8 @@ The label files carry no poses, so a **pose source** is required, one of:
 
 1. ``infos=PATH``: a Waymo info pickle in the mmdet3d / Occ3D-Waymo style (read through the
    restricted unpickler): a list of frame dicts, or a dict holding one under ``infos`` or
-   ``data_list``. Each frame needs ``pose`` ((4, 4) vehicle -> global), ``timestamp``
+   ``data_list``. Each frame needs ``pose`` ((4, 4) vehicle -> global; ``ego2global`` in the
+   mmdet3d v2 infos under ``data_list``), ``timestamp``
    (microseconds) and its sample index, ``sample_idx`` or ``image['image_idx']``, an integer
    ``P SSS FFF`` (split prefix, scene number, frame number, as mmdet3d writes it). The scene folder
    is the scene number zero-padded to 3 digits, the frame file ``<FFF>_04.npz``.
@@ -77,10 +78,12 @@ def _poses_from_infos(path: Path) -> dict[tuple[str, str], tuple[int, np.ndarray
             else:
                 sidx = int(info["image"]["image_idx"])
             scene, frame = f"{(sidx // 1000) % 1000:03d}", f"{sidx % 1000:03d}"
-            pose = np.asarray(info["pose"], dtype=np.float64)
+            # mmdet3d < 1.1 writes the vehicle pose as "pose"; its v2 infos ("data_list") as "ego2global"
+            pose = np.asarray(info["pose"] if "pose" in info else info["ego2global"], dtype=np.float64)
             ts = parse_timestamp(info["timestamp"])
         except (KeyError, TypeError, ValueError) as e:
-            raise WaymoError(f"{path}: entry {i}: needs sample_idx (or image.image_idx), pose, timestamp ({type(e).__name__}: {e})") from None
+            raise WaymoError(f"{path}: entry {i}: needs sample_idx (or image.image_idx), pose (or ego2global), "
+                             f"timestamp ({type(e).__name__}: {e})") from None
         if pose.shape != (4, 4):
             raise WaymoError(f"{path}: entry {i}: pose has shape {pose.shape}, expected (4, 4)")
         out[(scene, frame)] = (ts, pose)
