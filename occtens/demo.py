@@ -40,6 +40,12 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+# the report's table rows are built once, in occtens.eval.tables (rendered as HTML by occtens.viz.report)
+from occtens.eval.tables import (control_rows, forecast_rows, method_label, per_class_rows, planning_rows, recon_row,
+                                 value_text)
+
+from occtens.runs import TokenizerRun, WorldRun
+
 __all__ = ["DemoSettings", "Stage", "StageRunner", "DemoError", "run_demo", "register", "DEFAULT_WEIGHTS"]
 
 REPO = Path(__file__).resolve().parents[1]
@@ -49,8 +55,7 @@ BASELINES = ("copy-last", "ego-warp-cv", "ego-warp-gt")
 PLANNERS = ("cv-planner",)
 CONTROL_BASELINES = ("copy-last", "ego-warp-cv")  # ignores the command / obeys it perfectly (static world)
 STEERED = ("turn-left", "lane-change-left")  # commanded manoeuvres rendered as forecasts
-WORLD_FILES = ("config.json", "model.safetensors", "motion_tokenizer.json", "tokenizer/config.json",
-               "tokenizer/model.safetensors")
+WORLD_FILES = WorldRun.PREDICTOR_FILES  # what a --weights folder must hold
 
 # --quick: tiny models of the cpu preset's recipes, trained for a few steps (seconds on two cores)
 QUICK_TOKENIZER = ("--preset", "cpu", "--max-steps", "4", "--set", "tokenizer.channels=[16,16]",
@@ -229,8 +234,9 @@ class StageRunner:
 def weights_fingerprint(run_dir: Path) -> str:
     """sha256 over a world run's configs and manifest (config.json records its weights' sha256)."""
     h = hashlib.sha256()
-    for rel in ("config.json", "motion_tokenizer.json", "tokenizer/config.json", "MANIFEST.json"):
-        p = run_dir / rel
+    run = WorldRun(run_dir)
+    for rel in run.FINGERPRINT_FILES:
+        p = run.file(rel)
         h.update(rel.encode() + b"\0" + (p.read_bytes() if p.is_file() else b"-") + b"\0")
     return h.hexdigest()
 
@@ -241,18 +247,18 @@ def check_weights(run_dir: Path) -> dict[str, Any] | None:
     MANIFEST.json file by file, the config checksums, finite tensors, tensor shapes), before any
     stage runs; returns the verified MANIFEST.json (recorded figures and provenance the report
     shows), or None when the folder has none."""
-    from occtens.pretrained import MANIFEST_FILE, CheckpointError, read_manifest
-    from occtens.world.predictor import load_world
+    from occtens.pretrained import CheckpointError
 
+    run = WorldRun(run_dir)
     if not run_dir.is_dir():
         raise DemoError(f"--weights {run_dir}: folder not found (the shipped weights live in the repository's "
                         f"weights/cpu; --from-scratch trains the models instead)")
-    missing = [rel for rel in WORLD_FILES if not (run_dir / rel).is_file()]
+    missing = run.missing(WORLD_FILES)
     if missing:
         raise DemoError(f"--weights {run_dir}: not a world-model run export, missing {', '.join(missing)}")
     try:
-        load_world(run_dir)  # verifies the manifest (when there is one) before reading any weights
-        return read_manifest(run_dir) if (run_dir / MANIFEST_FILE).exists() else None
+        run.load()  # verifies the manifest (when there is one) before reading any weights
+        return run.read_manifest()
     except CheckpointError as e:  # names the file and what is wrong with it
         raise DemoError(f"--weights: {e}") from None
 
@@ -303,9 +309,9 @@ def _plan(out: Path, s: DemoSettings, world_dir: Path, val_scenes: list[str] | N
         wm = ["train", "world", *s.world_args(), "--data", index, "--tokenizer", tok_dir, "--out", world_dir,
               "--resume", "--no-tensorboard"]
         stages += [
-            Stage("train-tokenizer", cmds(tok), (tok_dir / "model.safetensors",), {"argv": [str(a) for a in tok]},
+            Stage("train-tokenizer", cmds(tok), (TokenizerRun(tok_dir).weights,), {"argv": [str(a) for a in tok]},
                   after=("index",), fresh=False),
-            Stage("train-world", cmds(wm), (world_dir / "model.safetensors",), {"argv": [str(a) for a in wm]},
+            Stage("train-world", cmds(wm), (WorldRun(world_dir).weights,), {"argv": [str(a) for a in wm]},
                   after=("index", "train-tokenizer"), fresh=False),
         ]
         world_after = ("index", "train-world")
@@ -417,75 +423,6 @@ def _read(path: Path) -> dict[str, Any]:
     return read_json(path, "evaluation report", DemoError)
 
 
-def method_label(rep: dict[str, Any]) -> str:
-    """A report's method as the tables name it; a method given the GT future poses says so."""
-    name = str(rep.get("predictor", "?"))
-    if name.startswith("tensformer:"):
-        name = f"OccTENS world model ({name.split(':', 1)[1]})"
-    return name + (" (GT poses)" if rep.get("poses") == "ground-truth" else "")
-
-
-def _headline_cells(rep: dict[str, Any], metrics: Sequence[tuple[str, str]]) -> dict[str, Any]:
-    """``{"LABEL H": rep["KEY_H"]}`` for each (KEY, LABEL) of ``metrics`` and each headline horizon H plus "avg"."""
-    horizons = list(rep.get("headline_steps", {})) + ["avg"]
-    return {f"{label} {h}": rep.get(f"{key}_{h}") for key, label in metrics for h in horizons}
-
-
-def forecast_rows(reports: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The paper's Table 1 layout: mIoU and IoU (%) at each headline horizon and their average."""
-    return [{"method": method_label(r), "poses": r.get("poses"),
-             **_headline_cells(r, (("miou", "mIoU"), ("iou", "IoU")))} for r in reports]
-
-
-def planning_rows(reports: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """L2 (m) and box-collision rate (%) at each headline horizon (the UniAD / OccWorld "at t" convention)."""
-    return [{"method": method_label(r), **_headline_cells(r, (("l2_at", "L2 (m)"), ("collision_box", "collision (%)")))}
-            for r in reports]
-
-
-def control_rows(reports: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Static-world agreement (mean static mIoU over the future steps, %) under each command."""
-    rows = []
-    for r in reports:
-        row: dict[str, Any] = {"method": method_label(r)}
-        for cmd, e in r.get("commands", {}).items():
-            row[cmd] = e.get("static_miou_mean")
-        l2 = [e["traj_l2"][-1] for e in r.get("commands", {}).values() if e.get("traj_l2")]
-        row["trajectory L2 at 3 s (m)"] = float(np.mean(l2)) if l2 else None
-        rows.append(row)
-    return rows
-
-
-def per_class_rows(reports: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per-class IoU (%), averaged over the headline horizons where the class occurs in the GT."""
-    rows: list[dict[str, Any]] = []
-    classes = list(reports[0].get("per_class_iou", {})) if reports else []
-    for c in classes:
-        row: dict[str, Any] = {"class": c}
-        for r in reports:
-            vals = r["per_class_iou"][c]
-            present = r.get("class_present", {}).get(c, [True] * len(vals))
-            got = [vals[k] for k in r.get("headline_steps", {}).values() if present[k] and vals[k] is not None]
-            row[method_label(r)] = float(np.mean(got)) if got else "absent"
-        rows.append(row)
-    return rows
-
-
-def recon_row(rec: dict[str, Any]) -> dict[str, Any]:
-    """One row of the tokenizer's reconstruction figures; codebook usage as short text per scale."""
-    usage = rec.get("codebook_usage")
-    cells: dict[str, Any] = {"frames": rec.get("num_frames"), "mIoU": rec.get("miou"),
-                             "mIoU (present classes)": rec.get("miou_present"), "IoU": rec.get("iou")}
-    if isinstance(usage, dict):
-        if "usage" in usage:
-            cells["codebook usage per scale (%)"] = [100.0 * float(u) for u in usage["usage"]]
-        if "perplexity" in usage:
-            cells["perplexity per scale"] = [round(float(p)) for p in usage["perplexity"]]
-    elif usage is not None:
-        cells["codebook usage"] = usage
-    return cells
-
-
 def _flatten(d: dict[str, Any], prefix: str = "", depth: int = 2) -> list[dict[str, Any]]:
     """Nested dict -> rows of {"field": dotted key, "value": leaf} (deeper levels stay as short text)."""
     rows = []
@@ -525,7 +462,8 @@ def write_report(out: Path, s: DemoSettings, world_dir: Path, val_scenes: list[s
     rep = Report("OccTENS demo: the world model against the baselines",
                  subtitle=f"synthetic driving world (seed {s.seed}), {n_win} val windows ({protocol}), "
                           f"{fc[0]['history']} history -> {fc[0]['future']} future frames at "
-                          f"{fc[0]['step_seconds'][0]:g} s; {where}" + ("; --quick smoke run" if s.quick else ""))
+                          f"{fc[0]['step_seconds'][0]:g} s; {where}" + ("; --quick smoke run" if s.quick else ""),
+                 cell=value_text)  # its cells read as the Markdown tables' (one formatter)
 
     sec = rep.section("Results")
     sec.text(f"{wm} forecasts the occupancy of the next 3 s from 4 past frames and predicts its own ego "

@@ -35,6 +35,7 @@ from safetensors.torch import save as st_save
 
 from occtens.config import ConfigError, from_dict, to_dict
 from occtens.io import atomic_write_bytes, atomic_write_json, is_safe_component, read_json
+from occtens.runs import CONFIG_FILE, MANIFEST_FILE, WEIGHTS_FILE  # the file names of a model folder
 
 __all__ = ["save_pretrained", "load_pretrained_config", "load_pretrained_state", "CheckpointError", "load_pretrained_extra",
            "ShippedWeightsError", "MANIFEST_FILE", "MANIFEST_FORMAT", "MANIFEST_VERSION", "sha256_file",
@@ -42,12 +43,9 @@ __all__ = ["save_pretrained", "load_pretrained_config", "load_pretrained_state",
 
 C = TypeVar("C")
 
-CONFIG_FILE = "config.json"
-WEIGHTS_FILE = "model.safetensors"
 NO_CHECKSUM_WARNING = "has no config checksum (saved by an older version): its fields are not verified"
 
 
-MANIFEST_FILE = "MANIFEST.json"  # a shipped-weights folder's record (occtens.shipped writes it)
 MANIFEST_FORMAT = "occtens-shipped-weights"
 MANIFEST_VERSION = 1
 

@@ -109,14 +109,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     pl.add_argument("--chunk", type=int, default=6, help="frames generated per predictor call (default 6)")
     pl.set_defaults(func=cmd_longterm, camera_mask=False)
 
-    pt = evalsub.add_parser("table", help="one paper-style comparison table from several forecast / planning JSONs")
-    pt.add_argument("reports", nargs="+", help="FILE.json written by eval forecast or eval planning (same kind); "
+    pt = evalsub.add_parser("table", help="one paper-style comparison table from several forecast / planning JSONs, "
+                                          "or the README's headline results (--headline)")
+    pt.add_argument("reports", nargs="*", help="FILE.json written by eval forecast or eval planning (same kind); "
                                                "with --ablation ROW=FILE.json")
     pt.add_argument("--ablation", action="store_true",
                     help="the ablation layout: every report is ROW=FILE, ROW one of tens, ntp, nondecomposed, "
                          "no-pose, scales2, scales4, scales6, scales8, FILE a forecast report or a "
                          "`bench latency --json` output (a row may have one of each)")
-    pt.add_argument("--out", required=True, help="Markdown file to write")
+    pt.add_argument("--headline", default=None, metavar="DIR",
+                    help="the headline results from DIR/{default,unseen}/forecast_NAME.json, planning_NAME.json and "
+                         "compare_model_vs_ego-warp-cv.json (no REPORTS; a missing file leaves its row out, "
+                         "and the command says so)")
+    pt.add_argument("--update", default=None, metavar="FILE.md",
+                    help="with --headline: rewrite the lines between <!-- results:headline --> and "
+                         "<!-- /results:headline --> in FILE.md (e.g. README.md), atomically")
+    pt.add_argument("--check", action="store_true",
+                    help="with --update: write nothing; exit 1 naming the first line of FILE.md's block that "
+                         "differs from what the JSONs give")
+    pt.add_argument("--out", default=None, help="Markdown file to write (required without --update)")
     pt.set_defaults(func=cmd_table)
 
     from occtens.eval import recon
@@ -356,6 +367,12 @@ def cmd_table(args: argparse.Namespace) -> int:
     from occtens.eval.tables import forecast_markdown, planning_markdown
     from occtens.io import atomic_write_text, check_output, read_json
 
+    if args.headline is not None:
+        return _headline_table(args)
+    if args.update is not None or args.check:
+        raise ValueError("--update and --check apply to --headline DIR only")
+    if not args.reports or args.out is None:
+        raise ValueError("eval table: expected REPORTS and --out FILE.md (or --headline DIR --update FILE.md)")
     if args.ablation:
         return _ablation_table(args)
     check_output(args.out, tuple(args.reports))
@@ -390,6 +407,54 @@ def _ablation_table(args: argparse.Namespace) -> int:
                                      missing_msg="report not found")) for key, path in pairs]
     atomic_write_text(args.out, ablation_markdown(ablation_rows(entries)))
     print(f"wrote {args.out}")
+    return 0
+
+
+def _headline_table(args: argparse.Namespace) -> int:
+    """``occtens eval table --headline DIR (--update FILE.md [--check] | --out FILE.md)``: the headline
+    block (occtens.eval.tables.headline_markdown) written into FILE.md between its markers, or
+    compared with what is there."""
+    from occtens.eval.tables import HEADLINE_BLOCK, block_difference, headline_markdown, headline_reports, replace_block
+    from occtens.io import atomic_write_text, check_output
+
+    if args.reports or args.ablation:
+        raise ValueError("--headline DIR reads its reports from DIR: no REPORTS, no --ablation")
+    if args.update is None and args.out is None:
+        raise ValueError("--headline DIR: expected --update FILE.md (or --out FILE.md for the block alone)")
+    if args.check and args.update is None:
+        raise ValueError("--check compares the block of --update FILE.md: give --update")
+    if args.out is not None:
+        check_output(args.out, (args.update,))
+    reps = headline_reports(args.headline)
+    body = headline_markdown(reps)
+    for rel in reps["missing"]:
+        print(f"{Path(args.headline) / rel}: not found, left out of the table")
+    if args.out is not None:
+        atomic_write_text(args.out, body)
+        print(f"wrote {args.out}")
+    if args.update is None:
+        return 0
+    target = Path(args.update)
+    try:
+        text = target.read_text()
+    except OSError as e:
+        raise FileNotFoundError(f"{target}: cannot read the file to update ({e.strerror or e})") from None
+    if args.check:
+        diff = block_difference(text, HEADLINE_BLOCK, body, str(target))
+        if diff is None:
+            print(f"{target}: the results block matches {args.headline}")
+            return 0
+        line, have, want = diff
+        print(f"{target}:{line}: the results block differs from what {args.headline} gives (regenerate it: "
+              f"occtens eval table --headline {args.headline} --update {target})\n"
+              f"  {target}: {have}\n  the JSONs: {want}", file=sys.stderr)
+        return 1
+    new = replace_block(text, HEADLINE_BLOCK, body, str(target))
+    if new == text:
+        print(f"{target}: the results block already matches {args.headline}")
+    else:
+        atomic_write_text(target, new)
+        print(f"wrote the results block of {target}")
     return 0
 
 

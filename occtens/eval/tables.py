@@ -4,18 +4,32 @@ One row per method; a list of reports renders a comparison table. Every row says
 method was given the ground-truth future poses (column "Poses": predicted / ground-truth).
 The ablation table (OccTENS's variants: rows by variant, forecast metrics and latency) joins
 each variant's forecast report with its ``occtens bench latency --json`` figure.
+
+The rows of the demo's HTML report (``forecast_rows`` ...) are built here too, as dicts of raw
+values: :func:`rows_markdown` renders them as Markdown, ``occtens.viz.report.table_html`` (given
+``cell=value_text``) as HTML, both through the one cell formatter :func:`value_text` and its number
+formatter :func:`fmt`. The README's headline results
+(:func:`headline_markdown`) are generated from the JSON reports of ``docs/results/headline/``
+and written between the ``<!-- results:headline -->`` markers (:func:`replace_block`).
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, Sequence
 
 __all__ = ["forecast_markdown", "planning_markdown", "control_markdown", "longterm_markdown", "fmt", "cell",
            "compare_markdown",
-           "ABLATION_ROWS", "ablation_rows", "ablation_markdown"]
+           "ABLATION_ROWS", "ablation_rows", "ablation_markdown",
+           "method_label", "forecast_rows", "planning_rows", "control_rows", "per_class_rows", "recon_row",
+           "rows_markdown",
+           "HEADLINE_SETS", "HEADLINE_FORECAST", "HEADLINE_PLANNING", "HEADLINE_COMPARE", "HEADLINE_BLOCK",
+           "headline_reports", "headline_markdown", "replace_block", "block_difference"]
 
 
-def fmt(v: Any, digits: int = 2) -> str:
+def fmt(v: Any, digits: int | str = 2) -> str:
+    """The one number formatter of every table (Markdown and the HTML report): ``digits`` decimals,
+    or a format spec such as ``".3g"``; None and NaN read ``-``; a non-number is its text."""
     if v is None:
         return "-"
     try:
@@ -24,17 +38,18 @@ def fmt(v: Any, digits: int = 2) -> str:
         return str(v)
     if f != f:  # nan
         return "-"
-    return f"{f:.{digits}f}"
+    return format(f, digits) if isinstance(digits, str) else f"{f:.{digits}f}"
 
 
-def cell(rep: dict[str, Any], key: str, digits: int = 2) -> str:
+def cell(rep: dict[str, Any], key: str, digits: int = 2, sep: str = ", ") -> str:
     """``rep[key]`` with its scene-bootstrap 95 % CI where the report has one: ``21.12 [19.80, 22.41]``
-    (a percentile interval is not symmetric, so both ends are printed rather than a ``±``)."""
+    (a percentile interval is not symmetric, so both ends are printed rather than a ``±``; ``sep``
+    between them: ``"–"`` gives the compact ``21.1 [19.8–22.4]``)."""
     v = fmt(rep.get(key), digits)
     ci = (rep.get("ci") or {}).get(key)
     if v == "-" or not ci or ci[0] is None or ci[1] is None:
         return v
-    return f"{v} [{fmt(ci[0], digits)}, {fmt(ci[1], digits)}]"
+    return f"{v} [{fmt(ci[0], digits)}{sep}{fmt(ci[1], digits)}]"
 
 
 def _ci_note(reports: Sequence[dict[str, Any]]) -> list[str]:
@@ -323,3 +338,374 @@ def compare_markdown(cmp: dict[str, Any]) -> str:
     lines += ["", f"{cmp['resamples']} paired resamples of the {cmp['scenes']} scenes (seed {cmp['seed']}): both "
                   "reports recomputed on the same draws. For L2 and collisions, above = worse."]
     return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------
+# rows of raw values (the demo's HTML report; rows_markdown renders them as Markdown)
+
+MAX_ITEMS = 8  # a list cell longer than this shows its first items and how many there are
+
+
+def value_text(v: Any, digits: int | str = 2, none: str = "-") -> tuple[str, bool]:
+    """A row cell's text and whether it is a number (right-aligned in HTML): numbers through
+    :func:`fmt`, lists as ``a, b, c`` (long ones cut to their first items and a count), dicts as
+    ``key: value; ...`` (never a raw JSON dump), booleans as yes / no, None as ``none``."""
+    if hasattr(v, "tolist") and not isinstance(v, (int, float)):  # a numpy array or scalar
+        v = v.tolist()
+    if v is None:
+        return none, False
+    if isinstance(v, bool):
+        return ("yes" if v else "no"), False
+    if isinstance(v, int):
+        return str(v), True
+    if isinstance(v, float):
+        return fmt(v, digits), True
+    if isinstance(v, (list, tuple)):
+        items = [value_text(x, digits)[0] for x in v[:MAX_ITEMS]]
+        more = f", ... ({len(v)} values)" if len(v) > MAX_ITEMS else ""
+        return ", ".join(items) + more, False
+    if isinstance(v, dict):
+        return "; ".join(f"{k}: {value_text(x, digits)[0]}" for k, x in v.items()), False
+    return str(v), False
+
+
+def row_columns(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """The columns of a list of row dicts: their keys in first-seen order."""
+    cols: list[str] = []
+    for r in rows:
+        if not isinstance(r, dict):
+            raise ValueError(f"table rows must be dicts, got {type(r).__name__}")
+        cols += [k for k in r if k not in cols]
+    return cols
+
+
+def rows_markdown(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None = None,
+                  digits: int | str = 2) -> str:
+    """A list of row dicts -> a Markdown table (columns: the keys in first-seen order, or ``columns``)."""
+    rows = list(rows)
+    cols = row_columns(rows) if columns is None else list(columns)
+    lines = [_row(cols), _row(["---"] * len(cols))]
+    for r in rows:
+        lines.append(_row([value_text(r.get(c), digits)[0].replace("|", "\\|").replace("\n", " ") for c in cols]))
+    return "\n".join(lines) + "\n"
+
+
+def method_label(rep: dict[str, Any]) -> str:
+    """A report's method as the report tables name it; a method given the GT future poses says so."""
+    name = str(rep.get("predictor", "?"))
+    if name.startswith("tensformer:"):
+        name = f"OccTENS world model ({name.split(':', 1)[1]})"
+    return name + (" (GT poses)" if rep.get("poses") == "ground-truth" else "")
+
+
+def _headline_cells(rep: dict[str, Any], metrics: Sequence[tuple[str, str]]) -> dict[str, Any]:
+    """``{"LABEL H": rep["KEY_H"]}`` for each (KEY, LABEL) of ``metrics`` and each headline horizon H plus "avg"."""
+    horizons = _heads(rep) + ["avg"]
+    return {f"{label} {h}": rep.get(f"{key}_{h}") for key, label in metrics for h in horizons}
+
+
+def forecast_rows(reports: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The paper's Table 1 layout: mIoU and IoU (%) at each headline horizon and their average."""
+    return [{"method": method_label(r), "poses": r.get("poses"),
+             **_headline_cells(r, (("miou", "mIoU"), ("iou", "IoU")))} for r in reports]
+
+
+def planning_rows(reports: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """L2 (m) and box-collision rate (%) at each headline horizon (the UniAD / OccWorld "at t" convention)."""
+    return [{"method": method_label(r), **_headline_cells(r, (("l2_at", "L2 (m)"), ("collision_box", "collision (%)")))}
+            for r in reports]
+
+
+def _mean(values: Sequence[float]) -> float | None:
+    return sum(values) / len(values) if values else None
+
+
+def control_rows(reports: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Static-world agreement (mean static mIoU over the future steps, %) under each command."""
+    rows = []
+    for r in reports:
+        row: dict[str, Any] = {"method": method_label(r)}
+        for cmd, e in r.get("commands", {}).items():
+            row[cmd] = e.get("static_miou_mean")
+        row["trajectory L2 at 3 s (m)"] = _mean([float(e["traj_l2"][-1]) for e in r.get("commands", {}).values()
+                                                 if e.get("traj_l2")])
+        rows.append(row)
+    return rows
+
+
+def per_class_rows(reports: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per-class IoU (%), averaged over the headline horizons where the class occurs in the GT."""
+    rows: list[dict[str, Any]] = []
+    classes = list(reports[0].get("per_class_iou", {})) if reports else []
+    for c in classes:
+        row: dict[str, Any] = {"class": c}
+        for r in reports:
+            vals = r["per_class_iou"][c]
+            present = r.get("class_present", {}).get(c, [True] * len(vals))
+            got = [float(vals[k]) for k in r.get("headline_steps", {}).values() if present[k] and vals[k] is not None]
+            row[method_label(r)] = _mean(got) if got else "absent"
+        rows.append(row)
+    return rows
+
+
+def recon_row(rec: dict[str, Any]) -> dict[str, Any]:
+    """One row of the tokenizer's reconstruction figures; codebook usage as short text per scale."""
+    usage = rec.get("codebook_usage")
+    cells: dict[str, Any] = {"frames": rec.get("num_frames"), "mIoU": rec.get("miou"),
+                             "mIoU (present classes)": rec.get("miou_present"), "IoU": rec.get("iou")}
+    if isinstance(usage, dict):
+        if "usage" in usage:
+            cells["codebook usage per scale (%)"] = [100.0 * float(u) for u in usage["usage"]]
+        if "perplexity" in usage:
+            cells["perplexity per scale"] = [round(float(p)) for p in usage["perplexity"]]
+    elif usage is not None:
+        cells["codebook usage"] = usage
+    return cells
+
+
+# ---------------------------------------------------------------------------------------------
+# the README's headline results, generated from docs/results/headline/{default,unseen}/*.json
+
+HEADLINE_BLOCK = "headline"  # README markers: <!-- results:headline --> ... <!-- /results:headline -->
+
+# the evaluation sets, each a folder and its name in the table: default = the val split of `occtens synth`
+# with its defaults; unseen = `occtens synth --unseen --val-scenes 12` (configs/unseen_worlds.yaml)
+HEADLINE_SETS = ("default", "unseen")
+# forecast_NAME.json -> (row label, poses label, the report's "poses", its "predictor"; None: a world model)
+# (poses: "own" = predicted by the model, "GT" = the ground truth given, "CV" = constant velocity)
+HEADLINE_FORECAST: dict[str, tuple[str, str, str, str | None]] = {
+    "model": ("**OccTENS** `weights/cpu`", "own", "predicted", None),
+    "model-gt-poses": ("OccTENS `weights/cpu`", "GT", "ground-truth", None),
+    "tokenized-ego-warp-cv": ("ego-warp-cv, tokenized", "CV", "predicted", "tokenized:ego-warp-cv"),
+    "tokenized-ego-warp-gt": ("ego-warp-gt, tokenized", "GT", "ground-truth", "tokenized:ego-warp-gt"),
+    "copy-last": ("copy-last", "none", "predicted", "copy-last"),
+    "ego-warp-cv": ("ego-warp-cv", "CV", "predicted", "ego-warp-cv"),
+    "ego-warp-gt": ("ego-warp-gt", "GT", "ground-truth", "ego-warp-gt"),
+}
+# planning_NAME.json -> (row label, the report's "poses", its "predictor"; None: a world model)
+HEADLINE_PLANNING: dict[str, tuple[str, str, str | None]] = {
+    "model": ("**OccTENS** `weights/cpu`", "predicted", None),
+    "cv-planner": ("cv-planner", "predicted", "cv-planner"),
+}
+COMPACT = "–"  # between a headline cell's interval ends: 21.1 [19.8–22.4]
+# the paired difference under the tables: (file, A's forecast row, B's forecast row)
+HEADLINE_COMPARE = ("compare_model_vs_ego-warp-cv.json", "model", "ego-warp-cv")
+_PROTOCOL = ("protocol", "history", "future", "num_windows", "headline_steps", "frame_seconds", "keyframe_stride",
+             "camera_mask", "split")
+
+
+# every baseline's name (occtens.eval.baselines.BASELINE_NAMES, without importing torch for a table)
+BASELINE_PREDICTORS = frozenset({"copy-last", "ego-warp-gt", "ego-warp-cv", "cv-planner", "gt-traj"})
+
+
+def _is_world_model(name: Any) -> bool:
+    name = str(name)
+    return name not in BASELINE_PREDICTORS and not name.startswith("tokenized:")
+
+
+def _check_row(path: str, rep: dict[str, Any], kind: str, poses: str, predictor: str | None) -> None:
+    """Refused, naming the file: a report of the wrong kind, poses or predictor for its row (so a
+    mislabelled file cannot land in the wrong row)."""
+    key = "l2_at" if kind == "planning" else "miou"
+    if key not in rep:
+        raise ValueError(f"{path}: not a {kind} report (no {key!r})")
+    if rep.get("poses") != poses:
+        raise ValueError(f"{path}: a report with {rep.get('poses')!r} poses, its row expects {poses!r}")
+    got = rep.get("predictor")
+    if predictor is None and not _is_world_model(got):
+        raise ValueError(f"{path}: predictor {got!r} is a baseline, its row expects a world model")
+    if predictor is not None and got != predictor:
+        raise ValueError(f"{path}: predictor {got!r}, its row expects {predictor!r}")
+
+
+def _check_protocol(reps: dict[str, dict[str, Any]], where: str) -> None:
+    """The reports of one table part share their windows and how they are scored."""
+    seen: tuple[str, dict[str, Any]] | None = None
+    for name, rep in reps.items():
+        if seen is None:
+            seen = (name, rep)
+            continue
+        diff = [k for k in _PROTOCOL if rep.get(k) != seen[1].get(k)]
+        if diff:
+            k = diff[0]
+            raise ValueError(f"{where}: {name} and {seen[0]} differ in {', '.join(diff)} "
+                             f"({k}: {rep.get(k)!r} vs {seen[1].get(k)!r}): not one table")
+
+
+def headline_reports(folder: str | Path) -> dict[str, Any]:
+    """Every headline report under ``folder`` (``SET/forecast_NAME.json``, ``SET/planning_NAME.json``,
+    ``SET/compare_model_vs_ego-warp-cv.json`` for each set of :data:`HEADLINE_SETS`), checked, and
+    the files that are not there (``"missing"``, relative to ``folder``): their rows or cells are
+    left out. Refused: no forecast report at all, a report in the wrong row, reports of one set and
+    kind that differ in protocol or windows, a comparison of other predictors or windows."""
+    from occtens.io import read_json
+
+    folder = Path(folder)
+    out: dict[str, Any] = {"forecast": {}, "planning": {}, "compare": {}, "missing": []}
+
+    def read(rel: str) -> dict[str, Any] | None:
+        path = folder / rel
+        if not path.is_file():
+            out["missing"].append(rel)
+            return None
+        rep = read_json(path, "JSON report", ValueError)
+        if not isinstance(rep, dict):
+            raise ValueError(f"{path}: not a report (a JSON object)")
+        return rep
+
+    for s in HEADLINE_SETS:
+        fc, pl = {}, {}
+        for name, (_, _, poses, predictor) in HEADLINE_FORECAST.items():
+            rel = f"{s}/forecast_{name}.json"
+            if (rep := read(rel)) is not None:
+                _check_row(str(folder / rel), rep, "forecast", poses, predictor)
+                fc[name] = rep
+        for name, (_, poses, predictor) in HEADLINE_PLANNING.items():
+            rel = f"{s}/planning_{name}.json"
+            if (rep := read(rel)) is not None:
+                _check_row(str(folder / rel), rep, "planning", poses, predictor)
+                pl[name] = rep
+        _check_protocol(fc, f"{folder / s} forecast reports")
+        _check_protocol(pl, f"{folder / s} planning reports")
+        file, a, b = HEADLINE_COMPARE
+        rel = f"{s}/{file}"
+        if (cmp := read(rel)) is not None:
+            where = str(folder / rel)
+            if "figures" not in cmp or cmp.get("kind", "forecast") != "forecast":
+                raise ValueError(f"{where}: not a forecast comparison (`occtens eval compare --out`)")
+            want_b = HEADLINE_FORECAST[b][3]
+            if cmp["b"].get("predictor") != want_b or not _is_world_model(cmp["a"].get("predictor")):
+                raise ValueError(f"{where}: compares {cmp['a'].get('predictor')!r} with {cmp['b'].get('predictor')!r}, "
+                                 f"expected the world model with {want_b!r}")
+            if cmp["a"].get("poses") != HEADLINE_FORECAST[a][2]:
+                raise ValueError(f"{where}: A has {cmp['a'].get('poses')!r} poses, expected {HEADLINE_FORECAST[a][2]!r}")
+            ref = fc.get(a) or fc.get(b)
+            if ref is not None and (cmp.get("num_windows"), cmp.get("protocol")) != (ref.get("num_windows"),
+                                                                                    ref.get("protocol")):
+                raise ValueError(f"{where}: {cmp.get('num_windows')} {cmp.get('protocol')} windows, the set's "
+                                 f"forecast reports {ref.get('num_windows')} {ref.get('protocol')}: other windows")
+            out["compare"][s] = cmp
+        if fc:
+            out["forecast"][s] = fc
+        if pl:
+            out["planning"][s] = pl
+    if not out["forecast"]:
+        raise ValueError(f"{folder}: no forecast report (expected SET/forecast_NAME.json, SET one of "
+                         f"{', '.join(HEADLINE_SETS)}, NAME one of {', '.join(HEADLINE_FORECAST)})")
+    heads = {tuple(_heads(r)) for part in ("forecast", "planning") for reps in out[part].values()
+             for r in reps.values()}
+    if len(heads) != 1:
+        raise ValueError(f"{folder}: the reports have different headline steps ({sorted(heads)}): not one table")
+    return out
+
+
+def _scenes(rep: dict[str, Any]) -> Any:
+    return (rep.get("ci") or {}).get("scenes") or len((rep.get("per_scene") or {}).get("scenes", ())) or "?"
+
+
+def _signed(v: Any, digits: int) -> str:
+    """A difference with its sign: ``+0.5``, ``-1.2``, and ``0.0`` for what rounds to zero."""
+    text = fmt(v, digits)
+    if text == "-":
+        return text
+    if float(text) == 0:
+        return text.lstrip("-")
+    return "+" + text if float(text) > 0 else text
+
+
+def headline_markdown(reps: dict[str, Any]) -> str:
+    """The README's headline block from :func:`headline_reports`: one line per evaluation set, the
+    forecasting table (rows: :data:`HEADLINE_FORECAST` with a report in some set; columns: mIoU and
+    IoU at each headline step per set), the planning table, and the paired difference
+    model - ego-warp-cv per set with whether its 95 % CI excludes zero."""
+    fc_sets, pl_sets = reps["forecast"], reps["planning"]
+    first = next(iter(next(iter(fc_sets.values())).values()))
+    heads = _heads(first)
+    sets = "; ".join(f"{s}: {next(iter(fc.values()))['num_windows']} windows in "
+                     f"{_scenes(next(iter(fc.values())))} scenes" for s, fc in fc_sets.items())
+    frames = f" at {first['frame_seconds']:g} s" if first.get("frame_seconds") is not None else ""
+    lines = [f"Forecasting, mIoU / IoU (%), {first['protocol']} protocol, {first['history']} history + "
+             f"{first['future']} future frames{frames} ({sets}):", ""]
+    fc_rows = []
+    for name, (label, poses, _, _) in HEADLINE_FORECAST.items():
+        if not any(name in fc for fc in fc_sets.values()):
+            continue
+        row = {"predictor": label, "poses": poses}
+        for s, fc in fc_sets.items():
+            r = fc.get(name, {})
+            for metric, title in (("miou", "mIoU"), ("iou", "IoU")):
+                for h in heads:
+                    row[f"{s} {title} {h}"] = cell(r, f"{metric}_{h}", 1, COMPACT)
+        fc_rows.append(row)
+    lines.append(rows_markdown(fc_rows).rstrip("\n"))
+    cis = [r["ci"] for part in (fc_sets, pl_sets) for reps_ in part.values() for r in reps_.values() if r.get("ci")]
+    if cis:
+        draws = sorted({(c.get("resamples"), c.get("seed"), c.get("level")) for c in cis}, key=str)
+        how = "; ".join(f"{n} resamples, seed {seed}" for n, seed, _ in draws)
+        level = ", ".join(f"{100 * lv:g} %" for lv in sorted({d[2] for d in draws if d[2] is not None})) or "95 %"
+        lines += ["", f"`x [lo{COMPACT}hi]`: the figure and its {level} scene-bootstrap interval ({how})."]
+    if pl_sets:
+        lines += ["", "Planning, L2 (m) at t:", ""]
+        pl_rows = []
+        for name, (label, _, _) in HEADLINE_PLANNING.items():
+            if not any(name in pl for pl in pl_sets.values()):
+                continue
+            row = {"planner": label}
+            for s, pl in pl_sets.items():
+                for h in heads:
+                    row[f"{s} L2 {h}"] = cell(pl.get(name, {}), f"l2_at_{h}", 2, COMPACT)
+            pl_rows.append(row)
+        lines.append(rows_markdown(pl_rows).rstrip("\n"))
+    if reps["compare"]:
+        _, a, b = HEADLINE_COMPARE
+        parts = []
+        for s, cmp in reps["compare"].items():
+            figs = [(h, cmp["figures"].get(f"miou_{h}")) for h in heads]
+            cells = " / ".join("-" if f is None else f"{_signed(f['diff'], 1)} [{_signed(f['ci'][0], 1)}, "
+                               f"{_signed(f['ci'][1], 1)}]" for _, f in figs)
+            excl = [h for h, f in figs if f is not None and f.get("verdict") in ("A above B", "A below B")]
+            verdict = f"CI excludes zero at {', '.join(excl)}" if excl else "CI includes zero throughout"
+            parts.append(f"{s} {cells} ({verdict})")
+        lines += ["", f"Paired difference {a} - {b}, mIoU at {' / '.join(h for h in heads)}: "
+                      + "; ".join(parts) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def _markers(name: str) -> tuple[str, str]:
+    return f"<!-- results:{name} -->", f"<!-- /results:{name} -->"
+
+
+def _block_span(text: str, name: str, where: str) -> tuple[int, int]:
+    """(start, end) character offsets of the block's body: after its opening marker's line, up to its closing marker."""
+    start, end = _markers(name)
+    if text.count(start) != 1 or text.count(end) != 1:
+        raise ValueError(f"{where}: expected one {start} and one {end} line (found {text.count(start)} and "
+                         f"{text.count(end)})")
+    i, j = text.index(start), text.index(end)
+    if j < i:
+        raise ValueError(f"{where}: {end} comes before {start}")
+    body = text.index("\n", i) + 1 if "\n" in text[i:j] else i + len(start)
+    return body, j
+
+
+def replace_block(text: str, name: str, body: str, where: str = "the file") -> str:
+    """``text`` with the lines between ``<!-- results:NAME -->`` and ``<!-- /results:NAME -->`` replaced by ``body``."""
+    i, j = _block_span(text, name, where)
+    prefix = text[:i] if text[:i].endswith("\n") else text[:i] + "\n"
+    return prefix + body.rstrip("\n") + "\n" + text[j:]
+
+
+def block_difference(text: str, name: str, body: str, where: str = "the file") -> tuple[int, str, str] | None:
+    """None when the block holds ``body``; else (line number in ``text``, that line, the line ``body``
+    gives there) of the first differing line (an empty string past either's end)."""
+    if replace_block(text, name, body, where) == text:
+        return None
+    i, j = _block_span(text, name, where)
+    have, want = text[i:j].rstrip("\n").split("\n"), body.rstrip("\n").split("\n")
+    first = text.count("\n", 0, i) + 1
+    for k in range(max(len(have), len(want))):
+        a = have[k] if k < len(have) else ""
+        b = want[k] if k < len(want) else ""
+        if a != b or k >= len(have) or k >= len(want):
+            return first + k, a, b
+    return first, "", ""  # unreachable: the texts differ, so some line does

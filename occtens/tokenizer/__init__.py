@@ -24,31 +24,45 @@ Public API (contracts 7 and 10)::
     bins = mt.split_tokens(tokens); tokens = mt.join_bins(bins); motions = mt.decode_bins(bins)  # (..., 3)
 """
 
-from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig, TokenizerLossConfig, TokenizerRecipe
-from occtens.tokenizer.losses import TokenizerLoss
-from occtens.tokenizer.motion import MotionTokenizer
-from occtens.tokenizer.quantizer import MultiScaleQuantizer
-from occtens.tokenizer.scene import (
-    LabelRangeError,
-    SceneTokenizer,
-    TokenizerOutput,
-    load_frozen_tokenizer,
-    load_tokenizer,
-    save_tokenizer,
-)
+from __future__ import annotations
 
-__all__ = [
-    "TokenizerConfig",
-    "TokenizerLossConfig",
-    "TokenizerRecipe",
-    "MotionTokenizerConfig",
-    "SceneTokenizer",
-    "TokenizerOutput",
-    "TokenizerLoss",
-    "MultiScaleQuantizer",
-    "MotionTokenizer",
-    "LabelRangeError",
-    "load_tokenizer",
-    "load_frozen_tokenizer",
-    "save_tokenizer",
-]
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from occtens.tokenizer.config import TokenizerConfig, TokenizerLossConfig, TokenizerRecipe, MotionTokenizerConfig
+    from occtens.tokenizer.scene import SceneTokenizer, TokenizerOutput, LabelRangeError, load_tokenizer, load_frozen_tokenizer, save_tokenizer
+    from occtens.tokenizer.losses import TokenizerLoss
+    from occtens.tokenizer.quantizer import MultiScaleQuantizer
+    from occtens.tokenizer.motion import MotionTokenizer
+
+# public name -> its module, imported on first use (importing one module of the package loads no other)
+_EXPORTS = {
+    "TokenizerConfig": "occtens.tokenizer.config",
+    "TokenizerLossConfig": "occtens.tokenizer.config",
+    "TokenizerRecipe": "occtens.tokenizer.config",
+    "MotionTokenizerConfig": "occtens.tokenizer.config",
+    "SceneTokenizer": "occtens.tokenizer.scene",
+    "TokenizerOutput": "occtens.tokenizer.scene",
+    "TokenizerLoss": "occtens.tokenizer.losses",
+    "MultiScaleQuantizer": "occtens.tokenizer.quantizer",
+    "MotionTokenizer": "occtens.tokenizer.motion",
+    "LabelRangeError": "occtens.tokenizer.scene",
+    "load_tokenizer": "occtens.tokenizer.scene",
+    "load_frozen_tokenizer": "occtens.tokenizer.scene",
+    "save_tokenizer": "occtens.tokenizer.scene",
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -1,6 +1,6 @@
 """Token cache: every frame of a split tokenized once, for world-model training (``occtens tokenize``).
 
-Layout of ``OUT``::
+Layout of ``OUT`` (its paths: :class:`occtens.runs.TokenCache`)::
 
     OUT/manifest.json            format, version, tokenizer config + weights checksum, scales,
                                  the precision (float32) and device the tokens were made with,
@@ -45,7 +45,8 @@ from occtens.config import to_dict
 from occtens.data.fingerprint import index_sha256, split_sha256
 from occtens.data.poses import relative_motions
 from occtens.data.windows import OccFrames, collate_frames
-from occtens.io import atomic_save_npz, atomic_write_json, read_json, safe_component
+from occtens.io import atomic_save_npz, atomic_write_json, read_json
+from occtens.runs import TokenCache
 from occtens.tokenizer.prior import empty_prior_tokens, warp_prior_tokens
 
 __all__ = ["tokenize_split", "load_token_cache", "weights_sha256", "load_scene_tokens", "TokenCacheError",
@@ -87,6 +88,7 @@ def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_
     """
 
     out_dir = Path(out_dir)
+    cache = TokenCache(out_dir)
     frames = OccFrames(index, split)
     if len(frames) == 0:
         raise ValueError(f"split {split!r} of the index has no frames to tokenize")
@@ -130,7 +132,7 @@ def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_
         )
         for state in (seen, last_labels, quantised):  # the prior state of a finished scene
             state.pop(name, None)
-        rel = f"scenes/{safe_component(name)}.npz"
+        rel = TokenCache.scene_relpath(name)
         atomic_save_npz(out_dir / rel, **arrays)
         entries.append({"name": name, "file": rel, "frames": T})
 
@@ -154,7 +156,7 @@ def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_
     for name in list(pending):
         flush(name)
 
-    motion_tokenizer.save(out_dir / "motion_tokenizer.json")
+    motion_tokenizer.save(cache.motion_tokenizer)
     manifest = {
         "format": FORMAT,
         "version": VERSION,
@@ -165,7 +167,7 @@ def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_
         "index_dtype": np.dtype(idx_dtype).name,
         "precision": "float32",
         "device": str(torch.device(device)),
-        "motion_tokenizer": "motion_tokenizer.json",
+        "motion_tokenizer": cache.motion_tokenizer.name,
         "motion_vocab_size": motion_tokenizer.vocab_size,
         "priors": bool(priors),
         "num_frames": sum(e["frames"] for e in entries),
@@ -174,7 +176,7 @@ def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_
         "index_sha256": index_sha256(index),
         "source": source or {},
     }
-    atomic_write_json(out_dir / "manifest.json", manifest)
+    atomic_write_json(cache.manifest, manifest)
     return manifest
 
 
@@ -207,7 +209,7 @@ def load_token_cache(cache_dir: str | Path, model=None, data_sha256: str | None 
     with ``data_sha256`` (:func:`occtens.data.fingerprint.split_sha256` of the data the caller means)
     refuses tokens of other data, or of unrecorded data, with :class:`StaleTokenCacheError`."""
     cache_dir = Path(cache_dir)
-    path = cache_dir / "manifest.json"
+    path = TokenCache(cache_dir).manifest
     m = read_json(path, "token cache manifest", TokenCacheError,
                   missing_msg="not found (run `occtens tokenize` first, or the run did not finish)")
     if not isinstance(m, dict) or m.get("format") != FORMAT:

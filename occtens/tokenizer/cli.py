@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 
 DEFAULT_MOTION_BINS = (128, 64, 128)
@@ -32,12 +31,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _motion_tokenizer(args: argparse.Namespace, index):
+    from occtens.runs import TokenizerRun
     from occtens.tokenizer.config import MotionTokenizerConfig
     from occtens.tokenizer.motion import MotionTokenizer, split_motions
 
     if args.motion is not None:
         return MotionTokenizer.load(args.motion), str(args.motion)
-    cand = Path(args.checkpoint) / "motion_tokenizer.json"
+    cand = TokenizerRun(args.checkpoint).motion_tokenizer
     if args.motion_bins is None and cand.is_file():
         return MotionTokenizer.load(cand), str(cand)
     bins = DEFAULT_MOTION_BINS if args.motion_bins is None else _parse_bins(args.motion_bins)

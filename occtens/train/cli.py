@@ -24,6 +24,7 @@ from typing import Any
 
 from occtens.config import to_dict
 from occtens.io import atomic_write_json, check_output
+from occtens.runs import TrainRun
 
 __all__ = ["register", "add_common_args", "preset_overrides", "resolve_preset", "run_training"]
 
@@ -122,7 +123,7 @@ def resolve_preset(args: argparse.Namespace, train_section: str) -> Any:
 
     overrides = preset_overrides(args, train_section)
     resuming = args.resume or args.resume_from is not None
-    record = Path(args.out) / "run.json"
+    record = TrainRun(args.out).run_record
     if resuming and args.preset is None and args.config is None and not args.set and record.is_file():
         try:
             saved = json.loads(record.read_text())["config"]
@@ -206,7 +207,7 @@ def run_training(stage: Any, train_cfg: Any, args: argparse.Namespace, run_recor
                           resume_from=args.resume_from, progress=not args.no_progress,
                           tensorboard=not args.no_tensorboard, env=env)
         if env.is_main:  # after the Trainer accepted the folder (it refuses to overwrite another run)
-            _write_run_record(out / "run.json", run_record, getattr(args, "argv", sys.argv[1:]), env.world_size,
+            _write_run_record(TrainRun(out).run_record, run_record, getattr(args, "argv", sys.argv[1:]), env.world_size,
                               trainer.resumed_from)
         try:
             res = trainer.fit()

@@ -13,7 +13,8 @@ Validation reports reconstruction mIoU / IoU on the val split with the evaluatio
 ``SemanticIoU`` (OccWorld protocol, free excluded) and codebook usage / perplexity with
 ``CodebookUsage``, counts summed over ranks.
 
-Run folder (what ``occtens train tokenizer --out RUN_DIR`` leaves)::
+Run folder (what ``occtens train tokenizer --out RUN_DIR`` leaves; its paths:
+:class:`occtens.runs.TokenizerRun`)::
 
     RUN_DIR/config.json + model.safetensors   the trained SceneTokenizer (load_tokenizer(RUN_DIR))
     RUN_DIR/tokenizer_recipe.json             the TokenizerRecipe it was trained with (fitted class weights included)
@@ -44,6 +45,7 @@ from occtens.distributed import DistEnv
 from occtens.eval.metrics import CodebookUsage, SemanticIoU
 from occtens.io import atomic_write_json, read_json
 from occtens.pretrained import CheckpointError
+from occtens.runs import MOTION_FILE, MOTION_REPORT_FILE, RECIPE_FILE, TokenizerRun  # the run's file names
 from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig, TokenizerRecipe
 from occtens.tokenizer.losses import TokenizerLoss, class_balanced_weights
 from occtens.tokenizer.motion import MotionTokenizer, MotionTokenizerError, split_motions
@@ -54,14 +56,11 @@ from occtens.train.trainer import TrainStage
 __all__ = ["TokenizerStage", "quantizer_warmup_mix", "random_bev_symmetry", "class_counts",
            "MOTION_FILE", "MOTION_REPORT_FILE", "RECIPE_FILE", "load_recipe"]
 
-MOTION_FILE = "motion_tokenizer.json"
-MOTION_REPORT_FILE = "motion_tokenizer_report.json"
-RECIPE_FILE = "tokenizer_recipe.json"
 
 
 def load_recipe(run_dir: str | Path) -> TokenizerRecipe:
     """The :class:`TokenizerRecipe` a tokenizer run in ``run_dir`` trained with."""
-    path = Path(run_dir) / RECIPE_FILE
+    path = TokenizerRun(run_dir).recipe
     d = read_json(path, "tokenizer recipe", CheckpointError)
     try:
         return from_dict(TokenizerRecipe, d)
@@ -259,18 +258,19 @@ class TokenizerStage(TrainStage):
             if not tok.fitted:
                 warnings.warn(f"{self.where}: motion tokenizer not fitted ({e})", stacklevel=2)
                 return
-        tok.save(run_dir / MOTION_FILE)
+        run = TokenizerRun(run_dir)
+        tok.save(run.motion_tokenizer)
         if per_scene:
             # round trip over whole scenes (windows never straddle two scenes)
             report = tok.round_trip_error(per_scene)
-            atomic_write_json(run_dir / MOTION_REPORT_FILE, {
+            atomic_write_json(run.motion_report, {
                 "split": self.train_split, "fit_motions": int(motions.shape[0]), "sequences": len(per_scene),
                 "range_min": tok.range_min.tolist(), "range_max": tok.range_max.tolist(),
                 "zero_bin": tok.zero_bin.tolist(), **report})
 
     def _save_recipe(self, run_dir: Path, env: DistEnv, resumed: bool) -> None:
         """Rank 0 writes RECIPE_FILE; on resume every rank first refuses a recipe other than the saved one."""
-        path = run_dir / RECIPE_FILE
+        path = TokenizerRun(run_dir).recipe
         now = to_dict(self.recipe)
         if resumed and path.is_file():
             saved = to_dict(load_recipe(run_dir))

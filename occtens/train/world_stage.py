@@ -9,7 +9,8 @@ three factorised components, i.e. the joint token's negative log-likelihood, ave
 frames; frames with no previous frame add nothing). Logged: per-scale token accuracy, pose
 accuracy (all three bins right) and per component.
 
-Run folder (``occtens train world --tokenizer TOK_RUN --out RUN_DIR``)::
+Run folder (``occtens train world --tokenizer TOK_RUN --out RUN_DIR``; its paths:
+:class:`occtens.runs.WorldRun`)::
 
     RUN_DIR/config.json + model.safetensors   the TENSFormer (WorldConfig); extra.tokenizer names
                                               the tokenizer (its source path and weights checksum)
@@ -35,6 +36,7 @@ from torch import nn
 from occtens.data.fingerprint import split_sha256
 from occtens.distributed import DistEnv
 from occtens.pretrained import CheckpointError, save_pretrained
+from occtens.runs import TokenizerRun, WorldRun  # the run folders' layout
 from occtens.tokenizer.cache import (
     StaleTokenCacheError,
     TokenCacheError,
@@ -45,17 +47,13 @@ from occtens.tokenizer.cache import (
 from occtens.tokenizer.motion import MotionTokenizer
 from occtens.tokenizer.scene import SceneTokenizer, load_frozen_tokenizer, load_tokenizer
 from occtens.train.logging import MetricWindow
-from occtens.train.tokenizer_stage import MOTION_FILE as TOKENIZER_MOTION_FILE
 from occtens.train.trainer import TrainStage
 from occtens.world.config import WorldConfig, WorldRecipe
 from occtens.world.data import TokenWindows, collate_token_windows
 from occtens.world.model import TENSFormer, unflatten_scales
-from occtens.world.predictor import MOTION_FILE, TOKENIZER_DIR
 from occtens.world.prior import fit_pose_autoregression
 
 __all__ = ["WorldStage", "world_loss", "progressive_scales", "prepare_world_run", "teacher_forced_logits"]
-
-TOKENS_DIR = "tokens"
 
 
 def progressive_scales(step: int, num_scales: int, progressive_steps: int) -> int:
@@ -133,29 +131,30 @@ def prepare_world_run(tokenizer_dir: str | Path, index: Any, index_path: str | P
     Returns the tokenizer record saved with the world model.
     """
     src, out = Path(tokenizer_dir), Path(out_dir)
+    run = WorldRun(out)
     tok = load_tokenizer(src)
-    motion_path = src / TOKENIZER_MOTION_FILE
+    motion_path = TokenizerRun(src).motion_tokenizer
     if not motion_path.is_file():
         raise CheckpointError(f"{motion_path}: not found; the world model needs the motion tokenizer the "
                               "tokenizer run fitted (occtens train tokenizer writes it)")
     motion = MotionTokenizer.load(motion_path)
     sha = weights_sha256(tok)
-    dst = out / TOKENIZER_DIR
-    if (dst / "config.json").is_file():
+    dst = run.tokenizer.path
+    if run.tokenizer.config.is_file():
         have = weights_sha256(load_tokenizer(dst))
         if have != sha:
             raise CheckpointError(f"{dst}: this run was started with another tokenizer (weights checksum "
                                   f"{have[:12]}, --tokenizer {src} has {sha[:12]})")
     else:
         dst.mkdir(parents=True, exist_ok=True)
-        for name in ("config.json", "model.safetensors"):
+        for name in TokenizerRun.MODEL_FILES:
             shutil.copyfile(src / name, dst / name)
-    if not (out / MOTION_FILE).is_file():
-        motion.save(out / MOTION_FILE)
+    if not run.motion_tokenizer.is_file():
+        motion.save(run.motion_tokenizer)
     for split in splits:
         if split is None:
             continue
-        cache = out / TOKENS_DIR / split
+        cache = run.token_cache(split).path
         try:
             if load_token_cache(cache, tok, data_sha256=split_sha256(index, split)).get("priors", False) or not priors:
                 continue
@@ -180,8 +179,9 @@ class WorldStage(TrainStage):
                  train_split: str = "train", val_split: str | None = "val") -> None:
         recipe.validate()
         self.run_dir = Path(run_dir)
-        self.tokenizer: SceneTokenizer = load_frozen_tokenizer(self.run_dir / TOKENIZER_DIR)
-        motion = MotionTokenizer.load(self.run_dir / MOTION_FILE)
+        run = WorldRun(self.run_dir)
+        self.tokenizer: SceneTokenizer = load_frozen_tokenizer(run.tokenizer.path)
+        motion = MotionTokenizer.load(run.motion_tokenizer)
         self.cfg = cfg.for_tokenizers(self.tokenizer.cfg, motion.cfg.num_bins)
         self.cfg.validate()
         if recipe.window > self.cfg.context_frames:
@@ -199,7 +199,8 @@ class WorldStage(TrainStage):
         return self.cfg
 
     def _windows(self, split: str) -> TokenWindows:
-        ds = TokenWindows(self.run_dir / TOKENS_DIR / split, self.recipe.window, self.recipe.window_stride,
+        cache = WorldRun(self.run_dir).token_cache(split).path
+        ds = TokenWindows(cache, self.recipe.window, self.recipe.window_stride,
                           tokenizer=self.tokenizer, lags=self.cfg.motion_prior_order)
         if self.cfg.warp_prior and not ds.has_priors:
             raise TokenCacheError(f"{ds.cache_dir}: this token cache has no warp priors, which world.warp_prior "

@@ -23,7 +23,7 @@ import os
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 from PIL import Image
@@ -50,8 +50,16 @@ img { max-width: 100%; border: 1px solid #ddd; } pre { background: #f7f7f7; padd
 _MAX_ITEMS = 8  # a list cell longer than this shows its first items and how many there are
 
 
+# a cell formatter: (value, floatfmt) -> (cell text, whether it is numeric, i.e. right-aligned)
+CellFormatter = Callable[[Any, str], "tuple[str, bool]"]
+
+
 def _fmt(v: Any, floatfmt: str) -> tuple[str, bool]:
-    """Cell text and whether it is numeric (right-aligned).
+    """Cell text and whether it is numeric (right-aligned): the formatter of a table given none.
+
+    viz sits below eval in the package's layers, so it cannot import the Markdown tables'
+    formatter (``occtens.eval.tables.value_text``); a page whose tables must read exactly like the
+    Markdown ones passes that as ``cell`` (the demo does: ``Report(..., cell=value_text)``).
 
     Every value reads as a person would write it: floats rounded by ``floatfmt``, lists as
     ``a, b, c`` (long ones cut to their first items and a count), dicts as ``key: value; ...``
@@ -80,8 +88,10 @@ def _fmt(v: Any, floatfmt: str) -> tuple[str, bool]:
 
 
 def table_html(rows: Sequence[dict[str, Any]], caption: str | None = None, floatfmt: str = ".2f",
-               columns: Sequence[str] | None = None) -> str:
-    """A list of dicts -> an HTML table; columns are the keys in first-seen order (or ``columns``)."""
+               columns: Sequence[str] | None = None, cell: CellFormatter | None = None) -> str:
+    """A list of dicts -> an HTML table; columns are the keys in first-seen order (or ``columns``),
+    each cell's text from ``cell`` (default: :func:`_fmt`)."""
+    cell = cell or _fmt
     rows = list(rows)
     if columns is None:
         cols: list[str] = []
@@ -100,7 +110,7 @@ def table_html(rows: Sequence[dict[str, Any]], caption: str | None = None, float
     for r in rows:
         cells = []
         for c in cols:
-            text, num = _fmt(r.get(c), floatfmt)
+            text, num = cell(r.get(c), floatfmt)
             cells.append(f"<td>{html.escape(text)}</td>" if num else f'<td class="s">{html.escape(text)}</td>')
         out.append("<tr>" + "".join(cells) + "</tr>")
     out.append("</table>")
@@ -134,6 +144,7 @@ class Section:
 
     heading: str
     blocks: list[tuple[str, Any]] = field(default_factory=list)
+    cell: CellFormatter | None = None  # the cell formatter of its tables (table_html's default when None)
 
     def text(self, text: str, pre: bool = False) -> "Section":
         """A paragraph (blank lines split paragraphs) or, with ``pre``, a monospace block."""
@@ -142,7 +153,7 @@ class Section:
 
     def table(self, rows: Sequence[dict[str, Any]], caption: str | None = None, floatfmt: str = ".2f",
               columns: Sequence[str] | None = None) -> "Section":
-        self.blocks.append(("html", table_html(rows, caption, floatfmt, columns)))
+        self.blocks.append(("html", table_html(rows, caption, floatfmt, columns, self.cell)))
         return self
 
     def image(self, source: np.ndarray | str | os.PathLike, caption: str | None = None, embed: bool = True,
@@ -162,13 +173,15 @@ class Section:
 class Report:
     """Collects sections and writes one HTML page with :meth:`save`."""
 
-    def __init__(self, title: str, subtitle: str | None = None):
+    def __init__(self, title: str, subtitle: str | None = None, cell: CellFormatter | None = None):
+        """``cell``: the formatter of every table's cells (see :func:`table_html`)."""
         self.title = title
         self.subtitle = subtitle
+        self.cell = cell
         self.sections: list[Section] = []
 
     def section(self, heading: str) -> Section:
-        s = Section(heading)
+        s = Section(heading, cell=self.cell)
         self.sections.append(s)
         return s
 

@@ -9,6 +9,31 @@
 - :mod:`occtens.world.predictor`: the trained model as an evaluation Predictor (``load_predictor``).
 """
 
-from occtens.world.predictor import WorldPredictor, load_predictor, load_world
+from __future__ import annotations
 
-__all__ = ["WorldPredictor", "load_predictor", "load_world"]
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from occtens.world.predictor import WorldPredictor, load_predictor, load_world
+
+# public name -> its module, imported on first use (importing one module of the package loads no other)
+_EXPORTS = {
+    "WorldPredictor": "occtens.world.predictor",
+    "load_predictor": "occtens.world.predictor",
+    "load_world": "occtens.world.predictor",
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -25,7 +25,8 @@ from occtens.config import from_dict
 from occtens.data.labels import load_labels
 from occtens.data.poses import future_trajectory, relative_motions
 from occtens.grid import GridSpec
-from occtens.pretrained import CheckpointError, load_pretrained_config, load_pretrained_extra, load_pretrained_state
+from occtens.pretrained import CheckpointError, load_pretrained_config, load_pretrained_state
+from occtens.runs import MOTION_FILE, TOKENIZER_DIR, WorldRun  # the file names re-exported (imported from here)
 from occtens.tokenizer.cache import weights_sha256
 from occtens.tokenizer.motion import MotionTokenizer, compose_trajectory
 from occtens.tokenizer.scene import SceneTokenizer, check_labels, load_frozen_tokenizer
@@ -43,8 +44,6 @@ POSE_KINDS = ("predicted", "ground-truth")  # what a predictor may be given of t
 # is decoded in one batch and held in memory (labels, files, animation), so memory grows with the
 # steps while what the model still knows of the scene does not
 MAX_ROLLOUT_CONTEXTS = 10
-TOKENIZER_DIR = "tokenizer"  # a world run's copy of its tokenizer
-MOTION_FILE = "motion_tokenizer.json"  # a world run's motion tokenizer
 
 
 def load_world(run_dir: str | Path, map_location: str | torch.device = "cpu",
@@ -54,12 +53,13 @@ def load_world(run_dir: str | Path, map_location: str | torch.device = "cpu",
     ``tokenizer_dir`` (default ``run_dir/tokenizer``) must hold the very tokenizer the model was
     trained with (same weights checksum), else a CheckpointError names both.
     """
-    run_dir = Path(run_dir)
+    run = WorldRun(run_dir)
+    run_dir = run.path
     cfg = load_pretrained_config(run_dir, WorldConfig)
     model = TENSFormer(cfg)
     load_pretrained_state(run_dir, model, cfg)
-    record = load_pretrained_extra(run_dir, "WorldConfig").get("tokenizer") or {}
-    tok_dir = Path(tokenizer_dir) if tokenizer_dir is not None else run_dir / TOKENIZER_DIR
+    record = run.tokenizer_record()
+    tok_dir = Path(tokenizer_dir) if tokenizer_dir is not None else run.tokenizer.path
     tok = load_frozen_tokenizer(tok_dir, map_location)
     sha = weights_sha256(tok)
     if record.get("weights_sha256") != sha:
@@ -67,10 +67,10 @@ def load_world(run_dir: str | Path, map_location: str | torch.device = "cpu",
                               f"{run_dir} was trained with ({str(record.get('weights_sha256'))[:12]}, "
                               f"from {record.get('source')})")
     if tuple(tok.cfg.scales) != cfg.scales or tok.cfg.codebook_size != cfg.codebook_size:
-        raise CheckpointError(f"{tok_dir}: tokenizer scales / codebook differ from {run_dir / 'config.json'}")
-    motion = MotionTokenizer.load(run_dir / MOTION_FILE)
+        raise CheckpointError(f"{tok_dir}: tokenizer scales / codebook differ from {run.config}")
+    motion = MotionTokenizer.load(run.motion_tokenizer)
     if tuple(motion.cfg.num_bins) != cfg.motion_bins:
-        raise CheckpointError(f"{run_dir / MOTION_FILE}: {motion.cfg.num_bins} motion bins, the model has "
+        raise CheckpointError(f"{run.motion_tokenizer}: {motion.cfg.num_bins} motion bins, the model has "
                               f"{cfg.motion_bins}")
     model.requires_grad_(False)
     return model.to(map_location).eval(), tok, motion

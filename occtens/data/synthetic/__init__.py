@@ -31,7 +31,36 @@ fragmented facades and crowns (glass and gaps return nothing), scan rings on dis
 agents seen from one side. Deterministic: the same config gives byte-identical files.
 """
 
-from .config import SynthConfig
-from .generate import SynthSummary, frame_token, generate_dataset, generate_scene, npz_bytes, scene_name
+from __future__ import annotations
 
-__all__ = ["SynthConfig", "SynthSummary", "generate_dataset", "generate_scene", "scene_name", "frame_token", "npz_bytes"]
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from occtens.data.synthetic.config import SynthConfig
+    from occtens.data.synthetic.generate import SynthSummary, generate_dataset, generate_scene, scene_name, frame_token, npz_bytes
+
+# public name -> its module, imported on first use (importing one module of the package loads no other)
+_EXPORTS = {
+    "SynthConfig": "occtens.data.synthetic.config",
+    "SynthSummary": "occtens.data.synthetic.generate",
+    "generate_dataset": "occtens.data.synthetic.generate",
+    "generate_scene": "occtens.data.synthetic.generate",
+    "scene_name": "occtens.data.synthetic.generate",
+    "frame_token": "occtens.data.synthetic.generate",
+    "npz_bytes": "occtens.data.synthetic.generate",
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
