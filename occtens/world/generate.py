@@ -219,7 +219,11 @@ def run_generation(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, h
         if n == cfg.context_frames:  # slide: re-prefill the last `keep` frames at times 0..keep-1
             occ_w = torch.stack(occ_hist[-keep:], 1)
             pose_w = None if pose_hist is None else torch.stack(pose_hist[-keep:], 1)
-            eng.frames(model.embed_frames(occ_w, pose_w, 0), 0)
+            h_slid = eng.frames(model.embed_frames(occ_w, pose_w, 0), 0)
+            # the next frame (time `keep`) is guided by the last kept frame's state in the slid
+            # window, as in training and as a fresh generation from those frames would be; the
+            # state from the full window (time context_frames - 1) guides no frame in training
+            ctx = model.guidance(h_slid[:, -1:])[:, 0]
             n = keep
         t = n
         eng.begin(ctx)

@@ -125,8 +125,9 @@ def _attention_gflop_by_formula(cfg, H: int, F: int, B: int = 1) -> float:
     gen_frame = N * N + sum((e - s) * (N + e) for s, e in zip([0] + ends[:-1], ends))  # guidance prefill + blocks
     stack3, n, keep = 0, H, cfg.history
     for f in range(F):
-        if n == C:  # the window slides: the last `keep` frames are prefilled again
-            stack1 += pairs(frames(keep), 0)
+        if n == C:  # the window slides: the last `keep` frames are prefilled again, and the
+            stack1 += pairs(frames(keep), 0)  # last kept frame's guidance is computed afresh
+            stack2 += N * N
             n = keep
         stack3 += gen_frame
         if f == F - 1:

@@ -1,5 +1,4 @@
-"""The sliding window and the inference warp prior against references that do not share their code
-(issue 35, items 1 and 6).
+"""The sliding window and the inference warp prior against references that do not share their code.
 
 The cached and uncached loops share the slide, and the existing slide test compares only frames
 before it; here a rollout past the slide is checked against a *fresh* generation (no slide) whose
@@ -69,10 +68,12 @@ def _close(a: list, b: list) -> bool:
 @pytest.mark.parametrize("use_cache", [True, False], ids=["cached", "uncached"])
 def test_rollout_after_the_slide_equals_a_fresh_generation_from_the_kept_frames(tok64, use_cache):
     """Context 4, history (h0, h1), keep 2 (the default: the history length). Frames g0, g1 fill
-    the window; before g2 it slides to the last two frames (g0, g1), so g2 is appended at time 2
-    and g3 and g4 (drawn before the next slide changes anything g4 reads) are generated from the
-    window (g0, g1, g2): exactly a fresh generation with history (g0, g1, g2). Keeping the oldest
-    frames, or any other two, changes g3's logits."""
+    the window; before g2 it slides to the last two frames (g0, g1): g2 is guided by g1's state in
+    the slid window (a fresh generation with history (g0, g1); the pre-slide window's state guides
+    no frame in training), is appended at time 2, and g3 and g4 (drawn before the next slide
+    changes anything g4 reads) are generated from the window (g0, g1, g2): exactly a fresh
+    generation with history (g0, g1, g2). Keeping the oldest frames, or any other two, changes
+    g3's logits."""
     torch.manual_seed(0)
     model = TENSFormer(tiny_world_config(tok64, context_frames=4)).double().eval()
     assert model.cfg.history == 2
@@ -80,14 +81,16 @@ def test_rollout_after_the_slide_equals_a_fresh_generation_from_the_kept_frames(
     roll = _run(model, tok64, occ, pose, 2, 5, use_cache=use_cache)
     fresh = _run(model, tok64, occ[:, 2:], pose[:, 2:], 3, 2)  # history g0, g1, g2; then g3, g4
     assert _close(roll[3], fresh[0]) and _close(roll[4], fresh[1])
+    after_slide = _run(model, tok64, occ[:, 2:], pose[:, 2:], 2, 1)  # history g0, g1; then g2
+    assert _close(roll[2], after_slide[0])
     # and the check can fail: a fresh generation from the oldest frames (h0, h1, g2) differs
     oldest = _run(model, tok64, occ[:, [0, 1, 4, 5]], pose[:, [0, 1, 4, 5]], 3, 1)
     assert not _close(roll[3], oldest[0])
 
 
 def test_an_explicit_keep_is_honoured(tok64):
-    """keep=1 (not the default 2): before g2 the window slides to (g1) alone at time 0, g2 (drawn
-    from the guidance computed before the slide) is appended at time 1, so g3 is a fresh
+    """keep=1 (not the default 2): before g2 the window slides to (g1) alone at time 0, g2 (a fresh
+    generation from history (g1)) is appended at time 1, so g3 is a fresh
     generation from history (g1, g2); the default keep of 2 would give (g0, g1, g2)."""
     torch.manual_seed(1)
     model = TENSFormer(tiny_world_config(tok64, context_frames=4)).double().eval()
@@ -95,6 +98,7 @@ def test_an_explicit_keep_is_honoured(tok64):
     roll = _run(model, tok64, occ, pose, 2, 4, keep=1)
     fresh = _run(model, tok64, occ[:, 3:], pose[:, 3:], 2, 1)  # history g1, g2; then g3
     assert _close(roll[3], fresh[0])
+    assert _close(roll[2], _run(model, tok64, occ[:, 3:], pose[:, 3:], 1, 1)[0])  # history g1; then g2
 
 
 def _labels(seed: int) -> torch.Tensor:
