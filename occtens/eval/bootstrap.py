@@ -51,6 +51,7 @@ __all__ = [
     "figure_samples",
     "bootstrap_ci",
     "paired_difference",
+    "class_subset",
     "compare_reports",
 ]
 
@@ -248,10 +249,30 @@ PROTOCOL_KEYS = ("protocol", "history", "future", "frame_seconds", "keyframe_str
                  "split")
 
 
+def class_subset(per_scene: Mapping[str, Any], classes: Sequence[str], where: str = "report") -> dict[str, Any]:
+    """A forecast report's per-scene counts with only ``classes`` on the class axis, so its mIoU is
+    the mean over those classes (e.g. the dynamic ones: what a static warp cannot move). The
+    occupied-vs-free IoU does not depend on the classes and is kept as it is."""
+    if _kind(per_scene) != "forecast":
+        raise ValueError(f"{where}: a class subset applies to forecast reports only")
+    names = list(per_scene["classes"])
+    unknown = [c for c in classes if c not in names]
+    if unknown or not classes:
+        raise ValueError(f"{where}: unknown class(es) {unknown or classes} (the report's: {', '.join(names)})")
+    cols = [names.index(c) for c in classes]
+    out = dict(per_scene)
+    for k in ("intersection", "union", "gt"):
+        out[k] = np.asarray(per_scene[k])[..., cols].tolist()
+    out["classes"] = list(classes)
+    return out
+
+
 def compare_reports(a: Mapping[str, Any], b: Mapping[str, Any], resamples: int = DEFAULT_RESAMPLES, seed: int = 0,
-                    level: float = DEFAULT_LEVEL, names: tuple[str, str] = ("A", "B")) -> dict[str, Any]:
+                    level: float = DEFAULT_LEVEL, names: tuple[str, str] = ("A", "B"),
+                    classes: Sequence[str] | None = None) -> dict[str, Any]:
     """``occtens eval compare``: the paired difference A - B of two reports on the same resamples,
-    recomputed from both reports' per-scene counts. Refused, in one line: reports without per-scene
+    recomputed from both reports' per-scene counts; with ``classes`` the mIoU is the mean over
+    those classes only (:func:`class_subset`). Refused, in one line: reports without per-scene
     counts (written before them), of different kinds, protocols or scene sets."""
     for name, rep in zip(names, (a, b)):
         if "per_scene" not in rep:
@@ -262,7 +283,12 @@ def compare_reports(a: Mapping[str, Any], b: Mapping[str, Any], resamples: int =
         k = diff[0]
         raise ValueError(f"{names[0]} and {names[1]} differ in {', '.join(diff)} ({k}: {a.get(k)!r} vs {b.get(k)!r}): "
                          "not one protocol, no paired difference")
-    out = paired_difference(a["per_scene"], b["per_scene"], a.get("headline_steps", {}), resamples, seed, level)
+    psa, psb = a["per_scene"], b["per_scene"]
+    if classes is not None:
+        psa, psb = class_subset(psa, classes, names[0]), class_subset(psb, classes, names[1])
+    out = paired_difference(psa, psb, a.get("headline_steps", {}), resamples, seed, level)
+    if classes is not None:
+        out["classes"] = list(classes)
     out.update({"kind": _kind(a["per_scene"]), "a": {"file": names[0], "predictor": a.get("predictor"),
                                                       "poses": a.get("poses")},
                 "b": {"file": names[1], "predictor": b.get("predictor"), "poses": b.get("poses")},

@@ -61,6 +61,10 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="predicted: the predictor predicts its own future poses; ground-truth: a world model is "
                         "given the GT future poses (the report says so). Default: the predictor's own kind "
                         "(ground-truth for ego-warp-gt and gt-traj, predicted otherwise)")
+    p.add_argument("--keep-exact", action="store_true",
+                   help="a world model with a warp prior keeps the last history frame, exactly re-rendered from "
+                        "each generated pose, wherever its decoded frame equals the decoded prior (not in the "
+                        "paper; docs/evaluation.md)")
     samp = p.add_argument_group("world-model sampling (default: greedy)")
     samp.add_argument("--temperature", type=float, default=None, help="sampling temperature > 0 (default 1 "
                                                                       "once any sampling option is given)")
@@ -96,6 +100,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                               "with its scene-bootstrap 95 % CI")
     pcmp.add_argument("a", metavar="A.json", help="report A (eval forecast or eval planning)")
     pcmp.add_argument("b", metavar="B.json", help="report B: same kind, protocol and scene set as A")
+    pcmp.add_argument("--classes", default=None, metavar="C1,C2,...",
+                      help="forecast reports: the mIoU over these classes only (e.g. the dynamic ones, "
+                           "car,bus,truck,pedestrian,bicycle,motorcycle)")
     _ci_options(pcmp)
     pcmp.add_argument("--out", default=None, help="also write the comparison as FILE.json (a table as FILE.md)")
     pcmp.set_defaults(func=cmd_compare)
@@ -210,7 +217,7 @@ def _setup(args: argparse.Namespace, env: DistEnv):
               f"no future step of {cfg.future} falls on 1 / 2 / 3 s. Occ3D-Waymo labels every 10 Hz frame; "
               "the 2 Hz protocol is an index written with `occtens index --keyframe-stride 5`", file=sys.stderr)
     predictor = load_predictor(args.predictor, index.grid, device=str(env.device), sampling=_sampling(args),
-                               poses=args.poses, tokenizer=args.tokenizer)
+                               poses=args.poses, tokenizer=args.tokenizer, keep_exact=args.keep_exact)
     return index, cfg, predictor, out
 
 
@@ -353,7 +360,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
             for path in (args.a, args.b)]
     if args.resamples < 1:
         raise ValueError("--resamples must be >= 1 for a comparison")
-    cmp = compare_reports(reps[0], reps[1], args.resamples, args.ci_seed, names=(str(args.a), str(args.b)))
+    classes = None if args.classes is None else [c.strip() for c in args.classes.split(",") if c.strip()]
+    cmp = compare_reports(reps[0], reps[1], args.resamples, args.ci_seed, names=(str(args.a), str(args.b)),
+                          classes=classes)
     md = compare_markdown(cmp)
     print(md, end="")
     if out is not None:

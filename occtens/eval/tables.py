@@ -327,7 +327,8 @@ def compare_markdown(cmp: dict[str, Any]) -> str:
         f"{cmp.get('future')}, {cmp.get('num_windows')} windows in {cmp['scenes']} scenes)",
         "",
         f"A = {a.get('predictor')} ({a.get('poses')} poses, {a['file']}); "
-        f"B = {b.get('predictor')} ({b.get('poses')} poses, {b['file']})",
+        f"B = {b.get('predictor')} ({b.get('poses')} poses, {b['file']})"
+        + (f"; mIoU over {', '.join(cmp['classes'])} only" if cmp.get("classes") else ""),
         "",
         _row(["Figure", "A", "B", "A - B", "95 % CI of A - B", "Verdict"]),
         _row(["---"] * 6),
@@ -471,10 +472,13 @@ HEADLINE_BLOCK = "headline"  # README markers: <!-- results:headline --> ... <!-
 # the evaluation sets, each a folder and its name in the table: default = the val split of `occtens synth`
 # with its defaults; unseen = `occtens synth --unseen --val-scenes 12` (configs/unseen_worlds.yaml)
 HEADLINE_SETS = ("default", "unseen")
-# forecast_NAME.json -> (row label, poses label, the report's "poses", its "predictor"; None: a world model)
+# forecast_NAME.json -> (row label, poses label, the report's "poses", its "predictor": None = a world
+# model, KEEP_EXACT = a world model with the exact-keep output, `--keep-exact`)
 # (poses: "own" = predicted by the model, "GT" = the ground truth given, "CV" = constant velocity)
+KEEP_EXACT = "+keep-exact"  # the suffix of a world model's name with the exact-keep output
 HEADLINE_FORECAST: dict[str, tuple[str, str, str, str | None]] = {
     "model": ("**OccTENS** `weights/cpu`", "own", "predicted", None),
+    "model-keep-exact": ("OccTENS `weights/cpu`, exact keep*", "own", "predicted", KEEP_EXACT),
     "model-gt-poses": ("OccTENS `weights/cpu`", "GT", "ground-truth", None),
     "tokenized-ego-warp-cv": ("ego-warp-cv, tokenized", "CV", "predicted", "tokenized:ego-warp-cv"),
     "tokenized-ego-warp-gt": ("ego-warp-gt, tokenized", "GT", "ground-truth", "tokenized:ego-warp-gt"),
@@ -488,8 +492,9 @@ HEADLINE_PLANNING: dict[str, tuple[str, str, str | None]] = {
     "cv-planner": ("cv-planner", "predicted", "cv-planner"),
 }
 COMPACT = "–"  # between a headline cell's interval ends: 21.1 [19.8–22.4]
-# the paired difference under the tables: (file, A's forecast row, B's forecast row)
-HEADLINE_COMPARE = ("compare_model_vs_ego-warp-cv.json", "model", "ego-warp-cv")
+# the paired differences under the tables: (file, A's forecast row, B's forecast row)
+HEADLINE_COMPARE = (("compare_model_vs_ego-warp-cv.json", "model", "ego-warp-cv"),
+                    ("compare_model-keep-exact_vs_ego-warp-cv.json", "model-keep-exact", "ego-warp-cv"))
 _PROTOCOL = ("protocol", "history", "future", "num_windows", "headline_steps", "frame_seconds", "keyframe_stride",
              "camera_mask", "split")
 
@@ -498,9 +503,12 @@ _PROTOCOL = ("protocol", "history", "future", "num_windows", "headline_steps", "
 BASELINE_PREDICTORS = frozenset({"copy-last", "ego-warp-gt", "ego-warp-cv", "cv-planner", "gt-traj"})
 
 
-def _is_world_model(name: Any) -> bool:
+def _is_world_model(name: Any, keep_exact: bool | None = None) -> bool:
+    """A world model's name (not a baseline's); with ``keep_exact`` True / False also whether it
+    carries the exact-keep output."""
     name = str(name)
-    return name not in BASELINE_PREDICTORS and not name.startswith("tokenized:")
+    world = name not in BASELINE_PREDICTORS and not name.startswith("tokenized:")
+    return world and (keep_exact is None or name.endswith(KEEP_EXACT) == keep_exact)
 
 
 def _check_row(path: str, rep: dict[str, Any], kind: str, poses: str, predictor: str | None) -> None:
@@ -512,9 +520,12 @@ def _check_row(path: str, rep: dict[str, Any], kind: str, poses: str, predictor:
     if rep.get("poses") != poses:
         raise ValueError(f"{path}: a report with {rep.get('poses')!r} poses, its row expects {poses!r}")
     got = rep.get("predictor")
-    if predictor is None and not _is_world_model(got):
-        raise ValueError(f"{path}: predictor {got!r} is a baseline, its row expects a world model")
-    if predictor is not None and got != predictor:
+    if predictor in (None, KEEP_EXACT):
+        keep = predictor == KEEP_EXACT
+        if not _is_world_model(got, keep):
+            want = "a world model" + (" with the exact-keep output" if keep else " without the exact-keep output")
+            raise ValueError(f"{path}: predictor {got!r}, its row expects {want}")
+    elif got != predictor:
         raise ValueError(f"{path}: predictor {got!r}, its row expects {predictor!r}")
 
 
@@ -567,16 +578,19 @@ def headline_reports(folder: str | Path) -> dict[str, Any]:
                 pl[name] = rep
         _check_protocol(fc, f"{folder / s} forecast reports")
         _check_protocol(pl, f"{folder / s} planning reports")
-        file, a, b = HEADLINE_COMPARE
-        rel = f"{s}/{file}"
-        if (cmp := read(rel)) is not None:
+        for file, a, b in HEADLINE_COMPARE:
+            rel = f"{s}/{file}"
+            if (cmp := read(rel)) is None:
+                continue
             where = str(folder / rel)
             if "figures" not in cmp or cmp.get("kind", "forecast") != "forecast":
                 raise ValueError(f"{where}: not a forecast comparison (`occtens eval compare --out`)")
             want_b = HEADLINE_FORECAST[b][3]
-            if cmp["b"].get("predictor") != want_b or not _is_world_model(cmp["a"].get("predictor")):
+            keep = HEADLINE_FORECAST[a][3] == KEEP_EXACT
+            if cmp["b"].get("predictor") != want_b or not _is_world_model(cmp["a"].get("predictor"), keep):
                 raise ValueError(f"{where}: compares {cmp['a'].get('predictor')!r} with {cmp['b'].get('predictor')!r}, "
-                                 f"expected the world model with {want_b!r}")
+                                 f"expected the world model{' with the exact-keep output' if keep else ''} with "
+                                 f"{want_b!r}")
             if cmp["a"].get("poses") != HEADLINE_FORECAST[a][2]:
                 raise ValueError(f"{where}: A has {cmp['a'].get('poses')!r} poses, expected {HEADLINE_FORECAST[a][2]!r}")
             ref = fc.get(a) or fc.get(b)
@@ -584,7 +598,7 @@ def headline_reports(folder: str | Path) -> dict[str, Any]:
                                                                                     ref.get("protocol")):
                 raise ValueError(f"{where}: {cmp.get('num_windows')} {cmp.get('protocol')} windows, the set's "
                                  f"forecast reports {ref.get('num_windows')} {ref.get('protocol')}: other windows")
-            out["compare"][s] = cmp
+            out["compare"].setdefault(a, {})[s] = cmp
         if fc:
             out["forecast"][s] = fc
         if pl:
@@ -644,6 +658,9 @@ def headline_markdown(reps: dict[str, Any]) -> str:
         how = "; ".join(f"{n} resamples, seed {seed}" for n, seed, _ in draws)
         level = ", ".join(f"{100 * lv:g} %" for lv in sorted({d[2] for d in draws if d[2] is not None})) or "95 %"
         lines += ["", f"`x [lo{COMPACT}hi]`: the figure and its {level} scene-bootstrap interval ({how})."]
+    if any(HEADLINE_FORECAST[r][3] == KEEP_EXACT for fc in fc_sets.values() for r in fc):
+        lines += ["", "`*` `--keep-exact` (not in the paper): the last history frame, exactly re-rendered from "
+                      "each generated pose, wherever the decoded frame equals the decoded warp prior."]
     if pl_sets:
         lines += ["", "Planning, L2 (m) at t:", ""]
         pl_rows = []
@@ -656,10 +673,11 @@ def headline_markdown(reps: dict[str, Any]) -> str:
                     row[f"{s} L2 {h}"] = cell(pl.get(name, {}), f"l2_at_{h}", 2, COMPACT)
             pl_rows.append(row)
         lines.append(rows_markdown(pl_rows).rstrip("\n"))
-    if reps["compare"]:
-        _, a, b = HEADLINE_COMPARE
+    for _, a, b in HEADLINE_COMPARE:
+        if a not in reps["compare"]:
+            continue
         parts = []
-        for s, cmp in reps["compare"].items():
+        for s, cmp in reps["compare"][a].items():
             figs = [(h, cmp["figures"].get(f"miou_{h}")) for h in heads]
             cells = " / ".join("-" if f is None else f"{_signed(f['diff'], 1)} [{_signed(f['ci'][0], 1)}, "
                                f"{_signed(f['ci'][1], 1)}]" for _, f in figs)

@@ -58,6 +58,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, metavar="INDEX.json", help="scene index (occtens index ...)")
     p.add_argument("--scene", required=True, help="scene name in the index")
     p.add_argument("--start", type=int, default=0, help="first history frame (default 0)")
+    p.add_argument("--keep-exact", action="store_true",
+                   help="keep the last history frame, exactly re-rendered from each generated pose, wherever the "
+                        "decoded frame equals the decoded warp prior (not in the paper; docs/evaluation.md)")
     p.add_argument("--steps", type=int, default=6, help="frames to generate (default 6 = 3 s)")
     p.add_argument("--trajectory", metavar="FILE", help="commanded per-step motions (pose control): .json or .npy")
     p.add_argument("--clip-commands", action="store_true",
@@ -141,7 +144,8 @@ def cmd_forecast(args: argparse.Namespace) -> int:
                         folders=input_folders(args.data), legacy=lambda p: holds_only(p, *FORECAST_LAYOUT))
     index = SceneIndex.load(args.data)
     sampling = {"temperature": args.temperature, "top_k": args.top_k, "top_p": args.top_p, "seed": args.seed}
-    predictor = load_predictor(args.checkpoint, index.grid, device=args.device, sampling=sampling)
+    predictor = load_predictor(args.checkpoint, index.grid, device=args.device, sampling=sampling,
+                               keep_exact=args.keep_exact)
     predictor.check_steps(args.steps, "--steps")
     clipped: list[dict[str, Any]] = []
     if motion is not None:  # the tokenizer would clamp an out-of-range command without a word

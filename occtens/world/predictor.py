@@ -81,7 +81,7 @@ class WorldPredictor:
 
     def __init__(self, model: TENSFormer, tokenizer: SceneTokenizer, motion: MotionTokenizer, grid: GridSpec,
                  device: str | torch.device = "cpu", sampling: SamplingConfig | None = None,
-                 poses: str = "predicted", name: str = "tensformer") -> None:
+                 poses: str = "predicted", name: str = "tensformer", keep_exact: bool = False) -> None:
         if poses not in POSE_KINDS:
             raise ValueError(f"poses must be one of {POSE_KINDS}, got {poses!r}")
         if poses == "ground-truth" and not model.cfg.pose_token:
@@ -95,7 +95,10 @@ class WorldPredictor:
         self.sampling = sampling or SamplingConfig()
         self.sampling.validate()
         self.poses = poses
-        self.name = name if poses == "predicted" else f"{name}+gt-poses"
+        if keep_exact and not model.cfg.warp_prior:
+            raise ValueError("keep_exact: this world model has no warp prior, so nothing says what stays")
+        self.keep_exact = keep_exact
+        self.name = (name if poses == "predicted" else f"{name}+gt-poses") + ("+keep-exact" if keep_exact else "")
 
     @property
     def max_steps(self) -> int:
@@ -176,7 +179,29 @@ class WorldPredictor:
             prior_fn = WarpPrior(self.tokenizer, torch.as_tensor(last_labels_BXYZ), self.motion.decode_bins)
         gen = generate(self.model, self.tokenizer, occ_BHL, pose_BH3, steps, self.sampling, force_pose_BF3,
                        prior_fn=prior_fn)
-        return self.decode(gen)
+        out = self.decode(gen)
+        if self.keep_exact:
+            out["occ_model"] = out["occ"]
+            out["occ"] = self.keep_exact_labels(out["occ"], prior_fn)
+        return out
+
+    @torch.no_grad()
+    def keep_exact_labels(self, occ_BFXYZ: torch.Tensor, prior: WarpPrior) -> torch.Tensor:
+        """The exact-keep output (``keep_exact``; not in the paper): where a decoded frame equals its
+        decoded warp prior, the model changed nothing there, so the exact re-rendered last history
+        frame is kept instead of its pass through the tokenizer (decode(encode(x)) alone costs a
+        perfectly moved scene a fifth of its mIoU, docs/experiments.md); where they differ, the
+        model's decoded voxels stand. ``prior`` is the generation's :class:`WarpPrior`, which holds
+        each frame's exact re-rendered labels and prior tokens. Returns uint8 (B, F, X, Y, Z)."""
+        B, Fr = occ_BFXYZ.shape[:2]
+        if len(prior.tokens) != Fr:
+            raise ValueError(f"keep_exact: the warp prior holds {len(prior.tokens)} frames, the forecast {Fr}")
+        with torch.autocast(device_type=self.device.type, enabled=False):
+            idx = unflatten_scales(torch.stack(prior.tokens, 1).reshape(B * Fr, -1), self.model.cfg.scales)
+            dec_prior = self.tokenizer.decode_labels(self.tokenizer.indices_to_fhat(idx))
+        dec_prior = dec_prior.reshape(occ_BFXYZ.shape).cpu()
+        exact = torch.stack(prior.warped, 1).cpu()
+        return torch.where(occ_BFXYZ != dec_prior, occ_BFXYZ, exact)
 
     def predict(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
         occ, pose, last, H, Fr = self._history(batch)
@@ -243,9 +268,10 @@ class WorldPredictor:
 
 def load_predictor(run_dir: str | Path, grid: GridSpec, *, device: str | torch.device = "cpu",
                    sampling: dict[str, Any] | SamplingConfig | None = None, poses: str = "predicted",
-                   tokenizer_dir: str | Path | None = None) -> WorldPredictor:
-    """``occtens eval --predictor RUN_DIR``: the world model of a run folder as a Predictor."""
+                   tokenizer_dir: str | Path | None = None, keep_exact: bool = False) -> WorldPredictor:
+    """``occtens eval --predictor RUN_DIR``: the world model of a run folder as a Predictor
+    (``keep_exact``: :meth:`WorldPredictor.keep_exact_labels`, ``--keep-exact``)."""
     s = sampling if isinstance(sampling, SamplingConfig) else from_dict(SamplingConfig, sampling or {})
     model, tok, motion = load_world(run_dir, device, tokenizer_dir)
     return WorldPredictor(model, tok, motion, grid, device=device, sampling=s, poses=poses,
-                          name=f"tensformer:{Path(run_dir).name}")
+                          name=f"tensformer:{Path(run_dir).name}", keep_exact=keep_exact)

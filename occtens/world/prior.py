@@ -33,8 +33,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from occtens.data.warp import se2_from_motion
-from occtens.tokenizer.prior import warped_tokens
+from occtens.data.warp import se2_from_motion, warp_labels
 from occtens.world.model import flatten_scales
 from occtens.world.pose import constant_velocity_autoregression
 
@@ -54,6 +53,10 @@ class WarpPrior:
         self.tokenizer, self.last, self.decode_bins = tokenizer, last_labels_BXYZ, decode_bins
         self.grid = tokenizer.cfg.grid_spec()
         self.pose_B33: Tensor | None = None  # frame f's pose in the last history frame
+        # per generated frame: the exact re-rendered labels (B, X, Y, Z) and their tokens (B, L),
+        # which the exact-keep output (WorldPredictor keep_exact) composes with the decoded frame
+        self.warped: list[Tensor] = []
+        self.tokens: list[Tensor] = []
 
     @torch.no_grad()
     def __call__(self, f: int, pose_bins_B3: Tensor) -> Tensor:
@@ -61,8 +64,13 @@ class WarpPrior:
         step = se2_from_motion(motion)
         self.pose_B33 = step if f == 0 else self.pose_B33 @ step
         with torch.autocast(device_type=pose_bins_B3.device.type, enabled=False):
-            return flatten_scales(warped_tokens(self.tokenizer, self.last.to(pose_bins_B3.device), self.pose_B33,
-                                                self.grid))
+            src = self.last.to(pose_bins_B3.device)
+            warped, _ = warp_labels(src, self.pose_B33[:, None].to(src.device), self.grid)
+            tokens = flatten_scales(self.tokenizer.encode(warped[:, 0]))
+        del self.warped[f:], self.tokens[f:]
+        self.warped.append(warped[:, 0])
+        self.tokens.append(tokens)
+        return tokens
 
 
 def fit_pose_autoregression(scenes: list[tuple[np.ndarray, np.ndarray]], order: int,

@@ -138,3 +138,30 @@ def test_cli_planning_reports_ci_and_compares(four_scenes, tmp_path, capsys):
     # both predict the same constant-velocity trajectory: A - B = 0 on every resample
     assert cli_main(["eval", "compare", str(outs[0]), str(outs[1])]) == 0
     assert "| l2_at_1s | " in capsys.readouterr().out
+
+
+def test_cli_compare_on_a_class_subset(four_scenes, tmp_path, capsys):
+    """``--classes``: the mIoU is the mean over those classes, equal (whole set) to the mean of the
+    reports' own per-class IoUs over them, computed independently; the IoU does not change; an
+    unknown class is refused naming the report's classes."""
+    gt, last = tmp_path / "gt.json", tmp_path / "last.json"
+    _forecast(four_scenes, "ego-warp-gt", gt)
+    _forecast(four_scenes, "copy-last", last)
+    dyn = ["car", "tree"]
+    assert cli_main(["eval", "compare", str(gt), str(last), "--classes", ",".join(dyn),
+                     "--out", str(tmp_path / "dyn.json")]) == 0
+    assert "mIoU over car, tree only" in capsys.readouterr().out
+    cmp = json.loads((tmp_path / "dyn.json").read_text())
+    rg, rl = json.loads(gt.read_text()), json.loads(last.read_text())
+    step = rg["headline_steps"]["1s"]
+    for rep, side in ((rg, "a"), (rl, "b")):
+        want = np.mean([rep["per_class_iou"][c][step] for c in dyn])
+        assert cmp["figures"]["miou_1s"][side] == pytest.approx(want, abs=1e-9)
+    assert cmp["classes"] == dyn
+    assert cli_main(["eval", "compare", str(gt), str(last)]) == 0
+    capsys.readouterr()
+    whole = B.compare_reports(rg, rl)
+    assert cmp["figures"]["iou_1s"] == whole["figures"]["iou_1s"]  # occupied vs free: no class axis
+    assert cmp["figures"]["miou_1s"]["a"] != pytest.approx(whole["figures"]["miou_1s"]["a"])
+    assert cli_main(["eval", "compare", str(gt), str(last), "--classes", "car,lorry"]) == 1
+    assert "unknown class(es) ['lorry']" in capsys.readouterr().err

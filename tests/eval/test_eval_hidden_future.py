@@ -235,8 +235,9 @@ class _FakeWorld:
 
 
 def _fake_loader(calls):
-    def load(path, grid, *, device, sampling, poses):
-        calls.append({"path": path, "grid": grid, "device": device, "sampling": sampling, "poses": poses})
+    def load(path, grid, *, device, sampling, poses, keep_exact=False):
+        calls.append({"path": path, "grid": grid, "device": device, "sampling": sampling, "poses": poses,
+                      **({"keep_exact": True} if keep_exact else {})})
         return _FakeWorld(grid, poses)
 
     return load
@@ -296,7 +297,9 @@ def test_cli_passes_device_sampling_and_poses(tiny_index, tmp_path, monkeypatch,
     assert json.loads(out.read_text())["poses"] == "ground-truth"
     assert "| fake-world | ground-truth |" in out.with_suffix(".md").read_text()
     assert cli_main(["eval", "longterm", "--predictor", str(run), *base, "--out", str(out)]) == 0
-    assert calls[-1]["sampling"] is None and calls[-1]["poses"] == "predicted"
+    assert calls[-1]["sampling"] is None and calls[-1]["poses"] == "predicted" and "keep_exact" not in calls[-1]
+    assert cli_main(["eval", "longterm", "--predictor", str(run), *base, "--keep-exact", "--out", str(out)]) == 0
+    assert calls[-1]["keep_exact"] is True  # --keep-exact reaches the world model's loader
     rep = json.loads(out.read_text())
     assert rep["poses"] == "predicted" and "predicted poses" in out.with_suffix(".md").read_text()
     capsys.readouterr()

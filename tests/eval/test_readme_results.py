@@ -147,8 +147,21 @@ def test_refusals_name_the_file(tiny, tmp_path, capsys):
     with pytest.raises(ValueError, match=r"forecast_model.json: a report with 'ground-truth' poses"):
         T.headline_reports(tiny)
     _write(tiny, "default/forecast_model.json", _forecast("copy-last", "predicted", [1, 2, 3], [4, 5, 6]))
-    with pytest.raises(ValueError, match="is a baseline, its row expects a world model"):
+    with pytest.raises(ValueError, match="predictor 'copy-last', its row expects a world model without"):
         T.headline_reports(tiny)
+    # the plain model filed as the exact-keep row, and the exact-keep model as the plain row
+    _write(tiny, "default/forecast_model.json", _forecast("tensformer:cpu", "predicted", [1, 2, 3], [4, 5, 6]))
+    _write(tiny, "default/forecast_model-keep-exact.json", _forecast("tensformer:cpu", "predicted", [1, 2, 3], [4, 5, 6]))
+    with pytest.raises(ValueError, match="model-keep-exact.json: predictor 'tensformer:cpu', its row expects a "
+                                         "world model with the exact-keep output"):
+        T.headline_reports(tiny)
+    _write(tiny, "default/forecast_model-keep-exact.json",
+           _forecast("tensformer:cpu+keep-exact", "predicted", [1, 2, 3], [4, 5, 6]))
+    _write(tiny, "default/forecast_model.json", _forecast("tensformer:cpu+keep-exact", "predicted", [1, 2, 3], [4, 5, 6]))
+    with pytest.raises(ValueError, match="forecast_model.json: predictor 'tensformer:cpu\\+keep-exact', its row "
+                                         "expects a world model without"):
+        T.headline_reports(tiny)
+    (tiny / "default/forecast_model-keep-exact.json").unlink()
     _write(tiny, "default/forecast_model.json", _forecast("tensformer:cpu", "predicted", [1, 2, 3], [4, 5, 6],
                                                           windows=12))
     with pytest.raises(ValueError, match="differ in num_windows"):

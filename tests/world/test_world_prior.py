@@ -131,3 +131,43 @@ def test_prior_model_trains_on_a_cache_with_priors_and_forecasts(tiny_runs, prio
     res = tmp_path / "f.json"
     assert main(["eval", "forecast", "--data", str(index_path), "--predictor", str(prior_run), "--history", "2",
                  "--future", "2", "--out", str(res), "--no-progress"]) == 0
+
+
+def test_keep_exact_keeps_the_exact_warp_where_the_model_changed_nothing(tiny_runs, prior_run, tiny_world_run,
+                                                                        tmp_path, capsys):
+    """The exact-keep output against an independent composition: the same generation (decoded
+    frames and trajectory equal to the plain predictor's), and per voxel the decoded frame where it
+    differs from decode(encode(the last history frame re-rendered from the generated pose)), else
+    that re-rendered frame itself (se2 of each generated motion, composed, then warp_labels)."""
+    from occtens.data.warp import se2_from_motion, warp_labels
+    from occtens.data.windows import OccWindows, collate_windows
+    from occtens.eval.batch import hide_future
+    from occtens.world.model import unflatten_scales
+
+    index_path, _ = tiny_runs
+    index = SceneIndex.load(index_path)
+    plain, keep = load_predictor(prior_run, index.grid), load_predictor(prior_run, index.grid, keep_exact=True)
+    ds = OccWindows(index, "val", history=2, future=3)
+    batch = hide_future(collate_windows([ds[0], ds[1]]))
+    out, outk = plain.predict(batch), keep.predict(batch)
+    assert torch.equal(outk["occ_model"], out["occ"]) and torch.equal(outk["traj"], out["traj"])
+    tok, grid = keep.tokenizer, keep.tokenizer.cfg.grid_spec()
+    last = batch["labels"][:, 1]
+    pose = None
+    want = []
+    for f in range(3):
+        step = se2_from_motion(outk["motion"][:, f].double())
+        pose = step if pose is None else pose @ step
+        exact = warp_labels(last, pose[:, None], grid)[0][:, 0]
+        idx = unflatten_scales(flatten_scales(tok.encode(exact)), keep.model.cfg.scales)
+        dec = tok.decode_labels(tok.indices_to_fhat(idx))
+        want.append(torch.where(out["occ"][:, f] != dec, out["occ"][:, f], exact))
+    assert torch.equal(outk["occ"], torch.stack(want, 1))
+    assert (outk["occ"] != out["occ"]).any()  # the tiny tokenizer's pass changes voxels the keep restores
+    assert keep.name.endswith("+keep-exact")
+    # refused where nothing says what stays, or where it means nothing
+    with pytest.raises(ValueError, match="no warp prior"):
+        load_predictor(tiny_world_run, index.grid, keep_exact=True)
+    assert main(["eval", "forecast", "--data", str(index_path), "--predictor", "ego-warp-cv", "--keep-exact",
+                 "--out", str(tmp_path / "r.json"), "--no-progress"]) == 1
+    assert "--keep-exact applies to a world model" in capsys.readouterr().err
