@@ -29,6 +29,7 @@ twice), and ``copy-last`` ignores the command (low whenever the commanded motion
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
@@ -112,6 +113,91 @@ def static_consistency_update(
             region.update_steps(_static_binary(occ_BF, grid), _static_binary(warped, grid), valid)
 
 
+def _check_controllable(predictor: Any, grid: GridSpec) -> None:
+    """Refuse, before any work, a predictor that cannot be steered or a grid with no static classes."""
+    if not hasattr(predictor, "predict_controlled"):
+        raise ValueError(f"predictor {getattr(predictor, 'name', predictor)!r} has no predict_controlled: "
+                         f"it cannot be steered by a trajectory")
+    if not grid.static_classes:
+        raise ValueError(f"grid {grid.name} declares no static classes: controllability needs them")
+
+
+@dataclass
+class _CommandCounts:
+    """What :func:`evaluate_controllability` accumulates per command, kept together for its helpers.
+
+    ``accs[key]``: (semantic, static-region) IoU under the command's own warp; ``wrong[key]``: the
+    same frames against every other command's warp; ``traj_acc`` / ``traj_n``: summed trajectory
+    L2 and its count per step; ``clip_n``: commanded values the predictor could not follow.
+    """
+
+    accs: dict[str, tuple[SemanticIoU, SemanticIoU]]
+    wrong: dict[str, SemanticIoU]
+    traj_acc: CountAccumulator
+    traj_n: CountAccumulator
+    clip_n: CountAccumulator
+
+    @classmethod
+    def new(cls, commands: dict[str, Any], grid: GridSpec, F: int) -> "_CommandCounts":
+        """Empty counts for ``commands`` over ``F`` future steps."""
+        static_names = tuple(grid.class_names)
+        accs = {k: (SemanticIoU(grid.num_classes, grid.free_index, F, static_names),
+                    SemanticIoU(2, 0, F, ("other", "static"))) for k in commands}
+        # the same frames against every *other* command's warp: an obedient generator agrees with its own command
+        # much more than with a wrong one, a generator that ignores the command about equally
+        wrong = {k: SemanticIoU(grid.num_classes, grid.free_index, F, static_names) for k in commands}
+        traj_acc = CountAccumulator({k: (F,) for k in commands}, dtype=torch.float64)
+        traj_n = CountAccumulator({k: (F,) for k in commands})
+        clip_n = CountAccumulator({k: (3,) for k in commands})  # commanded values the predictor could not follow
+        return cls(accs, wrong, traj_acc, traj_n, clip_n)
+
+
+def _score_batch(predictor: Any, batch: dict[str, Any], commands: dict[str, Callable[[dict[str, Any]], torch.Tensor]],
+                 counts: _CommandCounts, grid: GridSpec, F: int, name: str) -> int:
+    """Generate one batch under every command and add it to ``counts``; returns the batch size."""
+    H, _ = window_sizes(batch)
+    hidden = hide_future(batch)
+    last = torch.as_tensor(batch["labels"])[:, H - 1]
+    B = last.shape[0]
+    motions = {key: make(batch) for key, make in commands.items()}
+    for key, motion in motions.items():
+        out = predictor.predict_controlled(hidden, motion)
+        occ = check_occ(out["occ"], B, F, grid, name).to("cpu")
+        if "clipped" in out:
+            counts.clip_n.add(key, torch.as_tensor(out["clipped"]).reshape(-1, 3).sum(0))
+        static_consistency_update(counts.accs[key][0], counts.accs[key][1], last, occ, motion, grid)
+        for other, other_motion in motions.items():
+            if other != key:
+                static_consistency_update(counts.wrong[key], None, last, occ, other_motion, grid)
+        if "traj" in out:
+            want = traj_from_se2(poses_from_motion(motion)).double()
+            d = (torch.as_tensor(out["traj"]).to("cpu", torch.float64) - want).norm(dim=-1)
+            counts.traj_acc.add(key, d.sum(0))
+            counts.traj_n.add(key, torch.full((F,), B))
+    return B
+
+
+def _command_entry(counts: _CommandCounts, key: str, grid: GridSpec) -> dict[str, Any]:
+    """One command's block of the report (its counts already all-reduced)."""
+    sem, region = counts.accs[key]
+    rs = sem.compute(classes=grid.static_classes)
+    rw = counts.wrong[key].compute(classes=grid.static_classes)
+    tp, fp, fn = (x[:, 1] for x in region.tp_fp_fn())
+    union = tp + fp + fn
+    static_iou = [float("nan") if int(u) == 0 else 100.0 * int(t) / int(u) for t, u in zip(tp, union)]
+    cnt = counts.traj_n[key]
+    return {
+        "static_miou": rs["miou_present"],
+        "static_iou": static_iou,
+        "static_miou_mean": float(np.nanmean(rs["miou_present"])),
+        "static_iou_mean": float(np.nanmean(static_iou)),
+        "static_miou_wrong": rw["miou_present"],
+        "static_miou_wrong_mean": float(np.nanmean(rw["miou_present"])),
+        "traj_l2": None if int(cnt.sum()) == 0 else (counts.traj_acc[key] / cnt.clamp(min=1)).tolist(),
+        "clipped_values": dict(zip(("dx", "dy", "dtheta"), counts.clip_n[key].tolist())),
+    }
+
+
 @torch.no_grad()
 def evaluate_controllability(
     predictor: Any,
@@ -123,73 +209,26 @@ def evaluate_controllability(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Score ``predictor.predict_controlled`` under each command (module docstring)."""
-    if not hasattr(predictor, "predict_controlled"):
-        raise ValueError(f"predictor {getattr(predictor, 'name', predictor)!r} has no predict_controlled: "
-                         f"it cannot be steered by a trajectory")
-    if not grid.static_classes:
-        raise ValueError(f"grid {grid.name} declares no static classes: controllability needs them")
+    _check_controllable(predictor, grid)
     cfg.validate()
     commands = dict(COMMANDS if commands is None else commands)
     F = cfg.future
-    static_names = tuple(grid.class_names)
-    accs = {k: (SemanticIoU(grid.num_classes, grid.free_index, F, static_names),
-                SemanticIoU(2, 0, F, ("other", "static"))) for k in commands}
-    # the same frames against every *other* command's warp: an obedient generator agrees with its own command
-    # much more than with a wrong one, a generator that ignores the command about equally
-    wrong = {k: SemanticIoU(grid.num_classes, grid.free_index, F, static_names) for k in commands}
-    traj_acc = CountAccumulator({k: (F,) for k in commands}, dtype=torch.float64)
-    traj_n = CountAccumulator({k: (F,) for k in commands})
-    clip_n = CountAccumulator({k: (3,) for k in commands})  # commanded values the predictor could not follow
+    counts = _CommandCounts.new(commands, grid, F)
     n = 0
     name = getattr(predictor, "name", type(predictor).__name__)
     for batch in iterate_batches(dataset, cfg.batch_size, cfg.num_workers, collate_fn, progress, "control"):
-        H, _ = window_sizes(batch)
-        hidden = hide_future(batch)
-        last = torch.as_tensor(batch["labels"])[:, H - 1]
-        B = last.shape[0]
-        motions = {key: make(batch) for key, make in commands.items()}
-        for key, motion in motions.items():
-            out = predictor.predict_controlled(hidden, motion)
-            occ = check_occ(out["occ"], B, F, grid, name).to("cpu")
-            if "clipped" in out:
-                clip_n.add(key, torch.as_tensor(out["clipped"]).reshape(-1, 3).sum(0))
-            static_consistency_update(accs[key][0], accs[key][1], last, occ, motion, grid)
-            for other, other_motion in motions.items():
-                if other != key:
-                    static_consistency_update(wrong[key], None, last, occ, other_motion, grid)
-            if "traj" in out:
-                want = traj_from_se2(poses_from_motion(motion)).double()
-                d = (torch.as_tensor(out["traj"]).to("cpu", torch.float64) - want).norm(dim=-1)
-                traj_acc.add(key, d.sum(0))
-                traj_n.add(key, torch.full((F,), B))
-        n += B
+        n += _score_batch(predictor, batch, commands, counts, grid, F, name)
     report: dict[str, Any] = report_header(cfg, count_all(n))
-    clip_n.all_reduce()
-    clipped = sum(int(clip_n[k].sum()) for k in commands)
+    counts.clip_n.all_reduce()
+    clipped = sum(int(counts.clip_n[k].sum()) for k in commands)
     report.update({"predictor": name, "poses": "commanded (clipped)" if clipped else "commanded",
                    "clipped_commands": clipped,
                    "static_classes": [grid.class_names[c] for c in grid.static_classes], "commands": {}})
-    traj_acc.all_reduce()
-    traj_n.all_reduce()
-    for key, (sem, region) in accs.items():
+    counts.traj_acc.all_reduce()
+    counts.traj_n.all_reduce()
+    for key, (sem, region) in counts.accs.items():
         sem.all_reduce()
         region.all_reduce()
-        wrong[key].all_reduce()
-        rs = sem.compute(classes=grid.static_classes)
-        rw = wrong[key].compute(classes=grid.static_classes)
-        tp, fp, fn = (x[:, 1] for x in region.tp_fp_fn())
-        union = tp + fp + fn
-        static_iou = [float("nan") if int(u) == 0 else 100.0 * int(t) / int(u) for t, u in zip(tp, union)]
-        cnt = traj_n[key]
-        entry = {
-            "static_miou": rs["miou_present"],
-            "static_iou": static_iou,
-            "static_miou_mean": float(np.nanmean(rs["miou_present"])),
-            "static_iou_mean": float(np.nanmean(static_iou)),
-            "static_miou_wrong": rw["miou_present"],
-            "static_miou_wrong_mean": float(np.nanmean(rw["miou_present"])),
-            "traj_l2": None if int(cnt.sum()) == 0 else (traj_acc[key] / cnt.clamp(min=1)).tolist(),
-            "clipped_values": dict(zip(("dx", "dy", "dtheta"), clip_n[key].tolist())),
-        }
-        report["commands"][key] = entry
+        counts.wrong[key].all_reduce()
+        report["commands"][key] = _command_entry(counts, key, grid)
     return report

@@ -103,6 +103,41 @@ def forecast_report(acc: SemanticIoU, cfg: EvalConfig, num_windows: int, extra: 
     return out
 
 
+def _eval_mask(batch: dict[str, Any], cfg: EvalConfig, H: int) -> torch.Tensor | None:
+    """The future frames' camera masks when the evaluation counts only camera-visible voxels, else None."""
+    if not cfg.camera_mask:
+        return None
+    if "mask_camera" not in batch:
+        raise ValueError("camera-mask evaluation needs windows loaded with load_masks=True")
+    return batch["mask_camera"][:, H:]
+
+
+def _pool_scenes(acc: SemanticIoU, scene_acc: dict[str, SemanticIoU], scene_n: dict[str, int], named: bool,
+                 grid: GridSpec) -> dict[str, Any] | None:
+    """Fold the per-scene counts into ``acc`` (summed over ranks) and return the ``per_scene`` block.
+
+    With every batch named, each rank stacks its scenes in one shared order so the per-scene
+    counts can be summed over ranks; otherwise the counts are only merged (no ``per_scene``).
+    """
+    if not named:
+        for a in scene_acc.values():
+            acc.merge_(a)
+        acc.all_reduce()
+        return None
+    names = all_scene_names(scene_acc)
+    conf = torch.zeros(len(names), *acc.confusion.shape, dtype=torch.int64)
+    wins = torch.zeros(len(names), dtype=torch.int64)
+    for i, name in enumerate(names):
+        if name in scene_acc:
+            conf[i], wins[i] = scene_acc[name].confusion, scene_n[name]
+    all_reduce_sum(conf)
+    all_reduce_sum(wins)
+    acc.confusion += conf.sum(0)
+    if names:
+        return scene_statistics(names, wins, conf, grid.free_index, grid.class_names)
+    return None
+
+
 @torch.no_grad()
 def evaluate_forecast(
     predictor: Predictor,
@@ -139,11 +174,7 @@ def evaluate_forecast(
             raise ValueError(f"dataset windows have {T} frames, the evaluation expects history {H} + future {F}")
         out = predictor.predict(predictor_view(batch, predictor))
         occ = check_occ(out["occ"], B, F, grid, getattr(predictor, "name", type(predictor).__name__))
-        mask = None
-        if cfg.camera_mask:
-            if "mask_camera" not in batch:
-                raise ValueError("camera-mask evaluation needs windows loaded with load_masks=True")
-            mask = batch["mask_camera"][:, H:]
+        mask = _eval_mask(batch, cfg, H)
         groups = scene_groups(batch) if named else None
         if groups is None:
             named = False
@@ -157,23 +188,7 @@ def evaluate_forecast(
         if on_batch is not None:
             on_batch(batch, out)
         n += B
-    per_scene = None
-    if named:  # stack the per-scene counts in one order on every rank, sum them over ranks
-        names = all_scene_names(scene_acc)
-        conf = torch.zeros(len(names), *acc.confusion.shape, dtype=torch.int64)
-        wins = torch.zeros(len(names), dtype=torch.int64)
-        for i, name in enumerate(names):
-            if name in scene_acc:
-                conf[i], wins[i] = scene_acc[name].confusion, scene_n[name]
-        all_reduce_sum(conf)
-        all_reduce_sum(wins)
-        acc.confusion += conf.sum(0)
-        if names:
-            per_scene = scene_statistics(names, wins, conf, grid.free_index, grid.class_names)
-    else:
-        for a in scene_acc.values():
-            acc.merge_(a)
-        acc.all_reduce()
+    per_scene = _pool_scenes(acc, scene_acc, scene_n, named, grid)
     return forecast_report(acc, cfg, count_all(n), {"predictor": getattr(predictor, "name", type(predictor).__name__),
                                                     "poses": pose_kind(predictor)},
                            per_scene=per_scene, resamples=resamples, ci_seed=ci_seed)

@@ -7,6 +7,7 @@ the whole story without a plotting library.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Sequence
 
@@ -104,6 +105,50 @@ def _wrap(text: str, width: int, font_size: int) -> list[str]:
     return [line.strip() for line in lines if line.strip()] or [text]
 
 
+def _cell_sizes(cells: Sequence[Sequence[np.ndarray | None]], n_cols: int) -> tuple[list[int], list[int]]:
+    """Column widths (widest image in each) and row heights (tallest), 32 pixels where a column or row is all blank."""
+    col_w = [0] * n_cols
+    row_h = [0] * len(cells)
+    for i, row in enumerate(cells):
+        for j, im in enumerate(row):
+            if im is not None:
+                col_w[j] = max(col_w[j], im.shape[1])
+                row_h[i] = max(row_h[i], im.shape[0])
+    return [w or 32 for w in col_w], [h or 32 for h in row_h]
+
+
+@dataclass(frozen=True)
+class _GridLayout:
+    """The measured layout of :func:`compose_grid`'s tile area, shared by its drawing helper."""
+
+    col_w: list[int]
+    row_h: list[int]
+    title_h: int
+    label_w: int
+    pad: int
+    font_size: int
+
+
+def _draw_rows(im: Image.Image, d: ImageDraw.ImageDraw, cells: Sequence[Sequence[np.ndarray | None]],
+               titles: Sequence[Sequence[str | None]] | None, row_labels: Sequence[str] | None,
+               lay: _GridLayout, y: int) -> None:
+    """Paste every tile under its title, row by row from height ``y``, with the row labels on the left."""
+    pad, font_size, title_h = lay.pad, lay.font_size, lay.title_h
+    for i, row in enumerate(cells):
+        x = lay.label_w + pad
+        if row_labels:
+            d.text((pad, y + title_h + lay.row_h[i] // 2 - font_size // 2), row_labels[i], fill=_TEXT, font=_font(font_size))
+        for j in range(len(lay.col_w)):
+            tile = row[j] if j < len(row) else None
+            if titles is not None and i < len(titles) and j < len(titles[i]) and titles[i][j]:
+                d.text((x, y), titles[i][j], fill=_TEXT, font=_font(font_size))
+            if tile is not None:
+                tile = np.asarray(tile, dtype=np.uint8)
+                im.paste(Image.fromarray(tile), (x, y + title_h))
+            x += lay.col_w[j] + pad
+        y += lay.row_h[i] + title_h + pad
+
+
 def compose_grid(
     cells: Sequence[Sequence[np.ndarray | None]],
     titles: Sequence[Sequence[str | None]] | None = None,
@@ -124,15 +169,7 @@ def compose_grid(
     n_cols = max((len(r) for r in cells), default=0)
     if n_rows == 0 or n_cols == 0:
         raise ValueError("compose_grid: no cells to lay out")
-    col_w = [0] * n_cols
-    row_h = [0] * n_rows
-    for i, row in enumerate(cells):
-        for j, im in enumerate(row):
-            if im is not None:
-                col_w[j] = max(col_w[j], im.shape[1])
-                row_h[i] = max(row_h[i], im.shape[0])
-    col_w = [w or 32 for w in col_w]
-    row_h = [h or 32 for h in row_h]
+    col_w, row_h = _cell_sizes(cells, n_cols)
     title_h = _text_size("Hg", font_size)[1] if titles is not None else 0
     label_w = max((_text_size(s, font_size)[0] for s in row_labels), default=0) + pad if row_labels else 0
     W = label_w + pad + sum(w + pad for w in col_w)
@@ -149,20 +186,7 @@ def compose_grid(
     d = ImageDraw.Draw(im)
     for k, line in enumerate(head_lines):
         d.text((pad, pad // 2 + k * head_line_h), line, fill=_TEXT, font=_font(font_size + 4))
-    y = head_h + pad
-    for i, row in enumerate(cells):
-        x = label_w + pad
-        if row_labels:
-            d.text((pad, y + title_h + row_h[i] // 2 - font_size // 2), row_labels[i], fill=_TEXT, font=_font(font_size))
-        for j in range(n_cols):
-            tile = row[j] if j < len(row) else None
-            if titles is not None and i < len(titles) and j < len(titles[i]) and titles[i][j]:
-                d.text((x, y), titles[i][j], fill=_TEXT, font=_font(font_size))
-            if tile is not None:
-                tile = np.asarray(tile, dtype=np.uint8)
-                im.paste(Image.fromarray(tile), (x, y + title_h))
-            x += col_w[j] + pad
-        y += row_h[i] + title_h + pad
+    _draw_rows(im, d, cells, titles, row_labels, _GridLayout(col_w, row_h, title_h, label_w, pad, font_size), head_h + pad)
     if leg is not None:
         im.paste(Image.fromarray(leg), (pad, H_body))
     return np.asarray(im)

@@ -13,6 +13,7 @@ drawn as zero.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -58,11 +59,28 @@ def _tick_label(v: float, step: float) -> str:
     return f"{v:.{digits}f}"
 
 
-def line_chart(series: Mapping[str, Sequence[float | None]], xs: Sequence[float], title: str, xlabel: str,
-               ylabel: str, size: tuple[int, int] = (560, 360), y_from_zero: bool = True) -> np.ndarray:
-    """An (H, W, 3) uint8 chart of each series' values at ``xs`` (module docstring)."""
-    W, H = size
-    xs = [float(x) for x in xs]
+@dataclass(frozen=True)
+class _PlotArea:
+    """Where the axes box sits in the image and the data range it shows: maps data to pixels."""
+
+    left: float
+    top: float
+    pw: float
+    ph: float
+    x0: float
+    x1: float
+    y0: float
+    y1: float
+
+    def px(self, x: float) -> float:
+        return self.left + (x - self.x0) / (self.x1 - self.x0) * self.pw
+
+    def py(self, y: float) -> float:
+        return self.top + self.ph - (y - self.y0) / (self.y1 - self.y0) * self.ph
+
+
+def _check_series(series: Mapping[str, Sequence[float | None]], xs: list[float]) -> None:
+    """Refuse a chart with nothing to draw or a series whose length does not match ``xs``."""
     if not series:
         raise ValueError("line_chart: no series to draw")
     if len(xs) < 1:
@@ -70,6 +88,52 @@ def line_chart(series: Mapping[str, Sequence[float | None]], xs: Sequence[float]
     for name, ys in series.items():
         if len(ys) != len(xs):
             raise ValueError(f"line_chart: series {name!r} has {len(ys)} values for {len(xs)} x values")
+
+
+def _draw_axes(d: ImageDraw.ImageDraw, area: _PlotArea, xt: list[float], yt: list[float], xlabel: str,
+               ylabel: str, small) -> None:
+    """Horizontal gridlines with y tick labels, x ticks with labels, the axes box and both axis labels."""
+    left, top, pw, ph = area.left, area.top, area.pw, area.ph
+    ystep = yt[1] - yt[0] if len(yt) > 1 else 1.0
+    for t in yt:
+        y = area.py(t)
+        d.line([(left, y), (left + pw, y)], fill=_GRIDLINE)
+        lab = _tick_label(t, ystep)
+        d.text((left - 6 - small.getlength(lab), y - 7), lab, fill=_AXIS, font=small)
+    xstep = xt[1] - xt[0] if len(xt) > 1 else 1.0
+    for t in xt:
+        x = area.px(t)
+        d.line([(x, top + ph), (x, top + ph + 4)], fill=_AXIS)
+        lab = _tick_label(t, xstep)
+        d.text((x - small.getlength(lab) / 2, top + ph + 6), lab, fill=_AXIS, font=small)
+    d.rectangle([left, top, left + pw, top + ph], outline=_AXIS)
+    d.text((left + pw / 2 - small.getlength(xlabel) / 2, top + ph + 22), xlabel, fill=_AXIS, font=small)
+    d.text((4, top - 18), ylabel, fill=_AXIS, font=small)
+
+
+def _draw_line(d: ImageDraw.ImageDraw, area: _PlotArea, xs: list[float], ys: Sequence[float | None],
+               color: tuple[int, int, int]) -> None:
+    """One series as a polyline with a marker per value; a missing value (None / NaN) breaks the line."""
+    run: list[tuple[float, float]] = []
+    for x, v in zip(xs, ys):
+        if v is None or not math.isfinite(float(v)):
+            if len(run) > 1:
+                d.line(run, fill=color, width=2)
+            run = []
+            continue
+        p = (area.px(x), area.py(float(v)))
+        run.append(p)
+        d.ellipse([p[0] - 3, p[1] - 3, p[0] + 3, p[1] + 3], fill=color)
+    if len(run) > 1:
+        d.line(run, fill=color, width=2)
+
+
+def line_chart(series: Mapping[str, Sequence[float | None]], xs: Sequence[float], title: str, xlabel: str,
+               ylabel: str, size: tuple[int, int] = (560, 360), y_from_zero: bool = True) -> np.ndarray:
+    """An (H, W, 3) uint8 chart of each series' values at ``xs`` (module docstring)."""
+    W, H = size
+    xs = [float(x) for x in xs]
+    _check_series(series, xs)
     vals = [float(v) for ys in series.values() for v in ys if v is not None and math.isfinite(float(v))]
     lo, hi = (min(vals), max(vals)) if vals else (0.0, 1.0)
     if y_from_zero:
@@ -81,46 +145,15 @@ def line_chart(series: Mapping[str, Sequence[float | None]], xs: Sequence[float]
     left, right, top, bottom = 58, 16, 44, 44 + 18 * legend_rows
     pw, ph = W - left - right, H - top - bottom
     x0, x1 = xt[0], xt[-1] if xt[-1] != xt[0] else xt[0] + 1.0
-    y0, y1 = yt[0], yt[-1]
-
-    def px(x: float) -> float:
-        return left + (x - x0) / (x1 - x0) * pw
-
-    def py(y: float) -> float:
-        return top + ph - (y - y0) / (y1 - y0) * ph
+    area = _PlotArea(left, top, pw, ph, x0, x1, yt[0], yt[-1])
 
     img = Image.new("RGB", (W, H), (255, 255, 255))
     d = ImageDraw.Draw(img)
     d.text((8, 6), title, fill=_AXIS, font=font)
-    ystep = yt[1] - yt[0] if len(yt) > 1 else 1.0
-    for t in yt:
-        y = py(t)
-        d.line([(left, y), (left + pw, y)], fill=_GRIDLINE)
-        lab = _tick_label(t, ystep)
-        d.text((left - 6 - small.getlength(lab), y - 7), lab, fill=_AXIS, font=small)
-    xstep = xt[1] - xt[0] if len(xt) > 1 else 1.0
-    for t in xt:
-        x = px(t)
-        d.line([(x, top + ph), (x, top + ph + 4)], fill=_AXIS)
-        lab = _tick_label(t, xstep)
-        d.text((x - small.getlength(lab) / 2, top + ph + 6), lab, fill=_AXIS, font=small)
-    d.rectangle([left, top, left + pw, top + ph], outline=_AXIS)
-    d.text((left + pw / 2 - small.getlength(xlabel) / 2, top + ph + 22), xlabel, fill=_AXIS, font=small)
-    d.text((4, top - 18), ylabel, fill=_AXIS, font=small)
+    _draw_axes(d, area, xt, yt, xlabel, ylabel, small)
     for k, (name, ys) in enumerate(series.items()):
         color = SERIES_COLORS[k % len(SERIES_COLORS)]
-        run: list[tuple[float, float]] = []
-        for x, v in zip(xs, ys):
-            if v is None or not math.isfinite(float(v)):
-                if len(run) > 1:
-                    d.line(run, fill=color, width=2)
-                run = []
-                continue
-            p = (px(x), py(float(v)))
-            run.append(p)
-            d.ellipse([p[0] - 3, p[1] - 3, p[0] + 3, p[1] + 3], fill=color)
-        if len(run) > 1:
-            d.line(run, fill=color, width=2)
+        _draw_line(d, area, xs, ys, color)
         lx = left + (k % _LEGEND_COLUMNS) * (pw / _LEGEND_COLUMNS)
         ly = H - 18 * legend_rows + 18 * (k // _LEGEND_COLUMNS) - 4
         d.line([(lx, ly + 7), (lx + 18, ly + 7)], fill=color, width=3)

@@ -279,6 +279,23 @@ class IsoProjection:
         return np.asarray(p_N3, dtype=np.float64).reshape(-1, 3) @ self.view
 
 
+@dataclass(frozen=True)
+class _FaceShape:
+    """What all translated copies of one projected parallelogram share, worked out once per group.
+
+    ``Einv`` maps pixel offsets to face coordinates (a along e1, b along e2); ``off_K2`` are the
+    pixel offsets of the candidate bounding box; ``de1`` / ``de2`` the depth change along each
+    edge; ``h_a`` / ``h_b`` the pixel distances between opposite edges (for the edge flag).
+    """
+
+    Einv: np.ndarray
+    off_K2: np.ndarray
+    de1: float
+    de2: float
+    h_a: float
+    h_b: float
+
+
 def _raster_group(
     proj: IsoProjection,
     origins_N3: np.ndarray,
@@ -316,37 +333,50 @@ def _raster_group(
         origins_N3, o_N2, base_N2, cid_N = origins_N3[keep], o_N2[keep], base_N2[keep], cid_N[keep]
     gx, gy = np.meshgrid(np.arange(kw), np.arange(kh), indexing="xy")
     off_K2 = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    shape = _FaceShape(
+        Einv=Einv, off_K2=off_K2, de1=float(e1 @ proj.view), de2=float(e2 @ proj.view),
+        h_a=abs(det) / max(np.linalg.norm(E[:, 1]), 1e-9),  # pixel distance between the e2-edges
+        h_b=abs(det) / max(np.linalg.norm(E[:, 0]), 1e-9),  # ... and between the e1-edges
+    )
     depth0_N = proj.depth(origins_N3)
-    de1, de2 = float(e1 @ proj.view), float(e2 @ proj.view)
-    h_a = abs(det) / max(np.linalg.norm(E[:, 1]), 1e-9)  # pixel distance between the e2-edges
-    h_b = abs(det) / max(np.linalg.norm(E[:, 0]), 1e-9)  # ... and between the e1-edges
     # bound the (faces x candidate pixels) temporaries to a few million entries
     chunk = max(1, 2_000_000 // len(off_K2))
-    outs = []
-    for s0 in range(0, len(o_N2), chunk):
-        o, base = o_N2[s0 : s0 + chunk], base_N2[s0 : s0 + chunk]
-        # position of every candidate pixel centre relative to its face origin, (n, K, 2)
-        rel = (base + 0.5 - o)[:, None, :] + off_K2[None, :, :]
-        ab = rel @ Einv.T  # face coordinates (a along e1, b along e2)
-        a, b = ab[..., 0], ab[..., 1]
-        px = base[:, None, 0] + off_K2[None, :, 0]
-        py = base[:, None, 1] + off_K2[None, :, 1]
-        inside = (a >= 0) & (a < 1) & (b >= 0) & (b < 1)
-        inside &= (px >= 0) & (px < proj.width) & (py >= 0) & (py < proj.height)
-        n_idx, k_idx = np.nonzero(inside)
-        a, b = a[n_idx, k_idx], b[n_idx, k_idx]
-        depth = depth0_N[s0 + n_idx] + a * de1 + b * de2
-        pix = py[n_idx, k_idx] * proj.width + px[n_idx, k_idx]
-        cid = cid_N[s0 + n_idx].astype(np.int32) * 2
-        if edge_px > 0:
-            dist = np.minimum(np.minimum(a, 1 - a) * h_a, np.minimum(b, 1 - b) * h_b)
-            cid += (dist < edge_px).astype(np.int32)
-        outs.append((pix, depth, cid))
+    outs = [
+        _raster_chunk(proj, shape, o_N2[s0 : s0 + chunk], base_N2[s0 : s0 + chunk], depth0_N[s0 : s0 + chunk],
+                      cid_N[s0 : s0 + chunk], edge_px)
+        for s0 in range(0, len(o_N2), chunk)
+    ]
     if not outs:
         return empty
     if len(outs) == 1:
         return outs[0]
     return tuple(np.concatenate(parts) for parts in zip(*outs))  # type: ignore[return-value]
+
+
+def _raster_chunk(
+    proj: IsoProjection, shape: _FaceShape, o: np.ndarray, base: np.ndarray, depth0: np.ndarray,
+    cid_n: np.ndarray, edge_px: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_raster_group` for one chunk of faces (projected origins ``o``, bounding-box corners
+    ``base``), so that the (faces x candidate pixels) temporaries stay bounded."""
+    off_K2 = shape.off_K2
+    # position of every candidate pixel centre relative to its face origin, (n, K, 2)
+    rel = (base + 0.5 - o)[:, None, :] + off_K2[None, :, :]
+    ab = rel @ shape.Einv.T  # face coordinates (a along e1, b along e2)
+    a, b = ab[..., 0], ab[..., 1]
+    px = base[:, None, 0] + off_K2[None, :, 0]
+    py = base[:, None, 1] + off_K2[None, :, 1]
+    inside = (a >= 0) & (a < 1) & (b >= 0) & (b < 1)
+    inside &= (px >= 0) & (px < proj.width) & (py >= 0) & (py < proj.height)
+    n_idx, k_idx = np.nonzero(inside)
+    a, b = a[n_idx, k_idx], b[n_idx, k_idx]
+    depth = depth0[n_idx] + a * shape.de1 + b * shape.de2
+    pix = py[n_idx, k_idx] * proj.width + px[n_idx, k_idx]
+    cid = cid_n[n_idx].astype(np.int32) * 2
+    if edge_px > 0:
+        dist = np.minimum(np.minimum(a, 1 - a) * shape.h_a, np.minimum(b, 1 - b) * shape.h_b)
+        cid += (dist < edge_px).astype(np.int32)
+    return pix, depth, cid
 
 
 def _face_specs(vs: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -396,6 +426,67 @@ def _ego_ground(occ: np.ndarray, grid: GridSpec) -> float:
     return float(grid.range_min[2] + (np.median(lowest) + 1) * grid.voxel_size[2])
 
 
+def _colour_lut(grid: GridSpec) -> np.ndarray:
+    """Colour table indexed by the rasteriser's colour id ``2 * (class * 6 + orientation) + edge``.
+
+    Classes are the grid's palette plus two for the ego box (body, nose), shaded per face
+    orientation, each followed by its edge-darkened copy.
+    """
+    base = np.concatenate(
+        [grid.palette_array().astype(np.float64), np.array([EGO_COLOR, EGO_NOSE_COLOR], dtype=np.float64)]
+    )
+    shades = np.array([FACE_SHADE[o] for o in _ORIENTS])
+    shaded = base[:, None, :] * shades[None, :, None]  # (C, 6, 3)
+    # interleave plain / edge-darkened entries: colour id 2 * (class * 6 + orient) + edge
+    lut = np.stack([shaded, shaded * EDGE_SHADE], axis=2)
+    return np.clip(np.rint(lut), 0, 255).astype(np.uint8).reshape(-1, 3)
+
+
+def _faces_camera(orient: str, proj: IsoProjection) -> bool:
+    """Whether faces of orientation ``orient`` look at the camera (back faces and edge-on ones do not)."""
+    n = np.asarray(_NORMALS[orient], dtype=np.float64)
+    return not n @ proj.view >= -1e-9
+
+
+def _voxel_faces(proj: IsoProjection, occ: np.ndarray, labels_XYZ: np.ndarray, grid: GridSpec,
+                 edge_px: float) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Rasterised exposed faces of the occupied voxels, one (pixel, depth, colour id) group per orientation."""
+    vs = np.asarray(grid.voxel_size, dtype=np.float64)
+    rmin = np.asarray(grid.range_min, dtype=np.float64)
+    specs = _face_specs(vs)
+    out = []
+    for oi, orient in enumerate(_ORIENTS):
+        if not _faces_camera(orient, proj):
+            continue
+        ex = _exposed(occ, orient)
+        ijk = np.argwhere(ex)  # (N, 3)
+        if not len(ijk):
+            continue
+        off, e1, e2 = specs[orient]
+        origins = rmin + ijk * vs + off
+        cls = labels_XYZ[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+        cid = cls.astype(np.int64) * len(_ORIENTS) + oi
+        out.append(_raster_group(proj, origins, e1, e2, cid, edge_px))
+    return out
+
+
+def _zbuffer(img: np.ndarray, fragments: list[tuple[np.ndarray, np.ndarray, np.ndarray]], lut: np.ndarray) -> None:
+    """Paint the flat ``img`` (pixels x 3) with the nearest of the (pixel, depth, colour id) fragments per pixel."""
+    if not fragments:
+        return
+    pix = np.concatenate([f[0] for f in fragments])
+    dep = np.concatenate([f[1] for f in fragments])
+    cid = np.concatenate([f[2] for f in fragments])
+    if len(pix):
+        # z-buffer: the nearest candidate per pixel wins
+        order = np.lexsort((dep, pix))
+        ps = pix[order]
+        first = np.ones(len(ps), dtype=bool)
+        first[1:] = ps[1:] != ps[:-1]
+        win = order[first]
+        img[pix[win]] = lut[cid[win]]
+
+
 def render_iso(
     labels_XYZ: np.ndarray,
     grid: GridSpec,
@@ -417,59 +508,15 @@ def render_iso(
     proj = cam.fit(grid)
     occ = _occupancy(labels_XYZ, grid, mask_XYZ)
     vs = np.asarray(grid.voxel_size, dtype=np.float64)
-    rmin = np.asarray(grid.range_min, dtype=np.float64)
-    n_cls = grid.num_classes
-    # colour table: (class, orientation) -> shaded rgb; two extra "classes" for the ego box
-    base = np.concatenate(
-        [grid.palette_array().astype(np.float64), np.array([EGO_COLOR, EGO_NOSE_COLOR], dtype=np.float64)]
-    )
-    shades = np.array([FACE_SHADE[o] for o in _ORIENTS])
-    shaded = base[:, None, :] * shades[None, :, None]  # (C, 6, 3)
-    # interleave plain / edge-darkened entries: colour id 2 * (class * 6 + orient) + edge
-    lut = np.stack([shaded, shaded * EDGE_SHADE], axis=2)
-    lut = np.clip(np.rint(lut), 0, 255).astype(np.uint8).reshape(-1, 3)
+    lut = _colour_lut(grid)
     edges = cam.edges if cam.edges is not None else proj.scale * float(min(vs)) >= 6.0
     edge_px = 0.6 if edges else 0.0
-    specs = _face_specs(vs)
-
-    pix_l, dep_l, cid_l = [], [], []
-    for oi, orient in enumerate(_ORIENTS):
-        n = np.asarray(_NORMALS[orient], dtype=np.float64)
-        if n @ proj.view >= -1e-9:  # back face or edge-on
-            continue
-        ex = _exposed(occ, orient)
-        ijk = np.argwhere(ex)  # (N, 3)
-        if not len(ijk):
-            continue
-        off, e1, e2 = specs[orient]
-        origins = rmin + ijk * vs + off
-        cls = labels_XYZ[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
-        cid = cls.astype(np.int64) * len(_ORIENTS) + oi
-        p, dpt, c = _raster_group(proj, origins, e1, e2, cid, edge_px)
-        pix_l.append(p)
-        dep_l.append(dpt)
-        cid_l.append(c)
-
+    fragments = _voxel_faces(proj, occ, labels_XYZ, grid, edge_px)
     if ego:
-        for p, dpt, c in _ego_faces(proj, occ, grid, n_cls, edge_px):
-            pix_l.append(p)
-            dep_l.append(dpt)
-            cid_l.append(c)
-
+        fragments.extend(_ego_faces(proj, occ, grid, grid.num_classes, edge_px))
     img = np.empty((cam.height * cam.width, 3), dtype=np.uint8)
     img[:] = background
-    if pix_l:
-        pix = np.concatenate(pix_l)
-        dep = np.concatenate(dep_l)
-        cid = np.concatenate(cid_l)
-        if len(pix):
-            # z-buffer: the nearest candidate per pixel wins
-            order = np.lexsort((dep, pix))
-            ps = pix[order]
-            first = np.ones(len(ps), dtype=bool)
-            first[1:] = ps[1:] != ps[:-1]
-            win = order[first]
-            img[pix[win]] = lut[cid[win]]
+    _zbuffer(img, fragments, lut)
     img = img.reshape(cam.height, cam.width, 3)
     if return_projection:
         return img, proj
@@ -493,8 +540,7 @@ def _ego_faces(proj: IsoProjection, occ: np.ndarray, grid: GridSpec, n_cls: int,
     ]
     out = []
     for orient, origin, e1, e2, c in faces:
-        n = np.asarray(_NORMALS[orient], dtype=np.float64)
-        if n @ proj.view >= -1e-9:
+        if not _faces_camera(orient, proj):
             continue
         oi = _ORIENTS.index(orient)
         out.append(_raster_group(proj, origin[None], e1, e2, np.array([c * len(_ORIENTS) + oi]), edge_px))

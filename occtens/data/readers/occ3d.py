@@ -28,7 +28,7 @@ from typing import Any
 
 from occtens.data.index import AgentBox, Frame, Scene, SceneIndex, parse_timestamp
 from occtens.data.poses import pose_matrix
-from occtens.data.readers.common import finish_index
+from occtens.data.readers.common import finish_index, time_order_problems
 from occtens.grid import OCC3D_NUSCENES, GridSpec
 from occtens.io import read_json
 
@@ -88,6 +88,64 @@ def _gt_path(root: Path, gt_path: str | None, scene: str, token: str, strip: boo
     return s
 
 
+def _agents_source(root: Path, agents: str | Path | None, grid: GridSpec) -> tuple[Path | None, dict | None]:
+    """The agents file to use (the given one, else ``ROOT/agents.json`` when it exists) and its boxes."""
+    agents_path: Path | None = Path(agents) if agents is not None else None
+    if agents_path is None and (root / "agents.json").is_file():
+        agents_path = root / "agents.json"
+    agent_map = read_agents_file(agents_path, grid) if agents_path is not None else None
+    return agents_path, agent_map
+
+
+def _strip_gt_prefix(root: Path, scene_infos: dict[str, Any]) -> bool:
+    """Whether ``gt_path`` values are cut at ``gts/``: decided once, from the first one.
+
+    Some copies of the release store ``gt_path`` with a prefix (``./data/occ3d/gts/...``) that
+    does not exist under ROOT (see :func:`_gt_path`).
+    """
+    first = next((i.get("gt_path") for fs in scene_infos.values() if isinstance(fs, dict)
+                  for i in fs.values() if isinstance(i, dict) and i.get("gt_path")), None)
+    if not first:
+        return False
+    norm = _norm_path(first)
+    return not (root / norm).exists() and "gts/" in norm and not norm.startswith("gts/")
+
+
+def _scene_frames(
+    root: Path, ann_path: Path, scene_name: str, infos: dict[str, Any], strip: bool,
+    agent_map: dict[str, dict[str, list[AgentBox]]] | None, collected: list[str],
+) -> list[Frame]:
+    """One scene's ``scene_infos`` entries -> Frames; a bad entry is reported in ``collected`` and skipped."""
+    frames: list[Frame] = []
+    for token, info in infos.items():
+        try:
+            ts = parse_timestamp(info["timestamp"])
+            ep = info["ego_pose"]
+            T = pose_matrix(ep["translation"], ep["rotation"])
+        except (KeyError, TypeError, ValueError) as e:
+            collected.append(f"{ann_path}: scene {scene_name} token {token}: bad frame entry ({type(e).__name__}: {e})")
+            continue
+        gt_path = _gt_path(root, info.get("gt_path"), scene_name, token, strip)
+        boxes = None
+        if agent_map is not None:
+            boxes = agent_map.get(scene_name, {}).get(token)
+        frames.append(Frame(token=str(token), timestamp=ts, label_path=str(gt_path), ego2global=T, agents=boxes))
+    return frames
+
+
+def _splits(ann: dict[str, Any], known: set[str], ann_path: Path, collected: list[str]) -> dict[str, list[str]]:
+    """The ``*_split`` lists, keeping only scenes that ``scene_infos`` has (the others are reported)."""
+    splits: dict[str, list[str]] = {}
+    for key, split in (("train_split", "train"), ("val_split", "val"), ("test_split", "test")):
+        if key in ann:
+            members = [str(s) for s in ann[key]]
+            missing = [m for m in members if m not in known]
+            if missing:
+                collected.append(f"{ann_path}: {key} names {len(missing)} scene(s) not in scene_infos: {missing[:5]}")
+            splits[split] = [m for m in members if m in known]
+    return splits
+
+
 def read_occ3d(
     root: str | Path,
     annotations: str | Path = "annotations.json",
@@ -110,62 +168,18 @@ def read_occ3d(
     collected: list[str] = []
     if not isinstance(ann, dict) or not isinstance(ann.get("scene_infos"), dict):
         raise Occ3DError(f"{ann_path}: no 'scene_infos' mapping; not an Occ3D annotations.json")
-
-    agents_path: Path | None = Path(agents) if agents is not None else None
-    if agents_path is None and (root / "agents.json").is_file():
-        agents_path = root / "agents.json"
-    agent_map = read_agents_file(agents_path, grid) if agents_path is not None else None
-
-    # some copies of the release store gt_path with a prefix ("./data/occ3d/gts/..."); decide once
-    # whether to keep it as given or cut it at "gts/" (see _gt_path)
-    strip = False
-    first = next((i.get("gt_path") for fs in ann["scene_infos"].values() if isinstance(fs, dict)
-                  for i in fs.values() if isinstance(i, dict) and i.get("gt_path")), None)
-    if first:
-        norm = _norm_path(first)
-        strip = not (root / norm).exists() and "gts/" in norm and not norm.startswith("gts/")
+    agents_path, agent_map = _agents_source(root, agents, grid)
+    strip = _strip_gt_prefix(root, ann["scene_infos"])
 
     scenes: list[Scene] = []
     for scene_name, infos in ann["scene_infos"].items():
         if not isinstance(infos, dict):
             collected.append(f"{ann_path}: scene {scene_name}: scene_infos entry is not a mapping")
             continue
-        frames: list[Frame] = []
-        for token, info in infos.items():
-            try:
-                ts = parse_timestamp(info["timestamp"])
-                ep = info["ego_pose"]
-                T = pose_matrix(ep["translation"], ep["rotation"])
-            except (KeyError, TypeError, ValueError) as e:
-                collected.append(f"{ann_path}: scene {scene_name} token {token}: bad frame entry ({type(e).__name__}: {e})")
-                continue
-            gt_path = _gt_path(root, info.get("gt_path"), scene_name, token, strip)
-            boxes = None
-            if agent_map is not None:
-                boxes = agent_map.get(scene_name, {}).get(token)
-            frames.append(Frame(token=str(token), timestamp=ts, label_path=str(gt_path), ego2global=T, agents=boxes))
-        for i in range(1, len(frames)):
-            a, b = frames[i - 1], frames[i]
-            if b.timestamp == a.timestamp:
-                collected.append(
-                    f"{ann_path}: scene {scene_name}: duplicated timestamp {b.timestamp} (tokens {a.token}, {b.token})"
-                )
-            elif b.timestamp < a.timestamp:
-                collected.append(
-                    f"{ann_path}: scene {scene_name}: frames out of time order (token {b.token} at {b.timestamp} "
-                    f"is listed after {a.token} at {a.timestamp})"
-                )
+        frames = _scene_frames(root, ann_path, scene_name, infos, strip, agent_map, collected)
+        collected.extend(time_order_problems(frames, f"{ann_path}: scene {scene_name}", "is listed after"))
         scenes.append(Scene(name=str(scene_name), frames=frames))
-
-    known = {s.name for s in scenes}
-    splits: dict[str, list[str]] = {}
-    for key, split in (("train_split", "train"), ("val_split", "val"), ("test_split", "test")):
-        if key in ann:
-            members = [str(s) for s in ann[key]]
-            missing = [m for m in members if m not in known]
-            if missing:
-                collected.append(f"{ann_path}: {key} names {len(missing)} scene(s) not in scene_infos: {missing[:5]}")
-            splits[split] = [m for m in members if m in known]
+    splits = _splits(ann, {s.name for s in scenes}, ann_path, collected)
 
     idx = SceneIndex(
         grid=grid,

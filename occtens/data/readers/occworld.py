@@ -45,7 +45,7 @@ import numpy as np
 
 from occtens.data.index import AgentBox, Frame, Scene, SceneIndex, parse_timestamp
 from occtens.data.poses import pose_matrix
-from occtens.data.readers.common import finish_index
+from occtens.data.readers.common import finish_index, time_order_problems
 from occtens.data.safe_pickle import load_pickle
 from occtens.grid import OCC3D_NUSCENES, GridSpec
 
@@ -114,6 +114,102 @@ def _scene_name(frame: dict[str, Any]) -> str:
     raise KeyError("frame has neither occ_path, scene_name nor scene_token")
 
 
+def _group_frames(infos: Any, where: str) -> tuple[str, dict[str, list[dict[str, Any]]]]:
+    """``infos`` of either pickle variant -> (variant name, scene name -> frame dicts in order).
+
+    The dict variant is already grouped by scene; the flat list is grouped here by
+    ``scene_token`` (scene order of first appearance), named as :func:`_scene_name` says.
+    """
+    groups: dict[str, list[dict[str, Any]]] = {}
+    if isinstance(infos, dict):
+        for name, frames in infos.items():
+            if not isinstance(frames, (list, tuple)):
+                raise OccWorldError(f"{where}: infos[{name!r}] is not a list of frame dicts")
+            groups[str(name)] = list(frames)
+        return "dict", groups
+    if isinstance(infos, (list, tuple)):
+        by_token: dict[str, str] = {}
+        for i, f in enumerate(infos):
+            if not isinstance(f, dict):
+                raise OccWorldError(f"{where}: infos[{i}] is not a frame dict")
+            key = str(f.get("scene_token") or f.get("scene_name") or "")
+            try:
+                name = by_token.setdefault(key, _scene_name(f)) if key else _scene_name(f)
+            except KeyError as e:
+                raise OccWorldError(f"{where}: infos[{i}]: {e.args[0]}") from None
+            groups.setdefault(name, []).append(f)
+        return "list", groups
+    raise OccWorldError(f"{where}: 'infos' is a {type(infos).__name__}, expected a dict or a list")
+
+
+def _strip_to_gts(groups: dict[str, list[dict[str, Any]]], data_root: Path) -> bool:
+    """Whether label paths are cut at ``gts/``: decided once, from the first ``occ_path``.
+
+    True when that path does not exist under ``data_root`` but a ``gts/`` folder does, i.e.
+    ``data_root`` is the Occ3D folder rather than the project folder (module docstring).
+    """
+    first_occ = next((f.get("occ_path") for fs in groups.values() for f in fs if f.get("occ_path")), None)
+    if first_occ:
+        occ = _norm_occ_path(first_occ)
+        if not (data_root / occ).exists() and (data_root / "gts").is_dir() and "gts/" in occ:
+            return True
+    return False
+
+
+def _label_path(f: dict[str, Any], scene: str, token: str, strip_to_gts: bool) -> str:
+    """A frame's ``labels.npz`` path relative to ``data_root`` (from ``occ_path`` when it has one)."""
+    if f.get("occ_path"):
+        occ = _norm_occ_path(f["occ_path"])
+        if strip_to_gts and "gts/" in occ:
+            occ = occ[occ.index("gts/") :]
+        return f"{occ}/labels.npz"
+    return f"gts/{scene}/{token}/labels.npz"
+
+
+def _frame_agents(f: dict[str, Any], ego2global: np.ndarray, dropped: Counter[str]) -> list[AgentBox]:
+    """A frame's boxes of known classes in the global frame; other names are counted in ``dropped``."""
+    L = pose_matrix(f["lidar2ego_translation"], f["lidar2ego_rotation"])
+    names = [str(n) for n in np.asarray(f["gt_names"]).reshape(-1)]
+    gb = np.asarray(f["gt_boxes"], dtype=np.float64).reshape(len(names), -1)
+    keep = [k for k, n in enumerate(names) if n in NUSCENES_NAME_TO_OCC3D]
+    dropped.update(n for n in names if n not in NUSCENES_NAME_TO_OCC3D)
+    agents: list[AgentBox] = []
+    if keep:
+        c, s, y = boxes_lidar_to_global(gb[keep], ego2global @ L)
+        for j, k in enumerate(keep):
+            agents.append(
+                AgentBox(
+                    label=NUSCENES_NAME_TO_OCC3D[names[k]],
+                    center=tuple(float(v) for v in c[j]),  # type: ignore[arg-type]
+                    size=tuple(float(v) for v in s[j]),  # type: ignore[arg-type]
+                    yaw=float(y[j]),
+                )
+            )
+    return agents
+
+
+def _scene_frames(
+    name: str, frames_in: list[dict[str, Any]], where: str, strip_to_gts: bool, with_agents: bool,
+    dropped: Counter[str], collected: list[str],
+) -> list[Frame]:
+    """One scene's frame dicts -> Frames; a bad entry is reported in ``collected`` and skipped."""
+    frames: list[Frame] = []
+    for i, f in enumerate(frames_in):
+        token = str(f.get("token", f"#{i}"))
+        try:
+            ts = parse_timestamp(f["timestamp"])
+            E = pose_matrix(f["ego2global_translation"], f["ego2global_rotation"])
+            label_path = _label_path(f, name, token, strip_to_gts)
+            agents = None
+            if with_agents and "gt_boxes" in f and "gt_names" in f:
+                agents = _frame_agents(f, E, dropped)
+        except (KeyError, TypeError, ValueError) as e:
+            collected.append(f"{where}: scene {name} frame {i} ({token}): bad frame entry ({type(e).__name__}: {e})")
+            continue
+        frames.append(Frame(token=token, timestamp=ts, label_path=label_path, ego2global=E, agents=agents))
+    return frames
+
+
 def read_occworld_pkl(
     pkl: str | Path,
     data_root: str | Path,
@@ -133,89 +229,17 @@ def read_occworld_pkl(
     if not isinstance(data, dict) or "infos" not in data:
         raise OccWorldError(f"{where}: expected a dict with an 'infos' entry (OccWorld/VAD info pickle)")
     split = split or split_from_filename(pkl)
-    infos = data["infos"]
-    groups: dict[str, list[dict[str, Any]]] = {}
-    variant: str
-    if isinstance(infos, dict):
-        variant = "dict"
-        for name, frames in infos.items():
-            if not isinstance(frames, (list, tuple)):
-                raise OccWorldError(f"{where}: infos[{name!r}] is not a list of frame dicts")
-            groups[str(name)] = list(frames)
-    elif isinstance(infos, (list, tuple)):
-        variant = "list"
-        by_token: dict[str, str] = {}
-        for i, f in enumerate(infos):
-            if not isinstance(f, dict):
-                raise OccWorldError(f"{where}: infos[{i}] is not a frame dict")
-            key = str(f.get("scene_token") or f.get("scene_name") or "")
-            try:
-                name = by_token.setdefault(key, _scene_name(f)) if key else _scene_name(f)
-            except KeyError as e:
-                raise OccWorldError(f"{where}: infos[{i}]: {e.args[0]}") from None
-            groups.setdefault(name, []).append(f)
-    else:
-        raise OccWorldError(f"{where}: 'infos' is a {type(infos).__name__}, expected a dict or a list")
+    variant, groups = _group_frames(data["infos"], where)
 
     data_root = Path(data_root).resolve()
     collected: list[str] = []
     dropped: Counter[str] = Counter()
-
-    # decide once how occ_path maps under data_root (see module docstring)
-    first_occ = next((f.get("occ_path") for fs in groups.values() for f in fs if f.get("occ_path")), None)
-    strip_to_gts = False
-    if first_occ:
-        occ = _norm_occ_path(first_occ)
-        if not (data_root / occ).exists() and (data_root / "gts").is_dir() and "gts/" in occ:
-            strip_to_gts = True
+    strip_to_gts = _strip_to_gts(groups, data_root)
 
     scenes: list[Scene] = []
     for name, frames_in in groups.items():
-        frames: list[Frame] = []
-        for i, f in enumerate(frames_in):
-            token = str(f.get("token", f"#{i}"))
-            try:
-                ts = parse_timestamp(f["timestamp"])
-                E = pose_matrix(f["ego2global_translation"], f["ego2global_rotation"])
-                if f.get("occ_path"):
-                    occ = _norm_occ_path(f["occ_path"])
-                    if strip_to_gts and "gts/" in occ:
-                        occ = occ[occ.index("gts/") :]
-                    label_path = f"{occ}/labels.npz"
-                else:
-                    label_path = f"gts/{name}/{token}/labels.npz"
-                agents = None
-                if with_agents and "gt_boxes" in f and "gt_names" in f:
-                    L = pose_matrix(f["lidar2ego_translation"], f["lidar2ego_rotation"])
-                    names = [str(n) for n in np.asarray(f["gt_names"]).reshape(-1)]
-                    gb = np.asarray(f["gt_boxes"], dtype=np.float64).reshape(len(names), -1)
-                    keep = [k for k, n in enumerate(names) if n in NUSCENES_NAME_TO_OCC3D]
-                    dropped.update(n for n in names if n not in NUSCENES_NAME_TO_OCC3D)
-                    agents = []
-                    if keep:
-                        c, s, y = boxes_lidar_to_global(gb[keep], E @ L)
-                        for j, k in enumerate(keep):
-                            agents.append(
-                                AgentBox(
-                                    label=NUSCENES_NAME_TO_OCC3D[names[k]],
-                                    center=tuple(float(v) for v in c[j]),  # type: ignore[arg-type]
-                                    size=tuple(float(v) for v in s[j]),  # type: ignore[arg-type]
-                                    yaw=float(y[j]),
-                                )
-                            )
-            except (KeyError, TypeError, ValueError) as e:
-                collected.append(f"{where}: scene {name} frame {i} ({token}): bad frame entry ({type(e).__name__}: {e})")
-                continue
-            frames.append(Frame(token=token, timestamp=ts, label_path=label_path, ego2global=E, agents=agents))
-        for i in range(1, len(frames)):
-            a, b = frames[i - 1], frames[i]
-            if b.timestamp == a.timestamp:
-                collected.append(f"{where}: scene {name}: duplicated timestamp {b.timestamp} (tokens {a.token}, {b.token})")
-            elif b.timestamp < a.timestamp:
-                collected.append(
-                    f"{where}: scene {name}: frames out of time order (token {b.token} at {b.timestamp} "
-                    f"comes after {a.token} at {a.timestamp})"
-                )
+        frames = _scene_frames(name, frames_in, where, strip_to_gts, with_agents, dropped, collected)
+        collected.extend(time_order_problems(frames, f"{where}: scene {name}", "comes after"))
         scenes.append(Scene(name=name, frames=frames))
 
     idx = SceneIndex(

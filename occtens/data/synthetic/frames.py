@@ -152,7 +152,6 @@ class FrameRenderer:
         self, world: WorldRaster, ego_x: float, ego_y: float, ego_yaw: float, agents: list[AgentPose]
     ) -> tuple[np.ndarray, float]:
         """(X, Y, Z) uint8 labels in the ego frame, and the ground height under the ego (world z)."""
-        c, s = np.cos(ego_yaw), np.sin(ego_yaw)
         wx, wy = self._world_xy(ego_x, ego_y, ego_yaw)
         flat = world.cell_of(wx, wy)
         hts, cls2 = world.packed()
@@ -162,10 +161,24 @@ class FrameRenderer:
         gh = h[..., 0]
         obot, otop = h[..., 1] + gh, h[..., 2] + gh
         cbot, ctop = h[..., 3] + gh, h[..., 4] + gh
-        # moving agents into a dynamic layer
-        dcls = np.full(gcls.shape, NONE, np.uint8)
-        dbot = np.zeros(gcls.shape, np.float32)
-        dtop = np.zeros(gcls.shape, np.float32)
+        dcls, dbot, dtop = self._agent_layer(gcls.shape, ego_x, ego_y, ego_yaw, agents)
+        sem = self._fill_columns(gh, gcls, (
+            (np.uint8(C["vegetation"]), cbot, ctop, ctop > cbot),
+            (ocls, obot, otop, ocls != NONE),
+            (dcls, dbot, dtop, dcls != NONE),
+        ))
+        g_ego = world.ground_at(ego_x, ego_y)
+        return sem, g_ego
+
+    def _agent_layer(
+        self, shape: tuple[int, int], ego_x: float, ego_y: float, ego_yaw: float, agents: list[AgentPose]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The moving agents as one dynamic layer of :meth:`semantics`: per column the class, bottom
+        and top (world z) of the oriented box covering it (NONE where none does)."""
+        c, s = np.cos(ego_yaw), np.sin(ego_yaw)
+        dcls = np.full(shape, NONE, np.uint8)
+        dbot = np.zeros(shape, np.float32)
+        dtop = np.zeros(shape, np.float32)
         for a in agents:
             ddx, ddy = a.x - ego_x, a.y - ego_y
             ex = c * ddx + s * ddy
@@ -193,8 +206,15 @@ class FrameRenderer:
             dc[m] = a.label
             dbot[i0:i1, j0:j1][m] = a.z0
             dtop[i0:i1, j0:j1][m] = a.z0 + top[m]
-        # fill columns: per column one voxel-index span per layer, as a 16-bit mask (cheap (X, Y)
-        # integer ops), expanded once per layer; later layers overwrite earlier ones
+        return dcls, dbot, dtop
+
+    def _fill_columns(self, gh: np.ndarray, gcls: np.ndarray, layers: tuple) -> np.ndarray:
+        """Labels of every column from its ground surface and ``layers`` of (class, bottom, top, present).
+
+        Per column one voxel-index span per layer, as a 16-bit mask (cheap (X, Y) integer ops),
+        expanded once per layer; later layers overwrite earlier ones, so the order of ``layers``
+        is the order of precedence.
+        """
         Z = self.Z
         sem = np.full((*gcls.shape, Z), self.grid.free_index, np.uint8)
         # ground: the voxel holding the surface
@@ -202,18 +222,13 @@ class FrameRenderer:
         g_bits = np.where((kg >= 0) & (kg < Z) & (gcls != NO_GROUND), np.int32(1) << np.clip(kg, 0, Z - 1), 0)
         np.copyto(sem, gcls[..., None], where=_unpack(g_bits, Z).view(bool))
         # canopy, object, agent: voxels k with round(bot) <= k < max(round(top), round(bot) + 1)
-        for cls_, bot, top, present in (
-            (np.uint8(C["vegetation"]), cbot, ctop, ctop > cbot),
-            (ocls, obot, otop, ocls != NONE),
-            (dcls, dbot, dtop, dcls != NONE),
-        ):
+        for cls_, bot, top, present in layers:
             lo, hi = voxel_span(bot, top, self.zmin, self.vz)
             lo = np.clip(lo, -1, Z + 1).astype(np.int32)
             hi = np.where(present, np.clip(hi, -1, Z + 1), -1).astype(np.int32)
             m = _unpack(_range_bits(lo, hi - 1, Z), Z).view(bool)
             np.copyto(sem, cls_[..., None] if np.ndim(cls_) else cls_, where=m)
-        g_ego = world.ground_at(ego_x, ego_y)
-        return sem, g_ego
+        return sem
 
     def _world_xy(self, ego_x: float, ego_y: float, ego_yaw: float) -> tuple[np.ndarray, np.ndarray]:
         """World coordinates of the ego grid's (X, Y) cell centres."""
@@ -299,6 +314,26 @@ class FrameRenderer:
         zs = ground_ego + LIDAR["height"]
         occ = sem != self.grid.free_index
         occ_w = _pack_columns(occ)  # (X, Y) int32, bit k = voxel k occupied
+        floor_z, ceil_z = self._floor_ceiling(occ_w, zs, Z)
+        lidar_w = self._lidar_bits(floor_z, ceil_z, occ_w, zs, Z)
+        # cameras: |z_mid - zc| <= half-extent of the widest camera seeing the column
+        zc = ground_ego + CAMERA_HEIGHT
+        c_lo = np.ceil(self._kidx(zc - self.cam_half, Z) - 0.5).astype(np.int32)
+        c_hi = np.floor(self._kidx(zc + self.cam_half, Z) - 0.5).astype(np.int32)
+        c_hi = np.where(self.cam_half > 0, c_hi, -1)
+        cam_w = lidar_w & _range_bits(c_lo, c_hi, Z)
+        return _unpack(lidar_w, Z), _unpack(cam_w, Z)
+
+    def _kidx(self, z: np.ndarray, Z: int) -> np.ndarray:
+        """Metric height -> fractional voxel index, clipped: the unit of every threshold in :meth:`masks`.
+
+        (No NaN can reach here: every input is finite or a same-signed infinity.)"""
+        inv = 1.0 / self.vz
+        return np.clip((z - self.zmin) * inv, -2.0, Z + 2.0)
+
+    def _floor_ceiling(self, occ_w: np.ndarray, zs: float, Z: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per column the *floor* (top of the occupied run reaching down to sensor height ``zs``,
+        -inf if none) and the *ceiling* (bottom of what hangs above it, +inf if nothing), float32."""
         full = (1 << Z) - 1
         high, low = _HIGH_BIT, _LOW_BIT
         # the occupied run that reaches down to the sensor height: its top is the floor
@@ -311,6 +346,12 @@ class FrameRenderer:
         floor_z = np.where(has_below, self.zmin + run_top * self.vz, -np.inf).astype(np.float32)
         above = occ_w & ~((1 << run_top) - 1)
         ceil_z = np.where(above > 0, self.zmin + low[above] * self.vz, np.inf).astype(np.float32)
+        return floor_z, ceil_z
+
+    def _lidar_bits(self, floor_z: np.ndarray, ceil_z: np.ndarray, occ_w: np.ndarray, zs: float, Z: int) -> np.ndarray:
+        """Per column the bit mask of voxels the lidar observes: between the horizon and the overhang
+        of the rays before it, inside the vertical field of view and range, on a ray that goes on
+        to hit something (or occupied)."""
         # rays (R, A): floor / ceiling elevation slopes, running horizon / overhang along range
         fz = np.concatenate([floor_z.ravel(), np.float32([-np.inf])])[self.ray_flat]
         cz = np.concatenate([ceil_z.ravel(), np.float32([np.inf])])[self.ray_flat]
@@ -328,31 +369,18 @@ class FrameRenderer:
         FF = far_floor[rh, a]
         FC = far_ceil[rh, a]
         r = self.col_r
-        inv = 1.0 / self.vz
-
-        def kidx(z: np.ndarray) -> np.ndarray:  # metric height -> fractional voxel index, clipped
-            # (no NaN can reach here: every input is finite or a same-signed infinity)
-            return np.clip((z - self.zmin) * inv, -2.0, Z + 2.0)
-
         with np.errstate(invalid="ignore"):
             # lowest visible voxel: z_hi(k) > zs + max(H, tan(down)) r  <=>  k >= floor(kidx)
-            k_lo = np.floor(kidx(zs + np.maximum(H, self.tan_down) * r)).astype(np.int32)
+            k_lo = np.floor(self._kidx(zs + np.maximum(H, self.tan_down) * r, Z)).astype(np.int32)
             # highest visible voxel: z_lo(k) < zs + min(O, tan(up)) r  <=>  k <= ceil(kidx) - 1
-            k_hi = np.ceil(kidx(zs + np.minimum(O, self.tan_up) * r)).astype(np.int32) - 1
+            k_hi = np.ceil(self._kidx(zs + np.minimum(O, self.tan_up) * r, Z)).astype(np.int32) - 1
             # the ray goes on to hit a floor (z_lo(k) <= zs + FF r) or a ceiling (z_hi(k) >= zs + FC r)
-            k_hf = np.floor(kidx(zs + FF * r)).astype(np.int32)
-            k_hc = np.ceil(kidx(zs + FC * r)).astype(np.int32) - 1
+            k_hf = np.floor(self._kidx(zs + FF * r, Z)).astype(np.int32)
+            k_hc = np.ceil(self._kidx(zs + FC * r, Z)).astype(np.int32) - 1
         k_hi = np.where(r <= LIDAR["max_range"], k_hi, -1)
         vis_w = _range_bits(k_lo, k_hi, Z)
         hit_w = _range_bits(np.zeros_like(k_hf), k_hf, Z) | _range_bits(k_hc, np.full_like(k_hc, Z - 1), Z) | occ_w
-        lidar_w = vis_w & hit_w
-        # cameras: |z_mid - zc| <= half-extent of the widest camera seeing the column
-        zc = ground_ego + CAMERA_HEIGHT
-        c_lo = np.ceil(kidx(zc - self.cam_half) - 0.5).astype(np.int32)
-        c_hi = np.floor(kidx(zc + self.cam_half) - 0.5).astype(np.int32)
-        c_hi = np.where(self.cam_half > 0, c_hi, -1)
-        cam_w = lidar_w & _range_bits(c_lo, c_hi, Z)
-        return _unpack(lidar_w, Z), _unpack(cam_w, Z)
+        return vis_w & hit_w
 
 
 _GATHER_BITS = np.uint64(0x0102040810204080)  # multiplying 8 bytes of 0/1 by this gathers them in the top byte

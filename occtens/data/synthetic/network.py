@@ -124,21 +124,26 @@ def _crossing(a: Street, b: Street) -> tuple[float, float]:
     return x, y
 
 
-def make_network(rng: np.random.Generator, half_extent: float = 700.0) -> Network:
-    """Draw a street grid covering [-half_extent, half_extent]^2 (the ego starts near the origin)."""
+def _street_bases(rng: np.random.Generator, half_extent: float) -> list[float]:
+    """Centre-line offsets of one direction's streets: irregular blocks of 75-140 m from near 0 outwards."""
+    pos = [float(rng.uniform(-30.0, 30.0))]
+    while pos[-1] < half_extent:
+        pos.append(pos[-1] + float(rng.uniform(75.0, 140.0)))
+    p = pos[0]
+    while p > -half_extent:
+        p -= float(rng.uniform(75.0, 140.0))
+        pos.insert(0, p)
+    return pos
+
+
+def _draw_streets(rng: np.random.Generator, half_extent: float) -> list[Street]:
+    """Every street of the network, along x first, then along y, ids in that order."""
     streets: list[Street] = []
     for axis in (0, 1):
         # streets of one direction share a tilt (so they never cross each other inside the
         # network), up to ~9 degrees, different for the other direction: skewed intersections
         tilt = float(rng.uniform(-0.16, 0.16)) if rng.random() < 0.7 else 0.0
-        pos = [float(rng.uniform(-30.0, 30.0))]
-        while pos[-1] < half_extent:
-            pos.append(pos[-1] + float(rng.uniform(75.0, 140.0)))
-        p = pos[0]
-        while p > -half_extent:
-            p -= float(rng.uniform(75.0, 140.0))
-            pos.insert(0, p)
-        for b in pos:
+        for b in _street_bases(rng, half_extent):
             curvy = rng.random() < 0.4
             lanes = 2 if rng.random() < 0.45 else 1
             median = float(rng.uniform(1.5, 4.0)) if (lanes == 2 and rng.random() < 0.5) else 0.0
@@ -160,6 +165,28 @@ def make_network(rng: np.random.Generator, half_extent: float = 700.0) -> Networ
                     tilt=tilt + float(rng.uniform(-0.02, 0.02)) if tilt else 0.0,
                 )
             )
+    return streets
+
+
+def _index_crossings(net: Network) -> None:
+    """Fill ``net.cross_u`` / ``net.cross_sid``: per street its crossings sorted along it, for route lookups."""
+    streets = net.streets
+    for s in streets:
+        us, ids = [], []
+        for other in streets:
+            if other.axis == s.axis:
+                continue
+            x, y = net.crossings[net.key(s.sid, other.sid)]
+            us.append(x if s.axis == 0 else y)
+            ids.append(other.sid)
+        order = np.argsort(us)
+        net.cross_u[s.sid] = np.asarray(us)[order]
+        net.cross_sid[s.sid] = np.asarray(ids)[order]
+
+
+def make_network(rng: np.random.Generator, half_extent: float = 700.0) -> Network:
+    """Draw a street grid covering [-half_extent, half_extent]^2 (the ego starts near the origin)."""
+    streets = _draw_streets(rng, half_extent)
     crossings: dict[tuple[int, int], tuple[float, float]] = {}
     cycle: dict[tuple[int, int], float] = {}
     offset: dict[tuple[int, int], float] = {}
@@ -177,17 +204,7 @@ def make_network(rng: np.random.Generator, half_extent: float = 700.0) -> Networ
             # the wider street gets the longer green
             split[k] = float(np.clip(0.5 + 0.13 * np.sign(a.lanes - b.lanes) + rng.uniform(-0.05, 0.05), 0.3, 0.7))
     net = Network(streets, crossings, cycle, offset, split)
-    for s in streets:
-        us, ids = [], []
-        for other in streets:
-            if other.axis == s.axis:
-                continue
-            x, y = crossings[net.key(s.sid, other.sid)]
-            us.append(x if s.axis == 0 else y)
-            ids.append(other.sid)
-        order = np.argsort(us)
-        net.cross_u[s.sid] = np.asarray(us)[order]
-        net.cross_sid[s.sid] = np.asarray(ids)[order]
+    _index_crossings(net)
     return net
 
 
@@ -268,6 +285,107 @@ def _lateral_wobble(xy: np.ndarray, w: np.ndarray) -> np.ndarray:
     return np.stack([-t[:, 1], t[:, 0]], -1) * off[:, None]
 
 
+def _next_crossing(net: Network, st: Street, d: int, cur_u: float) -> tuple[float, Street, tuple[int, int]] | None:
+    """The next intersection along ``st`` in direction ``d`` more than 14 m ahead of ``cur_u``:
+    (its u on ``st``, the crossing street, the intersection key); None at the network's edge."""
+    cu = net.cross_u[st.sid]
+    ahead = np.nonzero((cu - cur_u) * d > 14.0)[0]
+    if len(ahead) == 0:
+        return None
+    j = ahead[0] if d > 0 else ahead[-1]
+    other = net.street(int(net.cross_sid[st.sid][j]))
+    return float(cu[j]), other, net.key(st.sid, other.sid)
+
+
+def _stop_and_entry(st: Street, other: Street, d: int, u_c: float, act: int) -> tuple[float, float]:
+    """Where on ``st`` the stop line of the intersection at ``u_c`` is, and where a turn (``act`` != 0)
+    leaves the lane for its arc (going straight the approach runs to the centre ``u_c``)."""
+    half_other = max(other.edge(1), other.edge(-1))
+    u_stop = u_c - d * (half_other + other.verge + 1.5)
+    u_entry = u_c - d * (half_other + 2.0) if act != 0 else u_c
+    return u_stop, u_entry
+
+
+def _choose_turn(rng: np.random.Generator, heading: float, pos: np.ndarray, pull_radius: float, turn_p: float) -> int:
+    """Draw what to do at an intersection at ``pos``: 0 straight, 1 left, -1 right.
+
+    Beyond ``pull_radius`` from the origin the choices that head back toward it are weighted
+    up (and those heading away down), so routes stay inside the rasterized window.
+    """
+    options = [(0, 1.0 - turn_p), (1, turn_p / 2), (-1, turn_p / 2)]  # 1 = left, -1 = right
+    r = float(np.hypot(*pos))
+    weights = []
+    for act, w in options:
+        nh = heading + act * np.pi / 2
+        if r > pull_radius:
+            toward = -(np.cos(nh) * pos[0] + np.sin(nh) * pos[1]) / r
+            w *= 5.0 if toward > 0.3 else (0.15 if toward < -0.3 else 1.0)
+        weights.append(w)
+    wts = np.asarray(weights) / sum(weights)
+    return options[int(rng.choice(3, p=wts))][0]
+
+
+def _target_lane(rng: np.random.Generator, st: Street, act: int, lane: int, lane_change_p: float) -> int:
+    """The lane to be in at the intersection: right turns leave from the outer lane, left turns
+    from the inner one; going straight on a 2-lane street sometimes changes lanes."""
+    if act == 0:
+        if st.lanes > 1 and rng.random() < lane_change_p:
+            return 1 - lane
+        return lane
+    return st.lanes - 1 if act == -1 else 0
+
+
+def _approach(
+    rng: np.random.Generator, st: Street, d: int, cur_u: float, u_entry: float, lane: int, off: float, tgt: int,
+) -> tuple[np.ndarray, int, float, int | None]:
+    """Dense points from ``cur_u`` to ``u_entry`` along ``st``, changing to lane ``tgt`` on the way
+    when the stretch is long enough (> 36 m) for a lane change.
+
+    Returns (points, lane, lateral offset at the end, index of the lane change's middle point
+    within the points or None when there was none).
+    """
+    seg_len = abs(u_entry - cur_u)
+    new_off = st.lane_offset(d, tgt)
+    if tgt != lane and seg_len > 36.0:
+        lc_len = float(rng.uniform(22.0, 32.0))
+        lc_start = cur_u + d * float(rng.uniform(5.0, max(5.5, seg_len - lc_len - 8.0)))
+        seg = _segment(st, d, cur_u, u_entry, off, new_off, lc_start, lc_len)
+        us_ = np.linspace(cur_u, u_entry, len(seg))
+        return seg, tgt, new_off, int(np.argmin(np.abs(us_ - lc_start)))
+    return _segment(st, d, cur_u, u_entry, off, off, 0.0, 1.0), lane, off, None
+
+
+def _stop_index(cur_u: float, u_entry: float, u_stop: float, d: int, n: int) -> int | None:
+    """Index of the stop line among the ``n`` approach points from ``cur_u`` to ``u_entry``: the point
+    closest to ``u_stop``; None when the stop line is not ahead of ``cur_u`` (already passed)."""
+    if (u_stop - cur_u) * d > 0:
+        return int(np.argmin(np.abs(np.linspace(cur_u, u_entry, n) - u_stop)))
+    return None
+
+
+def _turn_arc(
+    st: Street, other: Street, d: int, act: int, off: float, crossing: tuple[float, float], p0: np.ndarray,
+) -> tuple[np.ndarray, int, int, float, float]:
+    """The curve from ``p0`` (the entry into the intersection) onto ``other``'s target lane.
+
+    Returns (arc points, new direction, new lane, u where the arc leaves the intersection, new
+    lateral offset). The arc is a quadratic Bezier whose control point is where the incoming lane
+    line meets the outgoing one.
+    """
+    cx, cy = crossing
+    nd = (d if act == 1 else -d) if st.axis == 0 else (-d if act == 1 else d)
+    nlane = other.lanes - 1 if act == -1 else 0
+    u_c_other = cy if other.axis == 1 else cx
+    half_this = max(st.edge(1), st.edge(-1))
+    u_exit = u_c_other + nd * (half_this + 2.0)
+    n_off = other.lane_offset(nd, nlane)
+    p2 = other.to_world(np.array([u_exit]), other.centre(np.array([u_exit])) + n_off)[0]
+    # control point: where the incoming lane line meets the outgoing lane line
+    u_ctrl = float(other.centre(u_c_other)) + n_off  # the outgoing lane's cross coordinate
+    p1 = st.to_world(np.array([u_ctrl]), st.centre(np.array([u_ctrl])) + off)[0]
+    return _bezier(p0, p1, p2), nd, nlane, u_exit, n_off
+
+
 def build_route(
     net: Network,
     rng: np.random.Generator,
@@ -298,76 +416,29 @@ def build_route(
     cur_u = u0
     off = st.lane_offset(d, lane)
     while total < length:
-        cu = net.cross_u[st.sid]
-        ahead = np.nonzero((cu - cur_u) * d > 14.0)[0]
-        if len(ahead) == 0:  # edge of the network: run straight out
+        nxt = _next_crossing(net, st, d, cur_u)
+        if nxt is None:  # edge of the network: run straight out
             end = cur_u + d * (length - total + 10)
-            seg = _segment(st, d, cur_u, end, off, off, 0.0, 1.0)
-            pts.append(seg)
+            pts.append(_segment(st, d, cur_u, end, off, off, 0.0, 1.0))
             break
-        j = ahead[0] if d > 0 else ahead[-1]
-        u_c = float(cu[j])
-        other = net.street(int(net.cross_sid[st.sid][j]))
-        key = net.key(st.sid, other.sid)
+        u_c, other, key = nxt
         cx, cy = net.crossings[key]
-        pos = np.array([cx, cy])
-        # choose straight / left / right
-        h = st.heading(d)
-        options = [(0, 1.0 - turn_p), (1, turn_p / 2), (-1, turn_p / 2)]  # 1 = left, -1 = right
-        r = float(np.hypot(*pos))
-        weights = []
-        for act, w in options:
-            nh = h + act * np.pi / 2
-            if r > pull_radius:
-                toward = -(np.cos(nh) * pos[0] + np.sin(nh) * pos[1]) / r
-                w *= 5.0 if toward > 0.3 else (0.15 if toward < -0.3 else 1.0)
-            weights.append(w)
-        wts = np.asarray(weights) / sum(weights)
-        act = options[int(rng.choice(3, p=wts))][0]
-        half_other = max(other.edge(1), other.edge(-1))
-        u_stop = u_c - d * (half_other + other.verge + 1.5)
-        # target lane
-        if act == 0:
-            tgt = lane
-            if st.lanes > 1 and rng.random() < lane_change_p:
-                tgt = 1 - lane
-        else:
-            tgt = st.lanes - 1 if act == -1 else 0
-        u_entry = u_c - d * (half_other + 2.0) if act != 0 else u_c
-        seg_len = abs(u_entry - cur_u)
-        new_off = st.lane_offset(d, tgt)
-        if tgt != lane and seg_len > 36.0:
-            lc_len = float(rng.uniform(22.0, 32.0))
-            lc_start = cur_u + d * float(rng.uniform(5.0, max(5.5, seg_len - lc_len - 8.0)))
-            seg = _segment(st, d, cur_u, u_entry, off, new_off, lc_start, lc_len)
-            lane, off = tgt, new_off
-            us_ = np.linspace(cur_u, u_entry, len(seg))
-            events.append(("lane_change", npts + int(np.argmin(np.abs(us_ - lc_start)))))
-        else:
-            seg = _segment(st, d, cur_u, u_entry, off, off, 0.0, 1.0)
-        # stop line: the dense point closest to u_stop
-        us_seg = np.linspace(cur_u, u_entry, len(seg))
-        if (u_stop - cur_u) * d > 0:
-            marks.append((npts + int(np.argmin(np.abs(us_seg - u_stop))), key, st.axis))
+        act = _choose_turn(rng, st.heading(d), np.array([cx, cy]), pull_radius, turn_p)
+        u_stop, u_entry = _stop_and_entry(st, other, d, u_c, act)
+        tgt = _target_lane(rng, st, act, lane, lane_change_p)
+        seg, lane, off, lc_at = _approach(rng, st, d, cur_u, u_entry, lane, off, tgt)
+        if lc_at is not None:
+            events.append(("lane_change", npts + lc_at))
+        stop_at = _stop_index(cur_u, u_entry, u_stop, d, len(seg))
+        if stop_at is not None:
+            marks.append((npts + stop_at, key, st.axis))
         pts.append(seg)
         npts += len(seg)
-        total += seg_len
+        total += abs(u_entry - cur_u)
         if act == 0:
             cur_u = u_entry
             continue
-        # turn onto `other`
-        nd = (d if act == 1 else -d) if st.axis == 0 else (-d if act == 1 else d)
-        nlane = other.lanes - 1 if act == -1 else 0
-        u_c_other = cy if other.axis == 1 else cx
-        half_this = max(st.edge(1), st.edge(-1))
-        u_exit = u_c_other + nd * (half_this + 2.0)
-        p0 = seg[-1]
-        n_off = other.lane_offset(nd, nlane)
-        p2 = other.to_world(np.array([u_exit]), other.centre(np.array([u_exit])) + n_off)[0]
-        # control point: where the incoming lane line meets the outgoing lane line
-        u_ctrl = float(other.centre(u_c_other)) + n_off  # the outgoing lane's cross coordinate
-        p1 = st.to_world(np.array([u_ctrl]), st.centre(np.array([u_ctrl])) + off)[0]
-        arc = _bezier(p0, p1, p2)
+        arc, nd, nlane, u_exit, n_off = _turn_arc(st, other, d, act, off, (cx, cy), seg[-1])
         events.append(("left" if act == 1 else "right", npts))
         pts.append(arc[1:])
         npts += len(arc) - 1
