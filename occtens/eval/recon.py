@@ -34,9 +34,14 @@ def evaluate_recon(model, frames, batch_size: int = 1, num_workers: int = 0, dev
     """Reconstruction metrics of ``model`` (a SceneTokenizer) over ``frames`` (an OccFrames dataset).
 
     Returns ``miou``, ``miou_present``, ``iou`` (percent, floats), ``per_class_iou`` {name: percent},
-    ``codebook_usage`` (per-scale usage fraction, perplexity, codes used), ``num_frames``,
-    ``seconds``. ``camera_mask`` counts only voxels with ``mask_camera`` = 1 (the dataset must load
-    masks). ``max_frames`` evaluates the first N frames (a quick look; the full split is the number).
+    ``class_present`` {name: bool}, ``classes_present`` / ``classes_absent`` (the names, in class
+    order), ``gt_voxels`` / ``pred_voxels`` {name: voxels of the class in the ground truth / in
+    the reconstruction}, ``absent_class_fp`` {name: voxels predicted as a class the ground truth
+    does not hold}, ``codebook_usage`` (per-scale usage fraction, perplexity, codes used),
+    ``num_frames``, ``seconds``. A class absent from the frames scores 100 in ``per_class_iou``
+    and ``miou`` (the metric's convention); ``miou_present`` leaves them out.
+    ``camera_mask`` counts only voxels with ``mask_camera`` = 1 (the dataset must load masks).
+    ``max_frames`` evaluates the first N frames (a quick look; the full split is the number).
     """
 
 
@@ -72,12 +77,19 @@ def evaluate_recon(model, frames, batch_size: int = 1, num_workers: int = 0, dev
     iou.all_reduce()
     usage.all_reduce()
     res = iou.compute()
+    tp, fp, _ = iou.tp_fp_fn()
     return {
         "miou": res["miou"][0],
         "miou_present": res["miou_present"][0],
         "iou": res["iou"][0],
         "per_class_iou": {k: v[0] for k, v in res["per_class_iou"].items()},
         "class_present": {k: v[0] for k, v in res["class_present"].items()},
+        "classes_present": [k for k, v in res["class_present"].items() if v[0]],
+        "classes_absent": [k for k, v in res["class_present"].items() if not v[0]],
+        "gt_voxels": {k: v[0] for k, v in res["gt_voxels"].items()},
+        "absent_class_fp": {k: v[0] for k, v in res["absent_class_fp"].items()},
+        "pred_voxels": {name: int(tp[0, c] + fp[0, c]) for c, name in enumerate(grid.class_names)
+                        if c != grid.free_index},
         "codebook_usage": usage.compute(),
         "num_frames": n,
         "voxels": res["voxels"][0],
@@ -129,6 +141,9 @@ def cmd_recon(args: argparse.Namespace) -> int:
             print(f"recon [{args.split}, {rep['num_frames']} frames]: miou={rep['miou']:.2f} "
                   f"(present classes only: {rep['miou_present']:.2f}) iou={rep['iou']:.2f} "
                   f"codebook usage={cu['usage_all']:.3f} ({cu['codes_used_all']}/{cu['codebook_size']}); wrote {out}")
+            absent = rep["classes_absent"]
+            print(f"classes present ({len(rep['classes_present'])}/{len(rep['class_present'])})"
+                  + (f"; absent, left out of the present-class mIoU: {', '.join(absent)}" if absent else ""))
     finally:
         shutdown_distributed()
     return 0
