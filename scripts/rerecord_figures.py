@@ -4,7 +4,7 @@
 
 For a change of the *code* that moves the figures of unchanged weights (a fix of the generation
 loop, say): every figure set of ``MANIFEST.json`` is measured again on its recorded windows and
-frames (``occtens.shipped.evaluate_figures``, what ``tests/test_shipped_figures.py`` re-measures),
+frames (``occtens.shipped.evaluate_figures``, what ``tests/shipped/test_shipped_figures.py`` re-measures),
 its forecasting and planning figures are replaced, the old ones kept under ``"previous"`` with
 ``--why``, and the manifest is rewritten atomically. The weights, their checksums and the
 reconstruction figures stay as they are (a changed recon figure means changed weights or

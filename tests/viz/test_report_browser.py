@@ -3,7 +3,7 @@
 The page is opened from disk (file://) through the Chrome DevTools protocol (playwright driving
 the distribution's chromium: playwright's own browser download is not used), which reports
 what ``chromium --dump-dom`` cannot: console errors, uncaught exceptions and failed loads.
-:func:`check_page` is shared with the demo's end-to-end test (tests/test_cli_demo.py).
+:func:`check_page` is shared with the demo's end-to-end test (tests/cli/test_cli_demo.py).
 The test is skipped only when no chromium is installed (scripts/setup.sh installs it).
 """
 

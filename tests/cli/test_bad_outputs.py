@@ -1,6 +1,6 @@
 """Outputs never overwrite what the user owns.
 
-Each refusal runs the ``occtens`` command line as tests/test_bad_inputs.py does: exit 1 with one
+Each refusal runs the ``occtens`` command line as tests/cli/test_bad_inputs.py does: exit 1 with one
 line on stderr, exactly the expected exception and message under ``--debug``, and the whole test
 folder hashed before and after (nothing written, nothing removed). The commands that write a
 folder (forecast, synth) write it beside its place and rename it when complete: a failure leaves
@@ -32,7 +32,7 @@ from occtens.data.labels import load_labels
 from occtens.data.readers import read_occ3d
 from occtens.io import OUTPUT_MARKER, OutputError, output_marker
 
-from .data.conftest import TINY, write_occ3d_layout
+from ..data.conftest import TINY, write_occ3d_layout
 from .test_bad_inputs import Workspace, _snapshot
 
 FORECAST_FILES = {"annotations.json", "gts", "forecast.npz", "forecast.png", "forecast.gif", OUTPUT_MARKER}
@@ -60,7 +60,7 @@ class _FakeWorld:
 
 @pytest.fixture
 def ws(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Workspace:
-    """A Workspace (tests/test_bad_inputs.py) run from tmp/cwd, its forecasts by :class:`_FakeWorld`."""
+    """A Workspace (tests/cli/test_bad_inputs.py) run from tmp/cwd, its forecasts by :class:`_FakeWorld`."""
     (tmp_path / "cwd").mkdir()
     monkeypatch.chdir(tmp_path / "cwd")
     monkeypatch.setattr(world_cli, "load_predictor", lambda *a, **k: _FakeWorld())
@@ -223,7 +223,7 @@ def tiny_world(tmp_path_factory) -> tuple[Path, Path]:
     """A real tiny world model (4 steps of the tiny preset on a tiny index): (index, world run)."""
     from occtens.presets import get_preset
 
-    from .train.train_tiny_data import make_tiny_index
+    from ..train.train_tiny_data import make_tiny_index
 
     root = tmp_path_factory.mktemp("tiny_world")
     index = make_tiny_index(root / "data", get_preset("tiny").tokenizer.grid_spec(), train_scenes=2, val_scenes=1,

@@ -35,7 +35,7 @@ from occtens.data.safe_pickle import ALLOWED_GLOBALS, UnsafePickleError, loads_p
 from occtens.io import OutputError, UnsafePathError, safe_component, safe_relpath
 from occtens.pretrained import CheckpointError
 
-from .data.conftest import TINY, write_occ3d_layout
+from ..data.conftest import TINY, write_occ3d_layout
 
 
 # ------------------------------------------------------------------ expectations
@@ -468,7 +468,7 @@ class _Stop(Exception):
 
 def test_synth_force_replaces_the_folder_whole(tmp_path, monkeypatch):
     """An earlier synth output is replaced whole: the new set is written into an empty folder (no
-    old file beside it); a run that fails leaves the old output as it was (tests/test_bad_outputs.py)."""
+    old file beside it); a run that fails leaves the old output as it was (tests/cli/test_bad_outputs.py)."""
     import occtens.data.synthetic.generate as gen
     from occtens.io import write_output_marker
 

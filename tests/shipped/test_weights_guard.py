@@ -31,13 +31,13 @@ from occtens.world.config import WorldConfig
 from occtens.world.model import TENSFormer
 from occtens.world.predictor import load_world
 
-_spec = importlib.util.spec_from_file_location("world_fixtures", Path(__file__).parent / "world" / "conftest.py")
+_spec = importlib.util.spec_from_file_location("world_fixtures", Path(__file__).parents[1] / "world" / "conftest.py")
 _world_fixtures = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(_world_fixtures)
 tiny_runs = _world_fixtures.tiny_runs
 tiny_world_run = _world_fixtures.tiny_world_run
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SHIPPED = REPO / "weights" / "cpu"
 
 

@@ -31,7 +31,7 @@ import pytest
 
 from occtens.cli import build_parser
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DOCS = [REPO / "README.md", REPO / "benchmarks" / "README.md", *sorted((REPO / "docs").glob("*.md"))]
 
 # (file name, line prefix) -> why the line is not checked here

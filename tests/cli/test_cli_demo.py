@@ -10,7 +10,7 @@ from PIL import Image
 
 from occtens.cli import build_parser, main
 
-sys.path.insert(0, str(Path(__file__).resolve().parent / "viz"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "viz"))
 from test_report_browser import assert_page_sound, check_page, require_chromium  # noqa: E402
 
 

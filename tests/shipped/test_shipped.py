@@ -22,7 +22,7 @@ from occtens.shipped import (EXPORT_FILES, MANIFEST_FILE, TOLERANCE, ShippedWeig
 from occtens.world import load_predictor
 
 # the tiny index / tokenizer / world-run fixtures of tests/world/conftest.py, shared rather than rebuilt
-_spec = importlib.util.spec_from_file_location("world_fixtures", Path(__file__).parent / "world" / "conftest.py")
+_spec = importlib.util.spec_from_file_location("world_fixtures", Path(__file__).parents[1] / "world" / "conftest.py")
 _world_fixtures = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(_world_fixtures)
 tiny_runs = _world_fixtures.tiny_runs

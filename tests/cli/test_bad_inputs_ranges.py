@@ -1,4 +1,4 @@
-"""Inputs in range or refused, in the style of ``tests/test_bad_inputs.py``.
+"""Inputs in range or refused, in the style of ``tests/cli/test_bad_inputs.py``.
 
 Every case runs the ``occtens`` command line. A refusal exits 1 with one line on stderr and, with
 ``--debug``, raises exactly the expected exception with the expected message; an argparse refusal
@@ -33,7 +33,7 @@ from occtens.io import printable
 from occtens.tokenizer.motion import MotionTokenizer
 
 from .test_bad_inputs import Lists, Raises, Usage, Workspace, _snapshot
-from .world.conftest import tiny_runs, tiny_world_run  # noqa: F401 (fixtures)
+from ..world.conftest import tiny_runs, tiny_world_run  # noqa: F401 (fixtures)
 
 EVAL_KINDS = ("forecast", "planning", "control", "longterm")
 
@@ -107,7 +107,7 @@ CASES: dict[str, Callable[[Workspace], tuple[list[str], "Raises | Lists | Usage"
 
 
 def _run_case(argv: list[str], expect, ws: Workspace, capsys, extra_roots: tuple[Path, ...] = ()) -> None:
-    """The checks of tests/test_bad_inputs.py: exit code, one line, exact exception, nothing changed."""
+    """The checks of tests/cli/test_bad_inputs.py: exit code, one line, exact exception, nothing changed."""
     roots = (ws.base, *extra_roots)
     before = [_snapshot(r, ws.out) for r in roots]
     capsys.readouterr()
