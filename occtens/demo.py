@@ -364,8 +364,10 @@ def _scene_stages(out: Path, s: DemoSettings, world_dir: Path, val_scenes: list[
         for name, motion in commands.items():
             traj = atomic_write_json(figs / f"steer_{name}.json", {"motion": motion.tolist(), "command": name,
                                                                   "scene": scene0})
+            # the commands are the ground truth's motion turned or shifted (as eval control makes them),
+            # which can leave the motion tokenizer's range: clipped as eval control does, and said so
             r.occtens(["forecast", "--checkpoint", world_dir, "--data", index, "--scene", scene0, "--start", "0",
-                       "--steps", "6", "--trajectory", traj, "--out", figs / f"steer_{name}"])
+                       "--steps", "6", "--trajectory", traj, "--clip-commands", "--out", figs / f"steer_{name}"])
 
     anim_out = tuple(figs / f"forecast_{sc}" / "forecast.gif" for sc in shown) + tuple(
         figs / f"steer_{name}" / "forecast.gif" for name in STEERED)
