@@ -26,8 +26,9 @@ Public API (contracts 7 and 10)::
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from occtens.lazy import lazy_exports
 
 if TYPE_CHECKING:
     from occtens.tokenizer.config import TokenizerConfig, TokenizerLossConfig, TokenizerRecipe, MotionTokenizerConfig
@@ -56,13 +57,4 @@ _EXPORTS = {
 __all__ = list(_EXPORTS)
 
 
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
