@@ -355,27 +355,7 @@ def test_bad_input(name, tmp_path, monkeypatch, capsys):
     (tmp_path / "cwd").mkdir()
     monkeypatch.chdir(tmp_path / "cwd")  # a relative write would land here, outside out/
     argv, expect = CASES[name](ws)
-    before = _snapshot(tmp_path, ws.out)
-    capsys.readouterr()
-    if isinstance(expect, Usage):
-        with pytest.raises(SystemExit) as ei:
-            main(argv)
-        assert ei.value.code == 2
-        assert re.search(expect.match, capsys.readouterr().err)
-    elif isinstance(expect, Lists):
-        assert main(argv) == 1
-        listed = capsys.readouterr().out
-        for pattern in (expect.match, *expect.also):
-            assert re.search(pattern, listed), f"{pattern!r} not listed in:\n{listed}"
-    else:
-        assert main(argv) == 1
-        err = capsys.readouterr().err
-        assert len(err.strip().splitlines()) == 1 and err.startswith("occtens "), err
-        with pytest.raises(expect.error, match=expect.match) as ei:
-            main(["--debug", *argv])
-        assert type(ei.value) is expect.error, f"{type(ei.value).__name__}: {ei.value}"
-        assert not [p for p in ws.out.rglob("*") if p.is_file()], "a refused command left a file in out/"
-    assert _snapshot(tmp_path, ws.out) == before, "a file outside out/ was written or changed"
+    run_case(argv, expect, ws, capsys, roots=(tmp_path,))
 
 
 def test_the_table_covers_at_least_thirty_kinds():
@@ -492,3 +472,31 @@ def test_outputs_that_are_new_files_are_written(tmp_path):
     ws = Workspace(tmp_path)
     assert main(["check-data", str(ws.index()), "--quiet", "--json", str(ws.out / "p.json")]) == 0
     assert json.loads((ws.out / "p.json").read_text())["problems"] == []
+
+
+def run_case(argv: list[str], expect, ws, capsys, roots) -> None:
+    """The checks every refusal gets: a usage error exits 2 naming the problem; a listing exits 1
+    with each pattern listed; any other refusal exits 1 with one line and raises exactly
+    ``expect.error`` under --debug, leaving no file in out/; and nothing under ``roots`` (outside
+    out/) is written or changed."""
+    before = [_snapshot(r, ws.out) for r in roots]
+    capsys.readouterr()
+    if isinstance(expect, Usage):
+        with pytest.raises(SystemExit) as ei:
+            main(argv)
+        assert ei.value.code == 2
+        assert re.search(expect.match, capsys.readouterr().err)
+    elif isinstance(expect, Lists):
+        assert main(argv) == 1
+        listed = capsys.readouterr().out
+        for pattern in (expect.match, *expect.also):
+            assert re.search(pattern, listed), f"{pattern!r} not listed in:\n{listed}"
+    else:
+        assert main(argv) == 1
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and err.startswith("occtens "), err
+        with pytest.raises(expect.error, match=expect.match) as ei:
+            main(["--debug", *argv])
+        assert type(ei.value) is expect.error, f"{type(ei.value).__name__}: {ei.value}"
+        assert not [p for p in ws.out.rglob("*") if p.is_file()], "a refused command left a file in out/"
+    assert [_snapshot(r, ws.out) for r in roots] == before, "a file outside out/ was written or changed"

@@ -32,7 +32,7 @@ from occtens.eval.loop import EvalConfig
 from occtens.io import printable
 from occtens.tokenizer.motion import MotionTokenizer
 
-from .test_bad_inputs import Lists, Raises, Usage, Workspace, _snapshot
+from .test_bad_inputs import Lists, Raises, Usage, Workspace, _snapshot, run_case
 from ..world.conftest import tiny_runs, tiny_world_run  # noqa: F401 (fixtures)
 
 EVAL_KINDS = ("forecast", "planning", "control", "longterm")
@@ -108,28 +108,7 @@ CASES: dict[str, Callable[[Workspace], tuple[list[str], "Raises | Lists | Usage"
 
 def _run_case(argv: list[str], expect, ws: Workspace, capsys, extra_roots: tuple[Path, ...] = ()) -> None:
     """The checks of tests/cli/test_bad_inputs.py: exit code, one line, exact exception, nothing changed."""
-    roots = (ws.base, *extra_roots)
-    before = [_snapshot(r, ws.out) for r in roots]
-    capsys.readouterr()
-    if isinstance(expect, Usage):
-        with pytest.raises(SystemExit) as ei:
-            main(argv)
-        assert ei.value.code == 2
-        assert re.search(expect.match, capsys.readouterr().err)
-    elif isinstance(expect, Lists):
-        assert main(argv) == 1
-        listed = capsys.readouterr().out
-        for pattern in (expect.match, *expect.also):
-            assert re.search(pattern, listed), f"{pattern!r} not listed in:\n{listed}"
-    else:
-        assert main(argv) == 1
-        err = capsys.readouterr().err
-        assert len(err.strip().splitlines()) == 1 and err.startswith("occtens "), err
-        with pytest.raises(expect.error, match=expect.match) as ei:
-            main(["--debug", *argv])
-        assert type(ei.value) is expect.error, f"{type(ei.value).__name__}: {ei.value}"
-        assert not [p for p in ws.out.rglob("*") if p.is_file()], "a refused command left a file in out/"
-    assert [_snapshot(r, ws.out) for r in roots] == before, "a file outside out/ was written or changed"
+    run_case(argv, expect, ws, capsys, roots=(ws.base, *extra_roots))
 
 
 @pytest.mark.parametrize("name", list(CASES))
