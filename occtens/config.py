@@ -58,14 +58,14 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
+        options = [a for a in args if a is not type(None)]
+        if len(options) == 1:  # X | None: X's own error says what is wrong (an unknown key, a type)
+            return _convert(options[0], value, where)
+        for a in options:
             try:
                 return _convert(a, value, where)
-            except ConfigError as e:
-                errors.append(str(e))
+            except ConfigError:
+                pass
         raise ConfigError(f"{where}: {value!r} fits none of {tp}")
     if origin is typing.Literal:
         if value not in args:
@@ -76,21 +76,31 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
             raise ConfigError(f"{where}: expected a mapping for {tp.__name__}, got {type(value).__name__}")
         return _from_dict(tp, value, where)
     if origin in (tuple, list):
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
-        if origin is tuple and args and args[-1] is not Ellipsis:
-            if len(args) != len(value):
-                raise ConfigError(f"{where}: expected {len(args)} items, got {len(value)}")
-            out = [_convert(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value))]
-        else:
-            a = args[0] if args else Any
-            out = [_convert(a, v, f"{where}[{i}]") for i, v in enumerate(value)]
-        return tuple(out) if origin is tuple else out
+        return _convert_sequence(origin, args, value, where)
     if origin is dict:
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a mapping, got {value!r}")
         kt, vt = args if args else (Any, Any)
         return {_convert(kt, k, where): _convert(vt, v, f"{where}.{k}") for k, v in value.items()}
+    return _convert_scalar(tp, value, where)
+
+
+def _convert_sequence(origin: type, args: tuple[Any, ...], value: Any, where: str) -> tuple | list:
+    """A list or tuple field: a fixed-length tuple item by item, else every item as the one item type."""
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(f"{where}: expected a list, got {value!r}")
+    if origin is tuple and args and args[-1] is not Ellipsis:
+        if len(args) != len(value):
+            raise ConfigError(f"{where}: expected {len(args)} items, got {len(value)}")
+        out = [_convert(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value))]
+    else:
+        a = args[0] if args else Any
+        out = [_convert(a, v, f"{where}[{i}]") for i, v in enumerate(value)]
+    return tuple(out) if origin is tuple else out
+
+
+def _convert_scalar(tp: Any, value: Any, where: str) -> Any:
+    """bool, int (an integral float reads as one; a bool does not), float, str, or an instance of ``tp``."""
     if tp is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{where}: expected true/false, got {value!r}")
@@ -141,6 +151,21 @@ def from_dict(cls: type[T], d: dict[str, Any]) -> T:
     return _from_dict(cls, d, "")
 
 
+def _open_sections(cls: type, d: dict[str, Any], key: str) -> None:
+    """Fill the optional sections on ``key``'s path that are None (a field ``X | None`` with X a
+    dataclass, e.g. ``world.ego_priors`` of the ``paper`` preset) with X's defaults, so that a
+    dotted override can set one field of such a section."""
+    tp: Any = cls
+    for p in key.split(".")[:-1]:
+        if not dataclasses.is_dataclass(tp) or not isinstance(d, dict) or p not in d:
+            return
+        hint = typing.get_type_hints(tp).get(p)
+        inner = [a for a in typing.get_args(hint) if dataclasses.is_dataclass(a)]
+        if d[p] is None and len(inner) == 1:
+            d[p] = to_dict(inner[0]())
+        tp, d = (inner[0] if inner else hint), d[p]
+
+
 def _set_dotted(d: dict[str, Any], key: str, value: Any) -> None:
     parts = key.split(".")
     cur = d
@@ -171,6 +196,7 @@ def apply_overrides(cfg: T, overrides: list[str] | dict[str, Any] | None) -> T:
             k, v = item.split("=", 1)
             items.append((k.strip(), yaml.safe_load(v)))
     for k, v in items:
+        _open_sections(type(cfg), d, k)
         _set_dotted(d, k, v)
     return from_dict(type(cfg), d)
 

@@ -5,7 +5,12 @@
 - :func:`cpu`: the demo preset, small enough to train the tokenizer from scratch in minutes on two
   CPU cores on the synthetic world (4 x 4 column patches folded into channels, convs only at
   50 x 50 and 25 x 25, 4096 codes of 32 dims, batch 1).
+- :func:`shipped`: the configuration of the shipped model (``weights/cpu``): ``cpu`` with the
+  long tokenizer of ``configs/cpu_long.yaml`` and the world model's 1200 steps.
 - :func:`tiny`: for tests: a 32 x 32 x 4 grid whose forward/backward runs in milliseconds.
+
+Only ``cpu`` and what derives from it have ``world.ego_priors`` (:class:`EgoPriors`, none of it in
+the paper); ``paper`` is the paper's model.
 
 Each returns a :class:`Preset` bundling the scene tokenizer (network), its training recipe, the
 motion tokenizer, the tokenizer-stage :class:`TrainConfig` and the world model's sizes. Overrides
@@ -25,9 +30,13 @@ from typing import Any, Callable
 from occtens.config import apply_overrides, load_yaml_overrides
 from occtens.tokenizer.config import MotionTokenizerConfig, TokenizerConfig, TokenizerLossConfig, TokenizerRecipe
 from occtens.train.config import TrainConfig
-from occtens.world.config import WorldConfig, WorldRecipe
+from occtens.world.config import EgoPriors, WorldConfig, WorldRecipe
 
-__all__ = ["Preset", "paper", "cpu", "tiny", "PRESET_NAMES", "get_preset"]
+__all__ = ["Preset", "paper", "cpu", "shipped", "tiny", "PRESET_NAMES", "get_preset", "CPU_EGO_PRIORS"]
+
+# every ego prior (not in the paper; each one's why: EgoPriors), the order-2 pose autoregression included
+CPU_EGO_PRIORS = EgoPriors(guidance_residual=True, tie_embeddings=True, warp_prior=True, motion_prior=True,
+                           pose_head="gaussian", motion_prior_order=2)
 
 
 @dataclass
@@ -113,20 +122,10 @@ def cpu() -> Preset:
     The world model is the paper's width (128, 4 heads) with 2 + 2 + 2 layers, trained on windows
     of 6 frames (4 history + 2 future; stack 1's context is 6 frames and slides at inference), in
     float32: on two cores a step costs roughly as much as the attention over the window's tokens,
-    whose CPU backward runs no faster in bf16 than in fp32, and both the step cost and the
-    number of steps three hours allow are in docs/experiments.md. With so few steps it starts
-    from a copy of the previous frame (``guidance_residual`` + ``tie_embeddings``: 30 steps of a
-    probe gave 9 % finest-scale token accuracy against 0.2 % without them), and from the ego-motion
-    priors (``warp_prior`` + ``motion_prior``, :mod:`occtens.world.prior`): the previous frame
-    re-rendered from the new pose and re-encoded, and constant velocity for the pose, because a
-    residual tokenizer's fine codes change almost everywhere once the ego moves (the first cpu model,
-    trained without them, stayed below copy-last: docs/experiments.md). Its pose head is ordinal
-    (``pose_head="gaussian"``, :mod:`occtens.world.pose`): the 40 training scenes do not cover every
-    speed of the val scenes (one drives 7 m per step, the fastest train scene 6), and a categorical
-    head cannot predict a bin it never saw. The head's centre is an order-2 autoregression on the
-    previous two frames' poses (``motion_prior_order=2``), fitted to the training motions before
-    the first step: on the synthetic world it predicts the next motion about twice as well as
-    constant velocity, and the offsets the head learnt in 1200 steps did not get there.
+    whose CPU backward runs no faster in bf16 than in fp32 (step costs in docs/experiments.md).
+    Three hours buy so few steps that it has every ego prior (:data:`CPU_EGO_PRIORS`: a copy of the
+    previous frame, re-rendered from the new pose, the pose at constant velocity or its fitted
+    autoregression, an ordinal pose head; why each: :class:`EgoPriors`, docs/experiments.md).
     """
     return Preset(
         name="cpu",
@@ -155,9 +154,7 @@ def cpu() -> Preset:
             num_workers=1,
         ),
         world=WorldConfig(width=128, heads=4, temporal_layers=2, spatial_layers=2, generation_layers=2, history=4,
-                          future=6, context_frames=6, guidance_residual=True, tie_embeddings=True,
-                          warp_prior=True, motion_prior=True, pose_head="gaussian",
-                          motion_prior_order=2),
+                          future=6, context_frames=6, ego_priors=CPU_EGO_PRIORS),
         world_recipe=WorldRecipe(window=6),
         world_train=TrainConfig(
             batch_size=1, lr=1e-3, min_lr_ratio=0.05, weight_decay=0.01, warmup_steps=100, max_steps=3000,
@@ -165,6 +162,24 @@ def cpu() -> Preset:
             num_workers=0,
         ),
     ).consistent()
+
+
+def shipped() -> Preset:
+    """The shipped model's configuration (``weights/cpu``; its MANIFEST.json records the commands):
+    the ``cpu`` preset with ``configs/cpu_long.yaml``'s tokenizer (the paper's six scales, a
+    512-wide hidden layer before the decoder's last conv, the hardest-voxel Lovasz subset, 15000
+    steps) and a world model trained 1200 steps. The shipped runs reached those steps over several
+    ``--resume`` invocations, each under its own ``--max-minutes``; the time caps here are the
+    recipes' own, which stop a run but do not change the schedule (stretched over ``max_steps``).
+    ``tests/world/test_world_presets.py`` checks it against the shipped files."""
+    p = cpu()
+    p.name = "shipped"
+    p.tokenizer = dataclasses.replace(p.tokenizer, scales=(1, 5, 10, 15, 20, 25), out_hidden=512)
+    loss = dataclasses.replace(p.tokenizer_recipe.loss, lovasz_select="hardest")
+    p.tokenizer_recipe = dataclasses.replace(p.tokenizer_recipe, loss=loss)
+    p.tokenizer_train = dataclasses.replace(p.tokenizer_train, max_steps=15000, max_minutes=155.0)
+    p.world_train = dataclasses.replace(p.world_train, max_steps=1200)
+    return p.consistent()
 
 
 def tiny() -> Preset:
@@ -218,7 +233,7 @@ def cpu_scales(n: int) -> Preset:
 
 
 _PRESETS: dict[str, Callable[[], Preset]] = {
-    "paper": paper, "cpu": cpu, "tiny": tiny,
+    "paper": paper, "cpu": cpu, "shipped": shipped, "tiny": tiny,
     **{f"cpu-scales{n}": functools.partial(cpu_scales, n) for n in SCALE_LISTS},
 }
 PRESET_NAMES = tuple(_PRESETS)

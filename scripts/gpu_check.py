@@ -288,7 +288,7 @@ def world_step(preset: str, device: torch.device, batch: int, precision: str) ->
     model = TENSFormer(cfg).to(device).train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     one = random_batch(cfg, recipe.window)
-    data = {k: v.repeat(batch, *([1] * (v.dim() - 1))).to(device) for k, v in one.items()}
+    data = one.map(lambda v: v.repeat(batch, *([1] * (v.dim() - 1))).to(device))
 
     def step() -> None:
         with _autocast(device, precision):

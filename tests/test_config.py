@@ -45,3 +45,29 @@ def test_refusals(tmp_path):
     p = save_config(Inner(), tmp_path / "c.json")
     with pytest.raises(ConfigError, match="expected 'Outer'"):
         load_config(Outer, p)
+
+
+@dataclass
+class WithOptional:
+    name: str = "x"
+    extra: Inner | None = None  # an optional section, absent by default
+
+
+def test_a_dotted_override_opens_an_absent_optional_section():
+    """``extra.width=16`` on a config without ``extra`` gives it one, every other field at its default;
+    the whole section can be set or removed at once too."""
+    c = apply_overrides(WithOptional(), ["extra.width=16"])
+    assert c.extra == Inner(width=16)
+    assert apply_overrides(WithOptional(), {"extra": {"scales": [1, 2]}}).extra == Inner(scales=(1, 2))
+    assert apply_overrides(c, ["extra=null"]).extra is None
+    assert apply_overrides(WithOptional(), ["extra={width: 4}"]).extra == Inner(width=4)
+    with pytest.raises(ConfigError, match="unknown key 'depth'"):
+        apply_overrides(WithOptional(), ["extra.depth=3"])
+
+
+def test_an_optional_sections_own_error_is_reported():
+    """A bad field inside an ``X | None`` section is named, not hidden behind "fits none of"."""
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['depth'\] for Inner"):
+        from_dict(WithOptional, {"extra": {"depth": 3}})
+    with pytest.raises(ConfigError, match="extra.width: expected an integer"):
+        from_dict(WithOptional, {"extra": {"width": "wide"}})

@@ -107,7 +107,7 @@ def _stages(tok: SceneTokenizer, model: TENSFormer, B: int, H: int, F: int, use_
 
     def gen(x: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> torch.Tensor:
         prior_fn = None
-        if cfg.warp_prior:  # re-rendering and encoding the previous frame is part of such a model's generation
+        if cfg.reads_warp_prior:  # re-rendering and encoding the previous frame is part of such a model's generation
             prior_fn = WarpPrior(tok, x[2], lambda b: (b - centre_bins.numpy()) * 0.05)
         return generate(model, tok, x[0], x[1], F, use_cache=use_cache, prior_fn=prior_fn).occ_idx
 

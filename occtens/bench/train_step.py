@@ -18,7 +18,7 @@ from occtens.presets import get_preset
 from occtens.tokenizer.scene import SceneTokenizer
 from occtens.train.world_stage import teacher_forced_logits, world_loss
 from occtens.world.config import VARIANTS, WorldConfig, WorldRecipe
-from occtens.world.model import TENSFormer
+from occtens.world.model import TENSFormer, WorldBatch
 
 __all__ = ["scale_override", "world_config", "random_batch", "time_step"]
 
@@ -46,18 +46,16 @@ def world_config(preset: str, scales: list[int] | None = None, window: int = 6, 
     return cfg
 
 
-def random_batch(cfg: WorldConfig, window: int, seed: int = 0) -> dict[str, torch.Tensor]:
+def random_batch(cfg: WorldConfig, window: int, seed: int = 0) -> WorldBatch:
     """One training batch (batch 1) of random tokens with every input ``cfg``'s model reads."""
     g = torch.Generator().manual_seed(seed)
-    T, L, K = window, cfg.occ_tokens_per_frame, cfg.motion_prior_order
+    T, L, K = window, cfg.occ_tokens_per_frame, cfg.pose_lags
     pose = torch.stack([torch.randint(0, v, (1, T), generator=g) for v in cfg.motion_bins], -1)  # (1, T, 3)
-    batch = {"occ": torch.randint(0, cfg.codebook_size, (1, T, L), generator=g), "pose": pose,
-             "pose_valid": torch.ones(1, T, dtype=torch.bool), "prev_pose": pose.roll(1, dims=1)}
-    if cfg.warp_prior:
-        batch["prior"] = torch.randint(0, cfg.codebook_size, (1, T, L), generator=g)
-    if K > 1:
-        batch["pose_lags"] = torch.stack([pose.roll(k, dims=1) for k in range(1, K + 1)], dim=2)  # (1, T, K, 3)
-    return batch
+    occ = torch.randint(0, cfg.codebook_size, (1, T, L), generator=g)
+    prior = torch.randint(0, cfg.codebook_size, (1, T, L), generator=g) if cfg.reads_warp_prior else None
+    lags = torch.stack([pose.roll(k, dims=1) for k in range(1, K + 1)], dim=2) if K > 1 else None  # (1, T, K, 3)
+    return WorldBatch(occ=occ, pose=pose, pose_valid=torch.ones(1, T, dtype=torch.bool), prior=prior,
+                      prev_pose=pose.roll(1, dims=1), pose_lags=lags)
 
 
 def time_step(cfg: WorldConfig, tok: SceneTokenizer, window: int, dtype: str, steps: int,

@@ -7,6 +7,9 @@ One dataclass per component, validated on construction through :func:`occtens.co
 changes the network's shapes or the meaning of a token and nothing else, so ``config.json``
 identifies exactly one model; :class:`TokenizerRecipe` (loss weights, dead-code restarts,
 quantizer warm-up, augmentation) is how one run trained it, saved with the run's training config.
+
+Every field that is not the paper's says so ("not in the paper") and why it exists: most of them
+are what it takes to train the tokenizer on two CPU cores and small synthetic sets.
 """
 
 from __future__ import annotations
@@ -29,21 +32,24 @@ class TokenizerLossConfig:
     geo_scal: float = 0.3
     sem_scal: float = 0.5
     vq: float = 1.0
-    # Lovasz needs one sort of all voxels per class (640k per frame): on a CPU that is most of a
-    # training step. > 0 computes it on this many voxels drawn uniformly per batch (a stochastic
-    # estimate of the same per-class Jaccard surrogate); 0 = every voxel (exact, the default).
+    # not in the paper (which uses every voxel). Lovasz needs one sort of all voxels per class (640k
+    # per frame): on a CPU that is most of a training step. > 0 computes it on this many voxels drawn
+    # uniformly per batch (a stochastic estimate of the same per-class Jaccard surrogate); 0 = every
+    # voxel (exact, the default).
     lovasz_voxels: int = 0
-    # which lovasz_voxels voxels: "uniform" draws them at random; "hardest" takes those with the
+    # not in the paper. Which lovasz_voxels voxels: "uniform" draws them at random; "hardest" takes those with the
     # lowest probability of their true class and counts every other voxel as predicted right (zero
     # error): the Lovasz extension at those errors, within max(1 - p_true) of the dropped voxels of
     # the exact loss, and it keeps every voxel a rare class gets wrong (a uniform 10 % keeps 2 of a
     # frame's 19 cone voxels)
     lovasz_select: str = "uniform"
-    # per-class CE weights (weighted mean, as torch's cross_entropy(weight=...)); None = unweighted.
-    # Rare classes (a cone is 3e-5 of the voxels) get almost no CE gradient otherwise.
+    # not in the paper (unweighted CE): per-class CE weights (weighted mean, as torch's
+    # cross_entropy(weight=...)); None = unweighted. Rare classes (a cone is 3e-5 of the voxels) get
+    # almost no CE gradient otherwise.
     class_weights: tuple[float, ...] | None = None
-    # > 0 and no class_weights: the trainer fits w_c = f_c ** -class_balance from the train split's
-    # class frequencies f_c and stores them in class_weights (so the saved config carries them)
+    # not in the paper: > 0 and no class_weights, the trainer fits w_c = f_c ** -class_balance from
+    # the train split's class frequencies f_c and stores them in class_weights (so the saved config
+    # carries them)
     class_balance: float = 0.0
 
     def validate(self) -> None:
@@ -68,18 +74,20 @@ class TokenizerRecipe:
     """
 
     loss: TokenizerLossConfig = field(default_factory=TokenizerLossConfig)
-    # cadence of quantizer.restart_dead_codes
+    # dead-code restarts (quantizer.restart_dead_codes), not in the paper: on small datasets a
+    # codebook trained by gradient collapses to a few codes, so unused codes are restarted on recent
+    # residual vectors
     restart_every: int = 100  # optimiser steps between restarts; 0 = never
     restart_min_count: int = 1  # a code picked fewer times than this since the last restart is dead
     restart_bank_size: int = 4096  # recent residual vectors kept to restart dead codes on
-    # over the first quantizer_warmup optimizer steps the decoder's input slides linearly from the
+    # not in the paper: over the first quantizer_warmup optimizer steps the decoder's input slides linearly from the
     # encoder's F to the quantized f_hat ((1 - a) F + a f_hat, a = (step + 1) / N, still with F's
     # gradient: SceneTokenizer.forward's quantizer_mix); the VQ loss trains the codes and the
     # commitment from the first step. The autoencoder then learns its features before the
     # quantizer's error sets in, instead of learning to decode codes that are still mostly wrong.
     # 0 = quantized from the first step (VAR)
     quantizer_warmup: int = 0
-    # each frame is seen under a random one of the 8 symmetries of the square BEV plane (flip x,
+    # not in the paper: each frame is seen under a random one of the 8 symmetries of the square BEV plane (flip x,
     # flip y, swap x and y); a mirrored street is still a street, and the small synthetic / real
     # training sets otherwise repeat the same buildings frame after frame
     augment: bool = False
@@ -118,21 +126,22 @@ class TokenizerConfig:
     """
 
     grid: str = "occ3d-nuscenes"
-    grid_shape: tuple[int, int, int] | None = None
+    grid_shape: tuple[int, int, int] | None = None  # not in the paper: the test preset's small grid
     embed_dim: int = 8  # class embedding size per voxel; the encoder input has Z * embed_dim channels
     channels: tuple[int, ...] = (64, 128, 256, 256)
     num_res_blocks: int = 1  # residual blocks per resolution level (encoder and decoder)
-    # the full-resolution level dominates the cost on a CPU: its block count (None = num_res_blocks)
-    # and the kernel of the convs in and out of the network (3, or 1 for a per-column stem/head)
+    # not in the paper: the full-resolution level dominates the cost on a CPU, so its block count
+    # (None = num_res_blocks) and the kernel of the convs in and out of the network (3, or 1 for a
+    # per-column stem/head) can be cut
     full_res_blocks: int | None = None
     stem_kernel: int = 3
-    # > 1 folds patch x patch columns into channels before the first conv and the decoder unfolds
+    # not in the paper: > 1 folds patch x patch columns into channels before the first conv and the decoder unfolds
     # them after its last: no conv runs at full resolution, which on a CPU is most of the cost; the
     # stride-2 levels then cover downsample / patch
     patch: int = 1
     downsample: int = 8
     head_dim: int = 16  # per-voxel feature size the decoder hands to the shared class head
-    # > 0 puts a 1x1 hidden layer of this width (+ SiLU) before the decoder's last conv: with a
+    # not in the paper: > 0 puts a 1x1 hidden layer of this width (+ SiLU) before the decoder's last conv: with a
     # patch fold, that conv alone turns one feature vector into the features of p*p*Z voxels, and a
     # single linear map is a narrow way to place small objects inside the patch; 0 = none
     out_hidden: int = 0
@@ -144,8 +153,9 @@ class TokenizerConfig:
     # commitment weight (the encoder's term of the VQ loss): a training weight, kept here because
     # the quantizer computes its VQ loss itself
     beta: float = 0.25
-    # initial P(free) of every voxel (the class head's bias): most voxels are free, so starting at
-    # the prior instead of uniform saves the first few hundred steps of learning just that; None = 0 bias
+    # not in the paper (an initialisation only, on in every preset): initial P(free) of every voxel
+    # (the class head's bias). Most voxels are free, so starting at the prior instead of uniform
+    # saves the first few hundred steps of learning just that; None = 0 bias
     free_prior: float | None = 0.9
 
     # ------------------------------------------------------------------ derived
@@ -251,7 +261,9 @@ class MotionTokenizerConfig:
     trajectory, and a val split's fastest ego can be well beyond the train split's (on the default
     synthetic set 7.0 against 6.0 m per step). Either way the range is widened to contain zero and then to the narrowest bins with a centre
     at exactly zero (see :mod:`occtens.tokenizer.motion`). ``dt`` is the time between frames
-    (2 Hz keyframes), used for the planning-floor horizons.
+    (2 Hz keyframes), used for the planning-floor horizons. The bin counts are the paper's
+    vocabulary; fitting the ranges (``fit_percentile``, ``fit_margin``) is not in the paper, which
+    does not say how its ranges were chosen.
     """
 
     num_bins: tuple[int, int, int] = (128, 64, 128)

@@ -267,7 +267,7 @@ def run_world_stage(args: argparse.Namespace) -> int:
         record = decide_on_main(lambda: prepare_world_run(args.tokenizer, index, args.data, args.out,
                                                           [args.train_split, args.val_split or None],
                                                           device=str(env.device), progress=not args.no_progress,
-                                                          priors=preset.world.warp_prior,
+                                                          priors=preset.world.reads_warp_prior,
                                                           retokenize=args.retokenize or not trained),
                                 env.is_main)
         stage = WorldStage(preset.world, preset.world_recipe, args.out, record, train_split=args.train_split,

@@ -24,10 +24,11 @@ Run folder (``occtens train world --tokenizer TOK_RUN --out RUN_DIR``; its paths
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import shutil
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable
 
 import torch
 import torch.nn.functional as F
@@ -50,7 +51,7 @@ from occtens.train.logging import MetricWindow
 from occtens.train.trainer import TrainStage
 from occtens.world.config import WorldConfig, WorldRecipe
 from occtens.world.data import TokenWindows, collate_token_windows
-from occtens.world.model import TENSFormer, unflatten_scales
+from occtens.world.model import TENSFormer, WorldBatch, unflatten_scales
 from occtens.world.prior import fit_pose_autoregression
 
 __all__ = ["WorldStage", "world_loss", "progressive_scales", "prepare_world_run", "teacher_forced_logits"]
@@ -63,10 +64,10 @@ def progressive_scales(step: int, num_scales: int, progressive_steps: int) -> in
     return max(1, min(num_scales, math.ceil(num_scales * (step + 1) / progressive_steps)))
 
 
-def world_loss(logits: Any, batch: Mapping[str, torch.Tensor], cfg: WorldConfig, recipe: WorldRecipe,
+def world_loss(logits: Any, batch: WorldBatch, cfg: WorldConfig, recipe: WorldRecipe,
                scales_in_loss: int | None = None) -> tuple[torch.Tensor, dict[str, Any]]:
     """(loss, metrics) of one teacher-forced pass (module docstring); metrics as (sum, count) pairs."""
-    occ, pose, valid = batch["occ"], batch["pose"], batch["pose_valid"]
+    occ, pose, valid = batch.occ, batch.pose, batch.pose_valid
     K = cfg.num_scales
     kmax = K if scales_in_loss is None else scales_in_loss
     L_loss = sum(cfg.scale_lengths[:kmax])
@@ -108,12 +109,10 @@ def next_scale_inputs(tokenizer: SceneTokenizer, cfg: WorldConfig, occ_BTL: torc
     return nxt.reshape(B, T, -1, cfg.code_dim)
 
 
-def teacher_forced_logits(model: nn.Module, tokenizer: SceneTokenizer, cfg: WorldConfig,
-                          batch: Mapping[str, Any]) -> Any:
+def teacher_forced_logits(model: nn.Module, tokenizer: SceneTokenizer, cfg: WorldConfig, batch: WorldBatch) -> Any:
     """The teacher-forced pass of one batch of token windows (:mod:`occtens.world.data`): the
-    next-scale inputs from the frozen ``tokenizer``, then ``model`` on every input it reads."""
-    return model(batch["occ"], batch["pose"], next_scale_inputs(tokenizer, cfg, batch["occ"]), batch.get("prior"),
-                 batch["prev_pose"], batch.get("pose_lags"))
+    next-scale inputs from the frozen ``tokenizer``, then ``model`` on the batch."""
+    return model(dataclasses.replace(batch, next_in=next_scale_inputs(tokenizer, cfg, batch.occ)))
 
 
 def prepare_world_run(tokenizer_dir: str | Path, index: Any, index_path: str | Path, out_dir: str | Path,
@@ -126,8 +125,8 @@ def prepare_world_run(tokenizer_dir: str | Path, index: Any, index_path: str | P
     Refuses an existing run folder whose tokenizer copy differs from ``tokenizer_dir``'s, and a
     cache made from other data (or before caches recorded their data) unless ``retokenize``
     (``--retokenize``, or a run folder that has not trained yet), which makes it again and says so.
-    ``priors``: the caches also hold the warp priors (a ``warp_prior`` world model); a cache
-    without them is made again.
+    ``priors``: the caches also hold the warp priors (a world model with ``ego_priors.warp_prior``,
+    not in the paper); a cache without them is made again.
     Returns the tokenizer record saved with the world model.
     """
     src, out = Path(tokenizer_dir), Path(out_dir)
@@ -191,6 +190,7 @@ class WorldStage(TrainStage):
         self.tokenizer_record = tokenizer_record
         self.train_split, self.val_split = train_split, val_split
         self._train_windows: TokenWindows | None = None
+        self._device = torch.device("cpu")  # the trainer's (on_fit_start), where each batch is moved
 
     def build_model(self) -> nn.Module:
         return TENSFormer(self.cfg)
@@ -201,10 +201,10 @@ class WorldStage(TrainStage):
     def _windows(self, split: str) -> TokenWindows:
         cache = WorldRun(self.run_dir).token_cache(split).path
         ds = TokenWindows(cache, self.recipe.window, self.recipe.window_stride,
-                          tokenizer=self.tokenizer, lags=self.cfg.motion_prior_order)
-        if self.cfg.warp_prior and not ds.has_priors:
-            raise TokenCacheError(f"{ds.cache_dir}: this token cache has no warp priors, which world.warp_prior "
-                                  "needs (made by `occtens train world` for such a model)")
+                          tokenizer=self.tokenizer, lags=self.cfg.pose_lags)
+        if self.cfg.reads_warp_prior and not ds.has_priors:
+            raise TokenCacheError(f"{ds.cache_dir}: this token cache has no warp priors, which "
+                                  "world.ego_priors.warp_prior needs (made by `occtens train world` for such a model)")
         return ds
 
     def train_dataset(self) -> TokenWindows:
@@ -219,26 +219,26 @@ class WorldStage(TrainStage):
     def data_description(self) -> str:
         return f"the {self.train_split!r} token cache of {self.run_dir} (windows of {self.recipe.window} frames)"
 
-    def collate(self, items: list[Any]) -> Any:
+    def collate(self, items: list[Any]) -> WorldBatch:
         return collate_token_windows(items)
 
     def on_fit_start(self, model: nn.Module, run_dir: Path, env: DistEnv, resumed: bool) -> None:
         self.tokenizer.to(env.device)
-        if self.cfg.motion_prior_order > 1 and not resumed:  # a resumed run restores the fitted prior
-            ar, report = fit_pose_autoregression(self.train_dataset().scene_motions(), self.cfg.motion_prior_order)
+        self._device = env.device
+        K = self.cfg.pose_lags
+        if K > 1 and not resumed:  # the pose autoregression (not in the paper); a resumed run restores it
+            ar, report = fit_pose_autoregression(self.train_dataset().scene_motions(), K)
             model.pose_ar.copy_(torch.from_numpy(ar))
             if env.is_main:
-                print(f"[world] pose prior: order-{self.cfg.motion_prior_order} autoregression fitted on "
+                print(f"[world] pose prior: order-{K} autoregression fitted on "
                       f"{report['rows']} train frames; mean |error| in bins (dx, dy, dtheta) "
                       f"{report['mae']} against constant velocity's {report['mae_cv']}", flush=True)
 
-    def _logits(self, model: nn.Module, batch: Mapping[str, Any]) -> Any:
-        return teacher_forced_logits(model, self.tokenizer, self.cfg, batch)
-
-    def training_step(self, model: nn.Module, batch: Mapping[str, Any],
-                      step: int) -> tuple[torch.Tensor, dict[str, Any]]:
+    def training_step(self, model: nn.Module, batch: WorldBatch, step: int) -> tuple[torch.Tensor, dict[str, Any]]:
+        # the trainer moves tensors, dicts, lists and tuples to its device, not a dataclass
+        batch = batch.to(self._device)
         scales_in_loss = progressive_scales(step, self.cfg.num_scales, self.recipe.progressive_steps)
-        logits = self._logits(model, batch)
+        logits = teacher_forced_logits(model, self.tokenizer, self.cfg, batch)
         loss, metrics = world_loss(logits, batch, self.cfg, self.recipe, scales_in_loss)
         if self.recipe.progressive_steps:
             metrics["scales_in_loss"] = float(scales_in_loss)
@@ -247,9 +247,10 @@ class WorldStage(TrainStage):
     def validate(self, model: nn.Module, batches: Iterable[Any], env: DistEnv) -> dict[str, float]:
         window = MetricWindow()
         for batch in batches:
-            logits = self._logits(model, batch)
+            batch = batch.to(env.device)
+            logits = teacher_forced_logits(model, self.tokenizer, self.cfg, batch)
             loss, metrics = world_loss(logits, batch, self.cfg, self.recipe)
-            window.add({"loss": loss, **metrics}, default_count=batch["occ"].shape[0])
+            window.add({"loss": loss, **metrics}, default_count=batch.size)
         return window.reduce(env.device)
 
     def export(self, model: nn.Module, run_dir: Path) -> None:

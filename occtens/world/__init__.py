@@ -3,7 +3,9 @@
 (docs/architecture.md: The TENSFormer, Generation)
 
 - :mod:`occtens.world.config`: ``WorldConfig`` (the network), ``WorldRecipe`` (its training), ``SamplingConfig``.
-- :mod:`occtens.world.model`: ``TENSFormer``, the three stacks (pure module).
+- :mod:`occtens.world.model`: ``TENSFormer``, the three stacks (pure module), and ``WorldBatch``, its training input.
+- :mod:`occtens.world.prior` (and :mod:`occtens.world.pose`'s ordinal head): the ego priors,
+  ``WorldConfig.ego_priors``, which are not in the paper.
 - :mod:`occtens.world.generate`: the one generation loop (forecast, pose control, planning) with KV caches.
 - :mod:`occtens.world.data`: training windows over a token cache.
 - :mod:`occtens.world.predictor`: the trained model as an evaluation Predictor (``load_predictor``).

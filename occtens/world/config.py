@@ -5,6 +5,10 @@ The world model's token vocabulary comes from the two tokenizers it is trained o
 tokenizer. :func:`WorldConfig.for_tokenizers` fills them in, so a preset only says the sizes of the
 transformer. How the model is trained (window length, loss weights, progressive schedule) is the
 training recipe (:class:`WorldRecipe`), saved with the run's training config, not here.
+
+Everything the paper's TENSFormer does not have is in one place, :class:`EgoPriors`
+(``WorldConfig.ego_priors``; None is the paper's model): the shipped CPU model's starting points
+for a short training. The paper's own ablations (``variant``, ``pose_token``) stay top-level.
 """
 
 from __future__ import annotations
@@ -13,11 +17,85 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
-__all__ = ["WorldConfig", "WorldRecipe", "SamplingConfig", "VARIANTS", "POSE_HEADS"]
+__all__ = ["WorldConfig", "EgoPriors", "WorldRecipe", "SamplingConfig", "VARIANTS", "POSE_HEADS"]
 
 VARIANTS = ("tens", "ntp", "nondecomposed")
 MAX_PRIOR_ORDER = 4  # previous frames a pose autoregression may read
 POSE_HEADS = ("categorical", "gaussian")
+
+
+@dataclass(frozen=True)
+class EgoPriors:
+    """The shipped CPU model's additions to the paper's TENSFormer: none of them is in the paper.
+
+    Why they exist: on two cores the world model gets a few thousand teacher-forced steps
+    (docs/experiments.md), too few to learn from scratch that the next frame is mostly the previous
+    one seen from the new pose, with the ego at its previous speed. Each option makes an untrained
+    model start there, so training learns what differs. ``WorldConfig.ego_priors`` None is the
+    paper's model (the ``paper`` preset); an instance with every option off is normalised to None.
+    The code is :mod:`occtens.world.prior` (and :mod:`occtens.world.pose` for the ordinal pose
+    head); it enters the TENSFormer where stack 3's input is built (one method that training and
+    generation share) and where the heads score it.
+    """
+
+    guidance_residual: bool = False
+    """Not in the paper. Adds the previous frame's guidance at frame position j to stack 3's input
+    j, which predicts frame token j: the "this place looked like that a moment ago" path then exists
+    from the first step instead of having to be learnt as position-matched attention."""
+
+    tie_embeddings: bool = False
+    """Not in the paper. The occupancy head's weight is the token embedding table (logits scaled by
+    1 / sqrt(width)), as language models do: a state close to a token's embedding scores that token
+    highest from the start, so with the residual an untrained model copies the previous frame
+    (a 30-step probe: 9 % finest-scale token accuracy against 0.2 % without the two)."""
+
+    warp_prior: bool = False
+    """Not in the paper. Stack 3's input j >= 1 also gets the embedding of token j - 1 of the
+    previous frame re-rendered from this frame's pose and re-encoded (a static world after the ego's
+    motion): a residual tokenizer's fine codes change almost everywhere once the ego moves, and the
+    shift would otherwise have to be learnt. Needs the pose token, and token caches with priors."""
+
+    motion_prior: bool = False
+    """Not in the paper. The start position, which predicts the pose, also gets the embedding of
+    the previous frame's pose bins, and the pose heads are tied to the pose embeddings (a Gaussian
+    head is centred on them instead): an untrained model plans at constant velocity. Needs the
+    pose token."""
+
+    pose_head: Literal["categorical", "gaussian"] = "categorical"
+    """``"categorical"`` is the paper's (an embedding row and a logit per bin). ``"gaussian"`` is not
+    in the paper: each motion component's bins are ordered, so a smooth embedding over the bins and
+    a discretised-Gaussian head (centred on the previous frame's bin with ``motion_prior``) can embed
+    and predict a speed never seen in training, which a categorical head cannot (a val scene drives
+    7 m per step, the fastest train scene 6)."""
+
+    motion_prior_order: int = 1
+    """Not in the paper (K; a Gaussian head with ``motion_prior``). K > 1 centres the pose head on a
+    linear autoregression of the previous K frames' pose bins, fitted by least squares to the
+    training motions before the first step and frozen in the weights
+    (:func:`occtens.world.prior.fit_pose_autoregression`): an order-2 fit predicts the next motion
+    about twice as well as constant velocity (K = 1), which 1200 steps did not teach the head."""
+
+    @property
+    def any(self) -> bool:
+        """Whether any option is on (all off is the paper's model)."""
+        return self != EgoPriors()
+
+    def validate(self) -> None:
+        if self.pose_head not in POSE_HEADS:
+            raise ValueError(f"world.ego_priors.pose_head must be one of {POSE_HEADS}, got {self.pose_head!r}")
+        if not 1 <= self.motion_prior_order <= MAX_PRIOR_ORDER:
+            raise ValueError(f"world.ego_priors.motion_prior_order must be 1..{MAX_PRIOR_ORDER}, "
+                             f"got {self.motion_prior_order}")
+        if self.motion_prior_order > 1 and not (self.motion_prior and self.pose_head == "gaussian"):
+            raise ValueError("world.ego_priors.motion_prior_order > 1 needs motion_prior=True and "
+                             "pose_head='gaussian' (it is the Gaussian head's centre)")
+
+    def without_pose(self) -> "EgoPriors | None":
+        """These options less those that read the pose token (the warp and motion priors, the
+        pose head's options); None when nothing is left."""
+        rest = dataclasses.replace(self, warp_prior=False, motion_prior=False, pose_head="categorical",
+                                   motion_prior_order=1)
+        return rest if rest.any else None
 
 
 @dataclass
@@ -34,34 +112,8 @@ class WorldConfig:
     (one frame-wise causal stack of ``temporal_layers + spatial_layers`` layers instead of stacks
     1 + 2). ``pose_token=False`` drops the pose token (no pose aggregation: forecasting only).
 
-    ``guidance_residual`` (not in the paper; off in its preset) adds the previous frame's guidance
-    at frame position j to stack 3's input at position j, which predicts frame token j: the
-    "this place looked like that a moment ago" path then exists from the first step instead of
-    having to be learnt as position-matched attention, which matters when training is short.
-    ``tie_embeddings`` (also not in the paper) makes the occupancy head's weight the token
-    embedding table, as language models do: a state close to a token's embedding then scores that
-    token highest from the start, so with the residual the model copies the previous frame before
-    it has learnt anything else.
-
-    ``warp_prior`` / ``motion_prior`` (not in the paper; :mod:`occtens.world.prior`): stack 3's
-    input at frame position j also gets the embedding of token j of the previous frame warped by
-    this frame's pose and re-encoded, and the start position that predicts the pose gets the
-    embedding of the previous frame's pose bins (the pose heads are then tied to the pose
-    embeddings). With tied heads the model starts as "a static world seen from the new pose" and
-    "constant velocity", and learns what differs. Both need the pose token.
-
-    ``pose_head`` (:mod:`occtens.world.pose`): ``"categorical"`` is the paper's (an embedding row
-    and a logit per bin); ``"gaussian"`` (not in the paper) treats each motion component's bins as
-    ordered: a smooth embedding over the bins and a discretised-Gaussian head whose mean is the
-    previous frame's bin (with ``motion_prior``) plus a predicted offset, so speeds and turn rates
-    never seen in training can still be embedded and predicted.
-
-    ``motion_prior_order`` K (not in the paper; Gaussian head with ``motion_prior``): the head's
-    centre is a linear autoregression on the previous K frames' pose bins (all three components
-    and a constant) instead of the previous frame's bins alone. K = 1 is constant velocity; K > 1
-    is fitted by least squares to the training split's motions before the first step, stored in
-    the weights and frozen (:func:`occtens.world.prior.fit_pose_autoregression`): a turn that
-    eases, a speed that falls, become the starting point the predicted offset corrects.
+    ``ego_priors`` (:class:`EgoPriors`): what the shipped CPU model adds to the paper's model, none
+    of it in the paper; None (the default) is the paper's model.
     """
 
     width: int = 128
@@ -80,16 +132,13 @@ class WorldConfig:
     motion_bins: tuple[int, int, int] = (32, 16, 16)
     variant: Literal["tens", "ntp", "nondecomposed"] = "tens"
     pose_token: bool = True  # False: the no-pose-aggregation ablation (forecasting only)
-    guidance_residual: bool = False  # also add G_{t-1}[j] to generation input j (see below)
-    tie_embeddings: bool = False  # the occupancy head's weight is the token embedding (see below)
-    warp_prior: bool = False  # stack 3 input j += embedding of the warped previous frame's token j
-    motion_prior: bool = False  # stack 3's start += embedding of the previous pose; pose heads tied
-    pose_head: Literal["categorical", "gaussian"] = "categorical"  # see below
-    motion_prior_order: int = 1  # K previous frames the Gaussian head's centre regresses on (see below)
+    ego_priors: EgoPriors | None = None  # not in the paper (EgoPriors); None: the paper's model
 
     def __post_init__(self) -> None:
         self.scales = tuple(int(s) for s in self.scales)
         self.motion_bins = tuple(int(v) for v in self.motion_bins)  # type: ignore[assignment]
+        if self.ego_priors is not None and not self.ego_priors.any:  # one config per model: all off is None
+            self.ego_priors = None
 
     # ------------------------------------------------------------------ derived sizes
     @property
@@ -104,6 +153,18 @@ class WorldConfig:
     @property
     def occ_tokens_per_frame(self) -> int:
         return sum(self.scale_lengths)
+
+    @property
+    def reads_warp_prior(self) -> bool:
+        """Whether the model reads warp-prior tokens (``ego_priors.warp_prior``, not in the paper):
+        its token caches must hold them and its generation needs a prior function."""
+        return self.ego_priors is not None and self.ego_priors.warp_prior
+
+    @property
+    def pose_lags(self) -> int:
+        """K: the previous frames whose pose bins the pose head reads, ``ego_priors.motion_prior_order``
+        (not in the paper); 1 for every other model (the previous frame at most)."""
+        return 1 if self.ego_priors is None else self.ego_priors.motion_prior_order
 
     @property
     def pose_slots(self) -> int:
@@ -152,30 +213,27 @@ class WorldConfig:
         if self.context_frames < self.history + 1:
             raise ValueError(f"world.context_frames ({self.context_frames}) must be >= history + 1 "
                              f"({self.history + 1}): the window must hold the history and one new frame")
-        if (self.warp_prior or self.motion_prior) and not self.pose_token:
-            raise ValueError("world.warp_prior / motion_prior need the pose token (pose_token=True); the no-pose "
-                             "ablation of a preset with them also sets world.warp_prior=false, "
-                             "world.motion_prior=false, world.motion_prior_order=1 (WorldConfig.without_pose)")
-        if self.pose_head not in POSE_HEADS:
-            raise ValueError(f"world.pose_head must be one of {POSE_HEADS}, got {self.pose_head!r}")
         if self.variant not in VARIANTS:
             raise ValueError(f"world.variant must be one of {VARIANTS}, got {self.variant!r}")
-        if not 1 <= self.motion_prior_order <= MAX_PRIOR_ORDER:
-            raise ValueError(f"world.motion_prior_order must be 1..{MAX_PRIOR_ORDER}, got {self.motion_prior_order}")
-        if self.motion_prior_order > 1 and not (self.motion_prior and self.pose_head == "gaussian"):
-            raise ValueError("world.motion_prior_order > 1 needs motion_prior=True and pose_head='gaussian' "
-                             "(it is the Gaussian head's centre)")
-        if self.motion_prior_order > self.context_frames - 1:
-            raise ValueError(f"world.motion_prior_order ({self.motion_prior_order}) must be below context_frames "
-                             f"({self.context_frames})")
+        ego = self.ego_priors
+        if ego is None:
+            return
+        ego.validate()
+        if (ego.warp_prior or ego.motion_prior) and not self.pose_token:
+            raise ValueError("world.ego_priors.warp_prior / motion_prior need the pose token (pose_token=True); the "
+                             "no-pose ablation of a preset with them also turns them off (WorldConfig.without_pose)")
+        if ego.motion_prior_order > self.context_frames - 1:
+            raise ValueError(f"world.ego_priors.motion_prior_order ({ego.motion_prior_order}) must be below "
+                             f"context_frames ({self.context_frames})")
 
     def without_pose(self) -> "WorldConfig":
-        """The no-pose-aggregation ablation of this config: no pose token, and so none of what reads
-        it (the warp and motion priors; the pose head's options back to their defaults). Training
-        it from a preset with priors is ``--set world.pose_token=false --set world.warp_prior=false
-        --set world.motion_prior=false --set world.pose_head=categorical --set world.motion_prior_order=1``."""
-        return dataclasses.replace(self, pose_token=False, warp_prior=False, motion_prior=False,
-                                   pose_head="categorical", motion_prior_order=1)
+        """The no-pose-aggregation ablation of this config: no pose token, and so none of the ego
+        priors that read it (:meth:`EgoPriors.without_pose`). Training it from the ``cpu`` preset is
+        ``--set world.pose_token=false --set world.ego_priors.warp_prior=false --set
+        world.ego_priors.motion_prior=false --set world.ego_priors.pose_head=categorical --set
+        world.ego_priors.motion_prior_order=1``."""
+        ego = None if self.ego_priors is None else self.ego_priors.without_pose()
+        return dataclasses.replace(self, pose_token=False, ego_priors=ego)
 
     def for_tokenizers(self, tokenizer_cfg: Any, motion_bins: tuple[int, int, int]) -> "WorldConfig":
         """This config with the vocabulary of a scene tokenizer config and a motion tokenizer's bins."""

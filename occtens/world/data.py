@@ -11,11 +11,13 @@ frames of one scene, starting every ``stride`` frames::
                               frame gets its own, zero-motion bins)
     prior       int64 (T, L)  the warp prior's scene tokens (only from a cache made with priors)
     pose_lags   int64 (T, K, 3) the previous K frames' pose bins, lag 1 first (only for ``lags`` K > 1:
-                              a ``motion_prior_order`` K model); before a scene's start, its first
-                              frame's zero-motion bins
+                              an ``ego_priors.motion_prior_order`` K model); before a scene's start,
+                              its first frame's zero-motion bins
 
-The pose bins of a scene's first frame are those of zero motion (what the cache stores for it),
-and ``pose_valid`` keeps them out of the pose loss.
+The last three are the ego priors' inputs (``WorldConfig.ego_priors``, not in the paper). The pose
+bins of a scene's first frame are those of zero motion (what the cache stores for it), and
+``pose_valid`` keeps them out of the pose loss. :func:`collate_token_windows` stacks B windows
+into the :class:`~occtens.world.model.WorldBatch` a teacher-forced pass reads.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from torch.utils.data import Dataset
 
 from occtens.tokenizer.cache import load_scene_tokens, load_token_cache
 from occtens.tokenizer.motion import MotionTokenizer
+from occtens.world.model import WorldBatch
 
 __all__ = ["TokenWindows", "collate_token_windows"]
 
@@ -95,5 +98,6 @@ class TokenWindows(Dataset):
         return list(zip(self._pose, self._valid))
 
 
-def collate_token_windows(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
-    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
+def collate_token_windows(items: list[dict[str, torch.Tensor]]) -> WorldBatch:
+    """B :class:`TokenWindows` items -> one :class:`WorldBatch` (each field stacked to (B, T, ...))."""
+    return WorldBatch(**{k: torch.stack([it[k] for it in items]) for k in items[0]})

@@ -24,8 +24,9 @@ from typing import Callable, Sequence
 import torch
 from torch import Tensor
 
-from occtens.world.config import SamplingConfig
+from occtens.world.config import SamplingConfig, WorldConfig
 from occtens.world.model import TENSFormer
+from occtens.world.prior import FramePriors
 
 __all__ = ["Generation", "sample_logits", "generate", "run_generation", "Chooser", "PriorFn"]
 
@@ -116,29 +117,8 @@ def _cache_dtype(model: TENSFormer, device: torch.device) -> torch.dtype:
     return next(model.parameters()).dtype
 
 
-class _Priors:
-    """The ego-motion priors of the frame being generated (:mod:`occtens.world.prior`): the start
-    block's (the previous pose) and, once the frame's pose is drawn, every other block's."""
-
-    def __init__(self, model: TENSFormer, prior_fn: PriorFn | None, f: int, pose_hist: list[Tensor] | None) -> None:
-        K = model.cfg.motion_prior_order
-        self.model, self.prior_fn, self.f = model, prior_fn, f
-        self.prev_pose = None if pose_hist is None else pose_hist[-1]
-        # the previous K frames' bins (lag 1 first; a history shorter than K repeats its first frame)
-        self.lags = (None if pose_hist is None or K == 1
-                     else torch.stack([pose_hist[max(len(pose_hist) - j, 0)] for j in range(1, K + 1)], dim=1))
-        if model.cfg.warp_prior and prior_fn is None:
-            raise ValueError("this world model has a warp prior: the generation loop needs a prior function")
-        self.emb = model.prior_embedding(None, self.prev_pose)
-
-    def after_pose(self, pose_bins_B3: Tensor) -> None:
-        if self.model.cfg.warp_prior:
-            prior = self.prior_fn(self.f, pose_bins_B3)
-            self.emb = self.model.prior_embedding(prior.to(pose_bins_B3.device).long(), self.prev_pose)
-
-
 def _tens_frame(model: TENSFormer, tokenizer: object, eng: _CachedEngine | _UncachedEngine, ctx: Tensor, t: int,
-                f: int, choose: Chooser, pri: _Priors) -> tuple[Tensor, Tensor | None]:
+                f: int, choose: Chooser, pri: FramePriors) -> tuple[Tensor, Tensor | None]:
     """Stack 3 for one frame, block by block: (pose,) scale 1, ..., scale K. Returns (occ (B, L), bins)."""
     cfg, B = model.cfg, ctx.shape[0]
     starts, dtype = cfg.scale_starts, model.start.dtype
@@ -162,7 +142,7 @@ def _tens_frame(model: TENSFormer, tokenizer: object, eng: _CachedEngine | _Unca
 
 
 def _ntp_frame(model: TENSFormer, eng: _CachedEngine | _UncachedEngine, ctx: Tensor, t: int, f: int,
-               choose: Chooser, pri: _Priors) -> tuple[Tensor, Tensor | None]:
+               choose: Chooser, pri: FramePriors) -> tuple[Tensor, Tensor | None]:
     """Stack 3 for one frame, one token per step in raster order (the NTP ablation)."""
     B = ctx.shape[0]
     h = eng.step(model.embed_generation_block(model.start_block(B), 0, t, ctx, pri.emb), 0)
@@ -182,6 +162,18 @@ def _ntp_frame(model: TENSFormer, eng: _CachedEngine | _UncachedEngine, ctx: Ten
     return torch.cat(tokens, dim=1), pose_bins
 
 
+def _window_keep(cfg: WorldConfig, hist_occ_BHL: Tensor, keep: int | None) -> int:
+    """The frames kept when stack 1's window slides (default the model's history length, within
+    1 .. context_frames - 1), after refusing a history the model cannot take."""
+    _, H, L = hist_occ_BHL.shape
+    if L != cfg.occ_tokens_per_frame:
+        raise ValueError(f"history has {L} scene tokens per frame, the model needs {cfg.occ_tokens_per_frame}")
+    if not 1 <= H <= cfg.context_frames - 1:
+        raise ValueError(f"history of {H} frames: the model's window holds 1..{cfg.context_frames - 1} given frames")
+    keep = cfg.history if keep is None else keep
+    return max(1, min(keep, cfg.context_frames - 1))
+
+
 @torch.no_grad()
 def run_generation(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, hist_pose_BH3: Tensor | None,
                    steps: int, choose: Chooser, keep: int | None = None, use_cache: bool = True,
@@ -193,17 +185,13 @@ def run_generation(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, h
     frame position of the first token the logits predict (0 = the pose token).
     ``use_cache=False`` recomputes every step from scratch instead of reading KV caches: the same
     tokens and logits, much slower (the reference the latency benchmark compares against).
-    ``prior_fn`` gives a ``warp_prior`` model the warp prior of each frame once its pose is drawn
-    (:class:`occtens.world.prior.WarpPrior`: the last history frame re-rendered and encoded).
+    ``prior_fn`` gives a model with a warp prior (``ego_priors.warp_prior``, not in the paper) the
+    warp prior of each frame once its pose is drawn (:class:`occtens.world.prior.WarpPrior`: the
+    last history frame re-rendered and encoded).
     """
     cfg = model.cfg
-    B, H, L = hist_occ_BHL.shape
-    if L != cfg.occ_tokens_per_frame:
-        raise ValueError(f"history has {L} scene tokens per frame, the model needs {cfg.occ_tokens_per_frame}")
-    if not 1 <= H <= cfg.context_frames - 1:
-        raise ValueError(f"history of {H} frames: the model's window holds 1..{cfg.context_frames - 1} given frames")
-    keep = cfg.history if keep is None else keep
-    keep = max(1, min(keep, cfg.context_frames - 1))
+    B, H, _ = hist_occ_BHL.shape
+    keep = _window_keep(cfg, hist_occ_BHL, keep)
     dev = hist_occ_BHL.device
     eng = _CachedEngine(model, B, _cache_dtype(model, dev), dev) if use_cache else _UncachedEngine(model)
     if not model.P:
@@ -227,7 +215,7 @@ def run_generation(model: TENSFormer, tokenizer: object, hist_occ_BHL: Tensor, h
             n = keep
         t = n
         eng.begin(ctx)
-        pri = _Priors(model, prior_fn, f, pose_hist)
+        pri = FramePriors(model, prior_fn, f, pose_hist)
         if cfg.variant == "ntp":
             occ, pose_bins = _ntp_frame(model, eng, ctx, t, f, choose, pri)
         else:

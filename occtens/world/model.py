@@ -21,44 +21,66 @@ The module is pure: no tokenizer, no loss, no sampling. :meth:`forward` is the t
 (training); the ``temporal_*`` / ``generation_*`` methods are the inference steps that
 :mod:`occtens.world.generate` drives with KV caches. Pose tokens are factorised into their
 (dx, dy, dtheta) bins: one embedding table and one head per component, so the motion vocabulary
-V_x * V_y * V_theta can be fine without a softmax over all of it; ``pose_head="gaussian"`` makes
-the tables and heads ordinal (:mod:`occtens.world.pose`).
+V_x * V_y * V_theta can be fine without a softmax over all of it (:mod:`occtens.world.pose`).
 
 The ablations (docs/architecture.md: Baselines and ablations) are the same module with another
 layout (``WorldConfig.variant``, ``pose_token``): NTP makes every generation position its own block with the previous token's
 embedding as input; the non-decomposed model has one frame-wise causal stack and no stack 2;
 without a pose token the start position predicts scale 1.
+
+What is not in the paper (``WorldConfig.ego_priors``, the shipped CPU model's starting points for
+a short training) is :mod:`occtens.world.prior`; ``self.ego`` is None for the paper's model, and
+the priors enter only where marked "not in the paper": at construction, in
+:meth:`TENSFormer.generation_input` (stack 3's input, one method for training and generation)
+and in the two heads.
 """
 
 from __future__ import annotations
 
-from typing import Sequence
+import dataclasses
+from dataclasses import dataclass
+from typing import Callable, Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from occtens.world.config import WorldConfig
 from occtens.world.layers import KVCache, Stack, sincos_1d
-from occtens.world.pose import GaussianBinHead, OrdinalEmbedding, constant_velocity_autoregression
+from occtens.world.layout import flatten_scales, unflatten_scales
+from occtens.world.pose import OrdinalEmbedding, pose_embeddings, pose_heads
+from occtens.world.prior import (add_ego_priors, attach_ego_priors, ego_pose_logits, scale_occ_logits,
+                                 window_ego_embedding)
 
-__all__ = ["TENSFormer", "WorldLogits", "flatten_scales", "unflatten_scales"]
-
-
-def flatten_scales(idx_list: Sequence[Tensor]) -> Tensor:
-    """Per-scale token maps [(..., s_k, s_k)] -> (..., sum_k s_k^2), row-major within each scale."""
-    return torch.cat([i.flatten(-2) for i in idx_list], dim=-1)
+__all__ = ["TENSFormer", "WorldBatch", "WorldLogits", "flatten_scales", "unflatten_scales"]
 
 
-def unflatten_scales(idx_L: Tensor, scales: Sequence[int]) -> list[Tensor]:
-    """Inverse of :func:`flatten_scales`."""
-    out, start = [], 0
-    for s in scales:
-        out.append(idx_L[..., start:start + s * s].unflatten(-1, (s, s)))
-        start += s * s
-    if start != idx_L.shape[-1]:
-        raise ValueError(f"unflatten_scales: {idx_L.shape[-1]} tokens, scales {list(scales)} need {start}")
-    return out
+@dataclass
+class WorldBatch:
+    """One batch of B training windows of T frames: what a teacher-forced pass reads
+    (:meth:`TENSFormer.forward`), built by :func:`occtens.world.data.collate_token_windows`.
+    L scene tokens, M next-scale inputs of C dims and K pose lags per frame."""
+
+    occ: Tensor  # int64 (B, T, L) scene tokens (flatten_scales per frame)
+    pose: Tensor | None = None  # int64 (B, T, 3) motion bins of each frame's pose token (unused without one)
+    pose_valid: Tensor | None = None  # bool (B, T) False where a frame has no previous frame (no pose loss)
+    next_in: Tensor | None = None  # float (B, T, M, C) the frozen tokenizer's next-scale inputs (unused by NTP)
+    # the ego priors' inputs (WorldConfig.ego_priors, not in the paper; read only by a model with them)
+    prior: Tensor | None = None  # int64 (B, T, L) warp-prior scene tokens
+    prev_pose: Tensor | None = None  # int64 (B, T, 3) the previous frame's pose bins
+    pose_lags: Tensor | None = None  # int64 (B, T, K, 3) the previous K frames' pose bins, lag 1 first
+
+    def map(self, fn: Callable[[Tensor], Tensor]) -> "WorldBatch":
+        """This batch with ``fn`` applied to every tensor it holds."""
+        return dataclasses.replace(self, **{f.name: fn(v) for f in dataclasses.fields(self)
+                                            if (v := getattr(self, f.name)) is not None})
+
+    def to(self, device: torch.device | str) -> "WorldBatch":
+        return self.map(lambda t: t.to(device, non_blocking=True))
+
+    @property
+    def size(self) -> int:
+        """B, the windows in the batch."""
+        return self.occ.shape[0]
 
 
 class WorldLogits(tuple):
@@ -103,9 +125,7 @@ class TENSFormer(nn.Module):
         self.N = N
         self.P = cfg.pose_slots
         self.tok_emb = nn.Embedding(cfg.codebook_size, D)
-        gaussian = cfg.pose_head == "gaussian"
-        pose_emb = (lambda v: OrdinalEmbedding(v, D)) if gaussian else (lambda v: nn.Embedding(v, D))
-        self.pose_emb = nn.ModuleList(pose_emb(v) for v in cfg.motion_bins) if cfg.pose_token else None
+        self.pose_emb = pose_embeddings(cfg) if cfg.pose_token else None  # one table per motion component
         self.next_in = nn.Linear(cfg.code_dim, D) if cfg.variant != "ntp" else None
         self.start = nn.Parameter(torch.zeros(1, 1, D))
         self.bos = nn.Parameter(torch.zeros(1, N, D))
@@ -117,17 +137,10 @@ class TENSFormer(nn.Module):
             self.spatial = Stack(cfg.spatial_layers, D, cfg.heads, cfg.mlp_ratio)
         self.generation = Stack(cfg.generation_layers, D, cfg.heads, cfg.mlp_ratio)
         self.occ_head = nn.Linear(D, cfg.codebook_size)
-        if cfg.tie_embeddings:
-            self.occ_head.weight = self.tok_emb.weight  # one (V, D) table: embedding and head
-        pose_head = (lambda v: GaussianBinHead(D, v)) if gaussian else (lambda v: nn.Linear(D, v))
-        self.pose_heads = nn.ModuleList(pose_head(v) for v in cfg.motion_bins) if cfg.pose_token else None
-        if cfg.motion_prior and not gaussian:  # the previous pose's embedding scores its own bins highest from the start
-            for head, emb in zip(self.pose_heads, self.pose_emb):
-                head.weight = emb.weight
-        if cfg.motion_prior_order > 1:  # (3 K + 1, 3): lags 1..K (dx, dy, dtheta each), then a constant
-            # until fitted: constant velocity, as order 1; persistent: fitted once, saved with the weights
-            ar = constant_velocity_autoregression(cfg.motion_prior_order)
-            self.register_buffer("pose_ar", torch.from_numpy(ar).float())
+        self.pose_heads = pose_heads(cfg) if cfg.pose_token else None  # one head per motion component
+        self.ego = cfg.ego_priors  # not in the paper (occtens.world.prior); None: the paper's model
+        if self.ego is not None:  # tied heads, the pose autoregression's buffer
+            attach_ego_priors(self)
         self.register_buffer("frame_emb", _frame_embedding(cfg), persistent=False)  # (N, D)
         self.register_buffer("time_emb", sincos_1d(torch.arange(cfg.context_frames), D), persistent=False)
         self._init_weights()
@@ -141,7 +154,7 @@ class TENSFormer(nn.Module):
         for m in self.modules():  # after the Linears: a tied head shares the embedding's table
             if isinstance(m, nn.Embedding):
                 nn.init.normal_(m.weight, std=1.0)
-        for m in self.modules():  # after both: an ordinal embedding's table starts at zero
+        for m in self.modules():  # after both: an ordinal embedding's table (not in the paper) starts at zero
             if isinstance(m, OrdinalEmbedding):
                 m.reset_parameters()
         nn.init.normal_(self.start, std=1.0)
@@ -191,130 +204,77 @@ class TENSFormer(nn.Module):
         T = occ_idx_BTL.shape[1]
         return self._token_embeddings(occ_idx_BTL, pose_bins_BT3) + self.frame_emb + self._time(t0, T)[None, :, None]
 
-    @staticmethod
-    def _prev_pose(prev_pose_B3: Tensor | None) -> Tensor:
-        """The previous frame's pose bins a motion-prior model needs, or a clear error without them."""
-        if prev_pose_B3 is None:
-            raise ValueError("this world model has a motion prior: give the previous frame's pose bins")
-        return prev_pose_B3
-
-    def prior_embedding(self, prior_BL: Tensor | None, prev_pose_B3: Tensor | None) -> Tensor | None:
-        """(B, N, D) ego-motion priors of one frame's generation positions (:mod:`occtens.world.prior`):
-        the previous pose's embedding at position 0 (``motion_prior``), the embedding of warp-prior
-        token j - 1 at positions j >= 1 (``warp_prior``); zeros where a prior is not used or not
-        known yet (``prior_BL`` None: before the frame's pose is drawn). None for a model without priors."""
-        cfg = self.cfg
-        if not (cfg.warp_prior or cfg.motion_prior):
-            return None
-        if cfg.motion_prior:
-            self._prev_pose(prev_pose_B3)
-        B = (prev_pose_B3 if prev_pose_B3 is not None else prior_BL).shape[0]
-        zeros = self.start.new_zeros
-        first = self.embed_pose(prev_pose_B3)[:, None] if cfg.motion_prior else zeros(B, 1, cfg.width)
-        rest = (self.tok_emb(prior_BL) if cfg.warp_prior and prior_BL is not None
-                else zeros(B, cfg.occ_tokens_per_frame, cfg.width))
-        return torch.cat([first, rest], dim=1)
-
-    def embed_generation(self, occ_idx_BTL: Tensor, pose_bins_BT3: Tensor | None, next_in_BTMC: Tensor | None,
-                         t0: int = 0, prior_BTL: Tensor | None = None, prev_pose_BT3: Tensor | None = None) -> Tensor:
-        """Stack 3's generation part (B, T, N, D) for teacher forcing: start, then what is known
-        before each frame position (the pose, then the next-scale inputs; for NTP the previous
-        token's embedding), plus the ego-motion priors when the model uses them."""
-        B, T = occ_idx_BTL.shape[:2]
+    def generation_tokens(self, batch: WorldBatch) -> Tensor:
+        """Stack 3's generation part (B, T, N, D) for teacher forcing, before any fixed embedding:
+        start, then what is known before each frame position (the pose, then the next-scale inputs;
+        for NTP the previous token's embedding)."""
+        B, T = batch.occ.shape[:2]
         start = self.start.expand(B, T, -1)[:, :, None]
         if self.cfg.variant == "ntp":
-            parts = [start, self._token_embeddings(occ_idx_BTL, pose_bins_BT3)[:, :, :-1]]
-        else:
-            parts = [start] + ([self.embed_pose(pose_bins_BT3)[:, :, None]] if self.P else [])
-            parts.append(self.embed_next_scale(next_in_BTMC))
-        x = torch.cat(parts, dim=2) + self.frame_emb + self._time(t0, T)[None, :, None]
-        if self.cfg.warp_prior and prior_BTL is None:
-            raise ValueError("this world model has a warp prior: give the warp-prior tokens of every frame")
-        prior = self.prior_embedding(None if prior_BTL is None else prior_BTL.flatten(0, 1),
-                                     None if prev_pose_BT3 is None else prev_pose_BT3.flatten(0, 1))
-        return x if prior is None else x + prior.reshape(B, T, self.N, -1)
+            return torch.cat([start, self._token_embeddings(batch.occ, batch.pose)[:, :, :-1]], dim=2)
+        parts = [start] + ([self.embed_pose(batch.pose)[:, :, None]] if self.P else [])
+        return torch.cat(parts + [self.embed_next_scale(batch.next_in)], dim=2)
+
+    def generation_input(self, x_BMD: Tensor, start: int, time_D: Tensor, ctx_BND: Tensor,
+                         ego_BND: Tensor | None) -> Tensor:
+        """Stack 3's input at generation positions [start, start + M) of a frame: the embedded
+        inputs ``x_BMD`` (..., M, D) plus their scale / position embeddings and the frame's time
+        embedding ``time_D`` (broadcast). Training builds all N positions of every frame at once
+        (``...`` = B, T), generation one block at a time (``...`` = B), both through here; the
+        guidance ``ctx_BND`` (..., N, D) that predicts the frame and its ego priors ``ego_BND``
+        are read only by a model with ego priors."""
+        M = x_BMD.shape[-2]
+        x = x_BMD + self.frame_emb[start:start + M] + time_D
+        if self.ego is not None:  # not in the paper: the guidance residual, the warp and motion priors
+            x = add_ego_priors(self, x, start, ctx_BND, ego_BND)
+        return x
 
     def embed_generation_block(self, x_BMD: Tensor, start: int, t: int, ctx_BND: Tensor,
-                               prior_BND: Tensor | None = None) -> Tensor:
-        """One generation block at inference: ``x_BMD`` (already embedded) for generation positions
-        [start, start + M) of frame time ``t``, plus their fixed embeddings (and, with
-        ``guidance_residual``, the guidance ``ctx_BND`` at the same positions; with priors, the
-        frame's :meth:`prior_embedding` ``prior_BND`` at the same positions)."""
-        M = x_BMD.shape[1]
-        x = x_BMD + self.frame_emb[start:start + M] + self._time(t, 1)
-        if prior_BND is not None:
-            x = x + prior_BND[:, start:start + M]
-        return x + ctx_BND[:, start:start + M] if self.cfg.guidance_residual else x
+                               ego_BND: Tensor | None = None) -> Tensor:
+        """One generation block at inference: :meth:`generation_input` of ``x_BMD`` (already
+        embedded) at generation positions [start, start + M) of frame time ``t``."""
+        return self.generation_input(x_BMD, start, self._time(t, 1), ctx_BND, ego_BND)
 
     # ------------------------------------------------------------------ heads
     def occ_logits(self, h_BLD: Tensor) -> Tensor:
-        if self.cfg.tie_embeddings:  # a tied table's rows are unit-variance vectors: scale like attention
-            return F.linear(h_BLD, self.occ_head.weight, self.occ_head.bias) * self.cfg.width ** -0.5
-        return self.occ_head(h_BLD)
-
-    def pose_centre(self, pose_lags_BK3: Tensor | None) -> Tensor:
-        """(..., K, 3) pose bins of the previous K frames (lag 1 first) -> (..., 3) float centres in
-        bins: the fitted autoregression ``pose_ar`` (``motion_prior_order`` K > 1), in float32 (or
-        float64) outside any autocast, like the Gaussian head it feeds."""
-        K = self.cfg.motion_prior_order
-        if pose_lags_BK3 is None or pose_lags_BK3.shape[-2:] != (K, 3):
-            got = None if pose_lags_BK3 is None else tuple(pose_lags_BK3.shape)
-            raise ValueError(f"this world model's pose prior reads the previous {K} frames' pose bins: "
-                             f"give pose_lags of shape (..., {K}, 3), got {got}")
-        dt = torch.promote_types(self.pose_ar.dtype, torch.float32)
-        with torch.autocast(pose_lags_BK3.device.type, enabled=False):
-            x = pose_lags_BK3.flatten(-2).to(dt)
-            return x @ self.pose_ar[:-1].to(dt) + self.pose_ar[-1].to(dt)
+        """(..., D) hidden states -> (..., V) logits of the scene tokens."""
+        logits = self.occ_head(h_BLD)
+        return logits if self.ego is None else scale_occ_logits(self, logits)  # a tied head: not in the paper
 
     def pose_logits(self, h_BD: Tensor, prev_pose_B3: Tensor | None = None,
                     pose_lags_BK3: Tensor | None = None) -> list[Tensor]:
         """Logits [(..., V_x), (..., V_y), (..., V_theta)] of the pose bins from the start position's
-        hidden state; a Gaussian head with ``motion_prior`` centres them on the previous pose bins
-        ``prev_pose_B3`` (..., 3), or with ``motion_prior_order`` K > 1 on :meth:`pose_centre` of
-        the previous K frames' bins ``pose_lags_BK3`` (..., K, 3)."""
+        hidden state. The previous pose bins ``prev_pose_B3`` (..., 3) and the previous K frames'
+        ``pose_lags_BK3`` (..., K, 3) are read only by the ego priors' heads."""
         if self.pose_heads is None:
             raise ValueError("this world model has no pose token (pose_token=False)")
-        if self.cfg.pose_head == "gaussian":
-            if self.cfg.motion_prior_order > 1:
-                centres = self.pose_centre(pose_lags_BK3).unbind(-1)
-            elif self.cfg.motion_prior:
-                centres = self._prev_pose(prev_pose_B3).unbind(-1)
-            else:
-                centres = (None,) * 3
-            return [head(h_BD, c) for head, c in zip(self.pose_heads, centres)]
-        if self.cfg.motion_prior:  # tied to the pose embeddings: scaled like the tied occupancy head
-            return [head(h_BD) * self.cfg.width ** -0.5 for head in self.pose_heads]
+        if self.ego is not None:  # not in the paper: Gaussian or tied heads
+            return ego_pose_logits(self, h_BD, prev_pose_B3, pose_lags_BK3)
         return [head(h_BD) for head in self.pose_heads]
 
     # ------------------------------------------------------------------ training
-    def forward(self, occ_idx_BTL: Tensor, pose_bins_BT3: Tensor | None, next_in_BTMC: Tensor | None,
-                prior_BTL: Tensor | None = None, prev_pose_BT3: Tensor | None = None,
-                pose_lags_BTK3: Tensor | None = None) -> WorldLogits:
+    def forward(self, batch: WorldBatch) -> WorldLogits:
         """Teacher-forced logits of every frame of the window in one pass.
 
-        ``occ_idx_BTL``: scene tokens (:func:`flatten_scales` per frame); ``pose_bins_BT3``: motion
-        bins of each frame's pose token (unused without one); ``next_in_BTMC``: the tokenizer's
-        teacher-forcing inputs per frame (unused by NTP). Frame t is predicted from G_{t-1} (the BOS
-        for t = 0). Without a pose token the pose logits are None. ``prior_BTL`` (warp-prior scene
-        tokens) and ``prev_pose_BT3`` (the previous frame's pose bins) are the ego-motion priors
-        of a model with ``warp_prior`` / ``motion_prior`` (:mod:`occtens.world.prior`);
-        ``pose_lags_BTK3`` the previous K frames' pose bins of a ``motion_prior_order`` K > 1 model.
+        ``batch``: a window's scene tokens, pose bins and the tokenizer's next-scale inputs
+        (:class:`WorldBatch`; a model with ego priors also reads theirs). Frame t is predicted from
+        G_{t-1} (the BOS for t = 0). Without a pose token the pose logits are None.
         """
-        B, T, L = occ_idx_BTL.shape
+        B, T, L = batch.occ.shape
         N, D, P = self.N, self.cfg.width, self.P
         if L != N - P:
             raise ValueError(f"occ_idx has {L} tokens per frame, the model's scales need {N - P}")
-        x1 = self.embed_frames(occ_idx_BTL, pose_bins_BT3)
+        x1 = self.embed_frames(batch.occ, batch.pose)
         h1 = self.temporal(x1.reshape(B, T * N, D), self.temporal_block_ends(T)).reshape(B, T, N, D)
         G = self.guidance(h1)
-        ctx = torch.cat([self.bos.expand(B, 1, N, D), G[:, :-1]], dim=1)
-        gen = self.embed_generation(occ_idx_BTL, pose_bins_BT3, next_in_BTMC, 0, prior_BTL, prev_pose_BT3)
-        if self.cfg.guidance_residual:
-            gen = gen + ctx
+        ctx = torch.cat([self.bos.expand(B, 1, N, D), G[:, :-1]], dim=1)  # (B, T, N, D): G_{t-1}
+        x3 = self.generation_tokens(batch)  # before the priors: the order a shared table's gradients add up in
+        ego = None if self.ego is None else window_ego_embedding(self, batch)  # not in the paper
+        gen = self.generation_input(x3, 0, self._time(0, T)[None, :, None], ctx, ego)
         h3 = self.generation(torch.cat([ctx, gen], dim=2).reshape(B * T, 2 * N, D), self.generation_block_ends())
         h3 = h3[:, N:].reshape(B, T, N, D)
-        return WorldLogits((self.occ_logits(h3[:, :, P:]), self.pose_logits(h3[:, :, 0], prev_pose_BT3, pose_lags_BTK3)
-                                                       if P else None))
+        occ = self.occ_logits(h3[:, :, P:])
+        return WorldLogits((occ, self.pose_logits(h3[:, :, 0], batch.prev_pose, batch.pose_lags) if P else None))
 
     # ------------------------------------------------------------------ inference steps
     def new_temporal_caches(self, batch: int, dtype: torch.dtype, device: torch.device | str) -> list[KVCache]:

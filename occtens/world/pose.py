@@ -1,4 +1,5 @@
-"""The pose token's embeddings and heads over ordered motion bins (``WorldConfig.pose_head``).
+"""The pose token's embeddings and heads: the paper's categorical ones, or ordinal ones over ordered
+motion bins (``WorldConfig.ego_priors.pose_head``, :class:`occtens.world.config.EgoPriors`).
 
 The paper's pose token is a categorical over the motion vocabulary: an embedding row and a logit
 per bin, independent of each other (``"categorical"``). The bins of one motion component are
@@ -12,7 +13,7 @@ val scene at 4.5, docs/experiments.md). ``"gaussian"`` (not in the paper) uses t
   plus a per-bin table that starts at zero (a row gets gradient only when its bin is an input,
   so an unseen bin keeps the smooth part, not a random vector);
 - :class:`GaussianBinHead`: the distribution over the V bins is a discretised Gaussian,
-  softmax(-(b - mu)^2 / (2 sigma^2)), with mu = the previous frame's bin (with ``motion_prior``;
+  softmax(-(b - mu)^2 / (2 sigma^2)), with mu = the previous frame's bin (with ``ego_priors.motion_prior``;
   else the middle bin) + a predicted offset and sigma predicted, both in bins, mixed with a
   uniform floor of weight ``FLOOR``. Constant velocity is "offset 0", whatever the speed, and the
   cross-entropy on the pose tokens (the paper's loss) trains mu and sigma; greedy decoding picks
@@ -21,6 +22,9 @@ val scene at 4.5, docs/experiments.md). ``"gaussian"`` (not in the paper) uses t
   log(V / FLOOR) nats: a bare Gaussian's loss grows with the squared distance, and its
   gradients swamped the occupancy's under the global clip (a probe's grad-norm was 30 times the
   categorical head's).
+
+:func:`pose_embeddings` and :func:`pose_heads` build one table / head per component for the
+TENSFormer, whichever kind its config names.
 """
 
 from __future__ import annotations
@@ -32,9 +36,31 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from occtens.world.config import WorldConfig
 from occtens.world.layers import sincos_1d
 
-__all__ = ["OrdinalEmbedding", "GaussianBinHead", "constant_velocity_autoregression"]
+__all__ = ["OrdinalEmbedding", "GaussianBinHead", "constant_velocity_autoregression", "pose_embeddings", "pose_heads"]
+
+
+def _ordinal(cfg: WorldConfig) -> bool:
+    """Whether the config's pose token is ordinal (``ego_priors.pose_head="gaussian"``, not in the paper)."""
+    return cfg.ego_priors is not None and cfg.ego_priors.pose_head == "gaussian"
+
+
+def pose_embeddings(cfg: WorldConfig) -> nn.ModuleList:
+    """One (V_c, D) embedding per motion component (dx, dy, dtheta): the paper's categorical rows,
+    or :class:`OrdinalEmbedding` for the Gaussian pose head."""
+    if _ordinal(cfg):
+        return nn.ModuleList(OrdinalEmbedding(v, cfg.width) for v in cfg.motion_bins)
+    return nn.ModuleList(nn.Embedding(v, cfg.width) for v in cfg.motion_bins)
+
+
+def pose_heads(cfg: WorldConfig) -> nn.ModuleList:
+    """One head per motion component, hidden state (..., D) -> (..., V_c): the paper's linear
+    logits, or :class:`GaussianBinHead` (which also reads a centre) for the Gaussian pose head."""
+    if _ordinal(cfg):
+        return nn.ModuleList(GaussianBinHead(cfg.width, v) for v in cfg.motion_bins)
+    return nn.ModuleList(nn.Linear(cfg.width, v) for v in cfg.motion_bins)
 
 
 def constant_velocity_autoregression(order: int) -> np.ndarray:

@@ -95,7 +95,7 @@ class WorldPredictor:
         self.sampling = sampling or SamplingConfig()
         self.sampling.validate()
         self.poses = poses
-        if keep_exact and not model.cfg.warp_prior:
+        if keep_exact and not model.cfg.reads_warp_prior:
             raise ValueError("keep_exact: this world model has no warp prior, so nothing says what stays")
         self.keep_exact = keep_exact
         self.name = (name if poses == "predicted" else f"{name}+gt-poses") + ("+keep-exact" if keep_exact else "")
@@ -171,9 +171,9 @@ class WorldPredictor:
                  force_pose_BF3: torch.Tensor | None = None,
                  last_labels_BXYZ: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Generate and decode ``steps`` frames; ``last_labels_BXYZ`` (the last history frame) is
-        what a ``warp_prior`` model warps for its first frame."""
+        what a model with a warp prior (``ego_priors.warp_prior``) warps for its first frame."""
         prior_fn = None
-        if self.model.cfg.warp_prior:
+        if self.model.cfg.reads_warp_prior:
             if last_labels_BXYZ is None:
                 raise ValueError("this world model has a warp prior: forecast needs the last history frame's labels")
             prior_fn = WarpPrior(self.tokenizer, torch.as_tensor(last_labels_BXYZ), self.motion.decode_bins)

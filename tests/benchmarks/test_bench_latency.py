@@ -14,6 +14,7 @@ from occtens.bench import _world, attention_gflop, count_gflop, forecast_setup
 from occtens.precision import cpu_bf16_native
 from occtens.cli import main
 from occtens.presets import get_preset
+from occtens.world.config import EgoPriors
 
 KEYS = {"preset", "variant", "dtype", "threads", "device", "encode_s", "generate_s", "decode_s", "total_s",
         "ntp_total_s", "nocache_total_s", "ntp_ratio", "nocache_ratio", "tokens", "gflop", "peak_rss_mib",
@@ -89,14 +90,13 @@ def test_latency_text_for_a_variant(capsys, monkeypatch, native):
 def test_no_pose_timing_model_of_a_preset_with_priors():
     """The cpu preset has the ego-motion priors, which read the pose token: its no-pose timing model drops
     them with it (building it used to fail validation), and keeps every other size."""
-    cfg = dataclasses.replace(get_preset("tiny").world, warp_prior=True, motion_prior=True, pose_head="gaussian",
-                              motion_prior_order=2)
+    ego = EgoPriors(warp_prior=True, motion_prior=True, pose_head="gaussian", motion_prior_order=2)
+    cfg = dataclasses.replace(get_preset("tiny").world, ego_priors=ego)
     m = _world(cfg, "tens", False, torch.device("cpu"))
-    assert not (m.cfg.pose_token or m.cfg.warp_prior or m.cfg.motion_prior)
+    assert not m.cfg.pose_token and m.cfg.ego_priors is None  # every one of these priors reads the pose
     assert m.cfg.tokens_per_frame == cfg.tokens_per_frame - 1
-    assert dataclasses.replace(m.cfg, pose_token=True, warp_prior=True, motion_prior=True, pose_head="gaussian",
-                               motion_prior_order=2) == cfg
-    assert _world(cfg, "nondecomposed", True, torch.device("cpu")).cfg.warp_prior
+    assert dataclasses.replace(m.cfg, pose_token=True, ego_priors=ego) == cfg
+    assert _world(cfg, "nondecomposed", True, torch.device("cpu")).cfg.reads_warp_prior
 
 
 def _attention_gflop_by_formula(cfg, H: int, F: int, B: int = 1) -> float:

@@ -10,19 +10,20 @@ from occtens.bench import train_step as bench_world
 from occtens.presets import get_preset
 from occtens.tokenizer.scene import SceneTokenizer
 
-PRIORS = ["world.warp_prior=true", "world.motion_prior=true", "world.pose_head=gaussian", "world.motion_prior_order=2"]
+PRIORS = ["world.ego_priors.warp_prior=true", "world.ego_priors.motion_prior=true", "world.ego_priors.pose_head=gaussian",
+          "world.ego_priors.motion_prior_order=2"]
 
 
 @pytest.mark.parametrize("variant", ["tens", "ntp", "nondecomposed", "no-pose"])
 def test_every_variant_times_a_step_with_the_priors(variant):
     cfg = bench_world.world_config("tiny", window=4, variant=variant, overrides=PRIORS)
-    assert cfg.pose_token == (variant != "no-pose") and cfg.warp_prior == (variant != "no-pose")
+    assert cfg.pose_token == (variant != "no-pose") and cfg.reads_warp_prior == (variant != "no-pose")
     assert cfg.variant == ("tens" if variant == "no-pose" else variant)
     batch = bench_world.random_batch(cfg, 4)
-    assert ("prior" in batch) == cfg.warp_prior and ("pose_lags" in batch) == (cfg.motion_prior_order > 1)
-    if "pose_lags" in batch:  # lag 1 first: frame t's lags are the poses of t - 1, t - 2
-        assert torch.equal(batch["pose_lags"][0, 3, 0], batch["pose"][0, 2])
-        assert torch.equal(batch["pose_lags"][0, 3, 1], batch["pose"][0, 1])
+    assert (batch.prior is not None) == cfg.reads_warp_prior and (batch.pose_lags is not None) == (cfg.pose_lags > 1)
+    if batch.pose_lags is not None:  # lag 1 first: frame t's lags are the poses of t - 1, t - 2
+        assert torch.equal(batch.pose_lags[0, 3, 0], batch.pose[0, 2])
+        assert torch.equal(batch.pose_lags[0, 3, 1], batch.pose[0, 1])
     tok = SceneTokenizer(get_preset("tiny").tokenizer).eval()
     assert bench_world.time_step(cfg, tok, 4, "fp32", steps=1, warmup=0) > 0
 

@@ -13,8 +13,8 @@ from occtens.presets import PRESET_NAMES, get_preset
 from occtens.tokenizer.config import TokenizerLossConfig
 
 PAPER_WEIGHTS = {"ce": 10.0, "lovasz": 1.0, "geo_scal": 0.3, "sem_scal": 0.5, "vq": 1.0}
-# every preset trains with the paper's weights (the cpu preset through the defaults)
-PRESET_WEIGHTS = {"paper": PAPER_WEIGHTS, "cpu": PAPER_WEIGHTS, "tiny": PAPER_WEIGHTS,
+# every preset trains with the paper's weights (the cpu and shipped presets through the defaults)
+PRESET_WEIGHTS = {"paper": PAPER_WEIGHTS, "cpu": PAPER_WEIGHTS, "shipped": PAPER_WEIGHTS, "tiny": PAPER_WEIGHTS,
                   **{f"cpu-scales{n}": PAPER_WEIGHTS for n in (2, 4, 6, 8)}}
 
 

@@ -13,7 +13,7 @@ from occtens.cli import main
 from occtens.presets import get_preset
 from occtens.tokenizer.scene import SceneTokenizer
 from occtens.world.config import WorldConfig
-from occtens.world.model import TENSFormer, flatten_scales
+from occtens.world.model import TENSFormer, WorldBatch, flatten_scales
 
 
 @pytest.fixture(scope="module")
@@ -50,26 +50,33 @@ def random_window(tok: SceneTokenizer, model: TENSFormer, B: int, T: int, seed: 
 
 
 def window_priors(model: TENSFormer, occ, pose, seed: int = 11) -> dict:
-    """The ego-motion priors of a window for a model that takes them (else {}): random warp-prior
-    tokens (B, T, L) and the previous frames' pose bins (frame 0: its own), as TokenWindows gives."""
-    cfg = model.cfg
-    if not (cfg.warp_prior or cfg.motion_prior):
+    """The ego-motion priors of a window for a model that takes them (else {}), as WorldBatch
+    fields: random warp-prior tokens ``prior`` (B, T, L) and the previous frames' pose bins
+    ``prev_pose`` (frame 0: its own), as TokenWindows gives."""
+    ego = model.cfg.ego_priors
+    if ego is None or not (ego.warp_prior or ego.motion_prior):
         return {}
     g = torch.Generator().manual_seed(seed)
-    prior = torch.randint(0, cfg.codebook_size, occ.shape, generator=g)
-    out = {"prior_BTL": prior, "prev_pose_BT3": torch.cat([pose[:, :1], pose[:, :-1]], dim=1)}
-    K = cfg.motion_prior_order
+    prior = torch.randint(0, model.cfg.codebook_size, occ.shape, generator=g)
+    out = {"prior": prior, "prev_pose": torch.cat([pose[:, :1], pose[:, :-1]], dim=1)}
+    K = model.cfg.pose_lags
     if K > 1:  # lag j of frame t: frame max(t - j, 0), as TokenWindows and the generation loop take them
         t = torch.arange(pose.shape[1])[:, None] - torch.arange(1, K + 1)[None, :]
-        out["pose_lags_BTK3"] = pose[:, t.clamp(min=0)]
+        out["pose_lags"] = pose[:, t.clamp(min=0)]
     return out
+
+
+def world_batch(occ, pose, nxt, **priors) -> WorldBatch:
+    """A teacher-forced pass's input from a window's tokens (:func:`random_window`) and its
+    :func:`window_priors`."""
+    return WorldBatch(occ=occ, pose=pose, next_in=nxt, **priors)
 
 
 def prior_fn_of(pri: dict, H: int):
     """The generation loop's prior function replaying a window's warp priors (None without them)."""
-    if "prior_BTL" not in pri:
+    if "prior" not in pri:
         return None
-    return lambda f, pose_bins: pri["prior_BTL"][:, H + f]
+    return lambda f, pose_bins: pri["prior"][:, H + f]
 
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))

@@ -19,7 +19,7 @@ from occtens.presets import get_preset
 from occtens.world.generate import run_generation
 from occtens.world.model import TENSFormer
 
-from .conftest import random_window, tiny_world_config
+from .conftest import random_window, tiny_world_config, world_batch
 from .test_world_model import _forced_chooser
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
@@ -77,7 +77,7 @@ def _world_pass(device: torch.device, bf16: bool = False):
     torch.manual_seed(1)
     model = TENSFormer(cfg).to(device)
     window = cfg.history + cfg.future
-    batch = {k: v.to(device) for k, v in random_batch(cfg, window).items()}
+    batch = random_batch(cfg, window).to(device)
     ctx = torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else torch.autocast(device.type, enabled=False)
     with ctx:
         loss, _ = world_loss(teacher_forced_logits(model, tok, cfg, batch), batch, cfg, WorldRecipe(window=window))
@@ -110,7 +110,7 @@ def test_cached_generation_matches_teacher_forcing_on_cuda():
     B, T, H = 1, 4, 2
     occ, pose, nxt = (x.to(CUDA) for x in random_window(tok, model, B, T, seed=6))
     with torch.no_grad():
-        ref = model(occ, pose, nxt)
+        ref = model(world_batch(occ, pose, nxt))
         got_occ = torch.zeros_like(ref.occ)
         got_pose = [torch.zeros_like(p) for p in ref.pose]
         gen = run_generation(model, tok, occ[:, :H], pose[:, :H], T - H,

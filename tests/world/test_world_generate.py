@@ -81,7 +81,7 @@ def test_paper_preset_trains_a_step_and_generates_six_frames():
     from occtens.presets import get_preset
     from occtens.tokenizer.scene import SceneTokenizer
     from occtens.train.world_stage import world_loss
-    from occtens.world.model import flatten_scales
+    from occtens.world.model import WorldBatch, flatten_scales
 
     p = get_preset("paper")
     assert p.world.tokens_per_frame == 1377 and p.world.width == 128
@@ -94,8 +94,8 @@ def test_paper_preset_trains_a_step_and_generates_six_frames():
     pose = torch.zeros(1, T, 3, dtype=torch.long)
     with torch.no_grad():
         nxt = tok.teacher_forcing_inputs(idx).reshape(1, T, -1, p.world.code_dim)
-    batch = {"occ": occ, "pose": pose, "pose_valid": torch.ones(1, T, dtype=torch.bool)}
-    loss, _ = world_loss(model(occ, pose, nxt), batch, p.world, p.world_recipe)
+    batch = WorldBatch(occ=occ, pose=pose, pose_valid=torch.ones(1, T, dtype=torch.bool), next_in=nxt)
+    loss, _ = world_loss(model(batch), batch, p.world, p.world_recipe)
     loss.backward()
     assert torch.isfinite(loss) and model.occ_head.weight.grad is not None
     gen = generate(model.eval(), tok, occ, pose, 6)

@@ -5,11 +5,12 @@ from __future__ import annotations
 import pytest
 import torch
 
+from occtens.world.config import EgoPriors
 from occtens.world.generate import run_generation
 from occtens.world.layers import block_prefix_attention
 from occtens.world.model import TENSFormer, flatten_scales, unflatten_scales
 
-from .conftest import prior_fn_of, random_window, tiny_world_config, window_priors
+from .conftest import prior_fn_of, random_window, tiny_world_config, window_priors, world_batch
 
 
 def test_block_prefix_attention_equals_dense_mask():
@@ -41,13 +42,15 @@ def test_layout_sizes_paper():
     assert cfg.frame_block_ends == (1, 2, 27, 127, 352, 752, 1377)
 
 
+RESIDUAL_TIED = dict(guidance_residual=True, tie_embeddings=True)
+PRIORS = dict(warp_prior=True, motion_prior=True)
 VARIANTS = [dict(), dict(variant="ntp"), dict(variant="nondecomposed"), dict(pose_token=False),
-            dict(guidance_residual=True, tie_embeddings=True), dict(variant="ntp", guidance_residual=True),
-            dict(guidance_residual=True, tie_embeddings=True, warp_prior=True, motion_prior=True),
-            dict(variant="ntp", warp_prior=True, motion_prior=True), dict(pose_head="gaussian"),
-            dict(guidance_residual=True, tie_embeddings=True, warp_prior=True, motion_prior=True, pose_head="gaussian"),
-            dict(guidance_residual=True, tie_embeddings=True, warp_prior=True, motion_prior=True, pose_head="gaussian",
-                 motion_prior_order=2)]
+            dict(ego_priors=EgoPriors(**RESIDUAL_TIED)),
+            dict(variant="ntp", ego_priors=EgoPriors(guidance_residual=True)),
+            dict(ego_priors=EgoPriors(**RESIDUAL_TIED, **PRIORS)),
+            dict(variant="ntp", ego_priors=EgoPriors(**PRIORS)), dict(ego_priors=EgoPriors(pose_head="gaussian")),
+            dict(ego_priors=EgoPriors(**RESIDUAL_TIED, **PRIORS, pose_head="gaussian")),
+            dict(ego_priors=EgoPriors(**RESIDUAL_TIED, **PRIORS, pose_head="gaussian", motion_prior_order=2))]
 VARIANT_IDS = ["tens", "ntp", "nondecomposed", "no-pose", "residual-tied", "ntp-residual", "priors", "ntp-priors",
                "gaussian", "gaussian-priors", "gaussian-ar2"]
 
@@ -56,7 +59,7 @@ VARIANT_IDS = ["tens", "ntp", "nondecomposed", "no-pose", "residual-tied", "ntp-
 def variant_world(request, tiny_tokenizer):
     torch.manual_seed(2)
     model = TENSFormer(tiny_world_config(tiny_tokenizer, **request.param)).eval()
-    if model.cfg.motion_prior_order > 1:  # a fitted-looking autoregression, not the identity it starts as
+    if model.cfg.pose_lags > 1:  # a fitted-looking autoregression, not the identity it starts as
         model.pose_ar.copy_(torch.randn(model.pose_ar.shape, generator=torch.Generator().manual_seed(4)))
     return model
 
@@ -71,7 +74,7 @@ def _changed_outputs(model, tok, frame: int, pos: int):
     def run(o, p):
         idx = unflatten_scales(o.reshape(4, -1), cfg.scales)
         nxt = tok.teacher_forcing_inputs(idx).reshape(1, 4, -1, cfg.code_dim)
-        return model(o, p, nxt, **pri)
+        return model(world_batch(o, p, nxt, **pri))
 
     a = run(occ, pose)
     occ2, pose2 = occ.clone(), pose.clone()
@@ -129,7 +132,7 @@ def test_cached_generation_matches_teacher_forcing(variant_world, tiny_tokenizer
         B, T, H = 2, 5, 2
         occ, pose, nxt = random_window(tok, model, B, T, seed=5)
         pri = window_priors(model, occ, pose)
-        ref = model(occ, pose, nxt.double(), **pri)
+        ref = model(world_batch(occ, pose, nxt.double(), **pri))
         got_occ = torch.zeros_like(ref.occ)
         got_pose = [torch.zeros_like(p) for p in ref.pose] if model.P else []
         gen = run_generation(model, tok, occ[:, :H], pose[:, :H], T - H,
@@ -152,7 +155,7 @@ def test_cached_generation_float32(tiny_world, tiny_tokenizer):
     model, tok = tiny_world, tiny_tokenizer
     B, T, H = 1, 4, 2
     occ, pose, nxt = random_window(tok, model, B, T, seed=6)
-    ref = model(occ, pose, nxt)
+    ref = model(world_batch(occ, pose, nxt))
     got_occ = torch.zeros_like(ref.occ)
     got_pose = [torch.zeros_like(p) for p in ref.pose]
     run_generation(model, tok, occ[:, :H], pose[:, :H], T - H, _forced_chooser(model, occ, pose, H, got_occ, got_pose))
@@ -169,7 +172,7 @@ def test_cached_generation_bf16_autocast(variant_world, tiny_tokenizer):
     occ, pose, nxt = random_window(tok, model, B, T, seed=7)
     pri = window_priors(model, occ, pose)
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        ref = model(occ, pose, nxt, **pri)
+        ref = model(world_batch(occ, pose, nxt, **pri))
         got_occ = torch.zeros_like(ref.occ)
         got_pose = [torch.zeros_like(p) for p in ref.pose] if model.P else []
         gen = run_generation(model, tok, occ[:, :H], pose[:, :H], T - H,
@@ -184,7 +187,7 @@ def test_cached_generation_bf16_autocast(variant_world, tiny_tokenizer):
 def test_model_refuses_wrong_token_count(tiny_world, tiny_tokenizer):
     occ, pose, nxt = random_window(tiny_tokenizer, tiny_world, 1, 2)
     with pytest.raises(ValueError, match="tokens per frame"):
-        tiny_world(occ[..., :-1], pose, nxt)
+        tiny_world(world_batch(occ[..., :-1], pose, nxt))
 
 
 def test_variant_layouts():
@@ -199,7 +202,7 @@ def test_window_longer_than_context_is_refused(tiny_tokenizer):
     model = TENSFormer(tiny_world_config(tiny_tokenizer, context_frames=3))
     occ, pose, nxt = random_window(tiny_tokenizer, model, 1, 4)
     with pytest.raises(ValueError, match="context"):
-        model(occ, pose, nxt)
+        model(world_batch(occ, pose, nxt))
 
 
 def test_uncached_loop_equals_cached_loop(variant_world, tiny_tokenizer):
@@ -252,14 +255,14 @@ def test_tied_residual_model_copies_the_previous_frame_at_initialisation(tiny_to
     previous frame's tokens at the same positions (the copy path the options are for); without
     them it is at chance."""
     torch.manual_seed(0)
-    cfg = tiny_world_config(tiny_tokenizer, guidance_residual=True, tie_embeddings=True, width=64)
+    cfg = tiny_world_config(tiny_tokenizer, ego_priors=EgoPriors(**RESIDUAL_TIED), width=64)
     model = TENSFormer(cfg).eval()
     assert model.occ_head.weight is model.tok_emb.weight
     occ, pose, nxt = random_window(tiny_tokenizer, model, 1, 3, seed=4)
-    pred = model(occ, pose, nxt).occ.argmax(-1)  # (1, 3, L)
+    pred = model(world_batch(occ, pose, nxt)).occ.argmax(-1)  # (1, 3, L)
     copy_hits = (pred[:, 1:] == occ[:, :-1]).float().mean().item()
     plain = TENSFormer(tiny_world_config(tiny_tokenizer, width=64)).eval()
-    plain_hits = (plain(occ, pose, nxt).occ.argmax(-1)[:, 1:] == occ[:, :-1]).float().mean().item()
+    plain_hits = (plain(world_batch(occ, pose, nxt)).occ.argmax(-1)[:, 1:] == occ[:, :-1]).float().mean().item()
     assert copy_hits > 0.3 and plain_hits < 0.1
 
 
@@ -268,19 +271,19 @@ def test_priors_reach_only_their_own_frame(tiny_tokenizer):
     its pose, not other frames: stack 3 feeds no later frame); the motion prior (the previous
     pose) changes frame t's pose prediction, and no other frame."""
     torch.manual_seed(3)
-    model = TENSFormer(tiny_world_config(tiny_tokenizer, warp_prior=True, motion_prior=True)).eval()
+    model = TENSFormer(tiny_world_config(tiny_tokenizer, ego_priors=EgoPriors(**PRIORS))).eval()
     occ, pose, nxt = random_window(tiny_tokenizer, model, 1, 4, seed=12)
     pri = window_priors(model, occ, pose)
-    a = model(occ, pose, nxt, **pri)
+    a = model(world_batch(occ, pose, nxt, **pri))
     p2 = {k: v.clone() for k, v in pri.items()}
-    p2["prior_BTL"][0, 2, 5] = (p2["prior_BTL"][0, 2, 5] + 1) % model.cfg.codebook_size
-    b = model(occ, pose, nxt, **p2)
+    p2["prior"][0, 2, 5] = (p2["prior"][0, 2, 5] + 1) % model.cfg.codebook_size
+    b = model(world_batch(occ, pose, nxt, **p2))
     occ_changed = (a.occ - b.occ).abs().amax(-1)[0] > 1e-6  # (T, L)
     assert occ_changed[2].any() and not occ_changed[[0, 1, 3]].any()
     assert all(torch.equal(x, y) for x, y in zip(a.pose, b.pose))
     p3 = {k: v.clone() for k, v in pri.items()}
-    p3["prev_pose_BT3"][0, 1, 0] = (p3["prev_pose_BT3"][0, 1, 0] + 1) % model.cfg.motion_bins[0]
-    c = model(occ, pose, nxt, **p3)
+    p3["prev_pose"][0, 1, 0] = (p3["prev_pose"][0, 1, 0] + 1) % model.cfg.motion_bins[0]
+    c = model(world_batch(occ, pose, nxt, **p3))
     pose_changed = (torch.cat(a.pose, -1) - torch.cat(c.pose, -1)).abs().amax(-1)[0] > 1e-6  # (T,)
     assert pose_changed.tolist() == [False, True, False, False]
 
@@ -289,23 +292,23 @@ def test_prior_model_follows_its_priors_at_initialisation(tiny_tokenizer):
     """With tied heads an untrained prior model already predicts the warp prior's tokens and the
     previous frame's pose bins (constant velocity): the starting point the options are for."""
     torch.manual_seed(0)
-    cfg = tiny_world_config(tiny_tokenizer, tie_embeddings=True, warp_prior=True, motion_prior=True, width=64)
+    cfg = tiny_world_config(tiny_tokenizer, ego_priors=EgoPriors(tie_embeddings=True, **PRIORS), width=64)
     model = TENSFormer(cfg).eval()
     assert all(h.weight is e.weight for h, e in zip(model.pose_heads, model.pose_emb))
     occ, pose, nxt = random_window(tiny_tokenizer, model, 1, 4, seed=4)
     pri = window_priors(model, occ, pose)
-    out = model(occ, pose, nxt, **pri)
-    prior_hits = (out.occ.argmax(-1) == pri["prior_BTL"]).float().mean().item()
-    cv_hits = torch.stack([lg.argmax(-1) for lg in out.pose], -1).eq(pri["prev_pose_BT3"]).float().mean().item()
+    out = model(world_batch(occ, pose, nxt, **pri))
+    prior_hits = (out.occ.argmax(-1) == pri["prior"]).float().mean().item()
+    cv_hits = torch.stack([lg.argmax(-1) for lg in out.pose], -1).eq(pri["prev_pose"]).float().mean().item()
     assert prior_hits > 0.5 and cv_hits > 0.5
 
 
 def test_prior_model_refuses_missing_priors(tiny_tokenizer):
-    model = TENSFormer(tiny_world_config(tiny_tokenizer, warp_prior=True, motion_prior=True)).eval()
+    model = TENSFormer(tiny_world_config(tiny_tokenizer, ego_priors=EgoPriors(**PRIORS))).eval()
     occ, pose, nxt = random_window(tiny_tokenizer, model, 1, 3)
     with pytest.raises(ValueError, match="warp prior"):
-        model(occ, pose, nxt)
+        model(world_batch(occ, pose, nxt))
     with pytest.raises(ValueError, match="prior function"):
         run_generation(model, tiny_tokenizer, occ[:, :2], pose[:, :2], 1, lambda *a: None)
     with pytest.raises(ValueError, match="pose token"):
-        tiny_world_config(tiny_tokenizer, warp_prior=True, pose_token=False).validate()
+        tiny_world_config(tiny_tokenizer, ego_priors=EgoPriors(warp_prior=True), pose_token=False).validate()

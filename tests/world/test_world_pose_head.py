@@ -1,4 +1,4 @@
-"""The ordinal pose head (``WorldConfig.pose_head="gaussian"``, occtens.world.pose): logits against
+"""The ordinal pose head (``EgoPriors.pose_head="gaussian"``, occtens.world.pose): logits against
 the hand formula, float32 under bf16 autocast, an embedding whose unseen bins keep the smooth part,
 a head that extrapolates a learnt offset to bins it never saw, and an untrained prior model that
 predicts constant velocity at any bin, the vocabulary's edge included; the fitted pose
@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 import torch
 
-from occtens.world.config import WorldConfig
+from occtens.world.config import EgoPriors, WorldConfig
 from occtens.world.model import TENSFormer
 from occtens.world.pose import GaussianBinHead, OrdinalEmbedding
-from occtens.world.prior import fit_pose_autoregression
+from occtens.world.prior import fit_pose_autoregression, pose_centre
 
-from .conftest import random_window, tiny_world_config, window_priors
+from .conftest import random_window, tiny_world_config, window_priors, world_batch
 
 
 def test_gaussian_logits_equal_the_hand_formula():
@@ -109,25 +109,26 @@ def test_gaussian_head_extrapolates_a_learnt_offset_to_unseen_bins():
 
 def test_untrained_gaussian_prior_model_predicts_constant_velocity_at_any_bin(tiny_tokenizer):
     torch.manual_seed(0)
-    cfg = tiny_world_config(tiny_tokenizer, warp_prior=True, motion_prior=True, pose_head="gaussian", width=64)
+    ego = EgoPriors(warp_prior=True, motion_prior=True, pose_head="gaussian")
+    cfg = tiny_world_config(tiny_tokenizer, ego_priors=ego, width=64)
     cfg = WorldConfig(**{**cfg.__dict__, "motion_bins": (128, 64, 128)})
     model = TENSFormer(cfg).eval()
     occ, pose, nxt = random_window(tiny_tokenizer, model, 4, 4, seed=4)
     pose[:, :, 0] = 127  # the top dx bin, at every frame
     pri = window_priors(model, occ, pose)
     with torch.no_grad():
-        out = model(occ, pose, nxt, **pri)
+        out = model(world_batch(occ, pose, nxt, **pri))
     pred = torch.stack([lg.argmax(-1) for lg in out.pose], -1)  # (B, T, 3)
     assert pred[..., 0].eq(127).all()
-    assert pred.eq(pri["prev_pose_BT3"]).float().mean() > 0.95
+    assert pred.eq(pri["prev_pose"]).float().mean() > 0.95
     mu, sigma = model.pose_heads[0].mean_sigma(torch.zeros(1, 64), torch.tensor([127]))
     assert mu.item() == pytest.approx(127.0) and sigma.item() == pytest.approx(GaussianBinHead.SIGMA_INIT)
 
 
 def test_pose_head_is_validated(tiny_tokenizer):
     with pytest.raises(ValueError, match="pose_head"):
-        tiny_world_config(tiny_tokenizer, pose_head="laplace").validate()
-    model = TENSFormer(tiny_world_config(tiny_tokenizer, motion_prior=True, pose_head="gaussian"))
+        tiny_world_config(tiny_tokenizer, ego_priors=EgoPriors(pose_head="laplace")).validate()
+    model = TENSFormer(tiny_world_config(tiny_tokenizer, ego_priors=EgoPriors(motion_prior=True, pose_head="gaussian")))
     with pytest.raises(ValueError, match="previous frame's pose bins"):
         model.pose_logits(torch.zeros(1, model.cfg.width))
     assert not math.isnan(model.pose_logits(torch.zeros(1, model.cfg.width), torch.zeros(1, 3).long())[0].sum().item())
@@ -185,7 +186,7 @@ def test_pose_centre_is_the_autoregression_and_the_untrained_head_follows_it():
     torch.manual_seed(0)
     cfg = WorldConfig(width=32, heads=2, temporal_layers=1, spatial_layers=1, generation_layers=1, scales=(1, 2),
                       codebook_size=16, code_dim=4, motion_bins=(128, 64, 128), history=2, future=1, context_frames=3,
-                      motion_prior=True, pose_head="gaussian", motion_prior_order=2)
+                      ego_priors=EgoPriors(motion_prior=True, pose_head="gaussian", motion_prior_order=2))
     model = TENSFormer(cfg).eval()
     ar = torch.zeros(7, 3)
     ar[0, 0], ar[3, 0] = 2.0, -1.0  # dx_t = 2 dx_{t-1} - dx_{t-2}
@@ -198,9 +199,9 @@ def test_pose_centre_is_the_autoregression_and_the_untrained_head_follows_it():
             head.proj.bias.zero_()
     lags = torch.tensor([[[50, 20, 7], [47, 3, 100]], [[90, 40, 0], [100, 1, 1]]])  # (B, K=2, 3), lag 1 first
     want = torch.tensor([[53.0, 20.0, 30.0], [80.0, 40.0, 50.0]])
-    assert torch.equal(model.pose_centre(lags), want)
+    assert torch.equal(pose_centre(model, lags), want)
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        assert model.pose_centre(lags).dtype == torch.float32
+        assert pose_centre(model, lags).dtype == torch.float32
         logits = model.pose_logits(torch.randn(2, 32), lags[:, 0], lags)
     assert torch.stack([lg.argmax(-1) for lg in logits], -1).tolist() == want.long().tolist()
     with pytest.raises(ValueError, match="previous 2 frames"):
@@ -210,9 +211,9 @@ def test_pose_centre_is_the_autoregression_and_the_untrained_head_follows_it():
 def test_motion_prior_order_is_validated():
     base = dict(motion_prior=True, pose_head="gaussian")
     with pytest.raises(ValueError, match="motion_prior_order must be 1"):
-        WorldConfig(motion_prior_order=0, **base).validate()
+        WorldConfig(ego_priors=EgoPriors(motion_prior_order=0, **base)).validate()
     with pytest.raises(ValueError, match="needs motion_prior=True and pose_head='gaussian'"):
-        WorldConfig(motion_prior_order=2, motion_prior=True).validate()
+        WorldConfig(ego_priors=EgoPriors(motion_prior_order=2, motion_prior=True)).validate()
     with pytest.raises(ValueError, match="below context_frames"):
-        WorldConfig(motion_prior_order=3, context_frames=3, history=2, **base).validate()
-    WorldConfig(motion_prior_order=2, **base).validate()
+        WorldConfig(ego_priors=EgoPriors(motion_prior_order=3, **base), context_frames=3, history=2).validate()
+    WorldConfig(ego_priors=EgoPriors(motion_prior_order=2, **base)).validate()

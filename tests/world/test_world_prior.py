@@ -98,8 +98,8 @@ def test_inference_prior_warps_the_last_history_frame_by_the_accumulated_pose(ti
     assert torch.equal(prior(1, bins1), want1)
 
 
-PRIOR_SETS = ["--set", "world.warp_prior=true", "--set", "world.motion_prior=true",
-              "--set", "world.tie_embeddings=true", "--set", "world.guidance_residual=true"]
+PRIOR_SETS = ["--set", "world.ego_priors.warp_prior=true", "--set", "world.ego_priors.motion_prior=true",
+              "--set", "world.ego_priors.tie_embeddings=true", "--set", "world.ego_priors.guidance_residual=true"]
 
 
 @pytest.fixture(scope="module")
@@ -116,7 +116,7 @@ def test_prior_model_trains_on_a_cache_with_priors_and_forecasts(tiny_runs, prio
     assert load_token_cache(prior_run / "tokens" / "train")["priors"] is True
     index = SceneIndex.load(index_path)
     pred = load_predictor(prior_run, index.grid)
-    assert pred.model.cfg.warp_prior and pred.model.cfg.motion_prior
+    assert pred.model.cfg.ego_priors.warp_prior and pred.model.cfg.ego_priors.motion_prior
     from occtens.data.windows import OccWindows, collate_windows
     from occtens.eval.batch import hide_future
 

@@ -23,7 +23,7 @@ from occtens.train.world_stage import progressive_scales, world_loss
 from occtens.world import load_world
 from occtens.world.config import WorldRecipe
 from occtens.world.data import TokenWindows
-from occtens.world.model import WorldLogits
+from occtens.world.model import WorldBatch, WorldLogits
 from occtens.world.prior import fit_pose_autoregression
 
 REPO = Path(__file__).resolve().parents[2]
@@ -145,9 +145,9 @@ def test_world_loss_hand_computed():
     occ_logits = torch.zeros(B, T, L, V)
     occ_logits[..., 0] = 1e-6  # argmax 0 everywhere
     pose_logits = [torch.zeros(B, T, v) for v in cfg.motion_bins]
-    batch = {"occ": torch.zeros(B, T, L, dtype=torch.long), "pose": torch.zeros(B, T, 3, dtype=torch.long),
-             "pose_valid": torch.tensor([[False, True]])}
-    batch["occ"][0, 1, :] = 1  # frame 1 wrong everywhere
+    batch = WorldBatch(occ=torch.zeros(B, T, L, dtype=torch.long), pose=torch.zeros(B, T, 3, dtype=torch.long),
+                       pose_valid=torch.tensor([[False, True]]))
+    batch.occ[0, 1, :] = 1  # frame 1 wrong everywhere
     loss, m = world_loss(WorldLogits((occ_logits, pose_logits)), batch, cfg, WorldRecipe(window=2))
     assert math.isclose(float(m["loss_occ"]), math.log(V), rel_tol=1e-5)
     s, n = m["loss_pose"]
@@ -157,12 +157,12 @@ def test_world_loss_hand_computed():
 
 
 def test_pose_autoregression_is_fitted_once_and_kept_by_resume(tiny_runs, tmp_path):
-    """A ``motion_prior_order`` 2 run fits its pose prior to the train cache's motions before the
+    """A ``ego_priors.motion_prior_order`` 2 run fits its pose prior to the train cache's motions before the
     first step (what ``fit_pose_autoregression`` gives on them, not the constant-velocity start),
     saves it with the weights, and a resumed run keeps it (same weights as an uninterrupted run)."""
     index, tok = tiny_runs
-    ar = ["--set", "world.motion_prior=true", "--set", "world.pose_head=gaussian", "--set", "world.motion_prior_order=2",
-          "--max-steps", "4"]
+    ar = ["--set", "world.ego_priors.motion_prior=true", "--set", "world.ego_priors.pose_head=gaussian",
+          "--set", "world.ego_priors.motion_prior_order=2", "--max-steps", "4"]
     a, b = tmp_path / "a", tmp_path / "b"
     base = ["train", "world", "--preset", "tiny", "--data", str(index), "--tokenizer", str(tok), "--no-progress",
             "--no-tensorboard"]
