@@ -448,25 +448,39 @@ def _horizon_chart(reports: Sequence[dict[str, Any]], key: str, title: str, ylab
 def write_report(out: Path, s: DemoSettings, world_dir: Path, val_scenes: list[str],
                  results: dict[str, StageResult], manifest: dict[str, Any] | None, elapsed: float) -> Path:
     """``out/report.html`` from the stages' evaluation JSONs and figures (the answer first)."""
-    from occtens.viz.plots import line_chart
     from occtens.viz.report import Report
 
-    evals, figs = out / "eval", out / "figures"
+    evals = out / "eval"
     fc = [_read(evals / "forecast_world.json")] + [_read(evals / f"forecast_{b}.json") for b in BASELINES]
     pl = [_read(evals / "planning_world.json")] + [_read(evals / f"planning_{b}.json") for b in PLANNERS]
     ct = [_read(evals / "control_world.json")] + [_read(evals / f"control_{b}.json") for b in CONTROL_BASELINES]
-    recon = _read(evals / "recon.json")
-    wm = method_label(fc[0])
-    n_win = fc[0]["num_windows"]
     where = "the weights trained by this run" if s.trains else f"the weights in {world_dir}"
     protocol = ("DOME protocol: one window per val scene from its first frame" if s.protocol == "dome"
                 else "OccWorld protocol: every stride-1 window")
     rep = Report("OccTENS demo: the world model against the baselines",
-                 subtitle=f"synthetic driving world (seed {s.seed}), {n_win} val windows ({protocol}), "
+                 subtitle=f"synthetic driving world (seed {s.seed}), {fc[0]['num_windows']} val windows ({protocol}), "
                           f"{fc[0]['history']} history -> {fc[0]['future']} future frames at "
                           f"{fc[0]['step_seconds'][0]:g} s; {where}" + ("; --quick smoke run" if s.quick else ""),
                  cell=value_text)  # its cells read as the Markdown tables' (one formatter)
+    _result_sections(rep, fc, pl, ct)
+    _animation_section(rep, out / "figures", s, val_scenes, method_label(fc[0]))
+    sec = rep.section("Scene tokenizer: reconstruction on val")
+    sec.table([recon_row(_read(evals / "recon.json"))],
+              caption=f"decode(encode(x)) vs x with {world_dir / 'tokenizer'} (%)")
+    if manifest is not None:
+        sec = rep.section("Shipped weights: recorded figures and provenance")
+        sec.text(f"From {world_dir / 'MANIFEST.json'} (what the weights' producer measured and recorded).")
+        sec.table(_flatten(manifest), columns=["field", "value"], floatfmt=".3g")
+    _commands_section(rep, s, world_dir, results, elapsed)
+    return rep.save(out / "report.html")
 
+
+def _result_sections(rep: Any, fc: list[dict[str, Any]], pl: list[dict[str, Any]], ct: list[dict[str, Any]]) -> None:
+    """The report's tables and charts: forecasting, planning and control reports, the world
+    model's first, then the baselines'."""
+    from occtens.viz.plots import line_chart
+
+    wm = method_label(fc[0])
     sec = rep.section("Results")
     sec.text(f"{wm} forecasts the occupancy of the next 3 s from 4 past frames and predicts its own ego "
              f"poses. copy-last repeats the last frame; ego-warp-cv moves it by a constant-velocity ego "
@@ -496,6 +510,9 @@ def write_report(out: Path, s: DemoSettings, world_dir: Path, val_scenes: list[s
     sec.table(per_class_rows(fc), caption="IoU (%) per class, mean over 1 s / 2 s / 3 s where the class occurs "
                                           "in the ground truth ('absent': never)")
 
+
+def _animation_section(rep: Any, figs: Path, s: DemoSettings, val_scenes: list[str], wm: str) -> None:
+    """The GIFs the render stages wrote: forecasts, steered forecasts, the whole val scene."""
     sec = rep.section("Animations")
     for sc in val_scenes[: s.render_scenes]:
         sec.image(figs / f"forecast_{sc}" / "forecast.gif", embed=False,
@@ -506,14 +523,10 @@ def write_report(out: Path, s: DemoSettings, world_dir: Path, val_scenes: list[s
                           f"column is what the car really did)")
     sec.image(figs / "val_scene.gif", embed=False, caption=f"{val_scenes[0]}, the whole val scene (iso and BEV)")
 
-    sec = rep.section("Scene tokenizer: reconstruction on val")
-    sec.table([recon_row(recon)], caption=f"decode(encode(x)) vs x with {world_dir / 'tokenizer'} (%)")
 
-    if manifest is not None:
-        sec = rep.section("Shipped weights: recorded figures and provenance")
-        sec.text(f"From {world_dir / 'MANIFEST.json'} (what the weights' producer measured and recorded).")
-        sec.table(_flatten(manifest), columns=["field", "value"], floatfmt=".3g")
-
+def _commands_section(rep: Any, s: DemoSettings, world_dir: Path, results: dict[str, StageResult],
+                      elapsed: float) -> None:
+    """How the report was made: the stages' commands and times, the world model's config, the settings."""
     sec = rep.section("Commands and configs")
     sec.text("Every stage is an ordinary occtens command (or, where noted, a call of the project's functions); "
              "a re-run reuses the stages whose inputs did not change.")
@@ -525,7 +538,6 @@ def write_report(out: Path, s: DemoSettings, world_dir: Path, val_scenes: list[s
               caption=f"world model config ({world_dir / 'config.json'})")
     settings = {k: v for k, v in asdict(s).items() if not (k == "weights" and s.trains)}
     sec.table(_flatten(settings), columns=["field", "value"], caption="demo settings")
-    return rep.save(out / "report.html")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -38,37 +38,16 @@ def _run(argv: list[str]) -> None:
     print(f"  {time.perf_counter() - t0:.0f} s", flush=True)
 
 
-class _Replay:
-    """The plain model's forecast and plan, given back from the exact-keep pass that made them (one
-    generation per window gives both outputs: ``occ_model`` is the decoded frame before the keep)."""
-
-    needs_occupancy = True
-
-    def __init__(self, predictor, occ: dict, traj: dict) -> None:
-        from occtens.eval.batch import pose_kind
-
-        self.name, self.poses = predictor.name.replace("+keep-exact", ""), pose_kind(predictor)
-        self.occ, self.traj = occ, traj
-
-    def predict(self, batch):
-        import torch
-
-        keys = list(zip(batch["scene"], batch["start"].tolist()))
-        out = {"occ": torch.stack([self.occ[k] for k in keys])}
-        if self.traj:
-            out["traj"] = torch.stack([self.traj[k] for k in keys])
-        return out
-
-
 def _model(data: str, weights: str, out: Path, threads: int, poses: str) -> None:
     """The world model with the exact-keep output and without it, from one generation per window:
     ``forecast_{model,model-gt-poses}[-keep-exact].json`` and, with its own poses, ``planning_model.json``."""
     import torch
 
     from occtens.data.index import SceneIndex
+    from occtens.eval.api import Replay, window_config
     from occtens.eval.cli import json_safe
     from occtens.eval.forecast import evaluate_forecast
-    from occtens.eval.loop import EvalConfig, PoseWindows, collate_pose_windows, index_step_seconds, make_windows
+    from occtens.eval.loop import PoseWindows, collate_pose_windows, make_windows
     from occtens.eval.planning import evaluate_planning
     from occtens.eval.predictors import load_predictor
     from occtens.eval.tables import forecast_markdown, planning_markdown
@@ -77,25 +56,19 @@ def _model(data: str, weights: str, out: Path, threads: int, poses: str) -> None
     torch.set_num_threads(threads)
     index = SceneIndex.load(data)
     predictor = load_predictor(weights, index.grid, poses=poses, keep_exact=True)
-    cfg = EvalConfig(protocol="occworld", history=predictor.model.cfg.history, future=predictor.model.cfg.future,
-                     batch_size=1, step_seconds=index_step_seconds(index, None)).validate()
+    cfg = window_config(predictor, index)  # the model's window, the index's step, as `occtens eval`
     ds = make_windows(index, "val", cfg)
-    occ, traj = {}, {}
-
-    def record(batch, pred):
-        for b, key in enumerate(zip(batch["scene"], batch["start"].tolist())):
-            occ[key] = pred["occ_model"][b]
-            if "traj" in pred:
-                traj[key] = torch.as_tensor(pred["traj"][b])
-
+    # the plain model's forecast and plan, given back from the exact-keep pass that made them
+    # (``occ_model`` is its decoded frame before the keep)
+    replay = Replay(predictor, {"occ": "occ_model", "traj": "traj"}, name=predictor.name.replace("+keep-exact", ""),
+                    needs_occupancy=True)
     name = "model" if poses == "predicted" else "model-gt-poses"
     print(f"{name}: load_predictor({weights!r}, poses={poses!r}, keep_exact=True) on {data}, {len(ds)} windows",
           flush=True)
     t0 = time.perf_counter()
     reports = {f"forecast_{name}-keep-exact": evaluate_forecast(predictor, ds, index.grid, cfg, progress=False,
-                                                                on_batch=record)}
+                                                                on_batch=replay.record)}
     print(f"  {time.perf_counter() - t0:.0f} s", flush=True)
-    replay = _Replay(predictor, occ, traj)
     reports[f"forecast_{name}"] = evaluate_forecast(replay, ds, index.grid, cfg, progress=False)
     if poses == "predicted":
         reports["planning_model"] = evaluate_planning(replay, PoseWindows(index, "val", cfg), cfg,

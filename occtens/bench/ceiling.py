@@ -47,7 +47,7 @@ def tokenizer_ceiling(index: Any, baseline: str, tokenizer: str | Path,
     from occtens.eval.tokenized import PREFIX, make_tokenized
 
     through = make_tokenized(PREFIX + baseline, index.grid, tokenizer, device=device)
-    return [(pred.name, evaluate(pred, index, ("forecast",))["forecast"]) for pred in (through.inner, through)]
+    return [(pred.name, evaluate(pred, index)["forecast"]) for pred in (through.inner, through)]
 
 
 def cmd_ceiling(args: argparse.Namespace) -> int:

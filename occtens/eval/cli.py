@@ -97,7 +97,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     pp.set_defaults(func=cmd_planning, camera_mask=False)
 
     pcmp = evalsub.add_parser("compare", help="paired difference A - B of two forecast (or planning) reports, "
-                                              "with its scene-bootstrap 95 % CI")
+                                              "with its scene-bootstrap 95 %% CI")
     pcmp.add_argument("a", metavar="A.json", help="report A (eval forecast or eval planning)")
     pcmp.add_argument("b", metavar="B.json", help="report B: same kind, protocol and scene set as A")
     pcmp.add_argument("--classes", default=None, metavar="C1,C2,...",
@@ -116,6 +116,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     pl.add_argument("--chunk", type=int, default=6, help="frames generated per predictor call (default 6)")
     pl.set_defaults(func=cmd_longterm, camera_mask=False)
 
+    _add_table(evalsub)
+
+    from occtens.eval import recon
+
+    recon.register(evalsub)
+
+
+def _add_table(evalsub: argparse._SubParsersAction) -> None:
+    """``eval table``: Markdown tables from reports already written."""
     pt = evalsub.add_parser("table", help="one paper-style comparison table from several forecast / planning JSONs, "
                                           "or the README's headline results (--headline)")
     pt.add_argument("reports", nargs="*", help="FILE.json written by eval forecast or eval planning (same kind); "
@@ -136,10 +145,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                          "differs from what the JSONs give")
     pt.add_argument("--out", default=None, help="Markdown file to write (required without --update)")
     pt.set_defaults(func=cmd_table)
-
-    from occtens.eval import recon
-
-    recon.register(evalsub)
 
 
 def _ci_options(p: argparse.ArgumentParser) -> None:

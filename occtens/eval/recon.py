@@ -43,8 +43,6 @@ def evaluate_recon(model, frames, batch_size: int = 1, num_workers: int = 0, dev
     ``camera_mask`` counts only voxels with ``mask_camera`` = 1 (the dataset must load masks).
     ``max_frames`` evaluates the first N frames (a quick look; the full split is the number).
     """
-
-
     n = len(frames)
     if max_frames is not None:
         n = min(n, int(max_frames))
@@ -61,7 +59,6 @@ def evaluate_recon(model, frames, batch_size: int = 1, num_workers: int = 0, dev
     t0 = time.perf_counter()
     it = loader
     if progress and rank == 0:
-
         it = tqdm(loader, desc="recon", unit="batch")
     for batch in it:
         labels = batch["labels"].to(device)
@@ -76,6 +73,12 @@ def evaluate_recon(model, frames, batch_size: int = 1, num_workers: int = 0, dev
         usage.update([i.cpu() for i in idx])
     iou.all_reduce()
     usage.all_reduce()
+    return _recon_report(iou, usage, grid, n, camera_mask, time.perf_counter() - t0)
+
+
+def _recon_report(iou: SemanticIoU, usage: CodebookUsage, grid: Any, num_frames: int, camera_mask: bool,
+                  seconds: float) -> dict[str, Any]:
+    """The report of :func:`evaluate_recon` from its all-reduced counts."""
     res = iou.compute()
     tp, fp, _ = iou.tp_fp_fn()
     return {
@@ -91,10 +94,10 @@ def evaluate_recon(model, frames, batch_size: int = 1, num_workers: int = 0, dev
         "pred_voxels": {name: int(tp[0, c] + fp[0, c]) for c, name in enumerate(grid.class_names)
                         if c != grid.free_index},
         "codebook_usage": usage.compute(),
-        "num_frames": n,
+        "num_frames": num_frames,
         "voxels": res["voxels"][0],
         "camera_mask": bool(camera_mask),
-        "seconds": time.perf_counter() - t0,
+        "seconds": seconds,
     }
 
 

@@ -582,22 +582,7 @@ def headline_reports(folder: str | Path) -> dict[str, Any]:
             rel = f"{s}/{file}"
             if (cmp := read(rel)) is None:
                 continue
-            where = str(folder / rel)
-            if "figures" not in cmp or cmp.get("kind", "forecast") != "forecast":
-                raise ValueError(f"{where}: not a forecast comparison (`occtens eval compare --out`)")
-            want_b = HEADLINE_FORECAST[b][3]
-            keep = HEADLINE_FORECAST[a][3] == KEEP_EXACT
-            if cmp["b"].get("predictor") != want_b or not _is_world_model(cmp["a"].get("predictor"), keep):
-                raise ValueError(f"{where}: compares {cmp['a'].get('predictor')!r} with {cmp['b'].get('predictor')!r}, "
-                                 f"expected the world model{' with the exact-keep output' if keep else ''} with "
-                                 f"{want_b!r}")
-            if cmp["a"].get("poses") != HEADLINE_FORECAST[a][2]:
-                raise ValueError(f"{where}: A has {cmp['a'].get('poses')!r} poses, expected {HEADLINE_FORECAST[a][2]!r}")
-            ref = fc.get(a) or fc.get(b)
-            if ref is not None and (cmp.get("num_windows"), cmp.get("protocol")) != (ref.get("num_windows"),
-                                                                                    ref.get("protocol")):
-                raise ValueError(f"{where}: {cmp.get('num_windows')} {cmp.get('protocol')} windows, the set's "
-                                 f"forecast reports {ref.get('num_windows')} {ref.get('protocol')}: other windows")
+            _check_compare(str(folder / rel), cmp, a, b, fc.get(a) or fc.get(b))
             out["compare"].setdefault(a, {})[s] = cmp
         if fc:
             out["forecast"][s] = fc
@@ -611,6 +596,25 @@ def headline_reports(folder: str | Path) -> dict[str, Any]:
     if len(heads) != 1:
         raise ValueError(f"{folder}: the reports have different headline steps ({sorted(heads)}): not one table")
     return out
+
+
+def _check_compare(where: str, cmp: dict[str, Any], a: str, b: str, ref: dict[str, Any] | None) -> None:
+    """Refuse a headline comparison (``occtens eval compare --out``) that is not of forecast row
+    ``a`` (the world model) against row ``b`` on the windows of its set's forecast report ``ref``."""
+    if "figures" not in cmp or cmp.get("kind", "forecast") != "forecast":
+        raise ValueError(f"{where}: not a forecast comparison (`occtens eval compare --out`)")
+    want_b = HEADLINE_FORECAST[b][3]
+    keep = HEADLINE_FORECAST[a][3] == KEEP_EXACT
+    if cmp["b"].get("predictor") != want_b or not _is_world_model(cmp["a"].get("predictor"), keep):
+        raise ValueError(f"{where}: compares {cmp['a'].get('predictor')!r} with {cmp['b'].get('predictor')!r}, "
+                         f"expected the world model{' with the exact-keep output' if keep else ''} with "
+                         f"{want_b!r}")
+    if cmp["a"].get("poses") != HEADLINE_FORECAST[a][2]:
+        raise ValueError(f"{where}: A has {cmp['a'].get('poses')!r} poses, expected {HEADLINE_FORECAST[a][2]!r}")
+    if ref is not None and (cmp.get("num_windows"), cmp.get("protocol")) != (ref.get("num_windows"),
+                                                                            ref.get("protocol")):
+        raise ValueError(f"{where}: {cmp.get('num_windows')} {cmp.get('protocol')} windows, the set's "
+                         f"forecast reports {ref.get('num_windows')} {ref.get('protocol')}: other windows")
 
 
 def _scenes(rep: dict[str, Any]) -> Any:

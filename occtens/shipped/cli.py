@@ -88,7 +88,7 @@ def cmd_export_weights(args: argparse.Namespace) -> int:
     import torch
 
     from occtens.eval.tables import fmt
-    from occtens.shipped.export import export_weights
+    from occtens.shipped.export import ExportOptions, export_weights
 
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -98,12 +98,12 @@ def cmd_export_weights(args: argparse.Namespace) -> int:
         data = read_json(record, "run record", ShippedWeightsError).get("data")
         if not data:
             raise ShippedWeightsError(f"{record}: records no data; pass --data")
-    m = export_weights(args.world, args.out, data, split=args.split, tokenizer_run=args.tokenizer_run,
-                       synth_args=args.synth_args, eval_windows=_parse_window_specs(args.eval_windows),
-                       world_command=args.world_command, tokenizer_command=args.tokenizer_command,
-                       world_wall_minutes=args.world_wall_minutes, tokenizer_wall_minutes=args.tokenizer_wall_minutes,
-                       force=args.force, device=args.device, progress=not args.no_progress,
-                       argv=_export_argv(args, data))
+    opts = ExportOptions(split=args.split, eval_windows=_parse_window_specs(args.eval_windows), device=args.device,
+                         progress=not args.no_progress, force=args.force, tokenizer_run=args.tokenizer_run,
+                         synth_args=args.synth_args, world_command=args.world_command,
+                         tokenizer_command=args.tokenizer_command, world_wall_minutes=args.world_wall_minutes,
+                         tokenizer_wall_minutes=args.tokenizer_wall_minutes, argv=_export_argv(args, data))
+    m = export_weights(args.world, args.out, data, opts)
     for fig in m["figures"]:
         r, f, pl = fig["recon"], fig["forecast"], fig["planning"]
 

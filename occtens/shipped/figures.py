@@ -11,7 +11,7 @@ from torch.utils.data import Subset
 
 from occtens.data.index import SceneIndex
 from occtens.data.windows import OccFrames
-from occtens.eval.api import evaluate, spread_positions
+from occtens.eval.api import EvalOptions, evaluate, spread_positions
 from occtens.eval.recon import evaluate_recon
 from occtens.pretrained import MANIFEST_FILE, ShippedWeightsError
 from occtens.runs import WorldRun
@@ -57,7 +57,8 @@ def evaluate_figures(folder: str | Path, index: SceneIndex, split: str = "val",
     (each None = all, an int N = the spread subset, or the recorded pairs)."""
     t0 = time.perf_counter()
     predictor = WorldRun(folder).predictor(index.grid, device=device)
-    reps = evaluate(predictor, index, ("forecast", "planning"), split=split, windows=windows, progress=progress)
+    opts = EvalOptions(tasks=("forecast", "planning"), split=split, windows=windows, progress=progress)
+    reps = evaluate(predictor, index, opts)
     fc, pl = reps["forecast"], reps["planning"]
     ds, frame_record = _frame_subset(OccFrames(index, split), frames)
     rec = evaluate_recon(predictor.tokenizer, ds, device=device, progress=progress)

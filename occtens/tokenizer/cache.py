@@ -33,8 +33,10 @@ between two codes.
 from __future__ import annotations
 
 import hashlib
+from dataclasses import dataclass, replace
+from itertools import groupby, islice
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 import torch
@@ -49,8 +51,8 @@ from occtens.io import atomic_save_npz, atomic_write_json, read_json
 from occtens.runs import TokenCache
 from occtens.tokenizer.prior import empty_prior_tokens, warp_prior_tokens
 
-__all__ = ["tokenize_split", "load_token_cache", "weights_sha256", "load_scene_tokens", "TokenCacheError",
-           "StaleTokenCacheError", "FORMAT", "VERSION"]
+__all__ = ["tokenize_split", "TokenizeOptions", "load_token_cache", "weights_sha256",
+           "load_scene_tokens", "TokenCacheError", "StaleTokenCacheError", "FORMAT", "VERSION"]
 
 FORMAT = "occtens-token-cache"
 VERSION = 2  # 1: no precision / device recorded (tokens possibly made under autocast)
@@ -77,85 +79,58 @@ def weights_sha256(model) -> str:
     return h.hexdigest()
 
 
+@dataclass
+class TokenizeOptions:
+    """How :func:`tokenize_split` runs. Only ``priors`` changes what a cache holds, and ``device``
+    is recorded (module docstring); the rest changes how fast it is made, not its bytes."""
+
+    batch_size: int = 4  # frames encoded at once; a batch never holds two scenes
+    num_workers: int = 0
+    device: str | torch.device = "cpu"
+    progress: bool = False
+    source: dict[str, Any] | None = None  # recorded in the manifest: what the tokens were made from
+    priors: bool = False  # also store each frame's warp prior (a second encode per frame)
+
+
+@dataclass
+class _SplitContext:
+    """What every scene of one split is tokenized with."""
+
+    model: Any  # the SceneTokenizer, on ``device``, in eval mode
+    motion_tokenizer: Any
+    grid: Any
+    device: str | torch.device
+    idx_dtype: Any  # np.int16, or np.int32 for a codebook above 32768 codes
+    empty: list[np.ndarray] | None  # with priors: the all-free grid's tokens [(1, s_k, s_k)], the first frame's
+
+
 @torch.no_grad()
 def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_tokenizer,
-                   batch_size: int = 4, num_workers: int = 0, device: str | torch.device = "cpu",
-                   progress: bool = False, source: dict[str, Any] | None = None, priors: bool = False) -> dict[str, Any]:
-    """Tokenize every frame of ``split`` of ``index`` with ``model`` into ``out_dir``; returns the manifest.
+                   options: TokenizeOptions | None = None, **fields: Any) -> dict[str, Any]:
+    """Tokenize every frame of ``split`` of ``index`` with ``model`` into ``out_dir``, one scene
+    at a time (one loader, batches that never hold two scenes); returns the manifest, written last.
 
-    ``priors``: also store each frame's warp prior (module docstring), for a world model with
-    ``warp_prior``; it costs a second encode per frame.
+    ``fields``: :class:`TokenizeOptions` fields by name (``batch_size=3, priors=True``), which
+    replace those of ``options``.
     """
-
+    opts = replace(options or TokenizeOptions(), **fields)
     out_dir = Path(out_dir)
     cache = TokenCache(out_dir)
     frames = OccFrames(index, split)
     if len(frames) == 0:
         raise ValueError(f"split {split!r} of the index has no frames to tokenize")
-    scenes = {s.name: s for s in index.split_scenes(split)}
+    model = model.to(opts.device).eval()
     V = model.cfg.codebook_size
-    idx_dtype = np.int16 if V <= np.iinfo(np.int16).max + 1 else np.int32
-    model = model.to(device).eval()
-    loader = DataLoader(frames, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate_frames)
-    it = loader
-    if progress:
-
-        it = tqdm(loader, desc="tokenize", unit="batch")
+    ctx = _SplitContext(model, motion_tokenizer, index.grid, opts.device,
+                        np.int16 if V <= np.iinfo(np.int16).max + 1 else np.int32,
+                        [e.cpu().numpy() for e in empty_prior_tokens(model, 1, opts.device)] if opts.priors else None)
+    scenes = {s.name: s for s in index.split_scenes(split)}
     entries: list[dict[str, Any]] = []
-    pending: dict[str, list] = {}  # scene -> per-scale lists of (n, s, s) arrays
-    pending_prior: dict[str, list] = {}
-    order: list[str] = []
-    seen: dict[str, int] = {}  # frames of each scene tokenized so far
-    last_labels: dict[str, torch.Tensor] = {}
-    quantised: dict[str, np.ndarray] = {}  # per scene: relative motions at their bin centres
-    empty = [e.cpu().numpy() for e in empty_prior_tokens(model, 1, device)] if priors else None
-
-    def flush(name: str) -> None:
-        scene = scenes[name]
-        per_scale = pending.pop(name)
-        idx = [np.concatenate(chunks, 0).astype(idx_dtype) for chunks in per_scale]
-        T = idx[0].shape[0]
-        if T != len(scene.frames):
-            raise RuntimeError(f"scene {name}: tokenized {T} frames, the index lists {len(scene.frames)}")
-        motion = relative_motions(scene.ego2global_array()).astype(np.float32)
-        valid = np.ones(T, dtype=bool)
-        valid[0] = False
-        mtok = np.asarray(motion_tokenizer.encode(motion.astype(np.float64)), dtype=np.int32)
-        arrays = {f"idx_{k}": a for k, a in enumerate(idx)}
-        if priors:
-            arrays.update({f"prior_{k}": np.concatenate(chunks, 0).astype(idx_dtype)
-                           for k, chunks in enumerate(pending_prior.pop(name))})
-        arrays.update(
-            motion=motion, motion_valid=valid, motion_tokens=mtok,
-            frame_tokens=np.array([f.token for f in scene.frames]),
-            timestamps=np.array([f.timestamp for f in scene.frames], dtype=np.int64),
-        )
-        for state in (seen, last_labels, quantised):  # the prior state of a finished scene
-            state.pop(name, None)
+    for name, batches in _scene_batches(frames, opts):
+        arrays = _tokenize_scene(ctx, scenes[name], batches)
         rel = TokenCache.scene_relpath(name)
         atomic_save_npz(out_dir / rel, **arrays)
-        entries.append({"name": name, "file": rel, "frames": T})
-
-    for batch in it:
-        labels = batch["labels"].to(device)
-        idx = model.encode(labels)
-        if priors:
-            prior = _batch_priors(model, index.grid, labels, batch["scene"], scenes, seen, last_labels, quantised,
-                                  motion_tokenizer, empty)
-        for b, name in enumerate(batch["scene"]):
-            if name not in pending:
-                if order and order[-1] in pending:
-                    flush(order[-1])
-                pending[name] = [[] for _ in idx]
-                pending_prior[name] = [[] for _ in idx]
-                order.append(name)
-            for k, i in enumerate(idx):
-                pending[name][k].append(i[b:b + 1].cpu().numpy())
-                if priors:
-                    pending_prior[name][k].append(prior[k][b:b + 1])
-    for name in list(pending):
-        flush(name)
-
+        entries.append({"name": name, "file": rel, "frames": len(arrays["timestamps"])})
     motion_tokenizer.save(cache.motion_tokenizer)
     manifest = {
         "format": FORMAT,
@@ -164,43 +139,81 @@ def tokenize_split(model, index, split: str | None, out_dir: str | Path, motion_
         "tokenizer": {"config": to_dict(model.cfg), "weights_sha256": weights_sha256(model)},
         "scales": list(model.cfg.scales),
         "codebook_size": V,
-        "index_dtype": np.dtype(idx_dtype).name,
+        "index_dtype": np.dtype(ctx.idx_dtype).name,
         "precision": "float32",
-        "device": str(torch.device(device)),
+        "device": str(torch.device(opts.device)),
         "motion_tokenizer": cache.motion_tokenizer.name,
         "motion_vocab_size": motion_tokenizer.vocab_size,
-        "priors": bool(priors),
+        "priors": bool(opts.priors),
         "num_frames": sum(e["frames"] for e in entries),
         "scenes": entries,
         "data_sha256": split_sha256(index, split),
         "index_sha256": index_sha256(index),
-        "source": source or {},
+        "source": opts.source or {},
     }
     atomic_write_json(cache.manifest, manifest)
     return manifest
 
 
-def _batch_priors(model, grid, labels_BXYZ: torch.Tensor, names: list[str], scenes: dict, seen: dict[str, int],
-                  last_labels: dict[str, torch.Tensor], quantised: dict[str, np.ndarray], motion_tokenizer,
-                  empty: list[np.ndarray]) -> list[np.ndarray]:
-    """Warp priors [(B, s_k, s_k)] of a batch of frames in scene order (the previous frame may be
-    in the batch before); updates the per-scene counters."""
-    prev, motion, first = [], [], []
-    for b, name in enumerate(names):
-        i = seen.get(name, 0)
-        if name not in quantised:
-            rel = relative_motions(scenes[name].ego2global_array())
-            quantised[name] = motion_tokenizer.decode_bins(motion_tokenizer.bins(rel))
-        first.append(i == 0)
-        prev.append(last_labels[name] if i > 0 else labels_BXYZ[b])
-        motion.append(quantised[name][i])
-        last_labels[name] = labels_BXYZ[b]
-        seen[name] = i + 1
-    out = [t.cpu().numpy() for t in warp_prior_tokens(model, torch.stack(prev), torch.as_tensor(np.stack(motion)), grid)]
-    for b, f in enumerate(first):
-        if f:
-            for k in range(len(out)):
-                out[k][b] = empty[k][0]
+def _scene_batches(frames: OccFrames, opts: TokenizeOptions) -> Iterator[tuple[str, Iterator[dict[str, Any]]]]:
+    """(scene name, its frames' batches in time order) for each run of one scene's frames in
+    ``frames``, from one loader, so its workers serve every scene. A scene's batches must be
+    consumed before the next scene's are asked for."""
+    runs = [(name, [i for i, _ in group]) for name, group in
+            groupby(enumerate(frames.items), key=lambda item: item[1][0])]
+    chunks = [[pos[i:i + opts.batch_size] for i in range(0, len(pos), opts.batch_size)] for _, pos in runs]
+    loader = DataLoader(frames, batch_sampler=[c for scene in chunks for c in scene], num_workers=opts.num_workers,
+                        collate_fn=collate_frames)
+    batches = iter(tqdm(loader, desc="tokenize", unit="batch") if opts.progress else loader)
+    for (name, _), scene_chunks in zip(runs, chunks):
+        yield name, islice(batches, len(scene_chunks))
+
+
+def _tokenize_scene(ctx: _SplitContext, scene, batches: Iterable[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """The arrays of ``scene``'s cache file (module docstring) from the batches of all its frames,
+    in time order (``labels`` (B, X, Y, Z) of :func:`~occtens.data.windows.collate_frames`)."""
+    rel = relative_motions(scene.ego2global_array())  # (T, 3) float64
+    quantised = ctx.motion_tokenizer.decode_bins(ctx.motion_tokenizer.bins(rel)) if ctx.empty is not None else None
+    idx_chunks: list[list[np.ndarray]] = []  # per batch, per scale (B, s_k, s_k)
+    prior_chunks: list[list[np.ndarray]] = []
+    prev: torch.Tensor | None = None  # (X, Y, Z): the frame before the batch
+    T = 0
+    for batch in batches:
+        labels = batch["labels"].to(ctx.device)
+        idx_chunks.append([i.cpu().numpy() for i in ctx.model.encode(labels)])
+        if quantised is not None:
+            prior_chunks.append(_priors(ctx, labels, prev, quantised[T:T + labels.shape[0]]))
+            prev = labels[-1]
+        T += labels.shape[0]
+    if T != len(scene.frames):
+        raise RuntimeError(f"scene {scene.name}: tokenized {T} frames, the index lists {len(scene.frames)}")
+    arrays = {f"idx_{k}": np.concatenate(per_scale, 0).astype(ctx.idx_dtype)
+              for k, per_scale in enumerate(zip(*idx_chunks))}
+    arrays.update({f"prior_{k}": np.concatenate(per_scale, 0).astype(ctx.idx_dtype)
+                   for k, per_scale in enumerate(zip(*prior_chunks))})
+    motion = rel.astype(np.float32)
+    valid = np.ones(T, dtype=bool)
+    valid[0] = False
+    arrays.update(
+        motion=motion, motion_valid=valid,
+        motion_tokens=np.asarray(ctx.motion_tokenizer.encode(motion.astype(np.float64)), dtype=np.int32),
+        frame_tokens=np.array([f.token for f in scene.frames]),
+        timestamps=np.array([f.timestamp for f in scene.frames], dtype=np.int64),
+    )
+    return arrays
+
+
+def _priors(ctx: _SplitContext, labels_BXYZ: torch.Tensor, prev_XYZ: torch.Tensor | None,
+            motion_B3: np.ndarray) -> list[np.ndarray]:
+    """Warp priors [(B, s_k, s_k)] of a batch of one scene's consecutive frames: each frame's
+    previous frame (``prev_XYZ`` for the first; None: it is the scene's first frame, whose prior
+    is the all-free grid's tokens) re-rendered from its quantised motion ``motion_B3`` and encoded."""
+    first = labels_BXYZ[:1] if prev_XYZ is None else prev_XYZ[None]
+    prev = torch.cat([first, labels_BXYZ[:-1]])
+    out = [t.cpu().numpy() for t in warp_prior_tokens(ctx.model, prev, torch.as_tensor(motion_B3), ctx.grid)]
+    if prev_XYZ is None:
+        for k in range(len(out)):
+            out[k][0] = ctx.empty[k][0]
     return out
 
 

@@ -66,7 +66,7 @@ def _parse_bins(text: str) -> tuple[int, int, int]:
 def cmd_tokenize(args: argparse.Namespace) -> int:
     from occtens.data.index import SceneIndex, input_folders
     from occtens.io import check_output
-    from occtens.tokenizer.cache import tokenize_split
+    from occtens.tokenizer.cache import TokenizeOptions, tokenize_split
     from occtens.tokenizer.motion import split_motions
     from occtens.tokenizer.scene import load_tokenizer
 
@@ -79,9 +79,10 @@ def cmd_tokenize(args: argparse.Namespace) -> int:
     if index.split_scenes(args.split) == []:
         raise ValueError(f"{args.data}: split {args.split!r} has no scenes")
     motion_tok, motion_src = _motion_tokenizer(args, index)
-    man = tokenize_split(model, index, args.split, args.out, motion_tok, batch_size=args.batch_size,
-                         num_workers=args.num_workers, device=args.device, progress=not args.no_progress,
-                         source={"checkpoint": str(args.checkpoint), "data": str(args.data), "motion": motion_src})
+    opts = TokenizeOptions(batch_size=args.batch_size, num_workers=args.num_workers, device=args.device,
+                           progress=not args.no_progress,
+                           source={"checkpoint": str(args.checkpoint), "data": str(args.data), "motion": motion_src})
+    man = tokenize_split(model, index, args.split, args.out, motion_tok, opts)
     rt = motion_tok.round_trip_error(split_motions(index, args.split))
     floor = " ".join(f"{k}={v:.3f}" for k, v in rt["planning_l2_floor"].items())
     print(f"tokenized {man['num_frames']} frames of {len(man['scenes'])} scenes ({args.split}) into {args.out}; "

@@ -14,7 +14,7 @@ import torch
 from occtens.cli import main
 from occtens.data.index import SceneIndex
 from occtens.data.windows import collate_windows
-from occtens.eval.api import evaluate, spread_positions
+from occtens.eval.api import EvalOptions, evaluate, spread_positions
 from occtens.eval.batch import predictor_view
 from occtens.eval.loop import EvalConfig, make_windows
 from occtens.shipped import (EXPORT_FILES, MANIFEST_FILE, TOLERANCE, ShippedWeightsError, check_figure_set,
@@ -196,17 +196,17 @@ def test_spread_positions_hand_computed():
 def test_evaluate_api_subsets_and_one_pass_planning(tiny_world_run, tiny_runs):
     index = SceneIndex.load(tiny_runs[0])
     model = load_predictor(tiny_world_run, index.grid)
-    both = evaluate(model, index, ("forecast", "planning"), windows=2)
-    alone = evaluate(model, index, ("planning",), windows=2)["planning"]
+    both = evaluate(model, index, EvalOptions(tasks=("forecast", "planning"), windows=2))
+    alone = evaluate(model, index, EvalOptions(tasks=("planning",), windows=2))["planning"]
     assert both["forecast"]["num_windows"] == 2 and both["forecast"]["windows"] == both["planning"]["windows"]
     assert both["forecast"]["history"] == 2 and both["forecast"]["future"] == 2  # the model's own window
     # planning on the forecasting pass's trajectories = planning with its own pass
     for key in ("l2_at", "collision_box", "num_windows", "windows"):
         assert both["planning"][key] == alone[key], key
     pairs = both["forecast"]["windows"]
-    again = evaluate(model, index, ("forecast",), windows=pairs)["forecast"]
+    again = evaluate(model, index, EvalOptions(windows=pairs))["forecast"]
     assert again["miou"] == both["forecast"]["miou"] and again["windows"] == pairs
     with pytest.raises(ValueError, match="is not in split 'val'"):
-        evaluate(model, index, windows=[["no-such-scene", 0]])
+        evaluate(model, index, EvalOptions(windows=[["no-such-scene", 0]]))
     with pytest.raises(ValueError, match="tasks must be"):
-        evaluate(model, index, ("recon",))
+        evaluate(model, index, EvalOptions(tasks=("recon",)))

@@ -149,3 +149,23 @@ def test_cli_errors_are_one_line(setup, capsys):
     save_tokenizer(run2, SceneTokenizer(cpu().tokenizer))
     assert main(["eval", "recon", "--checkpoint", str(run2), "--data", str(data), "--out", str(tmp / "r.json")]) == 1
     assert "does not fit the tokenizer" in capsys.readouterr().err
+
+
+def test_token_cache_bytes_do_not_depend_on_the_batch_size(setup):
+    """A scene's file is the same bytes from batches of 1 and of 2 (which split s0's 3 frames), given
+    as TokenizeOptions or by name: the options say how fast a cache is made, not what it holds."""
+    from occtens.tokenizer.cache import TokenizeOptions, tokenize_split
+    from occtens.tokenizer.config import MotionTokenizerConfig
+    from occtens.tokenizer.motion import split_motions
+
+    tmp, _, data, model = setup
+    index = SceneIndex.load(data)
+    motion = MotionTokenizer(MotionTokenizerConfig(num_bins=(8, 4, 4)))
+    motion.fit(np.concatenate(split_motions(index, "train")))
+    one = tokenize_split(model, index, "train", tmp / "b1", motion, TokenizeOptions(batch_size=1, priors=True))
+    two = tokenize_split(model, index, "train", tmp / "b2", motion, batch_size=2, priors=True)
+    assert one["scenes"] == two["scenes"] and [e["frames"] for e in one["scenes"]] == [3, 2]
+    for e in one["scenes"]:
+        assert (tmp / "b1" / e["file"]).read_bytes() == (tmp / "b2" / e["file"]).read_bytes()
+    s0 = load_scene_tokens(tmp / "b1", one["scenes"][0], len(model.scales))
+    assert {"prior", "idx", "motion_tokens"} <= set(s0)
