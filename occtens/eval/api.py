@@ -116,10 +116,12 @@ class Replay:
 def window_config(predictor: Any, index: Any) -> EvalConfig:
     """The config :func:`evaluate` uses when given none, as ``occtens eval`` defaults: the window a
     world model was trained for (its config's history / future; 4 + 6 for a baseline), the index's
-    median keyframe interval, the OccWorld protocol, batches of 1."""
+    median keyframe interval, its keyframe stride and label format (which the report's header
+    records, as ``occtens eval`` writes them), the OccWorld protocol, batches of 1."""
     cfg = getattr(getattr(predictor, "model", None), "cfg", None)
     history, future = int(getattr(cfg, "history", 4)), int(getattr(cfg, "future", 6))
-    return EvalConfig(history=history, future=future, step_seconds=index_step_seconds(index)).validate()
+    return EvalConfig(history=history, future=future, step_seconds=index_step_seconds(index),
+                      keyframe_stride=index.keyframe_stride, label_format=index.label_format).validate()
 
 
 @dataclass

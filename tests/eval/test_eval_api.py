@@ -52,3 +52,19 @@ def test_evaluate_uses_a_given_config_as_it_is(tiny_index):
     default = window_config(cv, index)
     assert (default.history, default.future, default.protocol, default.batch_size) == (4, 6, "occworld", 1)
     assert evaluate(cv, index)["forecast"]["history"] == 4
+
+
+def test_the_default_config_carries_the_indexs_stride_and_label_format(tiny_index):
+    """evaluate() without a config writes the report header ``occtens eval`` writes: a 2 Hz index
+    taken from 10 Hz labels (keyframe stride 5) says so in both."""
+    index = SceneIndex.load(tiny_index)
+    cv = load_predictor("ego-warp-cv", index.grid)
+    assert (window_config(cv, index).keyframe_stride, window_config(cv, index).label_format) == (1, index.label_format)
+    strided = index.keyframes(2)
+    cfg = window_config(cv, strided)
+    assert cfg.keyframe_stride == 2 and cfg.label_format == strided.label_format
+    # and the report's header is the config's (a window short enough for the strided scenes)
+    short = EvalConfig(history=1, future=1, keyframe_stride=cfg.keyframe_stride, label_format=cfg.label_format,
+                       step_seconds=cfg.step_seconds)
+    rep = evaluate(cv, strided, EvalOptions(windows=1, config=short))["forecast"]
+    assert rep["keyframe_stride"] == 2
