@@ -56,7 +56,8 @@ from occtens.runs import WorldRun
 __all__ = [
     "SHIPPED_ROOT", "WEIGHTS_ENV", "MANIFEST_FILE", "EXPORT_FILES", "TOLERANCE", "MAX_TOTAL_BYTES",
     "ShippedWeightsError", "file_records", "verify_shipped", "load_shipped", "evaluate_figures",
-    "compare_figures", "check_figure_set", "run_provenance", "synth_provenance", "export_weights", "register",
+    "compare_figures", "check_figure_set", "run_provenance", "synth_provenance", "export_weights", "ExportOptions",
+    "register",
 ]
 
 REPO = Path(__file__).resolve().parents[2]
@@ -70,7 +71,7 @@ _LAZY = {
     "TOLERANCE": "figures", "evaluate_figures": "figures", "compare_figures": "figures",
     "check_figure_set": "figures",
     "run_provenance": "provenance", "synth_provenance": "provenance",
-    "export_weights": "export", "MAX_TOTAL_BYTES": "export",
+    "export_weights": "export", "ExportOptions": "export", "MAX_TOTAL_BYTES": "export",
 }
 
 

@@ -49,7 +49,8 @@ def test_one_voxel_forward_is_a_hand_shift(tiny_tokenizer):
 
 def test_token_cache_priors_are_the_warped_previous_frames(tiny_runs, tmp_path):
     """Every frame's cached prior = warp_prior_tokens(previous frame's labels, its quantised motion),
-    the first frame's = the all-free grid's; batches of 3 cut across the 8-frame scenes."""
+    the first frame's = the all-free grid's; batches of 3 end early at each 8-frame scene's end (a batch
+    never holds two scenes), so a previous frame is never taken across a scene boundary."""
     index_path, tok_dir = tiny_runs
     index = SceneIndex.load(index_path)
     tok = load_frozen_tokenizer(tok_dir)
