@@ -10,6 +10,10 @@ its forecasting and planning figures are replaced, the old ones kept under ``"pr
 reconstruction figures stay as they are (a changed recon figure means changed weights or
 tokenizer code: then re-export instead). ``INDEX`` must index the manifest's synthetic val set
 (``occtens synth`` with the manifest's ``data.synth_args``, then ``occtens index``).
+
+``--data-changed``: for a change of the *synthetic world* (``occtens synth`` writes other val scenes
+for the same command): the reconstruction figures are measured again and replaced too, and
+``data.verified`` says the figures are of the new world (the weights were trained on the old one).
 """
 
 from __future__ import annotations
@@ -29,6 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--weights", default="weights/cpu", help="the shipped-weights folder")
     ap.add_argument("--data", required=True, help="scene index of the manifest's val set")
     ap.add_argument("--why", required=True, help="the code change that moved the figures (recorded)")
+    ap.add_argument("--data-changed", action="store_true",
+                    help="the synthetic world changed: replace the reconstruction figures too")
     args = ap.parse_args(argv)
     folder = Path(args.weights)
     verify_shipped(folder)  # every file's size and SHA-256 first
@@ -42,14 +48,20 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"{args.data}: the recorded windows / frames of a figure set are not all in this index")
         recon_drift = compare_figures({"recon": fig["recon"]}, {"recon": measured["recon"]},
                                       {"recon": manifest["tolerance"]["recon"]})
-        if recon_drift:
+        if recon_drift and not args.data_changed:
             raise SystemExit("the reconstruction figures moved, so the weights or the tokenizer code did: "
                              "re-export the weights instead\n" + "\n".join(recon_drift))
         for line in compare_figures(fig, measured, manifest["tolerance"]) or ["every figure within tolerance"]:
             print(f"{fig['num_windows']} windows: {line}")
-        fig["previous"] = {"forecast": fig["forecast"], "planning": fig["planning"], "seconds": fig["seconds"],
-                           "replaced": datetime.date.today().isoformat(), "why": args.why}
-        fig.update(forecast=measured["forecast"], planning=measured["planning"], seconds=measured["seconds"])
+        replaced = ("recon", "forecast", "planning", "seconds") if args.data_changed else ("forecast", "planning", "seconds")
+        fig["previous"] = {**{k: fig[k] for k in replaced}, "replaced": datetime.date.today().isoformat(), "why": args.why}
+        fig.update({k: measured[k] for k in replaced})
+    if args.data_changed:
+        data = manifest["data"]
+        data["previous_verified"] = data.get("verified")
+        data["verified"] = (f"figures measured again on {datetime.date.today().isoformat()} on the val set this code's "
+                            f"`{data.get('synth_command') or 'occtens synth'}` writes ({args.why}); the weights were "
+                            "trained on the world before that change")
     atomic_write_json(path, manifest)
     print(f"wrote {path}")
     return 0
