@@ -34,6 +34,7 @@ CLI subcommand; the trainer does not change.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import random
@@ -218,8 +219,12 @@ def _adamw_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]
 
 
 def _to_device(x: Any, device: torch.device) -> Any:
+    """A batch on ``device``: tensors, the dicts / lists / tuples holding them, and a batch type that
+    moves itself (a ``to(device)`` method, as :class:`occtens.world.model.WorldBatch` has)."""
     if isinstance(x, torch.Tensor):
         return x.to(device, non_blocking=True)
+    if dataclasses.is_dataclass(x) and callable(getattr(x, "to", None)):
+        return x.to(device)
     if isinstance(x, dict):
         return {k: _to_device(v, device) for k, v in x.items()}
     if isinstance(x, list):

@@ -190,7 +190,6 @@ class WorldStage(TrainStage):
         self.tokenizer_record = tokenizer_record
         self.train_split, self.val_split = train_split, val_split
         self._train_windows: TokenWindows | None = None
-        self._device = torch.device("cpu")  # the trainer's (on_fit_start), where each batch is moved
 
     def build_model(self) -> nn.Module:
         return TENSFormer(self.cfg)
@@ -224,7 +223,6 @@ class WorldStage(TrainStage):
 
     def on_fit_start(self, model: nn.Module, run_dir: Path, env: DistEnv, resumed: bool) -> None:
         self.tokenizer.to(env.device)
-        self._device = env.device
         K = self.cfg.pose_lags
         if K > 1 and not resumed:  # the pose autoregression (not in the paper); a resumed run restores it
             ar, report = fit_pose_autoregression(self.train_dataset().scene_motions(), K)
@@ -235,8 +233,6 @@ class WorldStage(TrainStage):
                       f"{report['mae']} against constant velocity's {report['mae_cv']}", flush=True)
 
     def training_step(self, model: nn.Module, batch: WorldBatch, step: int) -> tuple[torch.Tensor, dict[str, Any]]:
-        # the trainer moves tensors, dicts, lists and tuples to its device, not a dataclass
-        batch = batch.to(self._device)
         scales_in_loss = progressive_scales(step, self.cfg.num_scales, self.recipe.progressive_steps)
         logits = teacher_forced_logits(model, self.tokenizer, self.cfg, batch)
         loss, metrics = world_loss(logits, batch, self.cfg, self.recipe, scales_in_loss)
@@ -247,7 +243,6 @@ class WorldStage(TrainStage):
     def validate(self, model: nn.Module, batches: Iterable[Any], env: DistEnv) -> dict[str, float]:
         window = MetricWindow()
         for batch in batches:
-            batch = batch.to(env.device)
             logits = teacher_forced_logits(model, self.tokenizer, self.cfg, batch)
             loss, metrics = world_loss(logits, batch, self.cfg, self.recipe)
             window.add({"loss": loss, **metrics}, default_count=batch.size)

@@ -322,3 +322,17 @@ def test_resume_refuses_a_checkpoint_with_non_finite_weights(tmp_path):
     save_checkpoint(tmp_path / "checkpoints", 3, ckpt, keep=5)
     with pytest.raises(CheckpointError, match=rf"step_00000003: parameter {name} holds 1 non-finite value"):
         _trainer(tmp_path, cfg, resume=True)
+
+
+def test_the_trainer_moves_a_batch_type_that_moves_itself():
+    """The trainer puts a WorldBatch (a dataclass with ``to``) on its device like a dict of tensors,
+    so a stage never moves batches itself; ``meta`` stands in for an accelerator."""
+    import torch
+
+    from occtens.train.trainer import _to_device
+    from occtens.world.model import WorldBatch
+
+    batch = WorldBatch(occ=torch.zeros(2, 3, 5, dtype=torch.long), pose=torch.zeros(2, 3, 3, dtype=torch.long))
+    moved = _to_device({"w": batch, "t": [torch.ones(1)]}, torch.device("meta"))
+    assert isinstance(moved["w"], WorldBatch) and moved["w"].occ.is_meta and moved["w"].pose.is_meta
+    assert moved["w"].prior is None and moved["t"][0].is_meta
