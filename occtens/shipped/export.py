@@ -59,7 +59,7 @@ def export_weights(world_run: str | Path, out: str | Path, index_path: str | Pat
     opts = options or ExportOptions()
     world_run = Path(world_run)
     world = WorldRun(world_run)
-    tok_run, sha, total = _checked_runs(world, world_run, opts.tokenizer_run)
+    tok_run, sha, total = _checked_runs(world, opts.tokenizer_run)
     provenance = {"tokenizer": {**run_provenance(tok_run, "tokenizer", opts.tokenizer_command,
                                                  opts.tokenizer_wall_minutes), "weights_sha256": sha},
                   "world": run_provenance(world_run, "world", opts.world_command, opts.world_wall_minutes)}
@@ -95,9 +95,10 @@ def export_weights(world_run: str | Path, out: str | Path, index_path: str | Pat
     return manifest
 
 
-def _checked_runs(world: WorldRun, world_run: Path, tokenizer_run: str | Path | None) -> tuple[Path, str, int]:
+def _checked_runs(world: WorldRun, tokenizer_run: str | Path | None) -> tuple[Path, str, int]:
     """(the tokenizer run, its weights' checksum, the bytes to export) once the world run is whole,
     its tokenizer run is the one it trained with, and its files fit the repository."""
+    world_run = world.path
     missing = world.missing(EXPORT_FILES)
     if missing:
         raise ShippedWeightsError(f"{world.file(missing[0])}: not found (is {world_run} a trained world run?)")
