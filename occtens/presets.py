@@ -34,9 +34,10 @@ from occtens.world.config import EgoPriors, WorldConfig, WorldRecipe
 
 __all__ = ["Preset", "paper", "cpu", "shipped", "tiny", "PRESET_NAMES", "get_preset", "CPU_EGO_PRIORS"]
 
-# every ego prior (not in the paper; each one's why: EgoPriors), the order-2 pose autoregression included
+# every ego prior (not in the paper; each one's why: EgoPriors), the order-2 pose autoregression and
+# the exact-keep decoding included
 CPU_EGO_PRIORS = EgoPriors(guidance_residual=True, tie_embeddings=True, warp_prior=True, motion_prior=True,
-                           pose_head="gaussian", motion_prior_order=2)
+                           pose_head="gaussian", motion_prior_order=2, keep_exact=True)
 
 
 @dataclass

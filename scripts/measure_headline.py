@@ -6,7 +6,8 @@
 ``synth.json`` indexes ``occtens synth`` with its defaults (the default val set, 4 scenes) and
 ``unseen.json`` ``occtens synth --unseen --val-scenes 12`` (configs/unseen_worlds.yaml). Writes, in
 ``--out``, ``forecast_NAME.json`` (+ ``.md``) for the shipped model with its own and with the
-ground-truth poses, each with and without the exact-keep output (``--keep-exact``), the tokenized
+ground-truth poses, each with and without the exact-keep output (``--keep-exact``), with ``--paper RUN``
+the paper-options-only model of that run folder (``forecast_paper*.json``, ``planning_paper.json``), the tokenized
 warps and the exact baselines; ``planning_NAME.json`` for the model and the constant-velocity
 planner; and ``compare_A_vs_B.json``, paired differences with their CIs (``occtens eval compare``).
 Reports already present are kept, so an interrupted run goes on where it stopped (delete one to
@@ -41,6 +42,16 @@ def _run(argv: list[str]) -> None:
 def _model(data: str, weights: str, out: Path, threads: int, poses: str) -> None:
     """The world model with the exact-keep output and without it, from one generation per window:
     ``forecast_{model,model-gt-poses}[-keep-exact].json`` and, with its own poses, ``planning_model.json``."""
+    _world(data, weights, out, threads, poses, paper=False)
+
+
+def _paper(data: str, run: str, out: Path, threads: int, poses: str) -> None:
+    """The paper-options-only model (no warp prior, so no exact keep): ``forecast_paper[-gt-poses].json``
+    and, with its own poses, ``planning_paper.json``; its reports name it ``tensformer:paper``."""
+    _world(data, run, out, threads, poses, paper=True)
+
+
+def _world(data: str, weights: str, out: Path, threads: int, poses: str, paper: bool) -> None:
     import torch
 
     from occtens.data.index import SceneIndex
@@ -50,34 +61,45 @@ def _model(data: str, weights: str, out: Path, threads: int, poses: str) -> None
     from occtens.eval.loop import PoseWindows, collate_pose_windows, make_windows
     from occtens.eval.planning import evaluate_planning
     from occtens.eval.predictors import load_predictor
-    from occtens.eval.tables import forecast_markdown, planning_markdown
+    from occtens.eval.tables import PAPER, forecast_markdown, planning_markdown
     from occtens.io import atomic_write_json, atomic_write_text
 
     torch.set_num_threads(threads)
     index = SceneIndex.load(data)
-    predictor = load_predictor(weights, index.grid, poses=poses, keep_exact=True)
+    predictor = load_predictor(weights, index.grid, poses=poses, keep_exact=not paper)
+    if paper:
+        if predictor.model.cfg.ego_priors is not None:
+            raise SystemExit(f"--paper {weights}: world.ego_priors is {predictor.model.cfg.ego_priors}, "
+                             "not the paper's model (null)")
+        predictor.name = PAPER if poses == "predicted" else f"{PAPER}+gt-poses"
     cfg = window_config(predictor, index)  # the model's window, the index's step, as `occtens eval`
     ds = make_windows(index, "val", cfg)
-    # the plain model's forecast and plan, given back from the exact-keep pass that made them
-    # (``occ_model`` is its decoded frame before the keep)
-    replay = Replay(predictor, {"occ": "occ_model", "traj": "traj"}, name=predictor.name.replace("+keep-exact", ""),
-                    needs_occupancy=True)
-    name = "model" if poses == "predicted" else "model-gt-poses"
-    print(f"{name}: load_predictor({weights!r}, poses={poses!r}, keep_exact=True) on {data}, {len(ds)} windows",
-          flush=True)
+    stem = "paper" if paper else "model"
+    name = stem if poses == "predicted" else f"{stem}-gt-poses"
+    print(f"{name}: load_predictor({weights!r}, poses={poses!r}, keep_exact={not paper}) on {data}, "
+          f"{len(ds)} windows", flush=True)
     t0 = time.perf_counter()
-    reports = {f"forecast_{name}-keep-exact": evaluate_forecast(predictor, ds, index.grid, cfg, progress=False,
-                                                                on_batch=replay.record)}
+    if paper:  # its plan given back from the forecast pass that made it (default: the trajectory)
+        planner = Replay(predictor)
+        reports = {f"forecast_{name}": evaluate_forecast(predictor, ds, index.grid, cfg, progress=False,
+                                                         on_batch=planner.record)}
+    else:
+        # the plain model's forecast and plan, given back from the exact-keep pass that made them
+        # (``occ_model`` is its decoded frame before the keep)
+        planner = Replay(predictor, {"occ": "occ_model", "traj": "traj"},
+                         name=predictor.name.replace("+keep-exact", ""), needs_occupancy=True)
+        reports = {f"forecast_{name}-keep-exact": evaluate_forecast(predictor, ds, index.grid, cfg, progress=False,
+                                                                    on_batch=planner.record)}
+        reports[f"forecast_{name}"] = evaluate_forecast(planner, ds, index.grid, cfg, progress=False)
     print(f"  {time.perf_counter() - t0:.0f} s", flush=True)
-    reports[f"forecast_{name}"] = evaluate_forecast(replay, ds, index.grid, cfg, progress=False)
     if poses == "predicted":
-        reports["planning_model"] = evaluate_planning(replay, PoseWindows(index, "val", cfg), cfg,
-                                                      collate_fn=collate_pose_windows, progress=False)
-    for stem, rep in reports.items():
+        reports[f"planning_{stem}"] = evaluate_planning(planner, PoseWindows(index, "val", cfg), cfg,
+                                                        collate_fn=collate_pose_windows, progress=False)
+    for rel, rep in reports.items():
         rep = {**rep, "data": data, "split": "val", "input": "ground truth"}
-        markdown = planning_markdown if stem.startswith("planning") else forecast_markdown
-        atomic_write_json(out / f"{stem}.json", json_safe(rep))
-        atomic_write_text(out / f"{stem}.md", markdown(rep))
+        markdown = planning_markdown if rel.startswith("planning") else forecast_markdown
+        atomic_write_json(out / f"{rel}.json", json_safe(rep))
+        atomic_write_text(out / f"{rel}.md", markdown(rep))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -86,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="folder of the reports (created)")
     ap.add_argument("--weights", default="weights/cpu", help="the world model (default: the shipped weights/cpu)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--paper", metavar="RUN", default=None,
+                    help="also the paper-options-only world model of this run folder (world.ego_priors null)")
     ap.add_argument("--only-model", choices=("own", "gt"), default=None,
                     help="of the world model's two passes run only this one (two processes can share the work)")
     args = ap.parse_args(argv)
@@ -111,16 +135,23 @@ def main(argv: list[str] | None = None) -> int:
     if args.only_model != "own":
         if any(todo(n) for n in ("forecast_model-gt-poses", "forecast_model-gt-poses-keep-exact")):
             _model(args.data, args.weights, out, args.threads, "ground-truth")
+    if args.paper and args.only_model != "gt" and any(todo(n) for n in ("forecast_paper", "planning_paper")):
+        _paper(args.data, args.paper, out, args.threads, "predicted")
+    if args.paper and args.only_model != "own" and todo("forecast_paper-gt-poses"):
+        _paper(args.data, args.paper, out, args.threads, "ground-truth")
     pairs = [(f"model{k}", b) for k in ("", "-keep-exact") for b in COMPARED]
+    pairs += [("paper", b) for b in COMPARED] + [("paper-gt-poses", "tokenized-ego-warp-gt")]
+    pairs += [("model", "paper"), ("model-keep-exact", "paper"), ("model-gt-poses", "paper-gt-poses")]
     pairs += [(f"model-gt-poses{k}", b) for k in ("", "-keep-exact") for b in ("tokenized-ego-warp-gt", "ego-warp-gt")]
     pairs += [("model-keep-exact", "model")]
     for a, b in pairs:
         if todo(f"compare_{a}_vs_{b}") and not todo(f"forecast_{a}") and not todo(f"forecast_{b}"):
             _run(["eval", "compare", str(out / f"forecast_{a}.json"), str(out / f"forecast_{b}.json"),
                   "--out", str(out / f"compare_{a}_vs_{b}.json")])
-    if todo("compare_planning_model_vs_cv-planner") and not todo("planning_model"):
-        _run(["eval", "compare", str(out / "planning_model.json"), str(out / "planning_cv-planner.json"),
-              "--out", str(out / "compare_planning_model_vs_cv-planner.json")])
+    for a, b in (("model", "cv-planner"), ("paper", "cv-planner"), ("model", "paper")):
+        if todo(f"compare_planning_{a}_vs_{b}") and not todo(f"planning_{a}") and not todo(f"planning_{b}"):
+            _run(["eval", "compare", str(out / f"planning_{a}.json"), str(out / f"planning_{b}.json"),
+                  "--out", str(out / f"compare_planning_{a}_vs_{b}.json")])
     return 0
 
 

@@ -61,10 +61,11 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="predicted: the predictor predicts its own future poses; ground-truth: a world model is "
                         "given the GT future poses (the report says so). Default: the predictor's own kind "
                         "(ground-truth for ego-warp-gt and gt-traj, predicted otherwise)")
-    p.add_argument("--keep-exact", action="store_true",
+    p.add_argument("--keep-exact", action=argparse.BooleanOptionalAction, default=None,
                    help="a world model with a warp prior keeps the last history frame, exactly re-rendered from "
                         "each generated pose, wherever its decoded frame equals the decoded prior (not in the "
-                        "paper; docs/evaluation.md)")
+                        "paper; docs/evaluation.md). Default: the model's own (world.ego_priors.keep_exact: on "
+                        "for weights/cpu); --no-keep-exact scores its decoded frames as they are")
     samp = p.add_argument_group("world-model sampling (default: greedy)")
     samp.add_argument("--temperature", type=float, default=None, help="sampling temperature > 0 (default 1 "
                                                                       "once any sampling option is given)")

@@ -81,7 +81,7 @@ def make_baseline(name: str, grid: GridSpec) -> Predictor:
 
 
 def load_predictor(name_or_path: str, grid: GridSpec, *, device: str = "cpu", sampling: dict[str, Any] | None = None,
-                   poses: str | None = None, tokenizer: str | None = None, keep_exact: bool = False) -> Predictor:
+                   poses: str | None = None, tokenizer: str | None = None, keep_exact: bool | None = None) -> Predictor:
     """A baseline by name, ``tokenized:BASELINE`` (decode(encode()) of its frames through the
     tokenizer at ``tokenizer``, a tokenizer folder or a world-model run: occtens.eval.tokenized),
     or a trained world model from its run folder.
@@ -90,7 +90,8 @@ def load_predictor(name_or_path: str, grid: GridSpec, *, device: str = "cpu", sa
     own kind (a baseline's declared one, "predicted" for a world model). A baseline runs on the
     CPU (``device`` does not move it) and samples nothing, so ``sampling`` or the other pose kind
     is refused for it, and so is ``keep_exact`` (the world model's exact-keep output,
-    :meth:`occtens.world.predictor.WorldPredictor.keep_exact_labels`). A folder goes to
+    :meth:`occtens.world.predictor.WorldPredictor.keep_exact_labels`; None: the model's default).
+    A folder goes to
     ``occtens.world.load_predictor``, whose own errors surface as they are.
     """
     if poses is not None and poses not in POSE_KINDS:
@@ -106,8 +107,8 @@ def load_predictor(name_or_path: str, grid: GridSpec, *, device: str = "cpu", sa
                              f"not {poses}")
         if sampling is not None:
             raise ValueError(f"baseline {name_or_path!r} samples nothing: the sampling options apply to a world model")
-        if keep_exact:
-            raise ValueError(f"baseline {name_or_path!r}: --keep-exact applies to a world model with a warp prior")
+        if keep_exact is not None:
+            raise ValueError(f"baseline {name_or_path!r}: --keep-exact / --no-keep-exact apply to a world model with a warp prior")
         return predictor
     path = Path(name_or_path)
     if not path.is_dir():

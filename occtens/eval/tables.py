@@ -473,13 +473,20 @@ HEADLINE_BLOCK = "headline"  # README markers: <!-- results:headline --> ... <!-
 # with its defaults; unseen = `occtens synth --unseen --val-scenes 12` (configs/unseen_worlds.yaml)
 HEADLINE_SETS = ("default", "unseen")
 # forecast_NAME.json -> (row label, poses label, the report's "poses", its "predictor": None = a world
-# model, KEEP_EXACT = a world model with the exact-keep output, `--keep-exact`)
+# model, KEEP_EXACT = a world model with the exact-keep output (the shipped default), else that name)
 # (poses: "own" = predicted by the model, "GT" = the ground truth given, "CV" = constant velocity)
 KEEP_EXACT = "+keep-exact"  # the suffix of a world model's name with the exact-keep output
+PAPER = "tensformer:paper"  # the paper-options-only model (scripts/measure_headline.py --paper RUN/paper)
+SHIPPED = "**OccTENS** `weights/cpu`*"
+PLAIN = "OccTENS `weights/cpu`, no exact keep"
+PAPER_LABEL = "OccTENS, paper's options only†"
 HEADLINE_FORECAST: dict[str, tuple[str, str, str, str | None]] = {
-    "model": ("**OccTENS** `weights/cpu`", "own", "predicted", None),
-    "model-keep-exact": ("OccTENS `weights/cpu`, exact keep*", "own", "predicted", KEEP_EXACT),
-    "model-gt-poses": ("OccTENS `weights/cpu`", "GT", "ground-truth", None),
+    "model-keep-exact": (SHIPPED, "own", "predicted", KEEP_EXACT),
+    "model-gt-poses-keep-exact": (SHIPPED, "GT", "ground-truth", KEEP_EXACT),
+    "model": (PLAIN, "own", "predicted", None),
+    "model-gt-poses": (PLAIN, "GT", "ground-truth", None),
+    "paper": (PAPER_LABEL, "own", "predicted", PAPER),
+    "paper-gt-poses": (PAPER_LABEL, "GT", "ground-truth", PAPER + "+gt-poses"),
     "tokenized-ego-warp-cv": ("ego-warp-cv, tokenized", "CV", "predicted", "tokenized:ego-warp-cv"),
     "tokenized-ego-warp-gt": ("ego-warp-gt, tokenized", "GT", "ground-truth", "tokenized:ego-warp-gt"),
     "copy-last": ("copy-last", "none", "predicted", "copy-last"),
@@ -489,12 +496,16 @@ HEADLINE_FORECAST: dict[str, tuple[str, str, str, str | None]] = {
 # planning_NAME.json -> (row label, the report's "poses", its "predictor"; None: a world model)
 HEADLINE_PLANNING: dict[str, tuple[str, str, str | None]] = {
     "model": ("**OccTENS** `weights/cpu`", "predicted", None),
+    "paper": (PAPER_LABEL, "predicted", PAPER),
     "cv-planner": ("cv-planner", "predicted", "cv-planner"),
 }
 COMPACT = "–"  # between a headline cell's interval ends: 21.1 [19.8–22.4]
 # the paired differences under the tables: (file, A's forecast row, B's forecast row)
-HEADLINE_COMPARE = (("compare_model_vs_ego-warp-cv.json", "model", "ego-warp-cv"),
-                    ("compare_model-keep-exact_vs_ego-warp-cv.json", "model-keep-exact", "ego-warp-cv"))
+HEADLINE_COMPARE = (("compare_model-keep-exact_vs_ego-warp-cv.json", "model-keep-exact", "ego-warp-cv"),
+                    ("compare_model_vs_ego-warp-cv.json", "model", "ego-warp-cv"),
+                    ("compare_paper_vs_ego-warp-cv.json", "paper", "ego-warp-cv"),
+                    ("compare_model_vs_paper.json", "model", "paper"),
+                    ("compare_model-keep-exact_vs_model.json", "model-keep-exact", "model"))
 _PROTOCOL = ("protocol", "history", "future", "num_windows", "headline_steps", "frame_seconds", "keyframe_stride",
              "camera_mask", "split")
 
@@ -511,6 +522,22 @@ def _is_world_model(name: Any, keep_exact: bool | None = None) -> bool:
     return world and (keep_exact is None or name.endswith(KEEP_EXACT) == keep_exact)
 
 
+def _row_expects(spec: str | None) -> str:
+    """What a row's predictor spec (HEADLINE_FORECAST's fourth field) accepts, in words."""
+    if spec in (None, KEEP_EXACT):
+        return "the shipped world model " + ("with" if spec == KEEP_EXACT else "without") + " the exact-keep output"
+    return repr(spec)
+
+
+def _row_accepts(spec: str | None, got: Any) -> bool:
+    """Whether a report of predictor ``got`` belongs in a row of predictor spec ``spec``: the
+    shipped model's rows take any world model but the paper-options one (with or without the
+    exact-keep output), every other row its own name only."""
+    if spec in (None, KEEP_EXACT):
+        return _is_world_model(got, spec == KEEP_EXACT) and not str(got).startswith(PAPER)
+    return got == spec
+
+
 def _check_row(path: str, rep: dict[str, Any], kind: str, poses: str, predictor: str | None) -> None:
     """Refused, naming the file: a report of the wrong kind, poses or predictor for its row (so a
     mislabelled file cannot land in the wrong row)."""
@@ -520,13 +547,8 @@ def _check_row(path: str, rep: dict[str, Any], kind: str, poses: str, predictor:
     if rep.get("poses") != poses:
         raise ValueError(f"{path}: a report with {rep.get('poses')!r} poses, its row expects {poses!r}")
     got = rep.get("predictor")
-    if predictor in (None, KEEP_EXACT):
-        keep = predictor == KEEP_EXACT
-        if not _is_world_model(got, keep):
-            want = "a world model" + (" with the exact-keep output" if keep else " without the exact-keep output")
-            raise ValueError(f"{path}: predictor {got!r}, its row expects {want}")
-    elif got != predictor:
-        raise ValueError(f"{path}: predictor {got!r}, its row expects {predictor!r}")
+    if not _row_accepts(predictor, got):
+        raise ValueError(f"{path}: predictor {got!r}, its row expects {_row_expects(predictor)}")
 
 
 def _check_protocol(reps: dict[str, dict[str, Any]], where: str) -> None:
@@ -583,7 +605,7 @@ def headline_reports(folder: str | Path) -> dict[str, Any]:
             if (cmp := read(rel)) is None:
                 continue
             _check_compare(str(folder / rel), cmp, a, b, fc.get(a) or fc.get(b))
-            out["compare"].setdefault(a, {})[s] = cmp
+            out["compare"].setdefault(file, {})[s] = cmp
         if fc:
             out["forecast"][s] = fc
         if pl:
@@ -603,12 +625,10 @@ def _check_compare(where: str, cmp: dict[str, Any], a: str, b: str, ref: dict[st
     ``a`` (the world model) against row ``b`` on the windows of its set's forecast report ``ref``."""
     if "figures" not in cmp or cmp.get("kind", "forecast") != "forecast":
         raise ValueError(f"{where}: not a forecast comparison (`occtens eval compare --out`)")
-    want_b = HEADLINE_FORECAST[b][3]
-    keep = HEADLINE_FORECAST[a][3] == KEEP_EXACT
-    if cmp["b"].get("predictor") != want_b or not _is_world_model(cmp["a"].get("predictor"), keep):
+    spec_a, spec_b = HEADLINE_FORECAST[a][3], HEADLINE_FORECAST[b][3]
+    if not (_row_accepts(spec_a, cmp["a"].get("predictor")) and _row_accepts(spec_b, cmp["b"].get("predictor"))):
         raise ValueError(f"{where}: compares {cmp['a'].get('predictor')!r} with {cmp['b'].get('predictor')!r}, "
-                         f"expected the world model{' with the exact-keep output' if keep else ''} with "
-                         f"{want_b!r}")
+                         f"expected {_row_expects(spec_a)} with {_row_expects(spec_b)}")
     if cmp["a"].get("poses") != HEADLINE_FORECAST[a][2]:
         raise ValueError(f"{where}: A has {cmp['a'].get('poses')!r} poses, expected {HEADLINE_FORECAST[a][2]!r}")
     if ref is not None and (cmp.get("num_windows"), cmp.get("protocol")) != (ref.get("num_windows"),
@@ -634,8 +654,8 @@ def _signed(v: Any, digits: int) -> str:
 def headline_markdown(reps: dict[str, Any]) -> str:
     """The README's headline block from :func:`headline_reports`: one line per evaluation set, the
     forecasting table (rows: :data:`HEADLINE_FORECAST` with a report in some set; columns: mIoU and
-    IoU at each headline step per set), the planning table, and the paired difference
-    model - ego-warp-cv per set with whether its 95 % CI excludes zero."""
+    IoU at each headline step per set), the planning table, and the paired differences of
+    :data:`HEADLINE_COMPARE` with whether their 95 % CIs exclude zero (:func:`_compare_lines`)."""
     fc_sets, pl_sets = reps["forecast"], reps["planning"]
     first = next(iter(next(iter(fc_sets.values())).values()))
     heads = _heads(first)
@@ -663,8 +683,12 @@ def headline_markdown(reps: dict[str, Any]) -> str:
         level = ", ".join(f"{100 * lv:g} %" for lv in sorted({d[2] for d in draws if d[2] is not None})) or "95 %"
         lines += ["", f"`x [lo{COMPACT}hi]`: the figure and its {level} scene-bootstrap interval ({how})."]
     if any(HEADLINE_FORECAST[r][3] == KEEP_EXACT for fc in fc_sets.values() for r in fc):
-        lines += ["", "`*` `--keep-exact` (not in the paper): the last history frame, exactly re-rendered from "
-                      "each generated pose, wherever the decoded frame equals the decoded warp prior."]
+        lines += ["", "`*` exact keep (`world.ego_priors.keep_exact`, not in the paper; the shipped default, "
+                      "`--no-keep-exact` turns it off): the last history frame, exactly re-rendered from each "
+                      "generated pose, wherever the decoded frame equals the decoded warp prior."]
+    if any(HEADLINE_FORECAST[r][3] in (PAPER, PAPER + "+gt-poses") for fc in fc_sets.values() for r in fc):
+        lines += ["", "`†` the paper's TENSFormer alone: `weights/cpu`'s sizes, tokenizer, data and steps with "
+                      "every option not in the paper off (`world.ego_priors` null)."]
     if pl_sets:
         lines += ["", "Planning, L2 (m) at t:", ""]
         pl_rows = []
@@ -677,20 +701,36 @@ def headline_markdown(reps: dict[str, Any]) -> str:
                     row[f"{s} L2 {h}"] = cell(pl.get(name, {}), f"l2_at_{h}", 2, COMPACT)
             pl_rows.append(row)
         lines.append(rows_markdown(pl_rows).rstrip("\n"))
-    for _, a, b in HEADLINE_COMPARE:
-        if a not in reps["compare"]:
-            continue
-        parts = []
-        for s, cmp in reps["compare"][a].items():
-            figs = [(h, cmp["figures"].get(f"miou_{h}")) for h in heads]
-            cells = " / ".join("-" if f is None else f"{_signed(f['diff'], 1)} [{_signed(f['ci'][0], 1)}, "
-                               f"{_signed(f['ci'][1], 1)}]" for _, f in figs)
-            excl = [h for h, f in figs if f is not None and f.get("verdict") in ("A above B", "A below B")]
-            verdict = f"CI excludes zero at {', '.join(excl)}" if excl else "CI includes zero throughout"
-            parts.append(f"{s} {cells} ({verdict})")
-        lines += ["", f"Paired difference {a} - {b}, mIoU at {' / '.join(h for h in heads)}: "
-                      + "; ".join(parts) + "."]
+    lines += _compare_lines(reps["compare"], heads)
     return "\n".join(lines) + "\n"
+
+
+def _compare_lines(compares: dict[str, dict[str, Any]], heads: list[str]) -> list[str]:
+    """The paired differences of :data:`HEADLINE_COMPARE` that have reports, as one table: a row per
+    comparison, a column per set and headline step, each cell ``diff [lo, hi]``, the difference in
+    bold where its 95 % CI excludes zero."""
+    sets = [s for s in HEADLINE_SETS if any(s in c for c in compares.values())]
+    rows = []
+    for file, a, b in HEADLINE_COMPARE:
+        if file not in compares:
+            continue
+        row = {"A - B": f"{a} - {b}"}
+        for s in sets:
+            figs = (compares[file].get(s) or {}).get("figures", {})
+            for h in heads:
+                f = figs.get(f"miou_{h}")
+                if f is None:
+                    row[f"{s} {h}"] = "-"
+                    continue
+                d = _signed(f["diff"], 1)
+                if f.get("verdict") in ("A above B", "A below B"):
+                    d = f"**{d}**"
+                row[f"{s} {h}"] = f"{d} [{_signed(f['ci'][0], 1)}, {_signed(f['ci'][1], 1)}]"
+        rows.append(row)
+    if not rows:
+        return []
+    return ["", "Paired differences A - B, mIoU (bold: the 95 % CI excludes zero):", "",
+            rows_markdown(rows).rstrip("\n")]
 
 
 def _markers(name: str) -> tuple[str, str]:

@@ -58,9 +58,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, metavar="INDEX.json", help="scene index (occtens index ...)")
     p.add_argument("--scene", required=True, help="scene name in the index")
     p.add_argument("--start", type=int, default=0, help="first history frame (default 0)")
-    p.add_argument("--keep-exact", action="store_true",
+    p.add_argument("--keep-exact", action=argparse.BooleanOptionalAction, default=None,
                    help="keep the last history frame, exactly re-rendered from each generated pose, wherever the "
-                        "decoded frame equals the decoded warp prior (not in the paper; docs/evaluation.md)")
+                        "decoded frame equals the decoded warp prior (not in the paper; docs/evaluation.md). "
+                        "Default: the model's own (on for weights/cpu)")
     p.add_argument("--steps", type=int, default=6, help="frames to generate (default 6 = 3 s)")
     p.add_argument("--trajectory", metavar="FILE", help="commanded per-step motions (pose control): .json or .npy")
     p.add_argument("--clip-commands", action="store_true",

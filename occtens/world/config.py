@@ -75,6 +75,15 @@ class EgoPriors:
     (:func:`occtens.world.prior.fit_pose_autoregression`): an order-2 fit predicts the next motion
     about twice as well as constant velocity (K = 1), which 1200 steps did not teach the head."""
 
+    keep_exact: bool = False
+    """Not in the paper; decoding only (no weight depends on it). Where a decoded frame equals its
+    decoded warp prior the model changed nothing there, so the forecast keeps the exact re-rendered
+    last history frame instead of its pass through the tokenizer, which alone costs a perfectly
+    moved scene a fifth of its mIoU (:meth:`occtens.world.predictor.WorldPredictor.keep_exact_labels`).
+    The model still decides what changes; this only stops the tokenizer's loss where it decided
+    nothing does. Needs the warp prior. The default of a loaded predictor, which ``keep_exact=`` /
+    ``--keep-exact`` / ``--no-keep-exact`` override."""
+
     @property
     def any(self) -> bool:
         """Whether any option is on (all off is the paper's model)."""
@@ -89,12 +98,14 @@ class EgoPriors:
         if self.motion_prior_order > 1 and not (self.motion_prior and self.pose_head == "gaussian"):
             raise ValueError("world.ego_priors.motion_prior_order > 1 needs motion_prior=True and "
                              "pose_head='gaussian' (it is the Gaussian head's centre)")
+        if self.keep_exact and not self.warp_prior:
+            raise ValueError("world.ego_priors.keep_exact needs warp_prior=True (the warp prior says what stays)")
 
     def without_pose(self) -> "EgoPriors | None":
         """These options less those that read the pose token (the warp and motion priors, the
         pose head's options); None when nothing is left."""
         rest = dataclasses.replace(self, warp_prior=False, motion_prior=False, pose_head="categorical",
-                                   motion_prior_order=1)
+                                   motion_prior_order=1, keep_exact=False)
         return rest if rest.any else None
 
 
@@ -159,6 +170,12 @@ class WorldConfig:
         """Whether the model reads warp-prior tokens (``ego_priors.warp_prior``, not in the paper):
         its token caches must hold them and its generation needs a prior function."""
         return self.ego_priors is not None and self.ego_priors.warp_prior
+
+    @property
+    def keeps_exact(self) -> bool:
+        """Whether a loaded predictor keeps exact voxels by default (``ego_priors.keep_exact``, not in
+        the paper; decoding only)."""
+        return self.ego_priors is not None and self.ego_priors.keep_exact
 
     @property
     def pose_lags(self) -> int:
@@ -231,7 +248,7 @@ class WorldConfig:
         priors that read it (:meth:`EgoPriors.without_pose`). Training it from the ``cpu`` preset is
         ``--set world.pose_token=false --set world.ego_priors.warp_prior=false --set
         world.ego_priors.motion_prior=false --set world.ego_priors.pose_head=categorical --set
-        world.ego_priors.motion_prior_order=1``."""
+        world.ego_priors.motion_prior_order=1 --set world.ego_priors.keep_exact=false``."""
         ego = None if self.ego_priors is None else self.ego_priors.without_pose()
         return dataclasses.replace(self, pose_token=False, ego_priors=ego)
 

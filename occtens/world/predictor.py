@@ -268,10 +268,15 @@ class WorldPredictor:
 
 def load_predictor(run_dir: str | Path, grid: GridSpec, *, device: str | torch.device = "cpu",
                    sampling: dict[str, Any] | SamplingConfig | None = None, poses: str = "predicted",
-                   tokenizer_dir: str | Path | None = None, keep_exact: bool = False) -> WorldPredictor:
-    """``occtens eval --predictor RUN_DIR``: the world model of a run folder as a Predictor
-    (``keep_exact``: :meth:`WorldPredictor.keep_exact_labels`, ``--keep-exact``)."""
+                   tokenizer_dir: str | Path | None = None, keep_exact: bool | None = None) -> WorldPredictor:
+    """``occtens eval --predictor RUN_DIR``: the world model of a run folder as a Predictor.
+
+    ``keep_exact`` (:meth:`WorldPredictor.keep_exact_labels`, ``--keep-exact`` / ``--no-keep-exact``):
+    None takes the model's own default (``world.ego_priors.keep_exact``: on for the shipped
+    ``weights/cpu``, off for the paper's model, which has no warp prior to keep)."""
     s = sampling if isinstance(sampling, SamplingConfig) else from_dict(SamplingConfig, sampling or {})
     model, tok, motion = load_world(run_dir, device, tokenizer_dir)
+    if keep_exact is None:
+        keep_exact = model.cfg.keeps_exact
     return WorldPredictor(model, tok, motion, grid, device=device, sampling=s, poses=poses,
                           name=f"tensformer:{Path(run_dir).name}", keep_exact=keep_exact)

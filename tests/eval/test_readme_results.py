@@ -100,7 +100,7 @@ def test_tiny_reports_give_the_hand_computed_cells(tiny):
     forecast = lines[:lines.index("Planning, L2 (m) at t:")]
     rows = [line for line in forecast if line.startswith(("| **OccTENS", "| OccTENS", "| ego-warp"))]
     # 21.12 -> 21.1 [20.1–22.1] (CI +-1), IoU 31.64 -> 31.6 [29.6–33.6] (CI +-2); the baseline has no CI
-    assert rows[0] == ("| **OccTENS** `weights/cpu` | own | 21.1 [20.1–22.1] | 13.3 [12.3–14.3] | "
+    assert rows[0] == ("| OccTENS `weights/cpu`, no exact keep | own | 21.1 [20.1–22.1] | 13.3 [12.3–14.3] | "
                        "10.1 [9.1–11.1] | 40.0 [38.0–42.0] | 31.6 [29.6–33.6] | 27.1 [25.1–29.1] |")
     assert rows[1] == "| ego-warp-cv | CV | 20.6 | 11.9 | 9.0 | 39.1 | 29.1 | 24.6 |"
     assert len(rows) == 2  # the rows without a report are left out, in HEADLINE_FORECAST's order
@@ -108,9 +108,9 @@ def test_tiny_reports_give_the_hand_computed_cells(tiny):
     assert "| **OccTENS** `weights/cpu` | 0.37 [0.27–0.57] | 1.40 [1.30–1.60] | 3.03 [2.93–3.23] |" in lines
     assert "| cv-planner | 0.59 [0.49–0.79] | 2.14 [2.04–2.34] | 4.65 [4.55–4.85] |" in lines
     assert "`x [lo–hi]`: the figure and its 95 % scene-bootstrap interval (1000 resamples, seed 0)." in lines
-    # -0.04 rounds to 0.0 (no sign); only the CIs of 1s and 2s exclude zero
-    assert lines[-1] == ("Paired difference model - ego-warp-cv, mIoU at 1s / 2s / 3s: default +0.5 [+0.1, +0.9] / "
-                         "+1.4 [+0.6, +2.1] / 0.0 [-0.7, +0.6] (CI excludes zero at 1s, 2s).")
+    # -0.04 rounds to 0.0 (no sign); only the CIs of 1s and 2s exclude zero (bold)
+    assert lines[-3:] == ["| A - B | default 1s | default 2s | default 3s |", "| --- | --- | --- | --- |",
+                          "| model - ego-warp-cv | **+0.5** [+0.1, +0.9] | **+1.4** [+0.6, +2.1] | 0.0 [-0.7, +0.6] |"]
 
 
 def test_update_then_check_then_a_hand_edit_fails(tiny, tmp_path, capsys):
@@ -147,19 +147,19 @@ def test_refusals_name_the_file(tiny, tmp_path, capsys):
     with pytest.raises(ValueError, match=r"forecast_model.json: a report with 'ground-truth' poses"):
         T.headline_reports(tiny)
     _write(tiny, "default/forecast_model.json", _forecast("copy-last", "predicted", [1, 2, 3], [4, 5, 6]))
-    with pytest.raises(ValueError, match="predictor 'copy-last', its row expects a world model without"):
+    with pytest.raises(ValueError, match="predictor 'copy-last', its row expects the shipped world model without"):
         T.headline_reports(tiny)
     # the plain model filed as the exact-keep row, and the exact-keep model as the plain row
     _write(tiny, "default/forecast_model.json", _forecast("tensformer:cpu", "predicted", [1, 2, 3], [4, 5, 6]))
     _write(tiny, "default/forecast_model-keep-exact.json", _forecast("tensformer:cpu", "predicted", [1, 2, 3], [4, 5, 6]))
-    with pytest.raises(ValueError, match="model-keep-exact.json: predictor 'tensformer:cpu', its row expects a "
-                                         "world model with the exact-keep output"):
+    with pytest.raises(ValueError, match="model-keep-exact.json: predictor 'tensformer:cpu', its row expects the "
+                                         "shipped world model with the exact-keep output"):
         T.headline_reports(tiny)
     _write(tiny, "default/forecast_model-keep-exact.json",
            _forecast("tensformer:cpu+keep-exact", "predicted", [1, 2, 3], [4, 5, 6]))
     _write(tiny, "default/forecast_model.json", _forecast("tensformer:cpu+keep-exact", "predicted", [1, 2, 3], [4, 5, 6]))
     with pytest.raises(ValueError, match="forecast_model.json: predictor 'tensformer:cpu\\+keep-exact', its row "
-                                         "expects a world model without"):
+                                         "expects the shipped world model without"):
         T.headline_reports(tiny)
     (tiny / "default/forecast_model-keep-exact.json").unlink()
     _write(tiny, "default/forecast_model.json", _forecast("tensformer:cpu", "predicted", [1, 2, 3], [4, 5, 6],
@@ -186,3 +186,28 @@ def test_rows_render_as_markdown_with_the_one_formatter():
                                "| a | 21.13 | 3 | yes | - | 0.50, - |", "| b\\|c | - | - | - | - | - |"]
     assert T.fmt(1.23456, ".3g") == "1.23" and T.fmt(float("nan")) == "-" and T.value_text(2.5, 1) == ("2.5", True)
     assert re.fullmatch(r"\d+\.\d{2}", T.fmt(3))
+
+
+def test_the_paper_options_rows_take_the_paper_model_only(tiny):
+    """The paper-options-only model has rows and comparisons of its own: its report is refused in the
+    shipped model's rows and the shipped model's in its rows; its rows, footnote and the paired
+    difference model - paper appear once their reports are there."""
+    _write(tiny, "default/forecast_paper.json", _forecast("tensformer:cpu", "predicted", [1, 2, 3], [4, 5, 6]))
+    with pytest.raises(ValueError, match="forecast_paper.json: predictor 'tensformer:cpu', its row expects "
+                                         "'tensformer:paper'"):
+        T.headline_reports(tiny)
+    _write(tiny, "default/forecast_paper.json", _forecast("tensformer:paper", "predicted", [18.04, 9.0, 7.0],
+                                                          [38.0, 28.0, 24.0]))
+    _write(tiny, "default/compare_model_vs_paper.json",
+           _compare([3.06, -0.5, 0.2], [(1.0, 5.0), (-1.0, -0.1), (-0.3, 0.9)], b="tensformer:paper"))
+    md = T.headline_markdown(T.headline_reports(tiny))
+    lines = md.splitlines()
+    assert ("| OccTENS, paper's options only† | own | 18.0 [17.0–19.0] | 9.0 [8.0–10.0] | 7.0 [6.0–8.0] | "
+            "38.0 [36.0–40.0] | 28.0 [26.0–30.0] | 24.0 [22.0–26.0] |") in lines
+    assert any(line.startswith("`†` the paper's TENSFormer alone") for line in lines)
+    assert lines[-1] == "| model - paper | **+3.1** [+1.0, +5.0] | **-0.5** [-1.0, -0.1] | +0.2 [-0.3, +0.9] |"
+    # the paper model filed as the shipped model's row
+    _write(tiny, "default/forecast_model.json", _forecast("tensformer:paper", "predicted", [1, 2, 3], [4, 5, 6]))
+    with pytest.raises(ValueError, match="forecast_model.json: predictor 'tensformer:paper', its row expects the "
+                                         "shipped world model without"):
+        T.headline_reports(tiny)

@@ -171,4 +171,43 @@ def test_keep_exact_keeps_the_exact_warp_where_the_model_changed_nothing(tiny_ru
         load_predictor(tiny_world_run, index.grid, keep_exact=True)
     assert main(["eval", "forecast", "--data", str(index_path), "--predictor", "ego-warp-cv", "--keep-exact",
                  "--out", str(tmp_path / "r.json"), "--no-progress"]) == 1
-    assert "--keep-exact applies to a world model" in capsys.readouterr().err
+    assert "apply to a world model with a warp prior" in capsys.readouterr().err
+
+
+def test_keep_exact_is_the_models_default_when_its_config_says_so(tiny_runs, prior_run, tmp_path, capsys):
+    """``world.ego_priors.keep_exact`` (the shipped weights' setting) makes the exact-keep output a
+    loaded predictor's default: the same forecast as asking for it explicitly on the run without it,
+    and ``keep_exact=False`` / ``--no-keep-exact`` give the plain one back. The config needs the warp
+    prior, and the no-pose ablation turns it off."""
+    import json
+    import shutil
+
+    from occtens.presets import CPU_EGO_PRIORS
+    from occtens.pretrained import _config_checksum
+    from occtens.world.config import EgoPriors
+    from occtens.data.windows import OccWindows, collate_windows
+    from occtens.eval.batch import hide_future
+
+    index_path, _ = tiny_runs
+    index = SceneIndex.load(index_path)
+    run = tmp_path / "keeps"
+    shutil.copytree(prior_run, run)
+    meta = json.loads((run / "config.json").read_text())
+    meta["config"]["ego_priors"]["keep_exact"] = True
+    meta["checksum"] = _config_checksum(meta)
+    (run / "config.json").write_text(json.dumps(meta))
+    default, plain = load_predictor(run, index.grid), load_predictor(run, index.grid, keep_exact=False)
+    assert default.keep_exact and default.name.endswith("+keep-exact") and not plain.keep_exact
+    assert not load_predictor(prior_run, index.grid).keep_exact  # a config without it keeps the decoded frames
+    batch = hide_future(collate_windows([OccWindows(index, "val", history=2, future=2)[0]]))
+    want = load_predictor(prior_run, index.grid, keep_exact=True).predict(batch)["occ"]
+    assert torch.equal(default.predict(batch)["occ"], want)
+    assert torch.equal(plain.predict(batch)["occ"], load_predictor(prior_run, index.grid).predict(batch)["occ"])
+    out = tmp_path / "r.json"
+    assert main(["eval", "forecast", "--data", str(index_path), "--predictor", str(run), "--no-keep-exact",
+                 "--history", "2", "--future", "2", "--out", str(out), "--no-progress"]) == 0
+    assert json.loads(out.read_text())["predictor"] == "tensformer:keeps"
+    capsys.readouterr()
+    assert CPU_EGO_PRIORS.keep_exact and CPU_EGO_PRIORS.without_pose().keep_exact is False
+    with pytest.raises(ValueError, match="keep_exact needs warp_prior"):
+        EgoPriors(keep_exact=True).validate()
