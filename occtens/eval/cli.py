@@ -144,6 +144,8 @@ def _add_table(evalsub: argparse._SubParsersAction) -> None:
     pt.add_argument("--check", action="store_true",
                     help="with --update: write nothing; exit 1 naming the first line of FILE.md's block that "
                          "differs from what the JSONs give")
+    pt.add_argument("--with-iou", action="store_true",
+                    help="with --headline: IoU columns beside the mIoU ones (the README's block has mIoU only)")
     pt.add_argument("--out", default=None, help="Markdown file to write (required without --update)")
     pt.set_defaults(func=cmd_table)
 
@@ -384,8 +386,8 @@ def cmd_table(args: argparse.Namespace) -> int:
 
     if args.headline is not None:
         return _headline_table(args)
-    if args.update is not None or args.check:
-        raise ValueError("--update and --check apply to --headline DIR only")
+    if args.update is not None or args.check or args.with_iou:
+        raise ValueError("--update, --check and --with-iou apply to --headline DIR only")
     if not args.reports or args.out is None:
         raise ValueError("eval table: expected REPORTS and --out FILE.md (or --headline DIR --update FILE.md)")
     if args.ablation:
@@ -441,7 +443,7 @@ def _headline_table(args: argparse.Namespace) -> int:
     if args.out is not None:
         check_output(args.out, (args.update,))
     reps = headline_reports(args.headline)
-    body = headline_markdown(reps)
+    body = headline_markdown(reps, iou=args.with_iou)
     for rel in reps["missing"]:
         print(f"{Path(args.headline) / rel}: not found, left out of the table")
     if args.out is not None:

@@ -651,10 +651,11 @@ def _signed(v: Any, digits: int) -> str:
     return "+" + text if float(text) > 0 else text
 
 
-def headline_markdown(reps: dict[str, Any]) -> str:
+def headline_markdown(reps: dict[str, Any], iou: bool = False) -> str:
     """The README's headline block from :func:`headline_reports`: one line per evaluation set, the
     forecasting table (rows: :data:`HEADLINE_FORECAST` with a report in some set; columns: mIoU and
-    IoU at each headline step per set), the planning table, and the paired differences of
+    with ``iou`` IoU, at each headline step per set; the README's block has mIoU only, to stay
+    short), the planning table, and the paired differences of
     :data:`HEADLINE_COMPARE` with whether their 95 % CIs exclude zero (:func:`_compare_lines`)."""
     fc_sets, pl_sets = reps["forecast"], reps["planning"]
     first = next(iter(next(iter(fc_sets.values())).values()))
@@ -662,7 +663,9 @@ def headline_markdown(reps: dict[str, Any]) -> str:
     sets = "; ".join(f"{s}: {next(iter(fc.values()))['num_windows']} windows in "
                      f"{_scenes(next(iter(fc.values())))} scenes" for s, fc in fc_sets.items())
     frames = f" at {first['frame_seconds']:g} s" if first.get("frame_seconds") is not None else ""
-    lines = [f"Forecasting, mIoU / IoU (%), {first['protocol']} protocol, {first['history']} history + "
+    metrics = (("miou", "mIoU"), ("iou", "IoU")) if iou else (("miou", "mIoU"),)
+    lines = [f"Forecasting, {' / '.join(t for _, t in metrics)} (%), {first['protocol']} protocol, "
+             f"{first['history']} history + "
              f"{first['future']} future frames{frames} ({sets}):", ""]
     fc_rows = []
     for name, (label, poses, _, _) in HEADLINE_FORECAST.items():
@@ -671,7 +674,7 @@ def headline_markdown(reps: dict[str, Any]) -> str:
         row = {"predictor": label, "poses": poses}
         for s, fc in fc_sets.items():
             r = fc.get(name, {})
-            for metric, title in (("miou", "mIoU"), ("iou", "IoU")):
+            for metric, title in metrics:
                 for h in heads:
                     row[f"{s} {title} {h}"] = cell(r, f"{metric}_{h}", 1, COMPACT)
         fc_rows.append(row)

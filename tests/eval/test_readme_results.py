@@ -30,6 +30,10 @@ def test_readme_block_is_what_the_reports_give(capsys):
         pytest.skip(f"{HEADLINE.relative_to(REPO)} is absent: no reports to check the README against")
     code = main(["eval", "table", "--headline", str(HEADLINE), "--update", str(README), "--check"])
     assert code == 0, capsys.readouterr().err
+    # the same table with its IoU columns, which the README links
+    full = HEADLINE / "TABLE.md"
+    assert full.read_text() == T.headline_markdown(T.headline_reports(HEADLINE), iou=True), (
+        f"{full} is stale: occtens eval table --headline {HEADLINE} --with-iou --out {full}")
 
 
 def _forecast(predictor, poses, miou, iou, ci=True, scenes=4, windows=124):
@@ -90,7 +94,13 @@ def tiny(tmp_path):
 def test_tiny_reports_give_the_hand_computed_cells(tiny):
     reps = T.headline_reports(tiny)
     assert "default/forecast_model-gt-poses.json" in reps["missing"] and "unseen/forecast_model.json" in reps["missing"]
-    md = T.headline_markdown(reps)
+    short = T.headline_markdown(reps).splitlines()  # the README's block: mIoU columns only
+    assert short[0].startswith("Forecasting, mIoU (%), occworld protocol")
+    assert next(line for line in short if line.startswith("| predictor")) == (
+        "| predictor | poses | default mIoU 1s | default mIoU 2s | default mIoU 3s |")
+    assert ("| OccTENS `weights/cpu`, no exact keep | own | 21.1 [20.1–22.1] | 13.3 [12.3–14.3] | "
+            "10.1 [9.1–11.1] |") in short
+    md = T.headline_markdown(reps, iou=True)
     lines = md.splitlines()
     assert lines[0] == ("Forecasting, mIoU / IoU (%), occworld protocol, 4 history + 6 future frames at 0.5 s "
                         "(default: 124 windows in 4 scenes):")  # no unseen report: not named, no columns
@@ -124,7 +134,7 @@ def test_update_then_check_then_a_hand_edit_fails(tiny, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "forecast_model-gt-poses.json: not found, left out of the table" in out
     text = doc.read_text()
-    assert text.startswith("# Title\n\nbefore\n<!-- results:headline -->\nForecasting, mIoU / IoU (%)")
+    assert text.startswith("# Title\n\nbefore\n<!-- results:headline -->\nForecasting, mIoU (%)")
     assert text.endswith("<!-- /results:headline -->\nafter\n") and "stale" not in text
     assert main(argv + ["--check"]) == 0
     capsys.readouterr()
@@ -170,6 +180,8 @@ def test_refusals_name_the_file(tiny, tmp_path, capsys):
         T.headline_reports(tmp_path / "empty")
     assert main(["eval", "table", "--headline", str(tiny)]) == 1  # neither --update nor --out
     assert "expected --update" in capsys.readouterr().err
+    assert main(["eval", "table", "a.json", "--with-iou", "--out", str(tmp_path / "t.md")]) == 1
+    assert "--with-iou apply to --headline DIR only" in capsys.readouterr().err
 
 
 def test_the_tables_know_every_baseline():
@@ -200,7 +212,7 @@ def test_the_paper_options_rows_take_the_paper_model_only(tiny):
                                                           [38.0, 28.0, 24.0]))
     _write(tiny, "default/compare_model_vs_paper.json",
            _compare([3.06, -0.5, 0.2], [(1.0, 5.0), (-1.0, -0.1), (-0.3, 0.9)], b="tensformer:paper"))
-    md = T.headline_markdown(T.headline_reports(tiny))
+    md = T.headline_markdown(T.headline_reports(tiny), iou=True)
     lines = md.splitlines()
     assert ("| OccTENS, paper's options only† | own | 18.0 [17.0–19.0] | 9.0 [8.0–10.0] | 7.0 [6.0–8.0] | "
             "38.0 [36.0–40.0] | 28.0 [26.0–30.0] | 24.0 [22.0–26.0] |") in lines
