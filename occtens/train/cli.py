@@ -53,7 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_common_args(pw)
     pw.add_argument("--tokenizer", required=True, metavar="TOK_RUN",
-                    help="a trained tokenizer run (config.json, model.safetensors, motion_tokenizer.json)")
+                    help="a trained tokenizer run (config.json, model.safetensors, motion_tokenizer.json), or a "
+                         "world run / shipped weights such as weights/cpu: the tokenizer it was trained on")
     pw.add_argument("--retokenize", action="store_true",
                     help="with --resume: tokenize --data again when it is not the data the run trained on and "
                     "continue on the new tokens (refused otherwise; the change is printed and recorded in run.json)")

@@ -115,6 +115,18 @@ def teacher_forced_logits(model: nn.Module, tokenizer: SceneTokenizer, cfg: Worl
     return model(dataclasses.replace(batch, next_in=next_scale_inputs(tokenizer, cfg, batch.occ)))
 
 
+def tokenizer_source(path: str | Path) -> tuple[Path, Path]:
+    """``--tokenizer``: (the scene tokenizer's folder, the motion tokenizer's file). A tokenizer run
+    holds both; a world run or shipped weights (``weights/cpu``) hold a copy of the tokenizer they
+    were trained on in ``tokenizer/`` and its motion tokenizer beside it, so a new world model can be
+    trained on the shipped tokenizer by naming the shipped folder."""
+    src = Path(path)
+    nested = WorldRun(src)
+    if nested.tokenizer.config.is_file() and nested.motion_tokenizer.is_file():
+        return nested.tokenizer.path, nested.motion_tokenizer
+    return src, TokenizerRun(src).motion_tokenizer
+
+
 def prepare_world_run(tokenizer_dir: str | Path, index: Any, index_path: str | Path, out_dir: str | Path,
                       splits: Iterable[str | None], device: str = "cpu", progress: bool = False,
                       priors: bool = False, retokenize: bool = False) -> dict[str, Any]:
@@ -129,10 +141,10 @@ def prepare_world_run(tokenizer_dir: str | Path, index: Any, index_path: str | P
     not in the paper); a cache without them is made again.
     Returns the tokenizer record saved with the world model.
     """
-    src, out = Path(tokenizer_dir), Path(out_dir)
+    src, motion_path = tokenizer_source(tokenizer_dir)
+    out = Path(out_dir)
     run = WorldRun(out)
     tok = load_tokenizer(src)
-    motion_path = TokenizerRun(src).motion_tokenizer
     if not motion_path.is_file():
         raise CheckpointError(f"{motion_path}: not found; the world model needs the motion tokenizer the "
                               "tokenizer run fitted (occtens train tokenizer writes it)")

@@ -129,6 +129,28 @@ def test_another_tokenizer_is_refused(tiny_runs, tmp_path):
                  "--no-progress"]) == 1
 
 
+def test_a_world_run_or_shipped_folder_gives_its_tokenizer(tiny_runs, tmp_path):
+    """``--tokenizer`` naming a world run (the layout of shipped weights such as weights/cpu)
+    trains on the tokenizer copy and motion tokenizer inside it: the same tokenizer checksum, the
+    same motion tokenizer and the same token caches as naming the tokenizer run itself."""
+    import json
+
+    index, tok = tiny_runs
+    first, second = tmp_path / "first", tmp_path / "second"
+    for out, src in ((first, tok), (second, first)):
+        assert main(["train", "world", "--preset", "tiny", "--data", str(index), "--tokenizer", str(src), "--out",
+                     str(out), "--no-progress", "--no-tensorboard"]) == 0
+    rec = [json.loads((d / "run.json").read_text())["tokenizer"] for d in (first, second)]
+    assert rec[1]["weights_sha256"] == rec[0]["weights_sha256"]
+    assert rec[1]["source"] == str((first / "tokenizer").resolve())
+    assert (second / "motion_tokenizer.json").read_bytes() == (tok / "motion_tokenizer.json").read_bytes()
+    for split in ("train", "val"):
+        a, b = (sorted((d / "tokens" / split / "scenes").iterdir()) for d in (first, second))
+        assert [p.name for p in a] == [p.name for p in b] and a
+        assert all(x.read_bytes() == y.read_bytes() for x, y in zip(a, b))
+    load_world(second)
+
+
 def test_progressive_scales_schedule():
     assert [progressive_scales(s, 3, 6) for s in range(8)] == [1, 1, 2, 2, 3, 3, 3, 3]
     assert progressive_scales(0, 4, 0) == 4
