@@ -49,3 +49,15 @@ def test_shipped_preset_is_what_the_shipped_folder_saved_and_recorded():
     assert from_dict(WorldConfig, world["world"]).for_tokenizers(p.tokenizer, p.motion.num_bins) == p.world
     for rec, cfg in ((tok["tokenizer_train"], p.tokenizer_train), (world["world_train"], p.world_train)):
         assert {**rec, "max_minutes": None} == {**to_dict(cfg), "max_minutes": None}
+
+
+def test_the_paper_options_config_is_shipped_without_any_ego_prior():
+    """configs/paper_options_cpu.yaml (the README's "paper's options only" rows): the shipped
+    preset with world.ego_priors null and nothing else changed, so only the paper's options differ."""
+    import dataclasses
+
+    got = get_preset("shipped", config_file=REPO / "configs" / "paper_options_cpu.yaml")
+    want = get_preset("shipped")
+    assert got.world.ego_priors is None and want.world.ego_priors is not None
+    assert dataclasses.replace(got.world, ego_priors=want.world.ego_priors) == want.world
+    assert (got.tokenizer, got.world_recipe, got.world_train) == (want.tokenizer, want.world_recipe, want.world_train)
