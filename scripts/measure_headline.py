@@ -39,19 +39,12 @@ def _run(argv: list[str]) -> None:
     print(f"  {time.perf_counter() - t0:.0f} s", flush=True)
 
 
-def _model(data: str, weights: str, out: Path, threads: int, poses: str) -> None:
-    """The world model with the exact-keep output and without it, from one generation per window:
-    ``forecast_{model,model-gt-poses}[-keep-exact].json`` and, with its own poses, ``planning_model.json``."""
-    _world(data, weights, out, threads, poses, paper=False)
-
-
-def _paper(data: str, run: str, out: Path, threads: int, poses: str) -> None:
-    """The paper-options-only model (no warp prior, so no exact keep): ``forecast_paper[-gt-poses].json``
-    and, with its own poses, ``planning_paper.json``; its reports name it ``tensformer:paper``."""
-    _world(data, run, out, threads, poses, paper=True)
-
-
 def _world(data: str, weights: str, out: Path, threads: int, poses: str, paper: bool) -> None:
+    """One generation per window of a world model with ``poses``. The shipped model (``paper``
+    False): with the exact-keep output and without it, ``forecast_{model,model-gt-poses}[-keep-exact].json``;
+    the paper-options-only model (no warp prior, so no exact keep; its reports name it
+    ``tensformer:paper``): ``forecast_paper[-gt-poses].json``. With its own poses also
+    ``planning_{model,paper}.json``, from the same pass."""
     import torch
 
     from occtens.data.index import SceneIndex
@@ -111,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--paper", metavar="RUN", default=None,
                     help="also the paper-options-only world model of this run folder (world.ego_priors null)")
     ap.add_argument("--only-model", choices=("own", "gt"), default=None,
-                    help="of the world model's two passes run only this one (two processes can share the work)")
+                    help="of each world model's two passes (own and GT poses) run only this one (two processes can "
+                         "share the work)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -131,14 +125,14 @@ def main(argv: list[str] | None = None) -> int:
                   "--out", str(out / f"forecast_tokenized-{b}.json")])
     if args.only_model != "gt":
         if any(todo(n) for n in ("forecast_model", "forecast_model-keep-exact", "planning_model")):
-            _model(args.data, args.weights, out, args.threads, "predicted")
+            _world(args.data, args.weights, out, args.threads, "predicted", paper=False)
     if args.only_model != "own":
         if any(todo(n) for n in ("forecast_model-gt-poses", "forecast_model-gt-poses-keep-exact")):
-            _model(args.data, args.weights, out, args.threads, "ground-truth")
+            _world(args.data, args.weights, out, args.threads, "ground-truth", paper=False)
     if args.paper and args.only_model != "gt" and any(todo(n) for n in ("forecast_paper", "planning_paper")):
-        _paper(args.data, args.paper, out, args.threads, "predicted")
+        _world(args.data, args.paper, out, args.threads, "predicted", paper=True)
     if args.paper and args.only_model != "own" and todo("forecast_paper-gt-poses"):
-        _paper(args.data, args.paper, out, args.threads, "ground-truth")
+        _world(args.data, args.paper, out, args.threads, "ground-truth", paper=True)
     pairs = [(f"model{k}", b) for k in ("", "-keep-exact") for b in COMPARED]
     pairs += [("paper", b) for b in COMPARED] + [("paper-gt-poses", "tokenized-ego-warp-gt")]
     pairs += [("model", "paper"), ("model-keep-exact", "paper"), ("model-gt-poses", "paper-gt-poses")]
