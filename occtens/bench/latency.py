@@ -58,6 +58,8 @@ def add_parser(bsub: argparse._SubParsersAction) -> None:
     p.add_argument("--ntp-frames", type=int, default=None, help="time NTP on this many frames and scale (default: all)")
     p.add_argument("--no-compare", action="store_true", help="skip the NTP and no-KV-cache comparisons")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one preset field, e.g. tokenizer.scales=[1,25] (repeatable; recorded in --json)")
     p.set_defaults(func=cmd_latency)
 
 
@@ -141,10 +143,11 @@ class ForecastSetup:
 
 def forecast_setup(preset: str = "paper", variant: str = "tens", pose_token: bool = True, dtype: str = "fp32",
                    device: str = "cpu", batch: int = 1, history: int | None = None,
-                   future: int | None = None) -> ForecastSetup:
-    """Random-weight tokenizer + world model at ``preset``'s sizes and a batch of random label histories."""
+                   future: int | None = None, *, overrides: list[str] | None = None) -> ForecastSetup:
+    """Random-weight tokenizer + world model at ``preset``'s sizes (with ``overrides``, ``KEY=VALUE``
+    as ``--set`` takes them, e.g. another scale list) and a batch of random label histories."""
     dev = torch.device(device)
-    p = get_preset(preset)
+    p = get_preset(preset, overrides)
     torch.manual_seed(0)
     tok = SceneTokenizer(p.tokenizer).to(dev).eval().requires_grad_(False)
     model = _world(p.world, variant, pose_token, dev)  # a forecast past its context slides, as at inference
@@ -159,11 +162,12 @@ def forecast_setup(preset: str = "paper", variant: str = "tens", pose_token: boo
 def forecast_latency(preset: str = "paper", variant: str = "tens", pose_token: bool = True, dtype: str = "fp32",
                      device: str = "cpu", batch: int = 1, history: int | None = None, future: int | None = None,
                      warmup: int = 2, repeats: int = 5, compare: bool = True,
-                     ntp_frames: int | None = None) -> dict[str, Any]:
-    """Median seconds per stage of a ``future``-frame forecast (module docstring), as a dict."""
-    su = forecast_setup(preset, variant, pose_token, dtype, device, batch, history, future)
+                     ntp_frames: int | None = None, *, overrides: list[str] | None = None) -> dict[str, Any]:
+    """Median seconds per stage of a ``future``-frame forecast (module docstring), as a dict; ``overrides``
+    as :func:`forecast_setup` takes them, recorded with the scale list they give."""
+    su = forecast_setup(preset, variant, pose_token, dtype, device, batch, history, future, overrides=overrides)
     tok, model, labels, dev, H, F = su.tok, su.model, su.inputs, su.device, su.history, su.future
-    p = get_preset(preset)
+    p = get_preset(preset, overrides)
 
     def timed(m: TENSFormer, frames: int, use_cache: bool = True, reps: int = repeats) -> dict[str, float]:
         with su.autocast():
@@ -179,7 +183,8 @@ def forecast_latency(preset: str = "paper", variant: str = "tens", pose_token: b
             if name == "encode":
                 encoded = x  # the generation's input, counted again below without the KV caches
     out: dict[str, Any] = {
-        "preset": preset, "variant": variant + ("" if pose_token else "+no-pose"), "dtype": dtype,
+        "preset": preset, "overrides": list(overrides or []), "scales": list(model.cfg.scales),
+        "variant": variant + ("" if pose_token else "+no-pose"), "dtype": dtype,
         "threads": torch.get_num_threads(), "device": str(dev), "batch": batch, "history": H, "future": F,
         "encode_s": med["encode"], "generate_s": med["generate"], "decode_s": med["decode"], "total_s": med["total"],
         "tokens": F * model.cfg.tokens_per_frame * batch, "gflop": sum(gflop.values()),
@@ -223,11 +228,13 @@ def cmd_latency(args: argparse.Namespace) -> int:
     if slow:
         print(f"warning: {slow}; the figures below measure that fallback", file=sys.stderr, flush=True)
     r = forecast_latency(args.preset, args.variant, not args.no_pose, args.dtype, args.device, args.batch,
-                         args.history, args.future, args.warmup, args.repeats, not args.no_compare, args.ntp_frames)
+                         args.history, args.future, args.warmup, args.repeats, not args.no_compare, args.ntp_frames,
+                         overrides=args.overrides)
     if args.json:
         print(json.dumps(r))
         return 0
-    print(f"{r['preset']} {r['variant']} {r['dtype']} on {r['device']} ({r['threads']} threads), batch {r['batch']}: "
+    sets = "".join(f" --set {o}" for o in r["overrides"])
+    print(f"{r['preset']}{sets} {r['variant']} {r['dtype']} on {r['device']} ({r['threads']} threads), batch {r['batch']}: "
           f"{r['future']}-frame forecast from {r['history']} frames, median of {r['repeats']} after {r['warmup']}; "
           f"{cpu_label(r)}")
     print(f"  encode {r['encode_s']:.3f} s  generate {r['generate_s']:.3f} s  decode {r['decode_s']:.3f} s  "

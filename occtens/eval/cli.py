@@ -131,7 +131,8 @@ def _add_table(evalsub: argparse._SubParsersAction) -> None:
     pt.add_argument("reports", nargs="*", help="FILE.json written by eval forecast or eval planning (same kind); "
                                                "with --ablation ROW=FILE.json")
     pt.add_argument("--ablation", action="store_true",
-                    help="the ablation layout: every report is ROW=FILE, ROW one of tens, ntp, nondecomposed, "
+                    help="the ablation layout: one folder of scripts/ablation.py (every row at one budget, per val "
+                         "set, with CIs), or every report ROW=FILE, ROW one of tens, ntp, nondecomposed, "
                          "no-pose, scales2, scales4, scales6, scales8, FILE a forecast report or a "
                          "`bench latency --json` output (a row may have one of each)")
     pt.add_argument("--headline", default=None, metavar="DIR",
@@ -413,6 +414,16 @@ def _ablation_table(args: argparse.Namespace) -> int:
     from occtens.eval.tables import ablation_markdown, ablation_rows
     from occtens.io import atomic_write_text, check_output, read_json
 
+    if len(args.reports) == 1 and Path(args.reports[0]).is_dir():  # the one-budget folder of scripts/ablation.py
+        from occtens.eval.ablation import ablation_markdown_folder, ablation_reports
+
+        check_output(args.out, ())
+        reps = ablation_reports(args.reports[0])
+        for rel in reps["missing"]:
+            print(f"{Path(args.reports[0]) / rel}: not found, left out of the table")
+        atomic_write_text(args.out, ablation_markdown_folder(reps))
+        print(f"wrote {args.out}")
+        return 0
     pairs = []
     for spec in args.reports:
         key, sep, path = spec.partition("=")

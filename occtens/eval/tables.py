@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 __all__ = ["forecast_markdown", "planning_markdown", "control_markdown", "longterm_markdown", "fmt", "cell",
-           "compare_markdown",
+           "compare_markdown", "difference_cell",
            "ABLATION_ROWS", "ablation_rows", "ablation_markdown",
            "method_label", "forecast_rows", "planning_rows", "control_rows", "per_class_rows", "recon_row",
            "rows_markdown",
@@ -708,6 +708,17 @@ def headline_markdown(reps: dict[str, Any], iou: bool = False) -> str:
     return "\n".join(lines) + "\n"
 
 
+def difference_cell(fig: dict[str, Any] | None, digits: int = 1) -> str:
+    """One figure of an ``occtens eval compare`` report as a table cell: ``+1.2 [+0.3, +2.0]``, the
+    difference in bold where its CI excludes zero; ``-`` when there is none."""
+    if fig is None:
+        return "-"
+    d = _signed(fig["diff"], digits)
+    if fig.get("verdict") in ("A above B", "A below B"):
+        d = f"**{d}**"
+    return f"{d} [{_signed(fig['ci'][0], digits)}, {_signed(fig['ci'][1], digits)}]"
+
+
 def _compare_lines(compares: dict[str, dict[str, Any]], heads: list[str]) -> list[str]:
     """The paired differences of :data:`HEADLINE_COMPARE` that have reports, as one table: a row per
     comparison, a column per set and headline step, each cell ``diff [lo, hi]``, the difference in
@@ -721,14 +732,7 @@ def _compare_lines(compares: dict[str, dict[str, Any]], heads: list[str]) -> lis
         for s in sets:
             figs = (compares[file].get(s) or {}).get("figures", {})
             for h in heads:
-                f = figs.get(f"miou_{h}")
-                if f is None:
-                    row[f"{s} {h}"] = "-"
-                    continue
-                d = _signed(f["diff"], 1)
-                if f.get("verdict") in ("A above B", "A below B"):
-                    d = f"**{d}**"
-                row[f"{s} {h}"] = f"{d} [{_signed(f['ci'][0], 1)}, {_signed(f['ci'][1], 1)}]"
+                row[f"{s} {h}"] = difference_cell(figs.get(f"miou_{h}"))
         rows.append(row)
     if not rows:
         return []

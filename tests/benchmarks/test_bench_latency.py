@@ -45,6 +45,19 @@ def test_latency_json(capsys):
     assert r["attention_gflop"]["encode"] == 0 == r["attention_gflop"]["decode"]  # convolutions, codebook mm
 
 
+def test_latency_with_overrides_times_that_scale_list(capsys):
+    """``--set tokenizer.scales=[1,4]``: the tiny preset with two scales instead of (1, 2, 4), timed and recorded
+    (the scale-count ablation rows of a preset other than ``cpu-scalesN``)."""
+    assert main(["bench", "latency", "--preset", "tiny", "--set", "tokenizer.scales=[1,4]", "--repeats", "1",
+                 "--warmup", "0", "--json", "--threads", "1", "--no-compare"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["preset"] == "tiny" and r["overrides"] == ["tokenizer.scales=[1,4]"] and r["scales"] == [1, 4]
+    assert r["tokens"] == 2 * (1 + 1 + 16)  # 2 frames of a pose token and scales 1 x 1 + 4 x 4
+    assert main(["bench", "latency", "--preset", "tiny", "--set", "tokenizer.scales=[1,4]", "--repeats", "1",
+                 "--warmup", "0", "--threads", "1", "--no-compare"]) == 0
+    assert capsys.readouterr().out.startswith("tiny --set tokenizer.scales=[1,4] tens fp32 on cpu")
+
+
 def test_latency_text_with_the_comparisons(capsys):
     """The NTP and no-cache comparisons as ratios of the whole forecast and of the generation alone."""
     assert main(["bench", "latency", "--preset", "tiny", "--repeats", "1", "--warmup", "0", "--threads", "1",

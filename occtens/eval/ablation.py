@@ -1,0 +1,157 @@
+"""The ablation table at one budget, from the folder ``scripts/ablation.py`` fills.
+
+Layout of the folder (``OUT``)::
+
+    budget.json                          the one budget of every row (steps, preset, overrides, data, val sets)
+    NAME/forecast_ROW.json               each val set NAME's forecast report of each row (+ .md)
+    NAME/planning_ROW.json               its planning report (not for the no-pose row: it forecasts only)
+    NAME/compare_ROW_vs_tens.json        the paired difference ROW - TENS (``occtens eval compare``)
+    NAME/compare_planning_ROW_vs_tens.json
+    latency/ROW.json                     ``occtens bench latency --json`` at the row's sizes, all in one pass
+
+:func:`ablation_reports` reads and checks it (a report in the wrong row, reports of one set that
+differ in protocol or windows, a latency figure of another variant or scale count are refused,
+naming the file); :func:`ablation_markdown_folder` lays it out as the paper's ablation table, per
+val set mIoU with its 95 % scene-bootstrap CI, IoU, planning L2 and the latency, then the paired
+differences against TENS, bold where the CI excludes zero. ``occtens eval table --ablation OUT``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from occtens.eval.tables import ABLATION_ROWS, COMPACT, _check_protocol, _heads, _latency_setting, cell, \
+    difference_cell, fmt, rows_markdown
+
+__all__ = ["ROW_SCALES", "ablation_reports", "ablation_markdown_folder"]
+
+# the folder's row names -> the scale count of their tokenizer; "tens" is the 6-scale row (ABLATION_ROWS' labels)
+ROW_SCALES = {"tens": 6, "ntp": 6, "nondecomposed": 6, "no-pose": 6, "scales2": 2, "scales4": 4, "scales8": 8}
+BUDGET_FILE = "budget.json"
+
+
+def _read(path: Path) -> dict[str, Any]:
+    from occtens.io import read_json
+
+    rep = read_json(path, "JSON report", ValueError)
+    if not isinstance(rep, dict):
+        raise ValueError(f"{path}: not a report (a JSON object)")
+    return rep
+
+
+def _check_latency(path: Path, row: str, lat: dict[str, Any], scale_lists: dict[str, Any]) -> None:
+    if "total_s" not in lat or "variant" not in lat:
+        raise ValueError(f"{path}: not a latency figure (`occtens bench latency --json`: total_s, variant)")
+    variant = ABLATION_ROWS[row][1]
+    want = scale_lists.get(str(ROW_SCALES[row]))
+    if lat["variant"] != variant or (want is not None and lat.get("scales") != want):
+        raise ValueError(f"{path}: latency of variant {lat['variant']!r} with scales {lat.get('scales')} given for row "
+                         f"{row!r} (expects variant {variant!r}, scales {want})")
+
+
+def ablation_reports(folder: str | Path) -> dict[str, Any]:
+    """``{"budget", "sets": {NAME: {"forecast", "planning", "compare", "compare_planning": {ROW: rep}}},
+    "latency": {ROW: rep}, "missing": [...]}`` from ``folder`` (module docstring), checked. The sets
+    are the budget's val sets in its order; a row without a file is left out of that part (named in
+    ``"missing"``). Refused: no budget.json, no forecast report at all, a report whose ``row`` is not
+    its file's, reports of one set that differ in protocol or windows, a comparison of other windows."""
+    folder = Path(folder)
+    if not (folder / BUDGET_FILE).is_file():
+        raise ValueError(f"{folder}: no {BUDGET_FILE} (the folder of scripts/ablation.py --out)")
+    budget = _read(folder / BUDGET_FILE)
+    rows = [r for r in budget.get("rows", {}) if r in ROW_SCALES]
+    out: dict[str, Any] = {"budget": budget, "sets": {}, "latency": {}, "missing": []}
+
+    def read(rel: str, row: str) -> dict[str, Any] | None:
+        path = folder / rel
+        if not path.is_file():
+            out["missing"].append(rel)
+            return None
+        rep = _read(path)
+        if "row" in rep and rep["row"] != row:
+            raise ValueError(f"{path}: the report of row {rep['row']!r}, its file names row {row!r}")
+        return rep
+
+    for name in budget.get("val", {}):
+        part: dict[str, dict[str, Any]] = {"forecast": {}, "planning": {}, "compare": {}, "compare_planning": {}}
+        for row in rows:
+            files = {"forecast": f"forecast_{row}", "planning": f"planning_{row}"}
+            if row != "tens":
+                files.update(compare=f"compare_{row}_vs_tens", compare_planning=f"compare_planning_{row}_vs_tens")
+            for kind, stem in files.items():
+                if kind.endswith("planning") and row == "no-pose":
+                    continue  # forecasting only
+                if (rep := read(f"{name}/{stem}.json", row)) is not None:
+                    part[kind][row] = rep
+        for kind in ("forecast", "planning"):
+            _check_protocol(part[kind], f"{folder / name} {kind} reports")
+        ref = part["forecast"].get("tens")
+        for row, cmp in part["compare"].items():
+            if ref is not None and cmp.get("num_windows") != ref.get("num_windows"):
+                raise ValueError(f"{folder / name}/compare_{row}_vs_tens.json: {cmp.get('num_windows')} windows, "
+                                 f"the TENS report {ref.get('num_windows')}: other windows")
+        out["sets"][name] = part
+    for row in rows:
+        if (lat := read(f"latency/{row}.json", row)) is not None:
+            _check_latency(folder / "latency" / f"{row}.json", row, lat, budget.get("scale_lists", {}))
+            out["latency"][row] = lat
+    if not any(p["forecast"] for p in out["sets"].values()):
+        raise ValueError(f"{folder}: no forecast report (expected NAME/forecast_ROW.json for the val sets "
+                         f"{', '.join(budget.get('val', {})) or '(none in budget.json)'})")
+    return out
+
+
+def _label(row: str) -> str:
+    return ABLATION_ROWS[row][0] if row != "tens" else "TENS (temporal next-scale, 6 scales)"
+
+
+def _budget_line(b: dict[str, Any]) -> str:
+    sets = ", ".join(f"`{n}` ({p})" for n, p in b.get("val", {}).items())
+    over = "".join(f" `--set {o}`" for o in b.get("overrides", []))
+    win = "; ".join(f"{n}: {w} windows spread evenly" for n, w in (b.get("windows") or {}).items())
+    return (f"One budget for every row: each scale list's tokenizer {b['tokenizer_steps']} steps, each world model "
+            f"{b['world_steps']} steps, preset `{b['preset']}`{over}, trained on `{b['data']}`; measured on {sets}"
+            + (f" ({win})" if win else "") + ".")
+
+
+def ablation_markdown_folder(reps: dict[str, Any]) -> str:
+    """The table of :func:`ablation_reports` (module docstring)."""
+    sets = {n: p for n, p in reps["sets"].items() if p["forecast"]}
+    first = next(iter(next(iter(sets.values()))["forecast"].values()))
+    heads = _heads(first)
+    rows = [r for r in ROW_SCALES if any(r in p["forecast"] for p in sets.values()) or r in reps["latency"]]
+    desc = "; ".join(f"{n}: {next(iter(p['forecast'].values()))['num_windows']} windows" for n, p in sets.items())
+    lines = [f"## Ablations ({first['protocol']} protocol, history {first['history']}, future {first['future']}; "
+             f"{desc})", "", _budget_line(reps["budget"]), ""]
+    table = []
+    for row in rows:
+        r: dict[str, Any] = {"Method": _label(row)}
+        for n, p in sets.items():
+            fc, pl = p["forecast"].get(row, {}), p["planning"].get(row, {})
+            for h in heads:
+                r[f"{n} mIoU {h}"] = cell(fc, f"miou_{h}", 1, COMPACT)
+            r[f"{n} IoU avg"] = fmt(fc.get("iou_avg"), 1)
+            r[f"{n} L2 avg (m)"] = cell(pl, "l2_at_avg", 2, COMPACT) if pl else "-"
+        lat = reps["latency"].get(row)
+        r["Latency (s)"] = fmt(lat["total_s"], 2) if lat else "-"
+        table.append(r)
+    lines.append(rows_markdown(table).rstrip("\n"))
+    lat = next(iter(reps["latency"].values()), None)
+    lines += ["", f"`x [lo{COMPACT}hi]`: the figure and its 95 % scene-bootstrap interval. Latency: the "
+                  f"{lat['future'] if lat else '?'}-frame forecast, median total seconds, "
+                  f"{_latency_setting(lat) if lat else '-'}, every row in one pass."]
+    diffs = []
+    for row in rows:
+        if row == "tens":
+            continue
+        d: dict[str, Any] = {"A - TENS": _label(row)}
+        for n, p in sets.items():
+            figs = (p["compare"].get(row) or {}).get("figures", {})
+            for h in heads:
+                d[f"{n} {h}"] = difference_cell(figs.get(f"miou_{h}"))
+        diffs.append(d)
+    if diffs:
+        lines += ["", "Paired differences against TENS, mIoU (bold: the 95 % CI excludes zero):", "",
+                  rows_markdown(diffs).rstrip("\n")]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,282 @@
+"""The paper's ablation table at one budget: every row trained the same way and measured on every val set.
+
+    python scripts/ablation.py --data synth_index.json --val default=synth.json --val unseen=unseen.json \\
+        --runs /work/runs/ablation --out docs/results/ablation_cpu/budget \\
+        --tokenizer-steps 2000 --world-steps 300 --max-minutes 100
+
+Rows (:data:`ROWS`): TENS (the preset's recipe as it is: the shipped model's), NTP, the
+non-decomposed layout, no pose aggregation (:meth:`occtens.world.config.WorldConfig.without_pose`),
+and 2 / 4 / 8 scales (the TENS row is the 6-scale one). Each scale list gets its own scene
+tokenizer, trained ``--tokenizer-steps`` on ``--data`` (``RUNS/tok_sN``); each row's world model is
+trained ``--world-steps`` on its tokenizer (``RUNS/world_ROW``): one budget for every row, recorded
+in ``OUT/budget.json``, and a second invocation with another budget is refused (one table, one
+budget). Then, per val set ``NAME=INDEX``: ``OUT/NAME/forecast_ROW.json`` and ``planning_ROW.json``
+(one generation per window, :func:`occtens.eval.api.evaluate`; the no-pose row forecasts only),
+their paired differences against TENS (``compare_ROW_vs_tens.json``, ``occtens eval compare``), the
+latency of every row in one pass on this machine (``OUT/latency/ROW.json``, ``occtens bench
+latency`` at the rows' sizes) and ``OUT/table.md`` (``occtens eval table --ablation OUT``).
+
+Resumable in chunks: each invocation does, in that order, what is not done yet and stops starting
+new work once ``--max-minutes`` are spent (a training stage gets the minutes left and resumes from
+its checkpoint next time); run the same command again until it prints "all done". Training runs in
+a child process (``occtens train ... --resume``); the run folders belong outside the repository.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from occtens.cli import main as occtens
+from occtens.config import to_dict
+from occtens.presets import SCALE_LISTS, get_preset
+
+# row -> (scale count, its world model's overrides of the preset); "no-pose" is filled in from the preset
+ROWS: dict[str, tuple[int, tuple[str, ...]]] = {
+    "tens": (6, ()),
+    "ntp": (6, ("world.variant=ntp",)),
+    "nondecomposed": (6, ("world.variant=nondecomposed",)),
+    "no-pose": (6, ()),
+    "scales2": (2, ()),
+    "scales4": (4, ()),
+    "scales8": (8, ()),
+}
+LATENCY_VARIANT = {"ntp": ["--variant", "ntp"], "nondecomposed": ["--variant", "nondecomposed"],
+                   "no-pose": ["--no-pose"]}
+
+
+def _scales_arg(scales: Any) -> str:
+    return "[" + ",".join(str(int(s)) for s in scales) + "]"
+
+
+def no_pose_overrides(preset: str, base: list[str]) -> tuple[str, ...]:
+    """``--set`` items of the preset's no-pose-aggregation ablation: no pose token and none of the ego
+    priors that read it (:meth:`WorldConfig.without_pose`)."""
+    world = get_preset(preset, base).world.without_pose()
+    ego = "null" if world.ego_priors is None else json.dumps(to_dict(world.ego_priors))
+    return ("world.pose_token=false", f"world.ego_priors={ego}")
+
+
+class Plan:
+    """What one budget trains and measures, and where: the rows, their tokenizers and overrides."""
+
+    def __init__(self, args: argparse.Namespace):
+        self.args = args
+        self.runs, self.out = Path(args.runs), Path(args.out)
+        self.rows = [r.strip() for r in args.rows.split(",") if r.strip()]
+        unknown = [r for r in self.rows if r not in ROWS]
+        if unknown or "tens" not in self.rows:
+            raise SystemExit(f"--rows: {', '.join(unknown) or 'tens missing'} (rows: {', '.join(ROWS)}; "
+                             "tens is the reference of every comparison)")
+        own = tuple(get_preset(args.preset, args.overrides).tokenizer.scales)
+        self.scale_lists = {n: SCALE_LISTS.get(n) for n in (2, 4, 6, 8)}
+        self.scale_lists[6] = own  # the TENS row's: the preset's own
+        for spec in args.scale_list:
+            n, _, lst = spec.partition("=")
+            self.scale_lists[int(n)] = tuple(int(s) for s in lst.split(","))
+        self.vals: dict[str, str] = {}
+        for spec in args.val:
+            name, sep, index = spec.partition("=")
+            if not sep or not name or not index:
+                raise SystemExit(f"--val {spec!r}: expected NAME=INDEX.json")
+            self.vals[name] = index
+        self.windows = {n: int(w) for n, _, w in (s.partition("=") for s in args.windows)}
+
+    def tokenizer_overrides(self, n: int) -> tuple[str, ...]:
+        """The ``--set`` items of every row (``--set`` given to this script) and the ``n``-scale list."""
+        lst = self.scale_lists[n]
+        if lst is None:
+            raise SystemExit(f"no scale list for {n} scales: give --scale-list {n}=1,...")
+        return (*self.args.overrides, f"tokenizer.scales={_scales_arg(lst)}")
+
+    def world_overrides(self, row: str) -> tuple[str, ...]:
+        """The row's world-model ``--set`` items: its tokenizer's (the scale list sets the vocabulary) and its own."""
+        own = no_pose_overrides(self.args.preset, self.args.overrides) if row == "no-pose" else ROWS[row][1]
+        return (*self.tokenizer_overrides(ROWS[row][0]), *own)
+
+    def tokenizer_run(self, row: str) -> Path:
+        return self.runs / f"tok_s{ROWS[row][0]}"
+
+    def budget(self) -> dict[str, Any]:
+        a = self.args
+        return {"preset": a.preset, "overrides": list(a.overrides), "data": str(Path(a.data).resolve()),
+                "tokenizer_steps": a.tokenizer_steps, "world_steps": a.world_steps,
+                "scale_lists": {str(n): list(self.scale_lists[n]) for n in sorted({ROWS[r][0] for r in self.rows})},
+                "rows": {r: {"tokenizer": self.tokenizer_run(r).name,
+                             "tokenizer_overrides": list(self.tokenizer_overrides(ROWS[r][0])),
+                             "world_overrides": list(self.world_overrides(r))} for r in self.rows},
+                "val": self.vals, "windows": self.windows}
+
+
+def _finished(run: Path, steps: int) -> bool:
+    """Whether a training run reached ``steps`` (its latest checkpoint is that step's and its model is saved)."""
+    latest = run / "checkpoints" / "latest"
+    return (run / "model.safetensors").is_file() and latest.is_file() and \
+        latest.read_text().strip() == f"step_{steps:08d}"
+
+
+class Driver:
+    def __init__(self, plan: Plan):
+        self.plan, self.args = plan, plan.args
+        self.deadline = time.monotonic() + 60.0 * self.args.max_minutes if self.args.max_minutes else None
+
+    def minutes_left(self) -> float | None:
+        return None if self.deadline is None else (self.deadline - time.monotonic()) / 60.0
+
+    def out_of_time(self) -> bool:
+        left = self.minutes_left()
+        return left is not None and left <= 0.5
+
+    def train(self, stage: str, run: Path, steps: int, overrides: tuple[str, ...], extra: list[str]) -> bool:
+        """One chunk of ``occtens train STAGE`` into ``run``, resumed; True once the run reached ``steps``."""
+        if _finished(run, steps):
+            return True
+        if self.out_of_time():
+            return False
+        a = self.args
+        cmd = [sys.executable, "-m", "occtens.cli", "train", stage, "--preset", a.preset, "--data", a.data,
+               "--out", str(run), "--max-steps", str(steps), "--resume", "--no-progress", *extra]
+        for o in overrides:
+            cmd += ["--set", o]
+        if (left := self.minutes_left()) is not None:
+            cmd += ["--max-minutes", f"{left:.2f}"]
+        cmd += a.train_arg
+        print(" ".join(cmd), flush=True)
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True)
+        print(f"  {time.perf_counter() - t0:.0f} s", flush=True)
+        return _finished(run, steps)
+
+    def evaluate(self, row: str, name: str, index_path: str) -> None:
+        """``NAME/forecast_ROW.json`` (+ ``planning_ROW.json``) of the row's world model, one generation per window."""
+        import torch
+
+        from occtens.data.index import SceneIndex
+        from occtens.eval.api import EvalOptions, evaluate
+        from occtens.eval.cli import json_safe
+        from occtens.eval.predictors import load_predictor
+        from occtens.eval.tables import forecast_markdown, planning_markdown
+        from occtens.io import atomic_write_json, atomic_write_text
+
+        folder = self.plan.out / name
+        tasks = ("forecast",) if row == "no-pose" else ("forecast", "planning")
+        if all((folder / f"{t}_{row}.json").is_file() for t in tasks) or self.out_of_time():
+            return
+        torch.set_num_threads(self.args.threads)
+        index = SceneIndex.load(index_path)
+        run = self.plan.runs / f"world_{row}"
+        predictor = load_predictor(str(run), index.grid)
+        predictor.name = f"ablation:{row}"
+        t0 = time.perf_counter()
+        reports = evaluate(predictor, index, EvalOptions(tasks=tasks, windows=self.plan.windows.get(name)))
+        print(f"{row} on {name} ({index_path}): {time.perf_counter() - t0:.0f} s", flush=True)
+        folder.mkdir(parents=True, exist_ok=True)
+        for task, rep in reports.items():
+            rep = {**rep, "data": index_path, "input": "ground truth", "row": row, "run": str(run)}
+            atomic_write_json(folder / f"{task}_{row}.json", json_safe(rep))
+            atomic_write_text(folder / f"{task}_{row}.md",
+                              (forecast_markdown if task == "forecast" else planning_markdown)(rep))
+
+    def compare(self, row: str, name: str) -> None:
+        folder = self.plan.out / name
+        for task in ("forecast", "planning"):
+            a, b = folder / f"{task}_{row}.json", folder / f"{task}_tens.json"
+            prefix = "" if task == "forecast" else "planning_"
+            out = folder / f"compare_{prefix}{row}_vs_tens.json"
+            if row != "tens" and a.is_file() and b.is_file() and not out.is_file():
+                if occtens(["eval", "compare", str(a), str(b), "--out", str(out)]) != 0:
+                    raise SystemExit(f"failed: occtens eval compare {a} {b}")
+
+    def latency(self) -> None:
+        """Every row's latency in one pass (``occtens bench latency --json`` at its sizes), once all are trained."""
+        folder = self.plan.out / "latency"
+        todo = [r for r in self.plan.rows if not (folder / f"{r}.json").is_file()]
+        if not todo or self.out_of_time():
+            return
+        folder.mkdir(parents=True, exist_ok=True)
+        from occtens.io import atomic_write_json
+
+        for row in todo:
+            cmd = [sys.executable, "-m", "occtens.cli", "bench", "latency", "--preset", self.args.preset, "--json",
+                   "--threads", str(self.args.threads), "--no-compare", *self.args.latency_arg,
+                   *LATENCY_VARIANT.get(row, [])]
+            for o in self.plan.tokenizer_overrides(ROWS[row][0]):  # every row's and the scale list; the variant's
+                cmd += ["--set", o]                                 # own are LATENCY_VARIANT's flags
+            print(" ".join(cmd), flush=True)
+            res = subprocess.run(cmd, check=True, capture_output=True, text=True)
+            atomic_write_json(folder / f"{row}.json", {**json.loads(res.stdout.strip().splitlines()[-1]), "row": row})
+
+    def run(self) -> bool:
+        plan, a = self.plan, self.args
+        trained = {}
+        for n in sorted({ROWS[r][0] for r in plan.rows}):
+            run = plan.runs / f"tok_s{n}"
+            trained[n] = self.train("tokenizer", run, a.tokenizer_steps, plan.tokenizer_overrides(n), [])
+        for row in plan.rows:
+            tok = plan.tokenizer_run(row)
+            if not trained[ROWS[row][0]]:
+                continue
+            self.train("world", plan.runs / f"world_{row}", a.world_steps, plan.world_overrides(row),
+                       ["--tokenizer", str(tok)])
+        done = all(_finished(plan.runs / f"world_{r}", a.world_steps) for r in plan.rows)
+        for name, index in plan.vals.items():
+            for row in plan.rows:
+                if _finished(plan.runs / f"world_{row}", a.world_steps):
+                    self.evaluate(row, name, index)
+                    self.compare(row, name)
+        if done:
+            self.latency()
+        complete = done and all((plan.out / n / f"forecast_{r}.json").is_file() for n in plan.vals for r in plan.rows) \
+            and all((plan.out / "latency" / f"{r}.json").is_file() for r in plan.rows)
+        if complete and occtens(["eval", "table", "--ablation", str(plan.out), "--out", str(plan.out / "table.md")]) != 0:
+            raise SystemExit("failed: occtens eval table --ablation")
+        return complete
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", required=True, help="the scene index every row trains on (train split)")
+    ap.add_argument("--val", action="append", default=[], metavar="NAME=INDEX", required=True,
+                    help="a val set to measure every row on (repeatable; e.g. default=synth.json unseen=unseen.json)")
+    ap.add_argument("--runs", required=True, help="folder of the training runs (outside the repository)")
+    ap.add_argument("--out", required=True, help="folder of the reports, the latency figures and table.md")
+    ap.add_argument("--preset", default="shipped", help="the recipe of every row (default: the shipped model's)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override one preset field for every row, training and latency (repeatable)")
+    ap.add_argument("--tokenizer-steps", type=int, required=True, help="each scale list's tokenizer's steps")
+    ap.add_argument("--world-steps", type=int, required=True, help="each row's world-model steps")
+    ap.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated subset of {', '.join(ROWS)}")
+    ap.add_argument("--scale-list", action="append", default=[], metavar="N=S1,S2,...",
+                    help="the scale list of the N-scale rows (default: occtens.presets.SCALE_LISTS; 6 = the preset's)")
+    ap.add_argument("--windows", action="append", default=[], metavar="NAME=N",
+                    help="evaluate N windows of val set NAME, spread evenly (default: all)")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads of the evaluation and the latency")
+    ap.add_argument("--max-minutes", type=float, default=None, help="start no new work after this many minutes")
+    ap.add_argument("--train-arg", action="append", default=[], help="an extra argument of every training call")
+    ap.add_argument("--latency-arg", action="append", default=[], help="an extra argument of every latency call")
+    args = ap.parse_args(argv)
+    plan = Plan(args)
+    plan.out.mkdir(parents=True, exist_ok=True)
+    budget, path = plan.budget(), plan.out / "budget.json"
+    if path.is_file():
+        old = json.loads(path.read_text())
+        if old != budget:
+            diff = sorted(k for k in set(old) | set(budget) if old.get(k) != budget.get(k))
+            raise SystemExit(f"{path}: these reports are of another budget ({', '.join(diff)} differ); "
+                             "one table is one budget: give another --out")
+    else:
+        from occtens.io import atomic_write_json
+
+        atomic_write_json(path, budget)
+    complete = Driver(plan).run()
+    print("all done: " + str(plan.out / "table.md") if complete else "not done yet: run the same command again")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

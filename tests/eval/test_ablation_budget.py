@@ -1,0 +1,135 @@
+"""The one-budget ablation table: scripts/ablation.py end to end on the tiny preset (slow), and the folder's
+table (occtens.eval.ablation) on hand-written reports: its cells, its bold differences and its refusals."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from occtens.cli import main
+from occtens.eval.ablation import ablation_markdown_folder, ablation_reports
+from occtens.eval.bootstrap import compare_reports
+from occtens.presets import get_preset
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "scripts"))
+sys.path.insert(0, str(REPO / "tests" / "train"))
+import ablation  # noqa: E402
+from train_tiny_data import make_tiny_index  # noqa: E402
+
+
+def _write(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj))
+
+
+def _forecast(row: str, m1: float, lo: float, hi: float, windows: int = 10) -> dict:
+    return {"protocol": "occworld", "history": 4, "future": 6, "num_windows": windows, "keyframe_stride": 1,
+            "frame_seconds": 0.5, "headline_steps": {"1s": 1}, "miou_1s": m1, "iou_avg": 40.0, "row": row,
+            "ci": {"miou_1s": [lo, hi]}}
+
+
+def _budget(rows=("tens", "ntp")) -> dict:
+    return {"preset": "shipped", "overrides": [], "data": "/d/train.json", "tokenizer_steps": 100, "world_steps": 50,
+            "scale_lists": {"6": [1, 5, 10, 15, 20, 25]}, "rows": {r: {} for r in rows},
+            "val": {"default": "/d/val.json"}, "windows": {}}
+
+
+def _folder(tmp_path: Path) -> Path:
+    out = tmp_path / "abl"
+    _write(out / "budget.json", _budget())
+    _write(out / "default" / "forecast_tens.json", _forecast("tens", 21.04, 19.5, 22.49))
+    _write(out / "default" / "forecast_ntp.json", _forecast("ntp", 4.06, 3.0, 5.0))
+    _write(out / "default" / "compare_ntp_vs_tens.json", {"num_windows": 10, "figures": {
+        "miou_1s": {"diff": -16.98, "ci": [-18.2, -15.04], "verdict": "A below B"}}})
+    _write(out / "latency" / "tens.json", {"total_s": 4.691, "variant": "tens", "scales": [1, 5, 10, 15, 20, 25],
+                                           "future": 6, "preset": "shipped", "dtype": "fp32", "threads": 2,
+                                           "batch": 1, "device": "cpu", "cpu_capability": "AVX2"})
+    return out
+
+
+def test_the_folder_table_by_hand(tmp_path):
+    reps = ablation_reports(_folder(tmp_path))
+    assert sorted(reps["missing"]) == ["default/compare_planning_ntp_vs_tens.json", "default/planning_ntp.json",
+                                       "default/planning_tens.json", "latency/ntp.json"]
+    md = ablation_markdown_folder(reps)
+    assert "each scale list's tokenizer 100 steps, each world model 50 steps, preset `shipped`" in md
+    tens = next(ln for ln in md.splitlines() if ln.startswith("| TENS"))
+    assert tens.split(" | ")[1:] == ["21.0 [19.5–22.5]", "40.0", "-", "4.69 |"]
+    ntp = [ln for ln in md.splitlines() if ln.startswith("| NTP")]
+    assert ntp[0].endswith("| 4.1 [3.0–5.0] | 40.0 | - | - |")  # no latency file: "-"
+    assert ntp[1] == "| NTP (next-token) | **-17.0** [-18.2, -15.0] |"  # the difference, bold: its CI excludes 0
+    assert "shipped fp32, 2 threads, batch 1, cpu (AVX2), every row in one pass" in md
+
+
+@pytest.mark.parametrize("case, match", [
+    ("wrong-row", "the report of row 'ntp', its file names row 'tens'"),
+    ("latency", "latency of variant 'ntp' with scales"),
+    ("windows", "differ in num_windows"),
+    ("budget", "no budget.json"),
+])
+def test_the_folder_table_refuses(tmp_path, case, match):
+    out = _folder(tmp_path)
+    if case == "wrong-row":
+        _write(out / "default" / "forecast_tens.json", _forecast("ntp", 21.0, 19.5, 22.5))
+    elif case == "latency":
+        _write(out / "latency" / "tens.json", {"total_s": 1.0, "variant": "ntp", "scales": [1, 25]})
+    elif case == "windows":
+        _write(out / "default" / "forecast_ntp.json", _forecast("ntp", 4.0, 3.0, 5.0, windows=9))
+    else:
+        (out / "budget.json").unlink()
+    with pytest.raises(ValueError, match=match):
+        ablation_reports(out)
+
+
+def test_no_pose_overrides_follow_the_preset():
+    """The no-pose row drops the pose token and every ego prior that reads it, as WorldConfig.without_pose does:
+    the overrides give the same world config back."""
+    for preset in ("shipped", "tiny"):
+        sets = ablation.no_pose_overrides(preset, [])
+        assert get_preset(preset, list(sets)).world == get_preset(preset).world.without_pose()
+
+
+@pytest.mark.slow
+def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
+    """Three rows of the tiny preset (TENS, no pose, 2 scales) at 2 + 2 steps on two val sets: every run reaches
+    the budget, every report and comparison is written (the comparison equals compare_reports on the two
+    reports), the table names every row, a second invocation does no new work, another budget is refused."""
+    grid = get_preset("tiny").tokenizer.grid_spec()
+    index = make_tiny_index(tmp_path / "data", grid, train_scenes=2, val_scenes=2, frames=8)
+    runs, out = tmp_path / "runs", tmp_path / "abl"
+    argv = ["--data", str(index), "--val", f"default={index}", "--val", f"unseen={index}", "--runs", str(runs),
+            "--out", str(out), "--preset", "tiny", "--tokenizer-steps", "2", "--world-steps=2",
+            "--rows", "tens,no-pose,scales2", "--scale-list", "2=1,4", "--threads", "1",
+            "--train-arg=--no-tensorboard", "--latency-arg=--repeats", "--latency-arg=1", "--latency-arg=--warmup",
+            "--latency-arg=0"]
+    assert ablation.main(argv) == 0
+    assert capsys.readouterr().out.rstrip().endswith(f"all done: {out / 'table.md'}")
+    assert sorted(p.name for p in runs.iterdir()) == ["tok_s2", "tok_s6", "world_no-pose", "world_scales2",
+                                                      "world_tens"]
+    for name in ("default", "unseen"):
+        have = sorted(p.name for p in (out / name).glob("*.json"))
+        assert have == ["compare_no-pose_vs_tens.json", "compare_planning_scales2_vs_tens.json",
+                        "compare_scales2_vs_tens.json", "forecast_no-pose.json", "forecast_scales2.json",
+                        "forecast_tens.json", "planning_scales2.json", "planning_tens.json"]
+    a, b = (json.loads((out / "default" / f"forecast_{r}.json").read_text()) for r in ("scales2", "tens"))
+    cmp = json.loads((out / "default" / "compare_scales2_vs_tens.json").read_text())
+    again = compare_reports(a, b)
+    assert cmp["figures"]["miou_1s"]["diff"] == pytest.approx(again["figures"]["miou_1s"]["diff"])
+    lat = json.loads((out / "latency" / "scales2.json").read_text())
+    assert lat["scales"] == [1, 4] and lat["variant"] == "tens"
+    assert json.loads((out / "latency" / "no-pose.json").read_text())["variant"] == "tens+no-pose"
+    table = (out / "table.md").read_text()
+    for label in ("TENS (temporal next-scale, 6 scales)", "No pose aggregation", "2 scales"):
+        assert f"| {label} |" in table
+    stamp = (runs / "world_tens" / "model.safetensors").stat().st_mtime_ns
+    assert ablation.main(argv) == 0  # everything is done: nothing is trained or measured again
+    assert "all done" in capsys.readouterr().out
+    assert (runs / "world_tens" / "model.safetensors").stat().st_mtime_ns == stamp
+    with pytest.raises(SystemExit, match="another budget .*world_steps"):
+        ablation.main([a if a != "--world-steps=2" else "--world-steps=3" for a in argv])
+    assert main(["eval", "table", "--ablation", str(out), "--out", str(tmp_path / "t.md")]) == 0
+    assert (tmp_path / "t.md").read_text() == table
