@@ -417,7 +417,7 @@ def _ablation_table(args: argparse.Namespace) -> int:
     if len(args.reports) == 1 and Path(args.reports[0]).is_dir():  # the one-budget folder of scripts/ablation.py
         from occtens.eval.ablation import ablation_markdown_folder, ablation_reports
 
-        check_output(args.out, ())
+        check_output(args.out, tuple(Path(args.reports[0]).rglob("*.json")))  # never over one of its reports
         reps = ablation_reports(args.reports[0])
         for rel in reps["missing"]:
             print(f"{Path(args.reports[0]) / rel}: not found, left out of the table")

@@ -106,6 +106,9 @@ def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
             "--rows", "tens,no-pose,scales2", "--scale-list", "2=1,4", "--threads", "1",
             "--train-arg=--no-tensorboard", "--latency-arg=--repeats", "--latency-arg=1", "--latency-arg=--warmup",
             "--latency-arg=0"]
+    assert ablation.main([*argv, "--max-minutes", "0.1"]) == 0  # no time left: it starts nothing and says so
+    assert capsys.readouterr().out.rstrip().endswith("not done yet: run the same command again")
+    assert not runs.exists() and (out / "budget.json").is_file()
     assert ablation.main(argv) == 0
     assert capsys.readouterr().out.rstrip().endswith(f"all done: {out / 'table.md'}")
     assert sorted(p.name for p in runs.iterdir()) == ["tok_s2", "tok_s6", "world_no-pose", "world_scales2",
@@ -133,3 +136,7 @@ def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
         ablation.main([a if a != "--world-steps=2" else "--world-steps=3" for a in argv])
     assert main(["eval", "table", "--ablation", str(out), "--out", str(tmp_path / "t.md")]) == 0
     assert (tmp_path / "t.md").read_text() == table
+    capsys.readouterr()
+    assert main(["eval", "table", "--ablation", str(out), "--out", str(out / "budget.json")]) == 1  # one of its inputs
+    assert "budget.json" in capsys.readouterr().err
+    assert json.loads((out / "budget.json").read_text())["world_steps"] == 2
