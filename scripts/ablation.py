@@ -193,15 +193,15 @@ class Driver:
                     raise SystemExit(f"failed: occtens eval compare {a} {b}")
 
     def latency(self) -> None:
-        """Every row's latency in one pass (``occtens bench latency --json`` at its sizes), once all are trained."""
+        """Every row's latency in one pass (``occtens bench latency --json`` at its sizes), once all are trained;
+        all rows again when any is missing, so that the column is always one run on one machine."""
         folder = self.plan.out / "latency"
-        todo = [r for r in self.plan.rows if not (folder / f"{r}.json").is_file()]
-        if not todo or self.out_of_time():
+        if all((folder / f"{r}.json").is_file() for r in self.plan.rows) or self.out_of_time():
             return
         folder.mkdir(parents=True, exist_ok=True)
         from occtens.io import atomic_write_json
 
-        for row in todo:
+        for row in self.plan.rows:
             cmd = [sys.executable, "-m", "occtens.cli", "bench", "latency", "--preset", self.args.preset, "--json",
                    "--threads", str(self.args.threads), "--no-compare", *self.args.latency_arg,
                    *LATENCY_VARIANT.get(row, [])]
