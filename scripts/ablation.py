@@ -34,6 +34,7 @@ from typing import Any
 
 from occtens.cli import main as occtens
 from occtens.config import to_dict
+from occtens.io import safe_component
 from occtens.presets import SCALE_LISTS, get_preset
 
 # row -> (scale count, its world model's overrides of the preset); "no-pose" is filled in from the preset
@@ -84,6 +85,9 @@ class Plan:
             name, sep, index = spec.partition("=")
             if not sep or not name or not index:
                 raise SystemExit(f"--val {spec!r}: expected NAME=INDEX.json")
+            if safe_component(name) != name or name in ("latency",):
+                raise SystemExit(f"--val {spec!r}: NAME names a folder of --out: letters, digits, '-', '_', "
+                                 "not 'latency'")
             self.vals[name] = index
         self.windows = {n: int(w) for n, _, w in (s.partition("=") for s in args.windows)}
 

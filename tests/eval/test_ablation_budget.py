@@ -93,6 +93,14 @@ def test_no_pose_overrides_follow_the_preset():
         assert get_preset(preset, list(sets)).world == get_preset(preset).world.without_pose()
 
 
+@pytest.mark.parametrize("val", ["../x=i.json", "latency=i.json", "default"])
+def test_the_driver_refuses_a_val_name_that_is_no_folder(tmp_path, val):
+    with pytest.raises(SystemExit, match="--val"):
+        ablation.main(["--data", "d.json", "--val", val, "--runs", str(tmp_path / "r"), "--out", str(tmp_path / "o"),
+                       "--preset", "tiny", "--tokenizer-steps", "1", "--world-steps", "1"])
+    assert not (tmp_path / "o").exists()
+
+
 @pytest.mark.slow
 def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
     """Three rows of the tiny preset (TENS, no pose, 2 scales) at 2 + 2 steps on two val sets: every run reaches
