@@ -200,10 +200,18 @@ def seed_everything(seed: int) -> None:
 
 
 def _worker_init(worker_id: int) -> None:
-    """Forked workers inherit the parent's numpy / python RNG: reseed them from torch's per-worker seed."""
+    """Forked workers inherit the parent's numpy / python RNG: reseed them from torch's per-worker seed.
+
+    They also ignore SIGTERM and SIGINT. A stop signal sent to the whole process group (Ctrl-C in a
+    terminal, Slurm's ``scancel``, ``kill -- -PGID``) reaches the workers too, and a worker that
+    dies of it makes the main process raise "DataLoader worker ... is killed" instead of finishing
+    its step and writing the final checkpoint. The main process stops them itself when it stops
+    (and a worker exits when its parent is gone)."""
     s = torch.initial_seed() % (2**32)
     np.random.seed(s)
     random.seed(s)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, signal.SIG_IGN)
 
 
 def _adamw_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:

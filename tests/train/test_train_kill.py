@@ -37,9 +37,11 @@ def _run(run_dir, *extra, timeout=120):
                           capture_output=True, text=True, timeout=timeout)
 
 
-def _start_and_signal(run_dir, sig, after_step, *extra):
+def _start_and_signal(run_dir, sig, after_step, *extra, group=False):
+    """Start the worker, send ``sig`` once it checkpointed ``after_step``: to it alone, or with ``group`` to its
+    whole process group (its DataLoader workers too, as Ctrl-C in a terminal or Slurm's scancel does)."""
     proc = subprocess.Popen([sys.executable, str(WORKER), str(run_dir), str(STEPS), *extra], env=_env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=group)
     latest = Path(run_dir) / "checkpoints" / "latest"
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and proc.poll() is None:
@@ -47,7 +49,10 @@ def _start_and_signal(run_dir, sig, after_step, *extra):
             break
         time.sleep(0.005)
     assert proc.poll() is None, "the worker finished before it could be interrupted"
-    proc.send_signal(sig)
+    if group:
+        os.killpg(proc.pid, sig)
+    else:
+        proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
     return proc.returncode, out, err
 
@@ -120,6 +125,20 @@ def test_sigterm_is_a_clean_resumable_stop(reference, tmp_path):
     p = _run(tmp_path, "--resume")
     assert p.returncode == 0 and f"STOPPED max_steps {STEPS}" in p.stdout, p.stderr[-2000:]
     _assert_same(reference, tmp_path)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_stop_signal_to_the_process_group_with_loader_workers_is_a_clean_stop(tmp_path, sig):
+    """Ctrl-C in a terminal (SIGINT) and Slurm's scancel (SIGTERM) signal every process of the job, the
+    DataLoader workers too: the run still finishes its step, checkpoints it and exports the model (before
+    the workers ignored them, a killed worker made the main process raise instead)."""
+    rc, out, err = _start_and_signal(tmp_path, sig, 7, "--workers", "1", group=True)
+    assert rc == 0, err[-2000:]
+    assert "STOPPED signal" in out and "killed by signal" not in err
+    stopped = int(out.split("STOPPED signal")[1].split()[0])
+    assert load_checkpoint(latest_checkpoint(tmp_path / "checkpoints"))["step"] == stopped < STEPS
+    assert (tmp_path / "model.safetensors").exists()
 
 
 @pytest.mark.slow

@@ -1,6 +1,6 @@
 """Run as a subprocess by test_train_kill.py: the toy stage, slowed down so that it can be killed mid-run.
 
-Usage: python train_kill_worker.py RUN_DIR MAX_STEPS [--resume] [--grad-accum A]
+Usage: python train_kill_worker.py RUN_DIR MAX_STEPS [--resume] [--grad-accum A] [--workers W]
 """
 
 from __future__ import annotations
@@ -26,8 +26,9 @@ class SlowToy(ToyStage):
 def main() -> None:
     run_dir, steps = sys.argv[1], int(sys.argv[2])
     accum = int(sys.argv[sys.argv.index("--grad-accum") + 1]) if "--grad-accum" in sys.argv else 1
+    workers = int(sys.argv[sys.argv.index("--workers") + 1]) if "--workers" in sys.argv else 0
     cfg = TrainConfig(batch_size=4, grad_accum=accum, lr=1e-2, warmup_steps=5, max_steps=steps, log_every=3, val_every=0,
-                      ckpt_every=7, keep_checkpoints=2, num_workers=0, device="cpu", seed=3)
+                      ckpt_every=7, keep_checkpoints=2, num_workers=workers, device="cpu", seed=3)
     res = Trainer(SlowToy(cfg=ToyConfig(dropout=0.2)), cfg, run_dir, resume="--resume" in sys.argv,
                   progress=False, tensorboard=False).fit()
     print(f"STOPPED {res.stopped_by} {res.step}", flush=True)
