@@ -486,6 +486,11 @@ def _result_sections(rep: Any, fc: list[dict[str, Any]], pl: list[dict[str, Any]
              f"poses. copy-last repeats the last frame; ego-warp-cv moves it by a constant-velocity ego "
              f"motion; ego-warp-gt moves it by the ground-truth future poses (it is given the future: an "
              f"upper bound of a static-world forecast, not a competitor).")
+    n = fc[0].get("num_windows", "?")
+    sec.text(f"{'This is' if n == 1 else 'These are'} {n} window{'' if n == 1 else 's'}, too few to tell methods "
+             f"a few points apart, and the figures here carry no intervals: the measured comparison (every val "
+             f"window of the default set and of 12 unseen worlds, 95 % scene-bootstrap intervals and paired "
+             f"differences) is the results table of the project's README.")
     sec.table(forecast_rows(fc), caption="4D occupancy forecasting: mIoU / IoU (%) at 1 s, 2 s, 3 s")
     sec.table(planning_rows(pl), caption="Motion planning: L2 (m) and box-collision rate (%) at 1 s, 2 s, 3 s")
     sec.table(control_rows(ct), caption="Pose controllability: static-world mIoU (%) of each generated frame "

@@ -73,6 +73,7 @@ def test_quick_demo_end_to_end(quick_demo):
         with Image.open(out / "figures" / gif) as im:
             assert im.n_frames > 1
     assert '"usage"' not in html  # no raw JSON dump of the codebook usage
+    assert "This is 1 window, too few to tell methods a few points apart" in html  # the sample's size, said
 
 
 @pytest.mark.slow
