@@ -34,19 +34,15 @@ from typing import Any
 
 from occtens.cli import main as occtens
 from occtens.config import to_dict
+from occtens.eval.ablation import ROW_SCALES
 from occtens.io import safe_component
 from occtens.presets import SCALE_LISTS, get_preset
 
-# row -> (scale count, its world model's overrides of the preset); "no-pose" is filled in from the preset
-ROWS: dict[str, tuple[int, tuple[str, ...]]] = {
-    "tens": (6, ()),
-    "ntp": (6, ("world.variant=ntp",)),
-    "nondecomposed": (6, ("world.variant=nondecomposed",)),
-    "no-pose": (6, ()),
-    "scales2": (2, ()),
-    "scales4": (4, ()),
-    "scales8": (8, ()),
-}
+# the rows (and their tokenizers' scale counts): occtens.eval.ablation.ROW_SCALES, which the table reads too;
+# each row's own world-model overrides of the preset ("no-pose"'s come from the preset: no_pose_overrides)
+ROWS = tuple(ROW_SCALES)
+WORLD_OVERRIDES: dict[str, tuple[str, ...]] = {"ntp": ("world.variant=ntp",),
+                                               "nondecomposed": ("world.variant=nondecomposed",)}
 LATENCY_VARIANT = {"ntp": ["--variant", "ntp"], "nondecomposed": ["--variant", "nondecomposed"],
                    "no-pose": ["--no-pose"]}
 
@@ -100,19 +96,27 @@ class Plan:
 
     def world_overrides(self, row: str) -> tuple[str, ...]:
         """The row's world-model ``--set`` items: its tokenizer's (the scale list sets the vocabulary) and its own."""
-        own = no_pose_overrides(self.args.preset, self.args.overrides) if row == "no-pose" else ROWS[row][1]
-        return (*self.tokenizer_overrides(ROWS[row][0]), *own)
+        own = no_pose_overrides(self.args.preset, self.args.overrides) if row == "no-pose" \
+            else WORLD_OVERRIDES.get(row, ())
+        return (*self.tokenizer_overrides(ROW_SCALES[row]), *own)
 
-    def tokenizer_run(self, row: str) -> Path:
-        return self.runs / f"tok_s{ROWS[row][0]}"
+    def scale_counts(self) -> list[int]:
+        """The scale counts of the rows: one tokenizer each."""
+        return sorted({ROW_SCALES[r] for r in self.rows})
+
+    def tokenizer_run(self, n: int) -> Path:
+        return self.runs / f"tok_s{n}"
+
+    def world_run(self, row: str) -> Path:
+        return self.runs / f"world_{row}"
 
     def budget(self) -> dict[str, Any]:
         a = self.args
         return {"preset": a.preset, "overrides": list(a.overrides), "data": str(Path(a.data).resolve()),
                 "tokenizer_steps": a.tokenizer_steps, "world_steps": a.world_steps,
-                "scale_lists": {str(n): list(self.scale_lists[n]) for n in sorted({ROWS[r][0] for r in self.rows})},
-                "rows": {r: {"tokenizer": self.tokenizer_run(r).name,
-                             "tokenizer_overrides": list(self.tokenizer_overrides(ROWS[r][0])),
+                "scale_lists": {str(n): list(self.scale_lists[n]) for n in self.scale_counts()},
+                "rows": {r: {"tokenizer": self.tokenizer_run(ROW_SCALES[r]).name,
+                             "tokenizer_overrides": list(self.tokenizer_overrides(ROW_SCALES[r])),
                              "world_overrides": list(self.world_overrides(r))} for r in self.rows},
                 "val": self.vals, "windows": self.windows}
 
@@ -162,10 +166,9 @@ class Driver:
 
         from occtens.data.index import SceneIndex
         from occtens.eval.api import EvalOptions, evaluate
-        from occtens.eval.cli import json_safe
+        from occtens.eval.cli import write_report
         from occtens.eval.predictors import load_predictor
         from occtens.eval.tables import forecast_markdown, planning_markdown
-        from occtens.io import atomic_write_json, atomic_write_text
 
         folder = self.plan.out / name
         tasks = ("forecast",) if row == "no-pose" else ("forecast", "planning")
@@ -173,7 +176,7 @@ class Driver:
             return
         torch.set_num_threads(self.args.threads)
         index = SceneIndex.load(index_path)
-        run = self.plan.runs / f"world_{row}"
+        run = self.plan.world_run(row)
         predictor = load_predictor(str(run), index.grid)
         predictor.name = f"ablation:{row}"
         t0 = time.perf_counter()
@@ -182,9 +185,8 @@ class Driver:
         folder.mkdir(parents=True, exist_ok=True)
         for task, rep in reports.items():
             rep = {**rep, "data": index_path, "input": "ground truth", "row": row, "run": str(run)}
-            atomic_write_json(folder / f"{task}_{row}.json", json_safe(rep))
-            atomic_write_text(folder / f"{task}_{row}.md",
-                              (forecast_markdown if task == "forecast" else planning_markdown)(rep))
+            write_report(folder / f"{task}_{row}.json", rep,
+                         (forecast_markdown if task == "forecast" else planning_markdown)(rep))
 
     def compare(self, row: str, name: str) -> None:
         folder = self.plan.out / name
@@ -209,7 +211,7 @@ class Driver:
             cmd = [sys.executable, "-m", "occtens.cli", "bench", "latency", "--preset", self.args.preset, "--json",
                    "--threads", str(self.args.threads), "--no-compare", *self.args.latency_arg,
                    *LATENCY_VARIANT.get(row, [])]
-            for o in self.plan.tokenizer_overrides(ROWS[row][0]):  # every row's and the scale list; the variant's
+            for o in self.plan.tokenizer_overrides(ROW_SCALES[row]):  # every row's and the scale list; the variant's
                 cmd += ["--set", o]                                 # own are LATENCY_VARIANT's flags
             print(" ".join(cmd), flush=True)
             res = subprocess.run(cmd, check=True, capture_output=True, text=True)
@@ -217,20 +219,16 @@ class Driver:
 
     def run(self) -> bool:
         plan, a = self.plan, self.args
-        trained = {}
-        for n in sorted({ROWS[r][0] for r in plan.rows}):
-            run = plan.runs / f"tok_s{n}"
-            trained[n] = self.train("tokenizer", run, a.tokenizer_steps, plan.tokenizer_overrides(n), [])
+        trained = {n: self.train("tokenizer", plan.tokenizer_run(n), a.tokenizer_steps, plan.tokenizer_overrides(n), [])
+                   for n in plan.scale_counts()}
         for row in plan.rows:
-            tok = plan.tokenizer_run(row)
-            if not trained[ROWS[row][0]]:
-                continue
-            self.train("world", plan.runs / f"world_{row}", a.world_steps, plan.world_overrides(row),
-                       ["--tokenizer", str(tok)])
-        done = all(_finished(plan.runs / f"world_{r}", a.world_steps) for r in plan.rows)
+            if trained[ROW_SCALES[row]]:
+                self.train("world", plan.world_run(row), a.world_steps, plan.world_overrides(row),
+                           ["--tokenizer", str(plan.tokenizer_run(ROW_SCALES[row]))])
+        done = all(_finished(plan.world_run(r), a.world_steps) for r in plan.rows)
         for name, index in plan.vals.items():
             for row in plan.rows:
-                if _finished(plan.runs / f"world_{row}", a.world_steps):
+                if _finished(plan.world_run(row), a.world_steps):
                     self.evaluate(row, name, index)
                     self.compare(row, name)
         if done:

@@ -49,13 +49,12 @@ def _world(data: str, weights: str, out: Path, threads: int, poses: str, paper: 
 
     from occtens.data.index import SceneIndex
     from occtens.eval.api import Replay, window_config
-    from occtens.eval.cli import json_safe
+    from occtens.eval.cli import write_report
     from occtens.eval.forecast import evaluate_forecast
     from occtens.eval.loop import PoseWindows, collate_pose_windows, make_windows
     from occtens.eval.planning import evaluate_planning
     from occtens.eval.predictors import load_predictor
     from occtens.eval.tables import PAPER, forecast_markdown, planning_markdown
-    from occtens.io import atomic_write_json, atomic_write_text
 
     torch.set_num_threads(threads)
     index = SceneIndex.load(data)
@@ -91,8 +90,7 @@ def _world(data: str, weights: str, out: Path, threads: int, poses: str, paper: 
     for rel, rep in reports.items():
         rep = {**rep, "data": data, "split": "val", "input": "ground truth"}
         markdown = planning_markdown if rel.startswith("planning") else forecast_markdown
-        atomic_write_json(out / f"{rel}.json", json_safe(rep))
-        atomic_write_text(out / f"{rel}.md", markdown(rep))
+        write_report(out / f"{rel}.json", rep, markdown(rep))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,22 +22,13 @@ from pathlib import Path
 from typing import Any
 
 from occtens.eval.tables import ABLATION_ROWS, COMPACT, _check_protocol, _heads, _latency_setting, cell, \
-    difference_cell, fmt, rows_markdown
+    difference_cell, fmt, read_report, rows_markdown
 
 __all__ = ["ROW_SCALES", "ablation_reports", "ablation_markdown_folder"]
 
 # the folder's row names -> the scale count of their tokenizer; "tens" is the 6-scale row (ABLATION_ROWS' labels)
 ROW_SCALES = {"tens": 6, "ntp": 6, "nondecomposed": 6, "no-pose": 6, "scales2": 2, "scales4": 4, "scales8": 8}
 BUDGET_FILE = "budget.json"
-
-
-def _read(path: Path) -> dict[str, Any]:
-    from occtens.io import read_json
-
-    rep = read_json(path, "JSON report", ValueError)
-    if not isinstance(rep, dict):
-        raise ValueError(f"{path}: not a report (a JSON object)")
-    return rep
 
 
 def _check_latency(path: Path, row: str, lat: dict[str, Any], scale_lists: dict[str, Any]) -> None:
@@ -59,7 +50,7 @@ def ablation_reports(folder: str | Path) -> dict[str, Any]:
     folder = Path(folder)
     if not (folder / BUDGET_FILE).is_file():
         raise ValueError(f"{folder}: no {BUDGET_FILE} (the folder of scripts/ablation.py --out)")
-    budget = _read(folder / BUDGET_FILE)
+    budget = read_report(folder / BUDGET_FILE)
     rows = [r for r in budget.get("rows", {}) if r in ROW_SCALES]
     out: dict[str, Any] = {"budget": budget, "sets": {}, "latency": {}, "missing": []}
 
@@ -68,7 +59,7 @@ def ablation_reports(folder: str | Path) -> dict[str, Any]:
         if not path.is_file():
             out["missing"].append(rel)
             return None
-        rep = _read(path)
+        rep = read_report(path)
         if "row" in rep and rep["row"] != row:
             raise ValueError(f"{path}: the report of row {rep['row']!r}, its file names row {row!r}")
         return rep

@@ -252,7 +252,9 @@ def json_safe(x: Any) -> Any:
     return x
 
 
-def _write(out: Path, report: dict[str, Any], markdown: str) -> None:
+def write_report(out: Path, report: dict[str, Any], markdown: str) -> None:
+    """``out`` (JSON, NaN as null) and its Markdown table beside it as ``.md``, atomically, on rank 0:
+    what every ``occtens eval`` command and the measuring scripts write for a report."""
     from occtens.io import atomic_write_json, atomic_write_text
 
     if rank_world()[0] != 0:
@@ -273,7 +275,7 @@ def _run_eval(args: argparse.Namespace, cfg: Any, ds: Any, evaluate: Any, markdo
     from occtens.eval.loop import input_report
 
     rep.update(input_report(getattr(args, "input_data", None), ds))
-    _write(Path(args.out), rep, markdown(rep))
+    write_report(Path(args.out), rep, markdown(rep))
     if summary:
         _print_summary(rep, summary)
     return 0

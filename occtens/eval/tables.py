@@ -24,7 +24,7 @@ __all__ = ["forecast_markdown", "planning_markdown", "control_markdown", "longte
            "method_label", "forecast_rows", "planning_rows", "control_rows", "per_class_rows", "recon_row",
            "rows_markdown",
            "HEADLINE_SETS", "HEADLINE_FORECAST", "HEADLINE_PLANNING", "HEADLINE_COMPARE", "HEADLINE_BLOCK",
-           "headline_reports", "headline_markdown", "replace_block", "block_difference"]
+           "read_report", "headline_reports", "headline_markdown", "replace_block", "block_difference"]
 
 
 def fmt(v: Any, digits: int | str = 2) -> str:
@@ -565,14 +565,22 @@ def _check_protocol(reps: dict[str, dict[str, Any]], where: str) -> None:
                              f"({k}: {rep.get(k)!r} vs {seen[1].get(k)!r}): not one table")
 
 
+def read_report(path: str | Path) -> dict[str, Any]:
+    """A JSON report of the tables' folders (a JSON object), refused naming the file when it is not one."""
+    from occtens.io import read_json
+
+    rep = read_json(path, "JSON report", ValueError)
+    if not isinstance(rep, dict):
+        raise ValueError(f"{path}: not a report (a JSON object)")
+    return rep
+
+
 def headline_reports(folder: str | Path) -> dict[str, Any]:
     """Every headline report under ``folder`` (``SET/forecast_NAME.json``, ``SET/planning_NAME.json``,
     ``SET/compare_model_vs_ego-warp-cv.json`` for each set of :data:`HEADLINE_SETS`), checked, and
     the files that are not there (``"missing"``, relative to ``folder``): their rows or cells are
     left out. Refused: no forecast report at all, a report in the wrong row, reports of one set and
     kind that differ in protocol or windows, a comparison of other predictors or windows."""
-    from occtens.io import read_json
-
     folder = Path(folder)
     out: dict[str, Any] = {"forecast": {}, "planning": {}, "compare": {}, "missing": []}
 
@@ -581,10 +589,7 @@ def headline_reports(folder: str | Path) -> dict[str, Any]:
         if not path.is_file():
             out["missing"].append(rel)
             return None
-        rep = read_json(path, "JSON report", ValueError)
-        if not isinstance(rep, dict):
-            raise ValueError(f"{path}: not a report (a JSON object)")
-        return rep
+        return read_report(path)
 
     for s in HEADLINE_SETS:
         fc, pl = {}, {}
