@@ -23,9 +23,11 @@ from occtens.data.windows import OccFrames, collate_frames
 from occtens.distributed import ShardSampler, init_distributed, rank_world, shutdown_distributed
 from occtens.eval.metrics import CodebookUsage, SemanticIoU
 from occtens.io import atomic_write_json, check_output
-from occtens.tokenizer.scene import load_tokenizer
+from occtens.config import from_dict
+from occtens.tokenizer.scene import SceneTokenizer, TokenizerConfig, load_tokenizer
+from occtens.train.checkpoint import checkpoint_model, is_checkpoint
 
-__all__ = ["register", "evaluate_recon", "cmd_recon"]
+__all__ = ["register", "evaluate_recon", "cmd_recon", "load_recon_model"]
 
 
 @torch.no_grad()
@@ -101,10 +103,23 @@ def _recon_report(iou: SemanticIoU, usage: CodebookUsage, grid: Any, num_frames:
     }
 
 
+def load_recon_model(path: str | Path) -> SceneTokenizer:
+    """The tokenizer to evaluate: a saved tokenizer folder (or its run folder), or a training
+    checkpoint of a tokenizer run (``RUN/checkpoints/step_N``), so a long run can be measured on
+    the real frames while it trains."""
+    if not is_checkpoint(path):
+        return load_tokenizer(path)
+    cfg_d, weights, _ = checkpoint_model(path, "tokenizer")
+    model = SceneTokenizer(from_dict(TokenizerConfig, cfg_d))
+    model.load_state_dict(weights)
+    return model.eval()
+
+
 def register(evalsub: argparse._SubParsersAction) -> None:
     """Add ``eval recon`` to the ``eval`` subcommand group."""
     p = evalsub.add_parser("recon", help="tokenizer reconstruction mIoU / IoU and codebook usage")
-    p.add_argument("--checkpoint", required=True, help="tokenizer folder (config.json + model.safetensors) or its run folder")
+    p.add_argument("--checkpoint", required=True, help="tokenizer folder (config.json + model.safetensors), its run folder, or one of the run's training "
+                   "checkpoints (RUN/checkpoints/step_N)")
     p.add_argument("--data", required=True, help="scene index JSON (the output of `occtens index`)")
     p.add_argument("--split", default="val", help="split of the index (default: val)")
     p.add_argument("--out", required=True, help="FILE.json for the metrics")
@@ -126,7 +141,7 @@ def cmd_recon(args: argparse.Namespace) -> int:
     check_output(out, (args.data, args.checkpoint), folders=input_folders(args.data))
     if args.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
-    model = load_tokenizer(args.checkpoint)
+    model = load_recon_model(args.checkpoint)
     index = check_pose_sanity(SceneIndex.load(args.data), str(args.data))  # as every eval command
     model.cfg.grid_spec().check_fits(index.grid, str(args.data), "the tokenizer")
     frames = OccFrames(index, args.split, load_masks=args.camera_mask)

@@ -40,6 +40,8 @@ __all__ = [
     "CKPT_FORMAT",
     "save_checkpoint",
     "load_checkpoint",
+    "is_checkpoint",
+    "checkpoint_model",
     "latest_checkpoint",
     "list_checkpoints",
     "capture_rng_state",
@@ -190,6 +192,31 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     if not isinstance(state, dict) or state.get("format") != CKPT_FORMAT or state.get("step") != manifest.get("step"):
         raise CheckpointError(f"{spath}: content does not match its manifest (format or step)")
     return state
+
+
+def is_checkpoint(path: str | Path) -> bool:
+    """True when ``path`` is a training checkpoint folder (``RUN/checkpoints/step_N``): it holds a
+    manifest.json of this format (complete or not: :func:`load_checkpoint` decides that)."""
+    mpath = Path(path) / MANIFEST_FILE
+    if not mpath.is_file():
+        return False
+    try:
+        return json.loads(mpath.read_text()).get("format") == CKPT_FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def checkpoint_model(path: str | Path, stage: str) -> tuple[dict[str, Any], dict[str, torch.Tensor], int]:
+    """(model config as saved, model state_dict, step) of a verified checkpoint of ``stage``.
+
+    Lets a mid-run checkpoint be evaluated without waiting for the run's export; a checkpoint of
+    another stage, or one without a saved model config, is refused naming the folder."""
+    state = load_checkpoint(path)
+    if state.get("stage") != stage:
+        raise CheckpointError(f"{path}: a checkpoint of the {state.get('stage')!r} stage, not of {stage!r}")
+    if not isinstance(state.get("model_config"), dict) or not isinstance(state.get("model"), dict):
+        raise CheckpointError(f"{path}: the checkpoint holds no model config or model weights")
+    return state["model_config"], state["model"], int(state["step"])
 
 
 # ---- RNG state, as plain containers + tensors so that weights_only loading accepts it ----

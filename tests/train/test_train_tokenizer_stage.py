@@ -23,11 +23,12 @@ from occtens.cli import main as occtens_main  # noqa: E402
 from occtens.config import to_dict  # noqa: E402
 from occtens.data.index import Frame, Scene, SceneIndex  # noqa: E402
 from occtens.data.poses import relative_motions  # noqa: E402
+from occtens.eval.recon import load_recon_model  # noqa: E402
 from occtens.grid import get_grid  # noqa: E402
 from occtens.presets import tiny  # noqa: E402
 from occtens.tokenizer import load_tokenizer  # noqa: E402
 from occtens.tokenizer.motion import MotionTokenizer  # noqa: E402
-from occtens.train.checkpoint import latest_checkpoint, load_checkpoint  # noqa: E402
+from occtens.train.checkpoint import CheckpointError, checkpoint_model, latest_checkpoint, load_checkpoint  # noqa: E402
 from occtens.train.tokenizer_stage import TokenizerStage, load_recipe  # noqa: E402
 from occtens.train.trainer import Trainer  # noqa: E402
 
@@ -174,6 +175,40 @@ def test_grid_mismatch_is_a_clear_error(tmp_path):
     path = idx.save(tmp_path / "index.json")
     with pytest.raises(ValueError, match=r"index.json: data grid .* does not fit the tokenizer \(grid .*: shape \(200, 200, 16\)"):
         TokenizerStage(tiny().tokenizer, SceneIndex.load(path), index_path=path)
+
+
+def test_eval_recon_reads_a_mid_run_checkpoint(tiny_index, tmp_path, capsys):
+    """`occtens eval recon --checkpoint RUN/checkpoints/step_N` scores that checkpoint's weights: after
+    2 steps it reports what the exported model (the same weights) reports; after a 3rd step the
+    step-2 checkpoint, still kept, loads its own weights, not the newer ones."""
+    out = tmp_path / "run"
+    common = ["train", "tokenizer", "--preset", "tiny", "--data", str(tiny_index), "--out", str(out), "--no-progress",
+              "--no-tensorboard"]
+    assert occtens_main(common + ["--max-steps", "2"]) == 0
+    step2 = latest_checkpoint(out / "checkpoints")
+
+    def recon(ckpt, name):
+        assert occtens_main(["eval", "recon", "--checkpoint", str(ckpt), "--data", str(tiny_index),
+                             "--out", str(tmp_path / name), "--no-progress"]) == 0, capsys.readouterr().err
+        rep = json.loads((tmp_path / name).read_text())
+        assert rep["checkpoint"] == str(ckpt)
+        return {k: rep[k] for k in ("miou", "iou", "per_class_iou", "pred_voxels", "codebook_usage")}
+
+    assert recon(step2, "step2.json") == recon(out, "exported.json")
+    assert occtens_main(common + ["--max-steps", "3", "--resume"]) == 0
+    step3 = latest_checkpoint(out / "checkpoints")
+    assert step3 != step2 and step2.is_dir()
+    w2, w3 = (load_recon_model(p).state_dict() for p in (step2, step3))
+    assert all(torch.equal(v, load_checkpoint(step2)["model"][k]) for k, v in w2.items())
+    assert any(not torch.equal(v, w3[k]) for k, v in w2.items())
+    # a checkpoint of another stage, or a damaged one, is refused naming the folder / file
+    with pytest.raises(CheckpointError, match=f"{step2}: a checkpoint of the 'tokenizer' stage, not of 'world'"):
+        checkpoint_model(step2, "world")
+    state = step2 / "state.pt"
+    state.write_bytes(state.read_bytes()[:-10])
+    assert occtens_main(["eval", "recon", "--checkpoint", str(step2), "--data", str(tiny_index),
+                         "--out", str(tmp_path / "bad.json"), "--no-progress"]) == 1
+    assert f"{state}: " in capsys.readouterr().err and not (tmp_path / "bad.json").exists()
 
 
 def test_empty_train_split_is_a_clear_cli_error(tmp_path, capsys):
