@@ -17,7 +17,7 @@ from synth_helpers import load_json, load_labels  # noqa: E402
 from occtens.data.synthetic import SynthConfig, generate_dataset  # noqa: E402
 from occtens.data.synthetic.frames import AGENT_CELL, LIDAR, AgentPose, FrameRenderer  # noqa: E402
 from occtens.data.synthetic.lidar import Scanner, scan_scene  # noqa: E402
-from occtens.data.synthetic.world import NONE, RES, WorldRaster  # noqa: E402
+from occtens.data.synthetic.world import NONE, RES, WorldRaster, vehicle_top_profile  # noqa: E402
 from occtens.grid import OCC3D_NUSCENES as G  # noqa: E402
 
 ROAD, MANMADE, CAR, FREE = 11, 15, 4, 17
@@ -104,6 +104,75 @@ def test_agent_returns_are_in_its_box_frame_on_the_side_facing_the_sensor():
     assert (low & (loc[:, 0] > L / 2 - 0.6)).sum() == 0
     # and the road in the car's shadow is not hit
     assert ((x > 11.5) & (x < 14.0) & (np.abs(y) < 0.4)).sum() == 0
+
+
+def _floor_reference(sc: Scanner, floor: np.ndarray, sx: float, sy: float, agents) -> tuple[np.ndarray, np.ndarray]:
+    """Agent by agent over every (range, azimuth) sample, no angular window: a sample inside an
+    agent's footprint takes the agent's top level when it is higher than the floor so far."""
+    floor, owner = floor.copy(), np.full(floor.shape, -1, np.int32)
+    for slot, (_, a) in enumerate(agents):
+        d, rad = math.hypot(a.x - sx, a.y - sy), 0.5 * math.hypot(a.size[0], a.size[1])
+        if d <= rad + 0.5:  # the sensor inside the agent's circle: the ego itself, never hit
+            continue
+        c, s = np.cos(a.yaw), np.sin(a.yaw)
+        px, py = sc.ox - np.float32(a.x - sx), sc.oy - np.float32(a.y - sy)
+        lx, ly = c * px + s * py, -s * px + c * py
+        inside = (np.abs(lx) <= a.size[0] / 2) & (np.abs(ly) <= a.size[1] / 2)
+        top = np.float32(a.z0) + vehicle_top_profile(a.label, lx, ly, a.size)
+        lev = np.clip(np.floor((top - G.range_min[2]) / G.voxel_size[2] + 0.5), 1, 63).astype(np.int32)
+        win = inside & (lev > floor)
+        floor[win], owner[win] = lev[win], slot
+    return floor, owner
+
+
+def test_agents_raise_the_floor_as_one_agent_after_another_would():
+    """The vectorised floor raise (all agents of a sweep at once) against the agent-by-agent
+    reference: overlapping cars of one height (the earlier slot owns the overlap), a truck over a
+    car (the higher top wins whichever comes first), an agent across the azimuth wrap (angle 0),
+    one too far and one around the sensor (neither is hit)."""
+    world = _world(wall=True)
+    sc = Scanner(world, G)
+    truck = 10  # a truck's cab is lower than its box: the profile's second branch
+    agents = [
+        (1, AgentPose(CAR, 12.0, 0.6, 0.0, (4.5, 1.9, 1.6), GH)),  # across angle 0 (the wrap)
+        (2, AgentPose(CAR, 12.5, 1.4, 0.3, (4.5, 1.9, 1.6), GH)),  # overlaps 1, same height
+        (3, AgentPose(CAR, -8.0, 9.0, 1.0, (4.2, 1.8, 1.5), GH)),
+        (4, AgentPose(truck, -9.0, 10.0, 0.8, (8.0, 2.5, 3.4), GH)),  # overlaps 3, higher
+        (5, AgentPose(CAR, -3.0, -15.0, -0.4, (4.5, 1.9, 1.6), GH + 0.6)),  # on a raised ground
+        (6, AgentPose(CAR, 0.3, 0.2, 0.0, (4.5, 1.9, 1.6), GH)),  # around the sensor
+        (7, AgentPose(CAR, 70.0, 0.0, 0.0, (4.5, 1.9, 1.6), GH)),  # beyond the range
+    ]
+    nx, ny = world.shape
+    i0, j0 = int((0.0 - world.x0) / RES), int((0.0 - world.y0) / RES)
+    sx, sy = world.x0 + (i0 + 0.5) * RES, world.y0 + (j0 + 0.5) * RES
+    base = (sc.word[np.clip(sc.off + i0 * ny + j0, 0, nx * ny - 1)] & 0xFF).astype(np.int32)
+    for order in (agents, agents[::-1]):
+        floor = base.copy()
+        owner = sc._agents_into_floor(floor, sx, sy, order)
+        ref_floor, ref_owner = _floor_reference(sc, base, sx, sy, order)
+        np.testing.assert_array_equal(floor, ref_floor)
+        np.testing.assert_array_equal(owner, ref_owner)
+        slots = {order[k][0]: k for k in range(len(order))}
+        owned = {i: int((owner == k).sum()) for i, k in slots.items()}
+        assert all(owned[i] > 20 for i in (1, 2, 4, 5)) and owned[6] == owned[7] == 0, owned
+    # the two equal cars' overlap goes to whichever comes first; the truck wins over car 3 both ways
+    a_fwd = sc._agents_into_floor(base.copy(), sx, sy, agents)
+    a_rev = sc._agents_into_floor(base.copy(), sx, sy, agents[::-1])
+    overlap = (a_fwd == 0) & (a_rev == len(agents) - 2)  # slot of car 1 forwards, of car 2 reversed
+    assert overlap.sum() > 0
+    truck_fwd, truck_rev = a_fwd == 3, a_rev == len(agents) - 4
+    np.testing.assert_array_equal(truck_fwd, truck_rev)
+    # every agent's returns of a sweep land in its own box frame (the sweep splits them by agent)
+    acc, hits = np.zeros((nx * ny, 16), bool), {}
+    sc.sweep(0.0, 0.0, GH + LIDAR["height"], agents, acc, hits)
+    assert {1, 3, 4, 5} <= set(hits) <= {1, 2, 3, 4, 5}  # (car 2 stands mostly behind car 1)
+    for i, pose in agents[:5]:
+        if i not in hits:
+            continue
+        loc = (np.concatenate(hits[i]).astype(np.float64) + 0.5) * AGENT_CELL
+        L, W, H = pose.size
+        assert np.all(np.abs(loc[:, 0]) <= L / 2 + AGENT_CELL) and np.all(np.abs(loc[:, 1]) <= W / 2 + AGENT_CELL), i
+        assert np.all((loc[:, 2] >= 0) & (loc[:, 2] <= H + AGENT_CELL)), i
 
 
 def test_a_scene_scan_labels_the_hits_and_moves_agents_with_their_boxes():

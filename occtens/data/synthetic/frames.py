@@ -63,8 +63,15 @@ AGENT_CELL = 0.2  # m, resolution of an agent's accumulated lidar returns in its
 class StaticCodes:
     """Per world raster cell, a row of ``codes`` ((K + 1, Z) uint8; row K: no returns)."""
 
-    row: np.ndarray  # (NX * NY,) int32
+    row: np.ndarray  # (NX * NY,) intp
     codes: np.ndarray
+
+    def columns(self, cells: np.ndarray) -> np.ndarray:
+        """(*cells.shape, Z) uint8: the code columns of raster cells ``cells`` (flat indices). A
+        column is gathered as one Z-byte item, ~10x faster than indexing rows of ``codes``."""
+        Z = self.codes.shape[1]
+        items = np.ascontiguousarray(self.codes).view(f"V{Z}").ravel()
+        return np.take(items, self.row[cells]).view(np.uint8).reshape(*cells.shape, Z)
 
 
 @dataclass
@@ -103,6 +110,9 @@ class FrameRenderer:
         self.z_hi = self.z_lo + self.vz
         self.zmin = grid.range_min[2]
         self.Z = Z
+        # static return code -> label: its class bits, free where the code is 0 (no return)
+        self._code_label = (np.arange(256) & _CLASS_BITS).astype(np.uint8)
+        self._code_label[0] = grid.free_index
         self.cx = np.repeat(self.xc, Y).reshape(X, Y)
         self.cy = np.tile(self.yc, X).reshape(X, Y)
         # ---- lidar polar sampling
@@ -132,6 +142,10 @@ class FrameRenderer:
         self.col_a = a_idx
         self.col_rprev = r_idx  # -1: nothing before
         self.col_rhere = np.clip(np.floor(self.col_r / self.dr).astype(np.int64) - 1, 0, len(r_s) - 1)
+        # the same as flat indices into the (R, A) ray arrays: one 1-D take per lookup instead of a
+        # 2-D fancy index (several times faster)
+        self.col_prev_flat = np.maximum(r_idx, 0) * n_azimuth + a_idx
+        self.col_here_flat = self.col_rhere * n_azimuth + a_idx
         # ---- cameras: per column, the largest vertical half-extent (m per m of depth) among the
         # cameras that see it horizontally; all cameras share one height, so the union of their
         # vertical intervals is the widest one.
@@ -242,8 +256,8 @@ class FrameRenderer:
 
         ``static_hits`` is (NX * NY,) uint16 (bit k: a return in level k)."""
         cells = np.flatnonzero(static_hits)
-        row = np.full(len(static_hits), len(cells), np.int32)  # the last row of codes is all "nothing"
-        row[cells] = np.arange(len(cells), dtype=np.int32)
+        row = np.full(len(static_hits), len(cells), np.intp)  # the last row of codes is all "nothing"
+        row[cells] = np.arange(len(cells), dtype=np.intp)
         j, k = np.nonzero(_unpack(static_hits[cells], self.Z))
         hts, cls2 = world.packed()
         h, c2 = hts[cells[j]], cls2[cells[j]]
@@ -277,8 +291,8 @@ class FrameRenderer:
         code = np.zeros((*self.cx.shape, self.Z), np.uint8)
         for ox in (-half, half):
             for oy in (-half, half):
-                np.maximum(code, static.codes[static.row[world.cell_of(wx + ox, wy + oy)]], out=code)
-        sem = np.where(code > 0, code & np.uint8(_CLASS_BITS), np.uint8(self.grid.free_index)).astype(np.uint8)
+                np.maximum(code, static.columns(world.cell_of(wx + ox, wy + oy)), out=code)
+        sem = np.take(self._code_label, code)  # code & _CLASS_BITS, free where no return (2x np.where)
         for idx, a in agents:
             cells = agent_hits.get(idx)
             if cells is not None:
@@ -353,8 +367,8 @@ class FrameRenderer:
         of the rays before it, inside the vertical field of view and range, on a ray that goes on
         to hit something (or occupied)."""
         # rays (R, A): floor / ceiling elevation slopes, running horizon / overhang along range
-        fz = np.concatenate([floor_z.ravel(), np.float32([-np.inf])])[self.ray_flat]
-        cz = np.concatenate([ceil_z.ravel(), np.float32([np.inf])])[self.ray_flat]
+        fz = np.take(np.concatenate([floor_z.ravel(), np.float32([-np.inf])]), self.ray_flat)
+        cz = np.take(np.concatenate([ceil_z.ravel(), np.float32([np.inf])]), self.ray_flat)
         s_floor = (fz - np.float32(zs)) * self.inv_rs
         s_ceil = (cz - np.float32(zs)) * self.inv_rs
         horizon = _running(np.maximum, s_floor)
@@ -362,12 +376,11 @@ class FrameRenderer:
         # does a ray go on to hit something at or beyond range step i? (reverse accumulations)
         far_floor = _running(np.maximum, s_floor, reverse=True)
         far_ceil = _running(np.minimum, s_ceil, reverse=True)
-        a, rp, rh = self.col_a, self.col_rprev, self.col_rhere
-        rp0 = np.maximum(rp, 0)
-        H = np.where(rp >= 0, horizon[rp0, a], -np.inf)
-        O = np.where(rp >= 0, overhang[rp0, a], np.inf)
-        FF = far_floor[rh, a]
-        FC = far_ceil[rh, a]
+        rp, prev, here = self.col_rprev, self.col_prev_flat, self.col_here_flat
+        H = np.where(rp >= 0, np.take(horizon, prev), -np.inf)
+        O = np.where(rp >= 0, np.take(overhang, prev), np.inf)
+        FF = np.take(far_floor, here)
+        FC = np.take(far_ceil, here)
         r = self.col_r
         with np.errstate(invalid="ignore"):
             # lowest visible voxel: z_hi(k) > zs + max(H, tan(down)) r  <=>  k >= floor(kidx)

@@ -30,7 +30,7 @@ from occtens.grid import GridSpec
 
 from .frames import AGENT_CELL, LIDAR, AgentPose, ground_level, voxel_span
 from .traffic import C
-from .world import NO_GROUND, NONE, RES, WorldRaster, vehicle_top_profile
+from .world import NO_GROUND, NONE, RES, WorldRaster
 
 __all__ = ["ScanHits", "Scanner", "scan_scene", "sweep_times"]
 
@@ -80,9 +80,10 @@ class Scanner:
         ox = np.cos(az)[None, :] * self.r[:, None]
         oy = np.sin(az)[None, :] * self.r[:, None]
         ny = world.shape[1]
-        self.off = (np.floor(ox / RES + 0.5).astype(np.int32) * ny + np.floor(oy / RES + 0.5).astype(np.int32))
+        # index arrays are intp throughout: numpy gathers with int32 indices ~4x slower (it casts them first)
+        self.off = (np.floor(ox / RES + 0.5).astype(np.intp) * ny + np.floor(oy / RES + 0.5).astype(np.intp))
         self.ox, self.oy = ox.astype(np.float32), oy.astype(np.float32)
-        self.row = (np.arange(len(self.r), dtype=np.int32) * _LEVELS)[:, None]
+        self.row = (np.arange(len(self.r), dtype=np.intp) * _LEVELS)[:, None]
         self.tan_b = np.tan(np.radians(np.linspace(LIDAR["fov_down"], LIDAR["fov_up"], int(LIDAR["beams"]))))
         self._cell_levels()
 
@@ -133,7 +134,7 @@ class Scanner:
         i0 = min(max(int((sx - w.x0) / RES), 0), nx - 1)
         j0 = min(max(int((sy - w.y0) / RES), 0), ny - 1)
         sxq, syq = w.x0 + (i0 + 0.5) * RES, w.y0 + (j0 + 0.5) * RES
-        cell = self.off + np.int32(i0 * ny + j0)
+        cell = self.off + (i0 * ny + j0)
         np.clip(cell, 0, nx * ny - 1, out=cell)
         word = self.word[cell]
         floor_l = (word & np.uint32(0xFF)).astype(np.int32)
@@ -141,7 +142,7 @@ class Scanner:
         table = self._table(zs)
         floor_bits = table[self.row + floor_l]
         hit = floor_bits
-        canopy = np.flatnonzero(word >> np.uint32(8))  # most samples have no tree crown over them
+        canopy = np.flatnonzero(word > np.uint32(0xFF))  # most samples have no tree crown over them
         if len(canopy):
             wc = word.ravel()[canopy]
             rc = self.row.ravel()[canopy // word.shape[1]]
@@ -154,15 +155,15 @@ class Scanner:
         if not len(flat):
             return
         row, beam = _set_bits(first.ravel()[flat])
-        ri, ai = np.divmod(flat[row], first.shape[1])
-        z = zs + self.tan_b[beam] * self.r[ri]
-        on_floor = (floor_bits[ri, ai] >> beam.astype(np.uint64)) & np.uint64(1) == 1
-        who = np.where(on_floor, owner[ri, ai], -1)
+        fr = flat[row]  # flat (range, azimuth) sample of each return: 1-D gathers below (2-D ones are slower)
+        z = zs + self.tan_b[beam] * self.r[fr // first.shape[1]]
+        on_floor = (floor_bits.ravel()[fr] >> beam.astype(np.uint64)) & np.uint64(1) == 1
+        who = np.where(on_floor, owner.ravel()[fr], -1)
         st = who < 0
-        c = cell[ri[st], ai[st]]
+        c = cell.ravel()[fr[st]]
         lv = self.levels[c]
         lo = np.where(on_floor[st], lv, lv >> np.uint32(16))  # (bottom, top) of the stack or the crown
-        k = np.floor((z[st] - self.zmin) / self.vz).astype(np.int32)
+        k = np.floor((z[st] - self.zmin) / self.vz).astype(np.intp)
         k = np.clip(k, (lo & np.uint32(0xFF)).astype(np.int32) - 1, ((lo >> np.uint32(8)) & np.uint32(0xFF)).astype(np.int32) - 1)
         ok = (k >= 0) & (k < self.Z)
         ground = on_floor[st] & (k == (lv & np.uint32(0xFF)).astype(np.int32) - 1)
@@ -170,56 +171,116 @@ class Scanner:
             slope = self.tan_b[beam[st][ground]]
             u = _mix64(np.uint64(seed) * np.uint64(1 << 20) + np.flatnonzero(ground).astype(np.uint64)) >> np.uint64(11)
             ok[ground] &= u.astype(np.float64) / 2.0**53 < np.minimum((slope / GRAZING_SLOPE) ** 2, 1.0)
-        acc[c[ok], k[ok]] = True
+        np.put(acc, c[ok] * acc.shape[1] + k[ok], True)  # acc[c, k] = True
         if not st.all():
             ag = ~st
-            self._agent_returns(who[ag], sxq + self.ox[ri[ag], ai[ag]], syq + self.oy[ri[ag], ai[ag]], z[ag], agents, agent_hits)
+            fa = fr[ag]
+            self._agent_returns(who[ag], sxq + self.ox.ravel()[fa], syq + self.oy.ravel()[fa], z[ag], agents, agent_hits)
 
     def _agents_into_floor(self, floor_l: np.ndarray, sx: float, sy: float, agents: list[tuple[int, AgentPose]]) -> np.ndarray:
         """Raise the floor levels to the agents' tops inside their footprints; (R, A) int32 owner
-        (the agent's slot in ``agents``, -1 where the static world is the floor)."""
+        (the agent's slot in ``agents``, -1 where the static world is the floor).
+
+        All agents of the sweep at once: every (range, azimuth) sample of each agent's angular
+        window is one element, and where footprints overlap the highest top wins (the earliest slot
+        among equal tops), what raising the floor agent by agent would leave."""
         owner = np.full(floor_l.shape, -1, np.int32)
-        R, A = floor_l.shape
-        da = 2 * np.pi / A
-        dr = float(LIDAR["dr"])
-        for slot, (_, a) in enumerate(agents):
-            ex, ey = a.x - sx, a.y - sy
-            d = float(np.hypot(ex, ey))
-            rad = 0.5 * float(np.hypot(a.size[0], a.size[1]))
-            if d - rad > self.r[-1] or d <= rad + 0.5:
-                continue
-            half = np.arcsin(min(rad / d, 1.0))
-            centre = np.arctan2(ey, ex) % (2 * np.pi)
-            aa = np.arange(int(np.floor((centre - half) / da)), int(np.ceil((centre + half) / da)) + 1) % A
-            r0 = max(int((d - rad) / dr) - 1, 0)
-            r1 = min(int((d + rad) / dr) + 1, R)
-            px = self.ox[r0:r1][:, aa] - np.float32(ex)
-            py = self.oy[r0:r1][:, aa] - np.float32(ey)
-            c, s = np.cos(a.yaw), np.sin(a.yaw)
-            lx = c * px + s * py
-            ly = -s * px + c * py
-            m = (np.abs(lx) <= a.size[0] / 2) & (np.abs(ly) <= a.size[1] / 2)
-            if not m.any():
-                continue
-            top = a.z0 + vehicle_top_profile(a.label, lx, ly, a.size)
-            lev = np.clip(np.floor((top - self.zmin) / self.vz + 0.5), 1, _LEVELS - 1).astype(np.int32)
-            sub = floor_l[r0:r1][:, aa]
-            win = m & (lev > sub)
-            sub[win] = lev[win]
-            floor_l[r0:r1, aa] = sub
-            own = owner[r0:r1][:, aa]
-            own[win] = slot
-            owner[r0:r1, aa] = own
+        win = self._agent_windows(sx, sy, agents, floor_l.shape)
+        if win is None:
+            return owner
+        flat, slot, p = win
+        px = self.ox.ravel()[flat] - p["ex"]  # float32, as the agent's offset is
+        py = self.oy.ravel()[flat] - p["ey"]
+        lx = p["c"] * px + p["s"] * py  # float64 (the heading's cosine and sine are)
+        ly = -p["s"] * px + p["c"] * py
+        m = (np.abs(lx) <= p["half_l"]) & (np.abs(ly) <= p["half_w"])
+        flat, slot, lx = flat[m], slot[m], lx[m]
+        top = p["z0"][m] + _top_profile(p["label"][m], lx, p["length"][m], p["height"][m])
+        lev = np.clip(np.floor((top - self.zmin) / self.vz + 0.5), 1, _LEVELS - 1).astype(np.int32)
+        fl = floor_l.ravel()
+        up = lev > fl[flat]
+        flat, slot, lev = flat[up], slot[up], lev[up]
+        if not len(flat):
+            return owner
+        order = np.lexsort((slot, -lev, flat))  # per sample: highest top first, then the earliest slot
+        flat, slot, lev = flat[order], slot[order], lev[order]
+        first = np.ones(len(flat), bool)
+        first[1:] = flat[1:] != flat[:-1]
+        fl[flat[first]] = lev[first]
+        owner.ravel()[flat[first]] = slot[first]
         return owner
 
+    def _agent_windows(
+        self, sx: float, sy: float, agents: list[tuple[int, AgentPose]], shape: tuple[int, int],
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]] | None:
+        """The (range, azimuth) samples that may fall on each agent's footprint: the angular window
+        of its bounding circle (one azimuth of margin each side) over the ranges the circle spans
+        (one range step of margin). Returns the flat sample index, the agent's slot and its
+        parameters per element (None when no agent is in reach)."""
+        if not agents:
+            return None
+        R, A = shape
+        da = 2 * np.pi / A
+        dr = float(LIDAR["dr"])
+        pose = [a for _, a in agents]
+        ex = np.array([a.x for a in pose]) - sx
+        ey = np.array([a.y for a in pose]) - sy
+        size = np.array([a.size for a in pose], np.float64)
+        d = np.hypot(ex, ey)
+        rad = 0.5 * np.hypot(size[:, 0], size[:, 1])
+        r0 = np.maximum(((d - rad) / dr).astype(np.int64) - 1, 0)
+        r1 = np.minimum(((d + rad) / dr).astype(np.int64) + 1, R)
+        seen = (d - rad <= self.r[-1]) & (d > rad + 0.5) & (r1 > r0)
+        if not seen.any():
+            return None
+        slot = np.flatnonzero(seen)
+        ex, ey, size, d, rad, r0, r1 = ex[slot], ey[slot], size[slot], d[slot], rad[slot], r0[slot], r1[slot]
+        half = np.arcsin(np.minimum(rad / d, 1.0))
+        centre = np.arctan2(ey, ex) % (2 * np.pi)
+        a_lo = np.floor((centre - half) / da).astype(np.int64)
+        na = np.ceil((centre + half) / da).astype(np.int64) + 1 - a_lo
+        n = na * (r1 - r0)
+        start = np.cumsum(n) - n
+        agent = np.repeat(np.arange(len(slot)), n)
+        k = np.arange(n.sum()) - start[agent]
+        flat = (r0[agent] + k // na[agent]) * A + (a_lo[agent] + k % na[agent]) % A
+        yaw = [pose[i].yaw for i in slot]
+        per = {
+            "ex": ex.astype(np.float32),  # the offset as the float32 sample grid is shifted by it
+            "ey": ey.astype(np.float32),
+            "c": np.array([np.cos(y) for y in yaw]),  # scalar calls: one agent's heading, as a pose has it
+            "s": np.array([np.sin(y) for y in yaw]),
+            "half_l": size[:, 0] / 2,
+            "half_w": size[:, 1] / 2,
+            "length": size[:, 0],
+            "height": size[:, 2],
+            "z0": np.array([pose[i].z0 for i in slot], np.float64).astype(np.float32),
+            "label": np.array([pose[i].label for i in slot], np.int64),
+        }
+        return flat, slot.astype(np.int32)[agent], {key: v[agent] for key, v in per.items()}
+
     def _agent_returns(self, who: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, agents, agent_hits: dict) -> None:
-        for slot in np.unique(who):
-            idx, a = agents[int(slot)]
-            m = who == slot
-            c, s = np.cos(a.yaw), np.sin(a.yaw)
-            px, py = x[m] - a.x, y[m] - a.y
-            local = np.stack([c * px + s * py, -s * px + c * py, np.clip(z[m] - a.z0, 0.0, a.size[2])], -1)
-            agent_hits.setdefault(idx, []).append(np.floor(local / AGENT_CELL).astype(np.int16))
+        """Append each hit agent's returns of this sweep, as (K, 3) int16 cells of its box frame."""
+        slots, inv = np.unique(who, return_inverse=True)
+        pose = [agents[int(k)][1] for k in slots]
+        c = np.array([np.cos(a.yaw) for a in pose])[inv]
+        s = np.array([np.sin(a.yaw) for a in pose])[inv]
+        px = x - np.array([a.x for a in pose], np.float64).astype(x.dtype)[inv]
+        py = y - np.array([a.y for a in pose], np.float64).astype(y.dtype)[inv]
+        zr = np.clip(z - np.array([a.z0 for a in pose])[inv], 0.0, np.array([a.size[2] for a in pose])[inv])
+        cells = np.floor(np.stack([c * px + s * py, -s * px + c * py, zr], -1) / AGENT_CELL).astype(np.int16)
+        order = np.argsort(inv, kind="stable")
+        for k, part in zip(slots, np.split(cells[order], np.cumsum(np.bincount(inv, minlength=len(slots)))[:-1])):
+            agent_hits.setdefault(agents[int(k)][0], []).append(part)
+
+
+def _top_profile(label: np.ndarray, lx: np.ndarray, length: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """:func:`vehicle_top_profile` per element (each element its own label and size): float32."""
+    top = h.astype(np.float32).astype(np.float64)
+    car, truck = label == C["car"], label == C["truck"]
+    top = np.where(car & (np.abs(lx + 0.05 * length) > 0.27 * length), 0.62 * h, top)
+    top = np.where(truck & (lx > 0.3 * length), 0.8 * h, top)
+    return top.astype(np.float32)
 
 
 _BIT_OF_POW2_MOD67 = np.full(67, -1, np.int64)  # 2**k mod 67 is distinct for k < 64

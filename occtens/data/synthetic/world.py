@@ -14,6 +14,8 @@ Frames are then a vectorized gather of these rasters at the ego grid's cell cent
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -65,7 +67,12 @@ class WorldRaster:
         return self._packed
 
     def ground_at(self, x: float, y: float) -> float:
-        return float(self.gh.ravel()[self.cell_of(np.array([x]), np.array([y]))[0]])
+        """Ground height under one world point: :meth:`cell_of` in scalar arithmetic (the same
+        IEEE operations, without numpy's per-call overhead on one-element arrays)."""
+        nx, ny = self.gcls.shape
+        ix = min(max(math.floor((x - self.x0) / RES), 0), nx - 1)
+        iy = min(max(math.floor((y - self.y0) / RES), 0), ny - 1)
+        return float(self.gh[ix, iy])
 
 
 def vehicle_top_profile(label: int, lx: np.ndarray, ly: np.ndarray, size: tuple[float, float, float]) -> np.ndarray:
