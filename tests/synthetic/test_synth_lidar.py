@@ -118,7 +118,7 @@ def _floor_reference(sc: Scanner, floor: np.ndarray, sx: float, sy: float, agent
         px, py = sc.ox - np.float32(a.x - sx), sc.oy - np.float32(a.y - sy)
         lx, ly = c * px + s * py, -s * px + c * py
         inside = (np.abs(lx) <= a.size[0] / 2) & (np.abs(ly) <= a.size[1] / 2)
-        top = np.float32(a.z0) + vehicle_top_profile(a.label, lx, ly, a.size)
+        top = np.float32(a.z0) + vehicle_top_profile(a.label, lx, a.size[0], a.size[2])
         lev = np.clip(np.floor((top - G.range_min[2]) / G.voxel_size[2] + 0.5), 1, 63).astype(np.int32)
         win = inside & (lev > floor)
         floor[win], owner[win] = lev[win], slot

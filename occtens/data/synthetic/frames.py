@@ -215,7 +215,7 @@ class FrameRenderer:
             m = (np.abs(lx) <= a.size[0] / 2) & (np.abs(ly) <= a.size[1] / 2)
             if not m.any():
                 continue
-            top = vehicle_top_profile(a.label, lx, ly, a.size)
+            top = vehicle_top_profile(a.label, lx, a.size[0], a.size[2])
             dc = dcls[i0:i1, j0:j1]
             dc[m] = a.label
             dbot[i0:i1, j0:j1][m] = a.z0

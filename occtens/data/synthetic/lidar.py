@@ -30,7 +30,7 @@ from occtens.grid import GridSpec
 
 from .frames import AGENT_CELL, LIDAR, AgentPose, ground_level, voxel_span
 from .traffic import C
-from .world import NO_GROUND, NONE, RES, WorldRaster
+from .world import NO_GROUND, NONE, RES, WorldRaster, vehicle_top_profile
 
 __all__ = ["ScanHits", "Scanner", "scan_scene", "sweep_times"]
 
@@ -195,7 +195,7 @@ class Scanner:
         ly = -p["s"] * px + p["c"] * py
         m = (np.abs(lx) <= p["half_l"]) & (np.abs(ly) <= p["half_w"])
         flat, slot, lx = flat[m], slot[m], lx[m]
-        top = p["z0"][m] + _top_profile(p["label"][m], lx, p["length"][m], p["height"][m])
+        top = p["z0"][m] + vehicle_top_profile(p["label"][m], lx, p["length"][m], p["height"][m])
         lev = np.clip(np.floor((top - self.zmin) / self.vz + 0.5), 1, _LEVELS - 1).astype(np.int32)
         fl = floor_l.ravel()
         up = lev > fl[flat]
@@ -272,15 +272,6 @@ class Scanner:
         order = np.argsort(inv, kind="stable")
         for k, part in zip(slots, np.split(cells[order], np.cumsum(np.bincount(inv, minlength=len(slots)))[:-1])):
             agent_hits.setdefault(agents[int(k)][0], []).append(part)
-
-
-def _top_profile(label: np.ndarray, lx: np.ndarray, length: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """:func:`vehicle_top_profile` per element (each element its own label and size): float32."""
-    top = h.astype(np.float32).astype(np.float64)
-    car, truck = label == C["car"], label == C["truck"]
-    top = np.where(car & (np.abs(lx + 0.05 * length) > 0.27 * length), 0.62 * h, top)
-    top = np.where(truck & (lx > 0.3 * length), 0.8 * h, top)
-    return top.astype(np.float32)
 
 
 _BIT_OF_POW2_MOD67 = np.full(67, -1, np.int64)  # 2**k mod 67 is distinct for k < 64

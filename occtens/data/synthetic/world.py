@@ -75,19 +75,19 @@ class WorldRaster:
         return float(self.gh[ix, iy])
 
 
-def vehicle_top_profile(label: int, lx: np.ndarray, ly: np.ndarray, size: tuple[float, float, float]) -> np.ndarray:
-    """Height of a vehicle's body over local point (lx along the heading, ly across; the box is
-    the full footprint, so ly does not change the height).
+def vehicle_top_profile(label, lx: np.ndarray, length, height) -> np.ndarray:
+    """Height of a vehicle's body (float32, like ``lx``) over local points ``lx`` along its heading;
+    the box is the full footprint, so the position across does not change the height. ``label``,
+    ``length`` and ``height`` are one vehicle's (scalars) or one per point (arrays like ``lx``:
+    the lidar raises the floor under every agent of a sweep at once).
 
     Cars have a lower bonnet and boot than cabin (the real frames show car voxel counts falling
     with height); trucks a lower cab over the front; everything else is a box.
     """
-    length, _, h = size
-    top = np.full(lx.shape, h, dtype=np.float32)
-    if label == C["car"]:
-        top = np.where(np.abs(lx + 0.05 * length) > 0.27 * length, 0.62 * h, top)
-    elif label == C["truck"]:
-        top = np.where(lx > 0.3 * length, 0.8 * h, top)
+    label, length, h = np.asarray(label), np.asarray(length, np.float64), np.asarray(height, np.float64)
+    top = np.broadcast_to(h.astype(np.float32), np.shape(lx)).astype(np.float64)
+    top = np.where((label == C["car"]) & (np.abs(lx + 0.05 * length) > 0.27 * length), 0.62 * h, top)
+    top = np.where((label == C["truck"]) & (lx > 0.3 * length), 0.8 * h, top)
     return top.astype(np.float32)
 
 
@@ -214,7 +214,7 @@ class _Painter:
         if o is None:
             return
         s, m, lx, ly = o
-        top = vehicle_top_profile(a.label, lx, ly, a.size)
+        top = vehicle_top_profile(a.label, lx, a.size[0], a.size[2])
         self.obj(s, m, a.label, 0.0, top)
 
     # -------------------------------------------------------------- streets
