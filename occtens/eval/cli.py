@@ -118,10 +118,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     pl.set_defaults(func=cmd_longterm, camera_mask=False)
 
     _add_table(evalsub)
-
-    from occtens.eval import recon
-
-    recon.register(evalsub)
+    _add_recon(evalsub)
 
 
 def _add_table(evalsub: argparse._SubParsersAction) -> None:
@@ -500,3 +497,77 @@ def _print_summary(rep: dict[str, Any], keys: tuple[str, ...]) -> None:
     inp = f", input {rep['input']}" if rep.get("input_data") else ""
     print(f"{rep.get('predictor')} [{rep['protocol']}, {rep.get('poses')} poses{inp}, {rep['num_windows']} windows] "
           + "; ".join(parts))
+
+
+def load_recon_model(path: str | Path) -> Any:
+    """The SceneTokenizer to evaluate: a saved tokenizer folder (or its run folder), or a training
+    checkpoint of a tokenizer run (``RUN/checkpoints/step_N``), so a long run can be measured on
+    the real frames while it trains. (Here, in the command-line layer: the library's eval never
+    loads the trainer's modules.)"""
+    from occtens.config import from_dict
+    from occtens.tokenizer.scene import SceneTokenizer, TokenizerConfig, load_tokenizer
+    from occtens.train.checkpoint import checkpoint_model, is_checkpoint
+
+    if not is_checkpoint(path):
+        return load_tokenizer(path)
+    cfg_d, weights, _ = checkpoint_model(path, "tokenizer")
+    model = SceneTokenizer(from_dict(TokenizerConfig, cfg_d))
+    model.load_state_dict(weights)
+    return model.eval()
+
+
+def _add_recon(evalsub: argparse._SubParsersAction) -> None:
+    """Add ``eval recon`` (the tokenizer's reconstruction, :func:`occtens.eval.recon.evaluate_recon`)."""
+    p = evalsub.add_parser("recon", help="tokenizer reconstruction mIoU / IoU and codebook usage")
+    p.add_argument("--checkpoint", required=True,
+                   help="tokenizer folder (config.json + model.safetensors), its run folder, or one of the run's "
+                        "training checkpoints (RUN/checkpoints/step_N)")
+    p.add_argument("--data", required=True, help="scene index JSON (the output of `occtens index`)")
+    p.add_argument("--split", default="val", help="split of the index (default: val)")
+    p.add_argument("--out", required=True, help="FILE.json for the metrics")
+    p.add_argument("--batch-size", type=int, default=1)
+    p.add_argument("--num-workers", type=int, default=0)
+    p.add_argument("--device", default="cpu",
+                   help="cpu, cuda, cuda:N (default: cpu); under torchrun, cuda = cuda:LOCAL_RANK with NCCL")
+    p.add_argument("--camera-mask", action="store_true", help="count only voxels with mask_camera = 1")
+    p.add_argument("--max-frames", type=int, default=None, help="evaluate only the first N frames")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_recon)
+
+
+def cmd_recon(args: argparse.Namespace) -> int:
+    from occtens.data.index import SceneIndex, check_pose_sanity, input_folders
+    from occtens.data.windows import OccFrames
+    from occtens.eval.recon import evaluate_recon
+    from occtens.io import atomic_write_json, check_output
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".json":
+        raise ValueError(f"--out {out}: expected a .json file name")
+    check_output(out, (args.data, args.checkpoint), folders=input_folders(args.data))
+    if args.batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
+    model = load_recon_model(args.checkpoint)
+    index = check_pose_sanity(SceneIndex.load(args.data), str(args.data))  # as every eval command
+    model.cfg.grid_spec().check_fits(index.grid, str(args.data), "the tokenizer")
+    frames = OccFrames(index, args.split, load_masks=args.camera_mask)
+    if len(frames) == 0:
+        raise ValueError(f"{args.data}: split {args.split!r} has no frames")
+    env = init_distributed(args.device)
+    try:
+        rep = evaluate_recon(model, frames, batch_size=args.batch_size, num_workers=args.num_workers,
+                             device=env.device, camera_mask=args.camera_mask, max_frames=args.max_frames,
+                             progress=not args.no_progress)
+        rep.update({"checkpoint": str(args.checkpoint), "data": str(args.data), "split": args.split})
+        if env.is_main:
+            atomic_write_json(out, rep)
+            cu = rep["codebook_usage"]
+            print(f"recon [{args.split}, {rep['num_frames']} frames]: miou={rep['miou']:.2f} "
+                  f"(present classes only: {rep['miou_present']:.2f}) iou={rep['iou']:.2f} "
+                  f"codebook usage={cu['usage_all']:.3f} ({cu['codes_used_all']}/{cu['codebook_size']}); wrote {out}")
+            absent = rep["classes_absent"]
+            print(f"classes present ({len(rep['classes_present'])}/{len(rep['class_present'])})"
+                  + (f"; absent, left out of the present-class mIoU: {', '.join(absent)}" if absent else ""))
+    finally:
+        shutdown_distributed()
+    return 0

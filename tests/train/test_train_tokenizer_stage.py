@@ -23,7 +23,7 @@ from occtens.cli import main as occtens_main  # noqa: E402
 from occtens.config import to_dict  # noqa: E402
 from occtens.data.index import Frame, Scene, SceneIndex  # noqa: E402
 from occtens.data.poses import relative_motions  # noqa: E402
-from occtens.eval.recon import load_recon_model  # noqa: E402
+from occtens.eval.cli import load_recon_model  # noqa: E402
 from occtens.grid import get_grid  # noqa: E402
 from occtens.presets import tiny  # noqa: E402
 from occtens.tokenizer import load_tokenizer  # noqa: E402
