@@ -16,7 +16,7 @@ import torch
 from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
-from occtens.data.windows import OccFrames, collate_frames
+from occtens.data.windows import collate_frames
 from occtens.distributed import ShardSampler, rank_world
 from occtens.eval.metrics import CodebookUsage, SemanticIoU
 
