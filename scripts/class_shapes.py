@@ -32,6 +32,7 @@ sys.path.insert(0, str(REPO))
 
 from occtens.data.index import SceneIndex  # noqa: E402
 from occtens.data.labels import load_labels  # noqa: E402
+from occtens.data.stats import _OFFS6, _sample, _shifted  # noqa: E402  (the stats' own neighbours and sample)
 from occtens.grid import OCC3D_NUSCENES, GridSpec  # noqa: E402
 
 CLASSES = ("barrier", "car", "sidewalk", "terrain", "manmade", "vegetation")
@@ -40,16 +41,13 @@ FIELDS = ("share", "columns", "per_column", "level", "solid")
 
 def class_shape(sem: np.ndarray, grid: GridSpec, name: str) -> dict[str, float] | None:
     """The five shape figures of class ``name`` in one (X, Y, Z) frame; None when it is absent."""
-    m = sem == grid.class_names.index(name)
+    m = sem == grid.class_id(name)
     n = int(m.sum())
     if n == 0:
         return None
     occupied = int((sem != grid.free_index).sum())
     held = m.any(-1)
-    p = np.pad(m, 1)  # outside the grid: not the class
-    X, Y, Z = m.shape
-    nbrs = sum(p[1 + dx:1 + dx + X, 1 + dy:1 + dy + Y, 1 + dz:1 + dz + Z].astype(np.int8)
-               for dx, dy, dz in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)))
+    nbrs = sum(_shifted(m, off, False).astype(np.int8) for off in _OFFS6)  # outside the grid: not the class
     return {
         "share": 100.0 * n / occupied,
         "columns": 100.0 * held.mean(),
@@ -71,8 +69,8 @@ def shapes(frames: list[np.ndarray], grid: GridSpec) -> dict[str, dict[str, floa
 def _index_frames(path: str, max_frames: int) -> list[np.ndarray]:
     index = SceneIndex.load(path)
     frames = [f for _, _, f in index.iter_frames()]
-    pick = sorted(set(np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).round().astype(int)))
-    return [load_labels(index.label_file(frames[i]), index.label_format, index.grid).semantics for i in pick]
+    return [load_labels(index.label_file(frames[i]), index.label_format, index.grid).semantics
+            for i in _sample(len(frames), max_frames)]
 
 
 def table(columns: dict[str, dict[str, dict[str, float] | None]]) -> str:

@@ -139,7 +139,6 @@ class FrameRenderer:
         a_idx = np.floor((np.arctan2(dy, dx) + np.pi) / (2 * np.pi / n_azimuth)).astype(np.int64) % n_azimuth
         # horizon strictly before the column: last ray sample at least 0.45 m nearer
         r_idx = np.floor((self.col_r - 0.45) / self.dr).astype(np.int64) - 1
-        self.col_a = a_idx
         self.col_rprev = r_idx  # -1: nothing before
         self.col_rhere = np.clip(np.floor(self.col_r / self.dr).astype(np.int64) - 1, 0, len(r_s) - 1)
         # the same as flat indices into the (R, A) ray arrays: one 1-D take per lookup instead of a
