@@ -24,7 +24,8 @@ __all__ = ["forecast_markdown", "planning_markdown", "control_markdown", "longte
            "method_label", "forecast_rows", "planning_rows", "control_rows", "per_class_rows", "recon_row",
            "rows_markdown",
            "HEADLINE_SETS", "HEADLINE_FORECAST", "HEADLINE_PLANNING", "HEADLINE_COMPARE", "HEADLINE_BLOCK",
-           "read_report", "headline_reports", "headline_markdown", "replace_block", "block_difference"]
+           "HEADLINE_REAL", "real_recon_lines", "read_report", "headline_reports", "headline_markdown",
+           "replace_block", "block_difference"]
 
 
 def fmt(v: Any, digits: int | str = 2) -> str:
@@ -506,6 +507,10 @@ HEADLINE_COMPARE = (("compare_model-keep-exact_vs_ego-warp-cv.json", "model-keep
                     ("compare_paper_vs_ego-warp-cv.json", "paper", "ego-warp-cv"),
                     ("compare_model_vs_paper.json", "model", "paper"),
                     ("compare_model-keep-exact_vs_model.json", "model-keep-exact", "model"))
+# the shipped tokenizer's reconstruction of the two real Occ3D-nuScenes fixture frames (`occtens eval
+# recon --checkpoint weights/cpu/tokenizer --data REAL.json`, REAL.json from scripts/real_fixture_index.py)
+HEADLINE_REAL = "real/recon.json"
+_RECON_KEYS = ("miou_present", "iou", "per_class_iou", "classes_present", "num_frames", "camera_mask", "checkpoint")
 _PROTOCOL = ("protocol", "history", "future", "num_windows", "headline_steps", "frame_seconds", "keyframe_stride",
              "camera_mask", "split")
 
@@ -577,12 +582,12 @@ def read_report(path: str | Path) -> dict[str, Any]:
 
 def headline_reports(folder: str | Path) -> dict[str, Any]:
     """Every headline report under ``folder`` (``SET/forecast_NAME.json``, ``SET/planning_NAME.json``,
-    ``SET/compare_model_vs_ego-warp-cv.json`` for each set of :data:`HEADLINE_SETS`), checked, and
-    the files that are not there (``"missing"``, relative to ``folder``): their rows or cells are
-    left out. Refused: no forecast report at all, a report in the wrong row, reports of one set and
+    ``SET/compare_model_vs_ego-warp-cv.json`` for each set of :data:`HEADLINE_SETS`, and
+    :data:`HEADLINE_REAL` as ``"real"``, None when absent), checked, and the files that are not there
+    (``"missing"``, relative to ``folder``): their rows or cells are left out. Refused: no forecast report at all, a report in the wrong row, reports of one set and
     kind that differ in protocol or windows, a comparison of other predictors or windows."""
     folder = Path(folder)
-    out: dict[str, Any] = {"forecast": {}, "planning": {}, "compare": {}, "missing": []}
+    out: dict[str, Any] = {"forecast": {}, "planning": {}, "compare": {}, "real": None, "missing": []}
 
     def read(rel: str) -> dict[str, Any] | None:
         path = folder / rel
@@ -615,6 +620,9 @@ def headline_reports(folder: str | Path) -> dict[str, Any]:
             out["forecast"][s] = fc
         if pl:
             out["planning"][s] = pl
+    if (rec := read(HEADLINE_REAL)) is not None:
+        _check_real_recon(str(folder / HEADLINE_REAL), rec)
+        out["real"] = rec
     if not out["forecast"]:
         raise ValueError(f"{folder}: no forecast report (expected SET/forecast_NAME.json, SET one of "
                          f"{', '.join(HEADLINE_SETS)}, NAME one of {', '.join(HEADLINE_FORECAST)})")
@@ -623,6 +631,31 @@ def headline_reports(folder: str | Path) -> dict[str, Any]:
     if len(heads) != 1:
         raise ValueError(f"{folder}: the reports have different headline steps ({sorted(heads)}): not one table")
     return out
+
+
+def _check_real_recon(where: str, rec: dict[str, Any]) -> None:
+    """Refuse, naming the file, a real-frame entry that is not an ``occtens eval recon`` report of
+    every voxel (the camera-masked figures are docs/datasets.md's, not the README's)."""
+    lacking = [k for k in _RECON_KEYS if k not in rec]
+    if lacking:
+        raise ValueError(f"{where}: not an `occtens eval recon` report (no {', '.join(map(repr, lacking))})")
+    if rec["camera_mask"]:
+        raise ValueError(f"{where}: a --camera-mask report; the README's real-frame line scores every voxel")
+    unknown = [c for c in rec["classes_present"] if c not in rec["per_class_iou"]]
+    if unknown:
+        raise ValueError(f"{where}: classes present without a per-class IoU: {', '.join(unknown)}")
+
+
+def real_recon_lines(rec: dict[str, Any]) -> list[str]:
+    """The headline block's real-frame line: the tokenizer's reconstruction of the real fixture
+    frames, its present-class mIoU and IoU and the IoU of each class present, in class order (a
+    sentence, not a table: 13 columns would not fit the README)."""
+    per_class = ", ".join(f"{c.replace('_', ' ')} {fmt(rec['per_class_iou'][c], 1)}" for c in rec["classes_present"])
+    n = rec["num_frames"]
+    return ["", f"Tokenizer (`{rec['checkpoint']}`, trained on synthetic frames only) on {n} real Occ3D-nuScenes "
+                f"frame{'s' if n != 1 else ''}: mIoU {fmt(rec['miou_present'], 1)} over the "
+                f"{len(rec['classes_present'])} classes present, IoU {fmt(rec['iou'], 1)}; per class: "
+                f"{per_class}."]
 
 
 def _check_compare(where: str, cmp: dict[str, Any], a: str, b: str, ref: dict[str, Any] | None) -> None:
@@ -661,7 +694,8 @@ def headline_markdown(reps: dict[str, Any], iou: bool = False) -> str:
     forecasting table (rows: :data:`HEADLINE_FORECAST` with a report in some set; columns: mIoU and
     with ``iou`` IoU, at each headline step per set; the README's block has mIoU only, to stay
     short), the planning table, and the paired differences of
-    :data:`HEADLINE_COMPARE` with whether their 95 % CIs exclude zero (:func:`_compare_lines`)."""
+    :data:`HEADLINE_COMPARE` with whether their 95 % CIs exclude zero (:func:`_compare_lines`), and
+    the tokenizer on the real fixture frames (:data:`HEADLINE_REAL`, :func:`real_recon_lines`)."""
     fc_sets, pl_sets = reps["forecast"], reps["planning"]
     first = next(iter(next(iter(fc_sets.values())).values()))
     heads = _heads(first)
@@ -710,6 +744,8 @@ def headline_markdown(reps: dict[str, Any], iou: bool = False) -> str:
             pl_rows.append(row)
         lines.append(rows_markdown(pl_rows).rstrip("\n"))
     lines += _compare_lines(reps["compare"], heads)
+    if reps.get("real") is not None:
+        lines += real_recon_lines(reps["real"])
     return "\n".join(lines) + "\n"
 
 

@@ -123,6 +123,32 @@ def test_tiny_reports_give_the_hand_computed_cells(tiny):
                           "| model - ego-warp-cv | **+0.5** [+0.1, +0.9] | **+1.4** [+0.6, +2.1] | 0.0 [-0.7, +0.6] |"]
 
 
+def _recon(per_class, iou, camera_mask=False):
+    """A real-frame `occtens eval recon` report: ``per_class`` {name: IoU or None when absent}."""
+    present = [c for c, v in per_class.items() if v is not None]
+    return {"miou_present": sum(per_class[c] for c in present) / len(present), "iou": iou,
+            "per_class_iou": {c: 100.0 if v is None else v for c, v in per_class.items()},
+            "classes_present": present, "num_frames": 2, "camera_mask": camera_mask,
+            "checkpoint": "weights/cpu/tokenizer"}
+
+
+def test_the_real_frame_line(tiny):
+    assert T.headline_reports(tiny)["real"] is None and T.HEADLINE_REAL in T.headline_reports(tiny)["missing"]
+    _write(tiny, T.HEADLINE_REAL, _recon({"barrier": 0.0, "driveable_surface": 71.74, "truck": None,
+                                          "manmade": 24.05}, 41.08))
+    lines = T.headline_markdown(T.headline_reports(tiny)).splitlines()
+    # (0 + 71.74 + 24.05) / 3 = 31.93; the absent truck is left out; underscores read as spaces
+    assert lines[-2:] == ["", "Tokenizer (`weights/cpu/tokenizer`, trained on synthetic frames only) on 2 real "
+                              "Occ3D-nuScenes frames: mIoU 31.9 over the 3 classes present, IoU 41.1; per class: "
+                              "barrier 0.0, driveable surface 71.7, manmade 24.1."]
+    _write(tiny, T.HEADLINE_REAL, _recon({"barrier": 3.0}, 40.0, camera_mask=True))
+    with pytest.raises(ValueError, match=r"real/recon.json: a --camera-mask report"):
+        T.headline_reports(tiny)
+    _write(tiny, T.HEADLINE_REAL, _forecast("tensformer:cpu", "predicted", [1, 2, 3], [4, 5, 6]))
+    with pytest.raises(ValueError, match=r"real/recon.json: not an `occtens eval recon` report \(no 'miou_present'"):
+        T.headline_reports(tiny)
+
+
 def test_update_then_check_then_a_hand_edit_fails(tiny, tmp_path, capsys):
     doc = tmp_path / "R.md"
     doc.write_text("# Title\n\nbefore\n<!-- results:headline -->\nstale\n<!-- /results:headline -->\nafter\n")

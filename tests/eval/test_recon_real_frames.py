@@ -129,3 +129,21 @@ def test_recon_report_on_the_real_frames(real, nuscenes_fixtures, camera_mask, c
     assert rep["pred_voxels"] == {NAMES[c]: int((pred[sel] == c).sum()) for c in SCORED}
     cu = rep["codebook_usage"]
     assert len(cu["usage"]) == len(model.cfg.scales) and cu["codebook_size"] == 16
+
+
+def test_the_readme_real_frame_line_is_what_the_shipped_tokenizer_gives(real, capsys):
+    """docs/results/headline/real/recon.json (the README's real-frame line) re-measured with the
+    shipped tokenizer: a new tokenizer in weights/cpu without a new report fails here."""
+    committed = json.loads((REPO / "docs" / "results" / "headline" / "real" / "recon.json").read_text())
+    assert committed["checkpoint"] == "weights/cpu/tokenizer" and committed["camera_mask"] is False
+    tmp, index, _, _ = real
+    out = tmp / "shipped.json"
+    assert main(["eval", "recon", "--checkpoint", str(REPO / "weights" / "cpu" / "tokenizer"), "--data", str(index),
+                 "--out", str(out), "--no-progress"]) == 0
+    capsys.readouterr()
+    rep = json.loads(out.read_text())
+    assert rep["classes_present"] == committed["classes_present"]
+    for key in ("miou_present", "iou"):
+        assert rep[key] == pytest.approx(committed[key], abs=0.05), key
+    for name in rep["classes_present"]:
+        assert rep["per_class_iou"][name] == pytest.approx(committed["per_class_iou"][name], abs=0.05), name
