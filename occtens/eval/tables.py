@@ -584,8 +584,10 @@ def headline_reports(folder: str | Path) -> dict[str, Any]:
     """Every headline report under ``folder`` (``SET/forecast_NAME.json``, ``SET/planning_NAME.json``,
     ``SET/compare_model_vs_ego-warp-cv.json`` for each set of :data:`HEADLINE_SETS`, and
     :data:`HEADLINE_REAL` as ``"real"``, None when absent), checked, and the files that are not there
-    (``"missing"``, relative to ``folder``): their rows or cells are left out. Refused: no forecast report at all, a report in the wrong row, reports of one set and
-    kind that differ in protocol or windows, a comparison of other predictors or windows."""
+    (``"missing"``, relative to ``folder``): their rows or cells are left out. Refused: no forecast
+    report at all, a report in the wrong row, reports of one set and kind that differ in protocol or
+    windows, a comparison of other predictors or windows, a real-frame entry that is not an every-voxel
+    recon report."""
     folder = Path(folder)
     out: dict[str, Any] = {"forecast": {}, "planning": {}, "compare": {}, "real": None, "missing": []}
 

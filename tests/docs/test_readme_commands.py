@@ -180,7 +180,7 @@ def test_every_shell_command_parses(doc):
         check_shell_line(cmd, f"{doc.name}:{lineno}", previous)
         checked += 1
     if doc == REPO / "README.md":
-        assert checked >= 18, f"README.md: only {checked} shell commands found; did the block syntax change?"
+        assert checked >= 19, f"README.md: only {checked} shell commands found; did the block syntax change?"
 
 
 @pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)

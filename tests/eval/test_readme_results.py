@@ -133,7 +133,8 @@ def _recon(per_class, iou, camera_mask=False):
 
 
 def test_the_real_frame_line(tiny):
-    assert T.headline_reports(tiny)["real"] is None and T.HEADLINE_REAL in T.headline_reports(tiny)["missing"]
+    reps = T.headline_reports(tiny)
+    assert reps["real"] is None and T.HEADLINE_REAL in reps["missing"]
     _write(tiny, T.HEADLINE_REAL, _recon({"barrier": 0.0, "driveable_surface": 71.74, "truck": None,
                                           "manmade": 24.05}, 41.08))
     lines = T.headline_markdown(T.headline_reports(tiny)).splitlines()
