@@ -9,7 +9,8 @@
 ground-truth poses, each with and without the exact-keep output (``--keep-exact``), with ``--paper RUN``
 the paper-options-only model of that run folder (``forecast_paper*.json``, ``planning_paper.json``), the tokenized
 warps and the exact baselines; ``planning_NAME.json`` for the model and the constant-velocity
-planner; and ``compare_A_vs_B.json``, paired differences with their CIs (``occtens eval compare``).
+planner; and ``compare_A_vs_B.json``, paired differences with their CIs (``occtens eval compare``; ``compare_dynamic_*``:
+the model against ego-warp-cv over the dynamic classes alone, ``--classes``).
 Reports already present are kept, so an interrupted run goes on where it stopped (delete one to
 measure it again). The world model's figures come from one generation per window and pose kind
 (the exact-keep pass records the decoded frames and trajectories before the keep, which the plain
@@ -29,6 +30,8 @@ from occtens.cli import main as occtens
 BASELINES = ("copy-last", "ego-warp-cv", "ego-warp-gt")
 TOKENIZED = ("ego-warp-cv", "ego-warp-gt")
 COMPARED = ("ego-warp-cv", "tokenized-ego-warp-cv", "copy-last")
+# the classes a static warp cannot move: the model against ego-warp-cv on these alone (compare_dynamic_*)
+DYNAMIC = "car,bus,truck,pedestrian,bicycle,motorcycle"
 
 
 def _run(argv: list[str]) -> None:
@@ -140,6 +143,10 @@ def main(argv: list[str] | None = None) -> int:
         if todo(f"compare_{a}_vs_{b}") and not todo(f"forecast_{a}") and not todo(f"forecast_{b}"):
             _run(["eval", "compare", str(out / f"forecast_{a}.json"), str(out / f"forecast_{b}.json"),
                   "--out", str(out / f"compare_{a}_vs_{b}.json")])
+    for a in ("model", "model-keep-exact"):
+        if todo(f"compare_dynamic_{a}_vs_ego-warp-cv") and not todo(f"forecast_{a}") and not todo("forecast_ego-warp-cv"):
+            _run(["eval", "compare", str(out / f"forecast_{a}.json"), str(out / "forecast_ego-warp-cv.json"),
+                  "--classes", DYNAMIC, "--out", str(out / f"compare_dynamic_{a}_vs_ego-warp-cv.json")])
     for a, b in (("model", "cv-planner"), ("paper", "cv-planner"), ("model", "paper")):
         if todo(f"compare_planning_{a}_vs_{b}") and not todo(f"planning_{a}") and not todo(f"planning_{b}"):
             _run(["eval", "compare", str(out / f"planning_{a}.json"), str(out / f"planning_{b}.json"),
