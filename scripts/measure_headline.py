@@ -139,18 +139,18 @@ def main(argv: list[str] | None = None) -> int:
     pairs += [("model", "paper"), ("model-keep-exact", "paper"), ("model-gt-poses", "paper-gt-poses")]
     pairs += [(f"model-gt-poses{k}", b) for k in ("", "-keep-exact") for b in ("tokenized-ego-warp-gt", "ego-warp-gt")]
     pairs += [("model-keep-exact", "model")]
+    def compare(name: str, a: str, b: str, *options: str) -> None:
+        """``compare_{name}.json``: ``occtens eval compare`` of reports ``a`` and ``b`` once both exist."""
+        if todo(f"compare_{name}") and not todo(a) and not todo(b):
+            _run(["eval", "compare", str(out / f"{a}.json"), str(out / f"{b}.json"), *options,
+                  "--out", str(out / f"compare_{name}.json")])
+
     for a, b in pairs:
-        if todo(f"compare_{a}_vs_{b}") and not todo(f"forecast_{a}") and not todo(f"forecast_{b}"):
-            _run(["eval", "compare", str(out / f"forecast_{a}.json"), str(out / f"forecast_{b}.json"),
-                  "--out", str(out / f"compare_{a}_vs_{b}.json")])
+        compare(f"{a}_vs_{b}", f"forecast_{a}", f"forecast_{b}")
     for a in ("model", "model-keep-exact"):
-        if todo(f"compare_dynamic_{a}_vs_ego-warp-cv") and not todo(f"forecast_{a}") and not todo("forecast_ego-warp-cv"):
-            _run(["eval", "compare", str(out / f"forecast_{a}.json"), str(out / "forecast_ego-warp-cv.json"),
-                  "--classes", DYNAMIC, "--out", str(out / f"compare_dynamic_{a}_vs_ego-warp-cv.json")])
+        compare(f"dynamic_{a}_vs_ego-warp-cv", f"forecast_{a}", "forecast_ego-warp-cv", "--classes", DYNAMIC)
     for a, b in (("model", "cv-planner"), ("paper", "cv-planner"), ("model", "paper")):
-        if todo(f"compare_planning_{a}_vs_{b}") and not todo(f"planning_{a}") and not todo(f"planning_{b}"):
-            _run(["eval", "compare", str(out / f"planning_{a}.json"), str(out / f"planning_{b}.json"),
-                  "--out", str(out / f"compare_planning_{a}_vs_{b}.json")])
+        compare(f"planning_{a}_vs_{b}", f"planning_{a}", f"planning_{b}")
     return 0
 
 
