@@ -25,13 +25,15 @@ class SynthConfig:
     under a minute to write on two cores.
     ``frames``: keyframes per scene at ``frame_interval_us`` (2 Hz = 500000 us, as nuScenes).
     A scene is a function of (seed, split, scene index, frames, frame interval): the traffic
-    around the ego is spawned along the route it can reach in the scene's duration, so a longer
-    scene is another world, not an extension of the shorter one.
+    around the ego is spawned along the route it can reach in the scene's duration (at least 20 s:
+    the lidar sweeps a whole nuScenes-length sequence, generate.SEQUENCE_FRAMES, whatever the
+    frames written), and the ego's drive over the written frames is drawn inside the real motion
+    range (traffic.EGO_BAND), so a longer scene is another world, not an extension of the shorter one.
     ``style``: ``"lidar"`` labels what a simulated 32-beam lidar hit over the scene's sweeps,
     as Occ3D does (sparse, fragmented, the default); ``"clean"`` labels the whole world (every
     surface, also what no sensor could see), the older look. ``lidar_sweeps``: lidar sweeps per
     keyframe interval (the keyframe's own included; nuScenes records 10 at 20 Hz; 3 keep generation
-    fast and, accumulated over a 40-frame scene, already give real frames' statistics).
+    fast and, accumulated over a 40-frame sequence, already give real frames' statistics).
     ``perception_noise``: also write a noised copy of the labels under ``<out>/perception/``.
     ``compress_level``: zlib level of the npz files (1 is ~3x faster than numpy's 6, files
     ~1.6x larger). ``workers``: processes generating scenes in parallel (output is identical

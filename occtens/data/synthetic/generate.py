@@ -38,7 +38,7 @@ from occtens.io import atomic_write_bytes, atomic_write_json
 from .config import SynthConfig
 from .frames import LIDAR, AgentPose, FrameRenderer
 from .lidar import Scanner, scan_scene
-from .network import make_network
+from .network import Network, make_network
 from .noise import perceive
 from .traffic import Trajectories, simulate_world
 from .world import RES, WorldRaster, paint_world
@@ -55,6 +55,9 @@ AGENT_RADIUS = 75.0  # m: boxes listed per frame (the collision raster spans +-5
 # m around the ego path that is rasterized: the grid's half-diagonal (56.6 m) and the lidar's range
 WINDOW_MARGIN = float(LIDAR["max_range"]) + 2.0
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)
+# keyframes the lidar of a scene sweeps at least (a nuScenes scene: 20 s at 2 Hz); see _simulate
+SEQUENCE_FRAMES = 40
+NETWORK_ATTEMPTS = 8  # street networks tried per scene for an ego drive in the real range
 
 
 def scene_rngs(seed: int, split: str, idx: int) -> tuple[np.random.Generator, np.random.Generator]:
@@ -133,8 +136,7 @@ def generate_scene(cfg: SynthConfig, split: str, idx: int, out_dir: str | os.Pat
     renderer = renderer or FrameRenderer(grid)
     rng_world, rng_noise = scene_rngs(cfg.seed, split, idx)
     name = scene_name(cfg.seed, split, idx)
-    net = make_network(rng_world)
-    traj, statics, facts = simulate_world(net, rng_world, cfg.frames, cfg.frame_interval_us / 1e6)
+    traj, statics, facts, net = _simulate(rng_world, cfg.frames, cfg.frame_interval_us / 1e6)
     ego_xy = traj.xy[0]
     world = paint_world(net, rng_world, ego_xy.min(0) - WINDOW_MARGIN, ego_xy.max(0) + WINDOW_MARGIN, statics, facts["zones"])
     hits = static = None
@@ -175,7 +177,22 @@ def generate_scene(cfg: SynthConfig, split: str, idx: int, out_dir: str | os.Pat
             "next": tokens[f + 1] if f + 1 < cfg.frames else "",
             "camera_sensor": {},
         }
-    return SceneResult(name, split, infos, agents_out, counts, traj.speed[0].copy())
+    return SceneResult(name, split, infos, agents_out, counts, traj.speed[0, : cfg.frames].copy())
+
+
+def _simulate(rng: np.random.Generator, frames: int, dt_frame: float) -> tuple[Trajectories, list, dict, Network]:
+    """A street network and its traffic for a scene of ``frames`` keyframes, simulated for at least
+    ``SEQUENCE_FRAMES`` (the lidar sweeps of the whole sequence label every frame, as Occ3D
+    accumulates a whole 20 s nuScenes scene, so a short scene is as dense as the real release's
+    frames, not a sparse excerpt). A network on which no ego drive over the written frames falls
+    inside the real motion range (``simulate_world``) is replaced, at most ``NETWORK_ATTEMPTS`` times."""
+    for attempt in range(NETWORK_ATTEMPTS):
+        net = make_network(rng)
+        traj, statics, facts = simulate_world(net, rng, max(frames, SEQUENCE_FRAMES), dt_frame, held=frames)
+        if facts["ego_in_band"]:
+            break
+    facts["networks"] = attempt + 1
+    return traj, statics, facts, net
 
 
 def _written_pose(traj: Trajectories, f: int) -> tuple[float, float, float, float]:

@@ -29,16 +29,26 @@ import numpy as np
 from occtens.grid import GridSpec
 
 from .frames import AGENT_CELL, LIDAR, AgentPose, ground_level, voxel_span
-from .traffic import C
+from .traffic import C, SIZES
 from .world import NO_GROUND, NONE, RES, WorldRaster, vehicle_top_profile
 
 __all__ = ["ScanHits", "Scanner", "scan_scene", "sweep_times"]
 
-SILENT_FACADE = 0.4  # chance that a facade voxel (0.4 m block x level) never returns
+SILENT_FACADE = 0.45  # chance that a facade voxel (0.4 m block x level) never returns (glass, dark cladding)
 SILENT_CROWN = 0.35  # same for a tree crown voxel
 SILENT_GLASS = 0.5  # chance that an agent's cell above 55 % of its height (windows) never returns
 SILENT_BODY = 0.15  # same below (dark paint, wheels)
-GRAZING_SLOPE = 0.09  # beam slope (5 deg down) below which ground echoes fade (Scanner.sweep)
+GRAZING_SLOPE = 0.11  # beam slope (6.3 deg down, the ground 17 m off) below which ground echoes fade (Scanner.sweep)
+# raster cells (0.8 m) per side of a ground patch of one darkness (Scanner._ground_dark): road
+# surfaces change at metre scale (patches, repairs, wet and worn stretches), so the far ground a
+# grazing beam returns from comes in clumps, not in lone voxels
+GROUND_PATCH = 4
+# per class id, the class's mean height (m) for the vehicle classes (0: not a vehicle): where a
+# parked vehicle's glass begins (_silent_surfaces)
+_VEHICLE_HEIGHT = np.zeros(256, np.float32)
+for _lab, ((_l, _w, _h), _) in SIZES.items():
+    if _lab != C["pedestrian"]:
+        _VEHICLE_HEIGHT[_lab] = _h
 _LEVELS = 64  # face levels of the beam table (25.6 m above the grid floor: above every beam in range)
 
 
@@ -127,8 +137,9 @@ class Scanner:
     ) -> None:
         """Cast one sweep from sensor (sx, sy, zs) (world) and record its first returns.
 
-        A ground return at a grazing beam comes back only with probability (slope / 0.09)^2 (the
-        laser's echo off asphalt fades with incidence), decided by a hash of (``seed``, return)."""
+        A ground return at a grazing beam comes back only where (slope / GRAZING_SLOPE)^2 exceeds the
+        darkness of the ground patch it falls on (the laser's echo off asphalt fades with incidence;
+        ``_ground_dark``, a hash of (``seed``, patch): pass the same seed for every sweep of a scene)."""
         w = self.world
         nx, ny = w.shape
         i0 = min(max(int((sx - w.x0) / RES), 0), nx - 1)
@@ -169,13 +180,25 @@ class Scanner:
         ground = on_floor[st] & (k == (lv & np.uint32(0xFF)).astype(np.int32) - 1)
         if ground.any():
             slope = self.tan_b[beam[st][ground]]
-            u = _mix64(np.uint64(seed) * np.uint64(1 << 20) + np.flatnonzero(ground).astype(np.uint64)) >> np.uint64(11)
-            ok[ground] &= u.astype(np.float64) / 2.0**53 < np.minimum((slope / GRAZING_SLOPE) ** 2, 1.0)
+            ok[ground] &= self._ground_dark(c[ground], seed) < np.minimum((slope / GRAZING_SLOPE) ** 2, 1.0)
         np.put(acc, c[ok] * acc.shape[1] + k[ok], True)  # acc[c, k] = True
         if not st.all():
             ag = ~st
             fa = fr[ag]
             self._agent_returns(who[ag], sxq + self.ox.ravel()[fa], syq + self.oy.ravel()[fa], z[ag], agents, agent_hits)
+
+    def _ground_dark(self, cells: np.ndarray, seed: int) -> np.ndarray:
+        """Per ground cell, how dark its patch is (uniform in [0, 1), fixed over the scene): a
+        grazing beam's echo comes back when (slope / GRAZING_SLOPE)^2 exceeds it. The patch (a
+        ``GROUND_PATCH`` block of the raster: worn or fresh asphalt, a wet or oily stretch, grass
+        or gravel) is the same surface for every sweep, so one that is too dark for a 3 deg beam
+        stays dark for every other 3 deg beam: accumulating sweeps does not fill in the far ground,
+        only driving closer does (a per-sweep coin would, which a real lidar does not)."""
+        ny = self.world.shape[1]
+        ii, jj = np.divmod(cells.astype(np.int64), ny)
+        block = ((ii // GROUND_PATCH) * (ny // GROUND_PATCH + 1) + jj // GROUND_PATCH).astype(np.uint64)
+        u = _mix64(block ^ _mix64(np.full(1, seed, np.uint64))) >> np.uint64(11)
+        return u.astype(np.float64) / 2.0**53
 
     def _agents_into_floor(self, floor_l: np.ndarray, sx: float, sy: float, agents: list[tuple[int, AgentPose]]) -> np.ndarray:
         """Raise the floor levels to the agents' tops inside their footprints; (R, A) int32 owner
@@ -336,8 +359,8 @@ def scan_scene(
             (int(i), AgentPose(int(labels[i]), float(p[i, 0]), float(p[i, 1]), float(h[i]), tuple(sizes[i]), float(z)))
             for i, z in zip(near, z0)
         ]
-        scanner.sweep(float(sx), float(sy), float(zs), agents, acc, raw, seed + i)
-    _silent_surfaces(w, seed, acc)
+        scanner.sweep(float(sx), float(sy), float(zs), agents, acc, raw, seed)
+    _silent_surfaces(w, seed, acc, scanner.zmin, scanner.vz)
     words = np.packbits(acc, axis=1, bitorder="little").view("<u2")[:, 0]
     agents = {i: _glass_removed(_unique_cells(np.concatenate(v)), float(sizes[i][2]), seed + i) for i, v in raw.items()}
     return ScanHits(words, agents)
@@ -361,25 +384,35 @@ def _unique_cells(c: np.ndarray) -> np.ndarray:
     return np.stack([(u >> 32) - 2**15, ((u >> 16) & 0xFFFF) - 2**15, (u & 0xFFFF) - 2**15], -1).astype(np.int16)
 
 
-def _silent_surfaces(world: WorldRaster, seed: int, acc: np.ndarray) -> None:
-    """Clear the returns of facade and crown voxels that send nothing back to any sweep.
+def _silent_surfaces(world: WorldRaster, seed: int, acc: np.ndarray, zmin: float, vz: float) -> None:
+    """Clear the returns of facade, crown and parked-vehicle voxels that send nothing back to any sweep.
 
     Glass, dark paint and the gaps of a tree crown return nothing, whatever the angle, so real
     facades and crowns are fragmented (their highest labelled voxel changes from column to
-    column). Decided per 0.4 m block of the raster and level (a voxel is silent as a whole) by a
-    hash of (seed, block, level): only the facade and crown cells are visited."""
+    column), and so are parked vehicles, like the moving ones (``_glass_removed``: ``SILENT_GLASS``
+    above 55 % of the class's mean height, ``SILENT_BODY`` below). Decided per 0.4 m block of the
+    raster and level (a voxel is silent as a whole) by a hash of (seed, block, level): only the
+    facade, crown and vehicle cells are visited."""
     ny = world.shape[1]
+    ocls = world.ocls.ravel()
     shell = ((world.ocls == C["manmade"]) & (world.otop > 2.5)).ravel()
     crown = (world.ctop > world.cbot).ravel()
-    cells = np.flatnonzero(shell | crown)
+    vehicle = _VEHICLE_HEIGHT[ocls] > 0
+    cells = np.flatnonzero(shell | crown | vehicle)
     if not len(cells):
         return
-    p = np.where(shell[cells], SILENT_FACADE, SILENT_CROWN)
+    Z = acc.shape[1]
+    p = np.broadcast_to(np.where(shell[cells], SILENT_FACADE, SILENT_CROWN)[:, None], (len(cells), Z))
+    veh = vehicle[cells]
+    if veh.any():  # a vehicle cell's levels (a crown over a parked car is rare: the vehicle decides)
+        z_rel = zmin + (np.arange(Z) + 0.5) * vz - world.gh.ravel()[cells[veh]][:, None]
+        p = p.copy()
+        p[veh] = np.where(z_rel > 0.55 * _VEHICLE_HEIGHT[ocls[cells[veh]]][:, None], SILENT_GLASS, SILENT_BODY)
     ii, jj = np.divmod(cells, ny)
     block = ((ii // 2) * ((ny + 1) // 2) + jj // 2).astype(np.uint64)
-    key = (block[:, None] * np.uint64(acc.shape[1]) + np.arange(acc.shape[1], dtype=np.uint64)[None, :]) ^ np.uint64(seed)
+    key = (block[:, None] * np.uint64(Z) + np.arange(Z, dtype=np.uint64)[None, :]) ^ np.uint64(seed)
     u = _mix64(key).astype(np.float64) / 2.0**64
-    acc[cells] &= ~(u < p[:, None])
+    acc[cells] &= ~(u < p)
 
 
 def _mix64(x: np.ndarray) -> np.ndarray:

@@ -25,7 +25,15 @@ __all__ = ["LANE_W", "PARK_W", "DS", "Street", "Network", "Route", "make_network
 LANE_W = 3.5  # m, travel lane width
 PARK_W = 2.4  # m, parking lane width
 DS = 0.5  # m, arc-length step of resampled routes
+# share of streets lined with trees: the real frames hold 1-3 % vegetation voxels (more than
+# manmade), most of it street trees, in both nuScenes cities (Boston, Singapore)
+STREET_TREES = 0.8
 A_LAT = 3.0  # m/s^2, comfortable lateral acceleration (speed limit in curves; urban turns take 2-4)
+# m, length of a lane change (3.5 m across in about 3-5 s at urban speeds: 20 m at 5 m/s, 30 m at
+# 8 m/s; the curve limit of the blend slows a fast driver), and the room it needs besides (3 m
+# after the start of the stretch, 3 m at least before the stop line / turn entry)
+LC_LEN = (20.0, 30.0)
+LC_MARGIN = 6.0
 
 
 @dataclass(frozen=True)
@@ -161,7 +169,7 @@ def _draw_streets(rng: np.random.Generator, half_extent: float) -> list[Street]:
                     park_neg=bool(rng.random() < 0.55),
                     verge=float(rng.choice([0.0, 0.0, 1.0, 1.8])),
                     sidewalk=float(rng.uniform(2.0, 4.0)),
-                    trees=bool(rng.random() < 0.6),
+                    trees=bool(rng.random() < STREET_TREES),
                     tilt=tilt + float(rng.uniform(-0.02, 0.02)) if tilt else 0.0,
                 )
             )
@@ -339,16 +347,16 @@ def _approach(
     rng: np.random.Generator, st: Street, d: int, cur_u: float, u_entry: float, lane: int, off: float, tgt: int,
 ) -> tuple[np.ndarray, int, float, int | None]:
     """Dense points from ``cur_u`` to ``u_entry`` along ``st``, changing to lane ``tgt`` on the way
-    when the stretch is long enough (> 36 m) for a lane change.
+    when the stretch is long enough (``LC_LEN[0] + LC_MARGIN``, 26 m) for a lane change.
 
     Returns (points, lane, lateral offset at the end, index of the lane change's middle point
     within the points or None when there was none).
     """
     seg_len = abs(u_entry - cur_u)
     new_off = st.lane_offset(d, tgt)
-    if tgt != lane and seg_len > 36.0:
-        lc_len = float(rng.uniform(22.0, 32.0))
-        lc_start = cur_u + d * float(rng.uniform(5.0, max(5.5, seg_len - lc_len - 8.0)))
+    if tgt != lane and seg_len > LC_LEN[0] + LC_MARGIN:
+        lc_len = float(rng.uniform(LC_LEN[0], min(LC_LEN[1], seg_len - LC_MARGIN)))
+        lc_start = cur_u + d * float(rng.uniform(3.0, max(3.5, seg_len - lc_len - LC_MARGIN + 3.0)))
         seg = _segment(st, d, cur_u, u_entry, off, new_off, lc_start, lc_len)
         us_ = np.linspace(cur_u, u_entry, len(seg))
         return seg, tgt, new_off, int(np.argmin(np.abs(us_ - lc_start)))

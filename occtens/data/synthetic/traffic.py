@@ -17,9 +17,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from occtens.data.stats import REAL_BAND
+
 from .network import DS, PARK_W, Network, Route, Street, build_route, sidewalk_route
 
-__all__ = ["C", "SIZES", "Trajectories", "StaticAgent", "simulate_world", "agent_size"]
+__all__ = ["C", "SIZES", "EGO_BAND", "Trajectories", "StaticAgent", "simulate_world", "ego_motion", "agent_size"]
 
 # Occ3D-nuScenes class ids
 C = dict(
@@ -40,10 +42,25 @@ SIZES = {
     C["pedestrian"]: ((0.7, 0.65, 1.72), (0.1, 0.08, 0.12)),
 }
 
+# kerbside parking: a car every PARK_GAP metres (start to start; a parallel stall is 6-7 m), a
+# fifth of the stalls free: city kerbs are mostly full (Boston's and Singapore's are), so the
+# sidewalk behind them is hidden from the low beams of a passing lidar
+PARK_GAP = (5.5, 9.0)
+PARK_FREE = 0.2
+# m between walkers along each sidewalk (start of the gap draw): the fixture's 81 keyframes hold
+# 14 pedestrians within 40 m of the ego on average (17 annotated), a city centre's sidewalks
+WALKER_GAP = (6.0, 30.0)
 EGO_GREEN = 0.9  # chance that the ego's light is green when it arrives (_green_wave)
 STANDING_PEDESTRIANS = 1 / 3
 PARKED_BICYCLES = 0.8
 SUBSTEP = 0.25  # s (IDM is stable at this step for these accelerations)
+# The ego's drive is held to the real range of the ego rows of the statistics table, narrowed by a
+# tenth of its width on each side: a world pools its scenes' steps, and a pooled percentile lies
+# between its scenes' (up to interpolation), so scenes inside this band keep every world inside
+# the real one. EGO_ATTEMPTS bounds the redraws (simulate_world).
+EGO_BAND = {k: (REAL_BAND[k][0] + (REAL_BAND[k][1] - REAL_BAND[k][0]) / 10, REAL_BAND[k][1] - (REAL_BAND[k][1] - REAL_BAND[k][0]) / 10)
+            for k in ("ego_yaw_rate_p90_dps", "ego_speed_median_mps")}
+EGO_ATTEMPTS = 50
 
 
 def agent_size(rng: np.random.Generator, label: int) -> tuple[float, float, float]:
@@ -138,6 +155,7 @@ class _Spawned:
     statics: list[StaticAgent] = field(default_factory=list)
     zones: list[tuple[int, int, float, float]] = field(default_factory=list)  # (sid, side, u_from, u_to)
     walkers: list[tuple[Route, int, tuple[float, float, float], float]] = field(default_factory=list)
+    ego_amax: float = 1.6  # m/s^2, the ego's maximum acceleration (other vehicles: 1.6)
 
 
 def _spawn_ego(net: Network, rng: np.random.Generator, duration: float) -> tuple[Route, float, float]:
@@ -229,12 +247,12 @@ def _spawn_parked(rng: np.random.Generator, net: Network, s: Street, ulo: float,
         off = side * (s.travel_half + PARK_W / 2)
         dd = side if s.axis == 1 else -side  # parked along the travel direction of that side
         yaw0 = s.heading(dd)
-        for u in _spawn_u(rng, ulo, uhi, 5.5, 14.0):
+        for u in _spawn_u(rng, ulo, uhi, *PARK_GAP):
             if _near_crossing(net, s.sid, u, 6.0):
                 continue
             if zone is not None and zone[0] - 4 < u < zone[1] + 4:
                 continue
-            if rng.random() < 0.25:
+            if rng.random() < PARK_FREE:
                 continue
             r = rng.random()
             lab = (
@@ -263,7 +281,7 @@ def _spawn_walkers(
     a third of the pedestrians stand still all along (waiting, talking; others pause) and most
     bicycles are parked."""
     for side in (-1, 1):
-        for u in _spawn_u(rng, ulo, uhi, 12.0, 60.0):
+        for u in _spawn_u(rng, ulo, uhi, *WALKER_GAP):
             ped = rng.random() < 0.85
             lab = C["pedestrian"] if ped else C["bicycle"]
             size = agent_size(rng, lab)
@@ -282,15 +300,21 @@ def _spawn_walkers(
             sp.walkers.append((route, lab, size, spd))
 
 
-def _spawn_scene(net: Network, rng: np.random.Generator, duration: float) -> _Spawned:
-    """The ego, then every street's traffic, parked vehicles and walkers in the region the ego can
-    reach in ``duration`` plus the view radius."""
+def _ego_alone(net: Network, rng: np.random.Generator, duration: float) -> _Spawned:
+    """The ego (index 0) with nothing else spawned yet: its route, speeds and acceleration."""
     ego_route, ego_v0, ego_v_init = _spawn_ego(net, rng, duration)
+    return _Spawned(routes=[ego_route], labels=[C["car"]], sizes=[(4.08, 1.85, 1.6)], v0s=[ego_v0], vinit=[ego_v_init],
+                    ego_amax=float(rng.uniform(1.2, 2.4)))
+
+
+def _spawn_traffic(net: Network, rng: np.random.Generator, duration: float, sp: _Spawned) -> _Spawned:
+    """Every street's traffic, parked vehicles and walkers in the region the ego (``sp``, alone)
+    can reach in ``duration`` plus the view radius, added to ``sp``."""
+    ego_route, ego_v0 = sp.routes[0], sp.v0s[0]
     reach = min(len(ego_route.xy) - 1, int((ego_v0 * 1.25 * duration + 10.0) / DS))
     pts = ego_route.xy[: reach + 1]
     lo = pts.min(0) - 65.0
     hi = pts.max(0) + 65.0
-    sp = _Spawned(routes=[ego_route], labels=[C["car"]], sizes=[(4.08, 1.85, 1.6)], v0s=[ego_v0], vinit=[ego_v_init])
     for st in net.streets:
         # the u-range of this street inside the region (skip streets that miss it)
         p_lo, p_hi, u_lo, u_hi = (lo[1], hi[1], lo[0], hi[0]) if st.axis == 0 else (lo[0], hi[0], lo[1], hi[1])
@@ -443,7 +467,7 @@ class _Drive:
     ego_s_end: float
 
 
-def _drive(net, rng, sp: _Spawned, walk: _Walkers | None, ego_event, frames: int, dt_frame: float, steps: int) -> _Drive:
+def _drive(net, sp: _Spawned, walk: _Walkers | None, ego_event, frames: int, dt_frame: float, steps: int) -> _Drive:
     """Simulate the vehicles (IDM) on the substep clock and record them at every keyframe."""
     routes, trailers = sp.routes, sp.trailers
     n = len(routes)
@@ -461,7 +485,7 @@ def _drive(net, rng, sp: _Spawned, walk: _Walkers | None, ego_event, frames: int
     out = _Drive(np.zeros((n, frames, 2)), np.zeros((n, frames)), np.zeros((n, frames)),
                  np.zeros((nt, frames, 2)), np.zeros((nt, frames)), np.zeros((nt, frames)), 0.0)
     amax_i = np.full(n, 1.6)
-    amax_i[0] = float(rng.uniform(1.2, 2.4))
+    amax_i[0] = sp.ego_amax
     ti = np.array([tr[0] for tr in trailers], dtype=int)
     tlag = np.array([tr[1] for tr in trailers])
     out_k = 0
@@ -506,26 +530,66 @@ def _walker_frames(walk: _Walkers, frames: int, dt_frame: float, steps: int) -> 
     return wxy, wyaw, wv
 
 
+def ego_motion(xy_T2: np.ndarray, yaw_T: np.ndarray, dt_frame: float) -> dict[str, float]:
+    """The ego's motion statistics over keyframes (as :func:`occtens.data.stats.motion_stats` measures
+    them from the written poses): the 90th percentile of |yaw rate| (deg/s) and the median speed (m/s)."""
+    if len(yaw_T) < 2:
+        return {}
+    rate = np.degrees(np.abs(np.diff(np.unwrap(yaw_T)))) / dt_frame
+    speed = np.hypot(*np.diff(xy_T2, axis=0).T) / dt_frame
+    return {"ego_yaw_rate_p90_dps": float(np.percentile(rate, 90)), "ego_speed_median_mps": float(np.median(speed))}
+
+
+def _ego_in_band(xy_T2: np.ndarray, yaw_T: np.ndarray, dt_frame: float) -> bool:
+    return all(EGO_BAND[k][0] <= v <= EGO_BAND[k][1] for k, v in ego_motion(xy_T2, yaw_T, dt_frame).items())
+
+
+def _ego_event(rng: np.random.Generator, duration: float) -> tuple[float, float] | None:
+    """An extra stop for the ego now and then (yielding, a jam ahead): (t_from, t_to)."""
+    if rng.random() < 0.1 and duration > 6:
+        t_from = float(rng.uniform(1.0, duration * 0.6))
+        return t_from, t_from + float(rng.uniform(2.0, 5.0))
+    return None
+
+
 def simulate_world(
-    net: Network, rng: np.random.Generator, frames: int, dt_frame: float
+    net: Network, rng: np.random.Generator, frames: int, dt_frame: float, held: int | None = None
 ) -> tuple[Trajectories, list[StaticAgent], dict]:
     """Spawn the ego and the other agents near the ego's route and simulate ``frames`` keyframes.
 
+    The ego's drive over the first ``held`` keyframes (default: all; the ones a dataset writes) is
+    redrawn until its yaw-rate p90 and median speed lie inside the real range (``EGO_BAND``), at
+    most ``EGO_ATTEMPTS`` times (the last draw is kept whatever it gives): a random route in a
+    random city is a straight cruise as often as not, while real scenes (nuScenes picked them for
+    their driving) turn, brake and wait, and a small world of one or two such cruises is far outside
+    the real range. Each draw is checked on the ego alone first (cheap: one vehicle), then with the
+    traffic spawned around it (whose leaders and crossing pedestrians can slow it).
+
     Returns the trajectories of moving agents (ego first), the static (parked) agents, and facts
-    for the painter and the summary: ``zones`` (construction zones) and ``ego_events`` (turns and
-    lane changes the ego made within the scene).
+    for the painter and the summary: ``zones`` (construction zones), ``ego_events`` (turns and
+    lane changes the ego made within the scene), ``ego_draws`` (how many drives were drawn, how many of them simulated with their traffic) and ``ego_in_band`` (False: no draw was inside the band, the last is kept; some street layouts hold no such drive near the origin, and :func:`~.generate.generate_scene` then draws another one).
     """
     duration = (frames - 1) * dt_frame
-    sp = _spawn_scene(net, rng, duration)
-    _green_wave(net, rng, sp.routes[0], sp.v0s[0])
-    # an extra stop event for the ego now and then (yielding, a jam ahead): (t_from, t_to)
-    ego_event = None
-    if rng.random() < 0.1 and duration > 6:
-        t_from = float(rng.uniform(1.0, duration * 0.6))
-        ego_event = (t_from, t_from + float(rng.uniform(2.0, 5.0)))
+    held = frames if held is None else held
     steps = int(round(duration / SUBSTEP))
-    walk = _Walkers.of(rng, sp.walkers, steps, duration)
-    drive = _drive(net, rng, sp, walk, ego_event, frames, dt_frame, steps)
+    offsets = dict(net.light_offset)
+    full, in_band = 0, False  # draws simulated with their traffic; whether the kept one is in the band
+    for draw in range(1, EGO_ATTEMPTS + 1):
+        last = draw == EGO_ATTEMPTS
+        net.light_offset = dict(offsets)  # the green wave of an earlier draw is undone
+        sp = _ego_alone(net, rng, duration)
+        _green_wave(net, rng, sp.routes[0], sp.v0s[0])
+        ego_event = _ego_event(rng, duration)
+        alone = _drive(net, sp, None, ego_event, held, dt_frame, int(round((held - 1) * dt_frame / SUBSTEP)))
+        if not last and not _ego_in_band(alone.veh_xy[0], alone.veh_yaw[0], dt_frame):
+            continue
+        full += 1
+        _spawn_traffic(net, rng, duration, sp)
+        walk = _Walkers.of(rng, sp.walkers, steps, duration)
+        drive = _drive(net, sp, walk, ego_event, frames, dt_frame, steps)
+        in_band = _ego_in_band(drive.veh_xy[0, :held], drive.veh_yaw[0, :held], dt_frame)
+        if in_band or last:
+            break
     parts = [(drive.veh_xy, drive.veh_yaw, drive.veh_v), (drive.tr_xy, drive.tr_yaw, drive.tr_v)]
     if walk is not None:
         parts.append(_walker_frames(walk, frames, dt_frame, steps))
@@ -540,5 +604,7 @@ def simulate_world(
         "zones": sp.zones,
         # what the ego actually did within the simulated time (for tests and summaries)
         "ego_events": [k for k, s in sp.routes[0].events if s <= drive.ego_s_end],
+        "ego_draws": (draw, full),
+        "ego_in_band": in_band,
     }
     return traj, sp.statics, facts

@@ -29,6 +29,7 @@ RES = 0.2
 NONE = 255  # no object in the cell
 NO_GROUND = 255  # no ground either (building interiors)
 KERB = 0.16  # m, sidewalk above the road
+HEDGE_TOP = 0.25  # m, +- the top of a hedge wanders from cell to cell (paint_world)
 SHELL_CELLS = 3  # facade thickness in raster cells (0.6 m > one voxel: never missed by the gather)
 
 
@@ -279,6 +280,10 @@ def paint_world(
     kept = [a for a in statics if P.inside(a.x, a.y, margin=-1.0)]
     for a in kept:
         P.vehicle(a)
+    # hedges (vegetation standing on the ground; trunks start below it) are trimmed, not planed:
+    # their leafy top wanders by a few decimetres from cell to cell
+    hedge = (P.ocls == C["vegetation"]) & (P.obot == 0.0)
+    P.otop[hedge] += rng.uniform(-HEDGE_TOP, HEDGE_TOP, int(hedge.sum())).astype(np.float32)
     park_like = (P.gcls == C["terrain"]) & (P.edge > 2.0)
     gh = base + P.lift + np.where(park_like, hills, 0.0)
     return WorldRaster(
