@@ -246,6 +246,22 @@ def _yaw(T: np.ndarray) -> np.ndarray:
     return np.arctan2(T[..., 1, 0], T[..., 0, 0])
 
 
+def ego_step_motion(xy_T2: np.ndarray, yaw_T: np.ndarray, dt: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T-1,) |yaw rate| (deg/s) and (T-1,) speed (m/s) of one ego track's steps, ``dt`` seconds each
+    (a scalar or (T-1,)). The synthetic generator holds its ego drives to the real range with the
+    same definition (``synthetic.traffic``), so what it checks is what this module measures."""
+    rate = np.degrees(np.abs(np.diff(np.unwrap(yaw_T)))) / dt
+    speed = np.hypot(*np.diff(xy_T2, axis=0).T) / dt
+    return rate, speed
+
+
+def ego_motion_rows(rate: np.ndarray, speed: np.ndarray) -> dict[str, float]:
+    """The ego rows of the statistics table from pooled steps (NaN without a step)."""
+    has = len(rate) > 0
+    return {"ego_yaw_rate_p90_dps": float(np.percentile(rate, 90)) if has else math.nan,
+            "ego_speed_median_mps": float(np.median(speed)) if has else math.nan}
+
+
 def _ego_steps(index: SceneIndex) -> tuple[np.ndarray, np.ndarray]:
     """(|yaw rate| deg/s, speed m/s) of every consecutive frame pair within a scene."""
     rates, speeds = [], []
@@ -253,10 +269,9 @@ def _ego_steps(index: SceneIndex) -> tuple[np.ndarray, np.ndarray]:
         if len(s) < 2:
             continue
         T = s.ego2global_array()
-        dt = np.diff([f.timestamp for f in s.frames]) / 1e6
-        dyaw = np.diff(np.unwrap(_yaw(T)))
-        rates.append(np.degrees(np.abs(dyaw)) / dt)
-        speeds.append(np.hypot(*np.diff(T[:, :2, 3], axis=0).T) / dt)
+        rate, speed = ego_step_motion(T[:, :2, 3], _yaw(T), np.diff([f.timestamp for f in s.frames]) / 1e6)
+        rates.append(rate)
+        speeds.append(speed)
     if not rates:
         return np.zeros(0), np.zeros(0)
     return np.concatenate(rates), np.concatenate(speeds)
@@ -283,10 +298,8 @@ def pedestrians_moving_pct(index: SceneIndex) -> float:
 def motion_stats(index: SceneIndex) -> dict[str, float]:
     """The pose and agent rows of an index (NaN where the index has no frame pairs / boxes)."""
     rate, speed = _ego_steps(index)
-    has = len(rate) > 0
     return {
-        "ego_yaw_rate_p90_dps": float(np.percentile(rate, 90)) if has else math.nan,
-        "ego_speed_median_mps": float(np.median(speed)) if has else math.nan,
+        **ego_motion_rows(rate, speed),
         "ego_stopped_pct": _pct(float((speed < MOVING_SPEED).sum()), len(speed)),
         "pedestrians_moving_pct": pedestrians_moving_pct(index),
     }

@@ -186,12 +186,11 @@ def _simulate(rng: np.random.Generator, frames: int, dt_frame: float) -> tuple[T
     accumulates a whole 20 s nuScenes scene, so a short scene is as dense as the real release's
     frames, not a sparse excerpt). A network on which no ego drive over the written frames falls
     inside the real motion range (``simulate_world``) is replaced, at most ``NETWORK_ATTEMPTS`` times."""
-    for attempt in range(NETWORK_ATTEMPTS):
+    for _ in range(NETWORK_ATTEMPTS):
         net = make_network(rng)
         traj, statics, facts = simulate_world(net, rng, max(frames, SEQUENCE_FRAMES), dt_frame, held=frames)
         if facts["ego_in_band"]:
             break
-    facts["networks"] = attempt + 1
     return traj, statics, facts, net
 
 

@@ -17,11 +17,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from occtens.data.stats import REAL_BAND
+from occtens.data.stats import REAL_BAND, ego_motion_rows, ego_step_motion
 
 from .network import DS, PARK_W, Network, Route, Street, build_route, sidewalk_route
 
-__all__ = ["C", "SIZES", "EGO_BAND", "Trajectories", "StaticAgent", "simulate_world", "ego_motion", "agent_size"]
+__all__ = ["C", "SIZES", "EGO_BAND", "Trajectories", "StaticAgent", "simulate_world", "agent_size"]
 
 # Occ3D-nuScenes class ids
 C = dict(
@@ -530,18 +530,14 @@ def _walker_frames(walk: _Walkers, frames: int, dt_frame: float, steps: int) -> 
     return wxy, wyaw, wv
 
 
-def ego_motion(xy_T2: np.ndarray, yaw_T: np.ndarray, dt_frame: float) -> dict[str, float]:
-    """The ego's motion statistics over keyframes (as :func:`occtens.data.stats.motion_stats` measures
-    them from the written poses): the 90th percentile of |yaw rate| (deg/s) and the median speed (m/s)."""
-    if len(yaw_T) < 2:
-        return {}
-    rate = np.degrees(np.abs(np.diff(np.unwrap(yaw_T)))) / dt_frame
-    speed = np.hypot(*np.diff(xy_T2, axis=0).T) / dt_frame
-    return {"ego_yaw_rate_p90_dps": float(np.percentile(rate, 90)), "ego_speed_median_mps": float(np.median(speed))}
-
-
 def _ego_in_band(xy_T2: np.ndarray, yaw_T: np.ndarray, dt_frame: float) -> bool:
-    return all(EGO_BAND[k][0] <= v <= EGO_BAND[k][1] for k, v in ego_motion(xy_T2, yaw_T, dt_frame).items())
+    """Whether an ego drive's keyframes give ego rows (:func:`occtens.data.stats.ego_motion_rows`,
+    as ``occtens data stats`` measures the written poses) inside ``EGO_BAND``; a single keyframe has
+    no motion to check."""
+    if len(yaw_T) < 2:
+        return True
+    rows = ego_motion_rows(*ego_step_motion(xy_T2, yaw_T, dt_frame))
+    return all(EGO_BAND[k][0] <= v <= EGO_BAND[k][1] for k, v in rows.items())
 
 
 def _ego_event(rng: np.random.Generator, duration: float) -> tuple[float, float] | None:
@@ -567,13 +563,13 @@ def simulate_world(
 
     Returns the trajectories of moving agents (ego first), the static (parked) agents, and facts
     for the painter and the summary: ``zones`` (construction zones), ``ego_events`` (turns and
-    lane changes the ego made within the scene), ``ego_draws`` (how many drives were drawn, how many of them simulated with their traffic) and ``ego_in_band`` (False: no draw was inside the band, the last is kept; some street layouts hold no such drive near the origin, and :func:`~.generate.generate_scene` then draws another one).
+    lane changes the ego made within the scene) and ``ego_in_band`` (False: no draw was inside the band, the last is kept; some street layouts hold no such drive near the origin, and :func:`~.generate.generate_scene` then draws another one).
     """
     duration = (frames - 1) * dt_frame
     held = frames if held is None else held
     steps = int(round(duration / SUBSTEP))
     offsets = dict(net.light_offset)
-    full, in_band = 0, False  # draws simulated with their traffic; whether the kept one is in the band
+    in_band = False  # whether the kept draw is in the band
     for draw in range(1, EGO_ATTEMPTS + 1):
         last = draw == EGO_ATTEMPTS
         net.light_offset = dict(offsets)  # the green wave of an earlier draw is undone
@@ -583,7 +579,6 @@ def simulate_world(
         alone = _drive(net, sp, None, ego_event, held, dt_frame, int(round((held - 1) * dt_frame / SUBSTEP)))
         if not last and not _ego_in_band(alone.veh_xy[0], alone.veh_yaw[0], dt_frame):
             continue
-        full += 1
         _spawn_traffic(net, rng, duration, sp)
         walk = _Walkers.of(rng, sp.walkers, steps, duration)
         drive = _drive(net, sp, walk, ego_event, frames, dt_frame, steps)
@@ -604,7 +599,6 @@ def simulate_world(
         "zones": sp.zones,
         # what the ego actually did within the simulated time (for tests and summaries)
         "ego_events": [k for k, s in sp.routes[0].events if s <= drive.ego_s_end],
-        "ego_draws": (draw, full),
         "ego_in_band": in_band,
     }
     return traj, sp.statics, facts
