@@ -16,9 +16,12 @@ their paired differences against TENS (``compare_ROW_vs_tens.json``, ``occtens e
 latency of every row in one pass on this machine (``OUT/latency/ROW.json``, ``occtens bench
 latency`` at the rows' sizes) and ``OUT/table.md`` (``occtens eval table --ablation OUT``).
 
-Resumable in chunks: each invocation does, in that order, what is not done yet and stops starting
-new work once ``--max-minutes`` are spent (a training stage gets the minutes left and resumes from
-its checkpoint next time); run the same command again until it prints "all done". Training runs in
+Resumable in chunks: each invocation does what is not done yet, one tokenizer at a time (the TENS
+row's first, then each of its rows trained and measured before the next tokenizer begins), and stops
+starting new work once ``--max-minutes`` are spent (a training stage gets the minutes left and
+resumes from its checkpoint next time); run the same command again until it prints "all done". A
+row whose reports are all in ``--out`` is not trained again: keep ``--out`` in the repository and
+the finished rows survive the loss of ``--runs``. Training runs in
 a child process (``occtens train ... --resume``); the run folders belong outside the repository.
 """
 
@@ -121,6 +124,11 @@ class Plan:
                 "val": self.vals, "windows": self.windows}
 
 
+def _tasks(row: str) -> tuple[str, ...]:
+    """The row's reports: the no-pose row has no pose token to plan with, so it forecasts only."""
+    return ("forecast",) if row == "no-pose" else ("forecast", "planning")
+
+
 def _finished(run: Path, steps: int) -> bool:
     """Whether a training run reached ``steps`` (its latest checkpoint is that step's and its model is saved)."""
     latest = run / "checkpoints" / "latest"
@@ -171,7 +179,7 @@ class Driver:
         from occtens.eval.tables import forecast_markdown, planning_markdown
 
         folder = self.plan.out / name
-        tasks = ("forecast",) if row == "no-pose" else ("forecast", "planning")
+        tasks = _tasks(row)
         if all((folder / f"{t}_{row}.json").is_file() for t in tasks) or self.out_of_time():
             return
         torch.set_num_threads(self.args.threads)
@@ -217,25 +225,34 @@ class Driver:
             res = subprocess.run(cmd, check=True, capture_output=True, text=True)
             atomic_write_json(folder / f"{row}.json", {**json.loads(res.stdout.strip().splitlines()[-1]), "row": row})
 
+    def measured(self, row: str) -> bool:
+        """Whether every report of the row is in ``--out``: then it is neither trained nor measured again, so
+        the finished rows of an ``--out`` kept in the repository outlive a lost ``--runs`` folder."""
+        return all((self.plan.out / name / f"{t}_{row}.json").is_file() for name in self.plan.vals for t in _tasks(row))
+
     def run(self) -> bool:
         plan, a = self.plan, self.args
-        trained = {n: self.train("tokenizer", plan.tokenizer_run(n), a.tokenizer_steps, plan.tokenizer_overrides(n), [])
-                   for n in plan.scale_counts()}
-        for row in plan.rows:
-            if trained[ROW_SCALES[row]]:
-                self.train("world", plan.world_run(row), a.world_steps, plan.world_overrides(row),
-                           ["--tokenizer", str(plan.tokenizer_run(ROW_SCALES[row]))])
-        done = all(_finished(plan.world_run(r), a.world_steps) for r in plan.rows)
-        for name, index in plan.vals.items():
+        # one tokenizer at a time, the TENS row's first, and its rows trained and measured before the next
+        # tokenizer begins: the paper's main comparison (TENS, NTP, non-decomposed, no pose) is done first
+        for n in sorted(plan.scale_counts(), key=lambda n: n != ROW_SCALES["tens"]):
+            rows = [r for r in plan.rows if ROW_SCALES[r] == n and not self.measured(r)]
+            if not rows or not self.train("tokenizer", plan.tokenizer_run(n), a.tokenizer_steps,
+                                          plan.tokenizer_overrides(n), []):
+                continue
+            for row in rows:
+                if self.train("world", plan.world_run(row), a.world_steps, plan.world_overrides(row),
+                              ["--tokenizer", str(plan.tokenizer_run(n))]):
+                    for name, index in plan.vals.items():
+                        self.evaluate(row, name, index)
+        for name in plan.vals:
             for row in plan.rows:
-                if _finished(plan.world_run(row), a.world_steps):
-                    self.evaluate(row, name, index)
-                    self.compare(row, name)
-        if done:
+                self.compare(row, name)
+        measured = all(self.measured(r) for r in plan.rows)
+        if measured:
             self.latency()
-        complete = done and all((plan.out / n / f"forecast_{r}.json").is_file() for n in plan.vals for r in plan.rows) \
-            and all((plan.out / "latency" / f"{r}.json").is_file() for r in plan.rows)
-        if complete and occtens(["eval", "table", "--ablation", str(plan.out), "--out", str(plan.out / "table.md")]) != 0:
+        complete = measured and all((plan.out / "latency" / f"{r}.json").is_file() for r in plan.rows)
+        table = ["eval", "table", "--ablation", str(plan.out), "--out", str(plan.out / "table.md")]
+        if complete and occtens(table) != 0:
             raise SystemExit("failed: occtens eval table --ablation")
         return complete
 

@@ -4,6 +4,7 @@ table (occtens.eval.ablation) on hand-written reports: its cells, its bold diffe
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -118,7 +119,11 @@ def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
     assert capsys.readouterr().out.rstrip().endswith("not done yet: run the same command again")
     assert not runs.exists() and (out / "budget.json").is_file()
     assert ablation.main(argv) == 0
-    assert capsys.readouterr().out.rstrip().endswith(f"all done: {out / 'table.md'}")
+    log = capsys.readouterr().out
+    assert log.rstrip().endswith(f"all done: {out / 'table.md'}")
+    # the TENS row's tokenizer first, and its rows trained and measured before the next tokenizer begins
+    order = [log.index(f"--out {runs / r} ") for r in ("tok_s6", "world_tens", "world_no-pose", "tok_s2")]
+    assert order == sorted(order) and log.index("tens on default") < log.index("--out " + str(runs / "tok_s2"))
     assert sorted(p.name for p in runs.iterdir()) == ["tok_s2", "tok_s6", "world_no-pose", "world_scales2",
                                                       "world_tens"]
     for name in ("default", "unseen"):
@@ -140,6 +145,9 @@ def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
     assert ablation.main(argv) == 0  # everything is done: nothing is trained or measured again
     assert "all done" in capsys.readouterr().out
     assert (runs / "world_tens" / "model.safetensors").stat().st_mtime_ns == stamp
+    shutil.rmtree(runs)  # the run folder lost: the finished rows' reports in --out are enough
+    assert ablation.main(argv) == 0
+    assert "all done" in capsys.readouterr().out and not runs.exists()
     with pytest.raises(SystemExit, match="another budget .*world_steps"):
         ablation.main([a if a != "--world-steps=2" else "--world-steps=3" for a in argv])
     assert main(["eval", "table", "--ablation", str(out), "--out", str(tmp_path / "t.md")]) == 0
