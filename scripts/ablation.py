@@ -180,7 +180,7 @@ class Driver:
 
         folder = self.plan.out / name
         tasks = _tasks(row)
-        if all((folder / f"{t}_{row}.json").is_file() for t in tasks) or self.out_of_time():
+        if self.reported(row, name) or self.out_of_time():
             return
         torch.set_num_threads(self.args.threads)
         index = SceneIndex.load(index_path)
@@ -225,10 +225,14 @@ class Driver:
             res = subprocess.run(cmd, check=True, capture_output=True, text=True)
             atomic_write_json(folder / f"{row}.json", {**json.loads(res.stdout.strip().splitlines()[-1]), "row": row})
 
+    def reported(self, row: str, name: str) -> bool:
+        """Whether the row's reports on val set ``name`` are in ``--out``."""
+        return all((self.plan.out / name / f"{t}_{row}.json").is_file() for t in _tasks(row))
+
     def measured(self, row: str) -> bool:
         """Whether every report of the row is in ``--out``: then it is neither trained nor measured again, so
         the finished rows of an ``--out`` kept in the repository outlive a lost ``--runs`` folder."""
-        return all((self.plan.out / name / f"{t}_{row}.json").is_file() for name in self.plan.vals for t in _tasks(row))
+        return all(self.reported(row, name) for name in self.plan.vals)
 
     def run(self) -> bool:
         plan, a = self.plan, self.args
