@@ -21,7 +21,10 @@ row's first, then each of its rows trained and measured before the next tokenize
 starting new work once ``--max-minutes`` are spent (a training stage gets the minutes left and
 resumes from its checkpoint next time); run the same command again until it prints "all done". A
 row whose reports are all in ``--out`` is not trained again: keep ``--out`` in the repository and
-the finished rows survive the loss of ``--runs``. Training runs in
+the finished rows survive the loss of ``--runs``; ``--tokenizers DIR`` (in the repository:
+``weights/ablation``) does the same for the tokenizers: each finished one is copied to ``DIR/tok_sN``
+(its model, motion tokenizer, run record and metrics) and one found there is used, not trained again,
+so the rows of a tokenizer can be trained in later sessions on other machines. Training runs in
 a child process (``occtens train ... --resume``); the run folders belong outside the repository.
 """
 
@@ -29,6 +32,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import subprocess
 import sys
 import time
@@ -40,12 +45,16 @@ from occtens.config import to_dict
 from occtens.eval.ablation import ROW_SCALES
 from occtens.io import safe_component
 from occtens.presets import SCALE_LISTS, get_preset
+from occtens.runs import TokenizerRun
 
 # the rows (and their tokenizers' scale counts): occtens.eval.ablation.ROW_SCALES, which the table reads too;
 # each row's own world-model overrides of the preset ("no-pose"'s come from the preset: no_pose_overrides)
 ROWS = tuple(ROW_SCALES)
 WORLD_OVERRIDES: dict[str, tuple[str, ...]] = {"ntp": ("world.variant=ntp",),
                                                "nondecomposed": ("world.variant=nondecomposed",)}
+# what --tokenizers keeps of a finished tokenizer run: the model and motion tokenizer a world run reads
+# (occtens.train.world_stage.tokenizer_source), and the run's record and metrics (how it was trained)
+KEPT_FILES = (*TokenizerRun.MODEL_FILES, "motion_tokenizer.json", "run.json", "metrics.csv")
 LATENCY_VARIANT = {"ntp": ["--variant", "ntp"], "nondecomposed": ["--variant", "nondecomposed"],
                    "no-pose": ["--no-pose"]}
 
@@ -110,6 +119,10 @@ class Plan:
     def tokenizer_run(self, n: int) -> Path:
         return self.runs / f"tok_s{n}"
 
+    def kept_tokenizer(self, n: int) -> Path | None:
+        """``--tokenizers DIR/tok_sN``: where the finished ``n``-scale tokenizer is kept, or None."""
+        return None if self.args.tokenizers is None else Path(self.args.tokenizers) / self.tokenizer_run(n).name
+
     def world_run(self, row: str) -> Path:
         return self.runs / f"world_{row}"
 
@@ -127,6 +140,27 @@ class Plan:
 def _tasks(row: str) -> tuple[str, ...]:
     """The row's reports: the no-pose row has no pose token to plan with, so it forecasts only."""
     return ("forecast",) if row == "no-pose" else ("forecast", "planning")
+
+
+def keep_tokenizer(run: Path, kept: Path) -> None:
+    """Copy the finished tokenizer ``run``'s :data:`KEPT_FILES` to ``kept`` whole or not at all: into a
+    sibling folder, each file fsynced, then renamed into place (a copy cut short leaves no ``kept``)."""
+    from occtens.io import fsync_dir
+
+    missing = [n for n in KEPT_FILES if not (run / n).is_file()]
+    if missing:
+        raise SystemExit(f"{run}: a finished tokenizer run without {', '.join(missing)}")
+    part = kept.with_name(f".{kept.name}.partial")
+    shutil.rmtree(part, ignore_errors=True)
+    part.mkdir(parents=True)
+    for name in KEPT_FILES:
+        shutil.copyfile(run / name, part / name)
+        with open(part / name, "rb") as f:
+            os.fsync(f.fileno())
+    fsync_dir(part)
+    os.replace(part, kept)
+    fsync_dir(kept.parent)
+    print(f"kept {run} in {kept}", flush=True)
 
 
 def _finished(run: Path, steps: int) -> bool:
@@ -168,6 +202,32 @@ class Driver:
         print(f"  {time.perf_counter() - t0:.0f} s", flush=True)
         return _finished(run, steps)
 
+    def tokenizer(self, n: int) -> Path | None:
+        """The finished ``n``-scale tokenizer: the one kept in ``--tokenizers`` (checked against the budget's
+        tokenizer config, so a tokenizer of another recipe is refused, naming its file), else ``RUNS/tok_sN``
+        trained (one chunk) and, once finished, kept; None while it is not finished."""
+        plan = self.plan
+        kept = plan.kept_tokenizer(n)
+        if kept is not None and kept.is_dir():
+            from occtens.pretrained import CheckpointError
+            from occtens.tokenizer.scene import load_tokenizer
+
+            want = get_preset(self.args.preset, list(plan.tokenizer_overrides(n))).tokenizer
+            try:
+                load_tokenizer(kept, expected_config=want)  # also the weights against config.json's checksum
+            except (CheckpointError, OSError, ValueError) as e:
+                raise SystemExit(f"--tokenizers: {e}") from None
+            if missing := [f for f in KEPT_FILES if not (kept / f).is_file()]:
+                raise SystemExit(f"--tokenizers: {kept} lacks {', '.join(missing)}")
+            return kept
+        run = plan.tokenizer_run(n)
+        if not self.train("tokenizer", run, self.args.tokenizer_steps, plan.tokenizer_overrides(n), []):
+            return None
+        if kept is not None:
+            keep_tokenizer(run, kept)
+            return kept
+        return run
+
     def evaluate(self, row: str, name: str, index_path: str) -> None:
         """``NAME/forecast_ROW.json`` (+ ``planning_ROW.json``) of the row's world model, one generation per window."""
         import torch
@@ -191,8 +251,12 @@ class Driver:
         reports = evaluate(predictor, index, EvalOptions(tasks=tasks, windows=self.plan.windows.get(name)))
         print(f"{row} on {name} ({index_path}): {time.perf_counter() - t0:.0f} s", flush=True)
         folder.mkdir(parents=True, exist_ok=True)
+        # the weights checksum of the tokenizer the row was trained on (its run's record): rows that share a
+        # tokenizer show it, whichever --runs folder or machine trained them
+        tok_sha = json.loads((run / "run.json").read_text()).get("tokenizer", {}).get("weights_sha256")
         for task, rep in reports.items():
-            rep = {**rep, "data": index_path, "input": "ground truth", "row": row, "run": str(run)}
+            rep = {**rep, "data": index_path, "input": "ground truth", "row": row, "run": str(run),
+                   "tokenizer_sha256": tok_sha}
             write_report(folder / f"{task}_{row}.json", rep,
                          (forecast_markdown if task == "forecast" else planning_markdown)(rep))
 
@@ -202,7 +266,9 @@ class Driver:
             a, b = folder / f"{task}_{row}.json", folder / f"{task}_tens.json"
             prefix = "" if task == "forecast" else "planning_"
             out = folder / f"compare_{prefix}{row}_vs_tens.json"
-            if row != "tens" and a.is_file() and b.is_file() and not out.is_file():
+            # made again when a report is newer than it (a row measured again after a lost --runs)
+            if row != "tens" and a.is_file() and b.is_file() and (
+                    not out.is_file() or out.stat().st_mtime_ns < max(a.stat().st_mtime_ns, b.stat().st_mtime_ns)):
                 if occtens(["eval", "compare", str(a), str(b), "--out", str(out)]) != 0:
                     raise SystemExit(f"failed: occtens eval compare {a} {b}")
 
@@ -240,12 +306,12 @@ class Driver:
         # tokenizer begins: the paper's main comparison (TENS, NTP, non-decomposed, no pose) is done first
         for n in sorted(plan.scale_counts(), key=lambda n: n != ROW_SCALES["tens"]):
             rows = [r for r in plan.rows if ROW_SCALES[r] == n and not self.measured(r)]
-            if not rows or not self.train("tokenizer", plan.tokenizer_run(n), a.tokenizer_steps,
-                                          plan.tokenizer_overrides(n), []):
+            tokenizer = self.tokenizer(n) if rows else None
+            if tokenizer is None:
                 continue
             for row in rows:
                 if self.train("world", plan.world_run(row), a.world_steps, plan.world_overrides(row),
-                              ["--tokenizer", str(plan.tokenizer_run(n))]):
+                              ["--tokenizer", str(tokenizer)]):
                     for name, index in plan.vals.items():
                         self.evaluate(row, name, index)
         for name in plan.vals:
@@ -268,6 +334,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="a val set to measure every row on (repeatable; e.g. default=synth.json unseen=unseen.json)")
     ap.add_argument("--runs", required=True, help="folder of the training runs (outside the repository)")
     ap.add_argument("--out", required=True, help="folder of the reports, the latency figures and table.md")
+    ap.add_argument("--tokenizers", default=None, metavar="DIR",
+                    help="keep each finished tokenizer in DIR/tok_sN and use one found there (e.g. weights/ablation)")
     ap.add_argument("--preset", default="shipped", help="the recipe of every row (default: the shipped model's)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override one preset field for every row, training and latency (repeatable)")

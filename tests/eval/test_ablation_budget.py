@@ -109,9 +109,9 @@ def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
     reports), the table names every row, a second invocation does no new work, another budget is refused."""
     grid = get_preset("tiny").tokenizer.grid_spec()
     index = make_tiny_index(tmp_path / "data", grid, train_scenes=2, val_scenes=2, frames=8)
-    runs, out = tmp_path / "runs", tmp_path / "abl"
+    runs, out, kept = tmp_path / "runs", tmp_path / "abl", tmp_path / "kept"
     argv = ["--data", str(index), "--val", f"default={index}", "--val", f"unseen={index}", "--runs", str(runs),
-            "--out", str(out), "--preset", "tiny", "--tokenizer-steps", "2", "--world-steps=2",
+            "--out", str(out), "--tokenizers", str(kept), "--preset", "tiny", "--tokenizer-steps", "2", "--world-steps=2",
             "--rows", "tens,no-pose,scales2", "--scale-list", "2=1,4", "--threads", "1",
             "--train-arg=--no-tensorboard", "--latency-arg=--repeats", "--latency-arg=1", "--latency-arg=--warmup",
             "--latency-arg=0"]
@@ -126,6 +126,14 @@ def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
     assert order == sorted(order) and log.index("tens on default") < log.index("--out " + str(runs / "tok_s2"))
     assert sorted(p.name for p in runs.iterdir()) == ["tok_s2", "tok_s6", "world_no-pose", "world_scales2",
                                                       "world_tens"]
+    # each finished tokenizer kept whole, the world models trained on the kept copy (the reports name its checksum)
+    assert sorted(p.name for p in kept.iterdir()) == ["tok_s2", "tok_s6"]
+    for n in ("tok_s2", "tok_s6"):
+        assert sorted(p.name for p in (kept / n).iterdir()) == sorted(ablation.KEPT_FILES)
+        assert (kept / n / "model.safetensors").read_bytes() == (runs / n / "model.safetensors").read_bytes()
+    tok_sha = json.loads((runs / "world_tens" / "run.json").read_text())["tokenizer"]["weights_sha256"]
+    assert json.loads((out / "unseen" / "forecast_no-pose.json").read_text())["tokenizer_sha256"] == tok_sha
+    assert json.loads((out / "default" / "forecast_scales2.json").read_text())["tokenizer_sha256"] != tok_sha
     for name in ("default", "unseen"):
         have = sorted(p.name for p in (out / name).glob("*.json"))
         assert have == ["compare_no-pose_vs_tens.json", "compare_planning_scales2_vs_tens.json",
@@ -156,3 +164,18 @@ def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
     assert main(["eval", "table", "--ablation", str(out), "--out", str(out / "budget.json")]) == 1  # one of its inputs
     assert "budget.json" in capsys.readouterr().err
     assert json.loads((out / "budget.json").read_text())["world_steps"] == 2
+    # a row left unmeasured and --runs lost: its world model is trained again on the kept tokenizer, which
+    # is not trained again; a kept tokenizer of another recipe is refused, naming its file
+    (out / "unseen" / "forecast_no-pose.json").unlink()
+    assert ablation.main(argv) == 0
+    log = capsys.readouterr().out
+    assert "all done" in log and f"--out {runs / 'world_no-pose'} " in log and f"--out {runs / 'tok_s6'} " not in log
+    assert sorted(p.name for p in runs.iterdir()) == ["world_no-pose"]
+    assert json.loads((out / "unseen" / "forecast_no-pose.json").read_text())["tokenizer_sha256"] == tok_sha
+    assert (out / "unseen" / "compare_no-pose_vs_tens.json").stat().st_mtime_ns >= \
+        (out / "unseen" / "forecast_no-pose.json").stat().st_mtime_ns  # the comparison made again from it
+    (out / "unseen" / "forecast_no-pose.json").unlink()
+    shutil.rmtree(kept / "tok_s6")
+    shutil.copytree(kept / "tok_s2", kept / "tok_s6")
+    with pytest.raises(SystemExit, match=r"--tokenizers: .*tok_s6.*config\.json: saved tokenizer config differs"):
+        ablation.main(argv)
