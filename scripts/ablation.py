@@ -15,9 +15,13 @@ budget). Then, per val set ``NAME=INDEX``: ``OUT/NAME/forecast_ROW.json`` and ``
 their paired differences against TENS (``compare_ROW_vs_tens.json``, ``occtens eval compare``), the
 latency of every row in one pass on this machine (``OUT/latency/ROW.json``, ``occtens bench
 latency`` at the rows' sizes) and ``OUT/table.md`` (``occtens eval table --ablation OUT``).
+``--shipped weights/cpu`` adds the shipped model (trained elsewhere, at a larger budget) measured on the
+same windows: a separate line below the rows (``NAME/forecast_shipped.json`` ...), with its paired
+difference against TENS.
 
 Resumable in chunks: each invocation does what is not done yet, one tokenizer at a time (the TENS
-row's first, then each of its rows trained and measured before the next tokenizer begins), and stops
+row's first, then each of its rows trained and measured before the next tokenizer begins, the cheapest
+to measure first: :data:`MEASURE_ORDER`), and stops
 starting new work once ``--max-minutes`` are spent (a training stage gets the minutes left and
 resumes from its checkpoint next time); run the same command again until it prints "all done". A
 row whose reports are all in ``--out`` is not trained again: keep ``--out`` in the repository and
@@ -42,7 +46,7 @@ from typing import Any
 
 from occtens.cli import main as occtens
 from occtens.config import to_dict
-from occtens.eval.ablation import ROW_SCALES
+from occtens.eval.ablation import ROW_SCALES, SHIPPED
 from occtens.io import safe_component
 from occtens.presets import SCALE_LISTS, get_preset
 from occtens.runs import TokenizerRun
@@ -52,6 +56,9 @@ from occtens.runs import TokenizerRun
 ROWS = tuple(ROW_SCALES)
 WORLD_OVERRIDES: dict[str, tuple[str, ...]] = {"ntp": ("world.variant=ntp",),
                                                "nondecomposed": ("world.variant=nondecomposed",)}
+# the order of a tokenizer's rows: TENS first (the reference of every comparison), then the cheapest to measure:
+# no pose forecasts only, the non-decomposed layout runs longer than TENS, NTP (a forward per token) the longest
+MEASURE_ORDER = {"tens": 0, "no-pose": 1, "nondecomposed": 2, "ntp": 3}
 # what --tokenizers keeps of a finished tokenizer run: the model and motion tokenizer a world run reads
 # (occtens.train.world_stage.tokenizer_source), and the run's record and metrics (how it was trained)
 KEPT_FILES = (*TokenizerRun.MODEL_FILES, "motion_tokenizer.json", "run.json", "metrics.csv")
@@ -228,8 +235,9 @@ class Driver:
             return kept
         return run
 
-    def evaluate(self, row: str, name: str, index_path: str) -> None:
-        """``NAME/forecast_ROW.json`` (+ ``planning_ROW.json``) of the row's world model, one generation per window."""
+    def evaluate(self, row: str, name: str, index_path: str, run: Path | None = None) -> None:
+        """``NAME/forecast_ROW.json`` (+ ``planning_ROW.json``) of the row's world model (``run``: the model folder
+        of the shipped line, else the row's run), one generation per window."""
         import torch
 
         from occtens.data.index import SceneIndex
@@ -244,9 +252,10 @@ class Driver:
             return
         torch.set_num_threads(self.args.threads)
         index = SceneIndex.load(index_path)
-        run = self.plan.world_run(row)
+        run = self.plan.world_run(row) if run is None else run
         predictor = load_predictor(str(run), index.grid)
         predictor.name = f"ablation:{row}"
+        extra = self.shipped_record(predictor, run) if row == SHIPPED else {}
         t0 = time.perf_counter()
         reports = evaluate(predictor, index, EvalOptions(tasks=tasks, windows=self.plan.windows.get(name)))
         print(f"{row} on {name} ({index_path}): {time.perf_counter() - t0:.0f} s", flush=True)
@@ -256,9 +265,21 @@ class Driver:
         tok_sha = json.loads((run / "run.json").read_text()).get("tokenizer", {}).get("weights_sha256")
         for task, rep in reports.items():
             rep = {**rep, "data": index_path, "input": "ground truth", "row": row, "run": str(run),
-                   "tokenizer_sha256": tok_sha}
+                   "tokenizer_sha256": tok_sha, **extra}
             write_report(folder / f"{task}_{row}.json", rep,
                          (forecast_markdown if task == "forecast" else planning_markdown)(rep))
+
+    def shipped_record(self, predictor: Any, folder: Path) -> dict[str, Any]:
+        """What the shipped line's reports say of it: its budget (the step counts its MANIFEST.json records) and
+        whether it has the TENS row's sizes (world and tokenizer configs equal to the row's), so that the table
+        can give it the TENS row's latency."""
+        want = get_preset(self.args.preset, list(self.plan.world_overrides("tens")))
+        same = predictor.model.cfg == want.world and predictor.tokenizer.cfg == want.tokenizer
+        rec: dict[str, Any] = {"same_sizes_as_tens": bool(same)}
+        if (manifest := folder / "MANIFEST.json").is_file():
+            m = json.loads(manifest.read_text())
+            rec["budget"] = {"tokenizer_steps": m["tokenizer"]["steps"], "world_steps": m["world"]["steps"]}
+        return rec
 
     def compare(self, row: str, name: str) -> None:
         folder = self.plan.out / name
@@ -302,10 +323,15 @@ class Driver:
 
     def run(self) -> bool:
         plan, a = self.plan, self.args
+        if a.shipped:  # the shipped line first: it needs no training, only its measurement on the same windows
+            for name, index in plan.vals.items():
+                self.evaluate(SHIPPED, name, index, run=Path(a.shipped))
         # one tokenizer at a time, the TENS row's first, and its rows trained and measured before the next
-        # tokenizer begins: the paper's main comparison (TENS, NTP, non-decomposed, no pose) is done first
+        # tokenizer begins: the paper's main comparison (TENS, NTP, non-decomposed, no pose) is done first,
+        # in the order of MEASURE_ORDER so that a chunk finishes as many rows as it can
         for n in sorted(plan.scale_counts(), key=lambda n: n != ROW_SCALES["tens"]):
-            rows = [r for r in plan.rows if ROW_SCALES[r] == n and not self.measured(r)]
+            rows = sorted((r for r in plan.rows if ROW_SCALES[r] == n and not self.measured(r)),
+                          key=lambda r: MEASURE_ORDER.get(r, 0))
             tokenizer = self.tokenizer(n) if rows else None
             if tokenizer is None:
                 continue
@@ -315,9 +341,9 @@ class Driver:
                     for name, index in plan.vals.items():
                         self.evaluate(row, name, index)
         for name in plan.vals:
-            for row in plan.rows:
+            for row in [*plan.rows, *[SHIPPED] * bool(a.shipped)]:
                 self.compare(row, name)
-        measured = all(self.measured(r) for r in plan.rows)
+        measured = all(self.measured(r) for r in plan.rows) and (not a.shipped or self.measured(SHIPPED))
         if measured:
             self.latency()
         complete = measured and all((plan.out / "latency" / f"{r}.json").is_file() for r in plan.rows)
@@ -336,6 +362,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="folder of the reports, the latency figures and table.md")
     ap.add_argument("--tokenizers", default=None, metavar="DIR",
                     help="keep each finished tokenizer in DIR/tok_sN and use one found there (e.g. weights/ablation)")
+    ap.add_argument("--shipped", default=None, metavar="DIR",
+                    help="also measure this model (e.g. weights/cpu, trained at its own budget) on the same windows: "
+                         "a separate line of the table, with its paired difference against TENS")
     ap.add_argument("--preset", default="shipped", help="the recipe of every row (default: the shipped model's)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override one preset field for every row, training and latency (repeatable)")

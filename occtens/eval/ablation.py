@@ -8,6 +8,9 @@ Layout of the folder (``OUT``)::
     NAME/compare_ROW_vs_tens.json        the paired difference ROW - TENS (``occtens eval compare``)
     NAME/compare_planning_ROW_vs_tens.json
     latency/ROW.json                     ``occtens bench latency --json`` at the row's sizes, all in one pass
+    NAME/forecast_shipped.json           optional: the shipped model (its own, larger budget) on the same windows,
+    NAME/planning_shipped.json             a separate line below the rows (``scripts/ablation.py --shipped``),
+    NAME/compare_shipped_vs_tens.json      with its paired difference against TENS
 
 :func:`ablation_reports` reads and checks it (a report in the wrong row, reports of one set that
 differ in protocol or windows, a latency figure of another variant or scale count are refused,
@@ -29,6 +32,8 @@ __all__ = ["ROW_SCALES", "ablation_reports", "ablation_markdown_folder"]
 # the folder's row names -> the scale count of their tokenizer; "tens" is the 6-scale row (ABLATION_ROWS' labels)
 ROW_SCALES = {"tens": 6, "ntp": 6, "nondecomposed": 6, "no-pose": 6, "scales2": 2, "scales4": 4, "scales8": 8}
 BUDGET_FILE = "budget.json"
+# the optional line of a model trained elsewhere at its own budget (the shipped one), measured on the same windows
+SHIPPED = "shipped"
 
 
 def _check_latency(path: Path, row: str, lat: dict[str, Any], scale_lists: dict[str, Any]) -> None:
@@ -66,7 +71,8 @@ def ablation_reports(folder: str | Path) -> dict[str, Any]:
 
     for name in budget.get("val", {}):
         part: dict[str, dict[str, Any]] = {"forecast": {}, "planning": {}, "compare": {}, "compare_planning": {}}
-        for row in rows:
+        shipped = (folder / name / f"forecast_{SHIPPED}.json").is_file()  # the optional line: missing is no gap
+        for row in rows + [SHIPPED] * shipped:
             files = {"forecast": f"forecast_{row}", "planning": f"planning_{row}"}
             if row != "tens":
                 files.update(compare=f"compare_{row}_vs_tens", compare_planning=f"compare_planning_{row}_vs_tens")
@@ -93,8 +99,20 @@ def ablation_reports(folder: str | Path) -> dict[str, Any]:
     return out
 
 
-def _label(row: str) -> str:
+def _label(row: str, rep: dict[str, Any] | None = None) -> str:
+    if row == SHIPPED:
+        b = (rep or {}).get("budget") or {}
+        own = (f"tokenizer {b['tokenizer_steps']} steps, world model {b['world_steps']} steps"
+               if "tokenizer_steps" in b and "world_steps" in b else "its own budget")
+        return f"Shipped model (`{(rep or {}).get('run', '?')}`: {own}; not this budget)"
     return ABLATION_ROWS[row][0] if row != "tens" else "TENS (temporal next-scale, 6 scales)"
+
+
+def _shipped_latency(rep: dict[str, Any], latency: dict[str, Any]) -> str:
+    """The shipped line's latency: the TENS row's where the model has the TENS row's sizes (the report
+    says so: ``same_sizes_as_tens``), since latency depends on the sizes, not the weights."""
+    return f"{fmt(latency['tens']['total_s'], 2)} (= TENS)" if rep.get("same_sizes_as_tens") and "tens" in latency \
+        else "-"
 
 
 def _budget_line(b: dict[str, Any]) -> str:
@@ -115,9 +133,10 @@ def ablation_markdown_folder(reps: dict[str, Any]) -> str:
     desc = "; ".join(f"{n}: {next(iter(p['forecast'].values()))['num_windows']} windows" for n, p in sets.items())
     lines = [f"## Ablations ({first['protocol']} protocol, history {first['history']}, future {first['future']}; "
              f"{desc})", "", _budget_line(reps["budget"]), ""]
+    shipped = next((p["forecast"][SHIPPED] for p in sets.values() if SHIPPED in p["forecast"]), None)
     table = []
-    for row in rows:
-        r: dict[str, Any] = {"Method": _label(row)}
+    for row in rows + [SHIPPED] * (shipped is not None):
+        r: dict[str, Any] = {"Method": _label(row, shipped)}
         for n, p in sets.items():
             fc, pl = p["forecast"].get(row, {}), p["planning"].get(row, {})
             for h in heads:
@@ -125,7 +144,8 @@ def ablation_markdown_folder(reps: dict[str, Any]) -> str:
             r[f"{n} IoU avg"] = fmt(fc.get("iou_avg"), 1)
             r[f"{n} L2 avg (m)"] = cell(pl, "l2_at_avg", 2, COMPACT) if pl else "-"
         lat = reps["latency"].get(row)
-        r["Latency (s)"] = fmt(lat["total_s"], 2) if lat else "-"
+        r["Latency (s)"] = _shipped_latency(shipped, reps["latency"]) if row == SHIPPED else \
+            fmt(lat["total_s"], 2) if lat else "-"
         table.append(r)
     lines.append(rows_markdown(table).rstrip("\n"))
     lat = next(iter(reps["latency"].values()), None)
@@ -133,10 +153,10 @@ def ablation_markdown_folder(reps: dict[str, Any]) -> str:
                   f"{lat['future'] if lat else '?'}-frame forecast, median total seconds, "
                   f"{_latency_setting(lat) if lat else '-'}, every row in one pass."]
     diffs = []
-    for row in rows:
+    for row in rows + [SHIPPED] * (shipped is not None):
         if row == "tens":
             continue
-        d: dict[str, Any] = {"A - TENS": _label(row)}
+        d: dict[str, Any] = {"A - TENS": _label(row, shipped)}
         for n, p in sets.items():
             figs = (p["compare"].get(row) or {}).get("figures", {})
             for h in heads:

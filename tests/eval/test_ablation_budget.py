@@ -13,6 +13,7 @@ import pytest
 from occtens.cli import main
 from occtens.eval.ablation import ablation_markdown_folder, ablation_reports
 from occtens.eval.bootstrap import compare_reports
+from occtens.eval.tables import fmt
 from occtens.presets import get_preset
 
 REPO = Path(__file__).resolve().parents[2]
@@ -64,6 +65,30 @@ def test_the_folder_table_by_hand(tmp_path):
     assert ntp[0].endswith("| 4.1 [3.0–5.0] | 40.0 | - | - |")  # no latency file: "-"
     assert ntp[1] == "| NTP (next-token) | **-17.0** [-18.2, -15.0] |"  # the difference, bold: its CI excludes 0
     assert "shipped fp32, 2 threads, batch 1, cpu (AVX2), every row in one pass" in md
+
+
+def test_the_shipped_line_by_hand(tmp_path):
+    """The optional shipped line: below the rows with its own budget, the TENS row's latency where it has the
+    TENS row's sizes (else "-"), and its paired difference; reports of other windows are refused."""
+    out = _folder(tmp_path)
+    ship = {**_forecast("shipped", 27.0, 22.5, 39.1), "run": "weights/cpu", "same_sizes_as_tens": True,
+            "budget": {"tokenizer_steps": 15000, "world_steps": 1200}}
+    _write(out / "default" / "forecast_shipped.json", ship)
+    _write(out / "default" / "compare_shipped_vs_tens.json", {"num_windows": 10, "figures": {
+        "miou_1s": {"diff": 5.96, "ci": [-0.4, 11.2], "verdict": "no difference shown"}}})
+    reps = ablation_reports(out)
+    assert "default/forecast_shipped.json" not in reps["missing"] and "default/planning_shipped.json" in reps["missing"]
+    md = ablation_markdown_folder(reps).splitlines()
+    label = "Shipped model (`weights/cpu`: tokenizer 15000 steps, world model 1200 steps; not this budget)"
+    rows = [ln for ln in md if ln.startswith(f"| {label} |")]
+    assert rows[0] == f"| {label} | 27.0 [22.5–39.1] | 40.0 | - | 4.69 (= TENS) |"
+    assert rows[1] == f"| {label} | +6.0 [-0.4, +11.2] |"  # not bold: the CI holds zero
+    assert md.index(rows[0]) > next(i for i, ln in enumerate(md) if ln.startswith("| NTP"))  # below the rows
+    _write(out / "default" / "forecast_shipped.json", {**ship, "same_sizes_as_tens": False})
+    assert f"| {label} | 27.0 [22.5–39.1] | 40.0 | - | - |" in ablation_markdown_folder(ablation_reports(out))
+    _write(out / "default" / "forecast_shipped.json", {**ship, "num_windows": 9})
+    with pytest.raises(ValueError, match="shipped and tens differ in num_windows"):
+        ablation_reports(out)
 
 
 @pytest.mark.parametrize("case, match", [
@@ -121,6 +146,11 @@ def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
     assert ablation.main(argv) == 0
     log = capsys.readouterr().out
     assert log.rstrip().endswith(f"all done: {out / 'table.md'}")
+    # the shipped line added later (here the TENS row's own model): measured on the same windows, nothing trained,
+    # the budget unchanged
+    argv += ["--shipped", str(runs / "world_tens")]
+    assert ablation.main(argv) == 0
+    assert "--out" not in capsys.readouterr().out
     # the TENS row's tokenizer first, and its rows trained and measured before the next tokenizer begins
     order = [log.index(f"--out {runs / r} ") for r in ("tok_s6", "world_tens", "world_no-pose", "tok_s2")]
     assert order == sorted(order) and log.index("tens on default") < log.index("--out " + str(runs / "tok_s2"))
@@ -137,8 +167,15 @@ def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
     for name in ("default", "unseen"):
         have = sorted(p.name for p in (out / name).glob("*.json"))
         assert have == ["compare_no-pose_vs_tens.json", "compare_planning_scales2_vs_tens.json",
-                        "compare_scales2_vs_tens.json", "forecast_no-pose.json", "forecast_scales2.json",
-                        "forecast_tens.json", "planning_scales2.json", "planning_tens.json"]
+                        "compare_planning_shipped_vs_tens.json", "compare_scales2_vs_tens.json",
+                        "compare_shipped_vs_tens.json", "forecast_no-pose.json", "forecast_scales2.json",
+                        "forecast_shipped.json", "forecast_tens.json", "planning_scales2.json",
+                        "planning_shipped.json", "planning_tens.json"]
+        # the shipped line here is the TENS row's own model: the same forecasts, a paired difference of zero
+        shipped, tens = (json.loads((out / name / f"forecast_{r}.json").read_text()) for r in ("shipped", "tens"))
+        assert shipped["miou"] == tens["miou"] and shipped["same_sizes_as_tens"] is True and "budget" not in shipped
+        zero = json.loads((out / name / "compare_shipped_vs_tens.json").read_text())["figures"]["miou_1s"]
+        assert zero["diff"] == 0.0 and zero["verdict"] not in ("A above B", "A below B")
     a, b = (json.loads((out / "default" / f"forecast_{r}.json").read_text()) for r in ("scales2", "tens"))
     cmp = json.loads((out / "default" / "compare_scales2_vs_tens.json").read_text())
     again = compare_reports(a, b)
@@ -149,6 +186,9 @@ def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
     table = (out / "table.md").read_text()
     for label in ("TENS (temporal next-scale, 6 scales)", "No pose aggregation", "2 scales"):
         assert f"| {label} |" in table
+    tens_lat = fmt(json.loads((out / "latency" / "tens.json").read_text())["total_s"], 2)
+    line = next(ln for ln in table.splitlines() if ln.startswith(f"| Shipped model (`{runs / 'world_tens'}`: its own"))
+    assert line.endswith(f"| {tens_lat} (= TENS) |")
     stamp = (runs / "world_tens" / "model.safetensors").stat().st_mtime_ns
     assert ablation.main(argv) == 0  # everything is done: nothing is trained or measured again
     assert "all done" in capsys.readouterr().out
