@@ -47,9 +47,9 @@ from typing import Any
 from occtens.cli import main as occtens
 from occtens.config import to_dict
 from occtens.eval.ablation import ROW_SCALES, SHIPPED
-from occtens.io import safe_component
+from occtens.io import read_json, safe_component
 from occtens.presets import SCALE_LISTS, get_preset
-from occtens.runs import TokenizerRun
+from occtens.runs import TokenizerRun, WorldRun
 
 # the rows (and their tokenizers' scale counts): occtens.eval.ablation.ROW_SCALES, which the table reads too;
 # each row's own world-model overrides of the preset ("no-pose"'s come from the preset: no_pose_overrides)
@@ -219,13 +219,13 @@ class Driver:
             from occtens.pretrained import CheckpointError
             from occtens.tokenizer.scene import load_tokenizer
 
+            if missing := [f for f in KEPT_FILES if not (kept / f).is_file()]:
+                raise SystemExit(f"--tokenizers: {kept} lacks {', '.join(missing)}")
             want = get_preset(self.args.preset, list(plan.tokenizer_overrides(n))).tokenizer
             try:
                 load_tokenizer(kept, expected_config=want)  # also the weights against config.json's checksum
             except (CheckpointError, OSError, ValueError) as e:
                 raise SystemExit(f"--tokenizers: {e}") from None
-            if missing := [f for f in KEPT_FILES if not (kept / f).is_file()]:
-                raise SystemExit(f"--tokenizers: {kept} lacks {', '.join(missing)}")
             return kept
         run = plan.tokenizer_run(n)
         if not self.train("tokenizer", run, self.args.tokenizer_steps, plan.tokenizer_overrides(n), []):
@@ -262,7 +262,7 @@ class Driver:
         folder.mkdir(parents=True, exist_ok=True)
         # the weights checksum of the tokenizer the row was trained on (its run's record): rows that share a
         # tokenizer show it, whichever --runs folder or machine trained them
-        tok_sha = json.loads((run / "run.json").read_text()).get("tokenizer", {}).get("weights_sha256")
+        tok_sha = read_json(WorldRun(run).run_record, "run record").get("tokenizer", {}).get("weights_sha256")
         for task, rep in reports.items():
             rep = {**rep, "data": index_path, "input": "ground truth", "row": row, "run": str(run),
                    "tokenizer_sha256": tok_sha, **extra}
@@ -276,8 +276,7 @@ class Driver:
         want = get_preset(self.args.preset, list(self.plan.world_overrides("tens")))
         same = predictor.model.cfg == want.world and predictor.tokenizer.cfg == want.tokenizer
         rec: dict[str, Any] = {"same_sizes_as_tens": bool(same)}
-        if (manifest := folder / "MANIFEST.json").is_file():
-            m = json.loads(manifest.read_text())
+        if (m := WorldRun(folder).read_manifest()) is not None:
             rec["budget"] = {"tokenizer_steps": m["tokenizer"]["steps"], "world_steps": m["world"]["steps"]}
         return rec
 

@@ -134,8 +134,9 @@ def ablation_markdown_folder(reps: dict[str, Any]) -> str:
     lines = [f"## Ablations ({first['protocol']} protocol, history {first['history']}, future {first['future']}; "
              f"{desc})", "", _budget_line(reps["budget"]), ""]
     shipped = next((p["forecast"][SHIPPED] for p in sets.values() if SHIPPED in p["forecast"]), None)
+    rows += [SHIPPED] * (shipped is not None)  # the shipped line below the rows, in both tables
     table = []
-    for row in rows + [SHIPPED] * (shipped is not None):
+    for row in rows:
         r: dict[str, Any] = {"Method": _label(row, shipped)}
         for n, p in sets.items():
             fc, pl = p["forecast"].get(row, {}), p["planning"].get(row, {})
@@ -153,7 +154,7 @@ def ablation_markdown_folder(reps: dict[str, Any]) -> str:
                   f"{lat['future'] if lat else '?'}-frame forecast, median total seconds, "
                   f"{_latency_setting(lat) if lat else '-'}, every row in one pass."]
     diffs = []
-    for row in rows + [SHIPPED] * (shipped is not None):
+    for row in rows:
         if row == "tens":
             continue
         d: dict[str, Any] = {"A - TENS": _label(row, shipped)}
