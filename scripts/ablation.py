@@ -150,23 +150,19 @@ def _tasks(row: str) -> tuple[str, ...]:
 
 
 def keep_tokenizer(run: Path, kept: Path) -> None:
-    """Copy the finished tokenizer ``run``'s :data:`KEPT_FILES` to ``kept`` whole or not at all: into a
-    sibling folder, each file fsynced, then renamed into place (a copy cut short leaves no ``kept``)."""
-    from occtens.io import fsync_dir
+    """Copy the finished tokenizer ``run``'s :data:`KEPT_FILES` to ``kept`` whole or not at all, through
+    :func:`occtens.io.replace_folder` (a copy cut short leaves ``kept`` as it was), each file fsynced."""
+    from occtens.io import fsync_dir, replace_folder
 
     missing = [n for n in KEPT_FILES if not (run / n).is_file()]
     if missing:
         raise SystemExit(f"{run}: a finished tokenizer run without {', '.join(missing)}")
-    part = kept.with_name(f".{kept.name}.partial")
-    shutil.rmtree(part, ignore_errors=True)
-    part.mkdir(parents=True)
-    for name in KEPT_FILES:
-        shutil.copyfile(run / name, part / name)
-        with open(part / name, "rb") as f:
-            os.fsync(f.fileno())
-    fsync_dir(part)
-    os.replace(part, kept)
-    fsync_dir(kept.parent)
+    with replace_folder(kept, "ablation") as part:
+        for name in KEPT_FILES:
+            shutil.copyfile(run / name, part / name)
+            with open(part / name, "rb") as f:
+                os.fsync(f.fileno())
+        fsync_dir(part)
     print(f"kept {run} in {kept}", flush=True)
 
 

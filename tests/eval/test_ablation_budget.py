@@ -14,6 +14,7 @@ from occtens.cli import main
 from occtens.eval.ablation import ablation_markdown_folder, ablation_reports
 from occtens.eval.bootstrap import compare_reports
 from occtens.eval.tables import fmt
+from occtens.io import OUTPUT_MARKER, output_marker
 from occtens.presets import get_preset
 
 REPO = Path(__file__).resolve().parents[2]
@@ -159,7 +160,8 @@ def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
     # each finished tokenizer kept whole, the world models trained on the kept copy (the reports name its checksum)
     assert sorted(p.name for p in kept.iterdir()) == ["tok_s2", "tok_s6"]
     for n in ("tok_s2", "tok_s6"):
-        assert sorted(p.name for p in (kept / n).iterdir()) == sorted(ablation.KEPT_FILES)
+        assert sorted(p.name for p in (kept / n).iterdir()) == sorted([*ablation.KEPT_FILES, OUTPUT_MARKER])
+        assert output_marker(kept / n) == "ablation"  # written through replace_folder, so marked as an output
         assert (kept / n / "model.safetensors").read_bytes() == (runs / n / "model.safetensors").read_bytes()
     tok_sha = json.loads((runs / "world_tens" / "run.json").read_text())["tokenizer"]["weights_sha256"]
     assert json.loads((out / "unseen" / "forecast_no-pose.json").read_text())["tokenizer_sha256"] == tok_sha
