@@ -17,7 +17,8 @@ latency of every row in one pass on this machine (``OUT/latency/ROW.json``, ``oc
 latency`` at the rows' sizes) and ``OUT/table.md`` (``occtens eval table --ablation OUT``).
 ``--shipped weights/cpu`` adds the shipped model (trained elsewhere, at a larger budget) measured on the
 same windows: a separate line below the rows (``NAME/forecast_shipped.json`` ...), with its paired
-difference against TENS.
+difference against TENS; ``--baselines`` adds copy-last and constant velocity (``ego-warp-cv`` forecasts,
+``cv-planner`` plans: :data:`occtens.eval.ablation.BASELINE_LINES`) on the same windows, the physics a row must beat.
 
 Resumable in chunks: each invocation does what is not done yet, one tokenizer at a time (the TENS
 row's first, then each of its rows trained and measured before the next tokenizer begins, the cheapest
@@ -46,7 +47,7 @@ from typing import Any
 
 from occtens.cli import main as occtens
 from occtens.config import to_dict
-from occtens.eval.ablation import ROW_SCALES, SHIPPED
+from occtens.eval.ablation import BASELINE_LINES, ROW_SCALES, SHIPPED, line_tasks
 from occtens.io import read_json, safe_component
 from occtens.presets import SCALE_LISTS, get_preset
 from occtens.runs import TokenizerRun, WorldRun
@@ -144,11 +145,6 @@ class Plan:
                 "val": self.vals, "windows": self.windows}
 
 
-def _tasks(row: str) -> tuple[str, ...]:
-    """The row's reports: the no-pose row has no pose token to plan with, so it forecasts only."""
-    return ("forecast",) if row == "no-pose" else ("forecast", "planning")
-
-
 def keep_tokenizer(run: Path, kept: Path) -> None:
     """Copy the finished tokenizer ``run``'s :data:`KEPT_FILES` to ``kept`` whole or not at all, through
     :func:`occtens.io.replace_folder` (a copy cut short leaves ``kept`` as it was), each file fsynced."""
@@ -233,7 +229,8 @@ class Driver:
 
     def evaluate(self, row: str, name: str, index_path: str, run: Path | None = None) -> None:
         """``NAME/forecast_ROW.json`` (+ ``planning_ROW.json``) of the row's world model (``run``: the model folder
-        of the shipped line, else the row's run), one generation per window."""
+        of the shipped line, else the row's run), one generation per window; a baseline line's reports, each of
+        its own baseline (:data:`BASELINE_LINES`)."""
         import torch
 
         from occtens.data.index import SceneIndex
@@ -243,11 +240,30 @@ class Driver:
         from occtens.eval.tables import forecast_markdown, planning_markdown
 
         folder = self.plan.out / name
-        tasks = _tasks(row)
+        tasks = line_tasks(row)
         if self.reported(row, name) or self.out_of_time():
             return
         torch.set_num_threads(self.args.threads)
         index = SceneIndex.load(index_path)
+        if row in BASELINE_LINES:
+            from dataclasses import replace
+
+            from occtens.eval.api import window_config
+
+            folder.mkdir(parents=True, exist_ok=True)
+            world = get_preset(self.args.preset, list(self.args.overrides)).world  # the rows' window, not 4 + 6
+            for task, baseline in BASELINE_LINES[row].items():
+                t0 = time.perf_counter()
+                predictor = load_predictor(baseline, index.grid)
+                cfg = replace(window_config(predictor, index), history=world.history, future=world.future)
+                rep = evaluate(predictor, index, EvalOptions(tasks=(task,), windows=self.plan.windows.get(name),
+                                                             config=cfg.validate()))[task]
+                print(f"{baseline} ({row}) {task} on {name} ({index_path}): {time.perf_counter() - t0:.0f} s",
+                      flush=True)
+                rep = {**rep, "data": index_path, "input": "ground truth", "row": row}
+                write_report(folder / f"{task}_{row}.json", rep,
+                             (forecast_markdown if task == "forecast" else planning_markdown)(rep))
+            return
         run = self.plan.world_run(row) if run is None else run
         predictor = load_predictor(str(run), index.grid)
         predictor.name = f"ablation:{row}"
@@ -309,7 +325,7 @@ class Driver:
 
     def reported(self, row: str, name: str) -> bool:
         """Whether the row's reports on val set ``name`` are in ``--out``."""
-        return all((self.plan.out / name / f"{t}_{row}.json").is_file() for t in _tasks(row))
+        return all((self.plan.out / name / f"{t}_{row}.json").is_file() for t in line_tasks(row))
 
     def measured(self, row: str) -> bool:
         """Whether every report of the row is in ``--out``: then it is neither trained nor measured again, so
@@ -318,9 +334,11 @@ class Driver:
 
     def run(self) -> bool:
         plan, a = self.plan, self.args
-        if a.shipped:  # the shipped line first: it needs no training, only its measurement on the same windows
-            for name, index in plan.vals.items():
-                self.evaluate(SHIPPED, name, index, run=Path(a.shipped))
+        extras = [*[SHIPPED] * bool(a.shipped), *list(BASELINE_LINES) * a.baselines]
+        # the lines below the rows first: they need no training, only their measurement on the same windows
+        for name, index in plan.vals.items():
+            for line in extras:
+                self.evaluate(line, name, index, run=Path(a.shipped) if line == SHIPPED else None)
         # one tokenizer at a time, the TENS row's first, and its rows trained and measured before the next
         # tokenizer begins: the paper's main comparison (TENS, NTP, non-decomposed, no pose) is done first,
         # in the order of MEASURE_ORDER so that a chunk finishes as many rows as it can
@@ -336,9 +354,9 @@ class Driver:
                     for name, index in plan.vals.items():
                         self.evaluate(row, name, index)
         for name in plan.vals:
-            for row in [*plan.rows, *[SHIPPED] * bool(a.shipped)]:
+            for row in [*plan.rows, *extras]:
                 self.compare(row, name)
-        measured = all(self.measured(r) for r in plan.rows) and (not a.shipped or self.measured(SHIPPED))
+        measured = all(self.measured(r) for r in [*plan.rows, *extras])
         if measured:
             self.latency()
         complete = measured and all((plan.out / "latency" / f"{r}.json").is_file() for r in plan.rows)
@@ -360,6 +378,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shipped", default=None, metavar="DIR",
                     help="also measure this model (e.g. weights/cpu, trained at its own budget) on the same windows: "
                          "a separate line of the table, with its paired difference against TENS")
+    ap.add_argument("--baselines", action="store_true",
+                    help="also measure the baselines on the same windows: copy-last, and constant velocity "
+                         "(ego-warp-cv forecasts, cv-planner plans), lines below the rows with their paired "
+                         "differences against TENS")
     ap.add_argument("--preset", default="shipped", help="the recipe of every row (default: the shipped model's)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override one preset field for every row, training and latency (repeatable)")

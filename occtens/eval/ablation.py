@@ -11,6 +11,9 @@ Layout of the folder (``OUT``)::
     NAME/forecast_shipped.json           optional: the shipped model (its own, larger budget) on the same windows,
     NAME/planning_shipped.json             a separate line below the rows (``scripts/ablation.py --shipped``),
     NAME/compare_shipped_vs_tens.json      with its paired difference against TENS
+    NAME/forecast_LINE.json              optional: the baselines on the same windows (``--baselines``), LINE one of
+    NAME/planning_cv.json                  :data:`BASELINE_LINES` (copy-last; cv: ego-warp-cv and cv-planner), with
+    NAME/compare_LINE_vs_tens.json         their paired differences against TENS
 
 :func:`ablation_reports` reads and checks it (a report in the wrong row, reports of one set that
 differ in protocol or windows, a latency figure of another variant or scale count are refused,
@@ -27,13 +30,30 @@ from typing import Any
 from occtens.eval.tables import ABLATION_ROWS, COMPACT, _check_protocol, _heads, _latency_setting, cell, \
     difference_cell, fmt, read_report, rows_markdown
 
-__all__ = ["ROW_SCALES", "ablation_reports", "ablation_markdown_folder"]
+__all__ = ["BASELINE_LINES", "ROW_SCALES", "SHIPPED", "ablation_markdown_folder", "ablation_reports", "line_tasks"]
 
 # the folder's row names -> the scale count of their tokenizer; "tens" is the 6-scale row (ABLATION_ROWS' labels)
 ROW_SCALES = {"tens": 6, "ntp": 6, "nondecomposed": 6, "no-pose": 6, "scales2": 2, "scales4": 4, "scales8": 8}
 BUDGET_FILE = "budget.json"
 # the optional line of a model trained elsewhere at its own budget (the shipped one), measured on the same windows
 SHIPPED = "shipped"
+# the optional baseline lines, measured on the same windows (scripts/ablation.py --baselines): the line's file name ->
+# {task: the baseline predictor (occtens.eval.baselines) whose report it is}. "cv" is constant-velocity physics:
+# the last frame warped along the constant-velocity ego motion, and that same trajectory as the plan
+BASELINE_LINES: dict[str, dict[str, str]] = {"copy-last": {"forecast": "copy-last"},
+                                             "cv": {"forecast": "ego-warp-cv", "planning": "cv-planner"}}
+# the lines below the rows, in the table's order: each is optional, and where it is there, a missing file is a gap
+EXTRA_LINES = (SHIPPED, *BASELINE_LINES)
+BASELINE_LABELS = {"copy-last": "copy-last (baseline: the last frame held)",
+                   "cv": "ego-warp-cv / cv-planner (baseline: constant velocity)"}
+
+
+def line_tasks(row: str) -> tuple[str, ...]:
+    """The reports a row or line has: the no-pose row forecasts only (no pose token to plan with), a baseline line
+    has its :data:`BASELINE_LINES` tasks, every other row both."""
+    if row in BASELINE_LINES:
+        return tuple(BASELINE_LINES[row])
+    return ("forecast",) if row == "no-pose" else ("forecast", "planning")
 
 
 def _check_latency(path: Path, row: str, lat: dict[str, Any], scale_lists: dict[str, Any]) -> None:
@@ -67,18 +87,23 @@ def ablation_reports(folder: str | Path) -> dict[str, Any]:
         rep = read_report(path)
         if "row" in rep and rep["row"] != row:
             raise ValueError(f"{path}: the report of row {rep['row']!r}, its file names row {row!r}")
+        task = rel.rsplit("/", 1)[-1].split("_", 1)[0]
+        if row in BASELINE_LINES and task in BASELINE_LINES[row] and rep.get("predictor") != BASELINE_LINES[row][task]:
+            raise ValueError(f"{path}: the {task} report of {rep.get('predictor')!r}; line {row!r} is "
+                             f"{BASELINE_LINES[row][task]!r}'s")
         return rep
 
     for name in budget.get("val", {}):
         part: dict[str, dict[str, Any]] = {"forecast": {}, "planning": {}, "compare": {}, "compare_planning": {}}
-        shipped = (folder / name / f"forecast_{SHIPPED}.json").is_file()  # the optional line: missing is no gap
-        for row in rows + [SHIPPED] * shipped:
+        # the optional lines: one that is not there is no gap (its first report names it)
+        extras = [x for x in EXTRA_LINES if (folder / name / f"{line_tasks(x)[0]}_{x}.json").is_file()]
+        for row in rows + extras:
             files = {"forecast": f"forecast_{row}", "planning": f"planning_{row}"}
             if row != "tens":
                 files.update(compare=f"compare_{row}_vs_tens", compare_planning=f"compare_planning_{row}_vs_tens")
             for kind, stem in files.items():
-                if kind.endswith("planning") and row == "no-pose":
-                    continue  # forecasting only
+                if ("planning" if kind.endswith("planning") else "forecast") not in line_tasks(row):
+                    continue  # the no-pose row and copy-last forecast only
                 if (rep := read(f"{name}/{stem}.json", row)) is not None:
                     part[kind][row] = rep
         for kind in ("forecast", "planning"):
@@ -105,6 +130,8 @@ def _label(row: str, rep: dict[str, Any] | None = None) -> str:
         own = (f"tokenizer {b['tokenizer_steps']} steps, world model {b['world_steps']} steps"
                if "tokenizer_steps" in b and "world_steps" in b else "its own budget")
         return f"Shipped model (`{(rep or {}).get('run', '?')}`: {own}; not this budget)"
+    if row in BASELINE_LABELS:
+        return BASELINE_LABELS[row]
     return ABLATION_ROWS[row][0] if row != "tens" else "TENS (temporal next-scale, 6 scales)"
 
 
@@ -130,11 +157,11 @@ def ablation_markdown_folder(reps: dict[str, Any]) -> str:
     first = next(iter(next(iter(sets.values()))["forecast"].values()))
     heads = _heads(first)
     rows = [r for r in ROW_SCALES if any(r in p["forecast"] for p in sets.values()) or r in reps["latency"]]
+    rows += [x for x in EXTRA_LINES if any(x in p[line_tasks(x)[0]] for p in sets.values())]  # below, in order
     desc = "; ".join(f"{n}: {next(iter(p['forecast'].values()))['num_windows']} windows" for n, p in sets.items())
     lines = [f"## Ablations ({first['protocol']} protocol, history {first['history']}, future {first['future']}; "
              f"{desc})", "", _budget_line(reps["budget"]), ""]
     shipped = next((p["forecast"][SHIPPED] for p in sets.values() if SHIPPED in p["forecast"]), None)
-    rows += [SHIPPED] * (shipped is not None)  # the shipped line below the rows, in both tables
     table = []
     for row in rows:
         r: dict[str, Any] = {"Method": _label(row, shipped)}
@@ -142,7 +169,7 @@ def ablation_markdown_folder(reps: dict[str, Any]) -> str:
             fc, pl = p["forecast"].get(row, {}), p["planning"].get(row, {})
             for h in heads:
                 r[f"{n} mIoU {h}"] = cell(fc, f"miou_{h}", 1, COMPACT)
-            r[f"{n} IoU avg"] = fmt(fc.get("iou_avg"), 1)
+            r[f"{n} IoU avg"] = fmt(fc.get("iou_avg"), 1) if fc else "-"
             r[f"{n} L2 avg (m)"] = cell(pl, "l2_at_avg", 2, COMPACT) if pl else "-"
         lat = reps["latency"].get(row)
         r["Latency (s)"] = _shipped_latency(shipped, reps["latency"]) if row == SHIPPED else \
@@ -153,17 +180,25 @@ def ablation_markdown_folder(reps: dict[str, Any]) -> str:
     lines += ["", f"`x [lo{COMPACT}hi]`: the figure and its 95 % scene-bootstrap interval. Latency: the "
                   f"{lat['future'] if lat else '?'}-frame forecast, median total seconds, "
                   f"{_latency_setting(lat) if lat else '-'}, every row in one pass."]
-    diffs = []
+    diffs, l2 = [], []
     for row in rows:
         if row == "tens":
             continue
         d: dict[str, Any] = {"A - TENS": _label(row, shipped)}
+        e: dict[str, Any] = {"A - TENS": d["A - TENS"]}
         for n, p in sets.items():
             figs = (p["compare"].get(row) or {}).get("figures", {})
             for h in heads:
                 d[f"{n} {h}"] = difference_cell(figs.get(f"miou_{h}"))
+            e[f"{n} L2 avg"] = difference_cell((p["compare_planning"].get(row) or {}).get("figures", {})
+                                               .get("l2_at_avg"), 2)
         diffs.append(d)
+        if "planning" in line_tasks(row):
+            l2.append(e)
     if diffs:
         lines += ["", "Paired differences against TENS, mIoU (bold: the 95 % CI excludes zero):", "",
                   rows_markdown(diffs).rstrip("\n")]
+    if any(v != "-" for e in l2 for k, v in e.items() if k != "A - TENS"):
+        lines += ["", "Paired differences against TENS, planning L2 averaged over 1 / 2 / 3 s, m (above zero: farther "
+                      "from the driven trajectory than TENS):", "", rows_markdown(l2).rstrip("\n")]
     return "\n".join(lines) + "\n"

@@ -92,6 +92,40 @@ def test_the_shipped_line_by_hand(tmp_path):
         ablation_reports(out)
 
 
+def test_the_baseline_lines_by_hand(tmp_path):
+    """The optional baseline lines: below the rows, copy-last with forecasts only (its L2 "-", no planning
+    difference), constant velocity with both and its planning difference; a line's report of another
+    predictor is refused, and a line with one report missing is a gap ("missing")."""
+    out = _folder(tmp_path)
+    _write(out / "default" / "forecast_copy-last.json", {**_forecast("copy-last", 13.6, 12.5, 24.8),
+                                                         "predictor": "copy-last"})
+    _write(out / "default" / "forecast_cv.json", {**_forecast("cv", 20.8, 17.4, 33.3), "predictor": "ego-warp-cv"})
+    _write(out / "default" / "planning_cv.json", {"row": "cv", "predictor": "cv-planner", "l2_at_avg": 2.72,
+                                                  "ci": {"l2_at_avg": [2.1, 3.4]}})
+    for line, d, lo, hi in (("copy-last", -7.4, -8.0, -6.9), ("cv", -0.2, -0.9, 0.4)):
+        _write(out / "default" / f"compare_{line}_vs_tens.json", {"num_windows": 10, "figures": {
+            "miou_1s": {"diff": d, "ci": [lo, hi], "verdict": "A below B" if hi < 0 else "no difference shown"}}})
+    _write(out / "default" / "compare_planning_cv_vs_tens.json", {"num_windows": 10, "figures": {
+        "l2_at_avg": {"diff": 0.8, "ci": [0.5, 1.1], "verdict": "A above B"}}})
+    reps = ablation_reports(out)
+    assert not [m for m in reps["missing"] if "copy-last" in m or "_cv" in m]
+    md = ablation_markdown_folder(reps).splitlines()
+    copy, cv = "copy-last (baseline: the last frame held)", "ego-warp-cv / cv-planner (baseline: constant velocity)"
+    assert [ln for ln in md if ln.startswith(f"| {copy} |")] == [f"| {copy} | 13.6 [12.5–24.8] | 40.0 | - | - |",
+                                                                 f"| {copy} | **-7.4** [-8.0, -6.9] |"]
+    assert [ln for ln in md if ln.startswith(f"| {cv} |")] == [f"| {cv} | 20.8 [17.4–33.3] | 40.0 | 2.72 [2.10–3.40] | - |",
+                                                               f"| {cv} | -0.2 [-0.9, +0.4] |",
+                                                               f"| {cv} | **+0.80** [+0.50, +1.10] |"]
+    assert md.index(f"| {copy} | 13.6 [12.5–24.8] | 40.0 | - | - |") > \
+        next(i for i, ln in enumerate(md) if ln.startswith("| NTP"))
+    (out / "default" / "planning_cv.json").unlink()
+    assert "default/planning_cv.json" in ablation_reports(out)["missing"]
+    _write(out / "default" / "forecast_cv.json", {**_forecast("cv", 20.8, 17.4, 33.3), "predictor": "copy-last"})
+    with pytest.raises(ValueError, match=r"forecast_cv\.json: the forecast report of 'copy-last'; line 'cv' is "
+                                         "'ego-warp-cv'"):
+        ablation_reports(out)
+
+
 @pytest.mark.parametrize("case, match", [
     ("wrong-row", "the report of row 'ntp', its file names row 'tens'"),
     ("latency", "latency of variant 'ntp' with scales"),
@@ -147,9 +181,9 @@ def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
     assert ablation.main(argv) == 0
     log = capsys.readouterr().out
     assert log.rstrip().endswith(f"all done: {out / 'table.md'}")
-    # the shipped line added later (here the TENS row's own model): measured on the same windows, nothing trained,
-    # the budget unchanged
-    argv += ["--shipped", str(runs / "world_tens")]
+    # the shipped line (here the TENS row's own model) and the baselines added later: measured on the same
+    # windows, nothing trained, the budget unchanged
+    argv += ["--shipped", str(runs / "world_tens"), "--baselines"]
     assert ablation.main(argv) == 0
     assert "--out" not in capsys.readouterr().out
     # the TENS row's tokenizer first, and its rows trained and measured before the next tokenizer begins
@@ -168,16 +202,28 @@ def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
     assert json.loads((out / "default" / "forecast_scales2.json").read_text())["tokenizer_sha256"] != tok_sha
     for name in ("default", "unseen"):
         have = sorted(p.name for p in (out / name).glob("*.json"))
-        assert have == ["compare_no-pose_vs_tens.json", "compare_planning_scales2_vs_tens.json",
+        assert have == ["compare_copy-last_vs_tens.json", "compare_cv_vs_tens.json", "compare_no-pose_vs_tens.json",
+                        "compare_planning_cv_vs_tens.json", "compare_planning_scales2_vs_tens.json",
                         "compare_planning_shipped_vs_tens.json", "compare_scales2_vs_tens.json",
-                        "compare_shipped_vs_tens.json", "forecast_no-pose.json", "forecast_scales2.json",
-                        "forecast_shipped.json", "forecast_tens.json", "planning_scales2.json",
-                        "planning_shipped.json", "planning_tens.json"]
+                        "compare_shipped_vs_tens.json", "forecast_copy-last.json", "forecast_cv.json",
+                        "forecast_no-pose.json", "forecast_scales2.json", "forecast_shipped.json",
+                        "forecast_tens.json", "planning_cv.json", "planning_scales2.json", "planning_shipped.json",
+                        "planning_tens.json"]
         # the shipped line here is the TENS row's own model: the same forecasts, a paired difference of zero
         shipped, tens = (json.loads((out / name / f"forecast_{r}.json").read_text()) for r in ("shipped", "tens"))
         assert shipped["miou"] == tens["miou"] and shipped["same_sizes_as_tens"] is True and "budget" not in shipped
         zero = json.loads((out / name / "compare_shipped_vs_tens.json").read_text())["figures"]["miou_1s"]
         assert zero["diff"] == 0.0 and zero["verdict"] not in ("A above B", "A below B")
+    # the baselines' reports are `occtens eval forecast|planning --predictor NAME` on the rows' window
+    world = get_preset("tiny").world
+    for task, line, name in (("forecast", "cv", "ego-warp-cv"), ("forecast", "copy-last", "copy-last"),
+                             ("planning", "cv", "cv-planner")):
+        assert main(["eval", task, "--data", str(index), "--predictor", name, "--history", str(world.history),
+                     "--future", str(world.future), "--no-progress", "--out", str(tmp_path / f"{task}_{name}.json")]) == 0
+        direct = json.loads((tmp_path / f"{task}_{name}.json").read_text())
+        rep = json.loads((out / "default" / f"{task}_{line}.json").read_text())
+        key = "miou" if task == "forecast" else "l2_at"
+        assert rep["predictor"] == name and rep["history"] == world.history and rep[key] == direct[key]
     a, b = (json.loads((out / "default" / f"forecast_{r}.json").read_text()) for r in ("scales2", "tens"))
     cmp = json.loads((out / "default" / "compare_scales2_vs_tens.json").read_text())
     again = compare_reports(a, b)
@@ -186,7 +232,8 @@ def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
     assert lat["scales"] == [1, 4] and lat["variant"] == "tens"
     assert json.loads((out / "latency" / "no-pose.json").read_text())["variant"] == "tens+no-pose"
     table = (out / "table.md").read_text()
-    for label in ("TENS (temporal next-scale, 6 scales)", "No pose aggregation", "2 scales"):
+    for label in ("TENS (temporal next-scale, 6 scales)", "No pose aggregation", "2 scales",
+                  "copy-last (baseline: the last frame held)", "ego-warp-cv / cv-planner (baseline: constant velocity)"):
         assert f"| {label} |" in table
     tens_lat = fmt(json.loads((out / "latency" / "tens.json").read_text())["total_s"], 2)
     line = next(ln for ln in table.splitlines() if ln.startswith(f"| Shipped model (`{runs / 'world_tens'}`: its own"))
