@@ -145,6 +145,16 @@ class Plan:
                 "val": self.vals, "windows": self.windows}
 
 
+def _write_report(folder: Path, row: str, task: str, rep: dict[str, Any]) -> None:
+    """``folder/TASK_ROW.json`` and its markdown: one report of a row or line, marked with its row (which the table
+    checks against the file name) and its input (the ground-truth history)."""
+    from occtens.eval.cli import write_report
+    from occtens.eval.tables import forecast_markdown, planning_markdown
+
+    rep = {**rep, "input": "ground truth", "row": row}
+    write_report(folder / f"{task}_{row}.json", rep, (forecast_markdown if task == "forecast" else planning_markdown)(rep))
+
+
 def keep_tokenizer(run: Path, kept: Path) -> None:
     """Copy the finished tokenizer ``run``'s :data:`KEPT_FILES` to ``kept`` whole or not at all, through
     :func:`occtens.io.replace_folder` (a copy cut short leaves ``kept`` as it was), each file fsynced."""
@@ -235,9 +245,7 @@ class Driver:
 
         from occtens.data.index import SceneIndex
         from occtens.eval.api import EvalOptions, evaluate
-        from occtens.eval.cli import write_report
         from occtens.eval.predictors import load_predictor
-        from occtens.eval.tables import forecast_markdown, planning_markdown
 
         folder = self.plan.out / name
         tasks = line_tasks(row)
@@ -260,9 +268,7 @@ class Driver:
                                                              config=cfg.validate()))[task]
                 print(f"{baseline} ({row}) {task} on {name} ({index_path}): {time.perf_counter() - t0:.0f} s",
                       flush=True)
-                rep = {**rep, "data": index_path, "input": "ground truth", "row": row}
-                write_report(folder / f"{task}_{row}.json", rep,
-                             (forecast_markdown if task == "forecast" else planning_markdown)(rep))
+                _write_report(folder, row, task, {**rep, "data": index_path})
             return
         run = self.plan.world_run(row) if run is None else run
         predictor = load_predictor(str(run), index.grid)
@@ -276,10 +282,8 @@ class Driver:
         # tokenizer show it, whichever --runs folder or machine trained them
         tok_sha = read_json(WorldRun(run).run_record, "run record").get("tokenizer", {}).get("weights_sha256")
         for task, rep in reports.items():
-            rep = {**rep, "data": index_path, "input": "ground truth", "row": row, "run": str(run),
-                   "tokenizer_sha256": tok_sha, **extra}
-            write_report(folder / f"{task}_{row}.json", rep,
-                         (forecast_markdown if task == "forecast" else planning_markdown)(rep))
+            _write_report(folder, row, task, {**rep, "data": index_path, "run": str(run), "tokenizer_sha256": tok_sha,
+                                              **extra})
 
     def shipped_record(self, predictor: Any, folder: Path) -> dict[str, Any]:
         """What the shipped line's reports say of it: its budget (the step counts its MANIFEST.json records) and

@@ -79,7 +79,7 @@ def ablation_reports(folder: str | Path) -> dict[str, Any]:
     rows = [r for r in budget.get("rows", {}) if r in ROW_SCALES]
     out: dict[str, Any] = {"budget": budget, "sets": {}, "latency": {}, "missing": []}
 
-    def read(rel: str, row: str) -> dict[str, Any] | None:
+    def read(rel: str, row: str, task: str | None = None) -> dict[str, Any] | None:
         path = folder / rel
         if not path.is_file():
             out["missing"].append(rel)
@@ -87,7 +87,6 @@ def ablation_reports(folder: str | Path) -> dict[str, Any]:
         rep = read_report(path)
         if "row" in rep and rep["row"] != row:
             raise ValueError(f"{path}: the report of row {rep['row']!r}, its file names row {row!r}")
-        task = rel.rsplit("/", 1)[-1].split("_", 1)[0]
         if row in BASELINE_LINES and task in BASELINE_LINES[row] and rep.get("predictor") != BASELINE_LINES[row][task]:
             raise ValueError(f"{path}: the {task} report of {rep.get('predictor')!r}; line {row!r} is "
                              f"{BASELINE_LINES[row][task]!r}'s")
@@ -102,9 +101,10 @@ def ablation_reports(folder: str | Path) -> dict[str, Any]:
             if row != "tens":
                 files.update(compare=f"compare_{row}_vs_tens", compare_planning=f"compare_planning_{row}_vs_tens")
             for kind, stem in files.items():
-                if ("planning" if kind.endswith("planning") else "forecast") not in line_tasks(row):
+                task = "planning" if kind.endswith("planning") else "forecast"
+                if task not in line_tasks(row):
                     continue  # the no-pose row and copy-last forecast only
-                if (rep := read(f"{name}/{stem}.json", row)) is not None:
+                if (rep := read(f"{name}/{stem}.json", row, None if kind.startswith("compare") else task)) is not None:
                     part[kind][row] = rep
         for kind in ("forecast", "planning"):
             _check_protocol(part[kind], f"{folder / name} {kind} reports")
