@@ -753,13 +753,20 @@ def headline_markdown(reps: dict[str, Any], iou: bool = False) -> str:
 
 def difference_cell(fig: dict[str, Any] | None, digits: int = 1) -> str:
     """One figure of an ``occtens eval compare`` report as a table cell: ``+1.2 [+0.3, +2.0]``, the
-    difference in bold where its CI excludes zero; ``-`` when there is none."""
+    difference in bold where its CI excludes zero; ``-`` when there is none. A bold cell whose CI
+    bound would round to zero (``[-0.8, 0.0]`` for ``[-0.82, -0.02]``) gets more digits, so that
+    the printed interval excludes zero as its verdict says."""
     if fig is None:
         return "-"
+    resolved = fig.get("verdict") in ("A above B", "A below B")
+    lo, hi = fig["ci"]
+    if resolved:
+        while digits < 3 and 0.0 in (float(fmt(lo, digits)), float(fmt(hi, digits))):
+            digits += 1
     d = _signed(fig["diff"], digits)
-    if fig.get("verdict") in ("A above B", "A below B"):
+    if resolved:
         d = f"**{d}**"
-    return f"{d} [{_signed(fig['ci'][0], digits)}, {_signed(fig['ci'][1], digits)}]"
+    return f"{d} [{_signed(lo, digits)}, {_signed(hi, digits)}]"
 
 
 def _compare_lines(compares: dict[str, dict[str, Any]], heads: list[str]) -> list[str]:

@@ -165,3 +165,18 @@ def test_cli_compare_on_a_class_subset(four_scenes, tmp_path, capsys):
     assert cmp["figures"]["miou_1s"]["a"] != pytest.approx(whole["figures"]["miou_1s"]["a"])
     assert cli_main(["eval", "compare", str(gt), str(last), "--classes", "car,lorry"]) == 1
     assert "unknown class(es) ['lorry']" in capsys.readouterr().err
+
+
+def test_difference_cell_prints_a_resolved_interval_that_excludes_zero():
+    """A bold cell's interval must not read ``[-0.8, 0.0]`` when the CI is [-0.82, -0.02]: the cell
+    gets the digits that show the bound on its side of zero; an unresolved cell keeps one decimal."""
+    from occtens.eval.tables import difference_cell
+    below = {"diff": -0.46, "ci": [-0.82, -0.02], "verdict": "A below B"}
+    assert difference_cell(below) == "**-0.46** [-0.82, -0.02]"
+    tiny = {"diff": 0.004, "ci": [0.001, 0.009], "verdict": "A above B"}  # three digits at most
+    assert difference_cell(tiny) == "**+0.004** [+0.001, +0.009]"
+    wide = {"diff": -13.46, "ci": [-14.8, -10.0], "verdict": "A below B"}
+    assert difference_cell(wide) == "**-13.5** [-14.8, -10.0]"
+    open_ = {"diff": -0.08, "ci": [-0.15, 0.02], "verdict": "not resolved"}
+    assert difference_cell(open_) == "-0.1 [-0.1, 0.0]"
+    assert difference_cell(None) == "-"
