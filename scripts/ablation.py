@@ -14,7 +14,8 @@ budget). Then, per val set ``NAME=INDEX``: ``OUT/NAME/forecast_ROW.json`` and ``
 (one generation per window, :func:`occtens.eval.api.evaluate`; the no-pose row forecasts only),
 their paired differences against TENS (``compare_ROW_vs_tens.json``, ``occtens eval compare``), the
 latency of every row in one pass on this machine (``OUT/latency/ROW.json``, ``occtens bench
-latency`` at the rows' sizes) and ``OUT/table.md`` (``occtens eval table --ablation OUT``).
+latency`` at the rows' sizes: random weights, so it is measured before any training, while this
+script is the one job running) and ``OUT/table.md`` (``occtens eval table --ablation OUT``).
 ``--shipped weights/cpu`` adds the shipped model (trained elsewhere, at a larger budget) measured on the
 same windows: a separate line below the rows (``NAME/forecast_shipped.json`` ...), with its paired
 difference against TENS; ``--baselines`` adds copy-last and constant velocity (``ego-warp-cv`` forecasts,
@@ -309,8 +310,9 @@ class Driver:
                     raise SystemExit(f"failed: occtens eval compare {a} {b}")
 
     def latency(self) -> None:
-        """Every row's latency in one pass (``occtens bench latency --json`` at its sizes), once all are trained;
-        all rows again when any is missing, so that the column is always one run on one machine."""
+        """Every row's latency in one pass (``occtens bench latency --json`` at its sizes, random weights: a
+        row's speed does not depend on its training, so the pass needs none and runs first); all rows again
+        when any is missing, so that the column is always one run on one machine."""
         folder = self.plan.out / "latency"
         if all((folder / f"{r}.json").is_file() for r in self.plan.rows) or self.out_of_time():
             return
@@ -343,6 +345,7 @@ class Driver:
         for name, index in plan.vals.items():
             for line in extras:
                 self.evaluate(line, name, index, run=Path(a.shipped) if line == SHIPPED else None)
+        self.latency()
         # one tokenizer at a time, the TENS row's first, and its rows trained and measured before the next
         # tokenizer begins: the paper's main comparison (TENS, NTP, non-decomposed, no pose) is done first,
         # in the order of MEASURE_ORDER so that a chunk finishes as many rows as it can
@@ -361,8 +364,6 @@ class Driver:
             for row in [*plan.rows, *extras]:
                 self.compare(row, name)
         measured = all(self.measured(r) for r in [*plan.rows, *extras])
-        if measured:
-            self.latency()
         complete = measured and all((plan.out / "latency" / f"{r}.json").is_file() for r in plan.rows)
         table = ["eval", "table", "--ablation", str(plan.out), "--out", str(plan.out / "table.md")]
         if complete and occtens(table) != 0:

@@ -189,6 +189,9 @@ def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
     # the TENS row's tokenizer first, and its rows trained and measured before the next tokenizer begins
     order = [log.index(f"--out {runs / r} ") for r in ("tok_s6", "world_tens", "world_no-pose", "tok_s2")]
     assert order == sorted(order) and log.index("tens on default") < log.index("--out " + str(runs / "tok_s2"))
+    # the latency pass (random weights at each row's sizes) before any training, every row in it
+    lat_calls = [i for i in range(len(log)) if log.startswith(f"{sys.executable} -m occtens.cli bench latency", i)]
+    assert len(lat_calls) == 3 and max(lat_calls) < order[0]
     assert sorted(p.name for p in runs.iterdir()) == ["tok_s2", "tok_s6", "world_no-pose", "world_scales2",
                                                       "world_tens"]
     # each finished tokenizer kept whole, the world models trained on the kept copy (the reports name its checksum)
