@@ -30,13 +30,14 @@ from typing import Any
 from occtens.eval.tables import ABLATION_ROWS, COMPACT, _check_protocol, _heads, _latency_setting, cell, \
     difference_cell, fmt, read_report, rows_markdown
 
-__all__ = ["BASELINE_LINES", "ROW_SCALES", "SHIPPED", "ablation_markdown_folder", "ablation_reports", "line_tasks"]
+__all__ = ["ABLATION_BLOCK", "BASELINE_LINES", "ROW_SCALES", "SHIPPED", "ablation_markdown_folder", "ablation_reports", "line_tasks"]
 
 # the folder's row names -> the scale count of their tokenizer; "tens" is the 6-scale row (ABLATION_ROWS' labels)
 ROW_SCALES = {"tens": 6, "ntp": 6, "nondecomposed": 6, "no-pose": 6, "scales2": 2, "scales4": 4, "scales8": 8}
 BUDGET_FILE = "budget.json"
 # the optional line of a model trained elsewhere at its own budget (the shipped one), measured on the same windows
 SHIPPED = "shipped"
+ABLATION_BLOCK = "ablation"  # docs markers: <!-- results:ablation --> ... <!-- /results:ablation -->
 # the optional baseline lines, measured on the same windows (scripts/ablation.py --baselines): the line's file name ->
 # {task: the baseline predictor (occtens.eval.baselines) whose report it is}. "cv" is constant-velocity physics:
 # the last frame warped along the constant-velocity ego motion, and that same trajectory as the plan
@@ -151,15 +152,16 @@ def _budget_line(b: dict[str, Any]) -> str:
             + (f" ({win})" if win else "") + ".")
 
 
-def ablation_markdown_folder(reps: dict[str, Any]) -> str:
-    """The table of :func:`ablation_reports` (module docstring)."""
+def ablation_markdown_folder(reps: dict[str, Any], level: int = 2) -> str:
+    """The table of :func:`ablation_reports` (module docstring), under a heading of ``level`` (2 in a file of
+    its own, deeper inside a document's section: ``occtens eval table --ablation FOLDER --update FILE.md``)."""
     sets = {n: p for n, p in reps["sets"].items() if p["forecast"]}
     first = next(iter(next(iter(sets.values()))["forecast"].values()))
     heads = _heads(first)
     rows = [r for r in ROW_SCALES if any(r in p["forecast"] for p in sets.values()) or r in reps["latency"]]
     rows += [x for x in EXTRA_LINES if any(x in p[line_tasks(x)[0]] for p in sets.values())]  # below, in order
     desc = "; ".join(f"{n}: {next(iter(p['forecast'].values()))['num_windows']} windows" for n, p in sets.items())
-    lines = [f"## Ablations ({first['protocol']} protocol, history {first['history']}, future {first['future']}; "
+    lines = [f"{'#' * level} Ablations ({first['protocol']} protocol, history {first['history']}, future {first['future']}; "
              f"{desc})", "", _budget_line(reps["budget"]), ""]
     shipped = next((p["forecast"][SHIPPED] for p in sets.values() if SHIPPED in p["forecast"]), None)
     table = []
@@ -177,9 +179,9 @@ def ablation_markdown_folder(reps: dict[str, Any]) -> str:
         table.append(r)
     lines.append(rows_markdown(table).rstrip("\n"))
     lat = next(iter(reps["latency"].values()), None)
-    lines += ["", f"`x [lo{COMPACT}hi]`: the figure and its 95 % scene-bootstrap interval. Latency: the "
-                  f"{lat['future'] if lat else '?'}-frame forecast, median total seconds, "
-                  f"{_latency_setting(lat) if lat else '-'}, every row in one pass."]
+    lines += ["", f"`x [lo{COMPACT}hi]`: the figure and its 95 % scene-bootstrap interval. " + (
+        f"Latency: the {lat['future']}-frame forecast, median total seconds, {_latency_setting(lat)}, every row in "
+        "one pass." if lat else "Latency: not measured yet.")]
     diffs, l2 = [], []
     for row in rows:
         if row == "tens":

@@ -138,7 +138,9 @@ def _add_table(evalsub: argparse._SubParsersAction) -> None:
                          "and the command says so)")
     pt.add_argument("--update", default=None, metavar="FILE.md",
                     help="with --headline: rewrite the lines between <!-- results:headline --> and "
-                         "<!-- /results:headline --> in FILE.md (e.g. README.md), atomically")
+                         "<!-- /results:headline --> in FILE.md (e.g. README.md), atomically; with --ablation "
+                         "FOLDER: those between <!-- results:ablation --> and <!-- /results:ablation --> "
+                         "(e.g. docs/reproduce.md)")
     pt.add_argument("--check", action="store_true",
                     help="with --update: write nothing; exit 1 naming the first line of FILE.md's block that "
                          "differs from what the JSONs give")
@@ -384,11 +386,15 @@ def cmd_table(args: argparse.Namespace) -> int:
     from occtens.eval.tables import forecast_markdown, planning_markdown
     from occtens.io import atomic_write_text, check_output, read_json
 
+    if args.check and args.update is None:
+        raise ValueError("--check compares the block of --update FILE.md: give --update")
     if args.headline is not None:
         return _headline_table(args)
-    if args.update is not None or args.check or args.with_iou:
-        raise ValueError("--update, --check and --with-iou apply to --headline DIR only")
-    if not args.reports or args.out is None:
+    folder = args.ablation and len(args.reports) == 1 and Path(args.reports[0]).is_dir()
+    if args.with_iou or ((args.update is not None or args.check) and not folder):
+        raise ValueError("--update and --check apply to --headline DIR and --ablation FOLDER only, and "
+                         "--with-iou apply to --headline DIR only")
+    if not args.reports or (args.out is None and args.update is None):
         raise ValueError("eval table: expected REPORTS and --out FILE.md (or --headline DIR --update FILE.md)")
     if args.ablation:
         return _ablation_table(args)
@@ -414,15 +420,25 @@ def _ablation_table(args: argparse.Namespace) -> int:
     from occtens.io import atomic_write_text, check_output, read_json
 
     if len(args.reports) == 1 and Path(args.reports[0]).is_dir():  # the one-budget folder of scripts/ablation.py
-        from occtens.eval.ablation import ablation_markdown_folder, ablation_reports
+        from occtens.eval.ablation import ABLATION_BLOCK, ablation_markdown_folder, ablation_reports
 
-        check_output(args.out, tuple(Path(args.reports[0]).rglob("*.json")))  # never over one of its reports
-        reps = ablation_reports(args.reports[0])
+        source = Path(args.reports[0])
+        reports = tuple(source.rglob("*.json"))
+        if args.out is not None:
+            check_output(args.out, (*reports, *([args.update] if args.update else [])))  # never over a report
+        reps = ablation_reports(source)
         for rel in reps["missing"]:
-            print(f"{Path(args.reports[0]) / rel}: not found, left out of the table")
-        atomic_write_text(args.out, ablation_markdown_folder(reps))
-        print(f"wrote {args.out}")
-        return 0
+            print(f"{source / rel}: not found, left out of the table")
+        if args.out is not None:
+            atomic_write_text(args.out, ablation_markdown_folder(reps))
+            print(f"wrote {args.out}")
+        if args.update is None:
+            return 0
+        # inside a document the table sits in a section of its own (docs/reproduce.md's is a level-3 one)
+        return _update_block(args, ABLATION_BLOCK, ablation_markdown_folder(reps, level=4),
+                             f"occtens eval table --ablation {source}")
+    if args.out is None:
+        raise ValueError("--ablation ROW=FILE.json ...: expected --out FILE.md")
     pairs = []
     for spec in args.reports:
         key, sep, path = spec.partition("=")
@@ -441,15 +457,13 @@ def _headline_table(args: argparse.Namespace) -> int:
     """``occtens eval table --headline DIR (--update FILE.md [--check] | --out FILE.md)``: the headline
     block (occtens.eval.tables.headline_markdown) written into FILE.md between its markers, or
     compared with what is there."""
-    from occtens.eval.tables import HEADLINE_BLOCK, block_difference, headline_markdown, headline_reports, replace_block
+    from occtens.eval.tables import HEADLINE_BLOCK, headline_markdown, headline_reports
     from occtens.io import atomic_write_text, check_output
 
     if args.reports or args.ablation:
         raise ValueError("--headline DIR reads its reports from DIR: no REPORTS, no --ablation")
     if args.update is None and args.out is None:
         raise ValueError("--headline DIR: expected --update FILE.md (or --out FILE.md for the block alone)")
-    if args.check and args.update is None:
-        raise ValueError("--check compares the block of --update FILE.md: give --update")
     if args.out is not None:
         check_output(args.out, (args.update,))
     reps = headline_reports(args.headline)
@@ -461,24 +475,33 @@ def _headline_table(args: argparse.Namespace) -> int:
         print(f"wrote {args.out}")
     if args.update is None:
         return 0
+    return _update_block(args, HEADLINE_BLOCK, body, f"occtens eval table --headline {args.headline}")
+
+
+def _update_block(args: argparse.Namespace, name: str, body: str, command: str) -> int:
+    """``--update FILE.md [--check]``: write ``body`` between FILE.md's ``<!-- results:NAME -->`` markers
+    (atomically), or with ``--check`` write nothing and exit 1 naming the first line that differs from
+    ``body``, with the ``command`` (its source) that regenerates it."""
+    from occtens.eval.tables import block_difference, replace_block
+    from occtens.io import atomic_write_text
+
     target = Path(args.update)
     try:
         text = target.read_text()
     except OSError as e:
         raise FileNotFoundError(f"{target}: cannot read the file to update ({e.strerror or e})") from None
     if args.check:
-        diff = block_difference(text, HEADLINE_BLOCK, body, str(target))
+        diff = block_difference(text, name, body, str(target))
         if diff is None:
-            print(f"{target}: the results block matches {args.headline}")
+            print(f"{target}: the results block matches {command}")
             return 0
         line, have, want = diff
-        print(f"{target}:{line}: the results block differs from what {args.headline} gives (regenerate it: "
-              f"occtens eval table --headline {args.headline} --update {target})\n"
-              f"  {target}: {have}\n  the JSONs: {want}", file=sys.stderr)
+        print(f"{target}:{line}: the results block differs from what {command} gives (regenerate it: "
+              f"{command} --update {target})\n  {target}: {have}\n  the JSONs: {want}", file=sys.stderr)
         return 1
-    new = replace_block(text, HEADLINE_BLOCK, body, str(target))
+    new = replace_block(text, name, body, str(target))
     if new == text:
-        print(f"{target}: the results block already matches {args.headline}")
+        print(f"{target}: the results block already matches {command}")
     else:
         atomic_write_text(target, new)
         print(f"wrote the results block of {target}")

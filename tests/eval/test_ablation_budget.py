@@ -68,6 +68,44 @@ def test_the_folder_table_by_hand(tmp_path):
     assert "shipped fp32, 2 threads, batch 1, cpu (AVX2), every row in one pass" in md
 
 
+def test_reproduce_md_block_is_what_the_budget_reports_give(capsys):
+    """docs/reproduce.md's ablation table is generated from docs/results/ablation_cpu/budget: a report measured
+    again, or a hand edit of the table, fails here until the block is regenerated."""
+    budget, doc = REPO / "docs" / "results" / "ablation_cpu" / "budget", REPO / "docs" / "reproduce.md"
+    code = main(["eval", "table", "--ablation", str(budget), "--update", str(doc), "--check"])
+    assert code == 0, capsys.readouterr().err
+
+
+def test_the_folder_table_updates_and_checks_a_docs_block(tmp_path, capsys):
+    """``--update FILE.md [--check]`` with the folder: the table between FILE.md's ablation markers, the rest of
+    the file kept; --check passes on it, fails naming the line of a hand edit or of a report changed since,
+    and writes nothing; --update is refused for ROW=FILE reports and an --out that is one of the folder's reports."""
+    out = _folder(tmp_path)
+    doc = tmp_path / "reproduce.md"
+    doc.write_text("# R\n\ntext\n<!-- results:ablation -->\nold table\n<!-- /results:ablation -->\nafter\n")
+    argv = ["eval", "table", "--ablation", str(out), "--update", str(doc)]
+    assert main([*argv, "--check"]) == 1
+    assert f"{doc}:5: the results block differs from what occtens eval table --ablation {out} gives" in \
+        capsys.readouterr().err
+    assert main(argv) == 0
+    text = doc.read_text()
+    assert text.startswith("# R\n\ntext\n<!-- results:ablation -->\n#### Ablations (occworld protocol")
+    assert text.endswith("<!-- /results:ablation -->\nafter\n") and "old table" not in text
+    assert ablation_markdown_folder(ablation_reports(out), level=4) in text  # a heading inside the document's section
+    assert main([*argv, "--check"]) == 0
+    capsys.readouterr()
+    _write(out / "default" / "forecast_ntp.json", _forecast("ntp", 4.36, 3.0, 5.0))  # a row measured again
+    assert main([*argv, "--check"]) == 1
+    line = next(k for k, t in enumerate(text.splitlines(), 1) if "| 4.1 [3.0–5.0]" in t)
+    assert f"{doc}:{line}: the results block differs" in capsys.readouterr().err
+    assert doc.read_text() == text  # --check writes nothing
+    tens = str(out / "default" / "forecast_tens.json")
+    assert main(["eval", "table", "--ablation", f"tens={tens}", "--update", str(doc)]) == 1
+    assert "--update and --check apply to --headline DIR and --ablation FOLDER only" in capsys.readouterr().err
+    assert main([*argv, "--out", tens]) == 1
+    assert json.loads(Path(tens).read_text())["miou_1s"] == 21.04  # the report is left as it was
+
+
 def test_the_shipped_line_by_hand(tmp_path):
     """The optional shipped line: below the rows with its own budget, the TENS row's latency where it has the
     TENS row's sizes (else "-"), and its paired difference; reports of other windows are refused."""
