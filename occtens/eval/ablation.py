@@ -30,7 +30,8 @@ from typing import Any
 from occtens.eval.tables import ABLATION_ROWS, COMPACT, _check_protocol, _heads, _latency_setting, cell, \
     difference_cell, fmt, read_report, rows_markdown
 
-__all__ = ["ABLATION_BLOCK", "BASELINE_LINES", "ROW_SCALES", "SHIPPED", "ablation_markdown_folder", "ablation_reports", "line_tasks"]
+__all__ = ["ABLATION_BLOCK", "BASELINE_LINES", "ROW_SCALES", "SHIPPED", "ablation_markdown_folder", "ablation_reports",
+           "line_tasks"]
 
 # the folder's row names -> the scale count of their tokenizer; "tens" is the 6-scale row (ABLATION_ROWS' labels)
 ROW_SCALES = {"tens": 6, "ntp": 6, "nondecomposed": 6, "no-pose": 6, "scales2": 2, "scales4": 4, "scales8": 8}
@@ -161,8 +162,8 @@ def ablation_markdown_folder(reps: dict[str, Any], level: int = 2) -> str:
     rows = [r for r in ROW_SCALES if any(r in p["forecast"] for p in sets.values()) or r in reps["latency"]]
     rows += [x for x in EXTRA_LINES if any(x in p[line_tasks(x)[0]] for p in sets.values())]  # below, in order
     desc = "; ".join(f"{n}: {next(iter(p['forecast'].values()))['num_windows']} windows" for n, p in sets.items())
-    lines = [f"{'#' * level} Ablations ({first['protocol']} protocol, history {first['history']}, future {first['future']}; "
-             f"{desc})", "", _budget_line(reps["budget"]), ""]
+    lines = [f"{'#' * level} Ablations ({first['protocol']} protocol, history {first['history']}, "
+             f"future {first['future']}; {desc})", "", _budget_line(reps["budget"]), ""]
     shipped = next((p["forecast"][SHIPPED] for p in sets.values() if SHIPPED in p["forecast"]), None)
     table = []
     for row in rows:
