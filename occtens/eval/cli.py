@@ -423,9 +423,8 @@ def _ablation_table(args: argparse.Namespace) -> int:
         from occtens.eval.ablation import ABLATION_BLOCK, ablation_markdown_folder, ablation_reports
 
         source = Path(args.reports[0])
-        reports = tuple(source.rglob("*.json"))
-        if args.out is not None:
-            check_output(args.out, (*reports, *([args.update] if args.update else [])))  # never over a report
+        if args.out is not None:  # never over one of its reports, nor over the --update file
+            check_output(args.out, (*source.rglob("*.json"), *([args.update] if args.update else [])))
         reps = ablation_reports(source)
         for rel in reps["missing"]:
             print(f"{source / rel}: not found, left out of the table")
@@ -437,9 +436,7 @@ def _ablation_table(args: argparse.Namespace) -> int:
         # inside a document the table sits in a section of its own (docs/reproduce.md's is a level-3 one)
         return _update_block(args, ABLATION_BLOCK, ablation_markdown_folder(reps, level=4),
                              f"occtens eval table --ablation {source}")
-    if args.out is None:
-        raise ValueError("--ablation ROW=FILE.json ...: expected --out FILE.md")
-    pairs = []
+    pairs = []  # ROW=FILE reports: cmd_table has refused --update for them, so --out is given
     for spec in args.reports:
         key, sep, path = spec.partition("=")
         if not sep or not key or not path:
