@@ -13,11 +13,12 @@ GPU the paper preset targets has bf16.
 from __future__ import annotations
 
 import platform
+from pathlib import Path
 from typing import Any
 
 import torch
 
-__all__ = ["cpu_bf16_native", "cpu_info", "cpu_label", "bf16_slow_warning"]
+__all__ = ["cpu_bf16_native", "cpu_model", "cpu_info", "cpu_label", "bf16_slow_warning"]
 
 
 def cpu_bf16_native() -> bool:
@@ -33,9 +34,24 @@ def cpu_bf16_native() -> bool:
     return False
 
 
+def cpu_model() -> str | None:
+    """The CPU's model name as Linux reports it (``/proc/cpuinfo``'s "model name", e.g. "AMD EPYC"), else
+    :func:`platform.processor`'s, else None: latency figures from two machines compare only when a reader
+    can tell they are one kind of CPU, and the vector capability alone does not say that."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and value.strip():
+                return value.strip()
+    except OSError:  # not Linux
+        pass
+    return platform.processor() or None
+
+
 def cpu_info() -> dict[str, Any]:
-    """The CPU facts a latency figure depends on: PyTorch's vector capability and native bf16."""
-    return {"cpu_capability": torch.backends.cpu.get_cpu_capability(), "cpu_bf16_native": cpu_bf16_native()}
+    """The CPU facts a latency figure depends on: its model name, PyTorch's vector capability and native bf16."""
+    return {"cpu_model": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "cpu_bf16_native": cpu_bf16_native()}
 
 
 def cpu_label(info: dict[str, Any]) -> str:

@@ -18,8 +18,21 @@ def test_native_bf16_matches_the_cpu_flags_linux_reports():
         if line.startswith("flags"):
             flags |= set(line.split(":", 1)[1].split())
     assert precision.cpu_bf16_native() == bool({"avx512_bf16", "amx_tile"} & flags)
-    assert precision.cpu_info() == {"cpu_capability": torch.backends.cpu.get_cpu_capability(),
+    models = [line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+              if line.startswith("model name")]
+    assert precision.cpu_info() == {"cpu_model": models[0] if models else precision.platform.processor() or None,
+                                    "cpu_capability": torch.backends.cpu.get_cpu_capability(),
                                     "cpu_bf16_native": precision.cpu_bf16_native()}
+
+
+def test_the_cpu_model_falls_back_where_there_is_no_proc_cpuinfo(monkeypatch):
+    def missing(self):
+        raise FileNotFoundError(self)
+    monkeypatch.setattr(Path, "read_text", missing)
+    monkeypatch.setattr(precision.platform, "processor", lambda: "arm")
+    assert precision.cpu_model() == "arm"
+    monkeypatch.setattr(precision.platform, "processor", lambda: "")
+    assert precision.cpu_model() is None
 
 
 def test_the_warning_is_for_a_cpu_without_native_bf16_only(monkeypatch):

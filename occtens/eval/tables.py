@@ -280,9 +280,10 @@ def ablation_rows(entries: Sequence[tuple[str, str, dict[str, Any]]]) -> dict[st
 
 
 def _latency_setting(lat: dict[str, Any]) -> str:
-    """Preset, dtype, threads, batch and device; on a CPU its vector capability too (AVX2 or AVX512: bf16 is
-    fast on one CPU and a fallback on another), where the JSON records it."""
-    cap = f" ({lat['cpu_capability']})" if lat.get("cpu_capability") and lat.get("device") == "cpu" else ""
+    """Preset, dtype, threads, batch and device; on a CPU its model name and vector capability too (AVX2 or
+    AVX512: bf16 is fast on one CPU and a fallback on another), where the JSON records them."""
+    cpu = [lat[k] for k in ("cpu_model", "cpu_capability") if lat.get(k)] if lat.get("device") == "cpu" else []
+    cap = f" ({', '.join(cpu)})" if cpu else ""
     return (f"{lat.get('preset', '?')} {lat.get('dtype', '?')}, {lat.get('threads', '?')} threads, "
             f"batch {lat.get('batch', 1)}, {lat.get('device', '?')}{cap}")
 

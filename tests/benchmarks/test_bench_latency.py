@@ -11,14 +11,14 @@ import torch
 
 from occtens import precision
 from occtens.bench import _world, attention_gflop, count_gflop, forecast_setup
-from occtens.precision import cpu_bf16_native
+from occtens.precision import cpu_bf16_native, cpu_model
 from occtens.cli import main
 from occtens.presets import get_preset
 from occtens.world.config import EgoPriors
 
 KEYS = {"preset", "variant", "dtype", "threads", "device", "encode_s", "generate_s", "decode_s", "total_s",
         "ntp_total_s", "nocache_total_s", "ntp_ratio", "nocache_ratio", "tokens", "gflop", "peak_rss_mib",
-        "cpu_capability", "cpu_bf16_native"}
+        "cpu_model", "cpu_capability", "cpu_bf16_native"}
 
 
 def test_latency_json(capsys):
@@ -37,6 +37,7 @@ def test_latency_json(capsys):
     assert r["nocache_attention_gflop_generate"] > r["attention_gflop"]["generate"]
     assert r["tokens"] == 2 * (1 + 1 + 4 + 16) and r["gflop"] > 0 and r["peak_rss_mib"] > 0
     assert r["cpu_capability"] == torch.backends.cpu.get_cpu_capability() and r["cpu_bf16_native"] == cpu_bf16_native()
+    assert r["cpu_model"] == cpu_model()
     for k in ("encode_s", "generate_s", "decode_s"):
         assert 0 < r[k] <= r["total_s"]
     for stage, ops in r["gflop_by_op"].items():  # the per-operator split adds up to each stage's count

@@ -45,14 +45,15 @@ EXPECTED = """## Ablations (occworld protocol, history 4, future 6, 12 windows)
 | TENS (temporal next-scale) | 30.00 | 20.00 | 10.00 | 20.00 | 40.00 | 35.00 | 30.00 | 35.00 | 0.562 | cpu bf16, 2 threads, batch 1, cpu |
 | NTP (next-token) | not trained | - | - | - | - | - | - | - | 5.130 | cpu bf16, 2 threads, batch 1, cpu |
 | No pose aggregation | 28.00 | 19.00 | 10.00 | 19.00 | 39.00 | 33.00 | 27.00 | 33.00 | - | - |
-| 4 scales | not trained | - | - | - | - | - | - | - | 0.400 | cpu-scales4 bf16, 2 threads, batch 1, cpu (AVX512) |
+| 4 scales | not trained | - | - | - | - | - | - | - | 0.400 | cpu-scales4 bf16, 2 threads, batch 1, cpu (AMD EPYC 9B14, AVX512) |
 """
 
 
 def test_ablation_table_exact(tmp_path):
     files = {
         # given out of the paper's order: the table puts the rows in it
-        "scales4": _write(tmp_path, "lat_s4.json", {**_latency("tens", 0.4, "cpu-scales4"), "cpu_capability": "AVX512"}),
+        "scales4": _write(tmp_path, "lat_s4.json", {**_latency("tens", 0.4, "cpu-scales4"),
+                                                     "cpu_model": "AMD EPYC 9B14", "cpu_capability": "AVX512"}),
         "no-pose": _write(tmp_path, "fc_np.json", _forecast([28, 19, 10], [39, 33, 27])),
         "ntp": _write(tmp_path, "lat_ntp.json", _latency("ntp", 5.13)),
     }
