@@ -283,6 +283,11 @@ def compare_reports(a: Mapping[str, Any], b: Mapping[str, Any], resamples: int =
         k = diff[0]
         raise ValueError(f"{names[0]} and {names[1]} differ in {', '.join(diff)} ({k}: {a.get(k)!r} vs {b.get(k)!r}): "
                          "not one protocol, no paired difference")
+    wa, wb = a.get("windows"), b.get("windows")
+    if isinstance(wa, list) and isinstance(wb, list) and [list(w) for w in wa] != [list(w) for w in wb]:
+        # two subsets of one split (``--windows N``, explicit pairs) can hold the same count per scene
+        raise ValueError(f"{names[0]} and {names[1]} were evaluated on different windows ({len(wa)} vs {len(wb)} "
+                         "listed, not the same pairs): no paired difference")
     psa, psb = a["per_scene"], b["per_scene"]
     if classes is not None:
         psa, psb = class_subset(psa, classes, names[0]), class_subset(psb, classes, names[1])

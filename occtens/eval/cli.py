@@ -46,6 +46,9 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="occworld: every stride-1 window (default); dome: one window per scene from its first frame")
     p.add_argument("--history", type=int, default=4)
     p.add_argument("--future", type=int, default=6)
+    p.add_argument("--windows", type=int_at_least(1), default=None, metavar="N",
+                   help="evaluate N of the split's windows, spread evenly over them (the first included; "
+                        "deterministic, so reports of one N pair), instead of all; the report lists them")
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--num-workers", type=int, default=0)
     p.add_argument("--step-seconds", type=_step_seconds, default=None,
@@ -263,17 +266,26 @@ def write_report(out: Path, report: dict[str, Any], markdown: str) -> None:
     print(f"wrote {out} and {out.with_suffix('.md')}")
 
 
-def _run_eval(args: argparse.Namespace, cfg: Any, ds: Any, evaluate: Any, markdown: Any,
-              summary: tuple[str, ...] = ()) -> int:
-    """What every eval command shares: refuse an empty split, run ``evaluate()``, write the JSON +
-    Markdown on rank 0."""
+def _selected(args: argparse.Namespace, cfg: Any, ds: Any) -> tuple[Any, Any]:
+    """(the windows to evaluate, their record for the report): all of ``ds``, or ``--windows N`` of them spread
+    evenly (:func:`occtens.eval.api.select_windows`, the subset ``scripts/ablation.py`` measures the unseen
+    worlds on, so a report of this command pairs with one of the script's). Refuses an empty split."""
+    from occtens.eval.api import select_windows
+
     if len(ds) == 0:
         raise ValueError(f"{args.data}: split {args.split!r} has no window of {cfg.history}+{cfg.future} frames")
+    return select_windows(ds, args.windows)
+
+
+def _run_eval(args: argparse.Namespace, base: Any, picked: Any, evaluate: Any, markdown: Any,
+              summary: tuple[str, ...] = ()) -> int:
+    """What every eval command shares: run ``evaluate()`` over the windows :func:`_selected` picked of the
+    split's window set ``base`` (``picked``: their record), write the JSON + Markdown on rank 0."""
     rep = evaluate()
-    rep.update({"data": str(args.data), "split": args.split})
+    rep.update({"data": str(args.data), "split": args.split, "windows": picked})
     from occtens.eval.loop import input_report
 
-    rep.update(input_report(getattr(args, "input_data", None), ds))
+    rep.update(input_report(getattr(args, "input_data", None), base))
     write_report(Path(args.out), rep, markdown(rep))
     if summary:
         _print_summary(rep, summary)
@@ -299,8 +311,9 @@ def cmd_forecast(args: argparse.Namespace, env: DistEnv) -> int:
             rep["examples"] = saver.saved
         return rep
 
-    ds = make_windows(index, args.split, cfg, input_index=_input_index(args), input_where=str(args.input_data))
-    return _run_eval(args, cfg, ds, evaluate, forecast_markdown, ("miou", "iou"))
+    base = make_windows(index, args.split, cfg, input_index=_input_index(args), input_where=str(args.input_data))
+    ds, picked = _selected(args, cfg, base)
+    return _run_eval(args, base, picked, evaluate, forecast_markdown, ("miou", "iou"))
 
 
 @_in_process_group
@@ -313,10 +326,11 @@ def cmd_planning(args: argparse.Namespace, env: DistEnv) -> int:
     collate = None
     inp, where = _input_index(args), str(args.input_data)
     if getattr(predictor, "needs_occupancy", True):
-        ds = make_windows(index, args.split, cfg, load_masks=False, input_index=inp, input_where=where)
+        base = make_windows(index, args.split, cfg, load_masks=False, input_index=inp, input_where=where)
     else:  # pose-only planners: no label file is read
-        ds, collate = PoseWindows(index, args.split, cfg, input_index=inp, input_where=where), collate_pose_windows
-    return _run_eval(args, cfg, ds,
+        base, collate = PoseWindows(index, args.split, cfg, input_index=inp, input_where=where), collate_pose_windows
+    ds, picked = _selected(args, cfg, base)
+    return _run_eval(args, base, picked,
                      lambda: evaluate_planning(predictor, ds, cfg, collate_fn=collate, progress=not args.no_progress,
                                                resamples=args.resamples, ci_seed=args.ci_seed),
                      planning_markdown, ("l2_at", "collision_box"))
@@ -331,9 +345,10 @@ def cmd_control(args: argparse.Namespace, env: DistEnv) -> int:
     if args.poses == "ground-truth":
         raise ValueError("--poses ground-truth: pose control gives the predictor only the commanded motion")
     index, cfg, predictor, out = _setup(args, env)
-    ds = make_windows(index, args.split, cfg, load_masks=False, input_index=_input_index(args),
-                      input_where=str(args.input_data))
-    return _run_eval(args, cfg, ds,
+    base = make_windows(index, args.split, cfg, load_masks=False, input_index=_input_index(args),
+                        input_where=str(args.input_data))
+    ds, picked = _selected(args, cfg, base)
+    return _run_eval(args, base, picked,
                      lambda: evaluate_controllability(predictor, ds, index.grid, cfg, progress=not args.no_progress),
                      control_markdown)
 
@@ -345,9 +360,10 @@ def cmd_longterm(args: argparse.Namespace, env: DistEnv) -> int:
     from occtens.eval.tables import longterm_markdown
 
     index, cfg, predictor, out = _setup(args, env)
-    ds = make_windows(index, args.split, cfg, load_masks=False, input_index=_input_index(args),
-                      input_where=str(args.input_data))
-    return _run_eval(args, cfg, ds,
+    base = make_windows(index, args.split, cfg, load_masks=False, input_index=_input_index(args),
+                        input_where=str(args.input_data))
+    ds, picked = _selected(args, cfg, base)
+    return _run_eval(args, base, picked,
                      lambda: evaluate_longterm(predictor, ds, index.grid, cfg, chunk=args.chunk,
                                                progress=not args.no_progress),
                      longterm_markdown, ("miou", "iou"))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 
@@ -180,3 +181,36 @@ def test_difference_cell_prints_a_resolved_interval_that_excludes_zero():
     open_ = {"diff": -0.08, "ci": [-0.15, 0.02], "verdict": "not resolved"}
     assert difference_cell(open_) == "-0.1 [-0.1, 0.0]"
     assert difference_cell(None) == "-"
+
+
+def test_cli_windows_subset_is_the_apis_and_pairs_only_with_the_same_windows(four_scenes, tmp_path, capsys):
+    """``--windows N``: the windows the API's ``EvalOptions(windows=N)`` picks (``scripts/ablation.py``'s unseen
+    subset), so its report equals the API's and pairs with it; a subset of other windows with the same count
+    per scene is refused by compare, which per-scene counts alone would let through."""
+    from occtens.eval.api import EvalOptions, evaluate, spread_positions, window_config
+    from occtens.eval.predictors import load_predictor
+
+    index = SceneIndex.load(four_scenes)
+    full = make_windows(index, "val", CFG)
+    keys = [(full.scenes[si].name, int(s)) for si, s in full.windows]
+    cli = _forecast(four_scenes, "copy-last", tmp_path / "six.json", "--windows", "6")
+    assert cli["windows"] == [list(keys[p]) for p in spread_positions(len(keys), 6)] and cli["num_windows"] == 6
+    assert _forecast(four_scenes, "copy-last", tmp_path / "all.json")["windows"] == "all"
+    predictor = load_predictor("copy-last", index.grid)
+    cfg = dataclasses.replace(window_config(predictor, index), history=2, future=4)
+    api = evaluate(predictor, index, EvalOptions(tasks=("forecast",), windows=6, config=cfg))["forecast"]
+    assert api["windows"] == cli["windows"]
+    for k in ("miou_1s", "miou_2s", "iou_avg", "miou"):
+        assert api[k] == pytest.approx(cli[k], rel=1e-12), k
+    # the same count per scene, other windows: scene by scene, each window moved one start later where it can be
+    moved = {**cli, "windows": [[s, w + 1] for s, w in cli["windows"]]}
+    (tmp_path / "moved.json").write_text(json.dumps(moved))
+    capsys.readouterr()
+    assert cli_main(["eval", "compare", str(tmp_path / "six.json"), str(tmp_path / "moved.json")]) == 1
+    assert "different windows" in capsys.readouterr().err
+    assert cli_main(["eval", "compare", str(tmp_path / "six.json"), str(tmp_path / "six.json"),
+                     "--out", str(tmp_path / "cmp.json")]) == 0
+    # frames, not windows: the tokenizer's recon takes --max-frames and refuses --windows rather than ignore it
+    with pytest.raises(SystemExit):
+        cli_main(["eval", "recon", "--data", str(four_scenes), "--checkpoint", str(tmp_path), "--windows", "3",
+                  "--out", str(tmp_path / "recon.json")])
