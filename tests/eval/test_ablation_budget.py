@@ -309,3 +309,27 @@ def test_the_driver_trains_measures_and_tables_every_row(tmp_path, capsys):
     shutil.copytree(kept / "tok_s2", kept / "tok_s6")
     with pytest.raises(SystemExit, match=r"--tokenizers: .*tok_s6.*config\.json: saved tokenizer config differs"):
         ablation.main(argv)
+
+
+def test_the_no_keep_exact_reports_stand_on_the_budgets_rows():
+    """docs/results/ablation_cpu/no_keep_exact: the TENS and non-decomposed rows trained again on another machine.
+    Its claims, checked from its files: with the exact keep they forecast the budget's reports to the last digit on
+    the same windows; the stored compares are what the reports give now (a report replaced later fails here)."""
+    results = REPO / "docs" / "results" / "ablation_cpu"
+    budget, diag = results / "budget", results / "no_keep_exact"
+    load = lambda p: json.loads(p.read_text())  # noqa: E731
+    figures = ("miou_1s", "miou_2s", "miou_3s", "iou_1s", "iou_2s", "iou_3s")
+    for row in ("tens", "nondecomposed"):
+        ref = load(budget / "unseen" / f"forecast_{row}.json")
+        keep, plain = (load(diag / f"forecast_{row}_{k}.json") for k in ("keep-exact", "no-keep-exact"))
+        assert keep["windows"] == plain["windows"] == ref["windows"] and len(ref["windows"]) == 96
+        assert [keep[k] for k in figures] == [ref[k] for k in figures], row
+        assert keep["predictor"].endswith("+keep-exact") and not plain["predictor"].endswith("+keep-exact")
+        assert plain["miou_1s"] < keep["miou_1s"]
+    for a, b, name in (("nondecomposed_no-keep-exact", "tens_no-keep-exact", "nondecomposed_vs_tens_no-keep-exact"),
+                       ("tens_no-keep-exact", "tens_keep-exact", "tens_no-keep-exact_vs_keep-exact")):
+        stored = load(diag / f"compare_{name}.json")
+        now = compare_reports(load(diag / f"forecast_{a}.json"), load(diag / f"forecast_{b}.json"))
+        for k in ("miou_1s", "miou_2s", "miou_3s"):
+            assert now["figures"][k]["diff"] == pytest.approx(stored["figures"][k]["diff"], abs=1e-9), (name, k)
+            assert now["figures"][k]["ci"] == pytest.approx(stored["figures"][k]["ci"], abs=1e-9), (name, k)
