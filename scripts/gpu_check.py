@@ -64,23 +64,12 @@ class Budget:
         return self.end - time.monotonic()
 
 
-def cpu_model() -> str:
-    """The CPU's model name (/proc/cpuinfo on Linux, else platform's)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def environment(device: torch.device) -> dict[str, Any]:
-    from occtens.precision import cpu_info
+    from occtens.precision import cpu_info, cpu_model
 
     out: dict[str, Any] = {
         "python": platform.python_version(), "torch": torch.__version__, "torch_cuda": torch.version.cuda,
-        "cpu": cpu_model(), "cpu_cores": os.cpu_count(), **cpu_info(), "device": str(device),
+        "cpu": cpu_model() or platform.machine(), "cpu_cores": os.cpu_count(), **cpu_info(), "device": str(device),
         "cuda_available": torch.cuda.is_available(),
     }
     try:
